@@ -1,0 +1,1 @@
+"""graspbag's command line (installed as ``graspbag.cli``)."""

@@ -1,0 +1,1 @@
+"""Grasp datasets: Cornell files and their conventions."""

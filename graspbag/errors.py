@@ -1,0 +1,19 @@
+"""The one exception tree of graspbag: one base, one subclass per layer.
+
+Messages say which value was wrong, where (file, topic, log time, line), what is supported and how to
+fix it. Third-party exceptions are translated at the boundary with ``raise ... from err``.
+"""
+
+from __future__ import annotations
+
+
+class GraspbagError(Exception):
+    """Base of every error graspbag raises on purpose."""
+
+
+class ConfigError(GraspbagError, ValueError):
+    """A configuration value is out of range or inconsistent."""
+
+
+class DatasetError(GraspbagError):
+    """A dataset file (Cornell rectangles, z.txt, images) cannot be read as documented."""

@@ -1,0 +1,452 @@
+"""Batched GMM ranking and belief-map decoding (paper Sec. 3.4), in torch, same code on CPU and GPU.
+
+For every predicted map of a ``(B, M, H, W)`` batch a two-component Gaussian mixture is fitted by
+weighted EM: the ``top_k`` strongest pixels are the data points, weighted by their clamped map values.
+All ``B * M`` fits run together as tensors; there is no Python loop over pixels, hypotheses or frames,
+only over EM iterations, which stop when every fit has converged (or at ``max_iterations``).
+
+The score of a hypothesis is its mean weighted negative log-likelihood (lower is better); the peak
+amplitude is offered as an alternative. The decoded grasp follows the paper: the two means are the plate
+centres (``w = |mu1 - mu2|``, ``theta`` = angle of ``mu1→mu2``) and ``h`` is the extent along the plate of
+each blob binarised at ``binarise_rel`` of the map's peak (``4 * sqrt`` of its second moment, which is the
+major axis of an ellipse, with the 1/12 px² of a pixel's own extent). A map from which no rectangle can
+honestly be extracted gives "no grasp" with a :class:`NoGrasp` reason and ranks after every valid one.
+
+Initialisation is deterministic: the first seed is the strongest pixel, the second the pixel that
+maximises ``(weight / peak) ** seed_power * distance²`` from it; every pixel then starts in its nearest
+seed's component.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from enum import IntEnum, StrEnum
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from graspbag.errors import ConfigError
+from graspbag.grasp import Grasp
+from graspbag.transforms import Affine
+
+
+class Score(StrEnum):
+    """How hypotheses are ranked."""
+
+    NLL = "nll"  #: mean weighted negative log-likelihood of the 2-component GMM fit (the paper's)
+    PEAK = "peak"  #: the map's peak amplitude, highest first
+
+
+class HeightFrom(StrEnum):
+    """How the plate length ``h`` is read off a map."""
+
+    FIT = "fit"  #: the fitted Gaussian binarised analytically at ``binarise_rel`` of the map's peak
+    MASK = "mask"  #: the pixel mask at ``binarise_rel`` of the peak, 4 * sqrt of its second moment
+
+
+class NoGrasp(IntEnum):
+    """Why a map decoded to "no grasp" (``VALID`` when it did not)."""
+
+    VALID = 0
+    EMPTY = 1  #: the map's peak is below ``min_peak``: nothing was predicted
+    DIFFUSE = 2  #: a component spreads wider than ``max_sigma_px``: noise, not a blob
+    ONE_BLOB = 3  #: no valley between the two means: a single blob, not two plates
+    DEGENERATE = 4  #: a component has (almost) no weight or a collapsed covariance
+    TOO_CLOSE = 5  #: the plate centres are closer than ``min_separation_px``
+
+    @property
+    def label(self) -> str:
+        return self.name.lower().replace("_", " ")
+
+
+@dataclass(frozen=True, slots=True)
+class RankingConfig:
+    """Parameters of the GMM fit, the decoding and the ranking. Lengths are in map pixels.
+
+    Attributes:
+        max_iterations: EM iteration limit (the paper: up to 1000).
+        tolerance: convergence threshold on the change of the mean weighted log-likelihood.
+        top_k: number of strongest pixels fitted per map (0 fits every pixel).
+        fit_rel: of those, only pixels at or above this fraction of the map's peak are fitted, so the
+            low-level noise of a predicted map does not widen the plate blobs; the covariances are
+            corrected for the truncation (exact for a Gaussian blob).
+        covariance_floor_px2: added to each covariance's diagonal so a fit never collapses to a point.
+        min_peak: maps whose maximum is below this are "empty" (targets peak at 1.0).
+        binarise_rel: the blob mask for ``h`` is the map at or above this fraction of its peak.
+        mask_mahalanobis: mask pixels further than this many sigmas from their blob's mean are ignored.
+        max_sigma_px: largest standard deviation a plate blob may have before it counts as diffuse.
+        min_component_weight: smallest mixture weight a component may have.
+        min_separation_px: smallest distance between the plate centres.
+        valley_ratio: "one blob" when the map at the midpoint of the means exceeds this fraction of the
+            weaker mean's value.
+        seed_power: the second EM seed maximises ``value**seed_power * distance²`` from the first, so a
+            far-away noise pixel cannot outbid the second plate blob.
+        background: add a uniform background component to the mixture, so the low-level noise of a
+            predicted map is not forced into the two plate blobs (a documented addition to the paper's
+            plain two-component fit; the NLL is that of the whole mixture).
+        max_background_weight: "diffuse" when the background takes more than this share of the mass.
+        height_from: how ``h`` is measured (both binarise at ``binarise_rel`` of the map's peak).
+        score: the ranking score.
+    """
+
+    max_iterations: int = 1000
+    tolerance: float = 1e-4
+    top_k: int = 512
+    fit_rel: float = 0.1
+    covariance_floor_px2: float = 0.01
+    min_peak: float = 0.05
+    binarise_rel: float = 0.2
+    mask_mahalanobis: float = 4.0
+    max_sigma_px: float = 12.0
+    min_component_weight: float = 0.05
+    min_separation_px: float = 1.5
+    valley_ratio: float = 0.85
+    seed_power: float = 4.0
+    background: bool = True
+    max_background_weight: float = 0.5
+    height_from: HeightFrom = HeightFrom.FIT
+    score: Score = Score.NLL
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.max_iterations >= 1, "max_iterations must be >= 1"),
+            (self.tolerance > 0, "tolerance must be > 0"),
+            (self.top_k == 0 or self.top_k >= 16, "top_k must be 0 (all pixels) or >= 16"),
+            (0 <= self.fit_rel < 0.5, "fit_rel must be in [0, 0.5)"),
+            (self.covariance_floor_px2 > 0, "covariance_floor_px2 must be > 0"),
+            (0 <= self.min_peak < 1, "min_peak must be in [0, 1)"),
+            (0 < self.binarise_rel < 1, "binarise_rel must be in (0, 1)"),
+            (self.mask_mahalanobis > 1, "mask_mahalanobis must be > 1"),
+            (self.max_sigma_px > 0, "max_sigma_px must be > 0"),
+            (0 <= self.min_component_weight < 0.5, "min_component_weight must be in [0, 0.5)"),
+            (self.min_separation_px >= 0, "min_separation_px must be >= 0"),
+            (0 < self.valley_ratio <= 1, "valley_ratio must be in (0, 1]"),
+            (self.seed_power >= 1, "seed_power must be >= 1"),
+            (0 < self.max_background_weight <= 1, "max_background_weight must be in (0, 1]"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"RankingConfig: {message} (got {self})")
+        object.__setattr__(self, "score", Score(self.score))
+        object.__setattr__(self, "height_from", HeightFrom(self.height_from))
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain values, for output metadata."""
+        d = asdict(self)
+        d["score"] = self.score.value
+        d["height_from"] = self.height_from.value
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class Hypothesis:
+    """One decoded hypothesis of one frame."""
+
+    index: int  #: which output map (head) of the model
+    rank: int  #: 0 is the top-ranked hypothesis
+    nll: float
+    peak: float
+    reason: NoGrasp
+    grasp: Grasp | None  #: in the pixels of the transform given to :meth:`RankingResult.hypotheses`
+
+    @property
+    def valid(self) -> bool:
+        return self.reason is NoGrasp.VALID
+
+
+@dataclass(frozen=True, slots=True)
+class RankingResult:
+    """Fits, decoded grasps (in map pixels) and ranks of a ``(B, M)`` batch of maps, as numpy arrays."""
+
+    nll: NDArray[np.float32]  #: (B, M) mean weighted NLL of the fit
+    peak: NDArray[np.float32]  #: (B, M) map maximum
+    reason: NDArray[np.int64]  #: (B, M) NoGrasp codes
+    grasp_map: NDArray[np.float32]  #: (B, M, 5) x, y, theta, h, w in map pixels (NaN where invalid)
+    means: NDArray[np.float32]  #: (B, M, 2, 2) component means (x, y)
+    covariances: NDArray[np.float32]  #: (B, M, 2, 2, 2)
+    weights: NDArray[np.float32]  #: (B, M, 2) mixture weights of the two plate components
+    background: NDArray[np.float32]  #: (B, M) share of the mass the background component took
+    rank: NDArray[np.int64]  #: (B, M) 0 = best; invalid hypotheses rank after every valid one
+    order: NDArray[np.int64]  #: (B, M) hypothesis indices, best first
+    iterations: int  #: EM iterations run for the batch
+    converged: NDArray[np.bool_]  #: (B, M) whether each fit met the tolerance
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return np.asarray(self.reason == NoGrasp.VALID, dtype=np.bool_)
+
+    @property
+    def top(self) -> NDArray[np.int64]:
+        """(B,) index of the top-ranked hypothesis of each frame."""
+        return self.order[:, 0]
+
+    def grasps_image(self, map_to_image: Affine | list[Affine]) -> NDArray[np.float64]:
+        """All decoded grasps as ``(B, M, 5)`` in image pixels, through one transform per frame."""
+        b = self.reason.shape[0]
+        transforms = map_to_image if isinstance(map_to_image, list) else [map_to_image] * b
+        mats = np.stack([t.matrix for t in transforms])  # (B, 2, 3)
+        g = self.grasp_map.astype(np.float64)
+        c1 = self.means[..., 0, :].astype(np.float64)
+        c2 = self.means[..., 1, :].astype(np.float64)
+
+        def move(p: NDArray[np.float64]) -> NDArray[np.float64]:
+            moved: NDArray[np.float64] = np.einsum("bij,bmj->bmi", mats[:, :, :2], p) + mats[:, None, :, 2]
+            return moved
+
+        q1, q2 = move(c1), move(c2)
+        d = q1 - q2
+        scale = np.sqrt(np.abs(np.linalg.det(mats[:, :, :2])))[:, None]
+        theta = np.arctan2(d[..., 1], d[..., 0])
+        theta = (theta + math.pi / 2) % math.pi - math.pi / 2
+        out = np.stack(
+            [
+                (q1[..., 0] + q2[..., 0]) / 2,
+                (q1[..., 1] + q2[..., 1]) / 2,
+                theta,
+                g[..., 3] * scale,
+                np.hypot(d[..., 0], d[..., 1]),
+            ],
+            axis=-1,
+        )
+        out[~self.valid] = np.nan
+        return out
+
+    def hypotheses(self, frame: int, map_to_image: Affine | None = None) -> list[Hypothesis]:
+        """The hypotheses of one frame, best first; grasps in image pixels when a transform is given."""
+        t = map_to_image or Affine.identity()
+        g = self.grasps_image([t] * self.reason.shape[0])[frame]
+        out = []
+        for i in self.order[frame]:
+            reason = NoGrasp(int(self.reason[frame, i]))
+            grasp = None if reason is not NoGrasp.VALID else Grasp(*(float(v) for v in g[i]))
+            out.append(
+                Hypothesis(
+                    int(i),
+                    int(self.rank[frame, i]),
+                    float(self.nll[frame, i]),
+                    float(self.peak[frame, i]),
+                    reason,
+                    grasp,
+                )
+            )
+        return out
+
+
+def _bilinear(values: torch.Tensor, width: int, pts: torch.Tensor) -> torch.Tensor:
+    """Sample ``values`` (N, H*W) at points ``pts`` (N, P, 2) in pixel coordinates, clamped to the map."""
+    height = values.shape[1] // width
+    x = pts[..., 0].clamp(0, width - 1)
+    y = pts[..., 1].clamp(0, height - 1)
+    x0 = x.floor().clamp(max=width - 2).long()
+    y0 = y.floor().clamp(max=height - 2).long()
+    fx, fy = x - x0, y - y0
+
+    def at(yy: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
+        return torch.gather(values, 1, yy * width + xx)
+
+    top = at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx
+    bottom = at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx
+    return top * (1 - fy) + bottom * fy
+
+
+@torch.no_grad()
+def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> RankingResult:
+    """Fit, decode and rank every map of a ``(B, M, H, W)`` tensor (any float dtype, any device).
+
+    Grasps come out in map pixels; use :meth:`RankingResult.grasps_image` or
+    :meth:`RankingResult.hypotheses` with the map→image transform to get image pixels.
+    """
+    if maps.ndim != 4:
+        raise ValueError(f"maps must be shaped (B, M, H, W), got {tuple(maps.shape)}")
+    b, m, height, width = maps.shape
+    if height < 2 or width < 2:
+        raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
+    n = b * m
+    vals = torch.nan_to_num(maps.detach().float(), nan=0.0, posinf=0.0, neginf=0.0)
+    vals = vals.clamp_min(0.0).reshape(n, height * width)
+    peak = vals.amax(dim=1)
+    k = height * width if config.top_k == 0 else min(config.top_k, height * width)
+    w, idx = vals.topk(k, dim=1, sorted=False)
+    fit_level = config.fit_rel * peak
+    w = torch.where(w >= fit_level[:, None], w, torch.zeros_like(w))
+    x = (idx % width).float()
+    y = torch.div(idx, width, rounding_mode="floor").float()
+    eps = 1e-12
+    total = w.sum(1).clamp_min(eps)
+
+    # Deterministic seeds, then a hard split between them.
+    j1 = w.argmax(dim=1, keepdim=True)
+    s1x, s1y = torch.gather(x, 1, j1), torch.gather(y, 1, j1)
+    far = (w / peak[:, None].clamp_min(eps)) ** config.seed_power * ((x - s1x) ** 2 + (y - s1y) ** 2)
+    j2 = far.argmax(dim=1, keepdim=True)
+    s2x, s2y = torch.gather(x, 1, j2), torch.gather(y, 1, j2)
+    near2 = ((x - s2x) ** 2 + (y - s2y) ** 2) < ((x - s1x) ** 2 + (y - s1y) ** 2)
+    start_bg = 0.1 if config.background else 0.0
+    resp = torch.stack([(~near2).float(), near2.float()], dim=1) * (1 - start_bg)  # (N, 2, k)
+    resp_bg = torch.full_like(w, start_bg)
+
+    floor = config.covariance_floor_px2
+    log_2pi = math.log(2 * math.pi)
+    log_area = math.log(height * width)
+    ll_prev = torch.full((n,), -math.inf, device=vals.device)
+    converged = torch.zeros(n, dtype=torch.bool, device=vals.device)
+    iterations = 0
+    xe, ye = x[:, None, :], y[:, None, :]
+    for iterations in range(1, config.max_iterations + 1):  # noqa: B007 - the count is reported
+        # M step.
+        rw = resp * w[:, None, :]
+        nk = rw.sum(2).clamp_min(eps)  # (N, 2)
+        mx = (rw * xe).sum(2) / nk
+        my = (rw * ye).sum(2) / nk
+        dx = xe - mx[..., None]
+        dy = ye - my[..., None]
+        sxx = (rw * dx * dx).sum(2) / nk + floor
+        syy = (rw * dy * dy).sum(2) / nk + floor
+        sxy = (rw * dx * dy).sum(2) / nk
+        # E step (the log-sum-exp over 2 or 3 components is written out: much faster than the op).
+        det = (sxx * syy - sxy * sxy).clamp_min(eps)
+        mahal = (syy[..., None] * dx * dx - 2 * sxy[..., None] * dx * dy + sxx[..., None] * dy * dy) / det[
+            ..., None
+        ]
+        logp = (torch.log(nk / total[:, None]) - 0.5 * torch.log(det) - log_2pi)[..., None] - 0.5 * mahal
+        top = torch.maximum(logp[:, 0], logp[:, 1])
+        if config.background:
+            nbg = (resp_bg * w).sum(1).clamp_min(eps)
+            logp_bg = (torch.log(nbg / total) - log_area)[:, None].expand_as(top)
+            top = torch.maximum(top, logp_bg)
+            e_bg = torch.exp(logp_bg - top)
+            e = torch.exp(logp - top[:, None, :])
+            norm = e[:, 0] + e[:, 1] + e_bg
+            resp_bg = e_bg / norm
+        else:
+            e = torch.exp(logp - top[:, None, :])
+            norm = e[:, 0] + e[:, 1]
+        resp = e / norm[:, None, :]
+        ll = (w * (top + torch.log(norm))).sum(1) / total
+        converged = (ll - ll_prev).abs() < config.tolerance
+        ll_prev = ll
+        if bool(converged.all()):
+            break
+    background_weight = (resp_bg * w).sum(1) / total
+    nll = -ll_prev
+
+    # Decoding. Component order is made canonical (leftmost first, then topmost) so results do not
+    # depend on which seed a blob happened to get.
+    swap = (mx[:, 1] < mx[:, 0]) | ((mx[:, 1] == mx[:, 0]) & (my[:, 1] < my[:, 0]))
+
+    def canon(t: torch.Tensor) -> torch.Tensor:
+        return torch.where(swap[:, None], t.flip(1), t)
+
+    mx, my, sxx, syy, sxy, nk = (canon(t) for t in (mx, my, sxx, syy, sxy, nk))
+    weights = nk / nk.sum(1, keepdim=True)
+    midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
+    samples = _bilinear(
+        vals,
+        width,
+        torch.stack(
+            [
+                torch.stack([mx[:, 0], my[:, 0]], 1),
+                torch.stack([mx[:, 1], my[:, 1]], 1),
+                torch.stack([midx, midy], 1),
+            ],
+            dim=1,
+        ),
+    )
+    # Only pixels at or above fit_level were fitted: a Gaussian seen above the level at Mahalanobis
+    # radius r0 has its covariance shrunk by c = (1 - e^-q (1 + q)) / (1 - e^-q), q = r0² / 2. Undo it.
+    q = torch.log((samples[:, :2] / fit_level[:, None].clamp_min(eps)).clamp_min(1 + 1e-6))
+    shrink = (1 - torch.exp(-q) * (1 + q)) / (1 - torch.exp(-q))
+    if config.fit_rel > 0:
+        sxx, syy, sxy = sxx / shrink, syy / shrink, sxy / shrink
+    half_trace = (sxx + syy) / 2
+    root = torch.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
+    eig_max, eig_min = half_trace + root, half_trace - root
+    ox, oy = mx[:, 0] - mx[:, 1], my[:, 0] - my[:, 1]
+    sep = torch.sqrt(ox**2 + oy**2)
+    ux, uy = ox / sep.clamp_min(eps), oy / sep.clamp_min(eps)  # opening direction
+    nx, ny = -uy, ux  # plate direction
+
+    # h: each blob's mask (>= binarise_rel * peak), split by the bisector of the means.
+    mask = (w >= config.binarise_rel * peak[:, None]).float()
+    side = (x - midx[:, None]) * ux[:, None] + (y - midy[:, None]) * uy[:, None]
+    t_along = (x - midx[:, None]) * nx[:, None] + (y - midy[:, None]) * ny[:, None]
+    h_parts = []
+    for c, half in enumerate((side > 0, side <= 0)):
+        # Stray pixels above the level but far from the blob (noise) are not part of the plate.
+        ddx, ddy = x - mx[:, c : c + 1], y - my[:, c : c + 1]
+        det_c = (sxx[:, c] * syy[:, c] - sxy[:, c] ** 2).clamp_min(eps)[:, None]
+        mahal_c = (
+            syy[:, c : c + 1] * ddx**2 - 2 * sxy[:, c : c + 1] * ddx * ddy + sxx[:, c : c + 1] * ddy**2
+        ) / det_c
+        part = mask * half * (mahal_c <= config.mask_mahalanobis**2)
+        m0 = part.sum(1).clamp_min(eps)
+        m1 = (part * t_along).sum(1) / m0
+        m2 = (part * t_along**2).sum(1) / m0
+        h_parts.append(4 * torch.sqrt((m2 - m1**2).clamp_min(0) + 1 / 12))
+    if config.height_from is HeightFrom.MASK:
+        h = (h_parts[0] + h_parts[1]) / 2
+    else:
+        # The fitted blob binarised analytically: a Gaussian of amplitude A crosses binarise_rel * peak
+        # at sqrt(2 ln(A / (binarise_rel * peak))) sigmas along the plate. Sub-pixel, unlike the mask.
+        var_along = sxx * nx[:, None] ** 2 + 2 * sxy * nx[:, None] * ny[:, None] + syy * ny[:, None] ** 2
+        level = (samples[:, :2] / (config.binarise_rel * peak[:, None]).clamp_min(eps)).clamp_min(1.0)
+        h = (2 * torch.sqrt(var_along.clamp_min(0) * 2 * torch.log(level))).mean(1)
+
+    weaker = torch.minimum(samples[:, 0], samples[:, 1])
+
+    reason = torch.zeros(n, dtype=torch.int64, device=vals.device)
+    # Later assignments win, so the most basic failure is the one reported.
+    checks = [
+        (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
+        (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
+        (
+            (weights.amin(1) < config.min_component_weight)
+            | (eig_min.amin(1) <= 1.5 * floor)
+            | (h_parts[0] <= 0)
+            | (h_parts[1] <= 0),
+            NoGrasp.DEGENERATE,
+        ),
+        (
+            (eig_max.amax(1).sqrt() > config.max_sigma_px)
+            | (background_weight > config.max_background_weight),
+            NoGrasp.DIFFUSE,
+        ),
+        ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~torch.isfinite(nll), NoGrasp.EMPTY),
+    ]
+    for failed, code in checks:
+        reason = torch.where(failed, torch.full_like(reason, int(code)), reason)
+    valid = reason == 0
+
+    theta = torch.atan2(uy, ux)
+    theta = torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
+    grasp = torch.stack([midx, midy, theta, h, sep], dim=1)
+    grasp = torch.where(valid[:, None], grasp, torch.full_like(grasp, math.nan))
+
+    score = nll if config.score is Score.NLL else -peak
+    score = torch.where(valid & torch.isfinite(score), score, torch.full_like(score, math.inf)).reshape(b, m)
+    # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
+    order = torch.sort(score, dim=1, stable=True).indices
+    rank = torch.empty_like(order)
+    rank.scatter_(1, order, torch.arange(m, device=order.device).expand(b, m).contiguous())
+
+    def out(t: torch.Tensor, *shape: int) -> NDArray[np.float32]:
+        return t.reshape(b, m, *shape).float().cpu().numpy()
+
+    means = torch.stack([mx, my], dim=2)  # (N, 2, 2): component, (x, y)
+    covs = torch.stack([torch.stack([sxx, sxy], 2), torch.stack([sxy, syy], 2)], 3)
+    return RankingResult(
+        nll=out(nll),
+        peak=out(peak),
+        reason=reason.reshape(b, m).cpu().numpy(),
+        grasp_map=out(grasp, 5),
+        means=out(means, 2, 2),
+        covariances=out(covs, 2, 2, 2),
+        weights=out(weights, 2),
+        background=out(background_weight),
+        rank=rank.cpu().numpy(),
+        order=order.cpu().numpy(),
+        iterations=iterations,
+        converged=converged.reshape(b, m).cpu().numpy(),
+    )

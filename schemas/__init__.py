@@ -1,0 +1,1 @@
+"""JSON Schemas of graspbag's own messages (installed as ``graspbag.schemas``)."""

@@ -1,0 +1,158 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from graspbag.beliefmaps import render_map_grasp
+from graspbag.errors import ConfigError
+from graspbag.grasp import Grasp
+from graspbag.ranking import NoGrasp, RankingConfig, Score, rank_maps
+from graspbag.transforms import Affine
+
+
+def gaussian(mean: tuple[float, float], cov: np.ndarray, n: int = 128) -> np.ndarray:
+    ys, xs = np.mgrid[0:n, 0:n].astype(np.float64)
+    d = np.stack([xs - mean[0], ys - mean[1]], -1)
+    inv = np.linalg.inv(cov)
+    out: np.ndarray = np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, inv, d))
+    return out
+
+
+def batch(*maps: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.stack(maps).astype(np.float32))[None]
+
+
+def grasp_map(g: Grasp, amplitude: float = 1.0) -> np.ndarray:
+    return render_map_grasp(g) * amplitude
+
+
+def test_em_recovers_means_and_covariances_with_noise() -> None:
+    rng = np.random.default_rng(7)
+    cov1 = np.array([[6.0, 2.0], [2.0, 3.0]])
+    cov2 = np.array([[2.5, -1.0], [-1.0, 5.0]])
+    clean = gaussian((40.3, 60.7), cov1) + 0.8 * gaussian((80.6, 55.2), cov2)
+    noisy = clean + rng.normal(0, 0.02, clean.shape)
+    r = rank_maps(batch(noisy))
+    assert r.reason[0, 0] == NoGrasp.VALID
+    means = r.means[0, 0]
+    assert np.allclose(means[0], (40.3, 60.7), atol=0.1)
+    assert np.allclose(means[1], (80.6, 55.2), atol=0.1)
+    assert np.allclose(r.covariances[0, 0, 0], cov1, rtol=0.1, atol=0.2)
+    assert np.allclose(r.covariances[0, 0, 1], cov2, rtol=0.1, atol=0.2)
+    assert r.converged.all()
+
+
+def test_no_grasp_reasons() -> None:
+    rng = np.random.default_rng(0)
+    one_blob = gaussian((64, 64), np.diag([30.0, 4.0]))
+    empty = np.zeros((128, 128))
+    noise = rng.uniform(0, 1, (128, 128))
+    touching = grasp_map(Grasp(64, 64, 0.0, 10, 1.0))
+    r = rank_maps(batch(one_blob, empty, noise, touching))
+    assert NoGrasp(int(r.reason[0, 0])) is NoGrasp.ONE_BLOB
+    assert NoGrasp(int(r.reason[0, 1])) is NoGrasp.EMPTY
+    assert NoGrasp(int(r.reason[0, 2])) is NoGrasp.DIFFUSE
+    assert NoGrasp(int(r.reason[0, 3])) in (NoGrasp.ONE_BLOB, NoGrasp.TOO_CLOSE)
+    assert not r.valid.any()
+    assert np.isnan(r.grasp_map).all()
+    assert all(h.grasp is None and not h.valid for h in r.hypotheses(0))
+
+
+def test_noisy_but_honest_grasp_still_decodes() -> None:
+    rng = np.random.default_rng(1)
+    g = Grasp(60, 70, 0.5, 12, 30)
+    m = grasp_map(g, 0.7) + rng.normal(0, 0.03, (128, 128))
+    h = rank_maps(batch(m)).hypotheses(0)[0]
+    assert h.grasp is not None
+    assert (h.grasp.x_px, h.grasp.y_px, h.grasp.w_px) == pytest.approx((60, 70, 30), abs=0.5)
+
+
+def test_ranking_puts_clean_before_noisy_and_invalid_last() -> None:
+    rng = np.random.default_rng(2)
+    g = Grasp(64, 64, 0.2, 10, 30)
+    clean = grasp_map(g)
+    noisy = clean + rng.normal(0, 0.04, clean.shape)
+    smeared = render_map_grasp(g) * 0.5 + 0.5 * gaussian((64, 64), np.diag([60.0, 60.0]))
+    invalid = np.zeros_like(clean)
+    r = rank_maps(batch(invalid, noisy, clean, smeared))
+    assert r.reason[0].tolist() == [NoGrasp.EMPTY, NoGrasp.VALID, NoGrasp.VALID, NoGrasp.ONE_BLOB]
+    assert r.order[0].tolist() == [2, 1, 0, 3]  # invalid ones last, in head order
+    assert r.nll[0, 2] < r.nll[0, 1]
+    hyps = r.hypotheses(0)
+    assert [h.rank for h in hyps] == [0, 1, 2, 3]
+    assert [h.valid for h in hyps] == [True, True, False, False]
+
+
+def test_ranking_ignores_input_order_and_batching() -> None:
+    rng = np.random.default_rng(3)
+    maps = [
+        grasp_map(
+            Grasp(
+                rng.uniform(40, 90),
+                rng.uniform(40, 90),
+                rng.uniform(-1.5, 1.5),
+                rng.uniform(5, 15),
+                rng.uniform(15, 40),
+            ),
+            rng.uniform(0.5, 1),
+        )
+        + rng.normal(0, 0.01, (128, 128))
+        for _ in range(6)
+    ]
+    r = rank_maps(batch(*maps))
+    perm = [4, 2, 0, 5, 1, 3]
+    rp = rank_maps(batch(*[maps[i] for i in perm]))
+    assert [perm[i] for i in rp.order[0]] == r.order[0].tolist()
+    assert np.allclose(rp.nll[0], r.nll[0][perm], atol=1e-4)
+    # Two frames in one batch give what each gives alone.
+    both = torch.cat([batch(*maps[:3]), batch(*maps[3:])])
+    rb = rank_maps(both)
+    alone = rank_maps(batch(*maps[3:]))
+    assert np.allclose(rb.grasp_map[1], alone.grasp_map[0], atol=1e-3)
+    assert rb.order[1].tolist() == alone.order[0].tolist()
+
+
+def test_deterministic() -> None:
+    rng = np.random.default_rng(4)
+    m = torch.from_numpy(rng.uniform(0, 1, (2, 3, 128, 128)).astype(np.float32))
+    a, b = rank_maps(m), rank_maps(m)
+    assert np.array_equal(a.nll, b.nll) and np.array_equal(a.order, b.order)
+
+
+def test_peak_score_ranks_by_amplitude() -> None:
+    maps = [grasp_map(Grasp(64, 64, 0, 10, 30), a) for a in (0.3, 0.9, 0.6)]
+    r = rank_maps(batch(*maps), RankingConfig(score=Score.PEAK))
+    assert r.order[0].tolist() == [1, 2, 0]
+
+
+def test_grasps_come_back_in_image_pixels() -> None:
+    t = Affine.centre_crop(640, 480, 350, 128)
+    g = Grasp(320, 240, 0.3, 25, 60)
+    m = render_map_grasp(t.apply_grasp(g))
+    r = rank_maps(batch(m))
+    out = r.grasps_image(t.inverse())[0, 0]
+    assert out[:2] == pytest.approx((320, 240), abs=0.2)
+    assert out[4] == pytest.approx(60, abs=0.3)
+    assert out[2] == pytest.approx(0.3, abs=0.01)
+
+
+def test_bad_shapes_and_configs() -> None:
+    with pytest.raises(ValueError, match=r"\(B, M, H, W\)"):
+        rank_maps(torch.zeros(3, 128, 128))
+    with pytest.raises(ConfigError, match="top_k"):
+        RankingConfig(top_k=3)
+    with pytest.raises(ConfigError, match="binarise_rel"):
+        RankingConfig(binarise_rel=1.5)
+    assert RankingConfig().as_dict()["score"] == "nll"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_same_answers_on_cuda() -> None:
+    rng = np.random.default_rng(5)
+    maps = batch(
+        *[grasp_map(Grasp(64, 60, 0.4, 12, 30 + 5 * i)) + rng.normal(0, 0.01, (128, 128)) for i in range(4)]
+    )
+    cpu, gpu = rank_maps(maps), rank_maps(maps.cuda())
+    assert np.allclose(cpu.grasp_map, gpu.grasp_map, atol=1e-2)
+    assert cpu.order.tolist() == gpu.order.tolist()
