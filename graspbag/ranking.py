@@ -39,6 +39,9 @@ class Score(StrEnum):
     PEAK = "peak"  #: the map's peak amplitude, highest first
 
 
+_LOG_2PI = math.log(2 * math.pi)
+
+
 class HeightFrom(StrEnum):
     """How the plate length ``h`` is read off a map."""
 
@@ -251,6 +254,55 @@ def _bilinear(values: torch.Tensor, width: int, pts: torch.Tensor) -> torch.Tens
     return top * (1 - fy) + bottom * fy
 
 
+def _em_step(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    w: torch.Tensor,
+    total: torch.Tensor,
+    resp: torch.Tensor,
+    resp_bg: torch.Tensor,
+    floor: float,
+    log_area: float,
+    background: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One M step then one E step for ``N`` fits at once.
+
+    Returns the parameters ``(6, N, 2)`` (mx, my, sxx, syy, sxy, nk), the new responsibilities of the
+    two Gaussians ``(N, 2, k)`` and of the background ``(N, k)``, and the mean weighted log-likelihood.
+    """
+    eps = 1e-12
+    xe, ye = x[:, None, :], y[:, None, :]
+    rw = resp * w[:, None, :]
+    nk = rw.sum(2).clamp_min(eps)  # (N, 2)
+    mx = (rw * xe).sum(2) / nk
+    my = (rw * ye).sum(2) / nk
+    dx = xe - mx[..., None]
+    dy = ye - my[..., None]
+    sxx = (rw * dx * dx).sum(2) / nk + floor
+    syy = (rw * dy * dy).sum(2) / nk + floor
+    sxy = (rw * dx * dy).sum(2) / nk
+    # The log-sum-exp over 2 or 3 components is written out: much faster than the op.
+    det = (sxx * syy - sxy * sxy).clamp_min(eps)
+    mahal = (syy[..., None] * dx * dx - 2 * sxy[..., None] * dx * dy + sxx[..., None] * dy * dy) / det[
+        ..., None
+    ]
+    logp = (torch.log(nk / total[:, None]) - 0.5 * torch.log(det) - _LOG_2PI)[..., None] - 0.5 * mahal
+    top = torch.maximum(logp[:, 0], logp[:, 1])
+    if background:
+        nbg = (resp_bg * w).sum(1).clamp_min(eps)
+        logp_bg = (torch.log(nbg / total) - log_area)[:, None].expand_as(top)
+        top = torch.maximum(top, logp_bg)
+        e_bg = torch.exp(logp_bg - top)
+        e = torch.exp(logp - top[:, None, :])
+        norm = e[:, 0] + e[:, 1] + e_bg
+        resp_bg = e_bg / norm
+    else:
+        e = torch.exp(logp - top[:, None, :])
+        norm = e[:, 0] + e[:, 1]
+    ll = (w * (top + torch.log(norm))).sum(1) / total
+    return torch.stack([mx, my, sxx, syy, sxy, nk]), e / norm[:, None, :], resp_bg, ll
+
+
 @torch.no_grad()
 def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> RankingResult:
     """Fit, decode and rank every map of a ``(B, M, H, W)`` tensor (any float dtype, any device).
@@ -288,49 +340,36 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
     resp_bg = torch.full_like(w, start_bg)
 
     floor = config.covariance_floor_px2
-    log_2pi = math.log(2 * math.pi)
     log_area = math.log(height * width)
-    ll_prev = torch.full((n,), -math.inf, device=vals.device)
+    # Each fit leaves the batch the iteration it converges, so a slow fit does not make every other
+    # fit iterate too, and a fit's result does not depend on what else is in the batch.
+    params = torch.zeros(6, n, 2, device=vals.device)  # mx, my, sxx, syy, sxy, nk
+    ll_out = torch.zeros(n, device=vals.device)
+    bg_out = torch.zeros(n, device=vals.device)
     converged = torch.zeros(n, dtype=torch.bool, device=vals.device)
+    active = torch.arange(n, device=vals.device)
+    xa, ya, wa, ta = x, y, w, total
+    ll_prev = torch.full((n,), -math.inf, device=vals.device)
     iterations = 0
-    xe, ye = x[:, None, :], y[:, None, :]
-    for iterations in range(1, config.max_iterations + 1):  # noqa: B007 - the count is reported
-        # M step.
-        rw = resp * w[:, None, :]
-        nk = rw.sum(2).clamp_min(eps)  # (N, 2)
-        mx = (rw * xe).sum(2) / nk
-        my = (rw * ye).sum(2) / nk
-        dx = xe - mx[..., None]
-        dy = ye - my[..., None]
-        sxx = (rw * dx * dx).sum(2) / nk + floor
-        syy = (rw * dy * dy).sum(2) / nk + floor
-        sxy = (rw * dx * dy).sum(2) / nk
-        # E step (the log-sum-exp over 2 or 3 components is written out: much faster than the op).
-        det = (sxx * syy - sxy * sxy).clamp_min(eps)
-        mahal = (syy[..., None] * dx * dx - 2 * sxy[..., None] * dx * dy + sxx[..., None] * dy * dy) / det[
-            ..., None
-        ]
-        logp = (torch.log(nk / total[:, None]) - 0.5 * torch.log(det) - log_2pi)[..., None] - 0.5 * mahal
-        top = torch.maximum(logp[:, 0], logp[:, 1])
-        if config.background:
-            nbg = (resp_bg * w).sum(1).clamp_min(eps)
-            logp_bg = (torch.log(nbg / total) - log_area)[:, None].expand_as(top)
-            top = torch.maximum(top, logp_bg)
-            e_bg = torch.exp(logp_bg - top)
-            e = torch.exp(logp - top[:, None, :])
-            norm = e[:, 0] + e[:, 1] + e_bg
-            resp_bg = e_bg / norm
-        else:
-            e = torch.exp(logp - top[:, None, :])
-            norm = e[:, 0] + e[:, 1]
-        resp = e / norm[:, None, :]
-        ll = (w * (top + torch.log(norm))).sum(1) / total
-        converged = (ll - ll_prev).abs() < config.tolerance
+    for iterations in range(1, config.max_iterations + 1):
+        step, resp, resp_bg, ll = _em_step(xa, ya, wa, ta, resp, resp_bg, floor, log_area, config.background)
+        conv = (ll - ll_prev).abs() < config.tolerance
+        done = conv if iterations < config.max_iterations else torch.ones_like(conv)
         ll_prev = ll
-        if bool(converged.all()):
-            break
-    background_weight = (resp_bg * w).sum(1) / total
-    nll = -ll_prev
+        if bool(done.any()):
+            rows = active[done]
+            params[:, rows] = step[:, done]
+            ll_out[rows] = ll[done]
+            bg_out[rows] = (resp_bg[done] * wa[done]).sum(1) / ta[done]
+            converged[rows] = conv[done]
+            keep = ~done
+            if not bool(keep.any()):
+                break
+            active, xa, ya, wa, ta = active[keep], xa[keep], ya[keep], wa[keep], ta[keep]
+            resp, resp_bg, ll_prev = resp[keep], resp_bg[keep], ll_prev[keep]
+    mx, my, sxx, syy, sxy, nk = params.unbind(0)
+    background_weight = bg_out
+    nll = -ll_out
 
     # Decoding. Component order is made canonical (leftmost first, then topmost) so results do not
     # depend on which seed a blob happened to get.
