@@ -12,6 +12,7 @@ from graspbag import __version__
 from graspbag.errors import GraspbagError
 
 from .bench import bench
+from .data import convert, synth
 
 
 class _Group(click.Group):
@@ -35,6 +36,8 @@ def cli() -> None:
 
 
 cli.add_command(bench)
+cli.add_command(synth)
+cli.add_command(convert)
 
 
 def main() -> None:

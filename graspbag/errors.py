@@ -17,3 +17,11 @@ class ConfigError(GraspbagError, ValueError):
 
 class DatasetError(GraspbagError):
     """A dataset file (Cornell rectangles, z.txt, images) cannot be read as documented."""
+
+
+class RecordingError(GraspbagError):
+    """A recording (MCAP, ROS bag) cannot be read: bad container, unknown encoding, corrupt data."""
+
+
+class OutputError(GraspbagError):
+    """An output file cannot be written (exists without --force, bad path)."""

@@ -1,0 +1,75 @@
+"""``graspbag synth`` and ``graspbag convert cornell``: datasets in, datasets out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command(
+    epilog="Examples:\n\n\b\n  graspbag synth data/synth\n"
+    "  graspbag synth data/synth-big --objects-per-class 6 --views 8 --seed 1 --force"
+)
+@click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--objects-per-class", default=3, show_default=True, help="Objects per shape class.")
+@click.option("--views", default=4, show_default=True, help="Views (poses) per object.")
+@click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives the same bytes.")
+@click.option(
+    "--classes", default=None, help="Comma-separated subset of: bar,disk,ring,ell,tee,cross,box,ellipse."
+)
+@click.option("--force", is_flag=True, help="Replace OUT_DIR if it exists.")
+def synth(
+    out_dir: Path, objects_per_class: int, views: int, seed: int, classes: str | None, force: bool
+) -> None:
+    """Write a synthetic grasp dataset in Cornell's exact on-disk layout to OUT_DIR."""
+    from graspbag.datasets.cornell import read_cornell
+    from graspbag.datasets.synth import SynthConfig, generate
+
+    kwargs = {"classes": tuple(c.strip() for c in classes.split(","))} if classes else {}
+    config = SynthConfig(objects_per_class=objects_per_class, views=views, seed=seed, **kwargs)  # type: ignore[arg-type]
+    summary = generate(out_dir, config, force=force)
+    click.echo(
+        f"wrote {summary.images} images of {summary.objects} objects ({', '.join(summary.classes)}) "
+        f"with {summary.positives} positive and {summary.negatives} negative rectangles"
+    )
+    for line in read_cornell(out_dir).report.lines():
+        click.echo(f"  {line}")
+
+
+@click.group()
+def convert() -> None:
+    """Package datasets as MCAP."""
+
+
+@convert.command(
+    "cornell",
+    epilog="Examples:\n\n\b\n  graspbag convert cornell ~/data/cornell -o cornell.mcap\n"
+    "  graspbag convert cornell data/synth -o synth.mcap --force",
+)
+@click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Output .mcap file.",
+)
+@click.option(
+    "--seed", default=0, show_default=True, help="Seed of the image- and object-wise fold shuffles."
+)
+@click.option("--force", is_flag=True, help="Overwrite OUT if it exists.")
+def cornell(src: Path, out: Path, seed: int, force: bool) -> None:
+    """Convert a Cornell-format directory SRC (real or synthetic) into one MCAP file."""
+    from graspbag.datasets.cornell import read_cornell
+    from graspbag.datasets.cornell_mcap import write_cornell_mcap
+    from graspbag.errors import OutputError
+
+    if out.exists() and not force:
+        raise OutputError(f"{out}: already exists; pass --force to overwrite it")
+    dataset = read_cornell(src)
+    for line in dataset.report.lines():
+        click.echo(line)
+    n = write_cornell_mcap(dataset, out, force=force, seed=seed)
+    click.echo(f"wrote {out} ({n} images, {out.stat().st_size / 1e6:.1f} MB)")

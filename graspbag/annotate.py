@@ -1,0 +1,76 @@
+"""Foxglove message builders (protobuf, from ``foxglove-schemas-protobuf``); no file access here."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from google.protobuf.timestamp_pb2 import Timestamp
+from numpy.typing import ArrayLike
+
+RGBA = tuple[float, float, float, float]
+GREEN: RGBA = (0.1, 0.9, 0.2, 1.0)
+RED: RGBA = (0.95, 0.2, 0.15, 1.0)
+YELLOW: RGBA = (1.0, 0.85, 0.0, 1.0)
+CYAN: RGBA = (0.0, 0.8, 1.0, 1.0)
+WHITE: RGBA = (1.0, 1.0, 1.0, 1.0)
+
+
+def timestamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def color(rgba: RGBA) -> Color:
+    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def line_loop(corners: ArrayLike, rgba: RGBA, stamp_ns: int, thickness: float = 2.0) -> PointsAnnotation:
+    """A closed polygon in image pixels (Foxglove's image coordinates put pixel centres at +0.5)."""
+    pts = np.asarray(corners, dtype=np.float64)
+    return PointsAnnotation(
+        timestamp=timestamp(stamp_ns),
+        type=PointsAnnotation.Type.LINE_LOOP,
+        points=[_point(x, y) for x, y in pts],
+        outline_color=color(rgba),
+        thickness=thickness,
+    )
+
+
+def points(
+    xy: Iterable[tuple[float, float]], rgba: RGBA, stamp_ns: int, size: float = 6.0
+) -> PointsAnnotation:
+    return PointsAnnotation(
+        timestamp=timestamp(stamp_ns),
+        type=PointsAnnotation.Type.POINTS,
+        points=[_point(x, y) for x, y in xy],
+        outline_color=color(rgba),
+        fill_color=color(rgba),
+        thickness=size,
+    )
+
+
+def text(
+    x: float, y: float, label: str, stamp_ns: int, rgba: RGBA = WHITE, size: float = 12.0
+) -> TextAnnotation:
+    return TextAnnotation(
+        timestamp=timestamp(stamp_ns),
+        position=_point(x, y),
+        text=label,
+        font_size=size,
+        text_color=color(rgba),
+        background_color=color((0.0, 0.0, 0.0, 0.6)),
+    )
+
+
+def compressed_image(data: bytes, fmt: str, stamp_ns: int, frame_id: str) -> CompressedImage:
+    return CompressedImage(timestamp=timestamp(stamp_ns), frame_id=frame_id, data=data, format=fmt)
+
+
+def _point(x: float, y: float) -> Point2:
+    # graspbag puts pixel centres at integers; Foxglove's image panel puts them at +0.5.
+    return Point2(x=float(x) + 0.5, y=float(y) + 0.5)

@@ -1,0 +1,158 @@
+"""Cornell (or a synthetic Cornell-format dataset) packaged as one MCAP file, and read back.
+
+Per image, at one log time (the image's timestamp, 100 ms apart from a fixed epoch):
+
+- ``/cornell/image``: ``foxglove.CompressedImage``, the original PNG bytes untouched;
+- ``/cornell/annotations``: ``foxglove.ImageAnnotations``, positives green and negatives red as
+  LINE_LOOPs plus the image name, with the image's timestamp so Foxglove overlays them;
+- ``/cornell/labels``: ``graspbag.CornellLabel`` JSON (``schemas/cornell_label.json``).
+
+Metadata ``graspbag.dataset`` holds the reader's report and ``graspbag.splits`` the fold of every image
+for each split kind. Chunks are zstd-compressed; the same input gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+from graspbag import __version__
+from graspbag.annotate import GREEN, RED, compressed_image, line_loop, text
+from graspbag.datasets.cornell import CornellDataset, CornellReport, GraspSample, read_cornell
+from graspbag.datasets.shapes import shape_order
+from graspbag.datasets.splits import FOLDS, ImageKey, SplitKind, make_split
+from graspbag.errors import DatasetError, GraspbagError
+from graspbag.mcapwriter import McapOutput
+
+IMAGE_TOPIC = "/cornell/image"
+ANNOTATION_TOPIC = "/cornell/annotations"
+LABEL_TOPIC = "/cornell/labels"
+EPOCH_NS = 1_300_000_000 * 1_000_000_000  # 2011-03-13, around when Cornell was recorded
+PERIOD_NS = 100_000_000
+FRAME_ID = "cornell_camera"
+
+
+def split_assignments(samples: tuple[GraspSample, ...], seed: int = 0) -> dict[str, dict[str, int]]:
+    """For each split kind the data supports: image id → the fold that tests it (-1: train only)."""
+    keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
+    out: dict[str, dict[str, int]] = {}
+    for kind in SplitKind:
+        try:
+            folds = make_split(kind, keys, shape_order(), seed=seed)
+        except DatasetError:
+            continue  # e.g. no z.txt: only the image-wise split exists
+        assignment = {str(k.image_id): -1 for k in keys}
+        for fold in folds:
+            for i in fold.test_ids:
+                assignment[str(i)] = fold.index
+        out[kind.value] = assignment
+    return out
+
+
+def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = False, seed: int = 0) -> int:
+    """Write ``dataset`` as MCAP; returns the number of images written."""
+    report = dataset.report
+    with McapOutput(out, force=force) as mcap:
+        image_ch = mcap.protobuf_channel(IMAGE_TOPIC, CompressedImage)
+        ann_ch = mcap.protobuf_channel(ANNOTATION_TOPIC, ImageAnnotations)
+        label_ch = mcap.json_channel(LABEL_TOPIC, "cornell_label")
+        for i, sample in enumerate(dataset.samples):
+            t = EPOCH_NS + i * PERIOD_NS
+            mcap.write_proto(image_ch, t, compressed_image(sample.read_png(), "png", t, FRAME_ID))
+            ann = ImageAnnotations(
+                points=[line_loop(c, GREEN, t) for c in sample.positives]
+                + [line_loop(c, RED, t, thickness=1.0) for c in sample.negatives],
+                texts=[text(8, 8, f"{sample.name} {sample.object_name or ''}".strip(), t)],
+            )
+            mcap.write_proto(ann_ch, t, ann)
+            mcap.write_json(label_ch, t, sample.label())
+        summary = report.as_dict()
+        summary["root"] = Path(report.root).name  # not the absolute path: same input, same bytes
+        mcap.metadata(
+            "graspbag.dataset",
+            {
+                "format": "graspbag cornell-mcap 1",
+                "graspbag_version": __version__,
+                "report": summary,
+                "topics": {"image": IMAGE_TOPIC, "annotations": ANNOTATION_TOPIC, "labels": LABEL_TOPIC},
+            },
+        )
+        mcap.metadata(
+            "graspbag.splits",
+            {
+                "seed": str(seed),
+                "folds": {k.value: n for k, n in FOLDS.items()},
+                **{kind: assignment for kind, assignment in split_assignments(dataset.samples, seed).items()},
+            },
+        )
+    return len(dataset.samples)
+
+
+def read_cornell_mcap(path: str | Path) -> CornellDataset:
+    """Read a file written by :func:`write_cornell_mcap` back into the samples the directory gave."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    p = Path(path)
+    images: dict[int, bytes] = {}
+    labels: dict[int, dict[str, Any]] = {}
+    meta: dict[str, dict[str, str]] = {}
+    try:
+        with p.open("rb") as f:
+            reader = make_reader(f)
+            for _schema, channel, message in reader.iter_messages(topics=[IMAGE_TOPIC, LABEL_TOPIC]):
+                if channel.topic == LABEL_TOPIC:
+                    labels[message.log_time] = json.loads(message.data)
+                else:
+                    images[message.log_time] = CompressedImage.FromString(message.data).data
+            for record in reader.iter_metadata():
+                meta[record.name] = dict(record.metadata)
+    except (McapError, OSError, ValueError) as err:
+        raise DatasetError(f"{p}: not a readable Cornell MCAP ({err})") from err
+    if "graspbag.dataset" not in meta:
+        raise DatasetError(
+            f"{p}: no graspbag.dataset metadata; this MCAP was not written by graspbag convert"
+        )
+    missing = sorted(set(labels) ^ set(images))
+    if missing:
+        raise DatasetError(
+            f"{p}: {len(missing)} log times have a label without an image or the reverse "
+            f"(first at {missing[0]} ns)"
+        )
+    samples = []
+    for t in sorted(labels):
+        lab = labels[t]
+        samples.append(
+            GraspSample(
+                image_id=int(lab["image_id"]),
+                positives=np.asarray(lab["positives"], dtype=np.float64).reshape(-1, 4, 2),
+                negatives=np.asarray(lab["negatives"], dtype=np.float64).reshape(-1, 4, 2),
+                object_id=lab.get("object_id"),
+                object_name=lab.get("object_name"),
+                shape_class=lab.get("shape_class"),
+                background=lab.get("background"),
+                png_data=images[t],
+            )
+        )
+    report_values = json.loads(meta["graspbag.dataset"]["report"])
+    report = CornellReport(**{k: v for k, v in report_values.items() if k in CornellReport.__slots__})
+    return CornellDataset(tuple(samples), report)
+
+
+def load_dataset(path: str | Path) -> CornellDataset:
+    """A Cornell-format directory (real or synthetic) or a Cornell MCAP from ``graspbag convert``."""
+    p = Path(path)
+    if p.is_dir():
+        return read_cornell(p)
+    if not p.exists():
+        raise DatasetError(f"{p}: no such dataset (a Cornell directory or a .mcap from graspbag convert)")
+    with p.open("rb") as f:
+        magic = f.read(8)
+    if magic != b"\x89MCAP0\r\n":
+        raise GraspbagError(f"{p}: neither a directory nor an MCAP file (starts with {magic!r})")
+    return read_cornell_mcap(p)

@@ -1,0 +1,111 @@
+"""Writing MCAP files: the only place graspbag opens an output recording.
+
+Output goes to a temporary file beside the target and is renamed into place when finished, so a crash
+never leaves a half-written file under the target name; an existing target is replaced only with
+``force``. Foxglove messages are protobuf with their ``FileDescriptorSet`` as schema; graspbag's own
+messages are JSON with the JSON Schemas of ``schemas/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from graspbag import __version__
+from graspbag.errors import OutputError
+from graspbag.schemas import json_schema_bytes, protobuf_schema
+
+
+class McapOutput:
+    """An MCAP file being written; use as a context manager.
+
+    On a clean exit the file is finished and renamed to ``path``. On an exception it is removed,
+    unless ``keep_partial`` is set: then it is finished (valid, readable) and renamed all the same, and
+    the caller is expected to have written metadata saying it is incomplete.
+    """
+
+    def __init__(
+        self, path: str | Path, *, force: bool = False, keep_partial: bool = False, chunk_size: int = 1 << 20
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not force:
+            raise OutputError(f"{self.path}: already exists; pass --force to overwrite it")
+        if self.path.is_dir():
+            raise OutputError(f"{self.path}: is a directory; name an output file")
+        self.keep_partial = keep_partial
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".part", dir=self.path.parent)
+        self._tmp = Path(tmp)
+        self._stream: IO[bytes] = os.fdopen(fd, "wb")
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"graspbag {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._closed = False
+
+    def protobuf_channel(self, topic: str, message_type: Any) -> int:
+        name = message_type.DESCRIPTOR.full_name
+        if name not in self._schemas:
+            self._schemas[name] = self._writer.register_schema(
+                name, "protobuf", protobuf_schema(message_type)
+            )
+        return self._channel(topic, "protobuf", self._schemas[name])
+
+    def json_channel(self, topic: str, schema: str) -> int:
+        key = f"json:{schema}"
+        if key not in self._schemas:
+            title = f"graspbag.{''.join(p.title() for p in schema.split('_'))}"
+            self._schemas[key] = self._writer.register_schema(title, "jsonschema", json_schema_bytes(schema))
+        return self._channel(topic, "json", self._schemas[key])
+
+    def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        if topic not in self._channels:
+            self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
+        return self._channels[topic]
+
+    def write(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
+        self._writer.add_message(
+            channel, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns
+        )
+
+    def write_proto(self, channel: int, log_time_ns: int, message: Any) -> None:
+        self.write(channel, log_time_ns, message.SerializeToString())
+
+    def write_json(self, channel: int, log_time_ns: int, value: Any) -> None:
+        self.write(channel, log_time_ns, json.dumps(value, separators=(",", ":"), allow_nan=False).encode())
+
+    def metadata(self, name: str, values: dict[str, Any]) -> None:
+        """A metadata record; non-string values are stored as JSON."""
+        self._writer.add_metadata(
+            name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
+        )
+
+    def close(self, keep: bool = True) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()  # type: ignore[no-untyped-call]
+        finally:
+            self._stream.close()
+        if keep:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private
+            os.replace(self._tmp, self.path)
+        else:
+            self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> McapOutput:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close(keep=exc_type is None or self.keep_partial)
