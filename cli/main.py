@@ -13,6 +13,7 @@ from graspbag.errors import GraspbagError
 
 from .bench import bench
 from .data import convert, synth
+from .model import evaluate, train
 
 
 class _Group(click.Group):
@@ -38,7 +39,13 @@ def cli() -> None:
 cli.add_command(bench)
 cli.add_command(synth)
 cli.add_command(convert)
+cli.add_command(train)
+cli.add_command(evaluate)
 
 
 def main() -> None:
     cli()
+
+
+if __name__ == "__main__":  # torchrun -m graspbag.cli.main train ...
+    main()

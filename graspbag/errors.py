@@ -25,3 +25,7 @@ class RecordingError(GraspbagError):
 
 class OutputError(GraspbagError):
     """An output file cannot be written (exists without --force, bad path)."""
+
+
+class CheckpointError(GraspbagError):
+    """A checkpoint cannot be loaded: not a graspbag checkpoint, wrong version, keys or shapes."""

@@ -444,7 +444,10 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
             (weights.amin(1) < config.min_component_weight)
             | (eig_min.amin(1) <= 1.5 * floor)
             | (h_parts[0] <= 0)
-            | (h_parts[1] <= 0),
+            | (h_parts[1] <= 0)
+            | ~torch.isfinite(h)
+            | ~torch.isfinite(sep)
+            | (h <= 0),
             NoGrasp.DEGENERATE,
         ),
         (

@@ -156,3 +156,19 @@ def test_same_answers_on_cuda() -> None:
     cpu, gpu = rank_maps(maps), rank_maps(maps.cuda())
     assert np.allclose(cpu.grasp_map, gpu.grasp_map, atol=1e-2)
     assert cpu.order.tolist() == gpu.order.tolist()
+
+
+def test_garbage_maps_never_give_a_non_finite_grasp() -> None:
+    rng = np.random.default_rng(9)
+    kinds = [
+        rng.normal(0, 1, (128, 128)),  # negative values (a network's raw output)
+        np.full((128, 128), 1e-30),  # almost no mass
+        np.pad(np.ones((1, 1)), ((64, 63), (64, 63))),  # one pixel
+        np.pad(np.ones((1, 2)), ((64, 63), (20, 106))),  # two pixels, side by side
+        np.where(rng.uniform(size=(128, 128)) > 0.999, 1.0, 0.0),  # sparse specks
+        np.full((128, 128), np.nan),
+    ]
+    r = rank_maps(batch(*kinds))
+    for h in r.hypotheses(0):
+        assert h.grasp is None or all(np.isfinite([h.grasp.x_px, h.grasp.y_px, h.grasp.h_px, h.grasp.w_px]))
+    assert np.isfinite(r.grasp_map[r.valid]).all()

@@ -1,0 +1,262 @@
+"""``graspbag train`` and ``graspbag evaluate``: the paper's protocol from the terminal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from .options import device_option, force_option, model_option, precision_option
+
+SPLITS = click.Choice(["image", "object", "shape"])
+
+
+class _TrainProgress:
+    """A progress bar per epoch (loss, samples/s) and one summary line per epoch."""
+
+    def __init__(self) -> None:
+        self.bar: Any = None
+        self.text = ""
+
+    def __call__(self, event: Any) -> None:
+        from graspbag.training import EpochEvent, StepEvent
+
+        if isinstance(event, StepEvent):
+            if self.bar is None:
+                self.bar = click.progressbar(
+                    length=event.steps,
+                    label=f"epoch {event.epoch}",
+                    item_show_func=lambda _: self.text,
+                    file=click.get_text_stream("stderr"),
+                )
+                self.bar.__enter__()
+            self.text = f"loss {event.loss:9.3f}  {event.samples_per_s:6.1f} samples/s"
+            self.bar.update(1)
+        elif isinstance(event, EpochEvent):
+            if self.bar is not None:
+                self.bar.__exit__(None, None, None)
+                self.bar = None
+            click.echo(
+                f"epoch {event.epoch}/{event.epochs}: train loss {event.train_loss:.3f}, "
+                f"val loss {event.val_loss:.3f}, val top-1 {100 * event.val_top1:.1f}% "
+                f"({event.val_images} images), {event.seconds:.0f} s"
+            )
+
+
+@click.command(
+    epilog="Examples:\n\n\b\n"
+    "  graspbag train ~/data/cornell -o m5.pt --split object --fold 0 --hypotheses 5\n"
+    "  graspbag train data/synth -o demo.pt --backbone resnet18 --encoder-stages 3 --input-px 128 \\\n"
+    "      --epochs 20 --batch-size 8 --lr 3e-5 --precision bf16\n"
+    "  graspbag train data/synth -o m5.pt --resume m5.pt --epochs 30\n"
+    "  torchrun --nproc-per-node 4 -m graspbag.cli.main train cornell.mcap -o m5.pt\n\n"
+    "DATA is a Cornell directory, a Cornell MCAP from graspbag convert, or a graspbag synth directory.",
+)
+@click.argument("data", type=click.Path(exists=True, path_type=Path))
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Checkpoint to write.",
+)
+@click.option("--split", type=SPLITS, default="image", show_default=True)
+@click.option("--fold", default=0, show_default=True, help="Test fold (validated each epoch).")
+@click.option(
+    "--hypotheses", "-M", default=5, show_default=True, help="M output maps; 1 is the single-grasp baseline."
+)
+@click.option(
+    "--backbone",
+    type=click.Choice(["resnet50", "resnet34", "resnet18"]),
+    default="resnet50",
+    show_default=True,
+)
+@click.option(
+    "--encoder-stages",
+    type=click.Choice(["3", "4"]),
+    default="4",
+    show_default=True,
+    help="ResNet stages kept (4: stride 32, the paper; 3: stride 16, small CPU models).",
+)
+@click.option("--input-px", default=256, show_default=True, help="Network input side; maps are half of it.")
+@click.option("--epochs", default=50, show_default=True)
+@click.option("--batch-size", type=int, default=None, help="Default: 5 for M > 1, 20 for M = 1 (the paper).")
+@click.option("--lr", default=5e-4, show_default=True)
+@click.option("--momentum", default=0.9, show_default=True)
+@click.option("--weight-decay", default=5e-4, show_default=True)
+@click.option(
+    "--sigma-across", default=1.5, show_default=True, help="Belief-map sigma across the plate (map px)."
+)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--workers", default=0, show_default=True, help="Data-loading worker processes.")
+@click.option("--max-steps", type=int, default=None, help="Stop after this many steps (smoke runs).")
+@click.option(
+    "--backbone-weights",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A local torchvision ResNet state dict (ImageNet weights); nothing is downloaded.",
+)
+@click.option(
+    "--resume",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Continue from a checkpoint.",
+)
+@device_option
+@precision_option()
+@force_option
+def train(
+    data: Path,
+    output: Path,
+    split: str,
+    fold: int,
+    hypotheses: int,
+    backbone: str,
+    encoder_stages: str,
+    input_px: int,
+    epochs: int,
+    batch_size: int | None,
+    lr: float,
+    momentum: float,
+    weight_decay: float,
+    sigma_across: float,
+    seed: int,
+    workers: int,
+    max_steps: int | None,
+    backbone_weights: Path | None,
+    resume: Path | None,
+    device: str,
+    precision: str,
+    force: bool,
+) -> None:
+    """Train the FCRN with M hypothesis heads on DATA and write the checkpoint after every epoch."""
+    from graspbag.datasets.splits import SplitKind
+    from graspbag.errors import OutputError
+    from graspbag.inference import Precision
+    from graspbag.model import ModelConfig
+    from graspbag.training import TrainConfig
+    from graspbag.training import train as run_training
+
+    if output.exists() and not force and output != resume:
+        raise OutputError(f"{output}: already exists; pass --force to overwrite it (or --resume it)")
+    model = ModelConfig(
+        backbone=backbone, encoder_stages=int(encoder_stages), hypotheses=hypotheses, input_px=input_px
+    )
+    config = TrainConfig(
+        split=SplitKind(split),
+        fold=fold,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        momentum=momentum,
+        weight_decay=weight_decay,
+        seed=seed,
+        sigma_across_px=sigma_across,
+        precision=Precision(precision),
+        device=device,
+        workers=workers,
+        max_steps=max_steps,
+    )
+    click.echo(
+        f"training {model.backbone} FCRN, M = {model.hypotheses}, {model.input_px} px input, "
+        f"{split}-wise split fold {fold}, batch {config.batch_for(hypotheses)}, {precision}"
+    )
+    path = run_training(data, output, model, config, backbone_weights, resume, _TrainProgress())
+    click.echo(f"wrote {path}")
+
+
+@click.command(
+    epilog="Examples:\n\n\b\n"
+    "  graspbag evaluate --oracle ~/data/cornell --split image --fold all\n"
+    "  graspbag evaluate data/synth --model m5-f0.pt --model m5-f1.pt --split shape --fold all --json out.json\n"
+    "  graspbag evaluate data/synth --figures figs/ --mcap eval.mcap   # the demo model\n\n"
+    "Each model is used for the fold it was trained for (its checkpoint says which).",
+)
+@click.argument("data", type=click.Path(exists=True, path_type=Path))
+@model_option(multiple=True)
+@click.option(
+    "--oracle", is_flag=True, help="Evaluate decode(encode(ground truth)): the representation's ceiling."
+)
+@click.option(
+    "--split", type=SPLITS, default=None, help="Default: the model's own split (image for --oracle)."
+)
+@click.option(
+    "--fold", default=None, help="A fold number or 'all'. Default: the model's own fold (all for --oracle)."
+)
+@click.option(
+    "--score",
+    type=click.Choice(["nll", "peak"]),
+    default="nll",
+    show_default=True,
+    help="Ranking score for top-1 (both are reported).",
+)
+@click.option("--batch-size", default=8, show_default=True)
+@click.option(
+    "--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write the results as JSON."
+)
+@click.option(
+    "--markdown", type=click.Path(dir_okay=False, path_type=Path), help="Write the table as Markdown."
+)
+@click.option(
+    "--figures",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Save PNG figures of predictions here.",
+)
+@click.option("--figures-count", default=12, show_default=True, help="How many images get a figure.")
+@click.option(
+    "--mcap",
+    "mcap_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write predictions against ground truth as MCAP for Foxglove.",
+)
+@device_option
+@precision_option()
+@force_option
+def evaluate(
+    data: Path,
+    models: tuple[Path, ...],
+    oracle: bool,
+    split: str | None,
+    fold: str | None,
+    score: str,
+    batch_size: int,
+    json_path: Path | None,
+    markdown: Path | None,
+    figures: Path | None,
+    figures_count: int,
+    mcap_path: Path | None,
+    device: str,
+    precision: str,
+    force: bool,
+) -> None:
+    """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean."""
+    from graspbag.evaluation import run_evaluation
+
+    if oracle and models:
+        raise click.UsageError("--oracle and --model exclude each other")
+    report, notes = run_evaluation(
+        data,
+        list(models),
+        oracle=oracle,
+        split=split,
+        fold=fold,
+        score=score,
+        batch_size=batch_size,
+        device=device,
+        precision=precision,
+        figures=figures,
+        figures_count=figures_count,
+        mcap_path=mcap_path,
+        force=force,
+        progress=lambda n: None,
+    )
+    for line in notes:
+        click.echo(line)
+    click.echo(report.markdown())
+    if json_path:
+        from graspbag.evaluation import write_json
+
+        write_json(report, json_path)
+        click.echo(f"wrote {json_path}")
+    if markdown:
+        markdown.write_text(report.markdown() + "\n", encoding="utf-8")
+        click.echo(f"wrote {markdown}")

@@ -1,0 +1,45 @@
+"""Options shared by several commands, defined once."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+FC = Callable[..., Any]
+
+
+def device_option(f: FC) -> FC:
+    return click.option(
+        "--device",
+        default="auto",
+        show_default=True,
+        help="auto (CUDA when present, else CPU), cpu, or cuda[:N].",
+    )(f)
+
+
+def precision_option(default: str = "fp32") -> Callable[[FC], FC]:
+    return click.option(
+        "--precision",
+        type=click.Choice(["fp32", "bf16", "fp16"]),
+        default=default,
+        show_default=True,
+        help="Forward-pass precision (bf16 autocast on AVX-512/AMX CPUs; fp16 on CUDA).",
+    )
+
+
+def model_option(multiple: bool = False) -> Callable[[FC], FC]:
+    return click.option(
+        "--model",
+        "models",
+        multiple=multiple,
+        type=click.Path(exists=True, dir_okay=False, path_type=Path),
+        help="Checkpoint from graspbag train (default: the shipped synthetic-data demo weights, not for real robots)."
+        + (" Repeat once per fold." if multiple else ""),
+    )
+
+
+def force_option(f: FC) -> FC:
+    return click.option("--force", is_flag=True, help="Overwrite existing outputs.")(f)

@@ -1,0 +1,113 @@
+"""From images to ranked hypotheses: preprocessing, the forward pass and ranking, batched.
+
+The same code serves training's validation, ``graspbag evaluate`` and ``graspbag run``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from graspbag.datasets.preprocess import PreprocessConfig, warp_image
+from graspbag.errors import ConfigError
+from graspbag.model import Fcrn
+from graspbag.ranking import RankingConfig, RankingResult, rank_maps
+from graspbag.transforms import Affine
+
+
+class Precision(StrEnum):
+    FP32 = "fp32"
+    BF16 = "bf16"
+    FP16 = "fp16"
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` picks CUDA when present, else the CPU; an explicit ``cuda`` without one is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(
+            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
+        )
+    try:
+        return torch.device(device)
+    except RuntimeError as err:
+        raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
+
+
+def autocast(device: torch.device, precision: Precision | str) -> contextlib.AbstractContextManager[Any]:
+    """Reduced-precision autocast for the forward pass (a no-op for fp32)."""
+    precision = Precision(precision)
+    if precision is Precision.FP32:
+        return contextlib.nullcontext()
+    if precision is Precision.FP16 and device.type == "cpu":
+        raise ConfigError("fp16 autocast is for CUDA; on the CPU use bf16 (AVX-512/AMX) or fp32")
+    dtype = torch.bfloat16 if precision is Precision.BF16 else torch.float16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """One image ready for the network, and how to get back to its pixels."""
+
+    pixels: NDArray[np.uint8]  #: (3, input_px, input_px) RGB
+    to_map: Affine  #: original image → belief map
+
+
+def prepare(image: NDArray[np.uint8], pre: PreprocessConfig, augment: Affine | None = None) -> Prepared:
+    """Crop and resize an RGB ``(H, W, 3)`` image through the (optionally augmented) standard crop."""
+    h, w = image.shape[:2]
+    warped = warp_image(image, pre.to_input(w, h, augment), pre.input_px)
+    return Prepared(np.ascontiguousarray(warped.transpose(2, 0, 1)), pre.to_map(w, h, augment))
+
+
+class Predictor:
+    """A model on a device with a precision and a ranking config."""
+
+    def __init__(
+        self,
+        model: Fcrn,
+        device: torch.device,
+        precision: Precision | str = Precision.FP32,
+        ranking: RankingConfig = RankingConfig(),
+        channels_last: bool = True,
+    ) -> None:
+        self.device = device
+        self.precision = Precision(precision)
+        autocast(device, self.precision)  # validates the combination early
+        self.ranking = ranking
+        self.channels_last = channels_last
+        self.model = model.to(device).eval()
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+
+    @torch.inference_mode()
+    def maps(self, pixels: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
+        x = pixels.to(self.device, non_blocking=True)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with autocast(self.device, self.precision):
+            out = self.model(x).maps
+        maps: torch.Tensor = out.float()
+        return maps
+
+    def rank(self, maps: torch.Tensor) -> RankingResult:
+        return rank_maps(maps, self.ranking)
+
+    def predict(self, batch: list[Prepared]) -> tuple[torch.Tensor, RankingResult]:
+        pixels = torch.from_numpy(np.stack([p.pixels for p in batch]))
+        maps = self.maps(pixels)
+        return maps, self.rank(maps)
+
+
+def batched(items: list[Any], size: int) -> Iterator[list[Any]]:
+    for i in range(0, len(items), size):
+        yield items[i : i + size]

@@ -1,0 +1,182 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+from graspbag.cli.main import cli
+
+from graspbag.checkpoint import load_checkpoint
+from graspbag.datasets.synth import SynthConfig, generate
+
+TINY_ARGS = [
+    "--backbone",
+    "resnet18",
+    "--encoder-stages",
+    "3",
+    "--input-px",
+    "64",
+    "--batch-size",
+    "4",
+    "--lr",
+    "1e-5",
+    "--device",
+    "cpu",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("tiny") / "synth"
+    generate(out, SynthConfig(objects_per_class=1, views=2, seed=5))
+    return out
+
+
+def test_train_resume_and_evaluate(tiny_data: Path, tmp_path: Path) -> None:
+    ckpt = tmp_path / "m.pt"
+    runner = CliRunner()
+    args = [
+        "train",
+        str(tiny_data),
+        "-o",
+        str(ckpt),
+        "--split",
+        "image",
+        "--fold",
+        "1",
+        "-M",
+        "3",
+        "--epochs",
+        "1",
+        "--max-steps",
+        "3",
+        *TINY_ARGS,
+    ]
+    result = runner.invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "epoch 1/1: train loss" in result.output
+    first = load_checkpoint(ckpt)
+    assert first.config.hypotheses == 3
+    prov = first.provenance
+    assert (prov["split"], prov["fold"], prov["epochs"], prov["train_images"] + prov["test_images"]) == (
+        "image",
+        1,
+        1,
+        16,
+    )
+    assert first.training_state is not None and first.training_state["epoch"] == 1
+
+    again = runner.invoke(cli, args)
+    assert again.exit_code == 1 and "already exists" in again.output
+
+    resumed = runner.invoke(
+        cli, [*args[: -len(TINY_ARGS)], *TINY_ARGS, "--resume", str(ckpt), "--epochs", "2"]
+    )
+    assert resumed.exit_code == 0, resumed.output
+    assert "epoch 2/2" in resumed.output and "epoch 1/" not in resumed.output
+    assert load_checkpoint(ckpt).provenance["epochs"] == 2
+    assert not torch.equal(load_checkpoint(ckpt).state_dict["heads.weight"], first.state_dict["heads.weight"])
+
+    out = tmp_path / "eval.json"
+    ev = runner.invoke(
+        cli,
+        [
+            "evaluate",
+            str(tiny_data),
+            "--model",
+            str(ckpt),
+            "--json",
+            str(out),
+            "--device",
+            "cpu",
+            "--figures",
+            str(tmp_path / "figs"),
+            "--figures-count",
+            "2",
+            "--mcap",
+            str(tmp_path / "eval.mcap"),
+        ],
+    )
+    assert ev.exit_code == 0, ev.output
+    report = json.loads(out.read_text())
+    assert report["split"] == "image" and report["mode"] == "model"
+    fold = report["folds"][0]
+    assert fold["fold"] == 1 and fold["images"] == prov["test_images"]
+    assert 0 <= fold["lower"] <= fold["upper"] <= 1 and 0 <= fold["top1"] <= fold["upper"]
+    assert set(report["mean"]) >= {"top1", "lower", "upper"}
+    assert len(list((tmp_path / "figs" / "fold1").glob("*.png"))) == 2
+    assert (tmp_path / "eval.mcap").stat().st_size > 0
+
+    wrong_fold = runner.invoke(cli, ["evaluate", str(tiny_data), "--model", str(ckpt), "--fold", "all"])
+    assert (
+        wrong_fold.exit_code == 1
+        and "no --model was trained for the image-wise split fold 0" in wrong_fold.output
+    )
+
+
+def test_single_hypothesis_baseline_trains(tiny_data: Path, tmp_path: Path) -> None:
+    ckpt = tmp_path / "m1.pt"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "train",
+            str(tiny_data),
+            "-o",
+            str(ckpt),
+            "--split",
+            "shape",
+            "-M",
+            "1",
+            "--epochs",
+            "1",
+            "--max-steps",
+            "2",
+            "--precision",
+            "bf16",
+            *TINY_ARGS,
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "batch 4" in result.output
+    assert load_checkpoint(ckpt).config.hypotheses == 1
+
+
+def test_oracle_on_synthetic_data(tiny_data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "oracle.json"
+    result = CliRunner().invoke(
+        cli, ["evaluate", "--oracle", str(tiny_data), "--split", "shape", "--json", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["mode"] == "oracle" and len(report["folds"]) == 2
+    assert report["mean"]["upper"] == 1.0 and report["mean"]["top1"] >= 0.95
+
+
+def test_oracle_on_the_real_sample(cornell_sample: Path, tmp_path: Path) -> None:
+    out = tmp_path / "oracle.json"
+    result = CliRunner().invoke(
+        cli, ["evaluate", "--oracle", str(cornell_sample), "--split", "object", "--json", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["mean"]["images"] == 50 and report["mean"]["top1"] == 1.0 and report["mean"]["lower"] == 1.0
+
+
+def test_train_refuses_bad_folds(tiny_data: Path, tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        cli,
+        [
+            "train",
+            str(tiny_data),
+            "-o",
+            str(tmp_path / "x.pt"),
+            "--split",
+            "shape",
+            "--fold",
+            "3",
+            *TINY_ARGS,
+        ],
+    )
+    assert result.exit_code == 1 and "--fold must be in 0..1 for the shape-wise split" in result.output
