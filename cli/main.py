@@ -14,6 +14,7 @@ from graspbag.errors import GraspbagError
 from .bench import bench
 from .data import convert, synth
 from .model import evaluate, train
+from .run import info, run
 
 
 class _Group(click.Group):
@@ -41,6 +42,8 @@ cli.add_command(synth)
 cli.add_command(convert)
 cli.add_command(train)
 cli.add_command(evaluate)
+cli.add_command(info)
+cli.add_command(run)
 
 
 def main() -> None:

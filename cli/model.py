@@ -80,8 +80,16 @@ class _TrainProgress:
     help="ResNet stages kept (4: stride 32, the paper; 3: stride 16, small CPU models).",
 )
 @click.option("--input-px", default=256, show_default=True, help="Network input side; maps are half of it.")
+@click.option("--dropout", default=0.5, show_default=True, help="Dropout before the heads (the paper: 0.5).")
 @click.option("--epochs", default=50, show_default=True)
 @click.option("--batch-size", type=int, default=None, help="Default: 5 for M > 1, 20 for M = 1 (the paper).")
+@click.option(
+    "--optimizer",
+    type=click.Choice(["sgd", "adam"]),
+    default="sgd",
+    show_default=True,
+    help="sgd with momentum (the paper) or AdamW (much faster from a random initialisation).",
+)
 @click.option("--lr", default=5e-4, show_default=True)
 @click.option("--momentum", default=0.9, show_default=True)
 @click.option("--weight-decay", default=5e-4, show_default=True)
@@ -113,8 +121,10 @@ def train(
     backbone: str,
     encoder_stages: str,
     input_px: int,
+    dropout: float,
     epochs: int,
     batch_size: int | None,
+    optimizer: str,
     lr: float,
     momentum: float,
     weight_decay: float,
@@ -139,13 +149,18 @@ def train(
     if output.exists() and not force and output != resume:
         raise OutputError(f"{output}: already exists; pass --force to overwrite it (or --resume it)")
     model = ModelConfig(
-        backbone=backbone, encoder_stages=int(encoder_stages), hypotheses=hypotheses, input_px=input_px
+        backbone=backbone,
+        encoder_stages=int(encoder_stages),
+        hypotheses=hypotheses,
+        input_px=input_px,
+        dropout=dropout,
     )
     config = TrainConfig(
         split=SplitKind(split),
         fold=fold,
         epochs=epochs,
         batch_size=batch_size,
+        optimizer=optimizer,
         lr=lr,
         momentum=momentum,
         weight_decay=weight_decay,

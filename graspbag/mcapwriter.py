@@ -64,6 +64,15 @@ class McapOutput:
             self._schemas[key] = self._writer.register_schema(title, "jsonschema", json_schema_bytes(schema))
         return self._channel(topic, "json", self._schemas[key])
 
+    def raw_channel(
+        self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
+    ) -> int:
+        """A channel that takes messages copied byte for byte from an input recording."""
+        key = f"raw:{schema_encoding}:{schema_name}:{hash(schema_data)}"
+        if key not in self._schemas:
+            self._schemas[key] = self._writer.register_schema(schema_name, schema_encoding, schema_data)
+        return self._channel(topic, encoding, self._schemas[key])
+
     def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
         if topic not in self._channels:
             self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)

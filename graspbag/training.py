@@ -50,6 +50,7 @@ class TrainConfig:
     fold: int = 0
     epochs: int = 50
     batch_size: int | None = None  #: None: 5 for M > 1, 20 for M = 1 (the paper)
+    optimizer: str = "sgd"  #: "sgd" (the paper) or "adam" (trains a randomly initialised encoder far faster)
     lr: float = 5e-4
     momentum: float = 0.9
     weight_decay: float = 5e-4
@@ -72,6 +73,8 @@ class TrainConfig:
             raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size is not None and self.batch_size < 1:
             raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
+        if self.optimizer not in ("sgd", "adam"):
+            raise ConfigError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
         if not 0 <= self.epsilon < 1 or not 0 <= self.hypothesis_dropout < 1:
@@ -265,9 +268,13 @@ def train(
         except Exception as err:
             raise CheckpointError(f"{backbone_weights}: not a torch state dict ({err})") from err
         load_backbone_weights(model, state)
-    optimizer = torch.optim.SGD(
-        model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
-    )
+    optimizer: torch.optim.Optimizer
+    if config.optimizer == "adam":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(
+            model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
     start_epoch = 0
     if resume is not None:
         ckpt = load_checkpoint(resume)

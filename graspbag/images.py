@@ -1,0 +1,253 @@
+"""Image messages → RGB frames. Decoders are looked up, not branched.
+
+Two tables: message types (schema name → an adapter that reads the fields of that message, whatever
+the container's decoder produced) and pixel encodings (encoding → channels, dtype and a conversion to
+RGB). Row padding (``step``) and endianness are honoured; dimensions are checked against the data
+before anything is allocated. Compressed images trust their magic bytes over the ``format`` string
+(image_transport writes things like ``bgr8; jpeg compressed bgr8``).
+
+Timestamps: the header stamp (normalised: ``nanosec >= 1e9`` is carried into the seconds), falling
+back to the log time when the stamp is zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from graspbag.errors import GraspbagError
+from graspbag.recordings import RawMessage, b64_or_bytes
+
+MAX_PIXELS = 64_000_000  #: larger images are refused before any allocation
+
+
+class FrameError(GraspbagError):
+    """One image message cannot be decoded; the run records it and goes on."""
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    rgb: NDArray[np.uint8]  #: (H, W, 3)
+    stamp_ns: int
+    frame_id: str
+    topic: str
+    log_time_ns: int
+    encoding: str
+
+    @property
+    def width_px(self) -> int:
+        return int(self.rgb.shape[1])
+
+    @property
+    def height_px(self) -> int:
+        return int(self.rgb.shape[0])
+
+
+@dataclass(frozen=True, slots=True)
+class ImageFields:
+    """What an image message says, in one shape for every message type."""
+
+    stamp_ns: int
+    frame_id: str
+    compressed: bool
+    data: bytes
+    width: int = 0
+    height: int = 0
+    encoding: str = ""  #: pixel encoding, or the compressed ``format`` string
+    step: int = 0
+    big_endian: bool = False
+
+
+def _stamp(sec: Any, nsec: Any) -> int:
+    s, n = int(sec or 0), int(nsec or 0)
+    return s * 1_000_000_000 + n  # also normalises nanosec >= 1e9
+
+
+def _ros_stamp(header: Any) -> int:
+    stamp = getattr(header, "stamp", None)
+    if stamp is None:
+        return 0
+    sec = getattr(stamp, "sec", getattr(stamp, "secs", 0))
+    nsec = getattr(stamp, "nanosec", getattr(stamp, "nsecs", getattr(stamp, "nsec", 0)))
+    if hasattr(stamp, "to_nsec"):  # genpy-style Time
+        return int(stamp.to_nsec())
+    return _stamp(sec, nsec)
+
+
+def _fox_stamp(ts: Any) -> int:
+    if ts is None:
+        return 0
+    sec = getattr(ts, "seconds", getattr(ts, "sec", 0))
+    nsec = getattr(ts, "nanos", getattr(ts, "nsec", 0))
+    return _stamp(sec, nsec)
+
+
+def _ros_image(m: Any) -> ImageFields:
+    return ImageFields(
+        _ros_stamp(m.header),
+        str(m.header.frame_id),
+        False,
+        b64_or_bytes(m.data),
+        int(m.width),
+        int(m.height),
+        str(m.encoding),
+        int(m.step),
+        bool(m.is_bigendian),
+    )
+
+
+def _ros_compressed(m: Any) -> ImageFields:
+    return ImageFields(
+        _ros_stamp(m.header), str(m.header.frame_id), True, b64_or_bytes(m.data), encoding=str(m.format)
+    )
+
+
+def _fox_raw(m: Any) -> ImageFields:
+    return ImageFields(
+        _fox_stamp(getattr(m, "timestamp", None)),
+        str(getattr(m, "frame_id", "")),
+        False,
+        b64_or_bytes(m.data),
+        int(m.width),
+        int(m.height),
+        str(m.encoding),
+        int(m.step),
+    )
+
+
+def _fox_compressed(m: Any) -> ImageFields:
+    return ImageFields(
+        _fox_stamp(getattr(m, "timestamp", None)),
+        str(getattr(m, "frame_id", "")),
+        True,
+        b64_or_bytes(m.data),
+        encoding=str(getattr(m, "format", "")),
+    )
+
+
+MESSAGE_TYPES: dict[str, Callable[[Any], ImageFields]] = {
+    "sensor_msgs/msg/Image": _ros_image,
+    "sensor_msgs/Image": _ros_image,
+    "sensor_msgs/msg/CompressedImage": _ros_compressed,
+    "sensor_msgs/CompressedImage": _ros_compressed,
+    "foxglove.RawImage": _fox_raw,
+    "foxglove.CompressedImage": _fox_compressed,
+    "foxglove_msgs/msg/RawImage": _fox_raw,
+    "foxglove_msgs/msg/CompressedImage": _fox_compressed,
+}
+
+
+def is_image_type(msgtype: str) -> bool:
+    return msgtype in MESSAGE_TYPES
+
+
+# --- pixel encodings -----------------------------------------------------------------------------------
+
+Convert = Callable[[NDArray[Any]], NDArray[np.uint8]]
+
+
+def _to8(a: NDArray[Any]) -> NDArray[Any]:
+    if a.dtype == np.uint8:
+        return a
+    # 16-bit (depth, mono16): scale the observed range into 8 bits so something is visible.
+    lo, hi = float(a.min()), float(a.max())
+    return ((a.astype(np.float32) - lo) * (255.0 / max(hi - lo, 1.0))).astype(np.uint8)
+
+
+@dataclass(frozen=True, slots=True)
+class PixelFormat:
+    channels: int
+    dtype: str  #: numpy dtype of one channel
+    to_rgb: Convert
+    width_divisor: int = 1  #: packed formats (yuv422: 2 bytes per pixel as 1 "channel" pair)
+
+
+def _cvt(code: int) -> Convert:
+    return lambda a: np.ascontiguousarray(cv2.cvtColor(_to8(a), code))
+
+
+PIXEL_FORMATS: dict[str, PixelFormat] = {
+    "rgb8": PixelFormat(3, "u1", lambda a: np.ascontiguousarray(a)),
+    "bgr8": PixelFormat(3, "u1", _cvt(cv2.COLOR_BGR2RGB)),
+    "rgba8": PixelFormat(4, "u1", _cvt(cv2.COLOR_RGBA2RGB)),
+    "bgra8": PixelFormat(4, "u1", _cvt(cv2.COLOR_BGRA2RGB)),
+    "mono8": PixelFormat(1, "u1", _cvt(cv2.COLOR_GRAY2RGB)),
+    "8UC1": PixelFormat(1, "u1", _cvt(cv2.COLOR_GRAY2RGB)),
+    "8UC3": PixelFormat(3, "u1", _cvt(cv2.COLOR_BGR2RGB)),
+    "mono16": PixelFormat(1, "u2", _cvt(cv2.COLOR_GRAY2RGB)),
+    "16UC1": PixelFormat(1, "u2", _cvt(cv2.COLOR_GRAY2RGB)),
+    # OpenCV names Bayer patterns by the second row's first two pixels: ROS rggb is OpenCV BG.
+    "bayer_rggb8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerBG2RGB)),
+    "bayer_bggr8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerRG2RGB)),
+    "bayer_gbrg8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerGR2RGB)),
+    "bayer_grbg8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerGB2RGB)),
+    "yuv422": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY)),
+    "uyvy": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY)),
+    "yuyv": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV)),
+    "yuv422_yuy2": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV)),
+}
+
+
+def decode_pixels(f: ImageFields) -> NDArray[np.uint8]:
+    """Raw pixels → RGB uint8, with step and endianness; every mismatch is a :class:`FrameError`."""
+    fmt = PIXEL_FORMATS.get(f.encoding.lower() if f.encoding.lower() in PIXEL_FORMATS else f.encoding)
+    if fmt is None:
+        raise FrameError(f"unsupported pixel encoding {f.encoding!r}; supported: {', '.join(PIXEL_FORMATS)}")
+    if f.width <= 0 or f.height <= 0 or f.width * f.height > MAX_PIXELS:
+        raise FrameError(f"absurd image size {f.width}x{f.height} (limit {MAX_PIXELS} pixels)")
+    itemsize = np.dtype(fmt.dtype).itemsize
+    row = f.width * fmt.channels * itemsize
+    step = f.step or row
+    if step < row:
+        raise FrameError(f"step {step} is less than width x bytes per pixel = {row} for {f.encoding}")
+    if len(f.data) < step * (f.height - 1) + row:
+        raise FrameError(
+            f"data length {len(f.data)} does not match step x height = {step} x {f.height} "
+            f"= {step * f.height} for {f.width}x{f.height} {f.encoding}"
+        )
+    dtype = np.dtype(fmt.dtype).newbyteorder(">" if f.big_endian else "<")
+    buf = np.frombuffer(f.data, dtype=np.uint8, count=step * (f.height - 1) + row)
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(f.height, row), strides=(step, 1))
+    pixels = np.ascontiguousarray(rows).view(dtype).reshape(f.height, f.width, fmt.channels)
+    if fmt.channels == 1:
+        pixels = pixels[:, :, 0]
+    if dtype.byteorder == ">":
+        pixels = pixels.astype(pixels.dtype.newbyteorder("="))
+    return fmt.to_rgb(pixels)
+
+
+def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
+    head = f.data[:8]
+    if not (head.startswith(b"\xff\xd8\xff") or head.startswith(b"\x89PNG\r\n\x1a\n")):
+        raise FrameError(
+            f"compressed image is neither JPEG nor PNG (format {f.encoding!r}, starts with {head!r})"
+        )
+    bgr = cv2.imdecode(np.frombuffer(f.data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FrameError(f"corrupt {'JPEG' if head[0] == 0xFF else 'PNG'} data ({len(f.data)} bytes)")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
+    adapter = MESSAGE_TYPES.get(message.channel.msgtype)
+    if adapter is None:
+        raise FrameError(
+            f"unsupported message type {message.channel.msgtype!r}; supported: {', '.join(MESSAGE_TYPES)}"
+        )
+    try:
+        return adapter(decoded)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise FrameError(f"malformed {message.channel.msgtype} message: {err}") from err
+
+
+def to_frame(message: RawMessage, decoded: Any) -> Frame:
+    """A decoded image message → a :class:`Frame` (RGB, stamp, frame id)."""
+    f = fields_of(message, decoded)
+    rgb = decode_compressed(f) if f.compressed else decode_pixels(f)
+    stamp = f.stamp_ns if f.stamp_ns > 0 else message.log_time_ns
+    return Frame(rgb, stamp, f.frame_id, message.channel.topic, message.log_time_ns, f.encoding)
