@@ -35,3 +35,98 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
         click.echo(f"  M = {m:2d}: {ms:7.3f} ms/frame  ({result.iterations[m]} EM iterations)")
     if as_json:
         click.echo(json.dumps(result.as_dict()))
+
+
+@bench.command(
+    "model",
+    epilog="Examples:\n\n\b\n  graspbag bench model --json\n  graspbag bench model --precision fp32 --batch-size 1",
+)
+@click.option("--batch-size", default=4, show_default=True)
+@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
+@click.option("--hypotheses", default=10, show_default=True)
+@click.option("--input-px", default=256, show_default=True)
+@click.option("--channels-last/--no-channels-last", default=True, show_default=True)
+@click.option("--repeats", default=5, show_default=True)
+@click.option("--warmup", default=2, show_default=True)
+@click.option("--device", default="auto", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+def model(
+    batch_size: int,
+    precision: str,
+    hypotheses: int,
+    input_px: int,
+    channels_last: bool,
+    repeats: int,
+    warmup: int,
+    device: str,
+    as_json: bool,
+) -> None:
+    """ResNet-50 FCRN (M heads) against a bare ResNet-50, and the fast decoder against the naive one."""
+    from graspbag.bench import bench_model
+
+    r = bench_model(
+        batch_size=batch_size,
+        precision=precision,
+        hypotheses=hypotheses,
+        input_px=input_px,
+        channels_last=channels_last,
+        repeats=repeats,
+        warmup=warmup,
+        device=device,
+    )
+    click.echo(
+        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
+        f"{input_px} px, channels-last {channels_last}"
+    )
+    click.echo(f"  ResNet-50 forward     {r['resnet50_ms_per_frame']:9.2f} ms/frame")
+    click.echo(
+        f"  FCRN M={hypotheses:<3d} forward    {r['fcrn_ms_per_frame']:9.2f} ms/frame  "
+        f"({r['ratio']:.2f}x ResNet-50)"
+    )
+    click.echo(f"  decoder, fast form    {r['decoder_fast_ms']:9.2f} ms/frame")
+    click.echo(
+        f"  decoder, naive form   {r['decoder_naive_ms']:9.2f} ms/frame  ({r['decoder_speedup']:.2f}x slower)"
+    )
+    if as_json:
+        click.echo(json.dumps(r))
+
+
+@bench.command(
+    "pipeline",
+    epilog="Examples:\n\n\b\n  graspbag bench pipeline --json\n  graspbag bench pipeline --model m5.pt --batch-size 16",
+)
+@click.option(
+    "--model",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Checkpoint (default: the shipped synthetic-data demo weights).",
+)
+@click.option(
+    "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
+)
+@click.option("--batch-size", default=8, show_default=True)
+@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
+@click.option("--device", default="auto", show_default=True)
+@click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+def pipeline(
+    model: str | None, frames: int, batch_size: int, precision: str, device: str, repeats: int, as_json: bool
+) -> None:
+    """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
+    from graspbag.bench import bench_pipeline
+
+    r = bench_pipeline(
+        model, frames=frames, batch_size=batch_size, precision=precision, device=device, repeats=repeats
+    )
+    click.echo(
+        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
+        f"{frames} frames 640x480 JPEG"
+    )
+    click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
+    click.echo(
+        f"  graspbag run        {r['pipeline_fps']:8.1f} frames/s  ({100 * r['ratio']:.0f}% of forward-only)"
+    )
+    for stage, v in r["latency_ms"].items():
+        click.echo(f"    {stage:<11} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms")
+    if as_json:
+        click.echo(json.dumps(r))

@@ -13,7 +13,7 @@ from graspbag.errors import GraspbagError
 
 from .bench import bench
 from .data import convert, synth
-from .model import evaluate, train
+from .model import evaluate, export, train
 from .run import info, run
 
 
@@ -42,6 +42,7 @@ cli.add_command(synth)
 cli.add_command(convert)
 cli.add_command(train)
 cli.add_command(evaluate)
+cli.add_command(export)
 cli.add_command(info)
 cli.add_command(run)
 

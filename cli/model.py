@@ -275,3 +275,24 @@ def evaluate(
     if markdown:
         markdown.write_text(report.markdown() + "\n", encoding="utf-8")
         click.echo(f"wrote {markdown}")
+
+
+@click.command(
+    "export",
+    epilog="Examples:\n\n\b\n  graspbag export m5.pt -o m5-deploy.pt --half\n"
+    "  graspbag export m5.pt -o demo.pt --half --label 'synthetic-data demo weights, not for real robots'",
+)
+@click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
+@click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
+@force_option
+def export(checkpoint: Path, output: Path, half: bool, label: str | None, force: bool) -> None:
+    """Copy a checkpoint without its training state (optimizer, epoch), for shipping."""
+    from graspbag.checkpoint import export_checkpoint
+    from graspbag.errors import OutputError
+
+    if output.exists() and not force:
+        raise OutputError(f"{output}: already exists; pass --force to overwrite it")
+    path = export_checkpoint(checkpoint, output, half=half, label=label)
+    click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")

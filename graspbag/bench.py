@@ -6,6 +6,8 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -100,3 +102,198 @@ def bench_ranking(
         per_frame[m] = median_ms(run, repeats, warmup) / batch_size
         iterations[m] = rank_maps(maps, config).iterations
     return RankingBench(per_frame, iterations, batch_size, map_px, torch.get_num_threads(), device, noise)
+
+
+def _forward_ms(module: Any, x: Any, device: Any, precision: str, repeats: int, warmup: int) -> float:
+    import torch
+
+    from graspbag.inference import autocast
+
+    def run() -> None:
+        with torch.inference_mode(), autocast(device, precision):
+            module(x)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return median_ms(run, repeats, warmup)
+
+
+def bench_model(
+    batch_size: int = 4,
+    precision: str = "bf16",
+    hypotheses: int = 10,
+    input_px: int = 256,
+    backbone: str = "resnet50",
+    channels_last: bool = True,
+    repeats: int = 5,
+    warmup: int = 2,
+    device: str = "auto",
+) -> dict[str, Any]:
+    """Bare torchvision ResNet-50 against the full FCRN, and the decoder fast against naive, in one run."""
+    import torch
+    import torchvision
+
+    from graspbag.inference import resolve_device
+    from graspbag.model import FastUpConv, Fcrn, ModelConfig
+
+    dev = resolve_device(device)
+    torch.manual_seed(0)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    fast = Fcrn(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px)).eval()
+    naive = Fcrn(
+        ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px, fast_upprojection=False)
+    ).eval()
+    # Same weights in both decoders: the naive 5x5 kernels carry the fast form's sub-kernels.
+    fast_state = fast.decoder.state_dict()
+    with torch.no_grad():
+        for key, value in naive.decoder.state_dict().items():
+            if key in fast_state:
+                fast_state[key].copy_(value)
+        for slow_block, fast_block in zip(naive.decoder, fast.decoder, strict=True):
+            for name in ("up1", "up_skip"):
+                fast_conv: FastUpConv = getattr(fast_block, name)
+                fast_conv.load_from_5x5(getattr(slow_block, name).conv.weight)
+    resnet = torchvision.models.resnet50(weights=None).eval()
+    for m in (fast, naive, resnet):
+        m.to(dev).to(memory_format=fmt)
+    images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
+    normalised = fast.normalise(images).contiguous(memory_format=fmt)
+    with torch.inference_mode():
+        feats = fast.forward_features(normalised).contiguous(memory_format=fmt)
+    resnet_ms = _forward_ms(resnet, normalised, dev, precision, repeats, warmup)
+    fcrn_ms = _forward_ms(fast, images, dev, precision, repeats, warmup)
+    dec_fast = _forward_ms(fast.decoder, feats, dev, precision, repeats, warmup)
+    dec_naive = _forward_ms(naive.decoder, feats, dev, precision, repeats, warmup)
+    with torch.inference_mode():
+        a = fast.decoder(feats.float())
+        b = naive.decoder(feats.float())
+    threads = torch.get_num_threads()
+    return {
+        "bench": "model",
+        "device": str(dev),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
+        "threads": threads,
+        "precision": precision,
+        "batch_size": batch_size,
+        "input_px": input_px,
+        "hypotheses": hypotheses,
+        "channels_last": channels_last,
+        "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
+        "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),
+        "ratio": round(fcrn_ms / resnet_ms, 3),
+        "decoder_fast_ms": round(dec_fast / batch_size, 3),
+        "decoder_naive_ms": round(dec_naive / batch_size, 3),
+        "decoder_speedup": round(dec_naive / dec_fast, 3),
+        "decoder_max_abs_diff_fp32": float((a - b).abs().max()),
+    }
+
+
+def platform_cpu() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
+    """An MCAP of ``frames`` 640x480 JPEG camera frames (foxglove.CompressedImage) of synthetic objects."""
+    import math
+
+    import cv2
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from graspbag.annotate import compressed_image
+    from graspbag.datasets.synth import SHAPES, SynthConfig, _background, render_view
+    from graspbag.mcapwriter import McapOutput
+    from graspbag.transforms import Affine
+
+    classes = sorted(SHAPES)
+    backgrounds = [_background((seed, 99, b)) for b in range(2)]
+    with McapOutput(path, force=True) as out:
+        ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
+        for i in range(frames):
+            rng = np.random.default_rng([seed, i])
+            shape = SHAPES[classes[i % len(classes)]](rng, SynthConfig())
+            pose = Affine.similarity(
+                angle_rad=rng.uniform(-math.pi, math.pi),
+                centre=(0.0, 0.0),
+                shift=(320 + rng.uniform(-40, 40), 240 + rng.uniform(-40, 40)),
+            )
+            rgb = render_view(shape, pose, backgrounds[i % 2], rng.uniform(40, 220, 3), rng)
+            _ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
+            t = 1_700_000_000 * 10**9 + i * 33_000_000
+            out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
+    return Path(path)
+
+
+def bench_pipeline(
+    model: str | Path | None = None,
+    frames: int = 64,
+    batch_size: int = 8,
+    precision: str = "bf16",
+    device: str = "auto",
+    repeats: int = 3,
+) -> dict[str, Any]:
+    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run."""
+    import tempfile
+
+    import torch
+
+    from graspbag.checkpoint import load_checkpoint
+    from graspbag.inference import Precision, Predictor, resolve_device
+    from graspbag.models import demo_checkpoint
+    from graspbag.pipeline import RunConfig, run
+
+    ckpt_path = Path(model) if model else demo_checkpoint()
+    ckpt = load_checkpoint(ckpt_path)
+    dev = resolve_device(device)
+    with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
+        rec = synthetic_recording(Path(tmp) / "in.mcap", frames)
+        predictor = Predictor(ckpt.build(), dev, precision)
+        s = ckpt.config.input_px
+        pixels = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8)
+
+        def forward() -> None:
+            predictor.maps(pixels)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+
+        forward_ms = median_ms(forward, repeats=max(5, frames // batch_size), warmup=2)
+        model_fps = batch_size / (forward_ms / 1e3)
+        runs = []
+        for _ in range(repeats):
+            summary = run(
+                RunConfig(
+                    rec,
+                    Path(tmp) / "out.mcap",
+                    checkpoint=ckpt_path,
+                    batch_size=batch_size,
+                    device=device,
+                    precision=Precision(precision),
+                    force=True,
+                )
+            )
+            runs.append(summary)
+        best = max(runs, key=lambda r: r.fps)
+    return {
+        "bench": "pipeline",
+        "model": str(ckpt_path),
+        "model_config": ckpt.config.as_dict(),
+        "device": str(dev),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
+        "threads": torch.get_num_threads(),
+        "precision": precision,
+        "batch_size": batch_size,
+        "frames": frames,
+        "pipeline_fps": round(best.fps, 2),
+        "model_fps": round(model_fps, 2),
+        "ratio": round(best.fps / model_fps, 3),
+        "latency_ms": best.latency_ms,
+        "runs_fps": [round(r.fps, 2) for r in runs],
+    }

@@ -132,3 +132,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         payload.get("training_state"),
         file_sha256(p),
     )
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, half: bool = False, label: str | None = None) -> Path:
+    """A deployable copy: the weights and provenance without the training state, optionally in fp16."""
+    ckpt = load_checkpoint(src)
+    model = ckpt.build()
+    provenance = dict(ckpt.provenance)
+    provenance["exported_from_sha256"] = ckpt.sha256
+    if label:
+        provenance["label"] = label
+    return save_checkpoint(dst, model, provenance, training_state=None, half=half)

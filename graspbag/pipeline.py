@@ -1,7 +1,8 @@
 """``graspbag run``: a recording in, batched multi-hypothesis inference, an annotated MCAP out.
 
 Three stages overlap: a reader thread deserialises, decodes and crops frames; the calling thread runs
-the network and the GMM ranking batch by batch; a writer thread builds and writes the Foxglove messages.
+the network batch by batch; a writer thread ranks each batch (GMM fits, on the model's device) and builds
+and writes the Foxglove messages while the network works on the next batch.
 Every input frame is accounted for: ``frames_in = frames_ok + frames_failed``. A per-frame failure
 becomes a record on ``/graspbag/errors`` and the run goes on. The output is written under a temporary
 name and renamed when finished; an interrupted run (Ctrl-C) still finishes a valid file, marked
@@ -148,10 +149,10 @@ def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis
 class _Writer(threading.Thread):
     """Owns the output file: every write goes through this thread."""
 
-    def __init__(self, mcap: Any, copy_input: bool, rec: Recording) -> None:
+    def __init__(self, mcap: Any, copy_input: bool, predictor: Predictor) -> None:
         super().__init__(daemon=True, name="graspbag-writer")
-        self.mcap, self.copy_input, self.rec = mcap, copy_input, rec
-        self.inbox: queue.Queue[_Work | None] = queue.Queue(maxsize=256)
+        self.mcap, self.copy_input, self.predictor = mcap, copy_input, predictor
+        self.inbox: queue.Queue[_Work | _Batch | None] = queue.Queue(maxsize=64)
         self.done: list[_Work] = []
         self.failure: BaseException | None = None
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -163,13 +164,21 @@ class _Writer(threading.Thread):
 
     def run(self) -> None:
         try:
-            while (work := self.inbox.get()) is not None:
-                t0 = time.perf_counter()
-                self._write(work)
-                work.times["write"] = (time.perf_counter() - t0) * 1e3
-                if work.frame is not None:
-                    self.mcap.write_json(self._latency, work.message.log_time_ns, self._latency_record(work))
-                self.done.append(work)
+            while (item := self.inbox.get()) is not None:
+                if isinstance(item, _Batch):
+                    _rank(self.predictor, item)
+                    works = item.works
+                else:
+                    works = [item]
+                for work in works:
+                    t0 = time.perf_counter()
+                    self._write(work)
+                    work.times["write"] = (time.perf_counter() - t0) * 1e3
+                    if work.frame is not None:
+                        self.mcap.write_json(
+                            self._latency, work.message.log_time_ns, self._latency_record(work)
+                        )
+                    self.done.append(work)
         except BaseException as err:  # reported by the caller after join()
             self.failure = err
 
@@ -280,7 +289,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
         topics = image_topics(rec, config.topics)
         total = sum(s.count for s in rec.topics() if s.channel.topic in topics)
         mcap = McapOutput(config.output, force=config.force, keep_partial=True)
-        writer = _Writer(mcap, config.copy_input, rec)
+        writer = _Writer(mcap, config.copy_input, predictor)
         mcap.metadata(
             "graspbag.run",
             {
@@ -359,9 +368,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                     else:
                         batch.append(item)
                 if batch:
-                    _infer(predictor, batch)
-                    for w in batch:
-                        writer.inbox.put(w)
+                    writer.inbox.put(_infer(predictor, batch))
                 if progress:
                     progress(len(writer.done), total)
         except KeyboardInterrupt:
@@ -406,24 +413,36 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
     return summary
 
 
-def _infer(predictor: Predictor, batch: list[_Work]) -> None:
+@dataclass(slots=True)
+class _Batch:
+    works: list[_Work]
+    maps: torch.Tensor  #: (B, M, m, m) on the model's device
+
+
+def _infer(predictor: Predictor, batch: list[_Work]) -> _Batch:
+    """The network on one batch (calling thread); ranking follows in the writer thread, overlapped."""
     t0 = time.perf_counter()
     pixels = torch.from_numpy(np.stack([w.pixels for w in batch]))  # type: ignore[misc]
     maps = predictor.maps(pixels)
     if maps.is_cuda:
         torch.cuda.synchronize()
-    t1 = time.perf_counter()
-    result = predictor.rank(maps)
-    t2 = time.perf_counter()
-    maps_np = maps.cpu().numpy()
-    n = len(batch)
-    for b, w in enumerate(batch):
+    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch)
+    for w in batch:
+        w.batch = len(batch)
+        w.times["inference"] = per_frame
+    return _Batch(batch, maps)
+
+
+def _rank(predictor: Predictor, batch: _Batch) -> None:
+    t0 = time.perf_counter()
+    result = predictor.rank(batch.maps)
+    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch.works)
+    maps_np = batch.maps.cpu().numpy()
+    for b, w in enumerate(batch.works):
         assert w.to_map is not None
         w.hypotheses = result.hypotheses(b, w.to_map.inverse())
         w.maps = maps_np[b]
-        w.batch = n
-        w.times["inference"] = (t1 - t0) * 1e3 / n
-        w.times["ranking"] = (t2 - t1) * 1e3 / n
+        w.times["ranking"] = per_frame
 
 
 def percentile_table(summary: RunSummary) -> list[str]:
