@@ -130,3 +130,48 @@ def pipeline(
         click.echo(f"    {stage:<11} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms")
     if as_json:
         click.echo(json.dumps(r))
+
+
+@bench.command(
+    "precision",
+    epilog="Examples:\n\n\b\n  graspbag bench precision --json\n  graspbag bench precision --model m5.pt --data data/synth",
+)
+@click.option(
+    "--model",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Checkpoint (default: the shipped synthetic-data demo weights).",
+)
+@click.option(
+    "--data",
+    type=click.Path(exists=True),
+    default=None,
+    help="Evaluation set (default: a fresh synthetic one, seed 77).",
+)
+@click.option(
+    "--recording",
+    type=click.Path(exists=True),
+    default=None,
+    help="Recording (default: the shipped fixture).",
+)
+@click.option("--precision", type=click.Choice(["bf16", "fp16"]), default="bf16", show_default=True)
+@click.option("--device", default="auto", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+def precision_cmd(
+    model: str | None, data: str | None, recording: str | None, precision: str, device: str, as_json: bool
+) -> None:
+    """Top-1 grasps in reduced precision against fp32, and the evaluation accuracy in both."""
+    from graspbag.bench import bench_precision
+
+    r = bench_precision(model, data, recording, precision=precision, device=device)
+    click.echo(f"{precision} against fp32 on {r['device']}")
+    click.echo(
+        f"  evaluation set: {r['eval_images']} images, top-1 agreement {100 * r['eval_agreement']:.1f}%, "
+        f"top-1 {100 * r['eval_top1_fp32']:.1f}% (fp32) vs {100 * r[f'eval_top1_{precision}']:.1f}% "
+        f"({precision}), {r['eval_top1_delta_points']:+.1f} points"
+    )
+    click.echo(
+        f"  recording: {r['recording_frames']} frames, top-1 agreement {100 * r['recording_agreement']:.1f}%"
+    )
+    if as_json:
+        click.echo(json.dumps(r))

@@ -198,6 +198,9 @@ def train(
     "--fold", default=None, help="A fold number or 'all'. Default: the model's own fold (all for --oracle)."
 )
 @click.option(
+    "--whole", is_flag=True, help="Evaluate every image of DATA, with no split (data the model never saw)."
+)
+@click.option(
     "--score",
     type=click.Choice(["nll", "peak"]),
     default="nll",
@@ -232,6 +235,7 @@ def evaluate(
     oracle: bool,
     split: str | None,
     fold: str | None,
+    whole: bool,
     score: str,
     batch_size: int,
     json_path: Path | None,
@@ -262,6 +266,7 @@ def evaluate(
         figures_count=figures_count,
         mcap_path=mcap_path,
         force=force,
+        whole=whole,
         progress=lambda n: None,
     )
     for line in notes:

@@ -297,3 +297,107 @@ def bench_pipeline(
         "latency_ms": best.latency_ms,
         "runs_fps": [round(r.fps, 2) for r in runs],
     }
+
+
+def _agreement(a: list[Any], b: list[Any]) -> float:
+    """Share of frames whose top-1 grasps are the same rectangle by the rectangle metric (or both none)."""
+    from graspbag.metric import is_correct
+
+    same = 0
+    for x, y in zip(a, b, strict=True):
+        if x is None or y is None:
+            same += x is None and y is None
+        else:
+            same += is_correct(y, [x.corners()])
+    return same / max(len(a), 1)
+
+
+def bench_precision(
+    model: str | Path | None = None,
+    data: str | Path | None = None,
+    recording: str | Path | None = None,
+    precision: str = "bf16",
+    device: str = "auto",
+    batch_size: int = 8,
+) -> dict[str, Any]:
+    """Reduced precision against fp32: top-1 agreement on a recording and on an evaluation set, and the
+    evaluation accuracy in both (default data: a fresh synthetic set and the shipped fixture)."""
+    import tempfile
+
+    from graspbag.checkpoint import load_checkpoint
+    from graspbag.datasets.cornell import read_cornell
+    from graspbag.datasets.preprocess import PreprocessConfig
+    from graspbag.datasets.synth import SynthConfig, generate
+    from graspbag.evaluation import evaluate_model, summarise
+    from graspbag.fixtures_path import shipped_fixture
+    from graspbag.inference import Precision, Predictor, resolve_device
+    from graspbag.models import demo_checkpoint
+    from graspbag.pipeline import RunConfig, run
+
+    ckpt_path = Path(model) if model else demo_checkpoint()
+    ckpt = load_checkpoint(ckpt_path)
+    dev = resolve_device(device)
+    p = ckpt.provenance.get("preprocess", {})
+    pre = PreprocessConfig(
+        crop_px=int(p.get("crop_px", 350)), input_px=ckpt.config.input_px, map_px=ckpt.config.map_px
+    )
+    with tempfile.TemporaryDirectory(prefix="graspbag-precision-") as tmp:
+        if data is None:
+            data = generate(Path(tmp) / "synth", SynthConfig(objects_per_class=2, views=3, seed=77)).root
+        samples = read_cornell(data).samples
+        results = {}
+        for prec in ("fp32", precision):
+            predictor = Predictor(ckpt.build(), dev, prec)
+            results[prec] = evaluate_model(predictor, samples, pre, batch_size)
+        tops = {k: [r.hypotheses[0].grasp for r in v] for k, v in results.items()}
+        acc = {k: summarise(0, v).top1 for k, v in results.items()}
+        rec = Path(recording) if recording else shipped_fixture()
+        frames = {}
+        for prec in ("fp32", precision):
+            out = Path(tmp) / f"{prec}.mcap"
+            run(
+                RunConfig(
+                    rec,
+                    out,
+                    checkpoint=ckpt_path,
+                    batch_size=batch_size,
+                    device=device,
+                    precision=Precision(prec),
+                    force=True,
+                )
+            )
+            frames[prec] = _top_grasps(out)
+    return {
+        "bench": "precision",
+        "model": str(ckpt_path),
+        "device": str(dev),
+        "precision": precision,
+        "eval_images": len(samples),
+        "eval_agreement": round(_agreement(tops["fp32"], tops[precision]), 4),
+        "eval_top1_fp32": round(acc["fp32"], 4),
+        f"eval_top1_{precision}": round(acc[precision], 4),
+        "eval_top1_delta_points": round(100 * (acc[precision] - acc["fp32"]), 2),
+        "recording": str(rec),
+        "recording_frames": len(frames["fp32"]),
+        "recording_agreement": round(_agreement(frames["fp32"], frames[precision]), 4),
+    }
+
+
+def _top_grasps(path: Path) -> list[Any]:
+    """The top-1 grasp of every frame of a graspbag output, in file order."""
+    import json
+
+    from graspbag.grasp import Grasp
+    from graspbag.recordings import open_recording
+
+    out = []
+    with open_recording(path) as rec:
+        topics = [s.channel.topic for s in rec.topics() if s.channel.topic.endswith("/hypotheses")]
+        for m in rec.messages(topics):
+            rec_json = json.loads(m.data)
+            top = rec_json["hypotheses"][0] if rec_json["hypotheses"] else None
+            g = top["grasp"] if top and top["valid"] else None
+            out.append(
+                None if g is None else Grasp(g["x_px"], g["y_px"], g["theta_rad"], g["h_px"], g["w_px"])
+            )
+    return out

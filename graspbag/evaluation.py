@@ -364,6 +364,7 @@ def run_evaluation(
     figures_count: int = 12,
     mcap_path: Path | None = None,
     force: bool = False,
+    whole: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[EvalReport, list[str]]:
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
@@ -391,6 +392,8 @@ def run_evaluation(
     if fold is None:
         fold = "all" if oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
     folds = list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
+    if whole:  # data the model never saw: every image is a test image
+        folds = [0]
     dataset = load_dataset(data)
     ranking = RankingConfig(score=Score(score))
     dev = resolve_device(device)
@@ -408,7 +411,9 @@ def run_evaluation(
                 for p, c in ckpts
                 if c.provenance.get("split") == kind.value and int(c.provenance.get("fold", -1)) == k
             ]
-            if not matching and len(ckpts) == 1 and len(folds) == 1:
+            if whole:
+                matching = ckpts[:1]
+            elif not matching and len(ckpts) == 1 and len(folds) == 1:
                 matching = ckpts
                 notes.append(
                     f"note: {ckpts[0][0].name} was trained for the {ckpts[0][1].provenance.get('split')}-wise "
@@ -430,7 +435,7 @@ def run_evaluation(
                 map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=float(p.get("sigma_across_px", 1.5))
             )
             split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
-        test = split_samples(dataset.samples, kind, k, split_seed).test
+        test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
         keep = figures_count if (figures or mcap_path) else 0
         if ckpt is None:
             results = evaluate_oracle(test, pre, maps_config, ranking, keep_maps=keep, progress=progress)
@@ -445,5 +450,7 @@ def run_evaluation(
     if mcap_path:
         write_eval_mcap(all_results, mcap_path, force=force)
         notes.append(f"wrote {mcap_path} ({len(all_results)} images)")
-    report = EvalReport(kind.value, "oracle" if oracle else "model", fold_results, score, used)
+    report = EvalReport(
+        "none" if whole else kind.value, "oracle" if oracle else "model", fold_results, score, used
+    )
     return report, notes

@@ -1,0 +1,71 @@
+"""The shipped demo checkpoint: synthetic-data demo weights, not for real robots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from graspbag.bench import _agreement
+from graspbag.checkpoint import load_checkpoint
+from graspbag.cli.main import cli
+from graspbag.datasets.cornell import read_cornell
+from graspbag.datasets.preprocess import PreprocessConfig
+from graspbag.datasets.synth import SynthConfig, generate
+from graspbag.evaluation import evaluate_model, summarise
+from graspbag.inference import Predictor
+from graspbag.models import DEMO_LABEL, demo_checkpoint
+
+
+@pytest.fixture(scope="module")
+def unseen(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Objects and views the demo model never saw: another seed than its training data (seed 1)."""
+    out = tmp_path_factory.mktemp("unseen") / "synth"
+    generate(out, SynthConfig(objects_per_class=1, views=2, seed=4242))
+    return out
+
+
+def test_demo_checkpoint_is_small_labelled_and_loads() -> None:
+    path = demo_checkpoint()
+    assert path.stat().st_size <= 10_000_000
+    ckpt = load_checkpoint(path)
+    assert ckpt.provenance["label"] == DEMO_LABEL
+    assert ckpt.training_state is None
+    assert ckpt.config.hypotheses == 5
+    ckpt.build()
+
+
+def test_demo_model_finds_grasps_on_unseen_synthetic_images(unseen: Path) -> None:
+    ckpt = load_checkpoint(demo_checkpoint())
+    pre = PreprocessConfig(crop_px=350, input_px=ckpt.config.input_px, map_px=ckpt.config.map_px)
+    samples = read_cornell(unseen).samples
+    results = evaluate_model(Predictor(ckpt.build(), torch.device("cpu")), samples, pre)
+    fold = summarise(0, results)
+    assert fold.images == 16
+    assert fold.top1 >= 0.5, fold  # measured: see docs/demo-model.md
+    assert fold.upper >= fold.top1
+
+
+def test_bf16_agrees_with_fp32(unseen: Path) -> None:
+    """Reduced precision must not change the answers: top-1 grasps agree on the small case."""
+    ckpt = load_checkpoint(demo_checkpoint())
+    pre = PreprocessConfig(crop_px=350, input_px=ckpt.config.input_px, map_px=ckpt.config.map_px)
+    samples = read_cornell(unseen).samples
+    tops = {}
+    for precision in ("fp32", "bf16"):
+        results = evaluate_model(Predictor(ckpt.build(), torch.device("cpu"), precision), samples, pre)
+        tops[precision] = [r.hypotheses[0].grasp for r in results]
+    assert _agreement(tops["fp32"], tops["bf16"]) >= 15 / 16
+
+
+def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(cli, ["run", "--summary-json", "s.json"])
+    assert result.exit_code == 0, result.output
+    assert "running the shipped fixture foxglove_protobuf.mcap with the demo model" in result.output
+    assert (tmp_path / "foxglove_protobuf.graspbag.mcap").is_file()
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["complete"] and summary["frames_failed"] == 0 and summary["frames_ok"] == 12
