@@ -299,7 +299,7 @@ def bench_pipeline(
     }
 
 
-def _agreement(a: list[Any], b: list[Any]) -> float:
+def top1_agreement(a: list[Any], b: list[Any]) -> float:
     """Share of frames whose top-1 grasps are the same rectangle by the rectangle metric (or both none)."""
     from graspbag.metric import is_correct
 
@@ -373,13 +373,13 @@ def bench_precision(
         "device": str(dev),
         "precision": precision,
         "eval_images": len(samples),
-        "eval_agreement": round(_agreement(tops["fp32"], tops[precision]), 4),
+        "eval_agreement": round(top1_agreement(tops["fp32"], tops[precision]), 4),
         "eval_top1_fp32": round(acc["fp32"], 4),
         f"eval_top1_{precision}": round(acc[precision], 4),
         "eval_top1_delta_points": round(100 * (acc[precision] - acc["fp32"]), 2),
         "recording": str(rec),
         "recording_frames": len(frames["fp32"]),
-        "recording_agreement": round(_agreement(frames["fp32"], frames[precision]), 4),
+        "recording_agreement": round(top1_agreement(frames["fp32"], frames[precision]), 4),
     }
 
 

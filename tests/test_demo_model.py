@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 from click.testing import CliRunner
-
-from graspbag.bench import _agreement
-from graspbag.checkpoint import load_checkpoint
 from graspbag.cli.main import cli
+
+from graspbag.bench import top1_agreement
+from graspbag.checkpoint import load_checkpoint
 from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.synth import SynthConfig, generate
@@ -58,7 +58,7 @@ def test_bf16_agrees_with_fp32(unseen: Path) -> None:
     for precision in ("fp32", "bf16"):
         results = evaluate_model(Predictor(ckpt.build(), torch.device("cpu"), precision), samples, pre)
         tops[precision] = [r.hypotheses[0].grasp for r in results]
-    assert _agreement(tops["fp32"], tops["bf16"]) >= 15 / 16
+    assert top1_agreement(tops["fp32"], tops["bf16"]) >= 15 / 16
 
 
 def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
