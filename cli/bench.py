@@ -108,15 +108,33 @@ def model(
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
+@click.option(
+    "--paper-model",
+    is_flag=True,
+    help="Time the paper's ResNet-50 FCRN with M = 10 (random weights: same speed, no grasps).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
-    model: str | None, frames: int, batch_size: int, precision: str, device: str, repeats: int, as_json: bool
+    model: str | None,
+    frames: int,
+    batch_size: int,
+    precision: str,
+    device: str,
+    repeats: int,
+    paper_model: bool,
+    as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
     from graspbag.bench import bench_pipeline
 
     r = bench_pipeline(
-        model, frames=frames, batch_size=batch_size, precision=precision, device=device, repeats=repeats
+        model,
+        frames=frames,
+        batch_size=batch_size,
+        precision=precision,
+        device=device,
+        repeats=repeats,
+        paper_model=paper_model,
     )
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "

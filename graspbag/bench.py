@@ -239,21 +239,32 @@ def bench_pipeline(
     precision: str = "bf16",
     device: str = "auto",
     repeats: int = 3,
+    paper_model: bool = False,
 ) -> dict[str, Any]:
-    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run."""
+    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run.
+
+    ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px) with random
+    weights: the speed is the same as trained weights', the grasps are meaningless.
+    """
     import tempfile
 
     import torch
 
-    from graspbag.checkpoint import load_checkpoint
+    from graspbag.checkpoint import load_checkpoint, save_checkpoint
     from graspbag.inference import Precision, Predictor, resolve_device
+    from graspbag.model import Fcrn, ModelConfig
     from graspbag.models import demo_checkpoint
     from graspbag.pipeline import RunConfig, run
 
-    ckpt_path = Path(model) if model else demo_checkpoint()
-    ckpt = load_checkpoint(ckpt_path)
     dev = resolve_device(device)
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
+        if paper_model:
+            torch.manual_seed(0)
+            model = save_checkpoint(
+                Path(tmp) / "paper.pt", Fcrn(ModelConfig(hypotheses=10)), {"data": "random"}
+            )
+        ckpt_path = Path(model) if model else demo_checkpoint()
+        ckpt = load_checkpoint(ckpt_path)
         rec = synthetic_recording(Path(tmp) / "in.mcap", frames)
         predictor = Predictor(ckpt.build(), dev, precision)
         s = ckpt.config.input_px

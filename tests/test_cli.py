@@ -26,3 +26,28 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert set(last["ms_per_frame"]) == {"1", "5", "10"}
     assert all(v > 0 for v in last["ms_per_frame"].values())
     assert last["threads"] >= 1
+
+
+def last_json(output: str) -> dict:
+    return json.loads(output.strip().splitlines()[-1])
+
+
+def test_bench_model_json() -> None:
+    result = CliRunner().invoke(cli, ["bench", "model", "--json", "--input-px", "64", "--batch-size", "1",
+                                      "--repeats", "1", "--warmup", "0", "--precision", "fp32", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert r["bench"] == "model" and r["precision"] == "fp32" and r["batch_size"] == 1
+    for key in ("fcrn_ms_per_frame", "resnet50_ms_per_frame", "ratio", "decoder_fast_ms", "decoder_naive_ms"):
+        assert r[key] > 0
+    assert r["decoder_max_abs_diff_fp32"] < 1e-3  # the two decoders compute the same function
+
+
+def test_bench_pipeline_json() -> None:
+    result = CliRunner().invoke(cli, ["bench", "pipeline", "--json", "--frames", "8", "--batch-size", "4",
+                                      "--repeats", "1", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert r["bench"] == "pipeline" and r["frames"] == 8
+    assert r["pipeline_fps"] > 0 and r["model_fps"] > 0
+    assert abs(r["ratio"] - r["pipeline_fps"] / r["model_fps"]) < 0.01
