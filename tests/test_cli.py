@@ -33,8 +33,26 @@ def last_json(output: str) -> dict:
 
 
 def test_bench_model_json() -> None:
-    result = CliRunner().invoke(cli, ["bench", "model", "--json", "--input-px", "64", "--batch-size", "1",
-                                      "--repeats", "1", "--warmup", "0", "--precision", "fp32", "--device", "cpu"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "bench",
+            "model",
+            "--json",
+            "--input-px",
+            "64",
+            "--batch-size",
+            "1",
+            "--repeats",
+            "1",
+            "--warmup",
+            "0",
+            "--precision",
+            "fp32",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert r["bench"] == "model" and r["precision"] == "fp32" and r["batch_size"] == 1
@@ -44,8 +62,22 @@ def test_bench_model_json() -> None:
 
 
 def test_bench_pipeline_json() -> None:
-    result = CliRunner().invoke(cli, ["bench", "pipeline", "--json", "--frames", "8", "--batch-size", "4",
-                                      "--repeats", "1", "--device", "cpu"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "bench",
+            "pipeline",
+            "--json",
+            "--frames",
+            "8",
+            "--batch-size",
+            "4",
+            "--repeats",
+            "1",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert r["bench"] == "pipeline" and r["frames"] == 8
