@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 from click.testing import CliRunner
 from graspbag.cli.main import cli
@@ -28,31 +29,16 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert last["threads"] >= 1
 
 
-def last_json(output: str) -> dict:
-    return json.loads(output.strip().splitlines()[-1])
+def last_json(output: str) -> dict[str, Any]:
+    value: dict[str, Any] = json.loads(output.strip().splitlines()[-1])
+    return value
 
 
 def test_bench_model_json() -> None:
-    result = CliRunner().invoke(
-        cli,
-        [
-            "bench",
-            "model",
-            "--json",
-            "--input-px",
-            "64",
-            "--batch-size",
-            "1",
-            "--repeats",
-            "1",
-            "--warmup",
-            "0",
-            "--precision",
-            "fp32",
-            "--device",
-            "cpu",
-        ],
+    args = (
+        "bench model --json --input-px 64 --batch-size 1 --repeats 1 --warmup 0 --precision fp32 --device cpu"
     )
+    result = CliRunner().invoke(cli, args.split())
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert r["bench"] == "model" and r["precision"] == "fp32" and r["batch_size"] == 1
@@ -62,22 +48,8 @@ def test_bench_model_json() -> None:
 
 
 def test_bench_pipeline_json() -> None:
-    result = CliRunner().invoke(
-        cli,
-        [
-            "bench",
-            "pipeline",
-            "--json",
-            "--frames",
-            "8",
-            "--batch-size",
-            "4",
-            "--repeats",
-            "1",
-            "--device",
-            "cpu",
-        ],
-    )
+    args = "bench pipeline --json --frames 8 --batch-size 4 --repeats 1 --device cpu"
+    result = CliRunner().invoke(cli, args.split())
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert r["bench"] == "pipeline" and r["frames"] == 8
