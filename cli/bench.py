@@ -46,6 +46,9 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--hypotheses", default=10, show_default=True)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
+@click.option(
+    "--compile", "compile_", is_flag=True, help="torch.compile with weight freezing (compiles first)."
+)
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
 @click.option("--device", default="auto", show_default=True)
@@ -56,6 +59,7 @@ def model(
     hypotheses: int,
     input_px: int,
     channels_last: bool,
+    compile_: bool,
     repeats: int,
     warmup: int,
     device: str,
@@ -70,13 +74,14 @@ def model(
         hypotheses=hypotheses,
         input_px=input_px,
         channels_last=channels_last,
+        compile=compile_,
         repeats=repeats,
         warmup=warmup,
         device=device,
     )
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
-        f"{input_px} px, channels-last {channels_last}"
+        f"{input_px} px, channels-last {channels_last}, compiled {compile_}"
     )
     click.echo(f"  ResNet-50 forward     {r['resnet50_ms_per_frame']:9.2f} ms/frame")
     click.echo(

@@ -116,6 +116,12 @@ def info(input_path: Path, as_json: bool) -> None:
 @click.option("--start", type=float, help="Start time, seconds since the epoch (log time).")
 @click.option("--end", type=float, help="End time, seconds since the epoch (log time).")
 @click.option(
+    "--compile",
+    "compile_",
+    is_flag=True,
+    help="torch.compile the model with weight freezing: faster on CPUs once compiled (about a minute).",
+)
+@click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )
 @force_option
@@ -131,6 +137,7 @@ def run(
     copy_input: bool,
     start: float | None,
     end: float | None,
+    compile_: bool,
     summary_json: Path | None,
     force: bool,
 ) -> None:
@@ -167,6 +174,7 @@ def run(
         start_ns=None if start is None else int(start * 1e9),
         end_ns=None if end is None else int(end * 1e9),
         force=force,
+        compile=compile_,
     )
     state: dict[str, Any] = {}
 

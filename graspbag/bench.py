@@ -110,7 +110,7 @@ def _forward_ms(module: Any, x: Any, device: Any, precision: str, repeats: int, 
     from graspbag.inference import autocast
 
     def run() -> None:
-        with torch.inference_mode(), autocast(device, precision):
+        with torch.no_grad(), autocast(device, precision):
             module(x)
         if device.type == "cuda":
             torch.cuda.synchronize()
@@ -128,8 +128,12 @@ def bench_model(
     repeats: int = 5,
     warmup: int = 2,
     device: str = "auto",
+    compile: bool = False,
 ) -> dict[str, Any]:
-    """Bare torchvision ResNet-50 against the full FCRN, and the decoder fast against naive, in one run."""
+    """Bare torchvision ResNet-50 against the full FCRN, and the decoder fast against naive, in one run.
+
+    With ``compile`` every module is timed through ``torch.compile`` with weight freezing (the warm-up
+    includes the compilation)."""
     import torch
     import torchvision
 
@@ -160,10 +164,16 @@ def bench_model(
     normalised = fast.normalise(images).contiguous(memory_format=fmt)
     with torch.inference_mode():
         feats = fast.forward_features(normalised).contiguous(memory_format=fmt)
-    resnet_ms = _forward_ms(resnet, normalised, dev, precision, repeats, warmup)
-    fcrn_ms = _forward_ms(fast, images, dev, precision, repeats, warmup)
-    dec_fast = _forward_ms(fast.decoder, feats, dev, precision, repeats, warmup)
-    dec_naive = _forward_ms(naive.decoder, feats, dev, precision, repeats, warmup)
+    from graspbag.inference import compile_for_inference
+
+    def timed(module: Any, x: Any) -> float:
+        fn = compile_for_inference(module) if compile else module
+        return _forward_ms(fn, x, dev, precision, repeats, max(warmup, 1 if compile else 0))
+
+    resnet_ms = timed(resnet, normalised)
+    fcrn_ms = timed(fast, images)
+    dec_fast = timed(fast.decoder, feats)
+    dec_naive = timed(naive.decoder, feats)
     with torch.inference_mode():
         a = fast.decoder(feats.float())
         b = naive.decoder(feats.float())
@@ -178,6 +188,7 @@ def bench_model(
         "input_px": input_px,
         "hypotheses": hypotheses,
         "channels_last": channels_last,
+        "compiled": compile,
         "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
         "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),
         "ratio": round(fcrn_ms / resnet_ms, 3),

@@ -78,6 +78,7 @@ class Predictor:
         precision: Precision | str = Precision.FP32,
         ranking: RankingConfig = RankingConfig(),
         channels_last: bool = True,
+        compile: bool = False,
     ) -> None:
         self.device = device
         self.precision = Precision(precision)
@@ -87,15 +88,17 @@ class Predictor:
         self.model = model.to(device).eval()
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        self.compiled = compile
+        self._forward: Any = compile_for_inference(self.model) if compile else self.model
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def maps(self, pixels: torch.Tensor) -> torch.Tensor:
         """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
         x = pixels.to(self.device, non_blocking=True)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with autocast(self.device, self.precision):
-            out = self.model(x).maps
+            out = self._forward(x).maps
         maps: torch.Tensor = out.float()
         return maps
 
@@ -106,6 +109,16 @@ class Predictor:
         pixels = torch.from_numpy(np.stack([p.pixels for p in batch]))
         maps = self.maps(pixels)
         return maps, self.rank(maps)
+
+
+def compile_for_inference(module: torch.nn.Module) -> Any:
+    """``torch.compile`` with weight freezing: oneDNN lays the convolution weights out once instead of
+    on every call. The first batch pays the compilation (about a minute for the ResNet-50 FCRN on two
+    cores; cached on disk for later runs)."""
+    import torch._inductor.config as inductor
+
+    inductor.freezing = True
+    return torch.compile(module)
 
 
 def batched(items: list[Any], size: int) -> Iterator[list[Any]]:

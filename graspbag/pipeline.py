@@ -61,6 +61,7 @@ class RunConfig:
     start_ns: int | None = None
     end_ns: int | None = None
     force: bool = False
+    compile: bool = False  #: torch.compile with weight freezing (the first batch compiles)
     ranking: RankingConfig = field(default_factory=RankingConfig)
 
 
@@ -278,7 +279,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
     ckpt_path = config.checkpoint or demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
     device = resolve_device(config.device)
-    predictor = Predictor(ckpt.build(), device, config.precision, config.ranking)
+    predictor = Predictor(ckpt.build(), device, config.precision, config.ranking, compile=config.compile)
     crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
     input_px = ckpt.config.input_px
     summary = RunSummary(
@@ -313,6 +314,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 "device": str(device),
                 "precision": predictor.precision.value,
                 "batch_size": str(config.batch_size),
+                "compiled": str(config.compile).lower(),
             },
         )
         writer.start()

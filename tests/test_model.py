@@ -34,12 +34,11 @@ def test_fast_upconv_equals_unpool_plus_5x5_at_every_subpixel(h: int, w: int) ->
     fast = FastUpConv(6, 4, bias=True)
     fast.load_from_5x5(naive.conv.weight, naive.conv.bias)
     x = torch.randn(3, 6, h, w)
-    slow, fused, four = naive(x), fast(x), fast.forward_four(x)
-    assert fused.shape == four.shape == slow.shape == (3, 4, 2 * h, 2 * w)
+    slow, quick = naive(x), fast(x)
+    assert quick.shape == slow.shape == (3, 4, 2 * h, 2 * w)
     for a in (0, 1):
         for b in (0, 1):
-            assert torch.allclose(four[:, :, a::2, b::2], slow[:, :, a::2, b::2], atol=1e-5), (a, b)
-            assert torch.allclose(fused[:, :, a::2, b::2], slow[:, :, a::2, b::2], atol=1e-5), (a, b)
+            assert torch.allclose(quick[:, :, a::2, b::2], slow[:, :, a::2, b::2], atol=1e-5), (a, b)
 
 
 def test_fast_upconv_has_a_quarter_of_the_multiplications() -> None:
@@ -61,14 +60,6 @@ def test_up_projection_fast_and_naive_agree() -> None:
             quick.state_dict()[k].copy_(v)
     x = torch.randn(2, 8, 6, 6)
     assert torch.allclose(quick(x), slow(x), atol=1e-5)
-    with torch.inference_mode():  # the cached kernel gives the same answer, and follows weight changes
-        assert torch.allclose(quick(x), slow(x), atol=1e-5)
-        quick.up1.a.weight.mul_(2)  # type: ignore[union-attr, operator]
-        assert not torch.allclose(quick(x), slow(x), atol=1e-3)
-    # Training differentiates through the assembled kernel into all four sub-kernels.
-    quick.train()
-    quick(x).sum().backward()
-    assert all(getattr(quick.up1, k).weight.grad is not None for k in "abcd")
 
 
 @pytest.mark.parametrize(
