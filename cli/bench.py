@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import click
+
+from .options import model_option
 
 
 @click.group()
@@ -100,12 +103,7 @@ def model(
     "pipeline",
     epilog="Examples:\n\n\b\n  graspbag bench pipeline --json\n  graspbag bench pipeline --model m5.pt --batch-size 16",
 )
-@click.option(
-    "--model",
-    type=click.Path(exists=True, dir_okay=False),
-    default=None,
-    help="Checkpoint (default: the shipped synthetic-data demo weights).",
-)
+@model_option()
 @click.option(
     "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
 )
@@ -120,7 +118,7 @@ def model(
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
-    model: str | None,
+    models: Path | None,
     frames: int,
     batch_size: int,
     precision: str,
@@ -133,7 +131,7 @@ def pipeline(
     from graspbag.bench import bench_pipeline
 
     r = bench_pipeline(
-        model,
+        models,
         frames=frames,
         batch_size=batch_size,
         precision=precision,
@@ -159,12 +157,7 @@ def pipeline(
     "precision",
     epilog="Examples:\n\n\b\n  graspbag bench precision --json\n  graspbag bench precision --model m5.pt --data data/synth",
 )
-@click.option(
-    "--model",
-    type=click.Path(exists=True, dir_okay=False),
-    default=None,
-    help="Checkpoint (default: the shipped synthetic-data demo weights).",
-)
+@model_option()
 @click.option(
     "--data",
     type=click.Path(exists=True),
@@ -181,12 +174,12 @@ def pipeline(
 @click.option("--device", default="auto", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def precision_cmd(
-    model: str | None, data: str | None, recording: str | None, precision: str, device: str, as_json: bool
+    models: Path | None, data: str | None, recording: str | None, precision: str, device: str, as_json: bool
 ) -> None:
     """Top-1 grasps in reduced precision against fp32, and the evaluation accuracy in both."""
     from graspbag.bench import bench_precision
 
-    r = bench_precision(model, data, recording, precision=precision, device=device)
+    r = bench_precision(models, data, recording, precision=precision, device=device)
     click.echo(f"{precision} against fp32 on {r['device']}")
     click.echo(
         f"  evaluation set: {r['eval_images']} images, top-1 agreement {100 * r['eval_agreement']:.1f}%, "

@@ -64,10 +64,9 @@ def cornell(src: Path, out: Path, seed: int, force: bool) -> None:
     """Convert a Cornell-format directory SRC (real or synthetic) into one MCAP file."""
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.cornell_mcap import write_cornell_mcap
-    from graspbag.errors import OutputError
+    from graspbag.errors import refuse_to_overwrite
 
-    if out.exists() and not force:
-        raise OutputError(f"{out}: already exists; pass --force to overwrite it")
+    refuse_to_overwrite(out, force)
     dataset = read_cornell(src)
     for line in dataset.report.lines():
         click.echo(line)

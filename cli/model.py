@@ -140,14 +140,13 @@ def train(
 ) -> None:
     """Train the FCRN with M hypothesis heads on DATA and write the checkpoint after every epoch."""
     from graspbag.datasets.splits import SplitKind
-    from graspbag.errors import OutputError
+    from graspbag.errors import refuse_to_overwrite
     from graspbag.inference import Precision
     from graspbag.model import ModelConfig
     from graspbag.training import TrainConfig
     from graspbag.training import train as run_training
 
-    if output.exists() and not force and output != resume:
-        raise OutputError(f"{output}: already exists; pass --force to overwrite it (or --resume it)")
+    refuse_to_overwrite(output, force or output == resume, " (or --resume it)")
     model = ModelConfig(
         backbone=backbone,
         encoder_stages=int(encoder_stages),
@@ -295,9 +294,8 @@ def evaluate(
 def export(checkpoint: Path, output: Path, half: bool, label: str | None, force: bool) -> None:
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping."""
     from graspbag.checkpoint import export_checkpoint
-    from graspbag.errors import OutputError
+    from graspbag.errors import refuse_to_overwrite
 
-    if output.exists() and not force:
-        raise OutputError(f"{output}: already exists; pass --force to overwrite it")
+    refuse_to_overwrite(output, force)
     path = export_checkpoint(checkpoint, output, half=half, label=label)
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")

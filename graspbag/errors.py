@@ -6,6 +6,8 @@ fix it. Third-party exceptions are translated at the boundary with ``raise ... f
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class GraspbagError(Exception):
     """Base of every error graspbag raises on purpose."""
@@ -25,6 +27,12 @@ class RecordingError(GraspbagError):
 
 class OutputError(GraspbagError):
     """An output file cannot be written (exists without --force, bad path)."""
+
+
+def refuse_to_overwrite(path: Path | None, force: bool, also: str = "") -> None:
+    """Outputs are never replaced without ``--force``: the one check every writer makes first."""
+    if path is not None and path.exists() and not force:
+        raise OutputError(f"{path}: already exists; pass --force to overwrite it{also}")
 
 
 class CheckpointError(GraspbagError):

@@ -371,14 +371,12 @@ def run_evaluation(
     from graspbag.checkpoint import Checkpoint, load_checkpoint
     from graspbag.datasets.cornell_mcap import load_dataset
     from graspbag.datasets.splits import FOLDS, SplitKind
-    from graspbag.errors import ConfigError, OutputError
+    from graspbag.errors import ConfigError, refuse_to_overwrite
     from graspbag.inference import resolve_device
     from graspbag.models import DEMO_LABEL, demo_checkpoint
     from graspbag.training import split_samples
 
-    for p in (mcap_path,):
-        if p is not None and p.exists() and not force:
-            raise OutputError(f"{p}: already exists; pass --force to overwrite it")
+    refuse_to_overwrite(mcap_path, force)
     notes: list[str] = []
     ckpts: list[tuple[Path, Checkpoint]] = []
     if not oracle:

@@ -18,7 +18,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from graspbag import __version__
-from graspbag.errors import OutputError
+from graspbag.errors import OutputError, refuse_to_overwrite
 from graspbag.schemas import json_schema_bytes, protobuf_schema
 
 
@@ -34,8 +34,7 @@ class McapOutput:
         self, path: str | Path, *, force: bool = False, keep_partial: bool = False, chunk_size: int = 1 << 20
     ) -> None:
         self.path = Path(path)
-        if self.path.exists() and not force:
-            raise OutputError(f"{self.path}: already exists; pass --force to overwrite it")
+        refuse_to_overwrite(self.path, force)
         if self.path.is_dir():
             raise OutputError(f"{self.path}: is a directory; name an output file")
         self.keep_partial = keep_partial

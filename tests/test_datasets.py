@@ -70,7 +70,7 @@ def test_synth_is_deterministic_and_reads_as_cornell(synth_dir: Path, tmp_path: 
 
 
 def test_synth_refuses_to_overwrite(synth_dir: Path) -> None:
-    with pytest.raises(DatasetError, match="already exists; pass --force"):
+    with pytest.raises(OutputError, match="already exists; pass --force"):
         generate(synth_dir, SynthConfig(objects_per_class=1, views=1))
 
 

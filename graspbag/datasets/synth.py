@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from graspbag.errors import ConfigError, DatasetError
+from graspbag.errors import ConfigError, DatasetError, refuse_to_overwrite
 from graspbag.grasp import FloatArray, Grasp
 from graspbag.transforms import Affine
 
@@ -323,8 +323,7 @@ def generate(out_dir: str | Path, config: SynthConfig = SynthConfig(), force: bo
     interrupted run never leaves a half-written dataset.
     """
     out = Path(out_dir)
-    if out.exists() and not force:
-        raise DatasetError(f"{out}: already exists; pass --force to replace it")
+    refuse_to_overwrite(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
