@@ -170,12 +170,18 @@ def train(
         workers=workers,
         max_steps=max_steps,
     )
-    click.echo(
-        f"training {model.backbone} FCRN, M = {model.hypotheses}, {model.input_px} px input, "
-        f"{split}-wise split fold {fold}, batch {config.batch_for(hypotheses)}, {precision}"
-    )
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    lead = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 talks
+    if lead:
+        click.echo(
+            f"training {model.backbone} FCRN, M = {model.hypotheses}, {model.input_px} px input, "
+            f"{split}-wise split fold {fold}, batch {config.batch_for(hypotheses)} per process x {world}, {precision}"
+        )
     path = run_training(data, output, model, config, backbone_weights, resume, _TrainProgress())
-    click.echo(f"wrote {path}")
+    if lead:
+        click.echo(f"wrote {path}")
 
 
 @click.command(

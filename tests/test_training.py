@@ -139,7 +139,7 @@ def test_single_hypothesis_baseline_trains(tiny_data: Path, tmp_path: Path) -> N
         ],
     )
     assert result.exit_code == 0, result.output
-    assert "batch 4" in result.output
+    assert "batch 4 per process x 1" in result.output
     assert load_checkpoint(ckpt).config.hypotheses == 1
 
 
@@ -180,3 +180,35 @@ def test_train_refuses_bad_folds(tiny_data: Path, tmp_path: Path) -> None:
         ],
     )
     assert result.exit_code == 1 and "--fold must be in 0..1 for the shape-wise split" in result.output
+
+
+def test_data_parallel_under_torchrun(tiny_data: Path, tmp_path: Path) -> None:
+    """The same command, two processes (gloo on the CPU): gradients averaged, rank 0 writes."""
+    import shutil
+    import subprocess
+
+    if shutil.which("torchrun") is None:
+        pytest.skip("torchrun is not on PATH")
+    ckpt = tmp_path / "ddp.pt"
+    cmd = [
+        "torchrun",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "graspbag.cli.main",
+        "train",
+        str(tiny_data),
+        "-o",
+        str(ckpt),
+        "-M",
+        "2",
+        "--epochs",
+        "1",
+        "--max-steps",
+        "2",
+        *TINY_ARGS,
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.count("wrote ") == 1 and "per process x 2" in done.stdout
+    assert load_checkpoint(ckpt).provenance["world_size"] == 2
