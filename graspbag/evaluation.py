@@ -277,9 +277,11 @@ def save_figures(results: Sequence[ImageResult], out_dir: str | Path, pre: Prepr
             draw(top.grasp.corners(), (255, 0, 255) if r.correct[0] else (0, 0, 255), 2)
         label = f"{r.sample.name} {r.sample.object_name or ''} top-1 {'ok' if r.correct[0] else 'wrong'}"
         cv2.putText(view, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        strip = colour_maps(r.maps, size // 2)
-        canvas = np.zeros((size + size // 2, max(size, strip.shape[1]), 3), np.uint8)
-        canvas[:size, :size] = view
+        # The view on top, the M maps (best first) in a row under it, as wide as the view.
+        ranked = r.maps[[h.index for h in r.hypotheses]]
+        strip = colour_maps(ranked, size // len(ranked))
+        canvas = np.zeros((size + strip.shape[0], size, 3), np.uint8)
+        canvas[:size] = view
         canvas[size:, : strip.shape[1]] = strip
         path = out / f"{r.sample.name}.png"
         cv2.imwrite(str(path), canvas)
