@@ -135,15 +135,20 @@ def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis
     m = np.clip(maps[valid].max(axis=0), 0, None)
     m = m / max(float(m.max()), 1e-6)
     coloured = cv2.applyColorMap((m * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    warped = cv2.warpAffine(
-        coloured, to_map.inverse().matrix, (frame.width_px, frame.height_px), flags=cv2.INTER_LINEAR
+    size = (frame.width_px, frame.height_px)
+    back = to_map.inverse().matrix
+    warped = cv2.warpAffine(coloured, back, size, flags=cv2.INTER_LINEAR)
+    # The blend weight is made at map size and warped like the colours: a 25 % tint, 85 % on a blob.
+    alpha = cv2.warpAffine(
+        (0.25 + 0.6 * m).astype(np.float32),
+        back,
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.25,
     )
-    weight = cv2.warpAffine(
-        m, to_map.inverse().matrix, (frame.width_px, frame.height_px), flags=cv2.INTER_LINEAR
-    )
-    alpha = (0.25 + 0.6 * np.clip(weight, 0, 1))[..., None]
-    blend = frame.rgb[:, :, ::-1] * (1 - alpha) + warped * alpha
-    ok, data = cv2.imencode(".jpg", blend.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    blend = cv2.blendLinear(warped, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), alpha, 1 - alpha)
+    ok, data = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, 85])
     return data.tobytes() if ok else b""
 
 
@@ -164,6 +169,9 @@ class _Writer(threading.Thread):
         self._errors = mcap.json_channel("/graspbag/errors", "frame_error")
 
     def run(self) -> None:
+        # One intra-op thread here (the setting is per thread): the network keeps the others, and the
+        # fits run beside it instead of fighting it for every core.
+        torch.set_num_threads(1)
         try:
             while (item := self.inbox.get()) is not None:
                 if isinstance(item, _Batch):
