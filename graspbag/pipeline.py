@@ -22,6 +22,7 @@ Output topics, per input image topic ``T`` (part of graspbag's interface):
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -167,6 +168,17 @@ class _Writer(threading.Thread):
         self._ann_type, self._img_type = ImageAnnotations, CompressedImage
         self._latency = mcap.json_channel("/graspbag/latency", "latency")
         self._errors = mcap.json_channel("/graspbag/errors", "frame_error")
+
+    def send(self, item: _Work | _Batch | None) -> None:
+        """Queue work; if this thread died, raise its error instead of blocking forever."""
+        while True:
+            if self.failure is not None:
+                raise self.failure
+            try:
+                self.inbox.put(item, timeout=0.5)
+                return
+            except queue.Full:
+                continue
 
     def run(self) -> None:
         # One intra-op thread here (the setting is per thread): the network keeps the others, and the
@@ -364,31 +376,46 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
         t_start = time.perf_counter()
         reader.start()
         interrupted = False
+        batch: list[_Work] = []
         try:
             finished = False
             while not finished:
-                batch: list[_Work] = []
                 while len(batch) < config.batch_size:
                     item = ready.get()
                     if item is None:
                         finished = True
                         break
                     if item.frame is None:
-                        writer.inbox.put(item)
+                        writer.send(item)
                     else:
                         batch.append(item)
                 if batch:
-                    writer.inbox.put(_infer(predictor, batch))
+                    writer.send(_infer(predictor, batch))
+                    batch = []
                 if progress:
                     progress(len(writer.done), total)
         except KeyboardInterrupt:
             interrupted = True
             stop.set()
-            while ready.get() is not None:  # unblock and drain the reader
-                pass
-        finally:
-            writer.inbox.put(None)
+            # Frames already read but not processed are accounted for as failed, not dropped.
+            for w in batch + _drain(ready, reader):
+                w.frame, w.error = (
+                    None,
+                    f"{w.message.channel.topic} @ {w.message.log_time_ns} ns: interrupted",
+                )
+                writer.send(w)
+        except BaseException:
+            stop.set()
+            _drain(ready, reader)
+            with contextlib.suppress(BaseException):
+                writer.send(None)
             writer.join()
+            mcap.close(keep=False)  # a failed run leaves no half-written file
+            raise
+        finally:
+            if writer.is_alive():
+                writer.send(None)
+                writer.join()
             reader.join(timeout=10)
         summary.wall_s = time.perf_counter() - t_start
         summary.stopped = rec.stopped
@@ -441,6 +468,19 @@ def _infer(predictor: Predictor, batch: list[_Work]) -> _Batch:
         w.batch = len(batch)
         w.times["inference"] = per_frame
     return _Batch(batch, maps)
+
+
+def _drain(ready: queue.Queue[_Work | None], reader: threading.Thread) -> list[_Work]:
+    """Everything the reader still hands over until it stops (it stops soon after ``stop`` is set)."""
+    items: list[_Work] = []
+    while reader.is_alive() or not ready.empty():
+        try:
+            item = ready.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if item is not None:
+            items.append(item)
+    return items
 
 
 def _rank(predictor: Predictor, batch: _Batch) -> None:

@@ -412,3 +412,19 @@ def test_run_output_pairs_in_foxglove(name: str, tmp_path: Path, tiny_model: Pat
     assert check.returncode == 0, check.stdout + check.stderr
     report = json.loads(check.stdout)
     assert report["unpaired"] == 0 and report["annotations"] >= 2 * make_fixtures.FRAMES
+
+
+def test_a_failing_run_leaves_no_half_written_file(
+    tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from graspbag.inference import Predictor
+    from graspbag.pipeline import RunConfig, run
+
+    def broken(self: Predictor, pixels: torch.Tensor) -> torch.Tensor:
+        raise RuntimeError("out of memory (simulated)")
+
+    monkeypatch.setattr(Predictor, "maps", broken)
+    out = tmp_path / "o.mcap"
+    with pytest.raises(RuntimeError, match="simulated"):
+        run(RunConfig(FIXTURES / "ros1.bag", out, checkpoint=tiny_model, batch_size=2, device="cpu"))
+    assert not out.exists() and not list(tmp_path.iterdir())
