@@ -220,12 +220,12 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
     from graspbag.annotate import compressed_image
-    from graspbag.datasets.synth import SHAPES, SynthConfig, _background, render_view
+    from graspbag.datasets.synth import SHAPES, SynthConfig, background_texture, render_view
     from graspbag.mcapwriter import McapOutput
     from graspbag.transforms import Affine
 
     classes = sorted(SHAPES)
-    backgrounds = [_background((seed, 99, b)) for b in range(2)]
+    backgrounds = [background_texture((seed, 99, b)) for b in range(2)]
     with McapOutput(path, force=True) as out:
         ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
         for i in range(frames):

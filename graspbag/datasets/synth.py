@@ -224,7 +224,8 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cells: int) 
     return np.clip(cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC), -1, 1)
 
 
-def _background(seed: Sequence[int]) -> NDArray[np.float32]:
+def background_texture(seed: Sequence[int]) -> NDArray[np.float32]:
+    """A textured table-top background (640x480 RGB float), seeded."""
     rng = np.random.default_rng(list(seed))
     base = rng.uniform(150, 225, size=3)
     img = np.empty((HEIGHT_PX, WIDTH_PX, 3), np.float32)
@@ -338,7 +339,7 @@ def generate(out_dir: str | Path, config: SynthConfig = SynthConfig(), force: bo
 
 
 def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[str, ...]]:
-    backgrounds = [_background((config.seed, 1000, b)) for b in range(config.backgrounds)]
+    backgrounds = [background_texture((config.seed, 1000, b)) for b in range(config.backgrounds)]
     z_lines, bg_lines = [], []
     image_id = FIRST_IMAGE_ID
     n_pos = n_neg = 0
