@@ -115,12 +115,14 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     images = [s.channel.topic for s in stats if is_image_type(s.channel.msgtype)]
     listing = ", ".join(f"{s.channel.topic} ({s.channel.msgtype})" for s in stats) or "none"
     if not wanted:
-        if not images:
+        # graspbag's own heatmaps are images too, but inputs only when asked for by name.
+        inputs = [t for t in images if not t.startswith("/graspbag/")]
+        if not inputs:
             raise RecordingError(
                 f"{rec.path}: no image topic; topics here: {listing}. Supported image types: "
                 "sensor_msgs Image/CompressedImage, foxglove RawImage/CompressedImage"
             )
-        return images
+        return inputs
     missing = [t for t in wanted if t not in images]
     if missing:
         raise RecordingError(

@@ -428,3 +428,30 @@ def test_a_failing_run_leaves_no_half_written_file(
     with pytest.raises(RuntimeError, match="simulated"):
         run(RunConfig(FIXTURES / "ros1.bag", out, checkpoint=tiny_model, batch_size=2, device="cpu"))
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_a_graspbag_output_can_be_run_again(tmp_path: Path, tiny_model: Path) -> None:
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    runner = CliRunner()
+    assert (
+        runner.invoke(
+            cli, ["run", str(FIXTURES / "foxglove_json.mcap"), "-o", str(first), "--model", str(tiny_model)]
+        ).exit_code
+        == 0
+    )
+    result = runner.invoke(
+        cli,
+        [
+            "run",
+            str(first),
+            "-o",
+            str(second),
+            "--model",
+            str(tiny_model),
+            "--summary-json",
+            str(tmp_path / "s.json"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    per_topic = json.loads((tmp_path / "s.json").read_text())["per_topic"]
+    assert set(per_topic) == {"/cam/raw", "/cam/compressed"}  # not the heatmaps
