@@ -43,7 +43,6 @@ class ImageResult:
     correct: list[bool]  #: per hypothesis, in ``hypotheses`` order
     top1_by_score: dict[str, bool]
     maps: NDArray[np.float32] | None = None  #: (M, m, m), kept for figures
-    to_map: Any = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,9 +143,7 @@ def _image_results(
         by_index = {h.index: c for h, c in zip(hyps, correct, strict=True)}
         top1 = {s: bool(result.valid[b, tops[s][b]]) and by_index[int(tops[s][b])] for s in tops}
         out.append(
-            ImageResult(
-                sample, hyps, correct, top1, maps[b].float().cpu().numpy() if keep_maps else None, prep.to_map
-            )
+            ImageResult(sample, hyps, correct, top1, maps[b].float().cpu().numpy() if keep_maps else None)
         )
     return out
 
