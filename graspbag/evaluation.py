@@ -66,6 +66,7 @@ class EvalReport:
     folds: list[FoldResult]
     score: str
     models: list[str] = field(default_factory=list)
+    roundtrip: dict[str, float] | None = None  #: oracle mode: decoded against annotated rectangles
 
     @property
     def mean(self) -> dict[str, Any]:
@@ -90,6 +91,7 @@ class EvalReport:
             "models": self.models,
             "folds": [f.as_dict() for f in self.folds],
             "mean": self.mean,
+            **({"oracle_roundtrip": self.roundtrip} if self.roundtrip else {}),
         }
 
     def markdown(self) -> str:
@@ -196,6 +198,36 @@ def evaluate_oracle(
         if progress:
             progress(1)
     return out
+
+
+def oracle_roundtrip(results: Sequence[ImageResult]) -> dict[str, float]:
+    """How close decode(encode(r)) comes to each annotated rectangle r (oracle results: hypothesis k is
+    positive k): IoU against the annotated quadrilateral and angle error."""
+    from graspbag.grasp import angle_difference
+    from graspbag.metric import polygon_iou
+
+    ious, angles, lost = [], [], 0
+    for r in results:
+        for h in r.hypotheses:
+            truth = r.sample.positives[h.index]
+            if h.grasp is None:
+                lost += 1
+                continue
+            ious.append(polygon_iou(truth, h.grasp.corners()))
+            angles.append(
+                math.degrees(angle_difference(h.grasp.theta_rad, Grasp.from_corners(truth).theta_rad))
+            )
+    iou = np.array(ious) if ious else np.array([math.nan])
+    ang = np.array(angles) if angles else np.array([math.nan])
+    return {
+        "rectangles": float(len(ious) + lost),
+        "no_grasp": float(lost),
+        "iou_median": round(float(np.median(iou)), 4),
+        "iou_p1": round(float(np.percentile(iou, 1)), 4),
+        "iou_min": round(float(iou.min()), 4),
+        "share_iou_0.8_angle_5deg": round(float(np.mean((iou >= 0.8) & (ang <= 5))), 4),
+        "angle_error_max_deg": round(float(ang.max()), 3),
+    }
 
 
 def summarise(fold: int, results: Sequence[ImageResult]) -> FoldResult:
@@ -447,7 +479,15 @@ def run_evaluation(
     if mcap_path:
         write_eval_mcap(all_results, mcap_path, force=force)
         notes.append(f"wrote {mcap_path} ({len(all_results)} images)")
+    roundtrip = oracle_roundtrip(all_results) if oracle else None
+    if roundtrip:
+        notes.append(
+            f"oracle round trip of {int(roundtrip['rectangles'])} positives: IoU against the annotated rectangle "
+            f"median {roundtrip['iou_median']:.3f}, 1st percentile {roundtrip['iou_p1']:.3f}, worst "
+            f"{roundtrip['iou_min']:.3f}; worst angle error {roundtrip['angle_error_max_deg']:.2f} deg; "
+            f"{100 * roundtrip['share_iou_0.8_angle_5deg']:.1f} % with IoU >= 0.8 and angle <= 5 deg"
+        )
     report = EvalReport(
-        "none" if whole else kind.value, "oracle" if oracle else "model", fold_results, score, used
+        "none" if whole else kind.value, "oracle" if oracle else "model", fold_results, score, used, roundtrip
     )
     return report, notes

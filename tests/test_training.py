@@ -162,6 +162,10 @@ def test_oracle_on_the_real_sample(cornell_sample: Path, tmp_path: Path) -> None
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     assert report["mean"]["images"] == 50 and report["mean"]["top1"] == 1.0 and report["mean"]["lower"] == 1.0
+    trip = report["oracle_roundtrip"]
+    assert trip["rectangles"] == 233 and trip["no_grasp"] == 0
+    assert trip["share_iou_0.8_angle_5deg"] >= 0.99 and trip["iou_median"] > 0.95
+    assert "oracle round trip of 233 positives" in result.output
 
 
 def test_train_refuses_bad_folds(tiny_data: Path, tmp_path: Path) -> None:
