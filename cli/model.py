@@ -207,8 +207,8 @@ def train(
 )
 @click.option(
     "--score",
-    type=click.Choice(["nll", "peak"]),
-    default="nll",
+    type=click.Choice(["nll", "peak", "template"]),
+    default="template",
     show_default=True,
     help="Ranking score for top-1 (both are reported).",
 )

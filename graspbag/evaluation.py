@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +122,7 @@ class EvalReport:
 
 def top_by_score(result: RankingResult, score: Score) -> NDArray[np.int64]:
     """(B,) the top hypothesis under a score, from one set of fits (invalid ones never win)."""
-    key = result.nll if score is Score.NLL else -result.peak
+    key = {Score.NLL: result.nll, Score.PEAK: -result.peak, Score.TEMPLATE: result.template}[score]
     key = np.where(result.valid & np.isfinite(key), key, np.inf)
     top: NDArray[np.int64] = np.argmin(key, axis=1)
     return top
@@ -364,6 +364,7 @@ def hypothesis_record(h: Hypothesis, correct: bool | None = None) -> dict[str, A
         "reason": h.reason.label if not h.valid else None,
         "nll": h.nll if math.isfinite(h.nll) else None,
         "peak": h.peak,
+        "template": h.template if math.isfinite(h.template) else None,
         "grasp": None
         if g is None
         else {
@@ -387,7 +388,7 @@ def run_evaluation(
     oracle: bool = False,
     split: str | None = None,
     fold: str | int | None = None,
-    score: str = "nll",
+    score: str = "template",
     batch_size: int = 8,
     device: str = "auto",
     precision: str = "fp32",
@@ -465,11 +466,12 @@ def run_evaluation(
             )
             split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
         test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
+        fold_ranking = replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
         keep = figures_count if (figures or mcap_path) else 0
         if ckpt is None:
-            results = evaluate_oracle(test, pre, maps_config, ranking, keep_maps=keep, progress=progress)
+            results = evaluate_oracle(test, pre, maps_config, fold_ranking, keep_maps=keep, progress=progress)
         else:
-            predictor = Predictor(ckpt.build(), dev, precision, ranking)
+            predictor = Predictor(ckpt.build(), dev, precision, fold_ranking)
             results = evaluate_model(predictor, test, pre, batch_size, keep_maps=keep, progress=progress)
         fold_results.append(summarise(k, results))
         all_results += results

@@ -27,7 +27,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -257,7 +257,7 @@ class _Writer(threading.Thread):
                 text(
                     float(x),
                     float(y) - 14,
-                    f"#{h.rank} h{h.index} nll {h.nll:.2f}",
+                    f"#{h.rank} h{h.index} misfit {h.template:.2f}",
                     f.stamp_ns,
                     size=11.0 if top else 9.0,
                 )
@@ -301,7 +301,11 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
     ckpt_path = config.checkpoint or demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
     device = resolve_device(config.device)
-    predictor = Predictor(ckpt.build(), device, config.precision, config.ranking, compile=config.compile)
+    sigma = float(
+        ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
+    )
+    ranking = replace(config.ranking, template_sigma_across_px=sigma)  # the model's own belief maps
+    predictor = Predictor(ckpt.build(), device, config.precision, ranking, compile=config.compile)
     crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
     input_px = ckpt.config.input_px
     summary = RunSummary(
@@ -326,7 +330,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 "model_label": DEMO_LABEL
                 if config.checkpoint is None
                 else str(ckpt.provenance.get("data", "")),
-                "ranking": config.ranking.as_dict(),
+                "ranking": ranking.as_dict(),
                 "preprocess": {
                     "crop_px_at_480_rows": crop_px,
                     "input_px": input_px,

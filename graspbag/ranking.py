@@ -37,6 +37,8 @@ class Score(StrEnum):
 
     NLL = "nll"  #: mean weighted negative log-likelihood of the 2-component GMM fit (the paper's)
     PEAK = "peak"  #: the map's peak amplitude, highest first
+    TEMPLATE = "template"  #: misfit to the training parametrisation: 1 - cos² between the map and the
+    #: belief map re-rendered from the decoded grasp (sigma along from h, sigma across as in training)
 
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -91,7 +93,9 @@ class RankingConfig:
             plain two-component fit; the NLL is that of the whole mixture).
         max_background_weight: "diffuse" when the background takes more than this share of the mass.
         height_from: how ``h`` is measured (both binarise at ``binarise_rel`` of the map's peak).
-        score: the ranking score.
+        template_sigma_across_px: the training belief maps' sigma across the plate (``template`` score).
+        score: the ranking score; ``template`` is the default because it measured best (docs/experiment.md:
+            top-1 78.3 / 63.3 % on the two shape-wise folds against 66.7 / 26.7 % for the GMM NLL).
     """
 
     max_iterations: int = 1000
@@ -110,7 +114,8 @@ class RankingConfig:
     background: bool = True
     max_background_weight: float = 0.5
     height_from: HeightFrom = HeightFrom.FIT
-    score: Score = Score.NLL
+    template_sigma_across_px: float = 1.5
+    score: Score = Score.TEMPLATE
 
     def __post_init__(self) -> None:
         checks = [
@@ -151,6 +156,7 @@ class Hypothesis:
     rank: int  #: 0 is the top-ranked hypothesis
     nll: float
     peak: float
+    template: float  #: misfit to the re-rendered belief map (0 is perfect)
     reason: NoGrasp
     grasp: Grasp | None  #: in the pixels of the transform given to :meth:`RankingResult.hypotheses`
 
@@ -171,6 +177,7 @@ class RankingResult:
     covariances: NDArray[np.float32]  #: (B, M, 2, 2, 2)
     weights: NDArray[np.float32]  #: (B, M, 2) mixture weights of the two plate components
     background: NDArray[np.float32]  #: (B, M) share of the mass the background component took
+    template: NDArray[np.float32]  #: (B, M) misfit to the re-rendered belief map, 0 is perfect
     rank: NDArray[np.int64]  #: (B, M) 0 = best; invalid hypotheses rank after every valid one
     order: NDArray[np.int64]  #: (B, M) hypothesis indices, best first
     iterations: int  #: EM iterations run for the batch
@@ -230,6 +237,7 @@ class RankingResult:
                     int(self.rank[frame, i]),
                     float(self.nll[frame, i]),
                     float(self.peak[frame, i]),
+                    float(self.template[frame, i]),
                     reason,
                     grasp,
                 )
@@ -252,6 +260,38 @@ def _bilinear(values: torch.Tensor, width: int, pts: torch.Tensor) -> torch.Tens
     top = at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx
     bottom = at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx
     return top * (1 - fy) + bottom * fy
+
+
+def _template_misfit(
+    vals: torch.Tensor, width: int, grasp: torch.Tensor, config: RankingConfig
+) -> torch.Tensor:
+    """``1 - cos²`` between each map and the belief map its decoded grasp renders to (NaN grasps: inf).
+
+    This is the fit "to the same parametric model that was used to create the ground truth" (paper,
+    Sec. 3.4) with the amplitude free: a least-squares scale makes the misfit ``1 - (m.T)² / (|m|² |T|²)``.
+    """
+    from graspbag.beliefmaps import SIGMA_TO_H
+
+    n = vals.shape[0]
+    height = vals.shape[1] // width
+    ys = torch.arange(height, device=vals.device, dtype=torch.float32)[None, :, None]
+    xs = torch.arange(width, device=vals.device, dtype=torch.float32)[None, None, :]
+    g = torch.nan_to_num(grasp, nan=0.0)
+    cx, cy, theta, h, w = (g[:, i, None, None] for i in range(5))
+    ux, uy = torch.cos(theta), torch.sin(theta)  # opening direction; plates run along (-uy, ux)
+    s_along = (h / SIGMA_TO_H).clamp_min(0.3)
+    s_across = config.template_sigma_across_px
+    template = torch.zeros(n, height, width, device=vals.device)
+    for sign in (1.0, -1.0):
+        dx = xs - (cx + sign * ux * w / 2)
+        dy = ys - (cy + sign * uy * w / 2)
+        along = -dx * uy + dy * ux
+        across = dx * ux + dy * uy
+        template = template + torch.exp(-0.5 * ((along / s_along) ** 2 + (across / s_across) ** 2))
+    t = template.reshape(n, -1)
+    dot = (vals * t).sum(1)
+    misfit = 1 - dot**2 / ((vals**2).sum(1) * (t**2).sum(1)).clamp_min(1e-12)
+    return torch.where(torch.isfinite(grasp).all(1), misfit, torch.full_like(misfit, math.inf))
 
 
 def _em_step(
@@ -466,7 +506,8 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
     grasp = torch.stack([midx, midy, theta, h, sep], dim=1)
     grasp = torch.where(valid[:, None], grasp, torch.full_like(grasp, math.nan))
 
-    score = nll if config.score is Score.NLL else -peak
+    template = _template_misfit(vals, width, grasp, config)
+    score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
     score = torch.where(valid & torch.isfinite(score), score, torch.full_like(score, math.inf)).reshape(b, m)
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
     order = torch.sort(score, dim=1, stable=True).indices
@@ -487,6 +528,7 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
         covariances=out(covs, 2, 2, 2),
         weights=out(weights, 2),
         background=out(background_weight),
+        template=out(template),
         rank=rank.cpu().numpy(),
         order=order.cpu().numpy(),
         iterations=iterations,

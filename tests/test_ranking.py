@@ -144,7 +144,7 @@ def test_bad_shapes_and_configs() -> None:
         RankingConfig(top_k=3)
     with pytest.raises(ConfigError, match="binarise_rel"):
         RankingConfig(binarise_rel=1.5)
-    assert RankingConfig().as_dict()["score"] == "nll"
+    assert RankingConfig().as_dict()["score"] == "template"
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
@@ -172,3 +172,18 @@ def test_garbage_maps_never_give_a_non_finite_grasp() -> None:
     for h in r.hypotheses(0):
         assert h.grasp is None or all(np.isfinite([h.grasp.x_px, h.grasp.y_px, h.grasp.h_px, h.grasp.w_px]))
     assert np.isfinite(r.grasp_map[r.valid]).all()
+
+
+def test_template_score_prefers_the_trained_shape_where_nll_prefers_tight_blobs() -> None:
+    from graspbag.beliefmaps import BeliefMapConfig
+
+    g = Grasp(64, 64, 0.3, 12, 30)
+    trained = render_map_grasp(g, BeliefMapConfig(sigma_across_px=1.5))
+    too_thin = render_map_grasp(g, BeliefMapConfig(sigma_across_px=0.6))
+    maps = batch(too_thin, trained)
+    by_template = rank_maps(maps, RankingConfig(score=Score.TEMPLATE, template_sigma_across_px=1.5))
+    by_nll = rank_maps(maps, RankingConfig(score=Score.NLL))
+    assert by_template.template[0, 1] < 1e-3 < by_template.template[0, 0]
+    assert by_template.order[0].tolist() == [1, 0]
+    assert by_nll.order[0].tolist() == [0, 1]
+    assert by_template.hypotheses(0)[0].template == pytest.approx(float(by_template.template[0, 1]))
