@@ -263,34 +263,38 @@ def _bilinear(values: torch.Tensor, width: int, pts: torch.Tensor) -> torch.Tens
 
 
 def _template_misfit(
-    vals: torch.Tensor, width: int, grasp: torch.Tensor, config: RankingConfig
+    values: torch.Tensor,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    energy: torch.Tensor,
+    grasp: torch.Tensor,
+    config: RankingConfig,
 ) -> torch.Tensor:
     """``1 - cos²`` between each map and the belief map its decoded grasp renders to (NaN grasps: inf).
 
     This is the fit "to the same parametric model that was used to create the ground truth" (paper,
-    Sec. 3.4) with the amplitude free: a least-squares scale makes the misfit ``1 - (m.T)² / (|m|² |T|²)``.
+    Sec. 3.4) with the amplitude free: a least-squares scale leaves the misfit
+    ``1 - (m.T)² / (|m|² |T|²)``. ``m.T`` is summed over the strongest pixels (``values`` at ``x, y``;
+    the template is negligible elsewhere), ``|m|²`` (``energy``) over the whole map, so noise counts
+    against a map, and ``|T|²`` is the template's exact integral,
+    ``2 pi s_along s_across (1 + exp(-w² / (4 s_across²)))``.
     """
     from graspbag.beliefmaps import SIGMA_TO_H
 
-    n = vals.shape[0]
-    height = vals.shape[1] // width
-    ys = torch.arange(height, device=vals.device, dtype=torch.float32)[None, :, None]
-    xs = torch.arange(width, device=vals.device, dtype=torch.float32)[None, None, :]
     g = torch.nan_to_num(grasp, nan=0.0)
-    cx, cy, theta, h, w = (g[:, i, None, None] for i in range(5))
+    cx, cy, theta, h, w = (g[:, i, None] for i in range(5))
     ux, uy = torch.cos(theta), torch.sin(theta)  # opening direction; plates run along (-uy, ux)
     s_along = (h / SIGMA_TO_H).clamp_min(0.3)
     s_across = config.template_sigma_across_px
-    template = torch.zeros(n, height, width, device=vals.device)
+    dot = torch.zeros_like(values[:, 0])
     for sign in (1.0, -1.0):
-        dx = xs - (cx + sign * ux * w / 2)
-        dy = ys - (cy + sign * uy * w / 2)
-        along = -dx * uy + dy * ux
-        across = dx * ux + dy * uy
-        template = template + torch.exp(-0.5 * ((along / s_along) ** 2 + (across / s_across) ** 2))
-    t = template.reshape(n, -1)
-    dot = (vals * t).sum(1)
-    misfit = 1 - dot**2 / ((vals**2).sum(1) * (t**2).sum(1)).clamp_min(1e-12)
+        dx = x - (cx + sign * ux * w / 2)
+        dy = y - (cy + sign * uy * w / 2)
+        along = (-dx * uy + dy * ux) / s_along
+        across = (dx * ux + dy * uy) / s_across
+        dot = dot + (values * torch.exp(-0.5 * (along**2 + across**2))).sum(1)
+    t_energy = 2 * math.pi * s_along[:, 0] * s_across * (1 + torch.exp(-(w[:, 0] ** 2) / (4 * s_across**2)))
+    misfit = (1 - dot**2 / (energy * t_energy).clamp_min(1e-12)).clamp_min(0.0)
     return torch.where(torch.isfinite(grasp).all(1), misfit, torch.full_like(misfit, math.inf))
 
 
@@ -360,9 +364,9 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
     vals = vals.clamp_min(0.0).reshape(n, height * width)
     peak = vals.amax(dim=1)
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
-    w, idx = vals.topk(k, dim=1, sorted=False)
+    w_top, idx = vals.topk(k, dim=1, sorted=False)
     fit_level = config.fit_rel * peak
-    w = torch.where(w >= fit_level[:, None], w, torch.zeros_like(w))
+    w = torch.where(w_top >= fit_level[:, None], w_top, torch.zeros_like(w_top))
     x = (idx % width).float()
     y = torch.div(idx, width, rounding_mode="floor").float()
     eps = 1e-12
@@ -506,7 +510,7 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
     grasp = torch.stack([midx, midy, theta, h, sep], dim=1)
     grasp = torch.where(valid[:, None], grasp, torch.full_like(grasp, math.nan))
 
-    template = _template_misfit(vals, width, grasp, config)
+    template = _template_misfit(w_top, x, y, (vals**2).sum(1), grasp, config)
     score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
     score = torch.where(valid & torch.isfinite(score), score, torch.full_like(score, math.inf)).reshape(b, m)
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
