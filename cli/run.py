@@ -116,6 +116,13 @@ def info(input_path: Path, as_json: bool) -> None:
 @click.option("--start", type=float, help="Start time, seconds since the epoch (log time).")
 @click.option("--end", type=float, help="End time, seconds since the epoch (log time).")
 @click.option(
+    "--score",
+    type=click.Choice(["template", "nll", "peak"]),
+    default="template",
+    show_default=True,
+    help="Ranking score (template: misfit to the re-rendered belief map, measured best).",
+)
+@click.option(
     "--compile",
     "compile_",
     is_flag=True,
@@ -137,6 +144,7 @@ def run(
     copy_input: bool,
     start: float | None,
     end: float | None,
+    score: str,
     compile_: bool,
     summary_json: Path | None,
     force: bool,
@@ -145,6 +153,7 @@ def run(
     from graspbag.inference import Precision
     from graspbag.pipeline import RunConfig, percentile_table
     from graspbag.pipeline import run as run_pipeline
+    from graspbag.ranking import RankingConfig, Score
 
     if input_path is None:
         input_path = _fixture()
@@ -175,6 +184,7 @@ def run(
         end_ns=None if end is None else int(end * 1e9),
         force=force,
         compile=compile_,
+        ranking=RankingConfig(score=Score(score)),
     )
     state: dict[str, Any] = {}
 
