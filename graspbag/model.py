@@ -11,13 +11,12 @@ Contract:
 - **heads**: a 3x3 conv to ``hypotheses`` maps: the last layer replicated M times. The maps come out at
   half the input resolution (128x128 for 256x256).
 
-The up-projection's "unpool 2x + 5x5 conv" is computed in the fast form. Mathematically it is four
-convolutions on the small input (3x3, 2x3, 3x2, 2x2) interleaved into the four sub-pixels: 25 taps per
-2x2 output block instead of the naive 100, a quarter of the multiplications. graspbag runs those four
-kernels as one 3x3 convolution with 4x the output channels followed by ``pixel_shuffle`` (36 taps, the
-2-tap kernels zero-padded), and fuses the block's two branches, which share their input, into that one
-convolution: on a CPU one large convolution beats four small ones plus an interleave. The naive form is
-kept for tests and benchmarks; both are tested equal.
+The up-projection's "unpool 2x + 5x5 conv" is computed in the fast form: four convolutions on the small
+input (3x3, 2x3, 3x2, 2x2) interleaved into the four sub-pixels, 25 taps per 2x2 output block instead of
+the naive 100, a quarter of the multiplications. (Measured on this CPU: one 3x3 convolution with 4x the
+output channels and a pixel shuffle, 36 taps, is slower in eager mode, its 1.4x larger kernel being
+re-laid out by oneDNN on every call.) The naive form is kept for tests and benchmarks; both are tested
+equal.
 """
 
 from __future__ import annotations
@@ -136,32 +135,7 @@ class FastUpConv(nn.Module):
             if bias is not None and conv.bias is not None:
                 conv.bias.copy_(bias)
 
-    def subpixel_kernel(self) -> torch.Tensor:
-        """The four sub-kernels in one ``(4 * cout, cin, 3, 3)`` kernel for a single 3x3 convolution
-        (padding 1) followed by ``pixel_shuffle(2)``.
-
-        ``pixel_shuffle`` takes output channel ``c`` at sub-pixel ``(i, j)`` from input channel
-        ``4c + 2i + j``, so the order per output channel is A (0, 0), C (0, 1), B (1, 0), D (1, 1). The
-        2-tap kernels sit at offsets 0 and +1, i.e. the last two rows/columns of the 3x3 window.
-        """
-        a, b, c, d = self.a.weight, self.b.weight, self.c.weight, self.d.weight
-        cout, cin = a.shape[:2]
-        k = a.new_zeros(cout, 4, cin, 3, 3)
-        k[:, 0] = a
-        k[:, 1, :, :, 1:] = c
-        k[:, 2, :, 1:, :] = b
-        k[:, 3, :, 1:, 1:] = d
-        return k.reshape(4 * cout, cin, 3, 3)
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """One 3x3 convolution and a pixel shuffle (the form graspbag runs)."""
-        bias = None
-        if self.a.bias is not None:
-            bias = torch.stack([self.a.bias, self.c.bias, self.b.bias, self.d.bias], dim=1).reshape(-1)  # type: ignore[list-item]
-        return F.pixel_shuffle(F.conv2d(x, self.subpixel_kernel(), bias, padding=1), 2)
-
-    def forward_four(self, x: torch.Tensor) -> torch.Tensor:
-        """The four convolutions interleaved by hand (the form the fused kernel is checked against)."""
         n, _c, h, w = x.shape
         a, b, c, d = (getattr(self, k)(F.pad(x, pad)) for k, (_r, _c2, pad) in self._SLICES.items())
         cout = a.shape[1]
@@ -182,39 +156,10 @@ class UpProjection(nn.Module):
         self.bn2 = nn.BatchNorm2d(cout)
         self.up_skip: FastUpConv | NaiveUpConv = up(cin, cout)
         self.bn_skip = nn.BatchNorm2d(cout)
-        self.fast = fast
-        self._kernel: torch.Tensor | None = None
-        self._kernel_key: tuple[int, ...] = ()
-
-    def _fused_kernel(self, x: torch.Tensor) -> torch.Tensor:
-        """Both branches' sub-pixel kernels in one convolution.
-
-        At inference the assembled kernel is cached (in the autocast dtype) while the weights do not
-        change, so a forward pass pays for one convolution and nothing else.
-        """
-        if self.training or torch.is_grad_enabled():
-            return self._assemble()
-        device = x.device.type
-        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
-        params = [getattr(getattr(self, br), k).weight for br in ("up1", "up_skip") for k in "abcd"]
-        key = (*(p._version for p in params), *(p.data_ptr() for p in params), hash(dtype), hash(x.device))
-        if self._kernel is None or key != self._kernel_key:
-            self._kernel, self._kernel_key = self._assemble().to(dtype), key
-        return self._kernel
-
-    def _assemble(self) -> torch.Tensor:
-        assert isinstance(self.up1, FastUpConv) and isinstance(self.up_skip, FastUpConv)
-        return torch.cat([self.up1.subpixel_kernel(), self.up_skip.subpixel_kernel()])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.fast:
-            k = self._fused_kernel(x)
-            both = F.pixel_shuffle(F.conv2d(x.to(k.dtype), k, padding=1), 2)
-            up, skip = both.chunk(2, dim=1)
-        else:
-            up, skip = self.up1(x), self.up_skip(x)
-        main = self.bn2(self.conv2(F.relu(self.bn1(up))))
-        return F.relu(main + self.bn_skip(skip))
+        main = self.bn2(self.conv2(F.relu(self.bn1(self.up1(x)))))
+        return F.relu(main + self.bn_skip(self.up_skip(x)))
 
 
 class FcrnOutput(NamedTuple):
