@@ -12,7 +12,6 @@ from here through :func:`decode_map` for a single map.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -87,16 +86,6 @@ def encode(
 ) -> NDArray[np.float32]:
     """Encode a grasp in *image* pixels through ``transform`` (image → map) as a belief map."""
     return render_map_grasp(transform.apply_grasp(grasp), config)
-
-
-def encode_many(
-    grasps: Sequence[Grasp], transform: Affine, config: BeliefMapConfig = BeliefMapConfig()
-) -> NDArray[np.float32]:
-    """One belief map per grasp, stacked as ``(len(grasps), map_px, map_px)``."""
-    maps = [encode(g, transform, config) for g in grasps]
-    if not maps:
-        return np.zeros((0, config.map_px, config.map_px), dtype=np.float32)
-    return np.stack(maps)
 
 
 def decode_map(

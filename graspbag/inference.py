@@ -6,7 +6,6 @@ The same code serves training's validation, ``graspbag evaluate`` and ``graspbag
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -119,8 +118,3 @@ def compile_for_inference(module: torch.nn.Module) -> Any:
 
     inductor.freezing = True
     return torch.compile(module)
-
-
-def batched(items: list[Any], size: int) -> Iterator[list[Any]]:
-    for i in range(0, len(items), size):
-        yield items[i : i + size]
