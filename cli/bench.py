@@ -50,7 +50,11 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
 @click.option(
-    "--compile", "compile_", is_flag=True, help="torch.compile with weight freezing (compiles first)."
+    "--engine",
+    type=click.Choice(["fused", "eager", "compiled"]),
+    default="fused",
+    show_default=True,
+    help="How every timed module runs (the same for all of them; see graspbag run --help).",
 )
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
@@ -62,7 +66,7 @@ def model(
     hypotheses: int,
     input_px: int,
     channels_last: bool,
-    compile_: bool,
+    engine: str,
     repeats: int,
     warmup: int,
     device: str,
@@ -77,14 +81,14 @@ def model(
         hypotheses=hypotheses,
         input_px=input_px,
         channels_last=channels_last,
-        compile=compile_,
+        engine=engine,
         repeats=repeats,
         warmup=warmup,
         device=device,
     )
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
-        f"{input_px} px, channels-last {channels_last}, compiled {compile_}"
+        f"{input_px} px, {engine} engine"
     )
     click.echo(f"  ResNet-50 forward     {r['resnet50_ms_per_frame']:9.2f} ms/frame")
     click.echo(
@@ -95,6 +99,11 @@ def model(
     click.echo(
         f"  decoder, naive form   {r['decoder_naive_ms']:9.2f} ms/frame  ({r['decoder_speedup']:.2f}x slower)"
     )
+    if engine != "eager":
+        click.echo(
+            f"  decoder, naive, eager {r['decoder_naive_eager_ms']:9.2f} ms/frame  "
+            f"({r['decoder_speedup_vs_eager_naive']:.2f}x slower than the fast {engine} decoder)"
+        )
     if as_json:
         click.echo(json.dumps(r))
 
@@ -116,6 +125,13 @@ def model(
     is_flag=True,
     help="Time the paper's ResNet-50 FCRN with M = 10 (random weights: same speed, no grasps).",
 )
+@click.option(
+    "--engine",
+    type=click.Choice(["fused", "eager", "compiled"]),
+    default="fused",
+    show_default=True,
+    help="How the forward pass runs, in both measurements.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
     models: Path | None,
@@ -125,6 +141,7 @@ def pipeline(
     device: str,
     repeats: int,
     paper_model: bool,
+    engine: str,
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
@@ -138,10 +155,11 @@ def pipeline(
         device=device,
         repeats=repeats,
         paper_model=paper_model,
+        engine=engine,
     )
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
-        f"{frames} frames 640x480 JPEG"
+        f"{frames} frames 640x480 JPEG, {engine} engine"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
     click.echo(

@@ -123,10 +123,12 @@ def info(input_path: Path, as_json: bool) -> None:
     help="Ranking score (template: misfit to the re-rendered belief map, measured best).",
 )
 @click.option(
-    "--compile",
-    "compile_",
-    is_flag=True,
-    help="torch.compile the model with weight freezing: faster on CPUs once compiled (about a minute).",
+    "--engine",
+    type=click.Choice(["fused", "eager", "compiled"]),
+    default="fused",
+    show_default=True,
+    help="Forward pass: fused (BN folded, weights laid out once, fused post-ops), eager (the training "
+    "modules under autocast) or compiled (torch.compile with weight freezing; compiles first, about a minute).",
 )
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
@@ -145,12 +147,12 @@ def run(
     start: float | None,
     end: float | None,
     score: str,
-    compile_: bool,
+    engine: str,
     summary_json: Path | None,
     force: bool,
 ) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
-    from graspbag.inference import Precision
+    from graspbag.inference import Engine, Precision
     from graspbag.pipeline import RunConfig, percentile_table
     from graspbag.pipeline import run as run_pipeline
     from graspbag.ranking import RankingConfig, Score
@@ -183,7 +185,7 @@ def run(
         start_ns=None if start is None else int(start * 1e9),
         end_ns=None if end is None else int(end * 1e9),
         force=force,
-        compile=compile_,
+        engine=Engine(engine),
         ranking=RankingConfig(score=Score(score)),
     )
     state: dict[str, Any] = {}

@@ -110,7 +110,7 @@ def _forward_ms(module: Any, x: Any, device: Any, precision: str, repeats: int, 
     from graspbag.inference import autocast
 
     def run() -> None:
-        with torch.no_grad(), autocast(device, precision):
+        with torch.inference_mode(), autocast(device, precision):
             module(x)
         if device.type == "cuda":
             torch.cuda.synchronize()
@@ -128,21 +128,26 @@ def bench_model(
     repeats: int = 5,
     warmup: int = 2,
     device: str = "auto",
-    compile: bool = False,
+    engine: str = "fused",
 ) -> dict[str, Any]:
     """Bare torchvision ResNet-50 against the full FCRN, and the decoder fast against naive, in one run.
 
-    With ``compile`` every module is timed through ``torch.compile`` with weight freezing (the warm-up
-    includes the compilation)."""
+    Every module is timed through the same ``engine`` (:class:`~graspbag.inference.Engine`): with
+    ``fused`` the ResNet-50 baseline and the naive decoder are folded and packed exactly like the FCRN
+    and the fast decoder, so the ratios compare the networks, not the engines. The naive decoder is also
+    timed as plain eager modules under autocast (``decoder_naive_eager_ms``): the textbook reference.
+    With ``compiled`` the warm-up includes the compilation."""
     import torch
     import torchvision
 
-    from graspbag.inference import resolve_device
+    from graspbag.fastpath import optimise_for_inference
+    from graspbag.inference import Engine, Precision, compile_for_inference, resolve_device
     from graspbag.model import FastUpConv, Fcrn, ModelConfig
 
     dev = resolve_device(device)
+    mode = Engine(engine)
     torch.manual_seed(0)
-    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
     fast = Fcrn(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px)).eval()
     naive = Fcrn(
         ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px, fast_upprojection=False)
@@ -164,19 +169,29 @@ def bench_model(
     normalised = fast.normalise(images).contiguous(memory_format=fmt)
     with torch.inference_mode():
         feats = fast.forward_features(normalised).contiguous(memory_format=fmt)
-    from graspbag.inference import compile_for_inference
+    dtype = Precision(precision).dtype
+
+    def prepare(module: Any) -> Any:
+        if mode is Engine.FUSED:
+            return optimise_for_inference(module, dtype)
+        return compile_for_inference(module) if mode is Engine.COMPILED else module
 
     def timed(module: Any, x: Any) -> float:
-        fn = compile_for_inference(module) if compile else module
-        return _forward_ms(fn, x, dev, precision, repeats, max(warmup, 1 if compile else 0))
+        compiling = mode is Engine.COMPILED
+        return _forward_ms(prepare(module), x, dev, precision, repeats, max(warmup, 1 if compiling else 0))
 
     resnet_ms = timed(resnet, normalised)
     fcrn_ms = timed(fast, images)
     dec_fast = timed(fast.decoder, feats)
     dec_naive = timed(naive.decoder, feats)
+    dec_naive_eager = (
+        dec_naive
+        if mode is Engine.EAGER
+        else _forward_ms(naive.decoder, feats, dev, precision, repeats, warmup)
+    )
     with torch.inference_mode():
-        a = fast.decoder(feats.float())
-        b = naive.decoder(feats.float())
+        a = prepare(fast.decoder)(feats.to(dtype)).float()
+        b = naive.decoder(feats.float()).float()
     threads = torch.get_num_threads()
     return {
         "bench": "model",
@@ -184,18 +199,21 @@ def bench_model(
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
         "threads": threads,
         "precision": precision,
+        "engine": mode.value,
         "batch_size": batch_size,
         "input_px": input_px,
         "hypotheses": hypotheses,
-        "channels_last": channels_last,
-        "compiled": compile,
+        "channels_last": fmt is torch.channels_last,
         "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
         "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),
         "ratio": round(fcrn_ms / resnet_ms, 3),
         "decoder_fast_ms": round(dec_fast / batch_size, 3),
         "decoder_naive_ms": round(dec_naive / batch_size, 3),
         "decoder_speedup": round(dec_naive / dec_fast, 3),
-        "decoder_max_abs_diff_fp32": float((a - b).abs().max()),
+        "decoder_naive_eager_ms": round(dec_naive_eager / batch_size, 3),
+        "decoder_speedup_vs_eager_naive": round(dec_naive_eager / dec_fast, 3),
+        "decoder_max_abs_diff": float((a - b).abs().max()),
+        "decoder_max_abs": float(b.abs().max()),
     }
 
 
@@ -251,6 +269,7 @@ def bench_pipeline(
     device: str = "auto",
     repeats: int = 3,
     paper_model: bool = False,
+    engine: str = "fused",
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run.
 
@@ -262,7 +281,7 @@ def bench_pipeline(
     import torch
 
     from graspbag.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.inference import Precision, Predictor, resolve_device
+    from graspbag.inference import Engine, Precision, Predictor, resolve_device
     from graspbag.model import Fcrn, ModelConfig
     from graspbag.models import demo_checkpoint
     from graspbag.pipeline import RunConfig, run
@@ -277,7 +296,7 @@ def bench_pipeline(
         ckpt_path = Path(model) if model else demo_checkpoint()
         ckpt = load_checkpoint(ckpt_path)
         rec = synthetic_recording(Path(tmp) / "in.mcap", frames)
-        predictor = Predictor(ckpt.build(), dev, precision)
+        predictor = Predictor(ckpt.build(), dev, precision, engine=engine)
         s = ckpt.config.input_px
         pixels = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8)
 
@@ -299,6 +318,7 @@ def bench_pipeline(
                     device=device,
                     precision=Precision(precision),
                     force=True,
+                    engine=Engine(engine),
                 )
             )
             runs.append(summary)
@@ -311,6 +331,7 @@ def bench_pipeline(
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
         "threads": torch.get_num_threads(),
         "precision": precision,
+        "engine": engine,
         "batch_size": batch_size,
         "frames": frames,
         "pipeline_fps": round(best.fps, 2),

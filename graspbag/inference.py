@@ -26,6 +26,24 @@ class Precision(StrEnum):
     BF16 = "bf16"
     FP16 = "fp16"
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[self.value]
+
+
+class Engine(StrEnum):
+    """How the forward pass runs.
+
+    - ``fused``: :func:`graspbag.fastpath.optimise_for_inference` — batch norm folded, weights cast once
+      and (CPU) pre-laid-out for oneDNN with fused ReLU/residual post-ops; no warm-up cost;
+    - ``eager``: the training modules as they are, under autocast (the reference);
+    - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first).
+    """
+
+    FUSED = "fused"
+    EAGER = "eager"
+    COMPILED = "compiled"
+
 
 def resolve_device(device: str) -> torch.device:
     """``auto`` picks CUDA when present, else the CPU; an explicit ``cuda`` without one is an error."""
@@ -77,18 +95,27 @@ class Predictor:
         precision: Precision | str = Precision.FP32,
         ranking: RankingConfig = RankingConfig(),
         channels_last: bool = True,
-        compile: bool = False,
+        engine: Engine | str = Engine.FUSED,
     ) -> None:
         self.device = device
         self.precision = Precision(precision)
         autocast(device, self.precision)  # validates the combination early
         self.ranking = ranking
-        self.channels_last = channels_last
+        self.engine = Engine(engine)
+        # The fused engine's kernels work on channels-last activations.
+        self.channels_last = channels_last or self.engine is Engine.FUSED
         self.model = model.to(device).eval()
-        if channels_last:
+        if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
-        self.compiled = compile
-        self._forward: Any = compile_for_inference(self.model) if compile else self.model
+        self._forward: Any
+        if self.engine is Engine.FUSED:
+            from graspbag.fastpath import optimise_for_inference
+
+            self._forward = optimise_for_inference(self.model, self.precision.dtype)
+        elif self.engine is Engine.COMPILED:
+            self._forward = compile_for_inference(self.model)
+        else:
+            self._forward = self.model
 
     @torch.no_grad()
     def maps(self, pixels: torch.Tensor) -> torch.Tensor:

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from graspbag import __version__
 from graspbag.errors import RecordingError
 from graspbag.images import Frame, FrameError, is_image_type, to_frame
-from graspbag.inference import Precision, Predictor, resolve_device
+from graspbag.inference import Engine, Precision, Predictor, resolve_device
 from graspbag.ranking import Hypothesis, RankingConfig
 from graspbag.recordings import RawMessage, Recording, open_recording
 from graspbag.transforms import Affine
@@ -62,7 +62,7 @@ class RunConfig:
     start_ns: int | None = None
     end_ns: int | None = None
     force: bool = False
-    compile: bool = False  #: torch.compile with weight freezing (the first batch compiles)
+    engine: Engine = Engine.FUSED  #: how the forward pass runs (see :class:`~graspbag.inference.Engine`)
     ranking: RankingConfig = field(default_factory=RankingConfig)
 
 
@@ -305,7 +305,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
         ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
     )
     ranking = replace(config.ranking, template_sigma_across_px=sigma)  # the model's own belief maps
-    predictor = Predictor(ckpt.build(), device, config.precision, ranking, compile=config.compile)
+    predictor = Predictor(ckpt.build(), device, config.precision, ranking, engine=config.engine)
     crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
     input_px = ckpt.config.input_px
     summary = RunSummary(
@@ -340,7 +340,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 "device": str(device),
                 "precision": predictor.precision.value,
                 "batch_size": str(config.batch_size),
-                "compiled": str(config.compile).lower(),
+                "engine": predictor.engine.value,
             },
         )
         writer.start()

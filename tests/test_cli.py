@@ -44,7 +44,9 @@ def test_bench_model_json() -> None:
     assert r["bench"] == "model" and r["precision"] == "fp32" and r["batch_size"] == 1
     for key in ("fcrn_ms_per_frame", "resnet50_ms_per_frame", "ratio", "decoder_fast_ms", "decoder_naive_ms"):
         assert r[key] > 0
-    assert r["decoder_max_abs_diff_fp32"] < 1e-3  # the two decoders compute the same function
+    assert r["engine"] == "fused"
+    # the fused fast decoder and the eager naive one compute the same function
+    assert r["decoder_max_abs_diff"] < 1e-4 * max(1.0, r["decoder_max_abs"])
 
 
 def test_bench_pipeline_json() -> None:

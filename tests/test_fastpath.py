@@ -1,0 +1,125 @@
+"""The fused inference engine computes the same function as the training modules."""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import pytest
+import torch
+import torchvision
+from torch import nn
+
+from graspbag.fastpath import PackedConv2d, mkldnn_available, optimise_for_inference
+from graspbag.inference import Engine, Predictor
+from graspbag.model import Fcrn, ModelConfig
+
+PATHS = [False, True] if mkldnn_available() else [False]
+
+
+M = TypeVar("M", bound=nn.Module)
+
+
+def _trained_looking(model: M, seed: int = 0) -> M:
+    """Batch-norm statistics and affine terms away from the identity, so folding them is tested."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            assert m.running_mean is not None and m.running_var is not None
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.2)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) * 1.5 + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+    if isinstance(model, Fcrn):
+        nn.init.normal_(model.heads.weight, std=0.05, generator=g)
+    return model.eval()
+
+
+def _images(n: int, px: int, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 3, px, px, generator=g) * 255).contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.parametrize("use_mkldnn", PATHS)
+@pytest.mark.parametrize(
+    "config",
+    [
+        ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64),
+        ModelConfig(backbone="resnet50", encoder_stages=4, hypotheses=2, input_px=64),
+        ModelConfig(
+            backbone="resnet34", encoder_stages=3, hypotheses=2, input_px=64, fast_upprojection=False
+        ),
+    ],
+    ids=["resnet18-fast", "resnet50-fast", "resnet34-naive"],
+)
+def test_fused_fcrn_equals_the_eager_model_in_fp32(config: ModelConfig, use_mkldnn: bool) -> None:
+    torch.manual_seed(0)
+    model = _trained_looking(Fcrn(config))
+    x = _images(2, config.input_px)
+    with torch.inference_mode():
+        expected = model(x).maps
+        fused = optimise_for_inference(model, torch.float32, use_mkldnn=use_mkldnn)
+        got = fused(x).maps
+    assert got.dtype == torch.float32
+    assert torch.allclose(got, expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
+    # No batch norm, dropout or bare convolution survives the conversion.
+    kinds = {type(m) for m in fused.modules()}
+    assert nn.BatchNorm2d not in kinds and nn.Conv2d not in kinds
+
+
+@pytest.mark.parametrize("use_mkldnn", PATHS)
+def test_fused_torchvision_resnet_equals_eager(use_mkldnn: bool) -> None:
+    torch.manual_seed(0)
+    model = _trained_looking(torchvision.models.resnet18(weights=None))
+    x = torch.randn(2, 3, 64, 64).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        expected = model(x)
+        got = optimise_for_inference(model, torch.float32, use_mkldnn=use_mkldnn)(x)
+    assert torch.allclose(got, expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
+
+
+def test_fused_bf16_is_close_to_fp32() -> None:
+    torch.manual_seed(0)
+    config = ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64)
+    model = _trained_looking(Fcrn(config))
+    x = _images(2, 64)
+    with torch.inference_mode():
+        expected = model(x).maps
+        got = optimise_for_inference(model, torch.bfloat16)(x).maps
+    assert got.dtype == torch.bfloat16
+    assert float((got.float() - expected).abs().max()) < 0.03 * float(expected.abs().max())
+
+
+@pytest.mark.parametrize("use_mkldnn", PATHS)
+def test_packed_weights_serve_other_batch_sizes(use_mkldnn: bool) -> None:
+    """The weight is laid out for the first input's size; later sizes (the last partial batch) still work."""
+    torch.manual_seed(0)
+    conv, bn = nn.Conv2d(8, 16, 3, padding=1), _trained_looking(nn.BatchNorm2d(16))
+    packed = PackedConv2d.from_conv(conv, bn, torch.float32, relu=True, use_mkldnn=use_mkldnn)
+    for n in (4, 1, 3):
+        x = torch.randn(n, 8, 10, 12).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            expected = torch.relu(bn(conv(x)))
+            other = torch.randn_like(expected).contiguous(memory_format=torch.channels_last)
+            assert torch.allclose(packed(x), expected, atol=1e-5)
+            assert torch.allclose(packed(x, other), torch.relu(bn(conv(x)) + other), atol=1e-5)
+
+
+def test_a_batch_norm_without_a_convolution_is_refused() -> None:
+    with pytest.raises(ValueError, match="batch norm"):
+        optimise_for_inference(nn.Sequential(nn.ReLU(), nn.BatchNorm2d(4)))
+
+
+def test_predictor_engines_agree() -> None:
+    torch.manual_seed(0)
+    model = _trained_looking(
+        Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=2, input_px=64))
+    )
+    pixels = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
+    maps = {
+        engine: Predictor(model, torch.device("cpu"), "fp32", engine=engine).maps(pixels)
+        for engine in (Engine.FUSED, Engine.EAGER)
+    }
+    scale = float(maps[Engine.EAGER].abs().max())
+    assert torch.allclose(maps[Engine.FUSED], maps[Engine.EAGER], atol=1e-4 * scale)
+    # The Predictor converts a copy: the training modules are left as they were.
+    assert any(isinstance(m, nn.BatchNorm2d) for m in model.modules())
