@@ -189,15 +189,29 @@ def pipeline(
     help="Recording (default: the shipped fixture).",
 )
 @click.option("--precision", type=click.Choice(["bf16", "fp16"]), default="bf16", show_default=True)
+@click.option(
+    "--generated-frames",
+    default=160,
+    show_default=True,
+    help="Also compare on a generated 640x480 JPEG recording of this many frames (0: skip).",
+)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def precision_cmd(
-    models: Path | None, data: str | None, recording: str | None, precision: str, device: str, as_json: bool
+    models: Path | None,
+    data: str | None,
+    recording: str | None,
+    precision: str,
+    generated_frames: int,
+    device: str,
+    as_json: bool,
 ) -> None:
     """Top-1 grasps in reduced precision against fp32, and the evaluation accuracy in both."""
     from graspbag.bench import bench_precision
 
-    r = bench_precision(models, data, recording, precision=precision, device=device)
+    r = bench_precision(
+        models, data, recording, precision=precision, device=device, synthetic_frames=generated_frames
+    )
     click.echo(f"{precision} against fp32 on {r['device']}")
     click.echo(
         f"  evaluation set: {r['eval_images']} images, top-1 agreement {100 * r['eval_agreement']:.1f}%, "
@@ -207,5 +221,10 @@ def precision_cmd(
     click.echo(
         f"  recording: {r['recording_frames']} frames, top-1 agreement {100 * r['recording_agreement']:.1f}%"
     )
+    if generated_frames:
+        click.echo(
+            f"  generated recording: {r['generated_recording_frames']} frames, top-1 agreement "
+            f"{100 * r['generated_recording_agreement']:.1f}%"
+        )
     if as_json:
         click.echo(json.dumps(r))

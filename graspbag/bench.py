@@ -362,9 +362,11 @@ def bench_precision(
     precision: str = "bf16",
     device: str = "auto",
     batch_size: int = 8,
+    synthetic_frames: int = 160,
 ) -> dict[str, Any]:
-    """Reduced precision against fp32: top-1 agreement on a recording and on an evaluation set, and the
-    evaluation accuracy in both (default data: a fresh synthetic set and the shipped fixture)."""
+    """Reduced precision against fp32: top-1 agreement on recordings and on an evaluation set, and the
+    evaluation accuracy in both (default data: a fresh synthetic set, the shipped fixture and, with
+    ``synthetic_frames``, a generated 640x480 JPEG recording of that many frames)."""
     import tempfile
 
     from graspbag.checkpoint import load_checkpoint
@@ -395,21 +397,31 @@ def bench_precision(
         tops = {k: [r.hypotheses[0].grasp for r in v] for k, v in results.items()}
         acc = {k: summarise(0, v).top1 for k, v in results.items()}
         rec = Path(recording) if recording else shipped_fixture()
-        frames = {}
-        for prec in ("fp32", precision):
-            out = Path(tmp) / f"{prec}.mcap"
-            run(
-                RunConfig(
-                    rec,
-                    out,
-                    checkpoint=ckpt_path,
-                    batch_size=batch_size,
-                    device=device,
-                    precision=Precision(prec),
-                    force=True,
+
+        def both(path: Path) -> dict[str, list[Any]]:
+            tops = {}
+            for prec in ("fp32", precision):
+                out = Path(tmp) / f"{prec}.mcap"
+                run(
+                    RunConfig(
+                        path,
+                        out,
+                        checkpoint=ckpt_path,
+                        batch_size=batch_size,
+                        device=device,
+                        precision=Precision(prec),
+                        force=True,
+                    )
                 )
-            )
-            frames[prec] = _top_grasps(out)
+                tops[prec] = _top_grasps(out)
+            return tops
+
+        frames = both(rec)
+        generated = (
+            both(synthetic_recording(Path(tmp) / "generated.mcap", synthetic_frames, seed=5))
+            if synthetic_frames
+            else {"fp32": [], precision: []}
+        )
     return {
         "bench": "precision",
         "model": str(ckpt_path),
@@ -423,6 +435,10 @@ def bench_precision(
         "recording": str(rec),
         "recording_frames": len(frames["fp32"]),
         "recording_agreement": round(top1_agreement(frames["fp32"], frames[precision]), 4),
+        "generated_recording_frames": len(generated["fp32"]),
+        "generated_recording_agreement": round(top1_agreement(generated["fp32"], generated[precision]), 4)
+        if synthetic_frames
+        else None,
     }
 
 

@@ -57,3 +57,15 @@ def test_bench_pipeline_json() -> None:
     assert r["bench"] == "pipeline" and r["frames"] == 8
     assert r["pipeline_fps"] > 0 and r["model_fps"] > 0
     assert abs(r["ratio"] - r["pipeline_fps"] / r["model_fps"]) < 0.01
+
+
+def test_bench_precision_json() -> None:
+    result = CliRunner().invoke(
+        cli, ["bench", "precision", "--json", "--generated-frames", "8", "--device", "cpu"]
+    )
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert r["bench"] == "precision" and r["precision"] == "bf16"
+    assert r["recording_frames"] == 12 and r["generated_recording_frames"] == 8
+    for key in ("eval_agreement", "recording_agreement", "generated_recording_agreement"):
+        assert 0.0 <= r[key] <= 1.0
