@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +22,23 @@ def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> float:
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+def interleaved_median_ms(
+    fns: Mapping[str, Callable[[], object]], repeats: int, warmup: int
+) -> dict[str, float]:
+    """Median wall time of each function in ms, timed in turns (one call of each per round), so a
+    slow spell of a shared machine falls on all of them and their ratios stay fair."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +121,7 @@ def bench_ranking(
     return RankingBench(per_frame, iterations, batch_size, map_px, torch.get_num_threads(), device, noise)
 
 
-def _forward_ms(module: Any, x: Any, device: Any, precision: str, repeats: int, warmup: int) -> float:
+def _forward(module: Any, x: Any, device: Any, precision: str) -> Callable[[], None]:
     import torch
 
     from graspbag.inference import autocast
@@ -115,7 +132,7 @@ def _forward_ms(module: Any, x: Any, device: Any, precision: str, repeats: int, 
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    return median_ms(run, repeats, warmup)
+    return run
 
 
 def bench_model(
@@ -176,19 +193,17 @@ def bench_model(
             return optimise_for_inference(module, dtype)
         return compile_for_inference(module) if mode is Engine.COMPILED else module
 
-    def timed(module: Any, x: Any) -> float:
-        compiling = mode is Engine.COMPILED
-        return _forward_ms(prepare(module), x, dev, precision, repeats, max(warmup, 1 if compiling else 0))
-
-    resnet_ms = timed(resnet, normalised)
-    fcrn_ms = timed(fast, images)
-    dec_fast = timed(fast.decoder, feats)
-    dec_naive = timed(naive.decoder, feats)
-    dec_naive_eager = (
-        dec_naive
-        if mode is Engine.EAGER
-        else _forward_ms(naive.decoder, feats, dev, precision, repeats, warmup)
-    )
+    fns: dict[str, Callable[[], None]] = {
+        "resnet": _forward(prepare(resnet), normalised, dev, precision),
+        "fcrn": _forward(prepare(fast), images, dev, precision),
+        "fast": _forward(prepare(fast.decoder), feats, dev, precision),
+        "naive": _forward(prepare(naive.decoder), feats, dev, precision),
+    }
+    if mode is not Engine.EAGER:
+        fns["naive_eager"] = _forward(naive.decoder, feats, dev, precision)
+    ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
+    resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
+    dec_naive_eager = ms.get("naive_eager", dec_naive)
     with torch.inference_mode():
         a = prepare(fast.decoder)(feats.to(dtype)).float()
         b = naive.decoder(feats.float()).float()
