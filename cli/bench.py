@@ -116,7 +116,12 @@ def model(
 @click.option(
     "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
 )
-@click.option("--batch-size", default=8, show_default=True)
+@click.option(
+    "--batch-size",
+    type=int,
+    default=None,
+    help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
+)
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
@@ -136,7 +141,7 @@ def model(
 def pipeline(
     models: Path | None,
     frames: int,
-    batch_size: int,
+    batch_size: int | None,
     precision: str,
     device: str,
     repeats: int,
@@ -158,7 +163,7 @@ def pipeline(
         engine=engine,
     )
     click.echo(
-        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
+        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {r['batch_size']}, "
         f"{frames} frames 640x480 JPEG, {engine} engine"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")

@@ -100,7 +100,12 @@ def info(input_path: Path, as_json: bool) -> None:
     multiple=True,
     help="Image topic to process (repeatable; default: every image topic).",
 )
-@click.option("--batch-size", default=8, show_default=True)
+@click.option(
+    "--batch-size",
+    type=int,
+    default=None,
+    help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
+)
 @device_option
 @precision_option()
 @click.option(
@@ -139,7 +144,7 @@ def run(
     output: Path | None,
     models: Path | None,
     topics: tuple[str, ...],
-    batch_size: int,
+    batch_size: int | None,
     device: str,
     precision: str,
     roi: str | None,

@@ -279,7 +279,7 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
 def bench_pipeline(
     model: str | Path | None = None,
     frames: int = 64,
-    batch_size: int = 8,
+    batch_size: int | None = None,
     precision: str = "bf16",
     device: str = "auto",
     repeats: int = 3,
@@ -296,12 +296,13 @@ def bench_pipeline(
     import torch
 
     from graspbag.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.inference import Engine, Precision, Predictor, resolve_device
+    from graspbag.inference import Engine, Precision, Predictor, default_batch_size, resolve_device
     from graspbag.model import Fcrn, ModelConfig
     from graspbag.models import demo_checkpoint
     from graspbag.pipeline import RunConfig, run
 
     dev = resolve_device(device)
+    batch_size = default_batch_size(dev) if batch_size is None else batch_size
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
         if paper_model:
             torch.manual_seed(0)

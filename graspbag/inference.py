@@ -59,6 +59,12 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
 
 
+def default_batch_size(device: torch.device) -> int:
+    """Frames per forward pass: 8 on the CPU (measured: larger batches gain little on two cores and
+    delay the first output), 32 on CUDA (enough to keep a GPU busy at 256 px)."""
+    return 32 if device.type == "cuda" else 8
+
+
 def autocast(device: torch.device, precision: Precision | str) -> contextlib.AbstractContextManager[Any]:
     """Reduced-precision autocast for the forward pass (a no-op for fp32)."""
     precision = Precision(precision)
@@ -105,6 +111,8 @@ class Predictor:
         # The fused engine's kernels work on channels-last activations.
         self.channels_last = channels_last or self.engine is Engine.FUSED
         self.model = model.to(device).eval()
+        if device.type == "cuda":
+            torch.backends.cudnn.benchmark = True  # fixed input sizes: pick the fastest kernels once
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self._forward: Any
@@ -120,6 +128,8 @@ class Predictor:
     @torch.no_grad()
     def maps(self, pixels: torch.Tensor) -> torch.Tensor:
         """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
+        if self.device.type == "cuda" and pixels.device.type == "cpu":
+            pixels = pixels.pin_memory()  # an asynchronous copy to the GPU
         x = pixels.to(self.device, non_blocking=True)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)

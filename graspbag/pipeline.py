@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from graspbag import __version__
 from graspbag.errors import RecordingError
 from graspbag.images import Frame, FrameError, is_image_type, to_frame
-from graspbag.inference import Engine, Precision, Predictor, resolve_device
+from graspbag.inference import Engine, Precision, Predictor, default_batch_size, resolve_device
 from graspbag.ranking import Hypothesis, RankingConfig
 from graspbag.recordings import RawMessage, Recording, open_recording
 from graspbag.transforms import Affine
@@ -54,7 +54,7 @@ class RunConfig:
     output: Path
     checkpoint: Path | None = None  #: None: the shipped demo weights
     topics: tuple[str, ...] = ()  #: empty: every image topic
-    batch_size: int = 8
+    batch_size: int | None = None  #: None: :func:`~graspbag.inference.default_batch_size` of the device
     device: str = "auto"
     precision: Precision = Precision.FP32
     roi: tuple[int, int, int] | None = None  #: square crop (x0, y0, side) in image pixels
@@ -294,13 +294,14 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
     from graspbag.mcapwriter import McapOutput
     from graspbag.models import DEMO_LABEL, demo_checkpoint
 
-    if config.batch_size < 1:
+    device = resolve_device(config.device)
+    batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
+    if batch_size < 1:
         from graspbag.errors import ConfigError
 
-        raise ConfigError(f"--batch-size must be >= 1, got {config.batch_size}")
+        raise ConfigError(f"--batch-size must be >= 1, got {batch_size}")
     ckpt_path = config.checkpoint or demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
-    device = resolve_device(config.device)
     sigma = float(
         ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
     )
@@ -339,12 +340,12 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 },
                 "device": str(device),
                 "precision": predictor.precision.value,
-                "batch_size": str(config.batch_size),
+                "batch_size": str(batch_size),
                 "engine": predictor.engine.value,
             },
         )
         writer.start()
-        ready: queue.Queue[_Work | None] = queue.Queue(maxsize=4 * config.batch_size)
+        ready: queue.Queue[_Work | None] = queue.Queue(maxsize=4 * batch_size)
         stop = threading.Event()
 
         def read() -> None:
@@ -386,7 +387,7 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
         try:
             finished = False
             while not finished:
-                while len(batch) < config.batch_size:
+                while len(batch) < batch_size:
                     item = ready.get()
                     if item is None:
                         finished = True
