@@ -123,3 +123,16 @@ def test_predictor_engines_agree() -> None:
     assert torch.allclose(maps[Engine.FUSED], maps[Engine.EAGER], atol=1e-4 * scale)
     # The Predictor converts a copy: the training modules are left as they were.
     assert any(isinstance(m, nn.BatchNorm2d) for m in model.modules())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_fused_engine_on_cuda_matches_fp32(precision: str) -> None:
+    torch.manual_seed(0)
+    model = _trained_looking(
+        Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=2, input_px=64))
+    )
+    pixels = torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8)
+    reference = Predictor(model, torch.device("cpu"), "fp32", engine=Engine.EAGER).maps(pixels)
+    got = Predictor(model, torch.device("cuda"), precision, engine=Engine.FUSED).maps(pixels).cpu()
+    assert float((got - reference).abs().max()) < 0.03 * float(reference.abs().max())
