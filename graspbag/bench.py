@@ -158,7 +158,7 @@ def bench_model(
     import torchvision
 
     from graspbag.fastpath import optimise_for_inference
-    from graspbag.inference import Engine, Precision, compile_for_inference, resolve_device
+    from graspbag.inference import Engine, Precision, autocast, compile_for_inference, resolve_device
     from graspbag.model import FastUpConv, Fcrn, ModelConfig
 
     dev = resolve_device(device)
@@ -193,10 +193,11 @@ def bench_model(
             return optimise_for_inference(module, dtype)
         return compile_for_inference(module) if mode is Engine.COMPILED else module
 
+    fast_decoder = prepare(fast.decoder)
     fns: dict[str, Callable[[], None]] = {
         "resnet": _forward(prepare(resnet), normalised, dev, precision),
         "fcrn": _forward(prepare(fast), images, dev, precision),
-        "fast": _forward(prepare(fast.decoder), feats, dev, precision),
+        "fast": _forward(fast_decoder, feats, dev, precision),
         "naive": _forward(prepare(naive.decoder), feats, dev, precision),
     }
     if mode is not Engine.EAGER:
@@ -205,7 +206,8 @@ def bench_model(
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
     with torch.inference_mode():
-        a = prepare(fast.decoder)(feats.to(dtype)).float()
+        with autocast(dev, precision):
+            a = fast_decoder(feats).float()
         b = naive.decoder(feats.float()).float()
     threads = torch.get_num_threads()
     return {

@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import pytest
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
@@ -34,9 +35,11 @@ def last_json(output: str) -> dict[str, Any]:
     return value
 
 
-def test_bench_model_json() -> None:
+@pytest.mark.parametrize("engine", ["fused", "eager"])
+def test_bench_model_json(engine: str) -> None:
     args = (
-        "bench model --json --input-px 64 --batch-size 1 --repeats 1 --warmup 0 --precision fp32 --device cpu"
+        "bench model --json --input-px 64 --batch-size 1 --repeats 1 --warmup 0 --precision fp32 --device cpu "
+        f"--engine {engine}"
     )
     result = CliRunner().invoke(cli, args.split())
     assert result.exit_code == 0, result.output
@@ -44,7 +47,7 @@ def test_bench_model_json() -> None:
     assert r["bench"] == "model" and r["precision"] == "fp32" and r["batch_size"] == 1
     for key in ("fcrn_ms_per_frame", "resnet50_ms_per_frame", "ratio", "decoder_fast_ms", "decoder_naive_ms"):
         assert r[key] > 0
-    assert r["engine"] == "fused"
+    assert r["engine"] == engine
     # the fused fast decoder and the eager naive one compute the same function
     assert r["decoder_max_abs_diff"] < 1e-4 * max(1.0, r["decoder_max_abs"])
 
