@@ -20,13 +20,15 @@ def device_option(f: FC) -> FC:
     )(f)
 
 
-def precision_option(default: str = "fp32") -> Callable[[FC], FC]:
+def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC], FC]:
+    choices = ["auto", "fp32", "bf16", "fp16"] if auto else ["fp32", "bf16", "fp16"]
+    help_auto = " auto: fp16 on CUDA, bf16 on CPUs with AMX or AVX-512 BF16, else fp32." if auto else ""
     return click.option(
         "--precision",
-        type=click.Choice(["fp32", "bf16", "fp16"]),
+        type=click.Choice(choices),
         default=default,
         show_default=True,
-        help="Forward-pass precision (bf16 autocast on AVX-512/AMX CPUs; fp16 on CUDA).",
+        help="Forward-pass precision (bf16 on AVX-512/AMX CPUs; fp16 on CUDA)." + help_auto,
     )
 
 

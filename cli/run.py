@@ -107,7 +107,7 @@ def info(input_path: Path, as_json: bool) -> None:
     help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
 )
 @device_option
-@precision_option()
+@precision_option(default="auto", auto=True)
 @click.option(
     "--roi",
     help="Square region of interest X0,Y0,SIDE in image pixels (default: the training crop, centred).",
@@ -184,7 +184,7 @@ def run(
         topics=topics,
         batch_size=batch_size,
         device=device,
-        precision=Precision(precision),
+        precision=None if precision == "auto" else Precision(precision),
         roi=roi_box,
         copy_input=copy_input,
         start_ns=None if start is None else int(start * 1e9),

@@ -59,6 +59,21 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
 
 
+def default_precision(device: torch.device) -> Precision:
+    """fp16 on CUDA; bf16 on CPUs that compute it natively (AMX or AVX-512 BF16, measured 5x faster
+    than fp32 on this project's CPU and the same answers, README "Performance"); fp32 elsewhere."""
+    if device.type == "cuda":
+        return Precision.FP16
+    if device.type == "cpu":
+        native = (
+            getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
+            or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
+        )
+        if native and torch.backends.mkldnn.is_available():  # type: ignore[no-untyped-call]
+            return Precision.BF16
+    return Precision.FP32
+
+
 def default_batch_size(device: torch.device) -> int:
     """Frames per forward pass: 8 on the CPU (measured: larger batches gain little on two cores and
     delay the first output), 32 on CUDA (enough to keep a GPU busy at 256 px)."""

@@ -39,7 +39,14 @@ from numpy.typing import NDArray
 from graspbag import __version__
 from graspbag.errors import RecordingError
 from graspbag.images import Frame, FrameError, is_image_type, to_frame
-from graspbag.inference import Engine, Precision, Predictor, default_batch_size, resolve_device
+from graspbag.inference import (
+    Engine,
+    Precision,
+    Predictor,
+    default_batch_size,
+    default_precision,
+    resolve_device,
+)
 from graspbag.ranking import Hypothesis, RankingConfig
 from graspbag.recordings import RawMessage, Recording, open_recording
 from graspbag.transforms import Affine
@@ -56,7 +63,7 @@ class RunConfig:
     topics: tuple[str, ...] = ()  #: empty: every image topic
     batch_size: int | None = None  #: None: :func:`~graspbag.inference.default_batch_size` of the device
     device: str = "auto"
-    precision: Precision = Precision.FP32
+    precision: Precision | None = None  #: None: :func:`~graspbag.inference.default_precision` of the device
     roi: tuple[int, int, int] | None = None  #: square crop (x0, y0, side) in image pixels
     copy_input: bool = True
     start_ns: int | None = None
@@ -306,7 +313,8 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
         ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
     )
     ranking = replace(config.ranking, template_sigma_across_px=sigma)  # the model's own belief maps
-    predictor = Predictor(ckpt.build(), device, config.precision, ranking, engine=config.engine)
+    precision = default_precision(device) if config.precision is None else config.precision
+    predictor = Predictor(ckpt.build(), device, precision, ranking, engine=config.engine)
     crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
     input_px = ckpt.config.input_px
     summary = RunSummary(

@@ -69,3 +69,7 @@ def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert (tmp_path / "foxglove_protobuf.graspbag.mcap").is_file()
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["complete"] and summary["frames_failed"] == 0 and summary["frames_ok"] == 12
+    # --precision auto: bf16 where the CPU computes it natively (AMX / AVX-512 BF16), else fp32.
+    from graspbag.inference import default_precision
+
+    assert summary["precision"] == default_precision(torch.device("cpu")).value
