@@ -45,13 +45,16 @@ def mkldnn_available() -> bool:
     )
 
 
-def _fold(conv_weight: torch.Tensor, conv_bias: torch.Tensor | None, bn: nn.BatchNorm2d | None):  # type: ignore[no-untyped-def]
+def _fold(
+    conv_weight: torch.Tensor, conv_bias: torch.Tensor | None, bn: nn.BatchNorm2d | None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Weight and bias of ``bn(conv(x))`` as one convolution (float32)."""
     w = conv_weight.detach().float()
     b = torch.zeros(w.shape[0], device=w.device) if conv_bias is None else conv_bias.detach().float()
     if bn is None:
         return w, b
-    assert bn.running_mean is not None and bn.running_var is not None
+    if bn.running_mean is None or bn.running_var is None:
+        raise ValueError(f"a batch norm without running statistics cannot be folded: {bn}")
     scale = bn.running_var.float().add(bn.eps).rsqrt()
     if bn.weight is not None:
         scale = scale * bn.weight.detach().float()
