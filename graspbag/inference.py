@@ -75,8 +75,9 @@ def default_precision(device: torch.device) -> Precision:
 
 
 def default_batch_size(device: torch.device) -> int:
-    """Frames per forward pass: 8 on the CPU (measured: larger batches gain little on two cores and
-    delay the first output), 32 on CUDA (enough to keep a GPU busy at 256 px)."""
+    """Frames per forward pass: 8 on the CPU (the configuration the README's run figures were measured
+    in; `graspbag bench model --batch-size` shows the trade-off), 32 on CUDA (a choice for keeping a GPU
+    busy at 256 px, not measured: no GPU was available to this work)."""
     return 32 if device.type == "cuda" else 8
 
 
