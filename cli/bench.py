@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .options import model_option
+from .options import batch_size_by_device_option, engine_option, model_option
 
 
 @click.group()
@@ -49,13 +49,7 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--hypotheses", default=10, show_default=True)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
-@click.option(
-    "--engine",
-    type=click.Choice(["fused", "eager", "compiled"]),
-    default="fused",
-    show_default=True,
-    help="How every timed module runs (the same for all of them; see graspbag run --help).",
-)
+@engine_option("How every timed module runs (the same for all of them):")
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
 @click.option("--device", default="auto", show_default=True)
@@ -116,12 +110,7 @@ def model(
 @click.option(
     "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
 )
-@click.option(
-    "--batch-size",
-    type=int,
-    default=None,
-    help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
-)
+@batch_size_by_device_option
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
@@ -130,13 +119,7 @@ def model(
     is_flag=True,
     help="Time the paper's ResNet-50 FCRN with M = 10 (random weights: same speed, no grasps).",
 )
-@click.option(
-    "--engine",
-    type=click.Choice(["fused", "eager", "compiled"]),
-    default="fused",
-    show_default=True,
-    help="How the forward pass runs, in both measurements.",
-)
+@engine_option("How the forward pass runs, in both measurements:")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
     models: Path | None,

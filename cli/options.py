@@ -45,3 +45,28 @@ def model_option(multiple: bool = False) -> Callable[[FC], FC]:
 
 def force_option(f: FC) -> FC:
     return click.option("--force", is_flag=True, help="Overwrite existing outputs.")(f)
+
+
+ENGINE_HELP = (
+    "fused (BN folded, weights laid out once, fused post-ops), eager (the training modules under "
+    "autocast) or compiled (torch.compile with weight freezing; compiles first, about a minute)."
+)
+
+
+def engine_option(help_prefix: str = "Forward pass:") -> Callable[[FC], FC]:
+    return click.option(
+        "--engine",
+        type=click.Choice(["fused", "eager", "compiled"]),
+        default="fused",
+        show_default=True,
+        help=f"{help_prefix} {ENGINE_HELP}",
+    )
+
+
+def batch_size_by_device_option(f: FC) -> FC:
+    return click.option(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
+    )(f)

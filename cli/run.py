@@ -9,7 +9,14 @@ from typing import Any
 
 import click
 
-from .options import device_option, force_option, model_option, precision_option
+from .options import (
+    batch_size_by_device_option,
+    device_option,
+    engine_option,
+    force_option,
+    model_option,
+    precision_option,
+)
 
 EXIT_CODES = (
     "Exit codes: 0 every frame processed; 1 error (bad input or output, message on stderr); 2 usage error; "
@@ -100,12 +107,7 @@ def info(input_path: Path, as_json: bool) -> None:
     multiple=True,
     help="Image topic to process (repeatable; default: every image topic).",
 )
-@click.option(
-    "--batch-size",
-    type=int,
-    default=None,
-    help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
-)
+@batch_size_by_device_option
 @device_option
 @precision_option(default="auto", auto=True)
 @click.option(
@@ -127,14 +129,7 @@ def info(input_path: Path, as_json: bool) -> None:
     show_default=True,
     help="Ranking score (template: misfit to the re-rendered belief map, measured best).",
 )
-@click.option(
-    "--engine",
-    type=click.Choice(["fused", "eager", "compiled"]),
-    default="fused",
-    show_default=True,
-    help="Forward pass: fused (BN folded, weights laid out once, fused post-ops), eager (the training "
-    "modules under autocast) or compiled (torch.compile with weight freezing; compiles first, about a minute).",
-)
+@engine_option()
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )

@@ -88,8 +88,7 @@ def autocast(device: torch.device, precision: Precision | str) -> contextlib.Abs
         return contextlib.nullcontext()
     if precision is Precision.FP16 and device.type == "cpu":
         raise ConfigError("fp16 autocast is for CUDA; on the CPU use bf16 (AVX-512/AMX) or fp32")
-    dtype = torch.bfloat16 if precision is Precision.BF16 else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return torch.autocast(device_type=device.type, dtype=precision.dtype)
 
 
 @dataclass(frozen=True, slots=True)
