@@ -15,6 +15,7 @@ from .bench import bench
 from .data import convert, synth
 from .model import evaluate, export, train
 from .run import info, run
+from .view import layout, preview
 
 
 class _Group(click.Group):
@@ -45,6 +46,8 @@ cli.add_command(evaluate)
 cli.add_command(export)
 cli.add_command(info)
 cli.add_command(run)
+cli.add_command(layout)
+cli.add_command(preview)
 
 
 def main() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,8 +21,9 @@ from .options import (
 
 EXIT_CODES = (
     "Exit codes: 0 every frame processed; 1 error (bad input or output, message on stderr); 2 usage error; "
-    "3 finished, but some frames failed (error records in the output) or the input was damaged; "
-    "4 interrupted (Ctrl-C): the output is valid and marked incomplete."
+    "3 finished, but some frames failed (error records in the output) or the input was damaged (what "
+    "was skipped is on stderr and in the summary), or nothing could be read; 4 interrupted (Ctrl-C, "
+    "SIGTERM): the output is valid and marked incomplete, or, after a second signal, no output was left."
 )
 
 
@@ -39,7 +41,7 @@ def _fixture() -> Path:
 def info(input_path: Path, as_json: bool) -> None:
     """Container, time range and topics of a recording, and which topics are camera images."""
     from graspbag.images import is_image_type
-    from graspbag.recordings import open_recording
+    from graspbag.recordings import open_recording, short
 
     with open_recording(input_path) as rec:
         stats = rec.topics()
@@ -64,8 +66,9 @@ def info(input_path: Path, as_json: bool) -> None:
                 }
                 for s in stats
             ],
-            "image_topics": [s.channel.topic for s in stats if is_image_type(s.channel.msgtype)],
+            "image_topics": sorted({s.channel.topic for s in stats if is_image_type(s.channel.msgtype)}),
             "stopped": stopped,
+            "damage": [loss.as_dict() for loss in rec.losses],
         }
     if as_json:
         click.echo(json.dumps(report))
@@ -80,18 +83,75 @@ def info(input_path: Path, as_json: bool) -> None:
     width = max([len(t["topic"]) for t in report["topics"]] + [5])
     for t in report["topics"]:
         mark = "image" if t["image"] else ""
-        click.echo(f"  {t['topic']:<{width}}  {t['type']:<34} {t['encoding']:<9} {t['count']:>7}  {mark}")
+        click.echo(
+            f"  {t['topic']:<{width}}  {short(t['type'], 60):<34} {t['encoding']:<9} {t['count']:>7}  {mark}"
+        )
     if not report["image_topics"]:
         click.echo("no camera image topics graspbag can read")
+    for loss in report["damage"]:
+        click.echo(f"warning: damaged, skipped {_describe_loss(loss)}", err=True)
     if stopped:
         click.echo(f"warning: {stopped}", err=True)
+
+
+def _parse_roi(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[int, int, int] | None:
+    if value is None:
+        return None
+    try:
+        x0, y0, side = (int(v) for v in value.split(","))
+    except ValueError as err:
+        raise click.BadParameter("expected X0,Y0,SIDE, three integers", ctx, param) from err
+    if x0 < 0 or y0 < 0 or side < 2:
+        raise click.BadParameter(f"{value}: X0 and Y0 must be >= 0 and SIDE >= 2 pixels", ctx, param)
+    return (x0, y0, side)
+
+
+def _parse_time(ctx: click.Context, param: click.Parameter, value: float | None) -> int | None:
+    if value is None:
+        return None
+    from graspbag.errors import ConfigError
+    from graspbag.pipeline import finite_seconds_to_ns
+
+    try:
+        return finite_seconds_to_ns(value, f"--{param.name}")
+    except ConfigError as err:
+        raise click.BadParameter(str(err), ctx, param) from err
+
+
+class _Signals:
+    """SIGINT and SIGTERM during a run: the first cancels (the output is finished, valid and marked
+    incomplete), the second aborts (no output is left)."""
+
+    def __init__(self, cancel: Any) -> None:
+        self.cancel, self.count = cancel, 0
+        self.previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.count += 1
+        name = signal.Signals(signum).name
+        if self.count == 1:
+            self.cancel.cancel(f"interrupted by {name}")
+            click.echo(f"\n{name}: finishing the output (again to abort and leave no output)", err=True)
+        else:
+            self.cancel.abort(f"aborted by a second {name}")
+
+    def __enter__(self) -> _Signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
 
 
 @click.command(
     epilog="Examples:\n\n\b\n  graspbag run                        # the shipped fixture with the demo model\n"
     "  graspbag run pick.mcap -o pick.graspbag.mcap --model m5.pt\n"
     "  graspbag run ~/bags/pick --topic /camera/color/image_raw --batch-size 16 --precision bf16\n"
-    "  graspbag run run.bag --roi 200,100,300 --start 1700000000.5 --summary-json s.json\n\n" + EXIT_CODES
+    "  graspbag run run.bag --roi 200,100,300 --start 1700000000.5 --summary-json s.json\n\n"
+    "Ctrl-C or SIGTERM stops the run and finishes a valid output marked incomplete; a second one aborts "
+    "and leaves no output.\n\n" + EXIT_CODES
 )
 @click.argument("input_path", metavar="[INPUT]", required=False, type=click.Path(exists=True, path_type=Path))
 @click.option(
@@ -112,6 +172,7 @@ def info(input_path: Path, as_json: bool) -> None:
 @precision_option(default="auto", auto=True)
 @click.option(
     "--roi",
+    callback=_parse_roi,
     help="Square region of interest X0,Y0,SIDE in image pixels (default: the training crop, centred).",
 )
 @click.option(
@@ -120,8 +181,10 @@ def info(input_path: Path, as_json: bool) -> None:
     show_default=True,
     help="Copy the input images into the output.",
 )
-@click.option("--start", type=float, help="Start time, seconds since the epoch (log time).")
-@click.option("--end", type=float, help="End time, seconds since the epoch (log time).")
+@click.option(
+    "--start", type=float, callback=_parse_time, help="Start time, seconds since the epoch (log time)."
+)
+@click.option("--end", type=float, callback=_parse_time, help="End time, seconds since the epoch (log time).")
 @click.option(
     "--score",
     type=click.Choice(["template", "nll", "peak"]),
@@ -133,6 +196,11 @@ def info(input_path: Path, as_json: bool) -> None:
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )
+@click.option(
+    "--layout",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write a Foxglove layout for the output (Image panels with the overlays, latency plot, hypotheses).",
+)
 @force_option
 def run(
     input_path: Path | None,
@@ -142,21 +210,30 @@ def run(
     batch_size: int | None,
     device: str,
     precision: str,
-    roi: str | None,
+    roi: tuple[int, int, int] | None,
     copy_input: bool,
-    start: float | None,
-    end: float | None,
+    start: int | None,
+    end: int | None,
     score: str,
     engine: str,
     summary_json: Path | None,
+    layout: Path | None,
     force: bool,
 ) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
+    from graspbag.errors import ConfigError
     from graspbag.inference import Engine, Precision
-    from graspbag.pipeline import RunConfig, percentile_table
+    from graspbag.pipeline import Cancel, DamagedInput, RunConfig, check_output_path, percentile_table
     from graspbag.pipeline import run as run_pipeline
     from graspbag.ranking import RankingConfig, Score
+    from graspbag.recordings import files_read
 
+    if batch_size is not None and batch_size < 1:
+        raise click.BadParameter(f"must be at least 1, got {batch_size}", param_hint="--batch-size")
+    if start is not None and end is not None and start >= end:
+        raise click.BadParameter("--start must be before --end", param_hint="--start/--end")
+    if output is not None and str(output) in ("", "."):
+        raise click.BadParameter("the output path is empty", param_hint="-o/--output")
     if input_path is None:
         input_path = _fixture()
         click.echo(
@@ -165,29 +242,29 @@ def run(
         )
     if output is None:
         output = Path(input_path.name.removesuffix(".mcap").removesuffix(".bag") + ".graspbag.mcap")
-    roi_box = None
-    if roi:
-        try:
-            x0, y0, side = (int(v) for v in roi.split(","))
-        except ValueError as err:
-            raise click.BadParameter("expected X0,Y0,SIDE, three integers", param_hint="--roi") from err
-        roi_box = (x0, y0, side)
-    config = RunConfig(
-        input=input_path,
-        output=output,
-        checkpoint=models,
-        topics=topics,
-        batch_size=batch_size,
-        device=device,
-        precision=None if precision == "auto" else Precision(precision),
-        roi=roi_box,
-        copy_input=copy_input,
-        start_ns=None if start is None else int(start * 1e9),
-        end_ns=None if end is None else int(end * 1e9),
-        force=force,
-        engine=Engine(engine),
-        ranking=RankingConfig(score=Score(score)),
-    )
+    try:
+        config = RunConfig(
+            input=input_path,
+            output=output,
+            checkpoint=models,
+            topics=topics,
+            batch_size=batch_size,
+            device=device,
+            precision=None if precision == "auto" else Precision(precision),
+            roi=roi,
+            copy_input=copy_input,
+            start_ns=start,
+            end_ns=end,
+            force=force,
+            engine=Engine(engine),
+            ranking=RankingConfig(score=Score(score)),
+        )
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
+    reads = files_read(input_path)
+    for extra, what in ((summary_json, "summary"), (layout, "layout")):
+        if extra is not None:
+            check_output_path(extra, True, [*reads, output], what)
     state: dict[str, Any] = {}
 
     def progress(done: int, total: int | None) -> None:
@@ -206,27 +283,51 @@ def run(
             bar.update(done - int(state["done"]))
             state["done"] = done
 
-    code = 0
+    cancel = Cancel()
     try:
-        summary = run_pipeline(config, progress)
-    except KeyboardInterrupt:
-        click.echo(f"\ninterrupted: {output} is valid and marked incomplete", err=True)
-        sys.exit(4)
+        with _Signals(cancel):
+            summary = run_pipeline(config, progress, cancel)
+    except DamagedInput as err:
+        click.echo(f"graspbag: input damaged: {err}", err=True)
+        sys.exit(3)
     finally:
         if state.get("bar") is not None:
             state["bar"].__exit__(None, None, None)
+    if summary_json:
+        summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n", encoding="utf-8")
+    if summary.status == "aborted":
+        click.echo(f"{cancel.reason or 'aborted'}: no output was written", err=True)
+        sys.exit(summary.exit_code)
     click.echo(
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision})"
     )
     for line in percentile_table(summary):
         click.echo("  " + line)
+    for line in summary.warnings:
+        click.echo(f"warning: {line}", err=True)
     for line in summary.errors[:5]:
         click.echo(f"frame error: {line}", err=True)
+    for loss in summary.damage[:10]:
+        click.echo(f"input damaged: skipped {_describe_loss(loss)}", err=True)
     if summary.stopped:
         click.echo(f"input damaged: {summary.stopped}", err=True)
-    if summary_json:
-        summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n", encoding="utf-8")
-    if summary.frames_failed or summary.stopped:
-        code = 3
-    sys.exit(code)
+    if layout is not None:
+        from graspbag.layout import write_layout
+
+        write_layout(Path(summary.output), layout)
+        click.echo(f"wrote {layout}: a Foxglove layout for {summary.output}")
+    if summary.status == "interrupted":
+        click.echo(
+            f"{cancel.reason or 'interrupted'}: {summary.output} is valid and marked incomplete", err=True
+        )
+    sys.exit(summary.exit_code)
+
+
+def _describe_loss(loss: dict[str, Any]) -> str:
+    a, b = loss["bytes"]
+    when = (
+        f", log time {loss['log_time_ns'][0]}..{loss['log_time_ns'][1]} ns" if loss.get("log_time_ns") else ""
+    )
+    count = f", {loss['messages']} messages" if loss.get("messages") is not None else ""
+    return f"bytes {a}..{b}{when}{count}: {loss['reason']}"

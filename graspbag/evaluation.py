@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from graspbag.beliefmaps import BeliefMapConfig, render_map_grasp
 from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
-from graspbag.grasp import Grasp
+from graspbag.grasp import Grasp, corner_records
 from graspbag.inference import Predictor, Prepared, prepare
 from graspbag.metric import MetricConfig, is_correct
 from graspbag.ranking import Hypothesis, NoGrasp, RankingConfig, RankingResult, Score, rank_maps
@@ -330,6 +330,7 @@ def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: boo
         img_ch = mcap.protobuf_channel("/evaluate/image", CompressedImage)
         ann_ch = mcap.protobuf_channel("/evaluate/annotations", ImageAnnotations)
         res_ch = mcap.json_channel("/evaluate/results", "eval_result")
+        mcap.metadata("graspbag.overlays", {"/evaluate/annotations": "/evaluate/image"})
         for i, r in enumerate(results):
             t = 1_300_000_000 * 10**9 + i * 100_000_000
             mcap.write_proto(img_ch, t, compressed_image(r.sample.read_png(), "png", t, "camera"))
@@ -355,27 +356,25 @@ def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: boo
 
 
 def hypothesis_record(h: Hypothesis, correct: bool | None = None) -> dict[str, Any]:
-    """A hypothesis as plain JSON values (``schemas/hypotheses.json`` items)."""
+    """A hypothesis as plain JSON values (``schemas/hypotheses.json`` items); what does not exist is
+    left out, never null (Foxglove's viewer reads no nullable types)."""
+    rec: dict[str, Any] = {"index": h.index, "rank": h.rank, "valid": h.valid, "peak": h.peak}
+    if not h.valid:
+        rec["reason"] = h.reason.label
+    if math.isfinite(h.nll):
+        rec["nll"] = h.nll
+    if math.isfinite(h.template):
+        rec["template"] = h.template
     g = h.grasp
-    rec: dict[str, Any] = {
-        "index": h.index,
-        "rank": h.rank,
-        "valid": h.valid,
-        "reason": h.reason.label if not h.valid else None,
-        "nll": h.nll if math.isfinite(h.nll) else None,
-        "peak": h.peak,
-        "template": h.template if math.isfinite(h.template) else None,
-        "grasp": None
-        if g is None
-        else {
+    if g is not None:
+        rec["grasp"] = {
             "x_px": g.x_px,
             "y_px": g.y_px,
             "theta_rad": g.theta_rad,
             "h_px": g.h_px,
             "w_px": g.w_px,
-            "corners": np.round(g.corners(), 3).tolist(),
-        },
-    }
+            "corners": corner_records(g.corners()),
+        }
     if correct is not None:
         rec["correct"] = correct
     return rec

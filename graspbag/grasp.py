@@ -122,3 +122,17 @@ class Grasp:
         d = self.opening_direction * (self.w_px / 2)
         n = self.plate_direction * (self.h_px / 2)
         return np.stack([c - d - n, c + d - n, c + d + n, c - d + n])
+
+
+def corner_records(corners: ArrayLike, decimals: int | None = 3) -> list[dict[str, float]]:
+    """Polygon corners as JSON objects ``{"x", "y"}`` (arrays of arrays are not in the JSON Schema
+    subset Foxglove's viewer reads), rounded to ``decimals`` (None: exact)."""
+    pts = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    if decimals is not None:
+        pts = np.round(pts, decimals)
+    return [{"x": float(x), "y": float(y)} for x, y in pts]
+
+
+def corners_from_records(records: list[dict[str, float]]) -> NDArray[np.float64]:
+    """The inverse of :func:`corner_records`: ``(N, 2)`` float64."""
+    return np.array([[r["x"], r["y"]] for r in records], dtype=np.float64).reshape(-1, 2)

@@ -12,6 +12,7 @@ back to the log time when the stamp is zero.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -21,9 +22,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graspbag.errors import GraspbagError
-from graspbag.recordings import RawMessage, b64_or_bytes
+from graspbag.recordings import RawMessage, b64_or_bytes, short
 
-MAX_PIXELS = 64_000_000  #: larger images are refused before any allocation
+MAX_PIXELS = 64_000_000  #: larger images are refused before any allocation (or decoding)
+MAX_SIDE_PX = 65_500  #: longer sides are refused: the heatmap is a JPEG, whose sides end at 65535
+MAX_STAMP_NS = 2**63 - 1  #: MCAP log times and protobuf timestamps end here (year 2262)
 
 
 class FrameError(GraspbagError):
@@ -65,7 +68,13 @@ class ImageFields:
 
 def _stamp(sec: Any, nsec: Any) -> int:
     s, n = int(sec or 0), int(nsec or 0)
-    return s * 1_000_000_000 + n  # also normalises nanosec >= 1e9
+    stamp = s * 1_000_000_000 + n  # also normalises nanosec >= 1e9
+    if not 0 <= stamp <= MAX_STAMP_NS:
+        raise FrameError(
+            f"timestamp sec={short(str(sec), 40)} nsec={short(str(nsec), 40)} is outside 0 .. 2**63 ns "
+            "(1970 .. 2262)"
+        )
+    return stamp
 
 
 def _ros_stamp(header: Any) -> int:
@@ -197,9 +206,10 @@ def decode_pixels(f: ImageFields) -> NDArray[np.uint8]:
     """Raw pixels → RGB uint8, with step and endianness; every mismatch is a :class:`FrameError`."""
     fmt = PIXEL_FORMATS.get(f.encoding.lower() if f.encoding.lower() in PIXEL_FORMATS else f.encoding)
     if fmt is None:
-        raise FrameError(f"unsupported pixel encoding {f.encoding!r}; supported: {', '.join(PIXEL_FORMATS)}")
-    if f.width <= 0 or f.height <= 0 or f.width * f.height > MAX_PIXELS:
-        raise FrameError(f"absurd image size {f.width}x{f.height} (limit {MAX_PIXELS} pixels)")
+        raise FrameError(
+            f"unsupported pixel encoding {short(repr(f.encoding), 60)}; supported: {', '.join(PIXEL_FORMATS)}"
+        )
+    check_size(f.width, f.height)
     itemsize = np.dtype(fmt.dtype).itemsize
     row = f.width * fmt.channels * itemsize
     step = f.step or row
@@ -221,15 +231,76 @@ def decode_pixels(f: ImageFields) -> NDArray[np.uint8]:
     return fmt.to_rgb(pixels)
 
 
+def check_size(width: int, height: int, what: str = "image") -> None:
+    """Refuse sizes no camera makes before anything is allocated: the pixel and side limits."""
+    if width <= 0 or height <= 0:
+        raise FrameError(f"{what} size {width}x{height} has no pixels")
+    if width * height > MAX_PIXELS:
+        raise FrameError(f"{what} size {width}x{height} is over the limit of {MAX_PIXELS} pixels")
+    if max(width, height) > MAX_SIDE_PX:
+        raise FrameError(f"{what} size {width}x{height}: a side is over the limit of {MAX_SIDE_PX} pixels")
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    """Width and height from the JPEG's frame header (SOF), walking the marker segments; also checks
+    that the entropy-coded data is followed by an end-of-image marker (a truncated JPEG has none)."""
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            raise FrameError(f"corrupt JPEG: no marker at byte {pos}")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # standalone markers
+            pos += 2
+            continue
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if marker in _JPEG_SOF:
+            if pos + 9 > len(data):
+                break
+            height, width = struct.unpack_from(">HH", data, pos + 5)
+            if data.rfind(b"\xff\xd9", pos) < 0:
+                raise FrameError(f"truncated JPEG ({len(data)} bytes): no end-of-image marker")
+            return width, height
+        if marker in (0xDA, 0xD9):
+            break
+        pos += 2 + length
+    raise FrameError(f"corrupt JPEG ({len(data)} bytes): no frame header before the image data")
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise FrameError(f"corrupt PNG ({len(data)} bytes): no IHDR chunk")
+    width, height = struct.unpack_from(">II", data, 16)
+    if data.rfind(b"IEND") < 0:
+        raise FrameError(f"truncated PNG ({len(data)} bytes): no IEND chunk")
+    return width, height
+
+
 def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
+    """JPEG or PNG → RGB; the declared size is checked against the limits before decoding, and a
+    decoded size that differs from the declared one is corrupt data."""
     head = f.data[:8]
-    if not (head.startswith(b"\xff\xd8\xff") or head.startswith(b"\x89PNG\r\n\x1a\n")):
+    if head.startswith(b"\xff\xd8\xff"):
+        kind, (width, height) = "JPEG", _jpeg_size(f.data)
+    elif head.startswith(b"\x89PNG\r\n\x1a\n"):
+        kind, (width, height) = "PNG", _png_size(f.data)
+    else:
         raise FrameError(
-            f"compressed image is neither JPEG nor PNG (format {f.encoding!r}, starts with {head!r})"
+            f"compressed image is neither JPEG nor PNG (format {short(repr(f.encoding), 60)}, starts with {head!r})"
         )
+    check_size(width, height, f"declared {kind}")
     bgr = cv2.imdecode(np.frombuffer(f.data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise FrameError(f"corrupt {'JPEG' if head[0] == 0xFF else 'PNG'} data ({len(f.data)} bytes)")
+        raise FrameError(f"corrupt {kind} data ({len(f.data)} bytes)")
+    if bgr.shape[:2] != (height, width):
+        raise FrameError(
+            f"corrupt {kind}: declares {width}x{height}, decodes to {bgr.shape[1]}x{bgr.shape[0]}"
+        )
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
@@ -237,12 +308,14 @@ def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
     adapter = MESSAGE_TYPES.get(message.channel.msgtype)
     if adapter is None:
         raise FrameError(
-            f"unsupported message type {message.channel.msgtype!r}; supported: {', '.join(MESSAGE_TYPES)}"
+            f"unsupported message type {short(repr(message.channel.msgtype), 80)}; supported: {', '.join(MESSAGE_TYPES)}"
         )
     try:
         return adapter(decoded)
-    except (AttributeError, TypeError, ValueError) as err:
-        raise FrameError(f"malformed {message.channel.msgtype} message: {err}") from err
+    except (AttributeError, TypeError, ValueError, OverflowError) as err:
+        raise FrameError(
+            f"malformed {short(message.channel.msgtype, 80)} message: {short(str(err))}"
+        ) from err
 
 
 def to_frame(message: RawMessage, decoded: Any) -> Frame:

@@ -44,38 +44,35 @@ class McapOutput:
         self._stream: IO[bytes] = os.fdopen(fd, "wb")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"graspbag {__version__}")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[tuple[str, str, int], int] = {}
         self._closed = False
 
     def protobuf_channel(self, topic: str, message_type: Any) -> int:
-        name = message_type.DESCRIPTOR.full_name
-        if name not in self._schemas:
-            self._schemas[name] = self._writer.register_schema(
-                name, "protobuf", protobuf_schema(message_type)
-            )
-        return self._channel(topic, "protobuf", self._schemas[name])
+        return self.raw_channel(
+            topic, "protobuf", message_type.DESCRIPTOR.full_name, "protobuf", protobuf_schema(message_type)
+        )
 
     def json_channel(self, topic: str, schema: str) -> int:
-        key = f"json:{schema}"
-        if key not in self._schemas:
-            title = f"graspbag.{''.join(p.title() for p in schema.split('_'))}"
-            self._schemas[key] = self._writer.register_schema(title, "jsonschema", json_schema_bytes(schema))
-        return self._channel(topic, "json", self._schemas[key])
+        title = f"graspbag.{''.join(p.title() for p in schema.split('_'))}"
+        return self.raw_channel(topic, "json", title, "jsonschema", json_schema_bytes(schema))
 
     def raw_channel(
         self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
     ) -> int:
-        """A channel that takes messages copied byte for byte from an input recording."""
-        key = f"raw:{schema_encoding}:{schema_name}:{hash(schema_data)}"
-        if key not in self._schemas:
-            self._schemas[key] = self._writer.register_schema(schema_name, schema_encoding, schema_data)
-        return self._channel(topic, encoding, self._schemas[key])
-
-    def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
-        if topic not in self._channels:
-            self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
-        return self._channels[topic]
+        """The channel for (topic, schema, encoding): channels are never keyed by topic alone, so two
+        input channels on one topic stay two channels, each with its own schema."""
+        key = (schema_name, schema_encoding, schema_data)
+        schema_id = self._schemas.get(key)
+        if schema_id is None:
+            schema_id = self._schemas[key] = self._writer.register_schema(
+                schema_name, schema_encoding, schema_data
+            )
+        channel_key = (topic, encoding, schema_id)
+        channel = self._channels.get(channel_key)
+        if channel is None:
+            channel = self._channels[channel_key] = self._writer.register_channel(topic, encoding, schema_id)
+        return channel
 
     def write(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
         self._writer.add_message(

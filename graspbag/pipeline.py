@@ -1,44 +1,47 @@
 """``graspbag run``: a recording in, batched multi-hypothesis inference, an annotated MCAP out.
 
 Three stages overlap: a reader thread deserialises, decodes and crops frames; the calling thread runs
-the network batch by batch; a writer thread ranks each batch (GMM fits, on the model's device) and builds
-and writes the Foxglove messages while the network works on the next batch.
-Every input frame is accounted for: ``frames_in = frames_ok + frames_failed``. A per-frame failure
-becomes a record on ``/graspbag/errors`` and the run goes on. The output is written under a temporary
-name and renamed when finished; an interrupted run (Ctrl-C) still finishes a valid file, marked
-incomplete in its metadata and summary.
+the network batch by batch; a writer thread ranks each batch (GMM fits, on the model's device) and
+builds the output messages through the sinks (:mod:`graspbag.sinks`, one per output topic) while the
+network works on the next batch.
 
-Output topics, per input image topic ``T`` (part of graspbag's interface):
+What a run promises:
 
-- ``T``: the input image messages, copied byte for byte (``--copy-input``, the default);
-- ``/graspbag{T}/annotations``: ``foxglove.ImageAnnotations``: the top-ranked rectangle (thick), the other
-  valid hypotheses (thin), plate centres and score labels, stamped with the image's own timestamp;
-- ``/graspbag{T}/heatmap``: ``foxglove.CompressedImage``: the belief maps coloured and blended over the
-  image, at the image's size, same timestamp and frame id;
-- ``/graspbag{T}/hypotheses``: ``graspbag.Hypotheses`` JSON: all M hypotheses with rank, score, validity,
-  reason and rectangle in image pixels;
-- ``/graspbag/latency``: ``graspbag.Latency`` JSON per frame; ``/graspbag/errors``: ``graspbag.FrameError``.
+- every input frame is accounted for: ``frames_in = frames_ok + frames_failed``; a per-frame failure
+  (corrupt image, unknown encoding, size mismatch, a message that cannot be built) becomes a record on
+  ``/graspbag/errors`` and the run goes on;
+- damaged input loses only what is damaged: the container skips what it cannot read, and every loss
+  (and where reading stopped) is in the summary, the metadata and :attr:`RunSummary.damage`;
+- memory is bounded: frames in flight between the stages are counted in bytes against
+  ``max_inflight_bytes`` (a frame is released once written), so it stays flat in the frame count;
+- the output is written under a temporary name and renamed when finished; a cancelled run (the
+  :class:`Cancel` token: Ctrl-C or SIGTERM in the CLI) still finishes a valid file marked incomplete; an
+  aborted run (a second signal) or a failed one leaves no file;
+- the output is never one of the files the run reads.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import queue
+import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from graspbag import __version__
-from graspbag.errors import RecordingError
-from graspbag.images import Frame, FrameError, is_image_type, to_frame
+from graspbag.errors import ConfigError, OutputError, RecordingError, refuse_to_overwrite
+from graspbag.images import FrameError, is_image_type, to_frame
 from graspbag.inference import (
     Engine,
     Precision,
@@ -47,12 +50,63 @@ from graspbag.inference import (
     default_precision,
     resolve_device,
 )
-from graspbag.ranking import Hypothesis, RankingConfig
-from graspbag.recordings import RawMessage, Recording, open_recording
+from graspbag.ranking import RankingConfig
+from graspbag.recordings import Recording, files_read, open_recording, short
+from graspbag.sinks import (
+    STAGES,
+    AnnotationsSink,
+    Built,
+    ErrorsSink,
+    FrameResult,
+    HeatmapSink,
+    HypothesesSink,
+    InputCopySink,
+    LatencySink,
+    OutputNames,
+    Sink,
+)
 from graspbag.transforms import Affine
 
-STAGES = ("decode", "preprocess", "inference", "ranking", "write")
 REFERENCE_HEIGHT_PX = 480  #: the crop is given for 480-row images (Cornell) and scales with the image
+MAX_INFLIGHT_BYTES = 512 * 2**20  #: default bound on the frames held between the stages
+
+
+class Status(StrEnum):
+    """How a run ended; each has its exit code (:attr:`RunSummary.exit_code`)."""
+
+    OK = "ok"  #: every frame processed, the input read to its end
+    DAMAGED = "damaged"  #: finished, but some frames failed or the input was damaged
+    INTERRUPTED = "interrupted"  #: cancelled: the output is valid and marked incomplete
+    ABORTED = "aborted"  #: cancelled twice (or before the output existed): no output file
+
+
+EXIT_CODES = {Status.OK: 0, Status.DAMAGED: 3, Status.INTERRUPTED: 4, Status.ABORTED: 4}
+
+
+class Cancel:
+    """A cancel token: :meth:`cancel` asks the run to stop and finish its output; :meth:`abort` asks
+    it to stop at once and leave no output. Safe to call from a signal handler or any thread."""
+
+    def __init__(self) -> None:
+        self._cancel = threading.Event()
+        self._abort = threading.Event()
+        self.reason = ""
+
+    def cancel(self, reason: str = "interrupted") -> None:
+        self.reason = self.reason or reason
+        self._cancel.set()
+
+    def abort(self, reason: str = "aborted") -> None:
+        self.cancel(reason)
+        self._abort.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    @property
+    def aborted(self) -> bool:
+        return self._abort.is_set()
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,6 +125,24 @@ class RunConfig:
     force: bool = False
     engine: Engine = Engine.FUSED  #: how the forward pass runs (see :class:`~graspbag.inference.Engine`)
     ranking: RankingConfig = field(default_factory=RankingConfig)
+    max_inflight_bytes: int = MAX_INFLIGHT_BYTES
+
+    def __post_init__(self) -> None:
+        if str(self.output) in ("", "."):
+            raise ConfigError("the output path is empty; name an output file with -o")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.roi is not None:
+            x0, y0, side = self.roi
+            if side < 2 or x0 < 0 or y0 < 0:
+                raise ConfigError(f"--roi {x0},{y0},{side}: X0 and Y0 must be >= 0 and SIDE >= 2 pixels")
+        for name, value in (("--start", self.start_ns), ("--end", self.end_ns)):
+            if value is not None and not 0 <= value < 2**63:
+                raise ConfigError(f"{name} is outside the range of recording times (0 .. 2**63 ns)")
+        if self.start_ns is not None and self.end_ns is not None and self.start_ns >= self.end_ns:
+            raise ConfigError(f"--start ({self.start_ns} ns) must be before --end ({self.end_ns} ns)")
+        if self.max_inflight_bytes < 1:
+            raise ConfigError("the in-flight byte budget must be positive")
 
 
 @dataclass(slots=True)
@@ -79,31 +151,25 @@ class RunSummary:
     frames_ok: int = 0
     frames_failed: int = 0
     complete: bool = False
+    status: str = Status.OK.value
     wall_s: float = 0.0
     fps: float = 0.0
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     per_topic: dict[str, dict[str, int]] = field(default_factory=dict)
     errors: list[str] = field(default_factory=list)  #: the first few, one line each
     stopped: str | None = None  #: where a damaged input stopped being readable
-    output: str = ""
+    damage: list[dict[str, Any]] = field(default_factory=list)  #: stretches of the input skipped as damaged
+    output: str = ""  #: the file written; empty when none was (aborted, or cancelled before it existed)
     device: str = ""
     precision: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[Status(self.status)]
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__slots__}
-
-
-@dataclass(slots=True)
-class _Work:
-    message: RawMessage
-    frame: Frame | None = None
-    pixels: NDArray[np.uint8] | None = None
-    to_map: Affine | None = None
-    error: str | None = None
-    times: dict[str, float] = field(default_factory=dict)
-    hypotheses: list[Hypothesis] = field(default_factory=list)
-    maps: NDArray[np.float32] | None = None
-    batch: int = 0
 
 
 def crop_for(
@@ -113,18 +179,23 @@ def crop_for(
     if roi is not None:
         x0, y0, side = roi
         return Affine.crop_resize(x0, y0, side, input_px)
-    side = min(round(crop_px * height / REFERENCE_HEIGHT_PX), width, height)
+    side = max(1, min(round(crop_px * height / REFERENCE_HEIGHT_PX), width, height))
     return Affine.crop_resize((width - side) / 2, (height - side) / 2, side, input_px)
 
 
 def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     stats = rec.topics()
-    images = [s.channel.topic for s in stats if is_image_type(s.channel.msgtype)]
-    listing = ", ".join(f"{s.channel.topic} ({s.channel.msgtype})" for s in stats) or "none"
+    images = sorted({s.channel.topic for s in stats if is_image_type(s.channel.msgtype)})
+    listing = ", ".join(f"{s.channel.topic} ({short(s.channel.msgtype, 80)})" for s in stats[:50]) or "none"
     if not wanted:
         # graspbag's own heatmaps are images too, but inputs only when asked for by name.
         inputs = [t for t in images if not t.startswith("/graspbag/")]
         if not inputs:
+            if rec.damaged:
+                raise DamagedInput(
+                    f"{rec.path}: no image message could be read: the input is damaged: "
+                    + "; ".join(rec.damage_report()[:3])
+                )
             raise RecordingError(
                 f"{rec.path}: no image topic; topics here: {listing}. Supported image types: "
                 "sensor_msgs Image/CompressedImage, foxglove RawImage/CompressedImage"
@@ -133,181 +204,272 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     missing = [t for t in wanted if t not in images]
     if missing:
         raise RecordingError(
-            f"{rec.path}: --topic {missing[0]} is not an image topic of this recording; "
+            f"{rec.path}: --topic {short(missing[0], 200)} is not an image topic of this recording; "
             f"image topics: {', '.join(images) or 'none'}; all topics: {listing}"
         )
-    return list(wanted)
+    return list(dict.fromkeys(wanted))
 
 
-def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine) -> bytes:
-    """The valid hypotheses' maps (max), coloured, warped to the image and blended over it, as JPEG."""
-    valid = [h.index for h in hyps if h.valid] or [h.index for h in hyps]
-    m = np.clip(maps[valid].max(axis=0), 0, None)
-    m = m / max(float(m.max()), 1e-6)
-    coloured = cv2.applyColorMap((m * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    size = (frame.width_px, frame.height_px)
-    back = to_map.inverse().matrix
-    warped = cv2.warpAffine(coloured, back, size, flags=cv2.INTER_LINEAR)
-    # The blend weight is made at map size and warped like the colours: a 25 % tint, 85 % on a blob.
-    alpha = cv2.warpAffine(
-        (0.25 + 0.6 * m).astype(np.float32),
-        back,
-        size,
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0.25,
-    )
-    blend = cv2.blendLinear(warped, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), alpha, 1 - alpha)
-    ok, data = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, 85])
-    return data.tobytes() if ok else b""
+class DamagedInput(RecordingError):
+    """The input is so damaged that nothing could be processed (exit code 3, no output)."""
+
+
+# --- paths checked before anything is loaded ------------------------------------------------------------
+
+
+def check_output_path(output: Path, force: bool, reads: list[Path], what: str = "output") -> None:
+    """Refuse an output that is (or would replace) a file the run reads, that exists without
+    ``force``, or whose directory cannot take a new file — before the model is loaded."""
+    target = Path(os.path.abspath(output))
+    for src in reads:
+        with contextlib.suppress(OSError):
+            if target == Path(os.path.abspath(src)) or (target.exists() and os.path.samefile(target, src)):
+                raise OutputError(f"{output}: is {src}, which this run reads; name another {what} file")
+            if target.resolve() == src.resolve():
+                raise OutputError(
+                    f"{output}: resolves to {src}, which this run reads; name another {what} file"
+                )
+    if target.is_dir():
+        raise OutputError(f"{output}: is a directory; name an {what} file")
+    refuse_to_overwrite(output, force)
+    parent = target.parent
+    if parent.exists() and not parent.is_dir():
+        raise OutputError(f"{output}: {parent} is not a directory")
+    if len(target.name.encode()) > 240:
+        raise OutputError(
+            f"{output}: the file name is {len(target.name.encode())} bytes; names must be under 240"
+        )
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name[:100]}.", suffix=".probe", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise OutputError(f"{output}: cannot write in {parent}: {err.strerror or err}") from err
+
+
+# --- the stages ------------------------------------------------------------------------------------------
+
+
+class _ByteBudget:
+    """Bytes of frames in flight between the stages; the reader waits when they are over budget (one
+    frame larger than the budget is let through alone)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self.used, self.waiting = limit, 0, False
+        self._cond = threading.Condition()
+
+    def acquire(self, n: int, cancel: Cancel) -> bool:
+        with self._cond:
+            while self.used > 0 and self.used + n > self.limit:
+                if cancel.cancelled:
+                    return False
+                self.waiting = True
+                self._cond.wait(0.1)
+            self.waiting = False
+            self.used += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._cond:
+            self.used -= n
+            self._cond.notify_all()
+
+
+@dataclass(slots=True)
+class _Batch:
+    results: list[FrameResult]
+    maps: torch.Tensor  #: (B, M, m, m) on the model's device
+
+
+@dataclass(slots=True)
+class _Accounts:
+    """What a run keeps of its frames once they are written: counts, stage times, the first errors."""
+
+    frames_in: int = 0
+    frames_ok: int = 0
+    per_topic: dict[str, dict[str, int]] = field(default_factory=dict)
+    times: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
+    errors: list[str] = field(default_factory=list)
+
+    def add(self, r: FrameResult) -> None:
+        self.frames_in += 1
+        ok = r.frame is not None
+        self.frames_ok += ok
+        t = self.per_topic.setdefault(
+            r.message.channel.topic, {"frames_in": 0, "frames_ok": 0, "frames_failed": 0}
+        )
+        t["frames_in"] += 1
+        t["frames_ok" if ok else "frames_failed"] += 1
+        if ok:
+            for stage in STAGES:
+                if stage in r.times:
+                    self.times[stage].append(r.times[stage])
+        elif len(self.errors) < 20 and r.error:
+            self.errors.append(r.error)
 
 
 class _Writer(threading.Thread):
-    """Owns the output file: every write goes through this thread."""
+    """Owns the output file: ranks each batch, builds every sink's messages, writes them."""
 
-    def __init__(self, mcap: Any, copy_input: bool, predictor: Predictor) -> None:
+    def __init__(
+        self,
+        mcap: Any,
+        names: OutputNames,
+        copy_input: bool,
+        predictor: Predictor,
+        budget: _ByteBudget,
+        cancel: Cancel,
+    ) -> None:
         super().__init__(daemon=True, name="graspbag-writer")
-        self.mcap, self.copy_input, self.predictor = mcap, copy_input, predictor
-        self.inbox: queue.Queue[_Work | _Batch | None] = queue.Queue(maxsize=64)
-        self.done: list[_Work] = []
+        self.mcap, self.predictor, self.budget, self.cancel = mcap, predictor, budget, cancel
+        self.inbox: queue.Queue[FrameResult | _Batch | None] = queue.Queue(maxsize=64)
+        self.accounts = _Accounts()
+        self.done = 0
         self.failure: BaseException | None = None
-        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-        from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+        self.copy = InputCopySink(mcap, names) if copy_input else None
+        self.frame_sinks: list[Sink] = [
+            AnnotationsSink(mcap, names),
+            HeatmapSink(mcap, names),
+            HypothesesSink(mcap, names),
+        ]
+        self.errors, self.latency = ErrorsSink(mcap), LatencySink(mcap)
 
-        self._ann_type, self._img_type = ImageAnnotations, CompressedImage
-        self._latency = mcap.json_channel("/graspbag/latency", "latency")
-        self._errors = mcap.json_channel("/graspbag/errors", "frame_error")
-
-    def send(self, item: _Work | _Batch | None) -> None:
+    def send(self, item: FrameResult | _Batch | None) -> None:
         """Queue work; if this thread died, raise its error instead of blocking forever."""
         while True:
             if self.failure is not None:
                 raise self.failure
+            if self.cancel.aborted and item is not None:
+                return
             try:
-                self.inbox.put(item, timeout=0.5)
+                self.inbox.put(item, timeout=0.2)
                 return
             except queue.Full:
                 continue
 
     def run(self) -> None:
-        # One intra-op thread here (the setting is per thread): the network keeps the others, and the
-        # fits run beside it instead of fighting it for every core.
-        torch.set_num_threads(1)
         try:
             while (item := self.inbox.get()) is not None:
+                if self.cancel.aborted:
+                    continue  # drain without writing: the output is going to be removed
+                results = item.results if isinstance(item, _Batch) else [item]
                 if isinstance(item, _Batch):
-                    _rank(self.predictor, item)
-                    works = item.works
-                else:
-                    works = [item]
-                for work in works:
-                    t0 = time.perf_counter()
-                    self._write(work)
-                    work.times["write"] = (time.perf_counter() - t0) * 1e3
-                    if work.frame is not None:
-                        self.mcap.write_json(
-                            self._latency, work.message.log_time_ns, self._latency_record(work)
-                        )
-                    self.done.append(work)
-        except BaseException as err:  # reported by the caller after join()
+                    self._rank(item)
+                for r in results:
+                    self._write(r)
+        except BaseException as err:  # an I/O error of the output itself: reported by the caller
             self.failure = err
 
-    def _latency_record(self, w: _Work) -> dict[str, Any]:
-        rec: dict[str, Any] = {f"{s}_ms": round(w.times.get(s, 0.0), 4) for s in STAGES}
-        rec.update(
-            stamp_ns=w.frame.stamp_ns if w.frame else 0,
-            source_topic=w.message.channel.topic,
-            batch_size=w.batch,
-            total_ms=round(sum(w.times.get(s, 0.0) for s in STAGES), 4),
-        )
-        return rec
-
-    def _write(self, w: _Work) -> None:
-        from graspbag.annotate import CYAN, YELLOW, compressed_image, line_loop, points, text
-        from graspbag.evaluation import hypothesis_record
-
-        ch = w.message.channel
-        t = w.message.log_time_ns
-        if self.copy_input:
-            raw = self.mcap.raw_channel(ch.topic, ch.encoding, ch.msgtype, ch.schema_encoding, ch.schema_data)
-            self.mcap.write(raw, t, w.message.data)
-        if w.frame is None:
-            self.mcap.write_json(
-                self._errors,
-                t,
-                {
-                    "source_topic": ch.topic,
-                    "log_time_ns": t,
-                    "msgtype": ch.msgtype,
-                    "error": w.error or "unknown",
-                },
-            )
+    def _rank(self, batch: _Batch) -> None:
+        # One intra-op thread here (the setting is per thread): the network keeps the others.
+        torch.set_num_threads(1)
+        t0 = time.perf_counter()
+        try:
+            result = self.predictor.rank(batch.maps)
+            maps_np = batch.maps.cpu().numpy()
+        except Exception as err:  # a ranking failure loses this batch's frames, not the run
+            for r in batch.results:
+                self._fail(r, f"ranking failed: {type(err).__name__}: {short(str(err))}")
             return
-        f = w.frame
-        prefix = f"/graspbag{ch.topic if ch.topic.startswith('/') else '/' + ch.topic}"
-        ann, pts, texts = [], [], []
-        for k, h in enumerate(w.hypotheses):
-            if h.grasp is None:
-                continue
-            top = k == 0
-            ann.append(line_loop(h.grasp.corners(), CYAN if top else YELLOW, f.stamp_ns, 3.0 if top else 1.0))
-            pts.append(
-                points(
-                    [tuple(c) for c in h.grasp.plate_centres()],
-                    CYAN if top else YELLOW,
-                    f.stamp_ns,
-                    6.0 if top else 3.0,
-                )
-            )
-            x, y = h.grasp.corners().min(axis=0)
-            texts.append(
-                text(
-                    float(x),
-                    float(y) - 14,
-                    f"#{h.rank} h{h.index} misfit {h.template:.2f}",
-                    f.stamp_ns,
-                    size=11.0 if top else 9.0,
-                )
-            )
-        n_valid = sum(h.valid for h in w.hypotheses)
-        status = f"graspbag: {n_valid}/{len(w.hypotheses)} hypotheses valid"
-        if not n_valid and w.hypotheses:
-            status += f" (no grasp: {w.hypotheses[0].reason.label})"
-        texts.append(text(4.0, 4.0, status, f.stamp_ns, size=10.0))
-        msg = self._ann_type(points=ann + pts, texts=texts)
-        self.mcap.write_proto(self.mcap.protobuf_channel(f"{prefix}/annotations", self._ann_type), t, msg)
-        if w.maps is not None and w.to_map is not None:
-            heat = compressed_image(
-                heatmap_image(f, w.maps, w.hypotheses, w.to_map), "jpeg", f.stamp_ns, f.frame_id
-            )
-            self.mcap.write_proto(self.mcap.protobuf_channel(f"{prefix}/heatmap", self._img_type), t, heat)
-        valid_top = w.hypotheses[0].index if w.hypotheses and w.hypotheses[0].valid else None
-        self.mcap.write_json(
-            self.mcap.json_channel(f"{prefix}/hypotheses", "hypotheses"),
-            t,
-            {
-                "stamp_ns": f.stamp_ns,
-                "source_topic": ch.topic,
-                "frame_id": f.frame_id,
-                "top": valid_top,
-                "hypotheses": [hypothesis_record(h) for h in w.hypotheses],
-            },
+        per_frame = (time.perf_counter() - t0) * 1e3 / len(batch.results)
+        for b, r in enumerate(batch.results):
+            assert r.to_map is not None
+            r.hypotheses = result.hypotheses(b, r.to_map.inverse())
+            r.maps = maps_np[b]
+            r.times["ranking"] = per_frame
+
+    def _fail(self, r: FrameResult, why: str) -> None:
+        if r.frame is not None:
+            ch = r.message.channel
+            r.error = f"{ch.topic} @ {r.message.log_time_ns} ns: {why}"
+            r.frame = None
+
+    def _write(self, r: FrameResult) -> None:
+        t0 = time.perf_counter()
+        built: Built = []
+        if r.frame is not None:
+            try:
+                built = [m for sink in self.frame_sinks for m in sink.build(r)]
+            except Exception as err:  # a frame whose messages cannot be built is an error record
+                built = []
+                self._fail(r, f"cannot build its output messages: {type(err).__name__}: {short(str(err))}")
+        if r.frame is None:
+            built = self.errors.build(r)
+        if self.copy is not None:
+            built = self.copy.build(r) + built
+        for channel, log_time, data in built:
+            self.mcap.write(channel, log_time, data)
+        r.times["write"] = (time.perf_counter() - t0) * 1e3
+        if r.frame is not None:
+            for channel, log_time, data in self.latency.build(r):
+                self.mcap.write(channel, log_time, data)
+        self.accounts.add(r)
+        self.done += 1
+        r.release()
+        self.budget.release(r.nbytes)
+
+
+def _prepare(
+    rec: Recording, r: FrameResult, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
+) -> None:
+    """Decode and crop one message (reader thread); a failure is recorded on the result."""
+    message = r.message
+    t0 = time.perf_counter()
+    try:
+        r.frame = to_frame(message, rec.deserialise(message))
+    except (FrameError, RecordingError) as err:
+        r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {short(str(err), 400)}"
+    except Exception as err:  # a decoder library choking on corrupt bytes
+        r.error = (
+            f"{message.channel.topic} @ {message.log_time_ns} ns: cannot deserialise "
+            f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
         )
+    t1 = time.perf_counter()
+    r.times["decode"] = (t1 - t0) * 1e3
+    if r.frame is None:
+        return
+    f = r.frame
+    to_input = crop_for(f.width_px, f.height_px, crop_px, input_px, roi)
+    warped = cv2.warpAffine(f.rgb, to_input.matrix, (input_px, input_px), flags=cv2.INTER_LINEAR)
+    r.pixels = np.ascontiguousarray(warped.transpose(2, 0, 1))
+    r.to_map = to_input.then(Affine.crop_resize(0, 0, input_px, input_px // 2))
+    r.times["preprocess"] = (time.perf_counter() - t1) * 1e3
 
 
-def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = None) -> RunSummary:
-    """Process one recording; see the module docstring. Raises only for unusable inputs or outputs."""
+def _infer(predictor: Predictor, batch: list[FrameResult]) -> _Batch:
+    """The network on one batch (calling thread); ranking follows in the writer thread, overlapped."""
+    t0 = time.perf_counter()
+    pixels = torch.from_numpy(np.stack([r.pixels for r in batch]))  # type: ignore[misc]
+    maps = predictor.maps(pixels)
+    if maps.is_cuda:
+        torch.cuda.synchronize()
+    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch)
+    for r in batch:
+        r.batch = len(batch)
+        r.times["inference"] = per_frame
+    return _Batch(batch, maps)
+
+
+# --- the run ---------------------------------------------------------------------------------------------
+
+
+def run(
+    config: RunConfig,
+    progress: Callable[[int, int | None], None] | None = None,
+    cancel: Cancel | None = None,
+) -> RunSummary:
+    """Process one recording; see the module docstring. Raises only for unusable inputs or outputs,
+    before an output exists; how the run ended is :attr:`RunSummary.status`."""
     from graspbag.checkpoint import load_checkpoint
     from graspbag.mcapwriter import McapOutput
     from graspbag.models import DEMO_LABEL, demo_checkpoint
 
+    cancel = cancel or Cancel()
+    ckpt_path = config.checkpoint or demo_checkpoint()
+    check_output_path(config.output, config.force, [*files_read(config.input), ckpt_path])
     device = resolve_device(config.device)
     batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
-    if batch_size < 1:
-        from graspbag.errors import ConfigError
-
-        raise ConfigError(f"--batch-size must be >= 1, got {batch_size}")
-    ckpt_path = config.checkpoint or demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
     sigma = float(
         ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
@@ -317,15 +479,22 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
     predictor = Predictor(ckpt.build(), device, precision, ranking, engine=config.engine)
     crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
     input_px = ckpt.config.input_px
-    summary = RunSummary(
-        output=str(config.output), device=str(device), precision=str(predictor.precision.value)
-    )
+    summary = RunSummary(device=str(device), precision=str(predictor.precision.value))
+    if cancel.cancelled:  # a signal while the model was loading: nothing was written
+        summary.status, summary.complete = Status.ABORTED.value, False
+        return summary
 
     with open_recording(config.input) as rec:
         topics = image_topics(rec, config.topics)
-        total = sum(s.count for s in rec.topics() if s.channel.topic in topics)
+        total = sum(
+            s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
+        )
+        if config.roi is not None:
+            summary.warnings += _roi_warnings(rec, topics, config.roi)
+        names = OutputNames(topics)
         mcap = McapOutput(config.output, force=config.force, keep_partial=True)
-        writer = _Writer(mcap, config.copy_input, predictor)
+        budget = _ByteBudget(config.max_inflight_bytes)
+        writer = _Writer(mcap, names, config.copy_input, predictor, budget, cancel)
         mcap.metadata(
             "graspbag.run",
             {
@@ -333,6 +502,8 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 "input": str(config.input),
                 "container": rec.container.value,
                 "topics": topics,
+                "outputs": names.prefixes,
+                "copies": {t: c for t, c in names.copies.items() if config.copy_input},
                 "checkpoint": str(ckpt_path),
                 "checkpoint_sha256": ckpt.sha256,
                 "model_config": ckpt.config.as_dict(),
@@ -352,142 +523,146 @@ def run(config: RunConfig, progress: Callable[[int, int | None], None] | None = 
                 "engine": predictor.engine.value,
             },
         )
+        mcap.metadata("graspbag.overlays", names.overlays())
         writer.start()
-        ready: queue.Queue[_Work | None] = queue.Queue(maxsize=4 * batch_size)
-        stop = threading.Event()
+        ready: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4 * batch_size)
+        reader_failure: list[str] = []
 
         def read() -> None:
             try:
                 for message in rec.messages(topics, config.start_ns, config.end_ns):
-                    if stop.is_set():
+                    if cancel.cancelled:
                         break
-                    work = _Work(message)
-                    t0 = time.perf_counter()
-                    try:
-                        work.frame = to_frame(message, rec.deserialise(message))
-                    except (FrameError, RecordingError) as err:
-                        work.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {err}"
-                    except Exception as err:  # a decoder library choking on corrupt bytes
-                        work.error = (
-                            f"{message.channel.topic} @ {message.log_time_ns} ns: cannot deserialise "
-                            f"{message.channel.msgtype}: {type(err).__name__}: {err}"
+                    if not is_image_type(message.channel.msgtype):
+                        continue  # another type on an image topic: not a frame
+                    r = FrameResult(message)
+                    _prepare(rec, r, crop_px, input_px, config.roi)
+                    r.nbytes = len(message.data) + sum(
+                        a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
+                    )
+                    if not budget.acquire(r.nbytes, cancel):
+                        r.frame, r.error = (
+                            None,
+                            f"{message.channel.topic} @ {message.log_time_ns} ns: interrupted",
                         )
-                    t1 = time.perf_counter()
-                    work.times["decode"] = (t1 - t0) * 1e3
-                    if work.frame is not None:
-                        f = work.frame
-                        to_input = crop_for(f.width_px, f.height_px, crop_px, input_px, config.roi)
-                        warped = cv2.warpAffine(
-                            f.rgb, to_input.matrix, (input_px, input_px), flags=cv2.INTER_LINEAR
-                        )
-                        work.pixels = np.ascontiguousarray(warped.transpose(2, 0, 1))
-                        work.to_map = to_input.then(Affine.crop_resize(0, 0, input_px, input_px // 2))
-                        work.times["preprocess"] = (time.perf_counter() - t1) * 1e3
-                    ready.put(work)
+                        r.release()
+                        r.nbytes = 0
+                    ready.put(r)
+            except BaseException as err:  # never mistaken for the end of the file
+                reader_failure.append(f"the reader failed: {type(err).__name__}: {short(str(err))}")
             finally:
                 ready.put(None)
 
         reader = threading.Thread(target=read, daemon=True, name="graspbag-reader")
         t_start = time.perf_counter()
         reader.start()
-        interrupted = False
-        batch: list[_Work] = []
+        batch: list[FrameResult] = []
         try:
             finished = False
-            while not finished:
-                while len(batch) < batch_size:
-                    item = ready.get()
-                    if item is None:
-                        finished = True
-                        break
-                    if item.frame is None:
-                        writer.send(item)
-                    else:
-                        batch.append(item)
-                if batch:
+            while not finished and not cancel.cancelled:
+                try:
+                    item = ready.get(timeout=0.05)
+                except queue.Empty:
+                    # A partial batch goes now when the reader waits for memory the batch holds.
+                    if batch and budget.waiting:
+                        writer.send(_infer(predictor, batch))
+                        batch = []
+                    continue
+                if item is None:
+                    finished = True
+                elif item.frame is None:
+                    writer.send(item)
+                else:
+                    batch.append(item)
+                if batch and (len(batch) >= batch_size or finished):
                     writer.send(_infer(predictor, batch))
                     batch = []
                 if progress:
-                    progress(len(writer.done), total)
-        except KeyboardInterrupt:
-            interrupted = True
-            stop.set()
-            # Frames already read but not processed are accounted for as failed, not dropped.
-            for w in batch + _drain(ready, reader):
-                w.frame, w.error = (
-                    None,
-                    f"{w.message.channel.topic} @ {w.message.log_time_ns} ns: interrupted",
-                )
-                writer.send(w)
+                    progress(writer.done, total)
+        except KeyboardInterrupt:  # a library caller without a cancel token: Ctrl-C cancels
+            cancel.cancel()
         except BaseException:
-            stop.set()
+            cancel.abort("failed")
             _drain(ready, reader)
             with contextlib.suppress(BaseException):
                 writer.send(None)
-            writer.join()
+            writer.join(timeout=30)
             mcap.close(keep=False)  # a failed run leaves no half-written file
             raise
-        finally:
-            if writer.is_alive():
-                writer.send(None)
-                writer.join()
-            reader.join(timeout=10)
+        if cancel.cancelled:
+            # Frames already read but not processed are accounted for as failed, not dropped.
+            for r in batch + _drain(ready, reader):
+                writer._fail(r, "interrupted")
+                writer.send(r)
+        writer.send(None)
+        writer.join()
+        reader.join(timeout=10)
+        if writer.failure is not None:
+            mcap.close(keep=False)
+            raise OutputError(f"{config.output}: writing failed: {writer.failure}") from writer.failure
+        if cancel.aborted:
+            mcap.close(keep=False)
+            summary.status, summary.output = Status.ABORTED.value, ""
+            _account(summary, writer.accounts, time.perf_counter() - t_start)
+            return summary
         summary.wall_s = time.perf_counter() - t_start
-        summary.stopped = rec.stopped
-        done = writer.done
-        summary.frames_in = len(done)
-        summary.frames_ok = sum(w.frame is not None for w in done)
-        summary.frames_failed = summary.frames_in - summary.frames_ok
-        summary.complete = not interrupted and writer.failure is None and rec.stopped is None
-        summary.fps = summary.frames_ok / summary.wall_s if summary.wall_s > 0 else 0.0
-        summary.errors = [w.error for w in done if w.error][:20]
-        for w in done:
-            t = summary.per_topic.setdefault(
-                w.message.channel.topic, {"frames_in": 0, "frames_ok": 0, "frames_failed": 0}
-            )
-            t["frames_in"] += 1
-            t["frames_ok" if w.frame is not None else "frames_failed"] += 1
-        for stage in STAGES:
-            values = [w.times[stage] for w in done if w.frame is not None and stage in w.times]
-            if values:
-                p50, p95, p99 = np.percentile(values, [50, 95, 99])
-                summary.latency_ms[stage] = {
-                    "p50": round(float(p50), 3),
-                    "p95": round(float(p95), 3),
-                    "p99": round(float(p99), 3),
-                }
+        _account(summary, writer.accounts, summary.wall_s)
+        summary.stopped = rec.stopped or (reader_failure[0] if reader_failure else None)
+        summary.damage = [loss.as_dict() for loss in rec.losses]
+        if cancel.cancelled:
+            summary.status = Status.INTERRUPTED.value
+        elif summary.frames_failed or summary.stopped or summary.damage:
+            summary.status = Status.DAMAGED.value
+        summary.complete = summary.status == Status.OK.value
+        summary.output = str(config.output)
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
-        if writer.failure is not None:
-            raise writer.failure
-        if interrupted:
-            raise KeyboardInterrupt
     return summary
 
 
-@dataclass(slots=True)
-class _Batch:
-    works: list[_Work]
-    maps: torch.Tensor  #: (B, M, m, m) on the model's device
+def _account(summary: RunSummary, acc: _Accounts, wall_s: float) -> None:
+    summary.frames_in, summary.frames_ok = acc.frames_in, acc.frames_ok
+    summary.frames_failed = acc.frames_in - acc.frames_ok
+    summary.per_topic, summary.errors = acc.per_topic, acc.errors
+    summary.fps = summary.frames_ok / wall_s if wall_s > 0 else 0.0
+    for stage, values in acc.times.items():
+        if values:
+            p50, p95, p99 = np.percentile(values, [50, 95, 99])
+            summary.latency_ms[stage] = {
+                "p50": round(float(p50), 3),
+                "p95": round(float(p95), 3),
+                "p99": round(float(p99), 3),
+            }
 
 
-def _infer(predictor: Predictor, batch: list[_Work]) -> _Batch:
-    """The network on one batch (calling thread); ranking follows in the writer thread, overlapped."""
-    t0 = time.perf_counter()
-    pixels = torch.from_numpy(np.stack([w.pixels for w in batch]))  # type: ignore[misc]
-    maps = predictor.maps(pixels)
-    if maps.is_cuda:
-        torch.cuda.synchronize()
-    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch)
-    for w in batch:
-        w.batch = len(batch)
-        w.times["inference"] = per_frame
-    return _Batch(batch, maps)
+def _roi_warnings(rec: Recording, topics: list[str], roi: tuple[int, int, int]) -> list[str]:
+    """--roi outside the first image of a topic is legal (the outside reads as black) but suspicious."""
+    x0, y0, side = roi
+    out: list[str] = []
+    seen: set[str] = set()
+    messages = rec.messages(topics)
+    with contextlib.suppress(Exception):
+        for message in messages:
+            if message.channel.topic in seen or not is_image_type(message.channel.msgtype):
+                continue
+            seen.add(message.channel.topic)
+            with contextlib.suppress(Exception):
+                f = to_frame(message, rec.deserialise(message))
+                if x0 + side > f.width_px or y0 + side > f.height_px:
+                    out.append(
+                        f"--roi {x0},{y0},{side} reaches outside the {f.width_px}x{f.height_px} images of "
+                        f"{message.channel.topic}; the part outside is black"
+                    )
+            if len(seen) == len(topics):
+                break
+    if isinstance(messages, Generator):
+        messages.close()  # now, not when collected: a late close would overwrite the run's loss record
+    return out
 
 
-def _drain(ready: queue.Queue[_Work | None], reader: threading.Thread) -> list[_Work]:
-    """Everything the reader still hands over until it stops (it stops soon after ``stop`` is set)."""
-    items: list[_Work] = []
+def _drain(ready: queue.Queue[FrameResult | None], reader: threading.Thread) -> list[FrameResult]:
+    """Everything the reader still hands over until it stops (it stops soon after a cancel)."""
+    items: list[FrameResult] = []
     while reader.is_alive() or not ready.empty():
         try:
             item = ready.get(timeout=0.1)
@@ -498,20 +673,15 @@ def _drain(ready: queue.Queue[_Work | None], reader: threading.Thread) -> list[_
     return items
 
 
-def _rank(predictor: Predictor, batch: _Batch) -> None:
-    t0 = time.perf_counter()
-    result = predictor.rank(batch.maps)
-    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch.works)
-    maps_np = batch.maps.cpu().numpy()
-    for b, w in enumerate(batch.works):
-        assert w.to_map is not None
-        w.hypotheses = result.hypotheses(b, w.to_map.inverse())
-        w.maps = maps_np[b]
-        w.times["ranking"] = per_frame
-
-
 def percentile_table(summary: RunSummary) -> list[str]:
     rows = [f"{'stage':<11}{'p50 ms':>10}{'p95 ms':>10}{'p99 ms':>10}"]
     for stage, v in summary.latency_ms.items():
         rows.append(f"{stage:<11}{v['p50']:>10.2f}{v['p95']:>10.2f}{v['p99']:>10.2f}")
     return rows
+
+
+def finite_seconds_to_ns(seconds: float, name: str) -> int:
+    """``--start``/``--end`` seconds → ns, refusing NaN, infinities and times no recording has."""
+    if not math.isfinite(seconds) or not 0 <= seconds < 2**63 / 1e9:
+        raise ConfigError(f"{name} {seconds!r} is not a time in seconds since the epoch (0 .. 9.2e9)")
+    return round(seconds * 1e9)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import json
+import stat
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -26,6 +27,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from graspbag.errors import RecordingError
+from graspbag.mcapscan import MAX_CHUNK_BYTES, Loss, McapScan
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROS1_MAGIC = b"#ROSBAG V2.0"
@@ -72,8 +74,20 @@ class Recording:
     container: Container
     storage: str = ""
     _reader: Any = None
-    _decoders: dict[int, Callable[[bytes], Any]] = field(default_factory=dict)
+    _decoders: dict[Channel, Callable[[bytes], Any]] = field(default_factory=dict)
+    _stats: list[TopicStats] | None = None
     stopped: str | None = None  #: why reading stopped before the end, None when it read everything
+    losses: list[Loss] = field(default_factory=list)  #: stretches skipped as damaged, reading went on
+    max_chunk_bytes: int = MAX_CHUNK_BYTES
+
+    @property
+    def damaged(self) -> bool:
+        """Whether the last scan lost anything (skipped damage or stopped early)."""
+        return self.stopped is not None or bool(self.losses)
+
+    def damage_report(self) -> list[str]:
+        """One line per loss, and where reading stopped: for stderr, the summary and the metadata."""
+        return [loss.describe() for loss in self.losses] + ([self.stopped] if self.stopped else [])
 
     def describe(self) -> str:
         return f"{self.path} ({self.container.value}{', ' + self.storage if self.storage else ''})"
@@ -81,9 +95,13 @@ class Recording:
     # -- channels and statistics --------------------------------------------------------------------
 
     def topics(self) -> list[TopicStats]:
-        """Every topic with its message count and time range (scans the file when there is no summary)."""
-        if self.container is Container.MCAP:
-            return _mcap_topics(self)
+        """Every topic with its message count and time range (scans the file once when there is no
+        summary; later calls reuse the result)."""
+        if self._stats is None:
+            self._stats = _mcap_topics(self) if self.container is Container.MCAP else self._bag_topics()
+        return self._stats
+
+    def _bag_topics(self) -> list[TopicStats]:
         out: dict[str, TopicStats] = {}
         for conn in self._reader.connections:
             ch = _bag_channel(self, conn)
@@ -104,21 +122,17 @@ class Recording:
         if self.container is Container.MCAP:
             yield from _mcap_messages(self, topics, start_ns, end_ns)
             return
-        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if not conns:
-            return
-        for conn, t, raw in self._reader.messages(connections=conns, start=start_ns, stop=end_ns):
-            yield RawMessage(_bag_channel(self, conn), int(t), bytes(raw))
+        yield from _bag_messages(self, topics, start_ns, end_ns)
 
     def deserialise(self, message: RawMessage) -> Any:
         """The decoded message object (attribute access; JSON becomes a namespace too)."""
         ch = message.channel
         if self.container is not Container.MCAP:
             return self._reader.deserialize(message.data, ch.msgtype)
-        decoder = self._decoders.get(ch.key)
+        decoder = self._decoders.get(ch)
         if decoder is None:
             decoder = _mcap_decoder(self, ch)
-            self._decoders[ch.key] = decoder
+            self._decoders[ch] = decoder
         return decoder(message.data)
 
     def close(self) -> None:
@@ -140,11 +154,14 @@ def open_recording(path: str | Path) -> Recording:
         raise RecordingError(f"{p}: no such file or directory")
     if p.is_dir():
         if (p / "metadata.yaml").is_file():
+            for part in files_read(p):
+                _require_regular(part)
             return _open_bag(p, Container.ROS2)
         raise RecordingError(
             f"{p}: a directory without metadata.yaml is not a ROS 2 bag; supported inputs: MCAP files, "
             "ROS 1 .bag files, ROS 2 bag directories (sqlite3 or mcap storage)"
         )
+    _require_regular(p)
     with p.open("rb") as f:
         head = f.read(16)
     if not head:
@@ -159,6 +176,28 @@ def open_recording(path: str | Path) -> Recording:
         f"{p}: not a recording graspbag can read (starts with {head[:8]!r}); supported: MCAP (magic "
         "\\x89MCAP0), ROS 1 bags (#ROSBAG V2.0), ROS 2 bag directories with metadata.yaml"
     )
+
+
+def _require_regular(p: Path) -> None:
+    """Only regular files are read: a FIFO, socket or device would block or never end."""
+    if not stat.S_ISREG(p.stat().st_mode):
+        kind = (
+            "a FIFO"
+            if p.is_fifo()
+            else "a socket"
+            if p.is_socket()
+            else "a device"
+            if p.is_char_device() or p.is_block_device()
+            else "not a regular file"
+        )
+        raise RecordingError(f"{p}: {kind}; graspbag reads recordings from regular files only")
+
+
+def files_read(rec_path: Path) -> list[Path]:
+    """The files a recording is read from (a ROS 2 bag directory is several)."""
+    if rec_path.is_dir():
+        return [rec_path / "metadata.yaml", *sorted(rec_path.glob("*.db3")), *sorted(rec_path.glob("*.mcap"))]
+    return [rec_path]
 
 
 class _NoSuffixPath(type(Path())):  # type: ignore[misc]
@@ -201,6 +240,109 @@ def _bag_channel(rec: Recording, conn: Any) -> Channel:
     )
 
 
+def _bag_messages(
+    rec: Recording, topics: Sequence[str] | None, start_ns: int | None, end_ns: int | None
+) -> Iterator[RawMessage]:
+    """Messages of a ROS bag; an error from rosbags is a recorded stop (or, for a ROS 1 chunk, a
+    recorded loss and reading goes on), never a silent end of the file."""
+    rec.losses, rec.stopped = [], None
+    conns = [c for c in rec._reader.connections if topics is None or c.topic in topics]
+    if not conns:
+        return
+    last_ns: int | None = None
+    try:
+        if rec.container is Container.ROS1 and _ros1_internals(rec):
+            source = _ros1_messages(rec, conns, start_ns, end_ns)
+        else:
+            source = (
+                (c, int(t), bytes(raw))
+                for c, t, raw in rec._reader.messages(connections=conns, start=start_ns, stop=end_ns)
+            )
+        for conn, t, raw in source:
+            last_ns = t
+            yield RawMessage(_bag_channel(rec, conn), t, raw)
+    except Exception as err:  # rosbags raises assorted types on damaged chunks or database pages
+        after = (
+            f" after the message at log time {last_ns} ns"
+            if last_ns is not None
+            else " before the first message"
+        )
+        rec.stopped = f"stopped reading{after}: {type(err).__name__}: {short(str(err))}"
+
+
+def _ros1_internals(rec: Recording) -> bool:
+    readers: list[Any] = list(getattr(rec._reader, "readers", None) or [])
+    return len(readers) == 1 and all(hasattr(readers[0], a) for a in ("indexes", "chunks", "bio"))
+
+
+def _ros1_messages(
+    rec: Recording, conns: list[Any], start_ns: int | None, end_ns: int | None
+) -> Iterator[tuple[Any, int, bytes]]:
+    """ROS 1 messages chunk by chunk from the bag's index, like rosbags' own reader, except that a
+    chunk that does not decompress (or a record that does not parse) is recorded as a loss, counted
+    from the index, and reading goes on with the next chunk."""
+    import heapq
+    import io
+
+    from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
+
+    bag = rec._reader.readers[0]
+    by_id = {c.id: c for c in conns}
+    current: tuple[int, io.BytesIO | None] = (-1, None)
+    bad: dict[int, Loss] = {}
+    for entry in heapq.merge(*(bag.indexes[c.id] for c in conns)):
+        if start_ns is not None and entry.time < start_ns:
+            continue
+        if end_ns is not None and entry.time >= end_ns:
+            return
+        loss = bad.get(entry.chunk_pos)
+        if loss is None:
+            try:
+                if current[0] != entry.chunk_pos:
+                    chunk = bag.chunks[entry.chunk_pos]
+                    bag.bio.seek(chunk.datapos)
+                    current = (
+                        entry.chunk_pos,
+                        io.BytesIO(chunk.decompressor(read_bytes(bag.bio, chunk.datasize))),
+                    )
+                buf = current[1]
+                assert buf is not None
+                buf.seek(entry.offset)
+                while True:
+                    header = Header.read(buf)
+                    op = header.get_uint8("op")
+                    if op != RecordType.CONNECTION:
+                        break
+                    buf.seek(read_uint32(buf), io.SEEK_CUR)
+                if op != RecordType.MSGDATA:
+                    raise RecordingError("the index points at a record that is not message data")
+                data = read_bytes(buf, read_uint32(buf))
+                conn = by_id[header.get_uint32("conn")]
+            except Exception as err:  # a damaged chunk: bz2/lz4 errors, short reads, bad headers
+                chunk = bag.chunks[entry.chunk_pos]
+                loss = bad[entry.chunk_pos] = Loss(
+                    chunk.datapos,
+                    chunk.datapos + chunk.datasize,
+                    f"damaged chunk: {type(err).__name__}: {short(str(err))}",
+                    entry.time,
+                    entry.time,
+                    0,
+                )
+                rec.losses.append(loss)
+                current = (-1, None)
+            else:
+                yield conn, int(entry.time), bytes(data)
+                continue
+        loss.messages = (loss.messages or 0) + 1
+        loss.start_ns = min(loss.start_ns or entry.time, entry.time)
+        loss.end_ns = max(loss.end_ns or entry.time, entry.time)
+
+
+def short(text: str, limit: int = 200) -> str:
+    """A value quoted in a message, cut to ``limit`` characters (a hostile file can hold megabytes)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 # --- MCAP -------------------------------------------------------------------------------------------
 
 
@@ -216,34 +358,22 @@ def _mcap_channel(schema: Any, channel: Any) -> Channel:
 
 
 def _mcap_stream(rec: Recording) -> Iterator[tuple[Any, Any, Any]]:
-    """(schema, channel, message) in file order, stopping (and saying why) at the first damage."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
-
-    rec.stopped = None
-    with rec.path.open("rb") as f:
-        reader = NonSeekingReader(f, validate_crcs=True)
-        try:
-            yield from reader.iter_messages(log_time_order=False)  # file order: no buffering to the end
-        except (McapError, EOFError, ValueError, OSError, KeyError) as err:
-            where = f.tell()
-            rec.stopped = (
-                f"stopped reading at byte {where} of {rec.path.stat().st_size}: {type(err).__name__}: {err}"
-            )
-        except Exception as err:  # zstd/lz4 errors in a damaged chunk surface as assorted types
-            where = f.tell()
-            rec.stopped = (
-                f"stopped reading at byte {where} of {rec.path.stat().st_size}: {type(err).__name__}: {err}"
-            )
+    """(schema, channel, message) in file order; damage is skipped and recorded on ``rec``."""
+    scan = McapScan(rec.path, rec.max_chunk_bytes)
+    try:
+        yield from scan
+    finally:
+        rec.losses, rec.stopped = scan.losses, scan.stopped
 
 
 def _mcap_topics(rec: Recording) -> list[TopicStats]:
     summary = _mcap_summary(rec)
     if summary is not None:
         return summary
-    out: dict[str, TopicStats] = {}
+    out: dict[tuple[str, str, str], TopicStats] = {}
     for schema, channel, message in _mcap_stream(rec):
-        s = out.setdefault(channel.topic, TopicStats(_mcap_channel(schema, channel)))
+        key = (channel.topic, schema.name if schema is not None else "", channel.message_encoding)
+        s = out.setdefault(key, TopicStats(_mcap_channel(schema, channel)))
         s.count += 1
         s.first_ns = message.log_time if s.first_ns is None else min(s.first_ns, message.log_time)
         s.last_ns = message.log_time if s.last_ns is None else max(s.last_ns, message.log_time)
@@ -280,7 +410,8 @@ def _mcap_summary(rec: Recording) -> list[TopicStats] | None:
 def _mcap_messages(
     rec: Recording, topics: Sequence[str] | None, start_ns: int | None, end_ns: int | None
 ) -> Iterator[RawMessage]:
-    channels: dict[int, Channel] = {}
+    # Keyed by the records themselves: a channel id redefined later in the file is another channel.
+    channels: dict[tuple[int, int], tuple[Any, Any, Channel]] = {}
     for schema, channel, message in _mcap_stream(rec):
         if topics is not None and channel.topic not in topics:
             continue
@@ -288,10 +419,11 @@ def _mcap_messages(
             end_ns is not None and message.log_time >= end_ns
         ):
             continue
-        ch = channels.get(channel.id)
-        if ch is None:
-            ch = channels[channel.id] = _mcap_channel(schema, channel)
-        yield RawMessage(ch, message.log_time, bytes(message.data))
+        key = (id(channel), id(schema))
+        cached = channels.get(key)
+        if cached is None or cached[0] is not channel or cached[1] is not schema:
+            cached = channels[key] = (channel, schema, _mcap_channel(schema, channel))
+        yield RawMessage(cached[2], message.log_time, bytes(message.data))
 
 
 def _json_decoder(data: bytes) -> Any:

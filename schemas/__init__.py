@@ -22,10 +22,12 @@ def json_schema(name: str) -> dict[str, Any]:
     return schema
 
 
+@cache
 def json_schema_bytes(name: str) -> bytes:
     return json.dumps(json_schema(name), sort_keys=True, separators=(",", ":")).encode()
 
 
+@cache
 def protobuf_schema(message_type: Any) -> bytes:
     """The serialized ``FileDescriptorSet`` of a protobuf message type with all its dependencies."""
     out = FileDescriptorSet()

@@ -333,7 +333,8 @@ def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path)
                 stamps[channel.topic].append(message.log_time)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert stamps[IMAGE_TOPIC] == stamps[ANNOTATION_TOPIC] == stamps[LABEL_TOPIC]
-    assert set(meta) == {"graspbag.dataset", "graspbag.splits"}
+    assert set(meta) == {"graspbag.dataset", "graspbag.splits", "graspbag.overlays"}
+    assert meta["graspbag.overlays"] == {ANNOTATION_TOPIC: IMAGE_TOPIC}
     assert {"image", "object", "shape"} <= set(meta["graspbag.splits"])
     again = CliRunner().invoke(cli, ["convert", "cornell", str(cornell_sample), "-o", str(out)])
     assert again.exit_code == 1 and "already exists; pass --force" in again.output

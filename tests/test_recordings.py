@@ -143,7 +143,10 @@ def test_every_pixel_encoding_decodes(encoding: str) -> None:
     [
         (fields("rgb8", b"\0" * 10), r"data length 10 does not match step x height = 12 x 2"),
         (fields("rgb8", b"\0" * 24, step=8), r"step 8 is less than width x bytes per pixel = 12"),
-        (fields("rgb8", b"", w=200_000, h=200_000), r"absurd image size 200000x200000"),
+        (
+            fields("rgb8", b"", w=200_000, h=200_000),
+            r"image size 200000x200000 is over the limit of 64000000 pixels",
+        ),
         (fields("32FC1", b"\0" * 32), r"unsupported pixel encoding '32FC1'; supported: rgb8"),
     ],
 )
@@ -194,9 +197,9 @@ def test_truncated_mcap_is_read_up_to_the_damage(tmp_path: Path, tiny_model: Pat
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(full.read_bytes()[: full.stat().st_size * 6 // 10])
     with open_recording(cut) as rec:
-        got = list(rec.messages())
-        assert 0 < len(got) < 18
-        assert rec.stopped is not None and "stopped reading at byte" in rec.stopped
+        got = [m for m in rec.messages() if "Image" in m.channel.msgtype]
+        assert 0 < len(got) < 12
+        assert rec.stopped is not None and "truncated at byte" in rec.stopped
     out = tmp_path / "out.mcap"
     result = CliRunner().invoke(
         cli,
@@ -214,9 +217,10 @@ def test_truncated_mcap_is_read_up_to_the_damage(tmp_path: Path, tiny_model: Pat
         ],
     )
     assert result.exit_code == 3, result.output
-    assert "input damaged: stopped reading at byte" in result.output
+    assert "input damaged: truncated at byte" in result.output
     summary = json.loads((tmp_path / "s.json").read_text())
-    assert summary["complete"] is False and summary["frames_in"] == summary["frames_ok"] > 0
+    assert summary["complete"] is False and summary["frames_in"] == summary["frames_ok"] == len(got)
+    assert summary["status"] == "damaged" and summary["damage"][0]["reason"].startswith("truncated")
 
 
 def test_crc_error_is_reported(tmp_path: Path) -> None:
@@ -226,8 +230,10 @@ def test_crc_error_is_reported(tmp_path: Path) -> None:
     bad = tmp_path / "crc.mcap"
     bad.write_bytes(bytes(data))
     with open_recording(bad) as rec:
-        list(rec.messages())
-        assert rec.stopped is not None and "stopped reading at byte" in rec.stopped
+        got = list(rec.messages())
+        assert rec.stopped is None  # the damaged chunk is skipped, reading goes on to the end
+        assert len(rec.losses) == 1 and "CRC" in rec.losses[0].reason
+        assert len(got) + (rec.losses[0].messages or 0) == 18  # 12 images and 6 notes
 
 
 @pytest.mark.parametrize(
@@ -341,29 +347,28 @@ def test_existing_output_is_kept_without_force(tmp_path: Path, tiny_model: Path)
 
 
 def test_interrupted_run_leaves_a_valid_output_marked_incomplete(tmp_path: Path, tiny_model: Path) -> None:
-    from graspbag.pipeline import RunConfig, run
+    from mcap.reader import make_reader
+
+    from graspbag.pipeline import Cancel, RunConfig, run
 
     out = tmp_path / "o.mcap"
-    calls = []
+    cancel = Cancel()
 
     def progress(done: int, total: int | None) -> None:
-        calls.append(done)
-        if len(calls) == 1:
-            raise KeyboardInterrupt
+        cancel.cancel()
 
-    with pytest.raises(KeyboardInterrupt):
-        run(
-            RunConfig(FIXTURES / "ros1.bag", out, checkpoint=tiny_model, batch_size=2, device="cpu"), progress
-        )
-    with open_recording(out) as rec:
-        assert rec.stopped is None or rec.stopped == ""
-        from mcap.reader import make_reader
-
-        with out.open("rb") as f:
-            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    summary = meta["graspbag.summary"]
-    assert summary["complete"] == "false"
-    assert int(summary["frames_in"]) == int(summary["frames_ok"]) + int(summary["frames_failed"])
+    summary = run(
+        RunConfig(FIXTURES / "ros1.bag", out, checkpoint=tiny_model, batch_size=2, device="cpu"),
+        progress,
+        cancel,
+    )
+    assert summary.status == "interrupted" and summary.exit_code == 4 and summary.output == str(out)
+    with out.open("rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    saved = meta["graspbag.summary"]
+    assert saved["complete"] == "false" and saved["status"] == "interrupted"
+    assert int(saved["frames_in"]) == int(saved["frames_ok"]) + int(saved["frames_failed"])
+    assert not list(tmp_path.glob("*.part"))
 
 
 # --- graspbag run on every fixture, checked by Foxglove's own reader -------------------------------------

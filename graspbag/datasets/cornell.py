@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graspbag.errors import DatasetError
-from graspbag.grasp import FloatArray
+from graspbag.grasp import FloatArray, corner_records
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,16 +129,20 @@ class GraspSample:
         return np.ascontiguousarray(bgr[:, :, ::-1])
 
     def label(self) -> dict[str, object]:
-        """Everything but the pixels, as plain JSON values (the Cornell-MCAP label message)."""
-        return {
-            "image_id": self.image_id,
-            "name": self.name,
+        """Everything but the pixels, as plain JSON values (the Cornell-MCAP label message); what
+        z.txt does not give is left out, never null."""
+        optional = {
             "object_id": self.object_id,
             "object_name": self.object_name,
             "shape_class": self.shape_class,
             "background": self.background,
-            "positives": self.positives.tolist(),
-            "negatives": self.negatives.tolist(),
+        }
+        return {
+            "image_id": self.image_id,
+            "name": self.name,
+            **{k: v for k, v in optional.items() if v is not None},
+            "positives": [{"corners": corner_records(r, decimals=None)} for r in self.positives],
+            "negatives": [{"corners": corner_records(r, decimals=None)} for r in self.negatives],
         }
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from numpy.typing import NDArray
 
 from graspbag import __version__
 from graspbag.annotate import GREEN, RED, compressed_image, line_loop, text
@@ -27,6 +28,7 @@ from graspbag.datasets.cornell import CornellDataset, CornellReport, GraspSample
 from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import FOLDS, ImageKey, SplitKind, make_split
 from graspbag.errors import DatasetError, GraspbagError
+from graspbag.grasp import corners_from_records
 from graspbag.mcapwriter import McapOutput
 
 IMAGE_TOPIC = "/cornell/image"
@@ -82,6 +84,7 @@ def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = F
                 "topics": {"image": IMAGE_TOPIC, "annotations": ANNOTATION_TOPIC, "labels": LABEL_TOPIC},
             },
         )
+        mcap.metadata("graspbag.overlays", {ANNOTATION_TOPIC: IMAGE_TOPIC})
         mcap.metadata(
             "graspbag.splits",
             {
@@ -130,8 +133,8 @@ def read_cornell_mcap(path: str | Path) -> CornellDataset:
         samples.append(
             GraspSample(
                 image_id=int(lab["image_id"]),
-                positives=np.asarray(lab["positives"], dtype=np.float64).reshape(-1, 4, 2),
-                negatives=np.asarray(lab["negatives"], dtype=np.float64).reshape(-1, 4, 2),
+                positives=_rectangles(lab["positives"]),
+                negatives=_rectangles(lab["negatives"]),
                 object_id=lab.get("object_id"),
                 object_name=lab.get("object_name"),
                 shape_class=lab.get("shape_class"),
@@ -142,6 +145,10 @@ def read_cornell_mcap(path: str | Path) -> CornellDataset:
     report_values = json.loads(meta["graspbag.dataset"]["report"])
     report = CornellReport(**{k: v for k, v in report_values.items() if k in CornellReport.__slots__})
     return CornellDataset(tuple(samples), report)
+
+
+def _rectangles(records: list[dict[str, Any]]) -> NDArray[np.float64]:
+    return np.array([corners_from_records(r["corners"]) for r in records], dtype=np.float64).reshape(-1, 4, 2)
 
 
 def load_dataset(path: str | Path) -> CornellDataset:

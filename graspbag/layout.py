@@ -1,0 +1,134 @@
+"""Foxglove layouts for graspbag's outputs, in the viewer's layout import format.
+
+The import format (Foxglove's "Import from file" and Lichtblick's) is one JSON object: ``configById``
+(panel id ``Type!name`` → that panel's config), ``layout`` (a mosaic tree: a panel id, or
+``{"first", "second", "direction", "splitPercentage"}``), ``globalVariables``, ``userNodes`` and
+``playbackConfig``. The panel configs are the same objects Foxglove's Python SDK (``foxglove.layouts``)
+writes; the SDK itself serialises to a newer container format (``{"version": 1, "content": ...}``) rather
+than this one, so graspbag writes the import format directly.
+
+For each camera topic of a ``graspbag run`` output: an Image panel on the copied camera topic with its
+annotations enabled and the heatmap as an overlay (the heatmap itself when the input was not copied);
+below, a Plot of the per-stage latency and a Raw Messages panel on the first camera's hypotheses.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from graspbag.errors import OutputError, RecordingError
+from graspbag.sinks import LATENCY_TOPIC, STAGES
+
+#: the stage colours of the latency plot (Foxglove's own palette order)
+_COLOURS = ("#4e98e2", "#f5774d", "#f7df71", "#5cd6a9", "#a395e2", "#61cbff")
+
+
+def run_metadata(path: Path) -> dict[str, dict[str, str]]:
+    """The metadata records of an MCAP (``graspbag.run``, ``graspbag.overlays``, ...) by name."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except Exception as err:  # not an MCAP, or one without an intact summary
+        raise RecordingError(f"{path}: cannot read its metadata ({type(err).__name__}: {err})") from err
+
+
+def _image_panel(image_topic: str, annotations: str, heatmap: str | None) -> dict[str, Any]:
+    mode: dict[str, Any] = {
+        "imageTopic": image_topic,
+        "annotations": {annotations: {"visible": True}},
+        "synchronize": False,
+    }
+    if heatmap is not None:
+        mode["overlayTopics"] = [
+            {"id": "heatmap", "topic": heatmap, "visible": True, "opacity": 0.5, "blendMode": "alpha"}
+        ]
+    return {"imageMode": mode}
+
+
+def _split(ids: list[str], direction: str) -> Any:
+    """A balanced mosaic tree over ``ids``."""
+    if len(ids) == 1:
+        return ids[0]
+    half = len(ids) // 2
+    return {
+        "first": _split(ids[:half], direction),
+        "second": _split(ids[half:], direction),
+        "direction": direction,
+        "splitPercentage": 100 * half / len(ids),
+    }
+
+
+def layout_for(prefixes: dict[str, str], copies: dict[str, str]) -> dict[str, Any]:
+    """The layout of a run whose camera topic ``T`` has outputs under ``prefixes[T]`` and its copy
+    (when the input was copied) at ``copies[T]``."""
+    if not prefixes:
+        raise OutputError("no camera topics: graspbag run wrote no annotations to lay out")
+    config: dict[str, Any] = {}
+    images = []
+    for k, (topic, prefix) in enumerate(sorted(prefixes.items())):
+        panel = f"Image!graspbag{k}"
+        copy = copies.get(topic)
+        heatmap = f"{prefix}/heatmap"
+        config[panel] = _image_panel(copy or heatmap, f"{prefix}/annotations", heatmap if copy else None)
+        images.append(panel)
+    config["Plot!graspbag-latency"] = {
+        "paths": [
+            {
+                "value": f"{LATENCY_TOPIC}.{stage}_ms",
+                "enabled": True,
+                "timestampMethod": "receiveTime",
+                "color": _COLOURS[i % len(_COLOURS)],
+                "label": stage,
+            }
+            for i, stage in enumerate(STAGES)
+        ],
+        "showLegend": True,
+        "legendDisplay": "floating",
+        "xAxisVal": "timestamp",
+        "yAxisLabel": "ms per frame",
+    }
+    first = sorted(prefixes)[0]
+    config["RawMessages!graspbag-hypotheses"] = {
+        "topicPath": f"{prefixes[first]}/hypotheses",
+        "diffEnabled": False,
+        "expansion": "auto",
+    }
+    return {
+        "configById": config,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {
+            "first": _split(images, "row"),
+            "second": {
+                "first": "Plot!graspbag-latency",
+                "second": "RawMessages!graspbag-hypotheses",
+                "direction": "row",
+                "splitPercentage": 60,
+            },
+            "direction": "column",
+            "splitPercentage": 65,
+        },
+    }
+
+
+def layout_of_output(path: Path) -> dict[str, Any]:
+    """The layout for a ``graspbag run`` output, from its ``graspbag.run`` metadata."""
+    meta = run_metadata(path).get("graspbag.run")
+    if meta is None or "outputs" not in meta:
+        raise RecordingError(
+            f"{path}: no graspbag.run metadata with outputs; is it an output of graspbag run?"
+        )
+    return layout_for(json.loads(meta["outputs"]), json.loads(meta.get("copies", "{}")))
+
+
+def write_layout(output: Path, layout_path: Path) -> None:
+    text = json.dumps(layout_of_output(output), indent=2, sort_keys=True) + "\n"
+    try:
+        layout_path.write_text(text, encoding="utf-8")
+    except OSError as err:
+        raise OutputError(f"{layout_path}: cannot write the layout: {err.strerror or err}") from err

@@ -1,0 +1,369 @@
+"""A damage-tolerant MCAP scanner: every intact message, in file order, and a record of what was lost.
+
+``mcap``'s own readers stop at the first bad record. graspbag reads the top-level records itself (the
+record bodies are parsed by ``mcap.records``) so that:
+
+- a chunk whose CRC fails, that does not decompress, that decompresses to another size than it declares
+  or that declares more than ``max_chunk_bytes`` is skipped, and reading goes on with the next record;
+  the :class:`Loss` says which bytes, which log-time range (from the chunk header) and, from the message
+  index records that follow the chunk, how many messages;
+- a record whose opcode or length cannot be right (a bit flip in a record header) is skipped by scanning
+  forward for the next record that parses and is followed by another plausible record, as
+  ``mcap recover`` does;
+- a truncated file stops where the data ends, with the partial chunk counted as lost.
+
+Decompression is bounded: a chunk never inflates to more than it declares, nor past ``max_chunk_bytes``.
+The file is memory-mapped, so a large recording is not read into memory.
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_CHUNK_BYTES = 256 * 2**20  #: default bound on one chunk's decompressed size
+
+_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
+_DATA_END = 0x0F
+_KNOWN = set(range(0x01, 0x10))
+_NAMES = {
+    1: "Header",
+    2: "Footer",
+    3: "Schema",
+    4: "Channel",
+    5: "Message",
+    6: "Chunk",
+    7: "MessageIndex",
+    8: "ChunkIndex",
+    9: "Attachment",
+    10: "AttachmentIndex",
+    11: "Statistics",
+    12: "Metadata",
+    13: "MetadataIndex",
+    14: "SummaryOffset",
+    15: "DataEnd",
+}
+
+
+@dataclass(slots=True)
+class Loss:
+    """A stretch of the file that could not be read."""
+
+    byte_start: int
+    byte_end: int
+    reason: str
+    start_ns: int | None = None  #: log-time range, when the chunk header gave one
+    end_ns: int | None = None
+    messages: int | None = None  #: from the message index records, when the file has them
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "bytes": [self.byte_start, self.byte_end],
+            "log_time_ns": None if self.start_ns is None else [self.start_ns, self.end_ns],
+            "messages": self.messages,
+            "reason": self.reason,
+        }
+
+    def describe(self) -> str:
+        when = f", log time {self.start_ns}..{self.end_ns} ns" if self.start_ns is not None else ""
+        count = f", {self.messages} messages" if self.messages is not None else ""
+        return f"bytes {self.byte_start}..{self.byte_end}{when}{count}: {self.reason}"
+
+
+class _Damaged(Exception):
+    pass
+
+
+def _inflate(compression: str, data: bytes, declared: int, limit: int) -> bytes:
+    if declared > limit:
+        raise _Damaged(f"chunk declares {declared} bytes uncompressed, over the {limit}-byte limit")
+    if compression == "":
+        out = data
+    elif compression == "zstd":
+        import zstandard
+
+        try:
+            reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
+            parts, got = [], 0
+            while got <= declared:
+                part = reader.read(declared + 1 - got)
+                if not part:
+                    break
+                parts.append(part)
+                got += len(part)
+            out = b"".join(parts)
+        except zstandard.ZstdError as err:
+            raise _Damaged(f"zstd chunk does not decompress: {err}") from err
+    elif compression == "lz4":
+        import lz4.frame  # type: ignore[import-untyped]
+
+        try:
+            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=declared + 1)
+        except RuntimeError as err:
+            raise _Damaged(f"lz4 chunk does not decompress: {err}") from err
+    else:
+        raise _Damaged(f"unsupported chunk compression {compression[:40]!r} (supported: zstd, lz4, none)")
+    if len(out) != declared:
+        raise _Damaged(
+            f"chunk decompresses to {'more' if len(out) > declared else len(out)} bytes, declared {declared}"
+        )
+    return out
+
+
+def _chunk_header(body: memoryview) -> tuple[int, int, int, int, str, int, int]:
+    """start, end, uncompressed size, crc, compression, offset of the compressed data, its length."""
+    if len(body) < 40:
+        raise _Damaged("chunk record too short for its header")
+    start, end, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
+    if 32 + clen + 8 > len(body):
+        raise _Damaged("chunk header's compression name runs past the record")
+    compression = bytes(body[32 : 32 + clen]).decode("utf-8", errors="replace")
+    (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
+    offset = 40 + clen
+    if offset + dlen > len(body):
+        raise _Damaged("chunk data runs past the record")
+    return start, end, size, crc, compression, offset, dlen
+
+
+class McapScan:
+    """Iterate ``(schema, channel, message)`` over an MCAP file, surviving damage (see the module doc).
+
+    After (or during) iteration, :attr:`losses` lists what was skipped and :attr:`stopped` says why
+    reading ended before the footer (None when the data section was read to its end).
+    """
+
+    def __init__(self, path: Path, max_chunk_bytes: int = MAX_CHUNK_BYTES) -> None:
+        self.path = path
+        self.max_chunk_bytes = max_chunk_bytes
+        self.losses: list[Loss] = []
+        self.stopped: str | None = None
+        self.schemas: dict[int, Any] = {}
+        self.channels: dict[int, Any] = {}
+
+    # -- records -----------------------------------------------------------------------------------
+
+    def _record(self, opcode: int, body: memoryview, on_message: Callable[[Any], None]) -> None:
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Message, Schema
+
+        stream = ReadDataStream(io.BytesIO(body))
+        if opcode == _SCHEMA:
+            schema = Schema.read(stream)
+            if schema.id != 0:
+                self.schemas[schema.id] = schema
+        elif opcode == _CHANNEL:
+            channel = Channel.read(stream)
+            self.channels[channel.id] = channel
+        elif opcode == _MESSAGE:
+            if len(body) < 22:
+                raise _Damaged(f"message record of {len(body)} bytes (at least 22)")
+            on_message(Message.read(stream, len(body)))
+
+    def _chunk_records(self, data: bytes, on_message: Callable[[Any], None]) -> None:
+        view = memoryview(data)
+        pos = 0
+        while pos < len(view):
+            if pos + 9 > len(view):
+                raise _Damaged("chunk ends inside a record header")
+            opcode = view[pos]
+            (length,) = struct.unpack_from("<Q", view, pos + 1)
+            end = pos + 9 + length
+            if end > len(view):
+                raise _Damaged(f"a {_NAMES.get(opcode, 'record')} inside the chunk runs past its end")
+            self._record(opcode, view[pos + 9 : end], on_message)
+            pos = end
+
+    def _plausible(self, view: memoryview, pos: int) -> bool:
+        """Could a record start at ``pos``? Used to find where to resume after damage."""
+        if pos == len(view):
+            return True
+        if pos + 9 > len(view) or view[pos] not in _KNOWN:
+            return False
+        (length,) = struct.unpack_from("<Q", view, pos + 1)
+        return bool(pos + 9 + length <= len(view))
+
+    def _resync(self, view: memoryview, start: int) -> int | None:
+        """The next offset after ``start`` where a chunk (or schema/channel/message) record parses
+        and is followed by another plausible record."""
+        buffer: Any = view.obj  # the mmap
+        pos = start + 1
+        while pos + 9 <= len(view):
+            candidates = [
+                buffer.find(bytes([op]), pos)
+                for op in (_SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _DATA_END)
+            ]
+            found = [c for c in candidates if c >= 0]
+            if not found:
+                return None
+            pos = int(min(found))
+            if self._plausible(view, pos):
+                (length,) = struct.unpack_from("<Q", view, pos + 1)
+                end = pos + 9 + length
+                if self._plausible(view, end) and (
+                    view[pos] != _CHUNK or self._chunk_ok(view[pos + 9 : end])
+                ):
+                    return pos
+            pos += 1
+        return None
+
+    def _chunk_ok(self, body: memoryview) -> bool:
+        try:
+            _s, _e, size, crc, compression, offset, dlen = _chunk_header(body)
+            data = _inflate(compression, bytes(body[offset : offset + dlen]), size, self.max_chunk_bytes)
+        except _Damaged:
+            return False
+        return crc == 0 or zlib.crc32(data) == crc
+
+    # -- the scan ----------------------------------------------------------------------------------
+
+    def __iter__(self) -> Iterator[tuple[Any, Any, Any]]:
+        self.losses, self.stopped = [], None
+        size = self.path.stat().st_size
+        with self.path.open("rb") as f:
+            if size < len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
+                self.stopped = "not an MCAP file (no magic)"
+                return
+            if size == len(MAGIC):
+                self.stopped = f"truncated: the file ends after its magic ({size} bytes)"
+                return
+            self._seed_from_summary(f)
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+                yield from self._scan(memoryview(mm), size)
+
+    def _seed_from_summary(self, f: Any) -> None:
+        """Schemas and channels from the summary section, when it is intact: messages whose Channel
+        record sat in a lost chunk can still be read."""
+        from mcap.reader import SeekingReader
+
+        try:
+            f.seek(0)
+            summary = SeekingReader(f, validate_crcs=True).get_summary()
+        except Exception:  # no summary, or a damaged one: the data section's records are all there is
+            summary = None
+        finally:
+            f.seek(len(MAGIC))
+        if summary is not None:
+            self.schemas.update(summary.schemas)
+            self.channels.update(summary.channels)
+
+    def _scan(self, view: memoryview, size: int) -> Iterator[tuple[Any, Any, Any]]:
+        pending: list[Any] = []
+        orphans: list[tuple[int, int, int]] = []  #: messages whose channel is unknown
+        last_loss: Loss | None = None  #: a lost chunk whose message index records may follow
+
+        def emit(message: Any) -> None:
+            pending.append(message)
+
+        pos = len(MAGIC)
+        try:
+            while pos < size:
+                if pos + 9 > size:
+                    self.stopped = f"truncated: the file ends inside a record header at byte {pos} of {size}"
+                    return
+                opcode = view[pos]
+                (length,) = struct.unpack_from("<Q", view, pos + 1)
+                end = pos + 9 + length
+                if opcode not in _KNOWN or opcode == 0:
+                    resume = self._resync(view, pos)
+                    loss = self._lose(
+                        pos,
+                        resume if resume is not None else size,
+                        f"unknown record opcode 0x{opcode:02x}: damaged record header",
+                    )
+                    if resume is None:
+                        self.stopped = f"no readable record after byte {pos}"
+                        return
+                    pos, last_loss = resume, loss  # message index records that follow count its messages
+                    continue
+                if end > size:
+                    loss = self._lose(pos, size, f"truncated: the file ends inside a {_NAMES[opcode]} record")
+                    if opcode == _CHUNK:
+                        self._chunk_times(view[pos + 9 : size], loss)
+                    resume = self._resync(view, pos)
+                    if resume is None or resume <= pos:
+                        self.stopped = f"truncated at byte {size}: the {_NAMES[opcode]} record at byte {pos} needs {end} bytes"
+                        return
+                    loss.byte_end, loss.reason = (
+                        resume,
+                        f"damaged {_NAMES[opcode]} record (its length runs past the file)",
+                    )
+                    pos, last_loss = resume, loss
+                    continue
+                body = view[pos + 9 : end]
+                if opcode in (_FOOTER, _DATA_END):
+                    return
+                if opcode == _CHUNK:
+                    last_loss = None
+                    try:
+                        _s, _e, usize, crc, compression, offset, dlen = _chunk_header(body)
+                        data = _inflate(
+                            compression, bytes(body[offset : offset + dlen]), usize, self.max_chunk_bytes
+                        )
+                        if crc != 0 and zlib.crc32(data) != crc:
+                            raise _Damaged("chunk CRC mismatch")
+                        self._chunk_records(data, emit)
+                    except _Damaged as err:
+                        last_loss = self._lose(pos, end, str(err))
+                        self._chunk_times(body, last_loss)
+                    except Exception as err:  # mcap.records choking on damaged bytes that passed no CRC
+                        last_loss = self._lose(
+                            pos, end, f"unreadable chunk records: {type(err).__name__}: {err}"
+                        )
+                        self._chunk_times(body, last_loss)
+                elif opcode == _MESSAGE_INDEX and last_loss is not None:
+                    last_loss.messages = (last_loss.messages or 0) + self._index_count(body)
+                else:
+                    if opcode != _MESSAGE_INDEX:
+                        last_loss = None
+                    try:
+                        self._record(opcode, body, emit)
+                    except Exception as err:
+                        self._lose(
+                            pos, end, f"unreadable {_NAMES[opcode]} record: {type(err).__name__}: {err}"
+                        )
+                for message in pending:
+                    channel = self.channels.get(message.channel_id)
+                    if channel is None:
+                        orphans.append((pos, end, message.log_time))
+                        continue
+                    yield self.schemas.get(channel.schema_id), channel, message
+                pending.clear()
+                pos = end
+            self.stopped = f"truncated: no footer (the data ends at byte {size})"
+        except OSError as err:
+            self.stopped = f"read error at byte {pos}: {err}"
+        finally:
+            if orphans:
+                times = [t for _s, _e, t in orphans]
+                loss = Loss(
+                    orphans[0][0], orphans[-1][1], "messages on channels whose Channel record was lost"
+                )
+                loss.start_ns, loss.end_ns, loss.messages = min(times), max(times), len(orphans)
+                self.losses.append(loss)
+
+    def _lose(self, start: int, end: int, reason: str) -> Loss:
+        loss = Loss(start, end, reason)
+        self.losses.append(loss)
+        return loss
+
+    @staticmethod
+    def _chunk_times(body: memoryview, loss: Loss) -> None:
+        if len(body) >= 16:
+            loss.start_ns, loss.end_ns = struct.unpack_from("<QQ", body, 0)
+            if loss.start_ns > loss.end_ns:  # the header itself is damaged
+                loss.start_ns = loss.end_ns = None
+
+    @staticmethod
+    def _index_count(body: memoryview) -> int:
+        # MessageIndex: channel id (2), then a byte-prefixed array of (log time, offset) pairs.
+        if len(body) < 6:
+            return 0
+        (nbytes,) = struct.unpack_from("<I", body, 2)
+        return int(min(nbytes, len(body) - 6) // 16)

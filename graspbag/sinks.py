@@ -1,0 +1,280 @@
+"""Output sinks of ``graspbag run``: one small class per output topic; the writer only iterates them.
+
+A sink turns one processed frame (:class:`FrameResult`) into zero or more output messages. Sinks build
+bytes and never write: the writer collects every sink's messages for a frame first and writes them
+only when all were built, so a frame that fails while its messages are being built becomes one error
+record instead of a half-written frame.
+
+Output names (:class:`OutputNames`) are part of graspbag's interface:
+
+- per input image topic ``T``, the prefix ``/graspbag{T}`` (``/graspbag/T`` when ``T`` has no leading
+  slash); when two image topics would get the same prefix (``cam`` and ``/cam``) the later one in sorted
+  order gets ``~2`` (then ``~3``...) appended to the prefix;
+- ``/graspbag/latency`` and ``/graspbag/errors``;
+- an input topic copied into the output keeps its name, unless that name is one of graspbag's own output
+  names: then it is copied as ``/input{T}`` (``~2``... if that is taken too).
+
+The mapping is written into the ``graspbag.run`` metadata (``outputs`` and ``copies``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from graspbag.images import Frame
+from graspbag.ranking import Hypothesis
+from graspbag.recordings import RawMessage
+from graspbag.transforms import Affine
+
+STAGES = ("decode", "preprocess", "inference", "ranking", "write")
+LATENCY_TOPIC = "/graspbag/latency"
+ERRORS_TOPIC = "/graspbag/errors"
+SUFFIXES = ("annotations", "heatmap", "hypotheses")
+
+
+@dataclass(slots=True)
+class FrameResult:
+    """One input image message on its way through the run."""
+
+    message: RawMessage
+    frame: Frame | None = None
+    pixels: NDArray[np.uint8] | None = None  #: the network input (3, S, S)
+    to_map: Affine | None = None  #: image → belief map
+    error: str | None = None
+    times: dict[str, float] = field(default_factory=dict)
+    hypotheses: list[Hypothesis] = field(default_factory=list)
+    maps: NDArray[np.float32] | None = None  #: (M, m, m)
+    batch: int = 0
+    nbytes: int = 0  #: what it holds in memory, counted against the run's in-flight budget
+
+    def release(self) -> None:
+        """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
+        self.frame = self.pixels = self.maps = None
+
+
+class Output(Protocol):
+    """What sinks write through (``graspbag.mcapwriter.McapOutput``)."""
+
+    def protobuf_channel(self, topic: str, message_type: Any) -> int: ...
+    def json_channel(self, topic: str, schema: str) -> int: ...
+    def raw_channel(
+        self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
+    ) -> int: ...
+
+
+Built = list[tuple[int, int, bytes]]  #: (channel id, log time ns, payload)
+
+
+class Sink(Protocol):
+    """One output topic: the messages of one frame, built, not written."""
+
+    def build(self, r: FrameResult) -> Built: ...
+
+
+class OutputNames:
+    """Collision-free output topic names for a set of input image topics (see the module doc)."""
+
+    def __init__(self, image_topics: Sequence[str]) -> None:
+        self.claimed: set[str] = {LATENCY_TOPIC, ERRORS_TOPIC}
+        self.prefixes: dict[str, str] = {}
+        for topic in sorted(set(image_topics)):
+            natural = "/graspbag" + (topic if topic.startswith("/") else "/" + topic)
+            prefix, k = natural, 1
+            while any(f"{prefix}/{s}" in self.claimed for s in SUFFIXES):
+                k += 1
+                prefix = f"{natural}~{k}"
+            self.prefixes[topic] = prefix
+            self.claimed.update(f"{prefix}/{s}" for s in SUFFIXES)
+        self.copies: dict[str, str] = {}
+        sources = set(image_topics)
+        for topic in sorted(sources):
+            name, k = topic, 1
+            while name in self.claimed or (name != topic and name in sources):
+                k += 1
+                name = f"/input{topic if topic.startswith('/') else '/' + topic}" + (f"~{k}" if k > 2 else "")
+            self.copies[topic] = name
+
+    def topic(self, source: str, suffix: str) -> str:
+        return f"{self.prefixes[source]}/{suffix}"
+
+    def overlays(self) -> dict[str, str]:
+        """Annotation topic → the image topics it overlays (the copy, and the heatmap)."""
+        return {self.topic(t, "annotations"): self.copies[t] for t in self.prefixes}
+
+
+def stamp_record(stamp_ns: int) -> dict[str, int]:
+    """A timestamp as sec + nsec: JSON numbers above 2**53 lose nanoseconds in JavaScript readers."""
+    return {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000}
+
+
+def _json(value: Any) -> bytes:
+    return json.dumps(value, separators=(",", ":"), allow_nan=False).encode()
+
+
+# --- the sinks ---------------------------------------------------------------------------------------
+
+
+class InputCopySink:
+    """The input image messages, byte for byte, on a channel of their own schema and encoding."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        self.out, self.names = out, names
+
+    def build(self, r: FrameResult) -> Built:
+        ch = r.message.channel
+        channel = self.out.raw_channel(
+            self.names.copies[ch.topic], ch.encoding, ch.msgtype, ch.schema_encoding, ch.schema_data
+        )
+        return [(channel, r.message.log_time_ns, r.message.data)]
+
+
+class AnnotationsSink:
+    """``foxglove.ImageAnnotations``: top rectangle (thick, cyan), other valid ones (thin, yellow),
+    plate centres, ``#rank h<head> misfit`` labels and a status line, at the image's stamp."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+        self.out, self.names, self.type = out, names, ImageAnnotations
+
+    def build(self, r: FrameResult) -> Built:
+        from graspbag.annotate import CYAN, YELLOW, line_loop, points, text
+
+        f = r.frame
+        assert f is not None
+        loops, pts, texts = [], [], []
+        for k, h in enumerate(r.hypotheses):
+            if h.grasp is None:
+                continue
+            top = k == 0
+            colour = CYAN if top else YELLOW
+            loops.append(line_loop(h.grasp.corners(), colour, f.stamp_ns, 3.0 if top else 1.0))
+            centres = [(float(x), float(y)) for x, y in h.grasp.plate_centres()]
+            pts.append(points(centres, colour, f.stamp_ns, 6.0 if top else 3.0))
+            x, y = h.grasp.corners().min(axis=0)
+            label = f"#{h.rank} h{h.index} misfit {h.template:.2f}"
+            texts.append(text(float(x), float(y) - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
+        n_valid = sum(h.valid for h in r.hypotheses)
+        status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
+        if not n_valid and r.hypotheses:
+            status += f" (no grasp: {r.hypotheses[0].reason.label})"
+        texts.append(text(4.0, 4.0, status, f.stamp_ns, size=10.0))
+        msg = self.type(points=loops + pts, texts=texts)
+        channel = self.out.protobuf_channel(self.names.topic(f.topic, "annotations"), self.type)
+        return [(channel, r.message.log_time_ns, msg.SerializeToString())]
+
+
+class HeatmapSink:
+    """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps coloured and blended over the
+    image, at the image's size, same stamp and frame id."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        self.out, self.names, self.type = out, names, CompressedImage
+
+    def build(self, r: FrameResult) -> Built:
+        from graspbag.annotate import compressed_image
+
+        f = r.frame
+        if f is None or r.maps is None or r.to_map is None:
+            return []
+        data = heatmap_image(f, r.maps, r.hypotheses, r.to_map)
+        msg = compressed_image(data, "jpeg", f.stamp_ns, f.frame_id)
+        channel = self.out.protobuf_channel(self.names.topic(f.topic, "heatmap"), self.type)
+        return [(channel, r.message.log_time_ns, msg.SerializeToString())]
+
+
+class HypothesesSink:
+    """``graspbag.Hypotheses`` JSON: all M hypotheses, best first (``schemas/hypotheses.json``)."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        self.out, self.names = out, names
+
+    def build(self, r: FrameResult) -> Built:
+        from graspbag.evaluation import hypothesis_record
+
+        f = r.frame
+        assert f is not None
+        record: dict[str, Any] = {
+            "stamp_ns": f.stamp_ns,
+            "stamp": stamp_record(f.stamp_ns),
+            "source_topic": f.topic,
+            "frame_id": f.frame_id,
+            "hypotheses": [hypothesis_record(h) for h in r.hypotheses],
+        }
+        if r.hypotheses and r.hypotheses[0].valid:
+            record["top"] = r.hypotheses[0].index
+        channel = self.out.json_channel(self.names.topic(f.topic, "hypotheses"), "hypotheses")
+        return [(channel, r.message.log_time_ns, _json(record))]
+
+
+class ErrorsSink:
+    """``graspbag.FrameError`` JSON on ``/graspbag/errors``: a frame that could not be processed."""
+
+    def __init__(self, out: Output) -> None:
+        self.out = out
+
+    def build(self, r: FrameResult) -> Built:
+        ch = r.message.channel
+        record = {
+            "source_topic": ch.topic,
+            "log_time_ns": r.message.log_time_ns,
+            "msgtype": ch.msgtype,
+            "error": r.error or "unknown",
+        }
+        return [(self.out.json_channel(ERRORS_TOPIC, "frame_error"), r.message.log_time_ns, _json(record))]
+
+
+class LatencySink:
+    """``graspbag.Latency`` JSON on ``/graspbag/latency``: per-frame stage times (for a Plot panel)."""
+
+    def __init__(self, out: Output) -> None:
+        self.out = out
+
+    def build(self, r: FrameResult) -> Built:
+        f = r.frame
+        assert f is not None
+        record: dict[str, Any] = {f"{s}_ms": round(r.times.get(s, 0.0), 4) for s in STAGES}
+        record.update(
+            stamp_ns=f.stamp_ns,
+            stamp=stamp_record(f.stamp_ns),
+            source_topic=f.topic,
+            batch_size=r.batch,
+            total_ms=round(sum(r.times.get(s, 0.0) for s in STAGES), 4),
+        )
+        return [(self.out.json_channel(LATENCY_TOPIC, "latency"), r.message.log_time_ns, _json(record))]
+
+
+def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine) -> bytes:
+    """The valid hypotheses' maps (max), coloured, warped to the image and blended over it, as JPEG."""
+    valid = [h.index for h in hyps if h.valid] or [h.index for h in hyps]
+    m = np.clip(maps[valid].max(axis=0), 0, None)
+    peak = float(m.max())
+    m = m / peak if math.isfinite(peak) and peak > 1e-6 else np.zeros_like(m)
+    coloured = cv2.applyColorMap((m * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    size = (frame.width_px, frame.height_px)
+    back = to_map.inverse().matrix
+    warped = cv2.warpAffine(coloured, back, size, flags=cv2.INTER_LINEAR)
+    # The blend weight is made at map size and warped like the colours: a 25 % tint, 85 % on a blob.
+    alpha = cv2.warpAffine(
+        (0.25 + 0.6 * m).astype(np.float32),
+        back,
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.25,
+    )
+    blend = cv2.blendLinear(warped, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), alpha, 1 - alpha)
+    ok, data = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    if not ok or data.size == 0:
+        raise ValueError(f"the heatmap of a {frame.width_px}x{frame.height_px} image does not encode as JPEG")
+    return bytes(data.tobytes())
