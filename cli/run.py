@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -136,6 +137,8 @@ class _Signals:
             self.cancel.abort(f"aborted by a second {name}")
 
     def __enter__(self) -> _Signals:
+        if threading.current_thread() is not threading.main_thread():
+            return self  # signals reach the main thread only (a test runner's worker thread)
         for sig in (signal.SIGINT, signal.SIGTERM):
             self.previous[sig] = signal.signal(sig, self._handle)
         return self
@@ -221,12 +224,7 @@ def run(
     force: bool,
 ) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
-    from graspbag.errors import ConfigError
-    from graspbag.inference import Engine, Precision
-    from graspbag.pipeline import Cancel, DamagedInput, RunConfig, check_output_path, percentile_table
-    from graspbag.pipeline import run as run_pipeline
-    from graspbag.ranking import RankingConfig, Score
-    from graspbag.recordings import files_read
+    from graspbag.cancel import Cancel
 
     if batch_size is not None and batch_size < 1:
         raise click.BadParameter(f"must be at least 1, got {batch_size}", param_hint="--batch-size")
@@ -234,6 +232,58 @@ def run(
         raise click.BadParameter("--start must be before --end", param_hint="--start/--end")
     if output is not None and str(output) in ("", "."):
         raise click.BadParameter("the output path is empty", param_hint="-o/--output")
+    cancel = Cancel()
+    # The handlers go in before torch is imported: a signal during start-up cancels, never a traceback.
+    with _Signals(cancel):
+        summary = _run(
+            input_path,
+            output,
+            models,
+            topics,
+            batch_size,
+            device,
+            precision,
+            roi,
+            copy_input,
+            start,
+            end,
+            score,
+            engine,
+            summary_json,
+            layout,
+            force,
+            cancel,
+        )
+    sys.exit(summary)
+
+
+def _run(
+    input_path: Path | None,
+    output: Path | None,
+    models: Path | None,
+    topics: tuple[str, ...],
+    batch_size: int | None,
+    device: str,
+    precision: str,
+    roi: tuple[int, int, int] | None,
+    copy_input: bool,
+    start: int | None,
+    end: int | None,
+    score: str,
+    engine: str,
+    summary_json: Path | None,
+    layout: Path | None,
+    force: bool,
+    cancel: Any,
+) -> int:
+    """The body of ``graspbag run``; returns the exit code."""
+    from graspbag.errors import ConfigError, DamagedInput
+    from graspbag.inference import Engine, Precision
+    from graspbag.pipeline import RunConfig, check_output_path, percentile_table
+    from graspbag.pipeline import run as run_pipeline
+    from graspbag.ranking import RankingConfig, Score
+    from graspbag.recordings import files_read
+
     if input_path is None:
         input_path = _fixture()
         click.echo(
@@ -283,13 +333,11 @@ def run(
             bar.update(done - int(state["done"]))
             state["done"] = done
 
-    cancel = Cancel()
     try:
-        with _Signals(cancel):
-            summary = run_pipeline(config, progress, cancel)
+        summary = run_pipeline(config, progress, cancel)
     except DamagedInput as err:
         click.echo(f"graspbag: input damaged: {err}", err=True)
-        sys.exit(3)
+        return 3
     finally:
         if state.get("bar") is not None:
             state["bar"].__exit__(None, None, None)
@@ -297,7 +345,7 @@ def run(
         summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n", encoding="utf-8")
     if summary.status == "aborted":
         click.echo(f"{cancel.reason or 'aborted'}: no output was written", err=True)
-        sys.exit(summary.exit_code)
+        return summary.exit_code
     click.echo(
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision})"
@@ -321,13 +369,14 @@ def run(
         click.echo(
             f"{cancel.reason or 'interrupted'}: {summary.output} is valid and marked incomplete", err=True
         )
-    sys.exit(summary.exit_code)
+    return summary.exit_code
 
 
 def _describe_loss(loss: dict[str, Any]) -> str:
-    a, b = loss["bytes"]
+    a, b = loss["bytes"] or (None, None)
     when = (
         f", log time {loss['log_time_ns'][0]}..{loss['log_time_ns'][1]} ns" if loss.get("log_time_ns") else ""
     )
     count = f", {loss['messages']} messages" if loss.get("messages") is not None else ""
-    return f"bytes {a}..{b}{when}{count}: {loss['reason']}"
+    where = f"bytes {a}..{b}" if a is not None else "messages"
+    return f"{where}{when}{count}: {loss['reason']}"

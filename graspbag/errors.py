@@ -25,6 +25,10 @@ class RecordingError(GraspbagError):
     """A recording (MCAP, ROS bag) cannot be read: bad container, unknown encoding, corrupt data."""
 
 
+class DamagedInput(RecordingError):
+    """The input is so damaged that nothing could be processed (``graspbag run`` exit code 3)."""
+
+
 class OutputError(GraspbagError):
     """An output file cannot be written (exists without --force, bad path)."""
 

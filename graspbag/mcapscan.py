@@ -65,7 +65,7 @@ class Loss:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "bytes": [self.byte_start, self.byte_end],
+            "bytes": [self.byte_start, self.byte_end] if self.byte_end > self.byte_start else None,
             "log_time_ns": None if self.start_ns is None else [self.start_ns, self.end_ns],
             "messages": self.messages,
             "reason": self.reason,
@@ -74,7 +74,8 @@ class Loss:
     def describe(self) -> str:
         when = f", log time {self.start_ns}..{self.end_ns} ns" if self.start_ns is not None else ""
         count = f", {self.messages} messages" if self.messages is not None else ""
-        return f"bytes {self.byte_start}..{self.byte_end}{when}{count}: {self.reason}"
+        where = f"bytes {self.byte_start}..{self.byte_end}" if self.byte_end > self.byte_start else "messages"
+        return f"{where}{when}{count}: {self.reason}"
 
 
 class _Damaged(Exception):
@@ -102,7 +103,7 @@ def _inflate(compression: str, data: bytes, declared: int, limit: int) -> bytes:
         except zstandard.ZstdError as err:
             raise _Damaged(f"zstd chunk does not decompress: {err}") from err
     elif compression == "lz4":
-        import lz4.frame  # type: ignore[import-untyped]
+        import lz4.frame
 
         try:
             out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=declared + 1)

@@ -39,7 +39,7 @@ class McapOutput:
             raise OutputError(f"{self.path}: is a directory; name an output file")
         self.keep_partial = keep_partial
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".part", dir=self.path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name[:200]}.", suffix=".part", dir=self.path.parent)
         self._tmp = Path(tmp)
         self._stream: IO[bytes] = os.fdopen(fd, "wb")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)

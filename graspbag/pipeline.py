@@ -40,7 +40,8 @@ import numpy as np
 import torch
 
 from graspbag import __version__
-from graspbag.errors import ConfigError, OutputError, RecordingError, refuse_to_overwrite
+from graspbag.cancel import Cancel
+from graspbag.errors import ConfigError, DamagedInput, OutputError, RecordingError, refuse_to_overwrite
 from graspbag.images import FrameError, is_image_type, to_frame
 from graspbag.inference import (
     Engine,
@@ -68,6 +69,7 @@ from graspbag.sinks import (
 from graspbag.transforms import Affine
 
 REFERENCE_HEIGHT_PX = 480  #: the crop is given for 480-row images (Cornell) and scales with the image
+MAX_NAME_BYTES = 200  #: output file names (file systems allow 255, the temporary name adds to it)
 MAX_INFLIGHT_BYTES = 512 * 2**20  #: default bound on the frames held between the stages
 
 
@@ -81,32 +83,6 @@ class Status(StrEnum):
 
 
 EXIT_CODES = {Status.OK: 0, Status.DAMAGED: 3, Status.INTERRUPTED: 4, Status.ABORTED: 4}
-
-
-class Cancel:
-    """A cancel token: :meth:`cancel` asks the run to stop and finish its output; :meth:`abort` asks
-    it to stop at once and leave no output. Safe to call from a signal handler or any thread."""
-
-    def __init__(self) -> None:
-        self._cancel = threading.Event()
-        self._abort = threading.Event()
-        self.reason = ""
-
-    def cancel(self, reason: str = "interrupted") -> None:
-        self.reason = self.reason or reason
-        self._cancel.set()
-
-    def abort(self, reason: str = "aborted") -> None:
-        self.cancel(reason)
-        self._abort.set()
-
-    @property
-    def cancelled(self) -> bool:
-        return self._cancel.is_set()
-
-    @property
-    def aborted(self) -> bool:
-        return self._abort.is_set()
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +139,7 @@ class RunSummary:
     device: str = ""
     precision: str = ""
     warnings: list[str] = field(default_factory=list)
+    inflight_peak_bytes: int = 0  #: the most frame memory held between the stages at once
 
     @property
     def exit_code(self) -> int:
@@ -210,10 +187,6 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     return list(dict.fromkeys(wanted))
 
 
-class DamagedInput(RecordingError):
-    """The input is so damaged that nothing could be processed (exit code 3, no output)."""
-
-
 # --- paths checked before anything is loaded ------------------------------------------------------------
 
 
@@ -221,6 +194,18 @@ def check_output_path(output: Path, force: bool, reads: list[Path], what: str = 
     """Refuse an output that is (or would replace) a file the run reads, that exists without
     ``force``, or whose directory cannot take a new file — before the model is loaded."""
     target = Path(os.path.abspath(output))
+    if len(target.name.encode()) > MAX_NAME_BYTES:
+        raise OutputError(
+            f"{output}: the file name is {len(target.name.encode())} bytes; names must be under {MAX_NAME_BYTES} "
+            "(the temporary file beside it adds a few)"
+        )
+    try:
+        _check_output_path(output, target, force, reads, what)
+    except OSError as err:
+        raise OutputError(f"{output}: cannot be written: {err.strerror or err}") from err
+
+
+def _check_output_path(output: Path, target: Path, force: bool, reads: list[Path], what: str) -> None:
     for src in reads:
         with contextlib.suppress(OSError):
             if target == Path(os.path.abspath(src)) or (target.exists() and os.path.samefile(target, src)):
@@ -235,10 +220,6 @@ def check_output_path(output: Path, force: bool, reads: list[Path], what: str = 
     parent = target.parent
     if parent.exists() and not parent.is_dir():
         raise OutputError(f"{output}: {parent} is not a directory")
-    if len(target.name.encode()) > 240:
-        raise OutputError(
-            f"{output}: the file name is {len(target.name.encode())} bytes; names must be under 240"
-        )
     try:
         parent.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=f".{target.name[:100]}.", suffix=".probe", dir=parent)
@@ -256,7 +237,7 @@ class _ByteBudget:
     frame larger than the budget is let through alone)."""
 
     def __init__(self, limit: int) -> None:
-        self.limit, self.used, self.waiting = limit, 0, False
+        self.limit, self.used, self.peak, self.waiting = limit, 0, 0, False
         self._cond = threading.Condition()
 
     def acquire(self, n: int, cancel: Cancel) -> bool:
@@ -268,6 +249,7 @@ class _ByteBudget:
                 self._cond.wait(0.1)
             self.waiting = False
             self.used += n
+            self.peak = max(self.peak, self.used)
             return True
 
     def release(self, n: int) -> None:
@@ -606,6 +588,7 @@ def run(
             _account(summary, writer.accounts, time.perf_counter() - t_start)
             return summary
         summary.wall_s = time.perf_counter() - t_start
+        summary.inflight_peak_bytes = budget.peak
         _account(summary, writer.accounts, summary.wall_s)
         summary.stopped = rec.stopped or (reader_failure[0] if reader_failure else None)
         summary.damage = [loss.as_dict() for loss in rec.losses]

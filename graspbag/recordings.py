@@ -26,7 +26,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from graspbag.errors import RecordingError
+from graspbag.errors import DamagedInput, RecordingError
 from graspbag.mcapscan import MAX_CHUNK_BYTES, Loss, McapScan
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -219,7 +219,8 @@ def _open_bag(path: Path, container: Container) -> Recording:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as err:  # rosbags raises its own error types per container
-        raise RecordingError(f"{path}: cannot open the {container.value}: {err}") from err
+        kind = DamagedInput if "malformed" in str(err) or "Corrupt" in type(err).__name__ else RecordingError
+        raise kind(f"{path}: cannot open the {container.value}: {short(str(err))}") from err
     storage = ""
     if container is Container.ROS2:
         storage = "mcap storage" if list(path.glob("*.mcap")) else "sqlite3 storage"
@@ -250,6 +251,7 @@ def _bag_messages(
     if not conns:
         return
     last_ns: int | None = None
+    at_last = 0  #: messages yielded at ``last_ns`` (several can share a time)
     try:
         if rec.container is Container.ROS1 and _ros1_internals(rec):
             source = _ros1_messages(rec, conns, start_ns, end_ns)
@@ -259,6 +261,7 @@ def _bag_messages(
                 for c, t, raw in rec._reader.messages(connections=conns, start=start_ns, stop=end_ns)
             )
         for conn, t, raw in source:
+            at_last = at_last + 1 if t == last_ns else 1
             last_ns = t
             yield RawMessage(_bag_channel(rec, conn), t, raw)
     except Exception as err:  # rosbags raises assorted types on damaged chunks or database pages
@@ -267,7 +270,15 @@ def _bag_messages(
             if last_ns is not None
             else " before the first message"
         )
-        rec.stopped = f"stopped reading{after}: {type(err).__name__}: {short(str(err))}"
+        reason = f"{type(err).__name__}: {short(str(err))}"
+        db = _sqlite_connection(rec)
+        if db is None:
+            rec.stopped = f"stopped reading{after}: {reason}"
+            return
+        first = start_ns if last_ns is None else last_ns
+        yield from _sqlite_resume(
+            rec, db, conns, first, end_ns, at_last if last_ns is not None else 0, reason
+        )
 
 
 def _ros1_internals(rec: Recording) -> bool:
@@ -336,6 +347,56 @@ def _ros1_messages(
         loss.messages = (loss.messages or 0) + 1
         loss.start_ns = min(loss.start_ns or entry.time, entry.time)
         loss.end_ns = max(loss.end_ns or entry.time, entry.time)
+
+
+def _sqlite_connection(rec: Recording) -> Any:
+    """The database of a single-file sqlite3 ROS 2 bag (rosbags internals), or None."""
+    if rec.container is not Container.ROS2:
+        return None
+    readers = list(getattr(rec._reader, "readers", None) or [])
+    storage = getattr(readers[0], "storage", None) if len(readers) == 1 else None
+    storages = list(getattr(storage, "storages", None) or [])
+    return getattr(storages[0], "dbconn", None) if len(storages) == 1 else None
+
+
+def _sqlite_resume(
+    rec: Recording, db: Any, conns: list[Any], from_ns: int | None, end_ns: int | None, skip: int, reason: str
+) -> Iterator[RawMessage]:
+    """Go on past damaged database pages one message at a time: the timestamp index (which holds the
+    row ids) says which messages exist; a row that cannot be read is a loss, the others are read."""
+    by_id = {c.id: c for c in conns}
+    lost: Loss | None = None
+    try:
+        rows = list(
+            db.execute(
+                "SELECT id, timestamp FROM messages INDEXED BY timestamp_idx WHERE timestamp >= ? "
+                "ORDER BY timestamp",
+                (from_ns or 0,),
+            )
+        )
+    except Exception as err:  # the index is damaged too: nothing more can be found
+        rec.stopped = (
+            f"stopped reading after log time {from_ns} ns: {reason}; the timestamp index is unreadable "
+            f"too ({type(err).__name__})"
+        )
+        return
+    for row_id, t in rows:
+        if end_ns is not None and t >= end_ns:
+            break
+        if t == from_ns and skip > 0:
+            skip -= 1
+            continue
+        try:
+            found = list(db.execute("SELECT topic_id, data FROM messages WHERE id = ?", (row_id,)))
+        except Exception:  # this row's page is damaged
+            if lost is None:
+                lost = Loss(0, 0, f"damaged database pages: {reason}", t, t, 0)
+                rec.losses.append(lost)
+            lost.messages = (lost.messages or 0) + 1
+            lost.end_ns = t
+            continue
+        if found and found[0][0] in by_id:
+            yield RawMessage(_bag_channel(rec, by_id[found[0][0]]), int(t), bytes(found[0][1]))
 
 
 def short(text: str, limit: int = 200) -> str:

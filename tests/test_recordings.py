@@ -15,10 +15,8 @@ import torch
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.checkpoint import save_checkpoint
 from graspbag.errors import RecordingError
 from graspbag.images import PIXEL_FORMATS, FrameError, ImageFields, decode_compressed, decode_pixels, to_frame
-from graspbag.model import Fcrn, ModelConfig
 from graspbag.recordings import Container, open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,13 +36,6 @@ def digest(path: Path) -> dict[str, str]:
         for f in files
         if f.is_file()
     }
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64))
-    return save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt", model, {"split": "image", "fold": 0})
 
 
 def test_fixtures_regenerate_unchanged(tmp_path: Path) -> None:
@@ -349,7 +340,8 @@ def test_existing_output_is_kept_without_force(tmp_path: Path, tiny_model: Path)
 def test_interrupted_run_leaves_a_valid_output_marked_incomplete(tmp_path: Path, tiny_model: Path) -> None:
     from mcap.reader import make_reader
 
-    from graspbag.pipeline import Cancel, RunConfig, run
+    from graspbag.cancel import Cancel
+    from graspbag.pipeline import RunConfig, run
 
     out = tmp_path / "o.mcap"
     cancel = Cancel()

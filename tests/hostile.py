@@ -1,0 +1,252 @@
+"""Seeded, small damaged and hostile recordings for the tests, written by the real libraries."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections.abc import Iterable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+T0 = 1_700_000_000 * 10**9
+PERIOD = 50_000_000
+
+
+def picture(i: int, w: int = 64, h: int = 48) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    rgb = (rng.random((h, w, 3)) * 255).astype(np.uint8)
+    cv2.rectangle(rgb, (10 + i % 20, 10), (40, 30), (200, 40, 40), -1)
+    return rgb
+
+
+def jpeg_bytes(rgb: np.ndarray) -> bytes:
+    return bytes(cv2.imencode(".jpg", rgb[:, :, ::-1])[1].tobytes())
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    return bytes(cv2.imencode(".png", rgb[:, :, ::-1])[1].tobytes())
+
+
+def raw_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "cam") -> bytes:
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    h, w = rgb.shape[:2]
+    m = RawImage(width=w, height=h, encoding="rgb8", step=w * 3, data=rgb.tobytes(), frame_id=frame_id)
+    m.timestamp.seconds, m.timestamp.nanos = divmod(stamp_ns, 10**9)
+    return bytes(m.SerializeToString())
+
+
+def compressed_image(data: bytes, stamp_ns: int, fmt: str = "jpeg") -> bytes:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    m = CompressedImage(data=data, format=fmt, frame_id="cam")
+    m.timestamp.seconds, m.timestamp.nanos = divmod(stamp_ns, 10**9)
+    return bytes(m.SerializeToString())
+
+
+def write_mcap(
+    path: Path,
+    channels: dict[str, str],
+    messages: Iterable[tuple[str, int, bytes]],
+    chunk_size: int = 1 << 20,
+) -> Path:
+    """Protobuf Foxglove image messages: ``channels`` topic → foxglove type name, ``messages``
+    (topic, log time, bytes) in order."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.writer import Writer
+
+    types = {"foxglove.RawImage": RawImage, "foxglove.CompressedImage": CompressedImage}
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=chunk_size)
+        w.start()
+        schemas = {name: w.register_schema(name, "protobuf", protobuf_schema(t)) for name, t in types.items()}
+        ids = {
+            topic: w.register_channel(topic, "protobuf", schemas[kind]) for topic, kind in channels.items()
+        }
+        for topic, t, data in messages:
+            w.add_message(ids[topic], t, data, t)
+        w.finish()
+    return path
+
+
+def raw_frames_mcap(path: Path, n: int, topic: str = "/cam", chunk_size: int = 1 << 20) -> Path:
+    return write_mcap(
+        path,
+        {topic: "foxglove.RawImage"},
+        ((topic, T0 + i * PERIOD, raw_image(picture(i), T0 + i * PERIOD)) for i in range(n)),
+        chunk_size,
+    )
+
+
+def chunk_offsets(path: Path) -> list[tuple[int, int]]:
+    """(start, end) of every top-level Chunk record."""
+    data = path.read_bytes()
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        if op == 6:
+            out.append((pos, pos + 9 + length))
+        if op in (2, 15):
+            break
+        pos += 9 + length
+    return out
+
+
+def flip_byte(path: Path, out: Path, offset: int) -> Path:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x5A
+    out.write_bytes(bytes(data))
+    return out
+
+
+def inflating_chunk_mcap(path: Path, inflated: int = 512 * 2**20) -> Path:
+    """An unindexed MCAP whose one chunk is a tiny zstd frame that inflates to ``inflated`` bytes."""
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, Footer, Header
+
+    zeros = zstandard.ZstdCompressor(level=19).compress(b"\0" * min(inflated, 64 * 2**20))
+    b = RecordBuilder()
+    Header(profile="", library="hostile").write(b)
+    Chunk(
+        compression="zstd",
+        data=zeros,
+        message_start_time=T0,
+        message_end_time=T0,
+        uncompressed_crc=0,
+        uncompressed_size=inflated,
+    ).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    path.write_bytes(b"\x89MCAP0\r\n" + b.end() + b"\x89MCAP0\r\n")
+    return path
+
+
+def json_raw_image_mcap(path: Path, stamps_sec: list[int]) -> Path:
+    """JSON foxglove.RawImage messages with the given header seconds (one may be absurd)."""
+    import base64
+
+    from mcap.writer import Writer
+
+    schema = {
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "frame_id": {"type": "string"},
+            "width": {"type": "integer"},
+            "height": {"type": "integer"},
+            "encoding": {"type": "string"},
+            "step": {"type": "integer"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    }
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel(
+            "/cam", "json", w.register_schema("foxglove.RawImage", "jsonschema", json.dumps(schema).encode())
+        )
+        for i, sec in enumerate(stamps_sec):
+            rgb = picture(i)
+            msg = {
+                "timestamp": {"sec": sec, "nsec": 0},
+                "frame_id": "cam",
+                "width": rgb.shape[1],
+                "height": rgb.shape[0],
+                "encoding": "rgb8",
+                "step": rgb.shape[1] * 3,
+                "data": base64.b64encode(rgb.tobytes()).decode(),
+            }
+            w.add_message(ch, T0 + i * PERIOD, json.dumps(msg).encode(), T0 + i * PERIOD)
+        w.finish()
+    return path
+
+
+def png_declaring(width: int, height: int) -> bytes:
+    """A small valid-looking PNG whose IHDR declares ``width`` x ``height`` (a decompression bomb)."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    idat = zlib.compress(b"\0" * 4096, 9)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def jpeg_declaring(width: int, height: int) -> bytes:
+    """A real small JPEG whose frame header is rewritten to declare ``width`` x ``height``."""
+    data = bytearray(jpeg_bytes(picture(0, 16, 16)))
+    pos = 2
+    while pos < len(data):
+        marker = data[pos + 1]
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if marker in (0xC0, 0xC2):
+            struct.pack_into(">HH", data, pos + 5, height, width)
+            break
+        pos += 2 + length
+    return bytes(data)
+
+
+def ros1_bag(path: Path, n: int, compression: str = "bz2", chunk_threshold: int = 20_000) -> Path:
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Image = ts.types["sensor_msgs/msg/Image"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    w = Writer(path)
+    w.set_compression(Writer.CompressionFormat.BZ2 if compression == "bz2" else Writer.CompressionFormat.LZ4)
+    w.chunk_threshold = chunk_threshold
+    with w:
+        conn = w.add_connection("/camera/image", "sensor_msgs/msg/Image", typestore=ts)
+        for i in range(n):
+            rgb = picture(i)
+            t = T0 + i * PERIOD
+            sec, nsec = divmod(t, 10**9)
+            msg = Image(
+                header=Header(seq=i, stamp=Time(sec=sec, nanosec=nsec), frame_id="cam"),
+                height=rgb.shape[0],
+                width=rgb.shape[1],
+                encoding="rgb8",
+                is_bigendian=0,
+                step=rgb.shape[1] * 3,
+                data=rgb.reshape(-1),
+            )
+            w.write(conn, t, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+    return path
+
+
+def ros2_sqlite_bag(path: Path, n: int) -> Path:
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Image = ts.types["sensor_msgs/msg/Image"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    with Writer(path, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conn = w.add_connection("/camera/image", "sensor_msgs/msg/Image", typestore=ts)
+        for i in range(n):
+            rgb = picture(i)
+            t = T0 + i * PERIOD
+            sec, nsec = divmod(t, 10**9)
+            msg = Image(
+                header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id="cam"),
+                height=rgb.shape[0],
+                width=rgb.shape[1],
+                encoding="rgb8",
+                is_bigendian=0,
+                step=rgb.shape[1] * 3,
+                data=rgb.reshape(-1),
+            )
+            w.write(conn, t, ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+    return path

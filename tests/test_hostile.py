@@ -1,0 +1,606 @@
+"""Damaged and hostile inputs: nothing is lost but what is damaged, and it is said; no traceback, no
+hang, bounded memory, the input never destroyed, every option checked before the model loads."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner, Result
+from graspbag.cli.main import cli
+
+from graspbag.images import FrameError, ImageFields, decode_compressed, decode_pixels
+from graspbag.recordings import open_recording
+from tests import hostile
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT / "fixtures"
+CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
+
+
+def run_cli(args: list[str]) -> Result:
+    return CliRunner().invoke(cli, args, catch_exceptions=False)
+
+
+def graspbag_run(inp: Path, out: Path, model: Path, *extra: str) -> tuple[Result, dict[str, Any]]:
+    summary = out.with_suffix(".summary.json")
+    result = run_cli(
+        [
+            "run",
+            str(inp),
+            "-o",
+            str(out),
+            "--model",
+            str(model),
+            "--device",
+            "cpu",
+            "--batch-size",
+            "4",
+            "--summary-json",
+            str(summary),
+            *extra,
+        ]
+    )
+    return result, json.loads(summary.read_text()) if summary.exists() else {}
+
+
+def viewer_check(*paths: Path) -> list[dict[str, Any]]:
+    if shutil.which("node") is None or not (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir():
+        if os.environ.get("CI"):
+            pytest.fail("CI must install the Node packages (npm ci --prefix tests/foxglove)")
+        pytest.skip("node or tests/foxglove/node_modules missing")
+    done = subprocess.run(
+        ["node", str(CHECKER), *map(str, paths)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    return [json.loads(line) for line in done.stdout.splitlines()]
+
+
+def channels_of(path: Path) -> list[tuple[str, str, str]]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return sorted(
+        (c.topic, summary.schemas[c.schema_id].name, c.message_encoding) for c in summary.channels.values()
+    )
+
+
+# --- output channels and names ------------------------------------------------------------------------
+
+
+def test_two_channels_on_one_topic_keep_their_own_schemas(tmp_path: Path, tiny_model: Path) -> None:
+    """A ROS 2 sensor_msgs/Image channel and a protobuf foxglove.RawImage channel on one topic."""
+    from graspbag.schemas import protobuf_schema
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    src = FIXTURES / "ros2_mcap" / "ros2_mcap.mcap"
+    mixed = tmp_path / "mixed.mcap"
+    with src.open("rb") as f, mixed.open("wb") as g:
+        w = Writer(g)
+        w.start()
+        cdr = None
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/camera/image_raw"]):
+            if cdr is None:
+                assert schema is not None
+                cdr = w.register_channel(
+                    "/cam",
+                    channel.message_encoding,
+                    w.register_schema(schema.name, schema.encoding, schema.data),
+                )
+            w.add_message(cdr, message.log_time, message.data, message.log_time)
+        from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+        pb = w.register_channel(
+            "/cam", "protobuf", w.register_schema("foxglove.RawImage", "protobuf", protobuf_schema(RawImage))
+        )
+        for i in range(3):
+            t = hostile.T0 + 10**9 + i * hostile.PERIOD
+            w.add_message(pb, t, hostile.raw_image(hostile.picture(i), t), t)
+        w.finish()
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(mixed, out, tiny_model)
+    assert result.exit_code == 0, result.output
+    assert s["frames_ok"] == 6 + 3
+    cam = [c for c in channels_of(out) if c[0] == "/cam"]
+    assert cam == [("/cam", "foxglove.RawImage", "protobuf"), ("/cam", "sensor_msgs/msg/Image", "cdr")]
+    [report] = viewer_check(out)
+    assert report["undecodable"] == 0 and report["unpaired"] == 0
+
+
+def test_redefined_channel_id_is_read_on_its_own_topic(tmp_path: Path, tiny_model: Path) -> None:
+    """Channel id 1 is /a, then a later Channel record redefines it as /b (hostile, unchunked)."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Channel, DataEnd, Footer, Header, Message, Schema
+
+    b = RecordBuilder()
+    Header(profile="", library="hostile").write(b)
+    Schema(id=1, name="foxglove.RawImage", encoding="protobuf", data=protobuf_schema(RawImage)).write(b)
+    for k, topic in enumerate(["/a", "/b"]):
+        Channel(id=1, topic=topic, message_encoding="protobuf", schema_id=1, metadata={}).write(b)
+        t = hostile.T0 + k * hostile.PERIOD
+        Message(
+            channel_id=1,
+            sequence=k,
+            log_time=t,
+            publish_time=t,
+            data=hostile.raw_image(hostile.picture(k), t),
+        ).write(b)
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    path = tmp_path / "redef.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + b.end() + b"\x89MCAP0\r\n")
+    with open_recording(path) as rec:
+        assert [m.channel.topic for m in rec.messages()] == ["/a", "/b"]
+    out = tmp_path / "out.mcap"
+    result, _s = graspbag_run(path, out, tiny_model)
+    assert result.exit_code == 0, result.output
+    with open_recording(out) as rec:
+        counts = {st.channel.topic: st.count for st in rec.topics()}
+    assert counts["/a"] == counts["/b"] == 1 and counts["/graspbag/b/annotations"] == 1
+
+
+def test_input_topics_never_land_in_graspbags_own_channels(tmp_path: Path, tiny_model: Path) -> None:
+    """An image topic named /graspbag/errors, and `cam` beside `/cam`."""
+    inp = hostile.write_mcap(
+        tmp_path / "names.mcap",
+        {"/graspbag/errors": "foxglove.RawImage", "cam": "foxglove.RawImage", "/cam": "foxglove.RawImage"},
+        [
+            (
+                topic,
+                hostile.T0 + i * hostile.PERIOD + k,
+                hostile.raw_image(hostile.picture(i), hostile.T0 + i * hostile.PERIOD + k),
+            )
+            for i in range(3)
+            for k, topic in enumerate(["/graspbag/errors", "cam", "/cam"])
+        ],
+    )
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(
+        inp, out, tiny_model, "--topic", "/graspbag/errors", "--topic", "cam", "--topic", "/cam"
+    )
+    assert result.exit_code == 0, result.output
+    assert s["frames_ok"] == 9
+    chans = channels_of(out)
+    errors = [c for c in chans if c[0] == "/graspbag/errors"]
+    assert all(c[1] == "graspbag.FrameError" for c in errors)  # no image lands there
+    assert ("/input/graspbag/errors", "foxglove.RawImage", "protobuf") in chans
+    with open_recording(out) as rec:
+        counts = {st.channel.topic: st.count for st in rec.topics()}
+    assert counts["/graspbag/cam/annotations"] == 3 and counts["/graspbag/cam~2/annotations"] == 3
+    assert counts["/graspbag/graspbag/errors/annotations"] == 3
+    viewer_check(out)
+
+
+# --- damaged containers ---------------------------------------------------------------------------------
+
+
+def test_a_bit_flipped_chunk_loses_only_its_frames(tmp_path: Path, tiny_model: Path) -> None:
+    full = hostile.raw_frames_mcap(tmp_path / "full.mcap", 20, chunk_size=18_000)
+    chunks = hostile.chunk_offsets(full)
+    assert len(chunks) == 10
+    a, b = chunks[3]
+    bad = hostile.flip_byte(full, tmp_path / "flip.mcap", (a + b) // 2)
+    with open_recording(bad) as rec:
+        got = list(rec.messages())
+        [loss] = rec.losses
+    assert len(got) == 18 and loss.messages == 2 and "CRC" in loss.reason
+    assert loss.byte_start == a and loss.byte_end == b and loss.start_ns is not None
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(bad, out, tiny_model)
+    assert result.exit_code == 3, result.output
+    assert s["frames_ok"] == 18 and s["complete"] is False and s["status"] == "damaged"
+    assert s["damage"][0]["messages"] == 2 and s["damage"][0]["bytes"] == [a, b]
+    assert f"input damaged: skipped bytes {a}..{b}" in result.output
+    from mcap.reader import make_reader
+
+    with out.open("rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    assert json.loads(meta["graspbag.summary"]["damage"])[0]["reason"] == "chunk CRC mismatch"
+
+
+def test_a_damaged_record_header_is_skipped_by_resynchronising(tmp_path: Path) -> None:
+    full = hostile.raw_frames_mcap(tmp_path / "full.mcap", 20, chunk_size=18_000)
+    a, _b = hostile.chunk_offsets(full)[5]
+    data = bytearray(full.read_bytes())
+    data[a] = 0x00  # the opcode
+    data[a + 3] ^= 0xFF  # and the length
+    bad = tmp_path / "hdr.mcap"
+    bad.write_bytes(bytes(data))
+    with open_recording(bad) as rec:
+        got = list(rec.messages())
+        [loss] = rec.losses
+    assert len(got) == 18 and loss.messages == 2 and "damaged record header" in loss.reason
+
+
+def test_a_truncated_single_chunk_is_damage_not_no_image_topic(tmp_path: Path, tiny_model: Path) -> None:
+    full = hostile.raw_frames_mcap(tmp_path / "one.mcap", 4)
+    cut = tmp_path / "cut.mcap"
+    a, b = hostile.chunk_offsets(full)[0]
+    cut.write_bytes(full.read_bytes()[: (a + b) // 2])
+    result, _ = graspbag_run(cut, tmp_path / "out.mcap", tiny_model)
+    assert result.exit_code == 3, result.output
+    assert "input damaged" in result.output and "truncated" in result.output
+    assert "no image topic" not in result.output and not (tmp_path / "out.mcap").exists()
+
+
+def test_a_chunk_that_inflates_to_512_mib_is_refused_at_once(tmp_path: Path, tiny_model: Path) -> None:
+    bomb = hostile.inflating_chunk_mcap(tmp_path / "bomb.mcap")
+    t0 = time.perf_counter()
+    info = run_cli(["info", str(bomb), "--json"])
+    assert time.perf_counter() - t0 < 10
+    report = json.loads(info.output.splitlines()[0])
+    assert "over the 268435456-byte limit" in report["damage"][0]["reason"]
+    result, _ = graspbag_run(bomb, tmp_path / "out.mcap", tiny_model)
+    assert result.exit_code == 3 and "input damaged" in result.output
+
+
+def test_a_chunk_that_inflates_past_what_it_declares_is_refused(tmp_path: Path) -> None:
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, Footer, Header
+
+    b = RecordBuilder()
+    Header(profile="", library="hostile").write(b)
+    data = zstandard.ZstdCompressor().compress(b"\0" * 10_000_000)
+    Chunk(
+        compression="zstd",
+        data=data,
+        message_start_time=1,
+        message_end_time=2,
+        uncompressed_crc=0,
+        uncompressed_size=100,
+    ).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    path = tmp_path / "liar.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + b.end() + b"\x89MCAP0\r\n")
+    with open_recording(path) as rec:
+        assert list(rec.messages()) == []
+        assert "decompresses to more bytes, declared 100" in rec.losses[0].reason
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_a_corrupt_ros1_chunk_loses_only_its_frames(
+    tmp_path: Path, tiny_model: Path, compression: str
+) -> None:
+    bag = hostile.ros1_bag(tmp_path / f"{compression}.bag", 30, compression)
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as r:
+        bag1: Any = r.readers[0]
+        chunks = sorted(bag1.chunks.values(), key=lambda c: c.datapos)
+    victim = chunks[len(chunks) // 2]
+    data = bytearray(bag.read_bytes())
+    for k in range(16):
+        # bz2 checks a CRC per block; an lz4 block has none, so break its frame header there
+        data[victim.datapos + (victim.datasize // 2 if compression == "bz2" else 0) + k] ^= 0xA5
+    bad = tmp_path / f"bad-{compression}.bag"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(bad, out, tiny_model)
+    assert result.exit_code == 3, result.output
+    assert s["complete"] is False and s["status"] == "damaged"
+    lost = sum(d["messages"] for d in s["damage"])
+    assert lost > 0 and s["frames_ok"] + lost == 30, (s["frames_ok"], s["damage"])
+    assert "damaged chunk" in s["damage"][0]["reason"]
+
+
+def test_damaged_ros2_sqlite_pages_lose_only_their_messages(tmp_path: Path, tiny_model: Path) -> None:
+    bag = hostile.ros2_sqlite_bag(tmp_path / "bag", 40)
+    db = next(bag.glob("*.db3"))
+    con = sqlite3.connect(db)
+    page = con.execute("PRAGMA page_size").fetchone()[0]
+    con.close()
+    data = bytearray(db.read_bytes())
+    victim = int(len(data) // page * 0.7)  # a b-tree page of the messages table
+    data[victim * page : victim * page + 100] = b"\xde\xad\xbe\xef" * 25
+    db.write_bytes(bytes(data))
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(bag, out, tiny_model)
+    assert "Traceback" not in result.output
+    assert result.exit_code == 3, result.output
+    assert s["complete"] is False and s["status"] == "damaged" and s["stopped"] is None
+    [loss] = s["damage"]
+    assert "damaged database pages" in loss["reason"] and loss["bytes"] is None
+    assert s["frames_ok"] + loss["messages"] == 40 and loss["messages"] >= 1
+
+
+# --- hostile inputs -------------------------------------------------------------------------------------
+
+
+def test_the_output_can_never_be_the_input(tmp_path: Path, tiny_model: Path) -> None:
+    inp = tmp_path / "in.mcap"
+    shutil.copy(FIXTURES / "foxglove_json.mcap", inp)
+    before = inp.read_bytes()
+    for out in (inp, tmp_path / "link.mcap", tmp_path / "." / "in.mcap"):
+        if out.name == "link.mcap":
+            out.symlink_to(inp)
+        result = run_cli(["run", str(inp), "-o", str(out), "--model", str(tiny_model), "--force"])
+        assert result.exit_code == 1 and "which this run reads" in result.output, result.output
+    assert (
+        run_cli(["run", str(inp), "-o", str(tiny_model), "--model", str(tiny_model), "--force"]).exit_code
+        == 1
+    )
+    assert inp.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (hostile.png_declaring(20000, 20000), "declared PNG size 20000x20000 is over the limit"),
+        (hostile.jpeg_declaring(12000, 12000), "declared JPEG size 12000x12000 is over the limit"),
+        (hostile.jpeg_bytes(hostile.picture(1))[:-300], "truncated JPEG"),
+        (hostile.png_bytes(hostile.picture(1))[:-20], "truncated PNG"),
+        (hostile.jpeg_declaring(1, 65535), "a side is over the limit of 65500"),
+    ],
+)
+def test_compressed_bombs_are_refused_before_decoding(data: bytes, message: str) -> None:
+    with pytest.raises(FrameError, match=message):
+        decode_compressed(ImageFields(0, "", True, data, encoding="jpeg"))
+
+
+def test_a_long_thin_raw_image_is_a_frame_error() -> None:
+    with pytest.raises(FrameError, match="a side is over the limit of 65500"):
+        decode_pixels(ImageFields(0, "", False, b"\0" * 70000 * 3, 70000, 1, "rgb8", 70000 * 3))
+
+
+def test_a_long_encoding_string_is_cut_in_messages(tmp_path: Path, tiny_model: Path) -> None:
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    m = RawImage(width=8, height=8, encoding="x" * 1_000_000, step=24, data=b"\0" * 192)
+    m.timestamp.seconds = 1_700_000_000
+    inp = hostile.write_mcap(
+        tmp_path / "enc.mcap", {"/cam": "foxglove.RawImage"}, [("/cam", hostile.T0, m.SerializeToString())]
+    )
+    result, s = graspbag_run(inp, tmp_path / "out.mcap", tiny_model)
+    assert result.exit_code == 3
+    assert len(result.output) < 5000 and len(json.dumps(s)) < 20000
+    assert "(1000002 characters)" in s["errors"][0]
+
+
+def test_an_absurd_timestamp_is_a_frame_error_and_the_run_goes_on(tmp_path: Path, tiny_model: Path) -> None:
+    inp = hostile.json_raw_image_mcap(tmp_path / "ts.mcap", [1_700_000_000, 10**20, 1_700_000_001])
+    out = tmp_path / "out.mcap"
+    result, s = graspbag_run(inp, out, tiny_model)
+    assert result.exit_code == 3, result.output
+    assert (s["frames_ok"], s["frames_failed"]) == (2, 1)
+    assert "outside 0 .. 2**63 ns" in s["errors"][0]
+    assert out.exists() and not list(tmp_path.glob("*.part"))
+
+
+def test_a_fifo_is_refused_without_hanging(tmp_path: Path, tiny_model: Path) -> None:
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    for args in (
+        ["info", str(fifo)],
+        ["run", str(fifo), "-o", str(tmp_path / "o.mcap"), "--model", str(tiny_model)],
+    ):
+        done: list[Result] = []
+
+        def invoke(a: list[str] = args, into: list[Result] = done) -> None:
+            into.append(CliRunner().invoke(cli, a))
+
+        thread = threading.Thread(target=invoke, daemon=True)
+        thread.start()
+        thread.join(timeout=30)
+        assert done, f"graspbag {args[0]} hangs on a FIFO"
+        assert (
+            done[0].exit_code == 1
+            and "a FIFO; graspbag reads recordings from regular files only" in done[0].output
+        )
+
+
+def test_frames_in_flight_are_bounded_in_bytes(tmp_path: Path, tiny_model: Path) -> None:
+    """40 frames of 600x600 PNG (1 MB of pixels each) through a 4 MB budget."""
+    import cv2
+    import numpy as np
+
+    frames = []
+    for i in range(40):
+        rgb = cv2.resize(hostile.picture(i), (600, 600), interpolation=cv2.INTER_NEAREST)
+        t = hostile.T0 + i * hostile.PERIOD
+        frames.append(("/cam", t, hostile.compressed_image(hostile.png_bytes(rgb), t, "png")))
+    inp = hostile.write_mcap(tmp_path / "big.mcap", {"/cam": "foxglove.CompressedImage"}, frames)
+    from graspbag.pipeline import RunConfig, run
+
+    one_frame = 600 * 600 * 3
+    summary = run(
+        RunConfig(
+            inp,
+            tmp_path / "out.mcap",
+            checkpoint=tiny_model,
+            batch_size=8,
+            device="cpu",
+            max_inflight_bytes=4 * one_frame,
+        )
+    )
+    assert summary.frames_ok == 40 and summary.status == "ok"
+    assert one_frame <= summary.inflight_peak_bytes <= 5 * one_frame
+    assert np.isfinite(summary.fps)
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--roi", "0,0,0"], "SIDE >= 2"),
+        (["--roi", "-5,0,100"], "X0 and Y0 must be >= 0"),
+        (["--roi", "1,2"], "three integers"),
+        (["--batch-size", "0"], "must be at least 1"),
+        (["--start", "nan"], "not a time in seconds"),
+        (["--start", "1e300"], "not a time in seconds"),
+        (["--start", "1700000010", "--end", "1700000000"], "--start must be before --end"),
+        (["-o", ""], "the output path is empty"),
+    ],
+)
+def test_bad_options_are_usage_errors_before_anything_loads(
+    option: list[str], message: str, tmp_path: Path
+) -> None:
+    # The model path is not a checkpoint: an error about it would mean the options were checked too late.
+    args = [
+        "run",
+        str(FIXTURES / "foxglove_json.mcap"),
+        "-o",
+        str(tmp_path / "o.mcap"),
+        "--model",
+        str(FIXTURES / "ros1.bag"),
+    ]
+    result = CliRunner().invoke(cli, args + option)
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "Traceback" not in result.output
+
+
+def test_roi_outside_the_image_warns(tmp_path: Path, tiny_model: Path) -> None:
+    result, s = graspbag_run(
+        FIXTURES / "foxglove_json.mcap", tmp_path / "o.mcap", tiny_model, "--roi", "100,100,400"
+    )
+    assert result.exit_code == 0, result.output
+    assert "reaches outside the" in result.output and s["warnings"]
+
+
+@pytest.mark.parametrize(
+    ("where", "message"),
+    [
+        ("file/o.mcap", "is not a directory"),
+        ("x" * 300 + ".mcap", "names must be under 200"),
+        ("/proc/graspbag.mcap", "cannot write in /proc"),
+    ],
+)
+def test_unwritable_outputs_fail_before_the_model_loads(tmp_path: Path, where: str, message: str) -> None:
+    (tmp_path / "file").write_text("a file, not a directory")
+    out = where if where.startswith("/") else str(tmp_path / where)
+    # The model path is not a checkpoint: an error about it would mean the output was checked too late.
+    result = CliRunner().invoke(
+        cli, ["run", str(FIXTURES / "foxglove_json.mcap"), "-o", out, "--model", str(FIXTURES / "ros1.bag")]
+    )
+    assert result.exit_code == 1, result.output
+    assert message in result.output and "Traceback" not in result.output
+
+
+def test_summary_json_in_a_new_directory_is_written(tmp_path: Path, tiny_model: Path) -> None:
+    summary = tmp_path / "new" / "dir" / "s.json"
+    result = run_cli(
+        [
+            "run",
+            str(FIXTURES / "foxglove_json.mcap"),
+            "-o",
+            str(tmp_path / "o.mcap"),
+            "--model",
+            str(tiny_model),
+            "--summary-json",
+            str(summary),
+        ]
+    )
+    assert result.exit_code == 0 and json.loads(summary.read_text())["status"] == "ok"
+
+
+# --- signals --------------------------------------------------------------------------------------------
+
+
+def _slow_input(tmp_path: Path) -> Path:
+    path: Path = hostile.raw_frames_mcap(tmp_path / "long.mcap", 400)
+    return path
+
+
+def _start(tmp_path: Path, inp: Path, model: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "graspbag.cli.main",
+            "run",
+            str(inp),
+            "-o",
+            str(tmp_path / "out.mcap"),
+            "--model",
+            str(model),
+            "--device",
+            "cpu",
+            "--batch-size",
+            "1",
+            "--summary-json",
+            str(tmp_path / "s.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _wait_for_part(tmp_path: Path, proc: subprocess.Popen[str]) -> None:
+    deadline = time.time() + 60
+    while not list(tmp_path.glob(".out.mcap.*.part")):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before it started writing"
+        time.sleep(0.05)
+    time.sleep(0.3)
+
+
+def test_sigterm_finishes_a_valid_output_marked_incomplete(tmp_path: Path, tiny_model: Path) -> None:
+    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
+    _wait_for_part(tmp_path, proc)
+    proc.send_signal(signal.SIGTERM)
+    output, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 4, output
+    assert "is valid and marked incomplete" in output and "Traceback" not in output
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["status"] == "interrupted" and s["complete"] is False
+    assert s["frames_in"] == s["frames_ok"] + s["frames_failed"] > 0
+    assert not list(tmp_path.glob("*.part"))
+    with open_recording(tmp_path / "out.mcap") as rec:
+        assert rec.stopped is None
+        assert (
+            sum(st.count for st in rec.topics() if st.channel.topic == "/graspbag/latency") == s["frames_ok"]
+        )
+
+
+def test_a_second_signal_aborts_and_leaves_nothing(tmp_path: Path, tiny_model: Path) -> None:
+    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
+    _wait_for_part(tmp_path, proc)
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)
+    output, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 4, output
+    assert "no output was written" in output and "valid and marked incomplete" not in output
+    assert not (tmp_path / "out.mcap").exists() and not list(tmp_path.glob("*.part"))
+    assert json.loads((tmp_path / "s.json").read_text())["status"] == "aborted"
+
+
+def test_a_cancel_before_the_output_exists_writes_nothing(tmp_path: Path, tiny_model: Path) -> None:
+    from graspbag.cancel import Cancel
+    from graspbag.pipeline import RunConfig, run
+
+    cancel = Cancel()
+    cancel.cancel()  # as a signal during start-up (model loading) does
+    summary = run(
+        RunConfig(FIXTURES / "foxglove_json.mcap", tmp_path / "o.mcap", checkpoint=tiny_model, device="cpu"),
+        cancel=cancel,
+    )
+    assert summary.status == "aborted" and summary.output == "" and summary.exit_code == 4
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_signal_during_start_up_claims_no_output(tmp_path: Path, tiny_model: Path) -> None:
+    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
+    time.sleep(1.0)  # importing torch or loading the model
+    if list(tmp_path.glob(".out.mcap.*.part")):
+        proc.kill()
+        pytest.skip("this machine was fast enough to start writing within a second")
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 4, output
+    assert "no output was written" in output and "valid and marked incomplete" not in output
+    assert "Traceback" not in output
+    assert not (tmp_path / "out.mcap").exists() and not list(tmp_path.glob("*.part"))

@@ -1,0 +1,222 @@
+"""What a Foxglove user sees: every schema in the viewer's JSON Schema subset, every channel of every
+output decoded as the viewer decodes it, the shipped layout, and the contact sheet."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import cv2
+import jsonschema
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from graspbag.cli.main import cli
+
+from graspbag.layout import layout_of_output
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHEMAS = sorted((ROOT / "schemas").glob("*.json"))
+CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
+FIXTURE = ROOT / "fixtures" / "foxglove_protobuf.mcap"
+SHIPPED_LAYOUT = ROOT / "graspbag" / "data" / "foxglove_layout.json"
+
+
+def node(*args: str) -> list[dict[str, Any]]:
+    if shutil.which("node") is None or not (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir():
+        if os.environ.get("CI"):
+            pytest.fail("CI must install the Node packages (npm ci --prefix tests/foxglove)")
+        pytest.skip("node or tests/foxglove/node_modules missing: run npm ci --prefix tests/foxglove")
+    done = subprocess.run(["node", str(CHECKER), *args], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return [json.loads(line) for line in done.stdout.splitlines()]
+
+
+def test_every_schema_is_in_the_viewers_subset() -> None:
+    [report] = node("--schemas", *map(str, SCHEMAS))
+    assert report == {"schemas": len(SCHEMAS), "failures": []}
+
+
+def test_the_viewer_subset_check_can_fail(tmp_path: Path) -> None:
+    """The restated parseJsonSchema refuses what the viewer refuses ($ref, type arrays)."""
+    bad = tmp_path / "bad.json"
+    bad.write_text(
+        json.dumps(
+            {"type": "object", "properties": {"a": {"type": ["string", "null"]}, "b": {"$ref": "#/x"}}}
+        )
+    )
+    done = subprocess.run(
+        ["node", str(CHECKER), "--schemas", str(bad)], capture_output=True, text=True, timeout=60
+    )
+    if done.returncode != 0 and "Cannot find package" in done.stderr:
+        pytest.skip("Node packages missing")
+    assert done.returncode == 1 and 'Unsupported type [\\"string\\",\\"null\\"] for a' in done.stdout
+
+
+@pytest.mark.parametrize("path", SCHEMAS, ids=lambda p: p.name)
+def test_schemas_stay_valid_json_schema(path: Path) -> None:
+    schema = json.loads(path.read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    assert "$ref" not in path.read_text() and "null" not in json.dumps(
+        [p.get("type") for p in schema["properties"].values()]
+    )
+
+
+def test_evaluation_results_carry_the_hypotheses_schema() -> None:
+    hyp = json.loads((ROOT / "schemas" / "hypotheses.json").read_text())
+    ev = json.loads((ROOT / "schemas" / "eval_result.json").read_text())
+    assert ev["properties"]["hypotheses"] == hyp["properties"]["hypotheses"]
+
+
+def _messages(path: Path, suffix: str) -> list[dict[str, Any]]:
+    from graspbag.recordings import open_recording
+
+    with open_recording(path) as rec:
+        topics = sorted({s.channel.topic for s in rec.topics() if s.channel.topic.endswith(suffix)})
+        return [json.loads(m.data) for m in rec.messages(topics)]
+
+
+def test_every_output_decodes_in_the_viewer(tmp_path: Path, tiny_model: Path, cornell_sample: Path) -> None:
+    run_out, convert_out, eval_out = tmp_path / "run.mcap", tmp_path / "cornell.mcap", tmp_path / "eval.mcap"
+    runner = CliRunner()
+    assert (
+        runner.invoke(cli, ["run", str(FIXTURE), "-o", str(run_out), "--model", str(tiny_model)]).exit_code
+        == 0
+    )
+    assert (
+        runner.invoke(cli, ["convert", "cornell", str(cornell_sample), "-o", str(convert_out)]).exit_code == 0
+    )
+    result = runner.invoke(
+        cli, ["evaluate", str(convert_out), "--model", str(tiny_model), "--whole", "--mcap", str(eval_out)]
+    )
+    assert result.exit_code == 0, result.output
+    reports = node(str(run_out), str(convert_out), str(eval_out))
+    for report in reports:
+        assert report["undecodable"] == 0 and report["refused"] == {} and report["unpaired"] == 0, report
+        assert report["annotations"] > 0
+    # The JSON payloads validate against their schemas, as other tools would check them.
+    for path, suffix, name in (
+        (run_out, "/hypotheses", "hypotheses"),
+        (convert_out, "/labels", "cornell_label"),
+        (eval_out, "/results", "eval_result"),
+    ):
+        schema = json.loads((ROOT / "schemas" / f"{name}.json").read_text())
+        messages = _messages(path, suffix)
+        assert messages
+        for m in messages:
+            jsonschema.validate(m, schema)
+
+
+def test_hypotheses_leave_out_what_does_not_exist(tmp_path: Path, tiny_model: Path) -> None:
+    out = tmp_path / "run.mcap"
+    assert (
+        CliRunner().invoke(cli, ["run", str(FIXTURE), "-o", str(out), "--model", str(tiny_model)]).exit_code
+        == 0
+    )
+    records = _messages(out, "/hypotheses")
+    text = json.dumps(records)
+    assert "null" not in text
+    for r in records:
+        assert r["stamp"]["sec"] * 10**9 + r["stamp"]["nsec"] == r["stamp_ns"]
+        valid = [h for h in r["hypotheses"] if h["valid"]]
+        assert ("top" in r) == bool(r["hypotheses"] and r["hypotheses"][0]["valid"])
+        assert all("grasp" in h and "reason" not in h for h in valid)
+        assert all("reason" in h for h in r["hypotheses"] if not h["valid"])
+
+
+def test_the_layout_shows_every_camera_with_its_overlays(tmp_path: Path, tiny_model: Path) -> None:
+    out, layout = tmp_path / "run.mcap", tmp_path / "run.layout.json"
+    result = CliRunner().invoke(
+        cli, ["run", str(FIXTURE), "-o", str(out), "--model", str(tiny_model), "--layout", str(layout)]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads(layout.read_text())
+    assert set(doc) == {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"}
+    from graspbag.recordings import open_recording
+
+    with open_recording(out) as rec:
+        topics = {s.channel.topic for s in rec.topics()}
+    images = {k: v for k, v in doc["configById"].items() if k.startswith("Image!")}
+    assert {v["imageMode"]["imageTopic"] for v in images.values()} == {"/cam/raw", "/cam/compressed"}
+    for v in images.values():
+        mode = v["imageMode"]
+        assert set(mode["annotations"]) <= topics and mode["overlayTopics"][0]["topic"] in topics
+    plot = doc["configById"]["Plot!graspbag-latency"]
+    assert {p["value"] for p in plot["paths"]} == {
+        f"/graspbag/latency.{s}_ms" for s in ("decode", "preprocess", "inference", "ranking", "write")
+    }
+    assert doc["configById"]["RawMessages!graspbag-hypotheses"]["topicPath"] in topics
+
+    def leaves(node: Any) -> set[str]:
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(doc["layout"]) == set(doc["configById"])
+    again = CliRunner().invoke(cli, ["layout", str(out), "-o", str(tmp_path / "again.json")])
+    assert again.exit_code == 0 and json.loads((tmp_path / "again.json").read_text()) == doc
+    # The layout shipped with the package is the one for the shipped fixture.
+    assert json.loads(SHIPPED_LAYOUT.read_text()) == layout_of_output(out)
+
+
+def test_preview_draws_the_annotations(tmp_path: Path, tiny_model: Path) -> None:
+    out, sheet = tmp_path / "run.mcap", tmp_path / "sheet.png"
+    assert (
+        CliRunner().invoke(cli, ["run", str(FIXTURE), "-o", str(out), "--model", str(tiny_model)]).exit_code
+        == 0
+    )
+    result = CliRunner().invoke(
+        cli,
+        [
+            "preview",
+            str(out),
+            "-o",
+            str(sheet),
+            "--every",
+            "2",
+            "--topic",
+            "/cam/compressed",
+            "--columns",
+            "3",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "wrote" in result.output and "3 frames" in result.output
+    img = cv2.imread(str(sheet))
+    assert img is not None and img.shape[1] == 3 * 320
+    from graspbag.preview import collect_tiles
+    from graspbag.recordings import open_recording
+
+    tiles = collect_tiles(out, ["/cam/compressed"], every=2)
+    with open_recording(FIXTURE) as rec:
+        from graspbag.images import to_frame
+
+        originals = {
+            f.stamp_ns: f.rgb[:, :, ::-1]
+            for f in (to_frame(m, rec.deserialise(m)) for m in rec.messages(["/cam/compressed"]))
+        }
+    for tile in tiles:
+        original = originals[tile.stamp_ns]
+        # The status line's box (black at 60 %) darkens the top-left corner, with white text on it.
+        box, under = tile.image[6:14, 6:100].astype(float), original[6:14, 6:100].astype(float)
+        assert box.mean() < 0.7 * under.mean() and (tile.image[4:18, 4:200] > 200).any()
+        assert (tile.image != original).any()
+    refused = CliRunner().invoke(cli, ["preview", str(FIXTURE), "-o", str(tmp_path / "x.png")])
+    assert refused.exit_code == 1 and "no graspbag.overlays metadata" in refused.output
+
+
+def test_preview_matches_the_image_panels_geometry() -> None:
+    """A LINE_LOOP around pixels (2..7, 3..8), pixel centres at integers in graspbag = +0.5 in Foxglove."""
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+    from graspbag.annotate import CYAN, line_loop
+    from graspbag.preview import draw_annotations
+
+    ann = ImageAnnotations(points=[line_loop([(2, 3), (7, 3), (7, 8), (2, 8)], CYAN, 0, 1.0)])
+    out = draw_annotations(np.zeros((12, 12, 3), np.uint8), [ann])
+    drawn = out.max(axis=2) > 100
+    ys, xs = np.nonzero(drawn)
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (2, 7, 3, 8)
+    assert not drawn[5, 5]  # the inside stays empty
