@@ -50,7 +50,7 @@ def layout(output_mcap: Path, layout_path: Path, force: bool) -> None:
     "sheet",
     required=True,
     type=click.Path(dir_okay=False, path_type=Path),
-    help="PNG to write.",
+    help="PNG (or .jpg) to write.",
 )
 @click.option(
     "--every",

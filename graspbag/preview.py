@@ -197,12 +197,15 @@ def contact_sheet(tiles: Sequence[Tile], columns: int = 4, width_px: int = 320) 
 def write_preview(
     path: Path, out: Path, topics: Sequence[str] = (), every: int = 1, limit: int = 24, columns: int = 4
 ) -> int:
-    """Write the contact sheet of ``path`` as PNG; returns the number of frames on it."""
+    """Write the contact sheet of ``path`` as PNG (or JPEG, by the suffix); returns its frame count."""
+    suffix = out.suffix.lower()
+    if suffix not in (".png", ".jpg", ".jpeg"):
+        raise OutputError(f"{out}: name a .png or .jpg file")
     tiles = collect_tiles(path, topics, every, limit)
     sheet = contact_sheet(tiles, columns)
-    ok, data = cv2.imencode(".png", sheet)
+    ok, data = cv2.imencode(suffix, sheet, [cv2.IMWRITE_JPEG_QUALITY, 88] if suffix != ".png" else [])
     if not ok:
-        raise OutputError(f"{out}: the contact sheet does not encode as PNG")
+        raise OutputError(f"{out}: the contact sheet does not encode as {suffix}")
     try:
         out.write_bytes(data.tobytes())
     except OSError as err:

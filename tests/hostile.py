@@ -250,3 +250,14 @@ def ros2_sqlite_bag(path: Path, n: int) -> Path:
             )
             w.write(conn, t, ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
     return path
+
+
+def big_png_mcap(path: Path, n: int, side: int = 8000) -> Path:
+    """``n`` legal ``side`` x ``side`` PNG frames (192 MB of pixels each at 8000 px, a few kB on disk)."""
+    rgb = cv2.resize(picture(0), (side, side), interpolation=cv2.INTER_NEAREST)
+    data = png_bytes(rgb)
+    return write_mcap(
+        path,
+        {"/cam": "foxglove.CompressedImage"},
+        (("/cam", T0 + i * PERIOD, compressed_image(data, T0 + i * PERIOD, "png")) for i in range(n)),
+    )
