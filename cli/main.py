@@ -13,7 +13,7 @@ from graspbag.errors import GraspbagError
 
 from .bench import bench
 from .data import convert, synth
-from .model import evaluate, export, train
+from .model import evaluate, export, models, train
 from .run import info, run
 from .view import layout, preview
 
@@ -44,6 +44,7 @@ cli.add_command(convert)
 cli.add_command(train)
 cli.add_command(evaluate)
 cli.add_command(export)
+cli.add_command(models)
 cli.add_command(info)
 cli.add_command(run)
 cli.add_command(layout)

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from .options import device_option, force_option, model_option, precision_option
+from .options import ModelRef, device_option, force_option, model_option, precision_option
 
 SPLITS = click.Choice(["image", "object", "shape"])
 
@@ -62,7 +62,9 @@ class _TrainProgress:
     help="Checkpoint to write.",
 )
 @click.option("--split", type=SPLITS, default="image", show_default=True)
-@click.option("--fold", default=0, show_default=True, help="Test fold (validated each epoch).")
+@click.option(
+    "--fold", default=0, show_default=True, help="Test fold (validated each epoch); -1: train on every image."
+)
 @click.option(
     "--hypotheses", "-M", default=5, show_default=True, help="M output maps; 1 is the single-grasp baseline."
 )
@@ -109,6 +111,19 @@ class _TrainProgress:
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="Continue from a checkpoint.",
 )
+@click.option(
+    "--init",
+    type=ModelRef(),
+    help="Start from this checkpoint's weights (a shipped name or a path): pretrain, then fine-tune. "
+    "Tensors of other shapes (heads of another M) start fresh.",
+)
+@click.option("--copies", default=6, show_default=True, help="Augmented copies per image (the paper: 6).")
+@click.option("--rotation", default=60.0, show_default=True, help="Largest augmentation rotation, degrees.")
+@click.option("--flip", is_flag=True, help="Mirror half of the augmented copies left-right.")
+@click.option("--brightness", default=0.0, show_default=True, help="Brightness jitter: x(1 ± this).")
+@click.option("--contrast", default=0.0, show_default=True, help="Contrast jitter: x(1 ± this).")
+@click.option("--saturation", default=0.0, show_default=True, help="Saturation jitter: x(1 ± this).")
+@click.option("--blur", default=0.0, show_default=True, help="Share of copies blurred (sigma 0.5..1.5 px).")
 @device_option
 @precision_option()
 @force_option
@@ -134,11 +149,20 @@ def train(
     max_steps: int | None,
     backbone_weights: Path | None,
     resume: Path | None,
+    init: Path | None,
+    copies: int,
+    rotation: float,
+    flip: bool,
+    brightness: float,
+    contrast: float,
+    saturation: float,
+    blur: float,
     device: str,
     precision: str,
     force: bool,
 ) -> None:
     """Train the FCRN with M hypothesis heads on DATA and write the checkpoint after every epoch."""
+    from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.datasets.splits import SplitKind
     from graspbag.errors import refuse_to_overwrite
     from graspbag.inference import Precision
@@ -169,6 +193,15 @@ def train(
         device=device,
         workers=workers,
         max_steps=max_steps,
+        augment=AugmentConfig(
+            copies=copies,
+            max_rotation_deg=rotation,
+            flip=flip,
+            brightness=brightness,
+            contrast=contrast,
+            saturation=saturation,
+            blur=blur,
+        ),
     )
     import os
 
@@ -179,7 +212,7 @@ def train(
             f"training {model.backbone} FCRN, M = {model.hypotheses}, {model.input_px} px input, "
             f"{split}-wise split fold {fold}, batch {config.batch_for(hypotheses)} per process x {world}, {precision}"
         )
-    path = run_training(data, output, model, config, backbone_weights, resume, _TrainProgress())
+    path = run_training(data, output, model, config, backbone_weights, resume, _TrainProgress(), init=init)
     if lead:
         click.echo(f"wrote {path}")
 
@@ -231,6 +264,11 @@ def train(
     type=click.Path(dir_okay=False, path_type=Path),
     help="Write predictions against ground truth as MCAP for Foxglove.",
 )
+@click.option(
+    "--max-opening-px",
+    type=click.FloatRange(min=0, min_open=True),
+    help="The too-wide gate: widest grasp accepted, pixels at the training crop's scale (default: the model's).",
+)
 @device_option
 @precision_option()
 @force_option
@@ -248,32 +286,42 @@ def evaluate(
     figures: Path | None,
     figures_count: int,
     mcap_path: Path | None,
+    max_opening_px: float | None,
     device: str,
     precision: str,
     force: bool,
 ) -> None:
     """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean."""
+    from graspbag.errors import ConfigError
     from graspbag.evaluation import run_evaluation
 
     if oracle and models:
         raise click.UsageError("--oracle and --model exclude each other")
-    report, notes = run_evaluation(
-        data,
-        list(models),
-        oracle=oracle,
-        split=split,
-        fold=fold,
-        score=score,
-        batch_size=batch_size,
-        device=device,
-        precision=precision,
-        figures=figures,
-        figures_count=figures_count,
-        mcap_path=mcap_path,
-        force=force,
-        whole=whole,
-        progress=lambda n: None,
-    )
+    if fold is not None and fold != "all" and not fold.isdigit():
+        raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...) or all", param_hint="--fold")
+    try:
+        report, notes = run_evaluation(
+            data,
+            list(models),
+            oracle=oracle,
+            split=split,
+            fold=fold,
+            score=score,
+            batch_size=batch_size,
+            device=device,
+            precision=precision,
+            figures=figures,
+            figures_count=figures_count,
+            mcap_path=mcap_path,
+            force=force,
+            whole=whole,
+            progress=lambda n: None,
+            max_opening_px=max_opening_px,
+        )
+    except ConfigError as err:
+        if "--fold" in str(err):
+            raise click.BadParameter(str(err), param_hint="--fold") from err
+        raise
     for line in notes:
         click.echo(line)
     click.echo(report.markdown())
@@ -296,12 +344,69 @@ def evaluate(
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
+@click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
 @force_option
-def export(checkpoint: Path, output: Path, half: bool, label: str | None, force: bool) -> None:
+def export(
+    checkpoint: Path, output: Path, half: bool, label: str | None, measured: str | None, force: bool
+) -> None:
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping."""
     from graspbag.checkpoint import export_checkpoint
     from graspbag.errors import refuse_to_overwrite
 
     refuse_to_overwrite(output, force)
-    path = export_checkpoint(checkpoint, output, half=half, label=label)
+    path = export_checkpoint(checkpoint, output, half=half, label=label, measured=measured)
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+@click.command(epilog="Examples:\n\n\b\n  graspbag models\n  graspbag models --json")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def models(as_json: bool) -> None:
+    """The shipped models (choose one with --model NAME): label, training data, config, measured accuracy."""
+    import json
+
+    from graspbag.checkpoint import load_checkpoint
+    from graspbag.models import DEFAULT_MODEL, SHIPPED, shipped_path
+
+    rows = []
+    for name, m in SHIPPED.items():
+        path = shipped_path(name)
+        row: dict[str, Any] = {
+            "name": name,
+            "label": m.label,
+            "use_for": m.use,
+            "default": name == DEFAULT_MODEL,
+        }
+        if path.is_file():
+            ckpt = load_checkpoint(path)
+            p = ckpt.provenance
+            row.update(
+                path=str(path),
+                size_mb=round(path.stat().st_size / 1e6, 1),
+                sha256=ckpt.sha256,
+                config=ckpt.config.as_dict(),
+                trained_on=f"{p.get('data_images', '?')} images ({Path(str(p.get('data', '?'))).name}), "
+                f"{p.get('split', '?')}-wise split fold {p.get('fold', '?')}, {p.get('epochs', '?')} epochs",
+                max_opening_px=p.get("max_opening_px"),
+                measured=p.get("measured", ""),
+            )
+        else:
+            row["path"] = None
+        rows.append(row)
+    if as_json:
+        click.echo(json.dumps({"models": rows}))
+        return
+    for row in rows:
+        mark = " (default)" if row["default"] else ""
+        click.echo(f"{row['name']}{mark}: {row['label']}")
+        click.echo(f"  use for: {row['use_for']}")
+        if row["path"] is None:
+            click.echo("  not in this install")
+            continue
+        c = row["config"]
+        click.echo(
+            f"  {c['backbone']} x{c['encoder_stages']} stages, M = {c['hypotheses']}, {c['input_px']} px input; "
+            f"{row['size_mb']} MB; sha256 {row['sha256'][:12]}"
+        )
+        click.echo(f"  trained on: {row['trained_on']}")
+        if row["measured"]:
+            click.echo(f"  measured: {row['measured']}")

@@ -32,13 +32,29 @@ def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC]
     )
 
 
+class ModelRef(click.ParamType):  # type: ignore[type-arg]
+    """A shipped model's name (``graspbag models`` lists them) or a checkpoint file."""
+
+    name = "MODEL"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Path:
+        from graspbag.errors import CheckpointError
+        from graspbag.models import resolve_model
+
+        try:
+            return resolve_model(value)
+        except CheckpointError as err:
+            self.fail(str(err), param, ctx)
+
+
 def model_option(multiple: bool = False) -> Callable[[FC], FC]:
     return click.option(
         "--model",
         "models",
         multiple=multiple,
-        type=click.Path(exists=True, dir_okay=False, path_type=Path),
-        help="Checkpoint from graspbag train (default: the shipped synthetic-data demo weights, not for real robots)."
+        type=ModelRef(),
+        help="demo (the default: synthetic-data demo weights, not for real robots), cornell-sample "
+        "(trained on 50 real Cornell images: for real tabletop images) or a checkpoint from graspbag train."
         + (" Repeat once per fold." if multiple else ""),
     )
 

@@ -197,6 +197,12 @@ class _Signals:
 )
 @engine_option()
 @click.option(
+    "--max-opening-px",
+    type=click.FloatRange(min=0, min_open=True),
+    help="The too-wide gate: the widest grasp accepted, in pixels at the training crop's scale (a 480-row "
+    "image; the crop scales with other cameras). Default: the model's, from its training labels.",
+)
+@click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )
 @click.option(
@@ -219,6 +225,7 @@ def run(
     end: int | None,
     score: str,
     engine: str,
+    max_opening_px: float | None,
     summary_json: Path | None,
     layout: Path | None,
     force: bool,
@@ -249,6 +256,7 @@ def run(
             end,
             score,
             engine,
+            max_opening_px,
             summary_json,
             layout,
             force,
@@ -271,6 +279,7 @@ def _run(
     end: int | None,
     score: str,
     engine: str,
+    max_opening_px: float | None,
     summary_json: Path | None,
     layout: Path | None,
     force: bool,
@@ -308,6 +317,7 @@ def _run(
             force=force,
             engine=Engine(engine),
             ranking=RankingConfig(score=Score(score)),
+            max_opening_px=max_opening_px,
         )
     except ConfigError as err:
         raise click.UsageError(str(err)) from err

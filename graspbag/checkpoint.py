@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +19,33 @@ import torch
 from graspbag import __version__
 from graspbag.errors import CheckpointError
 from graspbag.model import Fcrn, ModelConfig
+from graspbag.ranking import RankingConfig
 
 FORMAT = "graspbag-checkpoint"
 VERSION = 1
+
+
+@dataclass(frozen=True, slots=True)
+class TrainedWith:
+    """What inference must reproduce from training, read from the provenance in one place (typed,
+    with the defaults of checkpoints written before a field existed)."""
+
+    crop_px: int = 350  #: the training crop, in pixels of a 480-row image
+    sigma_across_px: float = 1.5  #: belief-map sigma across the plate, map pixels
+    max_opening_px: float | None = None  #: the widest grasp to accept, pixels at the crop's scale
+    widest_positive_px: float | None = None  #: the widest training positive, same pixels
+
+    @staticmethod
+    def of(provenance: dict[str, Any]) -> TrainedWith:
+        pre = provenance.get("preprocess", {})
+        opening = provenance.get("max_opening_px")
+        widest = provenance.get("widest_positive_px")
+        return TrainedWith(
+            crop_px=int(pre.get("crop_px", 350)),
+            sigma_across_px=float(pre.get("sigma_across_px", 1.5)),
+            max_opening_px=None if opening is None else float(opening),
+            widest_positive_px=None if widest is None else float(widest),
+        )
 
 
 @dataclass(frozen=True)
@@ -31,6 +55,21 @@ class Checkpoint:
     provenance: dict[str, Any] = field(default_factory=dict)
     training_state: dict[str, Any] | None = None  #: optimizer, epoch, rng: for --resume
     sha256: str = ""
+
+    @property
+    def trained_with(self) -> TrainedWith:
+        return TrainedWith.of(self.provenance)
+
+    def ranking(self, base: RankingConfig, max_opening_px: float | None = None) -> RankingConfig:
+        """``base`` with what this model was trained with: the template's sigma across and the
+        too-wide gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale)."""
+        t = self.trained_with
+        opening = max_opening_px if max_opening_px is not None else t.max_opening_px
+        return replace(
+            base,
+            template_sigma_across_px=t.sigma_across_px,
+            max_opening_px=None if opening is None else opening * self.config.map_px / t.crop_px,
+        )
 
     def build(self, device: str | torch.device = "cpu") -> Fcrn:
         """The network with these weights, strictly loaded, in eval mode."""
@@ -134,7 +173,13 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     )
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, half: bool = False, label: str | None = None) -> Path:
+def export_checkpoint(
+    src: str | Path,
+    dst: str | Path,
+    half: bool = False,
+    label: str | None = None,
+    measured: str | None = None,
+) -> Path:
     """A deployable copy: the weights and provenance without the training state, optionally in fp16."""
     ckpt = load_checkpoint(src)
     model = ckpt.build()
@@ -142,4 +187,6 @@ def export_checkpoint(src: str | Path, dst: str | Path, half: bool = False, labe
     provenance["exported_from_sha256"] = ckpt.sha256
     if label:
         provenance["label"] = label
+    if measured:
+        provenance["measured"] = measured
     return save_checkpoint(dst, model, provenance, training_state=None, half=half)

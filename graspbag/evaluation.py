@@ -397,6 +397,7 @@ def run_evaluation(
     force: bool = False,
     whole: bool = False,
     progress: Callable[[int], None] | None = None,
+    max_opening_px: float | None = None,
 ) -> tuple[EvalReport, list[str]]:
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
     from graspbag.checkpoint import Checkpoint, load_checkpoint
@@ -420,6 +421,10 @@ def run_evaluation(
     kind = SplitKind(split)
     if fold is None:
         fold = "all" if oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
+    if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < FOLDS[kind]):
+        raise ConfigError(
+            f"--fold {fold!r}: the {kind.value}-wise split has folds 0..{FOLDS[kind] - 1} (or all)"
+        )
     folds = list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
     if whole:  # data the model never saw: every image is a test image
         folds = [0]
@@ -465,7 +470,11 @@ def run_evaluation(
             )
             split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
         test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
-        fold_ranking = replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
+        fold_ranking = (
+            replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
+            if ckpt is None
+            else ckpt.ranking(ranking, max_opening_px)
+        )
         keep = figures_count if (figures or mcap_path) else 0
         if ckpt is None:
             results = evaluate_oracle(test, pre, maps_config, fold_ranking, keep_maps=keep, progress=progress)

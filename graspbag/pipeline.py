@@ -30,7 +30,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Generator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -102,6 +102,9 @@ class RunConfig:
     engine: Engine = Engine.FUSED  #: how the forward pass runs (see :class:`~graspbag.inference.Engine`)
     ranking: RankingConfig = field(default_factory=RankingConfig)
     max_inflight_bytes: int = MAX_INFLIGHT_BYTES
+    max_opening_px: float | None = (
+        None  #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
+    )
 
     def __post_init__(self) -> None:
         if str(self.output) in ("", "."):
@@ -445,7 +448,7 @@ def run(
     before an output exists; how the run ended is :attr:`RunSummary.status`."""
     from graspbag.checkpoint import load_checkpoint
     from graspbag.mcapwriter import McapOutput
-    from graspbag.models import DEMO_LABEL, demo_checkpoint
+    from graspbag.models import demo_checkpoint, label_of
 
     cancel = cancel or Cancel()
     ckpt_path = config.checkpoint or demo_checkpoint()
@@ -453,13 +456,10 @@ def run(
     device = resolve_device(config.device)
     batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
     ckpt = load_checkpoint(ckpt_path)
-    sigma = float(
-        ckpt.provenance.get("preprocess", {}).get("sigma_across_px", config.ranking.template_sigma_across_px)
-    )
-    ranking = replace(config.ranking, template_sigma_across_px=sigma)  # the model's own belief maps
+    ranking = ckpt.ranking(config.ranking, config.max_opening_px)  # the model's own belief maps and gate
     precision = default_precision(device) if config.precision is None else config.precision
     predictor = Predictor(ckpt.build(), device, precision, ranking, engine=config.engine)
-    crop_px = int(ckpt.provenance.get("preprocess", {}).get("crop_px", 350))
+    crop_px = ckpt.trained_with.crop_px
     input_px = ckpt.config.input_px
     summary = RunSummary(device=str(device), precision=str(predictor.precision.value))
     if cancel.cancelled:  # a signal while the model was loading: nothing was written
@@ -489,9 +489,7 @@ def run(
                 "checkpoint": str(ckpt_path),
                 "checkpoint_sha256": ckpt.sha256,
                 "model_config": ckpt.config.as_dict(),
-                "model_label": DEMO_LABEL
-                if config.checkpoint is None
-                else str(ckpt.provenance.get("data", "")),
+                "model_label": label_of(ckpt_path, ckpt.provenance),
                 "ranking": ranking.as_dict(),
                 "preprocess": {
                     "crop_px_at_480_rows": crop_px,

@@ -60,6 +60,7 @@ class NoGrasp(IntEnum):
     ONE_BLOB = 3  #: no valley between the two means: a single blob, not two plates
     DEGENERATE = 4  #: a component has (almost) no weight or a collapsed covariance
     TOO_CLOSE = 5  #: the plate centres are closer than ``min_separation_px``
+    TOO_WIDE = 6  #: the plates are further apart than the gripper opens (``max_opening_px``)
 
     @property
     def label(self) -> str:
@@ -109,6 +110,7 @@ class RankingConfig:
     max_sigma_px: float = 12.0
     min_component_weight: float = 0.05
     min_separation_px: float = 1.5
+    max_opening_px: float | None = None  #: widest opening (plate centre distance) accepted; None: no gate
     valley_ratio: float = 0.85
     seed_power: float = 4.0
     background: bool = True
@@ -130,6 +132,7 @@ class RankingConfig:
             (self.max_sigma_px > 0, "max_sigma_px must be > 0"),
             (0 <= self.min_component_weight < 0.5, "min_component_weight must be in [0, 0.5)"),
             (self.min_separation_px >= 0, "min_separation_px must be >= 0"),
+            (self.max_opening_px is None or self.max_opening_px > 0, "max_opening_px must be > 0"),
             (0 < self.valley_ratio <= 1, "valley_ratio must be in (0, 1]"),
             (self.seed_power >= 1, "seed_power must be >= 1"),
             (0 < self.max_background_weight <= 1, "max_background_weight must be in (0, 1]"),
@@ -482,6 +485,7 @@ def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> Ra
     reason = torch.zeros(n, dtype=torch.int64, device=vals.device)
     # Later assignments win, so the most basic failure is the one reported.
     checks = [
+        (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
         (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
         (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
         (

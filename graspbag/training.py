@@ -26,10 +26,16 @@ from numpy.typing import NDArray
 
 from graspbag import __version__
 from graspbag.beliefmaps import BeliefMapConfig, render_map_grasp
-from graspbag.checkpoint import load_checkpoint, load_strict, save_checkpoint
+from graspbag.checkpoint import Checkpoint, load_checkpoint, load_strict, save_checkpoint
 from graspbag.datasets.cornell import GraspSample, largest_area_index
 from graspbag.datasets.cornell_mcap import load_dataset
-from graspbag.datasets.preprocess import AugmentConfig, PreprocessConfig, random_augmentation
+from graspbag.datasets.preprocess import (
+    AugmentConfig,
+    Photometric,
+    PreprocessConfig,
+    random_augmentation,
+    random_photometric,
+)
 from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import ImageKey, SplitKind, make_split
 from graspbag.errors import ConfigError
@@ -40,6 +46,9 @@ from graspbag.metric import is_correct
 from graspbag.model import Fcrn, ModelConfig, load_backbone_weights
 from graspbag.ranking import RankingConfig, rank_maps
 from graspbag.transforms import Affine
+
+OPENING_MARGIN = 1.25  #: the too-wide gate: the widest training positive times this
+ALL_TRAIN = -1  #: ``--fold -1``: train on every image (no test fold)
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,8 +126,10 @@ class _Items(torch.utils.data.Dataset[dict[str, Any]]):
         augments: list[Affine | None],
         pre: PreprocessConfig,
         maps: BeliefMapConfig,
+        colours: list[Photometric] | None = None,
     ) -> None:
         self.images, self.samples, self.augments, self.pre, self.maps = images, samples, augments, pre, maps
+        self.colours = colours
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -126,6 +137,7 @@ class _Items(torch.utils.data.Dataset[dict[str, Any]]):
     def __getitem__(self, i: int) -> dict[str, Any]:
         sample = self.samples[i]
         prepared = prepare(self.images[sample.image_id], self.pre, self.augments[i])
+        pixels = prepared.pixels if self.colours is None else self.colours[i].apply(prepared.pixels)
         targets = np.stack(
             [
                 render_map_grasp(prepared.to_map.apply_grasp(Grasp.from_corners(c)), self.maps)
@@ -133,7 +145,7 @@ class _Items(torch.utils.data.Dataset[dict[str, Any]]):
             ]
         )
         return {
-            "pixels": torch.from_numpy(prepared.pixels),
+            "pixels": torch.from_numpy(pixels),
             "targets": torch.from_numpy(targets),
             "largest": largest_area_index(sample.positives),
         }
@@ -160,6 +172,8 @@ class Split:
 
 
 def split_samples(samples: tuple[GraspSample, ...], kind: SplitKind, fold: int, seed: int) -> Split:
+    if fold == ALL_TRAIN:  # a final model: every image trains, none is held out
+        return Split(list(samples), [])
     keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
     folds = make_split(kind, keys, shape_order(), seed=seed)
     if not 0 <= fold < len(folds):
@@ -190,6 +204,7 @@ def validate(
     device: torch.device,
     precision: Precision,
     batch_size: int = 16,
+    ranking: RankingConfig = RankingConfig(),
 ) -> tuple[float, float]:
     """(mean oracle loss: best hypothesis against its closest ground truth; top-1 accuracy)."""
     if not samples:
@@ -203,7 +218,7 @@ def validate(
         pixels = torch.from_numpy(np.stack([p.pixels for p in prepared])).to(device)
         with autocast(device, precision):
             out = model(pixels).maps.float()
-        result = rank_maps(out, RankingConfig())
+        result = rank_maps(out, ranking)
         for b, (s, p) in enumerate(zip(chunk, prepared, strict=True)):
             gts = torch.from_numpy(
                 np.stack(
@@ -229,6 +244,7 @@ def train(
     backbone_weights: str | Path | None = None,
     resume: str | Path | None = None,
     callback: Callback | None = None,
+    init: str | Path | None = None,
 ) -> Path:
     """Train a model on ``data`` and write the checkpoint to ``output`` after every epoch."""
     rank, local_rank, world = _distributed()
@@ -252,14 +268,20 @@ def train(
     rng = np.random.default_rng(config.seed)
     items: list[GraspSample] = []
     augments: list[Affine | None] = []
+    colours: list[Photometric] = []
     for s in split.train:
         h, w = images[s.image_id].shape[:2]
         for _ in range(config.augment.copies):
             items.append(s)
             augments.append(random_augmentation(rng, config.augment, w, h))
-    train_set = _Items(images, items, augments, pre, maps_config)
+            if config.augment.photometric:
+                colours.append(random_photometric(rng, config.augment))
+    train_set = _Items(images, items, augments, pre, maps_config, colours or None)
 
     model = Fcrn(model_config)
+    init_note = None
+    if init is not None:
+        init_note = init_from(model, load_checkpoint(init), str(init))
     if backbone_weights is not None:
         from graspbag.errors import CheckpointError
 
@@ -296,7 +318,18 @@ def train(
         )
 
     batch = config.batch_for(model_config.hypotheses)
+    # The too-wide gate: no grasp wider than the widest training positive, with a margin (pixels at
+    # the crop's scale, i.e. of the training images).
+    widest = max(Grasp.from_corners(c).w_px for s in split.train for c in s.positives)
+    opening = round(widest * OPENING_MARGIN, 1)
+    ranking = RankingConfig(
+        template_sigma_across_px=maps_config.sigma_across_px,
+        max_opening_px=opening * model_config.map_px / config.crop_px,
+    )
     provenance = {
+        "widest_positive_px": round(widest, 1),
+        "max_opening_px": opening,
+        "init": init_note,
         "data": str(data),
         "data_images": len(dataset.samples),
         "split": config.split.value,
@@ -362,7 +395,7 @@ def train(
                 break
         if rank == 0:
             val_loss, val_top1 = validate(
-                model, images, split.test, pre, maps_config, device, config.precision
+                model, images, split.test, pre, maps_config, device, config.precision, ranking=ranking
             )
             provenance = {**provenance, "epochs": epoch + 1, "val_loss": val_loss, "val_top1": val_top1}
             state = {"optimizer": optimizer.state_dict(), "epoch": epoch + 1}
@@ -384,6 +417,23 @@ def train(
     if world > 1:
         torch.distributed.barrier()
     return out_path
+
+
+def init_from(model: Fcrn, ckpt: Checkpoint, source: str) -> str:
+    """Start from another checkpoint's weights (pretraining, then fine-tuning): every tensor whose
+    name and shape match is copied; the rest (heads of another M, say) keep their fresh initialisation."""
+    own = model.state_dict()
+    taken = {
+        k: v.to(own[k].dtype) for k, v in ckpt.state_dict.items() if k in own and own[k].shape == v.shape
+    }
+    encoder = [k for k in own if k.startswith("encoder.")]
+    if not taken or not all(k in taken for k in encoder):
+        raise ConfigError(
+            f"--init {source}: its encoder does not fit this model ({ckpt.config} against {model.config}); "
+            "use the same backbone, encoder stages and widths"
+        )
+    model.load_state_dict({**own, **taken})
+    return f"{source} (sha256 {ckpt.sha256[:12]}): {len(taken)} of {len(own)} tensors"
 
 
 def _plain(value: Any) -> Any:

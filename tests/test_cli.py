@@ -72,3 +72,22 @@ def test_bench_precision_json() -> None:
     assert r["recording_frames"] == 12 and r["generated_recording_frames"] == 8
     for key in ("eval_agreement", "recording_agreement", "generated_recording_agreement"):
         assert 0.0 <= r[key] <= 1.0
+
+
+def test_models_are_chosen_by_name_and_listed() -> None:
+    import json
+
+    result = CliRunner().invoke(cli, ["models", "--json"])
+    assert result.exit_code == 0, result.output
+    rows = {r["name"]: r for r in json.loads(result.output)["models"]}
+    assert set(rows) == {"demo", "cornell-sample"} and rows["demo"]["default"] is True
+    assert rows["demo"]["label"] == "synthetic-data demo weights, not for real robots"
+    assert "not for driving a robot" in rows["cornell-sample"]["label"]
+    bad = CliRunner().invoke(cli, ["run", "--model", "no-such-model"])
+    assert bad.exit_code == 2 and "shipped models, by name: demo, cornell-sample" in bad.output
+
+
+def test_a_bad_fold_is_a_usage_error(tmp_path) -> None:
+    for fold in ("x", "7", "-1"):
+        result = CliRunner().invoke(cli, ["evaluate", str(tmp_path), "--fold", fold])
+        assert result.exit_code == 2 and "Traceback" not in result.output, (fold, result.output)

@@ -187,3 +187,18 @@ def test_template_score_prefers_the_trained_shape_where_nll_prefers_tight_blobs(
     assert by_template.order[0].tolist() == [1, 0]
     assert by_nll.order[0].tolist() == [0, 1]
     assert by_template.hypotheses(0)[0].template == pytest.approx(float(by_template.template[0, 1]))
+
+
+def test_the_too_wide_gate() -> None:
+    """A clean grasp 30 map px wide is valid without the gate, "too wide" with a 20 px gate, and ranks
+    after the narrower hypothesis of the same frame."""
+    maps = batch(grasp_map(Grasp(64, 64, 0.3, 12, 30)), grasp_map(Grasp(60, 70, -0.4, 12, 14), 0.9))
+    free = rank_maps(maps).hypotheses(0)
+    assert all(h.valid for h in free) and {round(h.grasp.w_px) for h in free if h.grasp} == {30, 14}
+    gated = rank_maps(maps, RankingConfig(max_opening_px=20.0)).hypotheses(0)
+    assert [h.index for h in gated] == [1, 0]
+    assert (
+        gated[1].reason is NoGrasp.TOO_WIDE and gated[1].reason.label == "too wide" and gated[1].grasp is None
+    )
+    with pytest.raises(ConfigError, match="max_opening_px must be > 0"):
+        RankingConfig(max_opening_px=0.0)

@@ -3,13 +3,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag.checkpoint import load_checkpoint
+from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.synth import SynthConfig, generate
+from graspbag.errors import ConfigError
 
 TINY_ARGS = [
     "--backbone",
@@ -216,3 +219,63 @@ def test_data_parallel_under_torchrun(tiny_data: Path, tmp_path: Path) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.count("wrote ") == 1 and "per process x 2" in done.stdout
     assert load_checkpoint(ckpt).provenance["world_size"] == 2
+
+
+def test_init_copies_every_matching_tensor_and_refreshes_other_heads(tmp_path: Path) -> None:
+    from graspbag.checkpoint import load_checkpoint, save_checkpoint
+    from graspbag.model import Fcrn, ModelConfig
+    from graspbag.training import init_from
+
+    torch.manual_seed(1)
+    donor = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=5, input_px=64))
+    ckpt = load_checkpoint(save_checkpoint(tmp_path / "donor.pt", donor, {}))
+    torch.manual_seed(2)
+    single = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=1, input_px=64))
+    note = init_from(single, ckpt, "donor.pt")
+    own, theirs = single.state_dict(), donor.state_dict()
+    assert all(torch.equal(own[k], theirs[k]) for k in own if not k.startswith("heads."))
+    assert own["heads.weight"].shape[0] == 1 and "of" in note
+    with pytest.raises(ConfigError, match="its encoder does not fit"):
+        init_from(
+            Fcrn(ModelConfig(backbone="resnet34", encoder_stages=3, hypotheses=5, input_px=64)),
+            ckpt,
+            "donor.pt",
+        )
+
+
+def test_flips_and_colour_jitter_keep_grasps_on_the_object() -> None:
+    from graspbag.datasets.preprocess import (
+        AugmentConfig,
+        Photometric,
+        random_augmentation,
+        random_photometric,
+    )
+    from graspbag.grasp import Grasp
+
+    rng = np.random.default_rng(0)
+    config = AugmentConfig(flip=True, brightness=0.3, contrast=0.3, saturation=0.3, blur=0.5)
+    dets = []
+    for _ in range(40):
+        t = random_augmentation(rng, config, 640, 480)
+        dets.append(np.linalg.det(t.matrix[:, :2]))
+        g = Grasp(300, 200, 0.4, 20, 60)
+        moved = t.apply_grasp(g)
+        assert abs(moved.w_px - 60 * abs(dets[-1]) ** 0.5) < 1e-6  # widths scale, never change shape
+    assert min(dets) < 0 < max(dets)  # some copies are mirrored
+    pixels = (np.arange(3 * 16 * 16) % 251).astype(np.uint8).reshape(3, 16, 16)
+    assert np.array_equal(Photometric().apply(pixels), pixels)
+    darker = Photometric(brightness=0.5).apply(pixels)
+    assert abs(darker.astype(float).mean() - pixels.mean() / 2) < 1
+    jitters = [random_photometric(rng, config) for _ in range(50)]
+    assert any(j.blur_sigma_px > 0 for j in jitters) and any(j.blur_sigma_px == 0 for j in jitters)
+
+
+def test_a_final_model_trains_on_every_image(tmp_path: Path) -> None:
+    from graspbag.datasets.splits import SplitKind
+    from graspbag.training import ALL_TRAIN, split_samples
+
+    data = tmp_path / "synth"
+    generate(data, SynthConfig(objects_per_class=1, views=2, seed=3, classes=("bar", "disk")))
+    samples = read_cornell(data).samples
+    split = split_samples(samples, SplitKind.OBJECT, ALL_TRAIN, 0)
+    assert len(split.train) == len(samples) and split.test == []

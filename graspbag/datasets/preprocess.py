@@ -54,6 +54,11 @@ class AugmentConfig:
     min_scale: float = 0.9
     max_scale: float = 1.1
     copies: int = 6
+    flip: bool = False  #: mirror half of the copies left-right (grasps mirror with them)
+    brightness: float = 0.0  #: pixel values scaled by 1 ± this (photometric, per copy)
+    contrast: float = 0.0  #: deviations from the mean scaled by 1 ± this
+    saturation: float = 0.0  #: colour deviations from grey scaled by 1 ± this
+    blur: float = 0.0  #: the share of copies blurred with a Gaussian of sigma 0.5..1.5 px
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_rotation_deg <= 180:
@@ -64,6 +69,45 @@ class AugmentConfig:
             raise ConfigError(f"need 0 < min_scale <= max_scale, got {self.min_scale}, {self.max_scale}")
         if self.copies < 1:
             raise ConfigError(f"copies must be >= 1, got {self.copies}")
+        for name in ("brightness", "contrast", "saturation", "blur"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+
+    @property
+    def photometric(self) -> bool:
+        return bool(self.brightness or self.contrast or self.saturation or self.blur)
+
+
+@dataclass(frozen=True, slots=True)
+class Photometric:
+    """One copy's colour changes (identity by default)."""
+
+    brightness: float = 1.0
+    contrast: float = 1.0
+    saturation: float = 1.0
+    blur_sigma_px: float = 0.0
+
+    def apply(self, pixels: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """``(3, H, W)`` uint8 → the same with the changes applied."""
+        x = pixels.astype(np.float32)
+        if self.saturation != 1.0:
+            grey = x.mean(axis=0, keepdims=True)
+            x = grey + (x - grey) * self.saturation
+        if self.contrast != 1.0:
+            x = x.mean() + (x - x.mean()) * self.contrast
+        x = x * self.brightness
+        if self.blur_sigma_px > 0:
+            x = np.stack([cv2.GaussianBlur(c, (0, 0), self.blur_sigma_px) for c in x])
+        return np.ascontiguousarray(np.clip(x, 0, 255).astype(np.uint8))
+
+
+def random_photometric(rng: np.random.Generator, config: AugmentConfig) -> Photometric:
+    return Photometric(
+        brightness=float(rng.uniform(1 - config.brightness, 1 + config.brightness)),
+        contrast=float(rng.uniform(1 - config.contrast, 1 + config.contrast)),
+        saturation=float(rng.uniform(1 - config.saturation, 1 + config.saturation)),
+        blur_sigma_px=float(rng.uniform(0.5, 1.5)) if rng.random() < config.blur else 0.0,
+    )
 
 
 def random_augmentation(
@@ -73,12 +117,16 @@ def random_augmentation(
     angle = math.radians(rng.uniform(-config.max_rotation_deg, config.max_rotation_deg))
     scale = rng.uniform(config.min_scale, config.max_scale)
     tx, ty = rng.uniform(-config.max_translation_px, config.max_translation_px, size=2)
-    return Affine.similarity(
+    move = Affine.similarity(
         angle_rad=angle,
         scale=scale,
         centre=((width_px - 1) / 2, (height_px - 1) / 2),
         shift=(float(tx), float(ty)),
     )
+    if config.flip and rng.random() < 0.5:
+        mirror = Affine(-1.0, 0.0, width_px - 1.0, 0.0, 1.0, 0.0)
+        return mirror.then(move)
+    return move
 
 
 def warp_image(image: NDArray[np.uint8], transform: Affine, out_px: int) -> NDArray[np.uint8]:

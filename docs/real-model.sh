@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Training recipes for small real data, compared by object-wise cross-validation on the real Cornell
+# sample (50 images, 14 objects: the images of one object are never on both sides), then the shipped
+# cornell-sample model: the best recipe trained on all 50 images. Results: docs/real-model.md.
+#
+#   bash docs/real-model.sh [SAMPLE_DIR] [OUT_DIR]          # about 70 minutes on 2 CPU cores
+#   STAGE=final bash docs/real-model.sh ...                 # only the shipped model
+#
+# Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
+# 64 px maps) and the same epoch budget; "demo" as --init is the shipped synthetic-data model, i.e.
+# pretraining on graspbag's synthetic set (docs/demo-model.md) as the stand-in for ImageNet weights.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SAMPLE=${1:-../shared/data/cornell-sample}
+OUT=${2:-/tmp/graspbag-real}
+STAGE=${STAGE:-all}
+EPOCHS=${EPOCHS:-20}
+mkdir -p "$OUT"
+
+NET=(--backbone resnet18 --encoder-stages 3 --input-px 128 --dropout 0.1 --sigma-across 2.0)
+OPT=(--epochs "$EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision bf16 --device cpu --force)
+STRONG=(--flip --rotation 90 --brightness 0.25 --contrast 0.25 --saturation 0.3 --blur 0.3)
+
+# name | M | extra options
+RECIPES=(
+  "scratch|5|--lr 1e-3"
+  "synthinit|5|--lr 3e-4 --init demo"
+  "synthinit-strong|5|--lr 3e-4 --init demo ${STRONG[*]}"
+  "synthinit-strong-m1|1|--lr 3e-4 --init demo ${STRONG[*]}"
+)
+
+if [ "$STAGE" = all ] || [ "$STAGE" = cv ]; then
+  for r in "${RECIPES[@]}"; do
+    IFS='|' read -r name m extra <<<"$r"
+    start=$(date +%s)
+    models=()
+    for fold in 0 1 2 3 4; do
+      # shellcheck disable=SC2086
+      graspbag train "$SAMPLE" -o "$OUT/$name-f$fold.pt" --split object --fold "$fold" -M "$m" \
+        "${NET[@]}" "${OPT[@]}" $extra > "$OUT/$name-f$fold.log" 2>&1
+      models+=(--model "$OUT/$name-f$fold.pt")
+    done
+    echo "$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/$name.time"
+    graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu \
+      --json "$OUT/$name.json" --markdown "$OUT/$name.md" --force > "$OUT/$name.eval.txt"
+    # The same predictions without the too-wide gate, for what the gate does to top-1.
+    graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu \
+      --max-opening-px 100000 --json "$OUT/$name-nogate.json" --force > "$OUT/$name-nogate.eval.txt"
+  done
+fi
+
+if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
+  FINAL=${FINAL:-synthinit-strong}
+  for r in "${RECIPES[@]}"; do
+    IFS='|' read -r name m extra <<<"$r"
+    [ "$name" = "$FINAL" ] || continue
+    start=$(date +%s)
+    # --fold -1: every image trains, none is held out.
+    # shellcheck disable=SC2086
+    graspbag train "$SAMPLE" -o "$OUT/final.pt" --split object --fold -1 -M "$m" "${NET[@]}" "${OPT[@]}" $extra \
+      > "$OUT/final.log" 2>&1
+    echo "final ($name, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
+  done
+fi
