@@ -12,6 +12,7 @@ from graspbag import __version__
 from graspbag.errors import GraspbagError
 
 from .bench import bench
+from .compare import baseline, compare
 from .data import convert, synth
 from .model import evaluate, export, models, train
 from .run import info, run
@@ -48,6 +49,8 @@ cli.add_command(models)
 cli.add_command(info)
 cli.add_command(run)
 cli.add_command(layout)
+cli.add_command(compare)
+cli.add_command(baseline)
 cli.add_command(preview)
 
 

@@ -58,23 +58,36 @@ def convex_hull(points: ArrayLike) -> FloatArray:
     return np.array(lower[:-1] + upper[:-1], dtype=np.float64)
 
 
-def _clip(subject: FloatArray, clipper: FloatArray) -> FloatArray:
-    """Sutherland–Hodgman: the part of convex ``subject`` inside convex, counter-clockwise ``clipper``."""
+Point = tuple[float, float]
+
+
+def _area(poly: list[Point]) -> float:
+    """Unsigned shoelace area of plain (x, y) tuples."""
+    n = len(poly)
+    twice = sum(poly[k][0] * poly[(k + 1) % n][1] - poly[(k + 1) % n][0] * poly[k][1] for k in range(n))
+    return abs(twice) / 2
+
+
+def _clip(subject: list[Point], clipper: list[Point]) -> list[Point]:
+    """Sutherland–Hodgman: the part of convex ``subject`` inside convex, counter-clockwise ``clipper``.
+    Plain floats (float64) rather than numpy: a quadrilateral is too small for arrays to pay off."""
     out = subject
-    for a, b in zip(clipper, np.roll(clipper, -1, axis=0), strict=True):
-        if out.shape[0] == 0:
+    for k, (ax, ay) in enumerate(clipper):
+        if not out:
             break
-        edge = b - a
-        side = edge[0] * (out[:, 1] - a[1]) - edge[1] * (out[:, 0] - a[0])  # >= 0: inside
-        nxt = np.roll(out, -1, axis=0)
-        side_next = np.roll(side, -1)
-        kept: list[FloatArray] = []
-        for p, q, sp, sq in zip(out, nxt, side, side_next, strict=True):
+        bx, by = clipper[(k + 1) % len(clipper)]
+        ex, ey = bx - ax, by - ay
+        sides = [ex * (py - ay) - ey * (px - ax) for px, py in out]  # >= 0: inside
+        kept: list[Point] = []
+        for m, (px, py) in enumerate(out):
+            qx, qy = out[(m + 1) % len(out)]
+            sp, sq = sides[m], sides[(m + 1) % len(out)]
             if sp >= 0:
-                kept.append(p)
+                kept.append((px, py))
             if (sp >= 0) != (sq >= 0):
-                kept.append(p + (q - p) * (sp / (sp - sq)))
-        out = np.array(kept, dtype=np.float64).reshape(-1, 2)
+                t = sp / (sp - sq)
+                kept.append((px + (qx - px) * t, py + (qy - py) * t))
+        out = kept
     return out
 
 
@@ -87,14 +100,15 @@ def polygon_iou(a: ArrayLike, b: ArrayLike) -> float:
     """
     pa, pb = _as_polygon(a), _as_polygon(b)
     origin = np.minimum(pa.min(axis=0), pb.min(axis=0))  # a local origin keeps the products small
-    ha, hb = convex_hull(pa - origin), convex_hull(pb - origin)
-    if ha.shape[0] < 3 or hb.shape[0] < 3:
+    ha = [(float(x), float(y)) for x, y in convex_hull(pa - origin)]
+    hb = [(float(x), float(y)) for x, y in convex_hull(pb - origin)]
+    if len(ha) < 3 or len(hb) < 3:
         return 0.0
-    area_a, area_b = polygon_area(ha), polygon_area(hb)
+    area_a, area_b = _area(ha), _area(hb)
     if area_a <= 0.0 or area_b <= 0.0:
         return 0.0
     clipped = _clip(ha, hb)
-    inter = polygon_area(clipped) if clipped.shape[0] >= 3 else 0.0
+    inter = _area(clipped) if len(clipped) >= 3 else 0.0
     inter = min(inter, area_a, area_b)
     union = area_a + area_b - inter
     return inter / union if union > 0 else 0.0
