@@ -6,6 +6,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -153,15 +154,49 @@ class _Signals:
     "  graspbag run pick.mcap -o pick.graspbag.mcap --model m5.pt\n"
     "  graspbag run ~/bags/pick --topic /camera/color/image_raw --batch-size 16 --precision bf16\n"
     "  graspbag run run.bag --roi 200,100,300 --start 1700000000.5 --summary-json s.json\n\n"
+    "  graspbag run ~/logs/week32 -o out/ --workers 2 --resume   # a fleet: every recording found\n"
+    "  graspbag run --from runs.txt -o out/ --ray auto           # on an existing Ray cluster\n\n"
+    "Several INPUTs, a directory of recordings (searched by content; a ROS 2 bag directory is one "
+    "recording) or --from make a fleet: -o is then a directory with one <relative path>.graspbag.mcap per "
+    "recording, fleet.json (written after each recording; --resume skips what is finished and unchanged) "
+    "and fleet.md. With --ray, inputs and outputs must be paths every node of the cluster sees.\n\n"
     "Ctrl-C or SIGTERM stops the run and finishes a valid output marked incomplete; a second one aborts "
-    "and leaves no output.\n\n" + EXIT_CODES
+    "and leaves no output.\n\n" + EXIT_CODES + " A fleet: 0 all ok, 3 some damaged or failed, 1 none "
+    "could run, 4 interrupted."
 )
-@click.argument("input_path", metavar="[INPUT]", required=False, type=click.Path(exists=True, path_type=Path))
+@click.argument("inputs", metavar="[INPUT]...", nargs=-1, type=click.Path(exists=True, path_type=Path))
 @click.option(
     "-o",
     "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Output MCAP (default: INPUT's name + .graspbag.mcap, in the current directory).",
+    type=click.Path(path_type=Path),
+    help="Output MCAP (default: INPUT's name + .graspbag.mcap, in the current directory); for a fleet, "
+    "the output directory (default: graspbag-out).",
+)
+@click.option(
+    "--from",
+    "list_file",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A file listing recordings, one path per line (a fleet).",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Worker processes for a fleet, each holding the model once (CPU threads are split between them).",
+)
+@click.option(
+    "--ray",
+    "ray_address",
+    is_flag=False,
+    flag_value="",
+    default=None,
+    metavar="[ADDRESS]",
+    help="Process the fleet as Ray actors: --ray alone starts a local Ray, --ray auto joins RAY_ADDRESS, or give an address (pip install -e '.[ray]').",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="A fleet: skip recordings whose fingerprint and finished output match fleet.json.",
 )
 @model_option()
 @click.option(
@@ -212,8 +247,12 @@ class _Signals:
 )
 @force_option
 def run(
-    input_path: Path | None,
+    inputs: tuple[Path, ...],
     output: Path | None,
+    list_file: Path | None,
+    workers: int | None,
+    ray_address: str | None,
+    resume: bool,
     models: Path | None,
     topics: tuple[str, ...],
     batch_size: int | None,
@@ -240,6 +279,40 @@ def run(
     if output is not None and str(output) in ("", "."):
         raise click.BadParameter("the output path is empty", param_hint="-o/--output")
     cancel = Cancel()
+    fleet = (
+        len(inputs) > 1 or list_file is not None or workers is not None or ray_address is not None or resume
+    )
+    fleet = fleet or any(p.is_dir() and not (p / "metadata.yaml").is_file() for p in inputs)
+    if fleet:
+        if output is not None and output.exists() and not output.is_dir():
+            raise click.BadParameter(
+                f"{output}: with several recordings -o names a directory", param_hint="-o/--output"
+            )
+        with _Signals(cancel):
+            code = _run_fleet(
+                inputs,
+                list_file,
+                output or Path("graspbag-out"),
+                workers or 1,
+                ray_address,
+                resume,
+                cancel,
+                models=models,
+                topics=topics,
+                batch_size=batch_size,
+                device=device,
+                precision=precision,
+                roi=roi,
+                copy_input=copy_input,
+                start=start,
+                end=end,
+                score=score,
+                engine=engine,
+                max_opening_px=max_opening_px,
+                force=force,
+            )
+        sys.exit(code)
+    input_path = inputs[0] if inputs else None
     # The handlers go in before torch is imported: a signal during start-up cancels, never a traceback.
     with _Signals(cancel):
         summary = _run(
@@ -379,6 +452,89 @@ def _run(
         click.echo(
             f"{cancel.reason or 'interrupted'}: {summary.output} is valid and marked incomplete", err=True
         )
+    return summary.exit_code
+
+
+def _run_fleet(
+    inputs: tuple[Path, ...],
+    list_file: Path | None,
+    out_dir: Path,
+    workers: int,
+    ray_address: str | None,
+    resume: bool,
+    cancel: Any,
+    **options: Any,
+) -> int:
+    """``graspbag run`` over many recordings; returns the exit code."""
+    from graspbag.errors import ConfigError
+    from graspbag.fleet import FleetConfig, discover, plan, run_fleet
+    from graspbag.inference import Engine, Precision
+    from graspbag.pipeline import DetectorSpec, RunConfig
+    from graspbag.ranking import RankingConfig, Score
+
+    found = discover(list(inputs), list_file)
+    if not found:
+        raise click.UsageError("no recordings found (MCAP files, ROS 1 bags, ROS 2 bag directories)")
+    items = plan(found, out_dir)
+    precision = None if options["precision"] == "auto" else Precision(options["precision"])
+    try:
+        template = RunConfig(
+            input=items[0].input,
+            output=items[0].output,
+            checkpoint=options["models"],
+            topics=options["topics"],
+            batch_size=options["batch_size"],
+            device=options["device"],
+            precision=precision,
+            roi=options["roi"],
+            copy_input=options["copy_input"],
+            start_ns=options["start"],
+            end_ns=options["end"],
+            force=options["force"] or resume,
+            engine=Engine(options["engine"]),
+            ranking=RankingConfig(score=Score(options["score"])),
+            max_opening_px=options["max_opening_px"],
+        )
+        config = FleetConfig(
+            out_dir,
+            executor="ray" if ray_address is not None else "processes" if workers > 1 else "local",
+            workers=workers,
+            ray_address=ray_address or None,
+            resume=resume,
+            gpus_per_worker=1.0 if str(options["device"]).startswith("cuda") else 0.0,
+        )
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
+    if not (options["force"] or resume):
+        existing = [i.output for i in items if i.output.exists()]
+        if existing:
+            raise click.UsageError(
+                f"{existing[0]} (and {len(existing) - 1} more) exist: pass --force, or --resume"
+            )
+    click.echo(f"{len(items)} recordings -> {out_dir}/ ({config.executor}, {workers} worker(s))", err=True)
+    frames = [0]
+    t0 = [time.perf_counter()]
+
+    def progress(entry: dict[str, Any], done: int, total: int) -> None:
+        frames[0] += int(entry.get("frames_in") or 0)
+        elapsed = time.perf_counter() - t0[0]
+        eta = elapsed / max(done, 1) * (total - done)
+        click.echo(
+            f"[{done}/{total}] {entry['recording']}: {entry['status']}, {entry.get('frames_ok', 0)} frames ok"
+            f"  ({frames[0] / max(elapsed, 1e-9):.1f} frames/s overall, ETA {eta:.0f} s)",
+            err=True,
+        )
+
+    summary = run_fleet(items, template, DetectorSpec.of(template), config, cancel, progress)
+    counts = ", ".join(
+        f"{summary.count(s)} {s}"
+        for s in ("ok", "damaged", "failed", "interrupted", "skipped")
+        if summary.count(s)
+    )
+    click.echo(f"wrote {out_dir}/: {counts}; {summary.manifest}, {out_dir / 'fleet.md'}")
+    for e in summary.entries:
+        if e["status"] in ("failed", "damaged") and e.get("error"):
+            click.echo(f"{e['recording']}: {e['status']}: {e['error']}", err=True)
     return summary.exit_code
 
 

@@ -282,10 +282,11 @@ class _Accounts:
         ok = r.frame is not None
         self.frames_ok += ok
         t = self.per_topic.setdefault(
-            r.message.channel.topic, {"frames_in": 0, "frames_ok": 0, "frames_failed": 0}
+            r.message.channel.topic, {"frames_in": 0, "frames_ok": 0, "frames_failed": 0, "no_grasp": 0}
         )
         t["frames_in"] += 1
         t["frames_ok" if ok else "frames_failed"] += 1
+        t["no_grasp"] += ok and not (r.hypotheses and r.hypotheses[0].valid)
         if ok:
             for stage in STAGES:
                 if stage in r.times:
@@ -439,28 +440,74 @@ def _infer(predictor: Predictor, batch: list[FrameResult]) -> _Batch:
 # --- the run ---------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True, slots=True)
+class DetectorSpec:
+    """What a :class:`Detector` is built from (plain values: it travels to worker processes)."""
+
+    checkpoint: Path | None = None  #: None: the shipped demo model
+    device: str = "auto"
+    precision: Precision | None = None
+    engine: Engine = Engine.FUSED
+    ranking: RankingConfig = field(default_factory=RankingConfig)
+    max_opening_px: float | None = None
+    threads: int | None = None  #: intra-op threads of the forward pass (None: torch's default)
+
+    @staticmethod
+    def of(config: RunConfig) -> DetectorSpec:
+        return DetectorSpec(
+            config.checkpoint,
+            config.device,
+            config.precision,
+            config.engine,
+            config.ranking,
+            config.max_opening_px,
+        )
+
+
+class Detector:
+    """A checkpoint made ready once: the network in its inference engine on its device, the
+    preprocessing and the ranking configuration from the checkpoint's typed provenance. Reused for
+    every recording of a run, a worker process or a Ray actor."""
+
+    def __init__(self, spec: DetectorSpec) -> None:
+        from graspbag.checkpoint import load_checkpoint
+        from graspbag.models import demo_checkpoint, label_of
+
+        if spec.threads is not None:
+            torch.set_num_threads(spec.threads)
+        self.spec = spec
+        self.path = spec.checkpoint or demo_checkpoint()
+        self.device = resolve_device(spec.device)
+        self.ckpt = load_checkpoint(self.path)
+        self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
+        precision = default_precision(self.device) if spec.precision is None else spec.precision
+        self.predictor = Predictor(
+            self.ckpt.build(), self.device, precision, self.ranking, engine=spec.engine
+        )
+        self.crop_px = self.ckpt.trained_with.crop_px
+        self.input_px = self.ckpt.config.input_px
+        self.label = label_of(self.path, self.ckpt.provenance)
+
+
 def run(
     config: RunConfig,
     progress: Callable[[int, int | None], None] | None = None,
     cancel: Cancel | None = None,
+    detector: Detector | None = None,
 ) -> RunSummary:
     """Process one recording; see the module docstring. Raises only for unusable inputs or outputs,
-    before an output exists; how the run ended is :attr:`RunSummary.status`."""
-    from graspbag.checkpoint import load_checkpoint
+    before an output exists; how the run ended is :attr:`RunSummary.status`. ``detector``: one built
+    already (a fleet builds it once); else it is built from ``config``."""
     from graspbag.mcapwriter import McapOutput
-    from graspbag.models import demo_checkpoint, label_of
+    from graspbag.models import demo_checkpoint
 
     cancel = cancel or Cancel()
-    ckpt_path = config.checkpoint or demo_checkpoint()
+    ckpt_path = detector.path if detector is not None else config.checkpoint or demo_checkpoint()
     check_output_path(config.output, config.force, [*files_read(config.input), ckpt_path])
-    device = resolve_device(config.device)
+    detector = detector or Detector(DetectorSpec.of(config))
+    device, ckpt, ranking, predictor = detector.device, detector.ckpt, detector.ranking, detector.predictor
     batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
-    ckpt = load_checkpoint(ckpt_path)
-    ranking = ckpt.ranking(config.ranking, config.max_opening_px)  # the model's own belief maps and gate
-    precision = default_precision(device) if config.precision is None else config.precision
-    predictor = Predictor(ckpt.build(), device, precision, ranking, engine=config.engine)
-    crop_px = ckpt.trained_with.crop_px
-    input_px = ckpt.config.input_px
+    crop_px, input_px = detector.crop_px, detector.input_px
     summary = RunSummary(device=str(device), precision=str(predictor.precision.value))
     if cancel.cancelled:  # a signal while the model was loading: nothing was written
         summary.status, summary.complete = Status.ABORTED.value, False
@@ -489,7 +536,7 @@ def run(
                 "checkpoint": str(ckpt_path),
                 "checkpoint_sha256": ckpt.sha256,
                 "model_config": ckpt.config.as_dict(),
-                "model_label": label_of(ckpt_path, ckpt.provenance),
+                "model_label": detector.label,
                 "ranking": ranking.as_dict(),
                 "preprocess": {
                     "crop_px_at_480_rows": crop_px,

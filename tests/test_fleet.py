@@ -1,0 +1,286 @@
+"""Many recordings: discovery by content, mirrored outputs, the manifest, resume, and the executors
+(one process, worker processes, a local Ray cluster) giving the same hypotheses."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+from graspbag.cli.main import cli
+
+from graspbag.cancel import Cancel
+from graspbag.fleet import FleetConfig, Manifest, discover, plan, run_fleet
+from graspbag.pipeline import DetectorSpec, RunConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT / "fixtures"
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A week of mixed logs: bags, MCAPs, a bag directory, the same name in two folders, a damaged one,
+    a graspbag output and a text file that must be ignored."""
+    root = tmp_path_factory.mktemp("logs")
+    (root / "mon").mkdir()
+    (root / "tue" / "cell2").mkdir(parents=True)
+    shutil.copy(FIXTURES / "ros1.bag", root / "mon" / "pick.bag")
+    shutil.copytree(FIXTURES / "ros2_sqlite3", root / "mon" / "arm_bag")
+    shutil.copy(FIXTURES / "foxglove_json.mcap", root / "mon" / "run1.mcap")
+    shutil.copy(FIXTURES / "foxglove_protobuf.mcap", root / "tue" / "cell2" / "run1.mcap")
+    (root / "tue" / "cut.mcap").write_bytes((FIXTURES / "foxglove_protobuf.mcap").read_bytes()[:150_000])
+    (root / "tue" / "notes.txt").write_text("not a recording")
+    shutil.copy(FIXTURES / "foxglove_json.mcap", root / "tue" / "old.graspbag.mcap")
+    return root
+
+
+def test_recordings_are_found_by_content(logs: Path, tmp_path: Path) -> None:
+    found = discover([logs])
+    assert [rel for _p, rel in found] == [
+        "mon/arm_bag",
+        "mon/pick.bag",
+        "mon/run1.mcap",
+        "tue/cell2/run1.mcap",
+        "tue/cut.mcap",
+    ]
+    items = plan(found, tmp_path)
+    assert [i.output.relative_to(tmp_path).as_posix() for i in items] == [
+        "mon/arm_bag.graspbag.mcap",
+        "mon/pick.graspbag.mcap",
+        "mon/run1.graspbag.mcap",
+        "tue/cell2/run1.graspbag.mcap",
+        "tue/cut.graspbag.mcap",
+    ]
+    listed = tmp_path / "list.txt"
+    listed.write_text(f"# two of them\n{logs / 'mon' / 'pick.bag'}\n{logs / 'mon' / 'arm_bag'}\n")
+    assert [rel for _p, rel in discover([], listed)] == ["arm_bag", "pick.bag"]
+    same_stem = tmp_path / "same"
+    same_stem.mkdir()
+    shutil.copy(FIXTURES / "ros1.bag", same_stem / "x.bag")
+    shutil.copy(FIXTURES / "foxglove_json.mcap", same_stem / "x.mcap")
+    names = sorted(i.output.name for i in plan(discover([same_stem]), tmp_path))
+    assert names == ["x.bag.graspbag.mcap", "x.mcap.graspbag.mcap"]  # no collision
+
+
+def _hypotheses(path: Path) -> list[Any]:
+    from graspbag.recordings import open_recording
+
+    with open_recording(path) as rec:
+        topics = sorted({s.channel.topic for s in rec.topics() if s.channel.msgtype == "graspbag.Hypotheses"})
+        return [(m.channel.topic, json.loads(m.data)["hypotheses"]) for m in rec.messages(topics)]
+
+
+def test_a_directory_becomes_one_output_per_recording(logs: Path, tmp_path: Path, tiny_model: Path) -> None:
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        cli, ["run", str(logs), "-o", str(out), "--model", str(tiny_model), "--device", "cpu"]
+    )
+    assert result.exit_code == 3, result.output  # one damaged recording; the others all ran
+    manifest = json.loads((out / "fleet.json").read_text())
+    by = {e["recording"]: e for e in manifest["recordings"]}
+    assert {k: e["status"] for k, e in by.items()} == {
+        "mon/arm_bag": "ok",
+        "mon/pick": "ok",
+        "mon/run1": "ok",
+        "tue/cell2/run1": "ok",
+        "tue/cut": "damaged",
+    }
+    assert all(Path(e["output"]).exists() for e in by.values() if e["status"] == "ok")
+    assert "truncated" in by["tue/cut"]["error"]
+    assert all(e["fingerprint"] and e["size"] > 0 for e in by.values())
+    report = (out / "fleet.md").read_text()
+    assert (
+        "| tue/cut | damaged |" in report
+        and "no grasp" in report
+        and (out / "fleet.png").stat().st_size > 1000
+    )
+    assert by["mon/pick"]["frames_in"] == by["mon/pick"]["frames_ok"] == 12
+
+
+def test_resume_processes_only_what_was_left(logs: Path, tmp_path: Path, tiny_model: Path) -> None:
+    out = tmp_path / "out"
+    items = plan(discover([logs]), out)
+    template = RunConfig(items[0].input, items[0].output, checkpoint=tiny_model, device="cpu")
+    spec = DetectorSpec.of(template)
+    cancel = Cancel()
+    first = run_fleet(
+        items,
+        template,
+        spec,
+        FleetConfig(out),
+        cancel,
+        lambda e, done, total: cancel.cancel() if done == 2 else None,
+    )
+    assert first.exit_code == 4
+    statuses = [e["status"] for e in first.entries]
+    assert statuses[:2] == ["ok", "ok"] and set(statuses[2:]) == {"interrupted"}
+    ran: list[str] = []
+    again = run_fleet(
+        items,
+        replace(template, force=True),
+        spec,
+        FleetConfig(out, resume=True),
+        None,
+        lambda e, d, t: ran.append(e["recording"]),
+    )
+    assert ran == [i.rel for i in items[2:]]
+    assert [e["status"] for e in again.entries][:2] == ["skipped", "skipped"]
+    assert Manifest.load(out).entries["mon/arm_bag"]["previous_status"] == "ok"
+    # A changed recording is done again.
+    changed = logs / "mon" / "pick.bag"
+    os.utime(changed, (1, 1))
+    ran.clear()
+    run_fleet(
+        items,
+        replace(template, force=True),
+        spec,
+        FleetConfig(out, resume=True),
+        None,
+        lambda e, d, t: ran.append(e["recording"]),
+    )
+    assert "mon/pick" not in ran  # mtime alone changed, the content fingerprint did not
+    data = bytearray(changed.read_bytes())
+    data[-10] ^= 1
+    (logs / "mon" / "pick.bag").write_bytes(bytes(data))
+    ran.clear()
+    run_fleet(
+        items,
+        replace(template, force=True),
+        spec,
+        FleetConfig(out, resume=True),
+        None,
+        lambda e, d, t: ran.append(e["recording"]),
+    )
+    assert "mon/pick" in ran
+    shutil.copy(FIXTURES / "ros1.bag", changed)
+
+
+@pytest.fixture(scope="module")
+def one_worker(logs: Path, tmp_path_factory: pytest.TempPathFactory, tiny_model: Path) -> Path:
+    out = tmp_path_factory.mktemp("w1") / "out"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            str(logs / "mon"),
+            "-o",
+            str(out),
+            "--model",
+            str(tiny_model),
+            "--device",
+            "cpu",
+            "--precision",
+            "fp32",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _same_outputs(a: Path, b: Path) -> None:
+    ma, mb = (json.loads((d / "fleet.json").read_text())["recordings"] for d in (a, b))
+    assert [(e["recording"], e["status"], e["frames_ok"]) for e in ma] == [
+        (e["recording"], e["status"], e["frames_ok"]) for e in mb
+    ]
+    for e in ma:
+        rel = Path(e["output"]).relative_to(a)
+        assert _hypotheses(a / rel) == _hypotheses(b / rel), rel
+
+
+def test_two_worker_processes_give_the_same_hypotheses(
+    logs: Path, one_worker: Path, tmp_path: Path, tiny_model: Path
+) -> None:
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            str(logs / "mon"),
+            "-o",
+            str(out),
+            "--model",
+            str(tiny_model),
+            "--device",
+            "cpu",
+            "--precision",
+            "fp32",
+            "--workers",
+            "2",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    _same_outputs(one_worker, out)
+    pids = {e["worker_pid"] for e in json.loads((out / "fleet.json").read_text())["recordings"]}
+    assert os.getpid() not in pids
+
+
+def test_a_worker_killed_mid_recording_is_reported_not_lost(
+    logs: Path, tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("GRASPBAG_TEST_KILL_WORKER_ON", "pick")
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            str(logs / "mon"),
+            "-o",
+            str(out),
+            "--model",
+            str(tiny_model),
+            "--device",
+            "cpu",
+            "--workers",
+            "2",
+        ],
+    )
+    assert result.exit_code == 3, result.output
+    by = {e["recording"]: e for e in json.loads((out / "fleet.json").read_text())["recordings"]}
+    assert by["pick"]["status"] == "failed" and "died" in by["pick"]["error"]
+    assert by["arm_bag"]["status"] == by["run1"]["status"] == "ok"  # the others were retried or ran
+
+
+def test_a_local_ray_cluster_gives_the_same_hypotheses(
+    logs: Path, one_worker: Path, tmp_path: Path, tiny_model: Path
+) -> None:
+    if os.environ.get("CI"):
+        import ray
+    else:
+        pytest.importorskip("ray", reason="Ray is the optional extra: pip install -e '.[ray]'")
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "out"
+        result = CliRunner().invoke(
+            cli,
+            [
+                "run",
+                str(logs / "mon"),
+                str(logs / "tue" / "cut.mcap"),
+                "-o",
+                str(out),
+                "--model",
+                str(tiny_model),
+                "--device",
+                "cpu",
+                "--precision",
+                "fp32",
+                "--ray",
+                "--workers",
+                "2",
+            ],
+        )
+    finally:
+        ray.shutdown()
+    assert result.exit_code == 3, result.output  # the damaged recording
+    entries = {e["recording"]: e for e in json.loads((out / "fleet.json").read_text())["recordings"]}
+    assert entries["cut"]["status"] == "damaged"
+    for name in ("arm_bag", "pick", "run1"):
+        assert entries[name]["status"] == "ok"
+        assert _hypotheses(out / f"{name}.graspbag.mcap") == _hypotheses(one_worker / f"{name}.graspbag.mcap")
