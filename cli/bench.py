@@ -216,3 +216,38 @@ def precision_cmd(
         )
     if as_json:
         click.echo(json.dumps(r))
+
+
+@bench.command(
+    "fleet",
+    epilog="Examples:\n\n\b\n  graspbag bench fleet\n  graspbag bench fleet --json --no-ray --frames 24",
+)
+@model_option()
+@click.option("--frames", default=48, show_default=True, help="Frames per synthetic recording.")
+@click.option("--recordings", default=4, show_default=True, help="Recordings in the fleet.")
+@click.option("--ray/--no-ray", default=True, show_default=True, help="Also time a local Ray cluster.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json: bool) -> None:
+    """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
+    8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""
+    from graspbag.bench import bench_fleet
+
+    if ray:
+        try:
+            import ray as _ray  # noqa: F401
+        except ImportError as err:
+            raise click.UsageError("Ray is not installed: pip install -e '.[ray]', or pass --no-ray") from err
+    result = bench_fleet(models, frames=frames, recordings=recordings, ray=ray)
+    click.echo(
+        f"{recordings} recordings x {frames} frames (640x480 JPEG), model load {result['model_load_s']} s, {result['cpu']}"
+    )
+    for name, r in result["executors"].items():
+        click.echo(
+            f"  {name:12s} {r['frames_per_s']:7.1f} frames/s, {r['wall_s']:6.1f} s wall, executor overhead {r['overhead_s']:5.1f} s"
+        )
+    click.echo(
+        "  copies of one recording (s): " + ", ".join(f"{k}: {v}" for k, v in result["copies_wall_s"].items())
+    )
+    click.echo(f"  s per copy, 8 copies against 1: {result['linearity']}")
+    if as_json:
+        click.echo(json.dumps(result))
