@@ -120,6 +120,15 @@ def model(
     help="Time the paper's ResNet-50 FCRN with M = 10 (random weights: same speed, no grasps).",
 )
 @engine_option("How the forward pass runs, in both measurements:")
+@click.option(
+    "--io-threads",
+    "io_threads",
+    default="1,2",
+    show_default=True,
+    help="Output-stage thread counts to time, comma-separated.",
+)
+@click.option("--heatmaps", type=click.Choice(["all", "top", "none"]), default="all", show_default=True)
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
     models: Path | None,
@@ -130,6 +139,9 @@ def pipeline(
     repeats: int,
     paper_model: bool,
     engine: str,
+    io_threads: str,
+    heatmaps: str,
+    compression: str,
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
@@ -144,17 +156,27 @@ def pipeline(
         repeats=repeats,
         paper_model=paper_model,
         engine=engine,
+        io_threads=tuple(int(n) for n in io_threads.split(",")),
+        heatmaps=heatmaps,
+        compression=compression,
     )
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {r['batch_size']}, "
-        f"{frames} frames 640x480 JPEG, {engine} engine"
+        f"{frames} frames 640x480 JPEG, {engine} engine; maps from a {r['maps_from']}"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
     click.echo(
         f"  graspbag run        {r['pipeline_fps']:8.1f} frames/s  ({100 * r['ratio']:.0f}% of forward-only)"
     )
+    for n, fps in r["io_threads_fps"].items():
+        click.echo(
+            f"    with {n} output-stage thread(s): {fps:8.1f} frames/s ({100 * r['io_threads_ratio'][n]:.0f}%)"
+        )
     for stage, v in r["latency_ms"].items():
         click.echo(f"    {stage:<11} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms")
+    click.echo(f"  CPU time outside the network: {r['overhead_cpu_ms_per_frame']:.2f} ms per frame")
+    for stage, ms in r["overhead_cpu_ms_by_stage"].items():
+        click.echo(f"    {stage:<24} {ms:7.3f} ms")
     if as_json:
         click.echo(json.dumps(r))
 

@@ -232,6 +232,26 @@ class _Signals:
 )
 @engine_option()
 @click.option(
+    "--heatmaps",
+    type=click.Choice(["all", "top", "none"]),
+    default="all",
+    show_default=True,
+    help="Heatmap topic: the valid hypotheses' maps, the top one's, or no heatmap topic.",
+)
+@click.option(
+    "--compression",
+    type=click.Choice(["zstd", "lz4", "none"]),
+    default="zstd",
+    show_default=True,
+    help="MCAP chunk compression (images are compressed already: lz4 costs less CPU, zstd less disk).",
+)
+@click.option(
+    "--io-threads",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Threads building the output messages [default: 1 on the CPU, where the network uses every core; the cores left over on CUDA, up to 8].",
+)
+@click.option(
     "--max-opening-px",
     type=click.FloatRange(min=0, min_open=True),
     help="The too-wide gate: the widest grasp accepted, in pixels at the training crop's scale (a 480-row "
@@ -264,6 +284,9 @@ def run(
     end: int | None,
     score: str,
     engine: str,
+    heatmaps: str,
+    compression: str,
+    io_threads: int | None,
     max_opening_px: float | None,
     summary_json: Path | None,
     layout: Path | None,
@@ -310,6 +333,9 @@ def run(
                 engine=engine,
                 max_opening_px=max_opening_px,
                 force=force,
+                heatmaps=heatmaps,
+                compression=compression,
+                io_threads=io_threads,
             )
         sys.exit(code)
     input_path = inputs[0] if inputs else None
@@ -334,6 +360,9 @@ def run(
             layout,
             force,
             cancel,
+            heatmaps=heatmaps,
+            compression=compression,
+            io_threads=io_threads,
         )
     sys.exit(summary)
 
@@ -357,6 +386,9 @@ def _run(
     layout: Path | None,
     force: bool,
     cancel: Any,
+    heatmaps: str = "all",
+    compression: str = "zstd",
+    io_threads: int | None = None,
 ) -> int:
     """The body of ``graspbag run``; returns the exit code."""
     from graspbag.errors import ConfigError, DamagedInput
@@ -391,6 +423,9 @@ def _run(
             engine=Engine(engine),
             ranking=RankingConfig(score=Score(score)),
             max_opening_px=max_opening_px,
+            heatmaps=heatmaps,
+            compression=compression,
+            io_threads=io_threads,
         )
     except ConfigError as err:
         raise click.UsageError(str(err)) from err
@@ -494,6 +529,9 @@ def _run_fleet(
             engine=Engine(options["engine"]),
             ranking=RankingConfig(score=Score(options["score"])),
             max_opening_px=options["max_opening_px"],
+            heatmaps=options["heatmaps"],
+            compression=options["compression"],
+            io_threads=options["io_threads"],
         )
         config = FleetConfig(
             out_dir,

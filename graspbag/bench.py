@@ -280,8 +280,13 @@ def bench_pipeline(
     repeats: int = 3,
     paper_model: bool = False,
     engine: str = "fused",
+    io_threads: tuple[int, ...] = (1, 2),
+    heatmaps: str = "all",
+    compression: str = "zstd",
 ) -> dict[str, Any]:
-    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run.
+    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
+    with each number of output-stage threads, and the CPU time per frame of everything but the forward
+    pass, by stage (thread CPU time, not wall time).
 
     ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px) with random
     weights: the speed is the same as trained weights', the grasps are meaningless.
@@ -318,22 +323,37 @@ def bench_pipeline(
 
         forward_ms = median_ms(forward, repeats=max(5, frames // batch_size), warmup=2)
         model_fps = batch_size / (forward_ms / 1e3)
-        runs = []
+        by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
         for _ in range(repeats):
-            summary = run(
-                RunConfig(
-                    rec,
-                    Path(tmp) / "out.mcap",
-                    checkpoint=ckpt_path,
-                    batch_size=batch_size,
-                    device=device,
-                    precision=Precision(precision),
-                    force=True,
-                    engine=Engine(engine),
+            for n in io_threads:  # in turns, so a slow spell of the machine falls on each
+                summary = run(
+                    RunConfig(
+                        rec,
+                        Path(tmp) / "out.mcap",
+                        checkpoint=ckpt_path,
+                        batch_size=batch_size,
+                        device=device,
+                        precision=Precision(precision),
+                        force=True,
+                        engine=Engine(engine),
+                        io_threads=n,
+                        heatmaps=heatmaps,
+                        compression=compression,
+                    )
                 )
-            )
-            runs.append(summary)
+                by_threads[n].append(summary)
+        runs = by_threads[io_threads[0]]
         best = max(runs, key=lambda r: r.fps)
+        # CPU time per stage: the median over all runs of each stage's per-frame mean
+        cpu = {
+            stage: round(
+                float(
+                    np.median([r.cpu_ms_per_frame.get(stage, 0.0) for rs in by_threads.values() for r in rs])
+                ),
+                3,
+            )
+            for stage in best.cpu_ms_per_frame
+        }
     return {
         "bench": "pipeline",
         "model": str(ckpt_path),
@@ -350,6 +370,17 @@ def bench_pipeline(
         "ratio": round(best.fps / model_fps, 3),
         "latency_ms": best.latency_ms,
         "runs_fps": [round(r.fps, 2) for r in runs],
+        "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in by_threads.items()},
+        "io_threads_ratio": {
+            str(n): round(max(r.fps for r in rs) / model_fps, 3) for n, rs in by_threads.items()
+        },
+        "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
+        "overhead_cpu_ms_by_stage": cpu,
+        "maps_from": "random weights (noise maps: slow EM fits no trained model gives)"
+        if paper_model and model is None
+        else f"trained model {ckpt_path.name}",
+        "heatmaps": heatmaps,
+        "compression": compression,
     }
 
 

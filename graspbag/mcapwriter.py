@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -31,7 +32,13 @@ class McapOutput:
     """
 
     def __init__(
-        self, path: str | Path, *, force: bool = False, keep_partial: bool = False, chunk_size: int = 1 << 20
+        self,
+        path: str | Path,
+        *,
+        force: bool = False,
+        keep_partial: bool = False,
+        chunk_size: int = 1 << 20,
+        compression: str = "zstd",
     ) -> None:
         self.path = Path(path)
         refuse_to_overwrite(self.path, force)
@@ -42,7 +49,11 @@ class McapOutput:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name[:200]}.", suffix=".part", dir=self.path.parent)
         self._tmp = Path(tmp)
         self._stream: IO[bytes] = os.fdopen(fd, "wb")
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in kinds:
+            raise OutputError(f"unknown chunk compression {compression!r}; use zstd, lz4 or none")
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=kinds[compression])
+        self._lock = threading.Lock()  # sinks register channels from several threads
         self._writer.start(profile="", library=f"graspbag {__version__}")
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, str, int], int] = {}
@@ -62,6 +73,12 @@ class McapOutput:
     ) -> int:
         """The channel for (topic, schema, encoding): channels are never keyed by topic alone, so two
         input channels on one topic stay two channels, each with its own schema."""
+        with self._lock:
+            return self._register(topic, encoding, schema_name, schema_encoding, schema_data)
+
+    def _register(
+        self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
+    ) -> int:
         key = (schema_name, schema_encoding, schema_data)
         schema_id = self._schemas.get(key)
         if schema_id is None:
@@ -75,9 +92,10 @@ class McapOutput:
         return channel
 
     def write(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
-        self._writer.add_message(
-            channel, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns
-        )
+        with self._lock:
+            self._writer.add_message(
+                channel, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns
+            )
 
     def write_proto(self, channel: int, log_time_ns: int, message: Any) -> None:
         self.write(channel, log_time_ns, message.SerializeToString())

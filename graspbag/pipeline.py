@@ -54,6 +54,8 @@ from graspbag.inference import (
 from graspbag.ranking import RankingConfig
 from graspbag.recordings import Recording, files_read, open_recording, short
 from graspbag.sinks import (
+    CPU_STAGES,
+    HEATMAPS,
     STAGES,
     AnnotationsSink,
     Built,
@@ -102,9 +104,11 @@ class RunConfig:
     engine: Engine = Engine.FUSED  #: how the forward pass runs (see :class:`~graspbag.inference.Engine`)
     ranking: RankingConfig = field(default_factory=RankingConfig)
     max_inflight_bytes: int = MAX_INFLIGHT_BYTES
-    max_opening_px: float | None = (
-        None  #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
-    )
+    #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
+    max_opening_px: float | None = None
+    heatmaps: str = "all"  #: all (the valid hypotheses' maps), top (the top one's), none (no heatmap topic)
+    compression: str = "zstd"  #: MCAP chunk compression: zstd, lz4 or none
+    io_threads: int | None = None  #: threads building the output messages; None: the cores the network leaves
 
     def __post_init__(self) -> None:
         if str(self.output) in ("", "."):
@@ -122,6 +126,12 @@ class RunConfig:
             raise ConfigError(f"--start ({self.start_ns} ns) must be before --end ({self.end_ns} ns)")
         if self.max_inflight_bytes < 1:
             raise ConfigError("the in-flight byte budget must be positive")
+        if self.heatmaps not in HEATMAPS:
+            raise ConfigError(f"--heatmaps {self.heatmaps!r}: use one of {', '.join(HEATMAPS)}")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ConfigError(f"--compression {self.compression!r}: use zstd, lz4 or none")
+        if self.io_threads is not None and self.io_threads < 1:
+            raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
 
 
 @dataclass(slots=True)
@@ -143,6 +153,7 @@ class RunSummary:
     precision: str = ""
     warnings: list[str] = field(default_factory=list)
     inflight_peak_bytes: int = 0  #: the most frame memory held between the stages at once
+    cpu_ms_per_frame: dict[str, float] = field(default_factory=dict)  #: thread CPU time outside the network
 
     @property
     def exit_code(self) -> int:
@@ -275,6 +286,7 @@ class _Accounts:
     frames_ok: int = 0
     per_topic: dict[str, dict[str, int]] = field(default_factory=dict)
     times: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
+    cpu_ms: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CPU_STAGES, 0.0))
     errors: list[str] = field(default_factory=list)
 
     def add(self, r: FrameResult) -> None:
@@ -291,21 +303,25 @@ class _Accounts:
             for stage in STAGES:
                 if stage in r.times:
                     self.times[stage].append(r.times[stage])
+            for stage, ms in r.cpu_ms.items():
+                self.cpu_ms[stage] += ms
         elif len(self.errors) < 20 and r.error:
             self.errors.append(r.error)
 
 
 class _Writer(threading.Thread):
-    """Owns the output file: ranks each batch, builds every sink's messages, writes them."""
+    """Owns the output file: ranks each batch, has every sink build its messages (on ``io_threads``
+    threads, frames in parallel: OpenCV and the compressors release the GIL), and writes them in order."""
 
     def __init__(
         self,
         mcap: Any,
         names: OutputNames,
-        copy_input: bool,
+        config: RunConfig,
         predictor: Predictor,
         budget: _ByteBudget,
         cancel: Cancel,
+        io_threads: int,
     ) -> None:
         super().__init__(daemon=True, name="graspbag-writer")
         self.mcap, self.predictor, self.budget, self.cancel = mcap, predictor, budget, cancel
@@ -313,13 +329,11 @@ class _Writer(threading.Thread):
         self.accounts = _Accounts()
         self.done = 0
         self.failure: BaseException | None = None
-        self.copy = InputCopySink(mcap, names) if copy_input else None
-        self.frame_sinks: list[Sink] = [
-            AnnotationsSink(mcap, names),
-            HeatmapSink(mcap, names),
-            HypothesesSink(mcap, names),
-        ]
+        self.copy = InputCopySink(mcap, names) if config.copy_input else None
+        self.frame_sinks: list[Sink] = [AnnotationsSink(mcap, names), HypothesesSink(mcap, names)]
+        self.heatmap = HeatmapSink(mcap, names, config.heatmaps) if config.heatmaps != "none" else None
         self.errors, self.latency = ErrorsSink(mcap), LatencySink(mcap)
+        self.io_threads = io_threads
 
     def send(self, item: FrameResult | _Batch | None) -> None:
         """Queue work; if this thread died, raise its error instead of blocking forever."""
@@ -335,6 +349,9 @@ class _Writer(threading.Thread):
                 continue
 
     def run(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(self.io_threads - 1, "graspbag-build") if self.io_threads > 1 else None
         try:
             while (item := self.inbox.get()) is not None:
                 if self.cancel.aborted:
@@ -342,15 +359,25 @@ class _Writer(threading.Thread):
                 results = item.results if isinstance(item, _Batch) else [item]
                 if isinstance(item, _Batch):
                     self._rank(item)
-                for r in results:
-                    self._write(r)
+                if pool is None or len(results) == 1:
+                    for r in results:
+                        self._write(r, self._build(r))
+                else:
+                    # The others build in the pool while this thread builds the first; writes stay in order.
+                    later = [pool.submit(self._build, r) for r in results[1:]]
+                    self._write(results[0], self._build(results[0]))
+                    for r, f in zip(results[1:], later, strict=True):
+                        self._write(r, f.result())
         except BaseException as err:  # an I/O error of the output itself: reported by the caller
             self.failure = err
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
 
     def _rank(self, batch: _Batch) -> None:
         # One intra-op thread here (the setting is per thread): the network keeps the others.
         torch.set_num_threads(1)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             result = self.predictor.rank(batch.maps)
             maps_np = batch.maps.cpu().numpy()
@@ -358,12 +385,16 @@ class _Writer(threading.Thread):
             for r in batch.results:
                 self._fail(r, f"ranking failed: {type(err).__name__}: {short(str(err))}")
             return
-        per_frame = (time.perf_counter() - t0) * 1e3 / len(batch.results)
+        n = len(batch.results)
+        per_frame = (time.perf_counter() - t0) * 1e3 / n
         for b, r in enumerate(batch.results):
             assert r.to_map is not None
             r.hypotheses = result.hypotheses(b, r.to_map.inverse())
             r.maps = maps_np[b]
             r.times["ranking"] = per_frame
+        cpu = (time.thread_time() - c0) * 1e3 / n  # the fits and the decoding into image pixels
+        for r in batch.results:
+            r.cpu_ms["ranking"] = cpu
 
     def _fail(self, r: FrameResult, why: str) -> None:
         if r.frame is not None:
@@ -371,25 +402,38 @@ class _Writer(threading.Thread):
             r.error = f"{ch.topic} @ {r.message.log_time_ns} ns: {why}"
             r.frame = None
 
-    def _write(self, r: FrameResult) -> None:
-        t0 = time.perf_counter()
+    def _build(self, r: FrameResult) -> Built:
+        """Every sink's messages of one frame (any thread); a failure makes the frame an error record."""
+        t0, c0 = time.perf_counter(), time.thread_time()
         built: Built = []
         if r.frame is not None:
             try:
                 built = [m for sink in self.frame_sinks for m in sink.build(r)]
+                r.cpu_ms["annotations_hypotheses"] = (time.thread_time() - c0) * 1e3
+                if self.heatmap is not None:
+                    built += self.heatmap.build(r)
             except Exception as err:  # a frame whose messages cannot be built is an error record
                 built = []
                 self._fail(r, f"cannot build its output messages: {type(err).__name__}: {short(str(err))}")
         if r.frame is None:
             built = self.errors.build(r)
+        r.times["write"] = (time.perf_counter() - t0) * 1e3
+        return built
+
+    def _write(self, r: FrameResult, built: Built) -> None:
+        t0, c0 = time.perf_counter(), time.thread_time()
         if self.copy is not None:
-            built = self.copy.build(r) + built
+            for channel, log_time, data in self.copy.build(r):
+                self.mcap.write(channel, log_time, data)
+            r.cpu_ms["input_copy"] = (time.thread_time() - c0) * 1e3
+        c1 = time.thread_time()
         for channel, log_time, data in built:
             self.mcap.write(channel, log_time, data)
-        r.times["write"] = (time.perf_counter() - t0) * 1e3
+        r.times["write"] = r.times.get("write", 0.0) + (time.perf_counter() - t0) * 1e3
         if r.frame is not None:
             for channel, log_time, data in self.latency.build(r):
                 self.mcap.write(channel, log_time, data)
+            r.cpu_ms["write"] = (time.thread_time() - c1) * 1e3
         self.accounts.add(r)
         self.done += 1
         r.release()
@@ -401,7 +445,7 @@ def _prepare(
 ) -> None:
     """Decode and crop one message (reader thread); a failure is recorded on the result."""
     message = r.message
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         r.frame = to_frame(message, rec.deserialise(message))
     except (FrameError, RecordingError) as err:
@@ -411,8 +455,9 @@ def _prepare(
             f"{message.channel.topic} @ {message.log_time_ns} ns: cannot deserialise "
             f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
         )
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.thread_time()
     r.times["decode"] = (t1 - t0) * 1e3
+    r.cpu_ms["decode"] = (c1 - c0) * 1e3
     if r.frame is None:
         return
     f = r.frame
@@ -421,6 +466,7 @@ def _prepare(
     r.pixels = np.ascontiguousarray(warped.transpose(2, 0, 1))
     r.to_map = to_input.then(Affine.crop_resize(0, 0, input_px, input_px // 2))
     r.times["preprocess"] = (time.perf_counter() - t1) * 1e3
+    r.cpu_ms["preprocess"] = (time.thread_time() - c1) * 1e3
 
 
 def _infer(predictor: Predictor, batch: list[FrameResult]) -> _Batch:
@@ -521,9 +567,12 @@ def run(
         if config.roi is not None:
             summary.warnings += _roi_warnings(rec, topics, config.roi)
         names = OutputNames(topics)
-        mcap = McapOutput(config.output, force=config.force, keep_partial=True)
+        mcap = McapOutput(
+            config.output, force=config.force, keep_partial=True, compression=config.compression
+        )
         budget = _ByteBudget(config.max_inflight_bytes)
-        writer = _Writer(mcap, names, config.copy_input, predictor, budget, cancel)
+        io_threads = config.io_threads or default_io_threads(device)
+        writer = _Writer(mcap, names, config, predictor, budget, cancel, io_threads)
         mcap.metadata(
             "graspbag.run",
             {
@@ -652,6 +701,8 @@ def _account(summary: RunSummary, acc: _Accounts, wall_s: float) -> None:
     summary.frames_in, summary.frames_ok = acc.frames_in, acc.frames_ok
     summary.frames_failed = acc.frames_in - acc.frames_ok
     summary.per_topic, summary.errors = acc.per_topic, acc.errors
+    if acc.frames_ok:
+        summary.cpu_ms_per_frame = {s: round(ms / acc.frames_ok, 3) for s, ms in acc.cpu_ms.items()}
     summary.fps = summary.frames_ok / wall_s if wall_s > 0 else 0.0
     for stage, values in acc.times.items():
         if values:
@@ -706,6 +757,13 @@ def percentile_table(summary: RunSummary) -> list[str]:
     for stage, v in summary.latency_ms.items():
         rows.append(f"{stage:<11}{v['p50']:>10.2f}{v['p95']:>10.2f}{v['p99']:>10.2f}")
     return rows
+
+
+def default_io_threads(device: torch.device) -> int:
+    """Threads for the output stages: on CUDA the CPU cores are free of the network (all but one, at
+    most 8); on the CPU the network uses them all, so one."""
+    cores = os.cpu_count() or 1
+    return max(1, min(8, cores - 1)) if device.type == "cuda" else 1
 
 
 def finite_seconds_to_ns(seconds: float, name: str) -> int:

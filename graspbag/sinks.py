@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -35,6 +36,18 @@ from graspbag.recordings import RawMessage
 from graspbag.transforms import Affine
 
 STAGES = ("decode", "preprocess", "inference", "ranking", "write")
+#: where the CPU time outside the network goes, per frame (``graspbag bench pipeline``)
+CPU_STAGES = (
+    "decode",
+    "preprocess",
+    "ranking",
+    "heatmap_render",
+    "heatmap_encode",
+    "annotations_hypotheses",
+    "write",
+    "input_copy",
+)
+HEATMAPS = ("all", "top", "none")  #: the valid hypotheses' maps, the top one's, or no heatmap topic
 LATENCY_TOPIC = "/graspbag/latency"
 ERRORS_TOPIC = "/graspbag/errors"
 SUFFIXES = ("annotations", "heatmap", "hypotheses")
@@ -54,6 +67,7 @@ class FrameResult:
     maps: NDArray[np.float32] | None = None  #: (M, m, m)
     batch: int = 0
     nbytes: int = 0  #: what it holds in memory, counted against the run's in-flight budget
+    cpu_ms: dict[str, float] = field(default_factory=dict)  #: thread CPU time per stage (not wall time)
 
     def release(self) -> None:
         """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
@@ -173,13 +187,13 @@ class AnnotationsSink:
 
 
 class HeatmapSink:
-    """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps coloured and blended over the
-    image, at the image's size, same stamp and frame id."""
+    """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps (``all``) or the top one's
+    (``top``) coloured and blended over the image, at the image's size, same stamp and frame id."""
 
-    def __init__(self, out: Output, names: OutputNames) -> None:
+    def __init__(self, out: Output, names: OutputNames, mode: str = "all", quality: int = 85) -> None:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-        self.out, self.names, self.type = out, names, CompressedImage
+        self.out, self.names, self.type, self.mode, self.quality = out, names, CompressedImage, mode, quality
 
     def build(self, r: FrameResult) -> Built:
         from graspbag.annotate import compressed_image
@@ -187,8 +201,16 @@ class HeatmapSink:
         f = r.frame
         if f is None or r.maps is None or r.to_map is None:
             return []
-        data = heatmap_image(f, r.maps, r.hypotheses, r.to_map)
-        msg = compressed_image(data, "jpeg", f.stamp_ns, f.frame_id)
+        t0 = time.thread_time()
+        hyps = r.hypotheses[:1] if self.mode == "top" else r.hypotheses
+        blend = heatmap_blend(f, r.maps, hyps, r.to_map)
+        t1 = time.thread_time()
+        ok, encoded = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok or encoded.size == 0:
+            raise ValueError(f"the heatmap of a {f.width_px}x{f.height_px} image does not encode as JPEG")
+        r.cpu_ms["heatmap_render"] = (t1 - t0) * 1e3
+        r.cpu_ms["heatmap_encode"] = (time.thread_time() - t1) * 1e3
+        msg = compressed_image(bytes(encoded.tobytes()), "jpeg", f.stamp_ns, f.frame_id)
         channel = self.out.protobuf_channel(self.names.topic(f.topic, "heatmap"), self.type)
         return [(channel, r.message.log_time_ns, msg.SerializeToString())]
 
@@ -254,27 +276,45 @@ class LatencySink:
         return [(self.out.json_channel(LATENCY_TOPIC, "latency"), r.message.log_time_ns, _json(record))]
 
 
-def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine) -> bytes:
-    """The valid hypotheses' maps (max), coloured, warped to the image and blended over it, as JPEG."""
+def heatmap_blend(
+    frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine
+) -> NDArray[np.uint8]:
+    """The maps (max over ``hyps``' valid ones, else all of them) coloured, warped to the image and
+    blended over it (BGR): a 25 % tint everywhere, 85 % on a blob. The warp and the blend run only over
+    the crop the maps cover; outside it the result is the image at 75 %, done in one pass."""
     valid = [h.index for h in hyps if h.valid] or [h.index for h in hyps]
     m = np.clip(maps[valid].max(axis=0), 0, None)
     peak = float(m.max())
     m = m / peak if math.isfinite(peak) and peak > 1e-6 else np.zeros_like(m)
     coloured = cv2.applyColorMap((m * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    size = (frame.width_px, frame.height_px)
-    back = to_map.inverse().matrix
-    warped = cv2.warpAffine(coloured, back, size, flags=cv2.INTER_LINEAR)
-    # The blend weight is made at map size and warped like the colours: a 25 % tint, 85 % on a blob.
-    alpha = cv2.warpAffine(
-        (0.25 + 0.6 * m).astype(np.float32),
-        back,
-        size,
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0.25,
-    )
-    blend = cv2.blendLinear(warped, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), alpha, 1 - alpha)
-    ok, data = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    width, height = frame.width_px, frame.height_px
+    back = to_map.inverse()
+    side = maps.shape[-1]
+    corners = back.apply(np.array([[-1, -1], [side, -1], [side, side], [-1, side]], dtype=np.float64))
+    x0, y0 = (max(0, math.floor(v)) for v in corners.min(axis=0))
+    x1, y1 = (math.ceil(v) + 1 for v in corners.max(axis=0))
+    x1, y1 = min(width, x1), min(height, y1)
+    bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
+    out = cv2.convertScaleAbs(bgr, alpha=0.75)
+    if x1 > x0 and y1 > y0:
+        box = back.then(Affine(1.0, 0.0, -x0, 0.0, 1.0, -y0)).matrix  # map → the box's pixels
+        size = (x1 - x0, y1 - y0)
+        warped = cv2.warpAffine(coloured, box, size, flags=cv2.INTER_LINEAR)
+        alpha = cv2.warpAffine(
+            (0.25 + 0.6 * m).astype(np.float32),
+            box,
+            size,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.25,
+        )
+        out[y0:y1, x0:x1] = cv2.blendLinear(warped, bgr[y0:y1, x0:x1], alpha, 1 - alpha)
+    return np.asarray(out, dtype=np.uint8)
+
+
+def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine) -> bytes:
+    """:func:`heatmap_blend` as JPEG (quality 85)."""
+    ok, data = cv2.imencode(".jpg", heatmap_blend(frame, maps, hyps, to_map), [cv2.IMWRITE_JPEG_QUALITY, 85])
     if not ok or data.size == 0:
         raise ValueError(f"the heatmap of a {frame.width_px}x{frame.height_px} image does not encode as JPEG")
     return bytes(data.tobytes())

@@ -178,3 +178,52 @@ def test_every_fixture_passes_its_committed_baseline(fixture: str, tmp_path: Pat
     )
     assert result.exit_code == 0, result.output
     assert read_output(out).frames.keys() == load_sides(BASELINES / f"{NAMES[fixture]}.json")[0].frames.keys()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        ["--io-threads", "2"],
+        ["--compression", "lz4"],
+        ["--compression", "none", "--io-threads", "3"],
+        ["--heatmaps", "top"],
+    ],
+    ids=lambda o: " ".join(o),
+)
+def test_output_stage_options_leave_the_hypotheses_unchanged(options: list[str], tmp_path: Path) -> None:
+    """Against the committed baseline of the shipped fixture (the writer's output before these options)."""
+    out = graspbag_run(
+        "foxglove_protobuf.mcap", tmp_path / "out.mcap", "--model", "demo", "--batch-size", "4", *options
+    )
+    result = invoke(
+        "compare",
+        str(BASELINES / "foxglove_protobuf.json"),
+        str(out),
+        "--min-agreement",
+        "1",
+        "--max-flips",
+        "0",
+    )
+    assert result.exit_code == 0, result.output
+    from graspbag.recordings import open_recording
+
+    with open_recording(out) as rec:
+        counts = {s.channel.topic: s.count for s in rec.topics()}
+    assert counts["/graspbag/cam/raw/heatmap"] == counts["/graspbag/cam/raw/hypotheses"] == 6
+
+
+def test_no_heatmaps_and_the_cpu_breakdown(tmp_path: Path) -> None:
+    from graspbag.pipeline import RunConfig, run
+    from graspbag.sinks import CPU_STAGES
+
+    summary = run(
+        RunConfig(FIXTURES / "foxglove_protobuf.mcap", tmp_path / "o.mcap", device="cpu", heatmaps="none")
+    )
+    from graspbag.recordings import open_recording
+
+    with open_recording(tmp_path / "o.mcap") as rec:
+        topics = {s.channel.topic for s in rec.topics()}
+    assert not any(t.endswith("/heatmap") for t in topics) and "/graspbag/cam/raw/annotations" in topics
+    assert set(summary.cpu_ms_per_frame) == set(CPU_STAGES)
+    assert summary.cpu_ms_per_frame["heatmap_render"] == 0.0 and summary.cpu_ms_per_frame["ranking"] > 0
+    assert all(v >= 0 for v in summary.cpu_ms_per_frame.values())
