@@ -59,7 +59,11 @@ def test_bench_pipeline_json() -> None:
     r = last_json(result.output)
     assert r["bench"] == "pipeline" and r["frames"] == 8
     assert r["pipeline_fps"] > 0 and r["model_fps"] > 0
-    assert abs(r["ratio"] - r["pipeline_fps"] / r["model_fps"]) < 0.01
+    assert set(r["io_threads_fps"]) == {"1", "2"} and r["maps_from"] == "trained model demo.pt"
+    from graspbag.sinks import CPU_STAGES
+
+    assert set(r["overhead_cpu_ms_by_stage"]) == set(CPU_STAGES)
+    assert r["overhead_cpu_ms_by_stage"]["decode"] > 0 and r["overhead_cpu_ms_by_stage"]["ranking"] > 0
 
 
 def test_bench_precision_json() -> None:

@@ -560,10 +560,9 @@ def test_sigterm_finishes_a_valid_output_marked_incomplete(tmp_path: Path, tiny_
     assert s["frames_in"] == s["frames_ok"] + s["frames_failed"] > 0
     assert not list(tmp_path.glob("*.part"))
     with open_recording(tmp_path / "out.mcap") as rec:
-        assert rec.stopped is None
-        assert (
-            sum(st.count for st in rec.topics() if st.channel.topic == "/graspbag/latency") == s["frames_ok"]
-        )
+        latency = [m for m in rec.messages(["/graspbag/latency"])]  # read through: the file is whole
+        assert rec.stopped is None and rec.losses == []
+    assert len(latency) == s["frames_ok"]
 
 
 def test_a_second_signal_aborts_and_leaves_nothing(tmp_path: Path, tiny_model: Path) -> None:
