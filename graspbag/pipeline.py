@@ -70,7 +70,6 @@ from graspbag.sinks import (
 )
 from graspbag.transforms import Affine
 
-REFERENCE_HEIGHT_PX = 480  #: the crop is given for 480-row images (Cornell) and scales with the image
 MAX_NAME_BYTES = 200  #: output file names (file systems allow 255, the temporary name adds to it)
 MAX_INFLIGHT_BYTES = 512 * 2**20  #: default bound on the frames held between the stages
 
@@ -166,12 +165,8 @@ class RunSummary:
 def crop_for(
     width: int, height: int, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
 ) -> Affine:
-    """Image → network input: the ROI, or the training crop scaled to the image and centred."""
-    if roi is not None:
-        x0, y0, side = roi
-        return Affine.crop_resize(x0, y0, side, input_px)
-    side = max(1, min(round(crop_px * height / REFERENCE_HEIGHT_PX), width, height))
-    return Affine.crop_resize((width - side) / 2, (height - side) / 2, side, input_px)
+    """Image → network input: :meth:`Affine.centre_crop`, the crop training and evaluation use."""
+    return Affine.centre_crop(width, height, crop_px, input_px, roi)
 
 
 def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:

@@ -16,6 +16,8 @@ from numpy.typing import ArrayLike
 
 from graspbag.grasp import FloatArray, Grasp
 
+REFERENCE_HEIGHT_PX = 480  #: crops are given for 480-row images (Cornell) and scale with the image
+
 
 @dataclass(frozen=True, slots=True)
 class Affine:
@@ -71,9 +73,22 @@ class Affine:
         return cls(s, 0.0, (0.5 - x0_px) * s - 0.5, 0.0, s, (0.5 - y0_px) * s - 0.5)
 
     @classmethod
-    def centre_crop(cls, width_px: int, height_px: int, crop_px: int, out_px: int) -> Affine:
-        """The standard crop: ``crop_px`` square around the image centre, resized to ``out_px``."""
-        return cls.crop_resize((width_px - crop_px) / 2, (height_px - crop_px) / 2, crop_px, out_px)
+    def centre_crop(
+        cls,
+        width_px: int,
+        height_px: int,
+        crop_px: int,
+        out_px: int,
+        roi: tuple[int, int, int] | None = None,
+    ) -> Affine:
+        """The one image → network-input (or map) crop of graspbag, for training, evaluation and runs:
+        ``crop_px`` square (given for 480-row images, Cornell's; scaled with the image's height and
+        kept inside it) around the image centre, resized to ``out_px``; or the ``roi`` (x0, y0, side)."""
+        if roi is not None:
+            x0, y0, side = roi
+            return cls.crop_resize(x0, y0, side, out_px)
+        scaled = max(1, min(round(crop_px * height_px / REFERENCE_HEIGHT_PX), width_px, height_px))
+        return cls.crop_resize((width_px - scaled) / 2, (height_px - scaled) / 2, scaled, out_px)
 
     @property
     def matrix(self) -> FloatArray:
