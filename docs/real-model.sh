@@ -27,11 +27,18 @@ RECIPES=(
   "synthinit|5|--lr 3e-4 --init demo"
   "synthinit-strong|5|--lr 3e-4 --init demo ${STRONG[*]}"
   "synthinit-strong-m1|1|--lr 3e-4 --init demo ${STRONG[*]}"
+  # Added after the first two: their validation top-1 was highest after the first epochs and then
+  # swung down, so a gentler fine-tune (a sixth of the rate, 8 epochs).
+  "synthinit-gentle|5|--lr 5e-5 --init demo --epochs 8"
+  "synthinit-gentle-m1|1|--lr 5e-5 --init demo --epochs 8"
+  "synthinit-m1|1|--lr 3e-4 --init demo"
 )
+ONLY=${ONLY:-}  # a comma-separated subset of the recipe names
 
 if [ "$STAGE" = all ] || [ "$STAGE" = cv ]; then
   for r in "${RECIPES[@]}"; do
     IFS='|' read -r name m extra <<<"$r"
+    if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
     start=$(date +%s)
     models=()
     for fold in 0 1 2 3 4; do
@@ -50,7 +57,7 @@ if [ "$STAGE" = all ] || [ "$STAGE" = cv ]; then
 fi
 
 if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
-  FINAL=${FINAL:-synthinit-strong}
+  FINAL=${FINAL:-synthinit}  # the best mean object-wise top-1 of the recipes (docs/real-model.md)
   for r in "${RECIPES[@]}"; do
     IFS='|' read -r name m extra <<<"$r"
     [ "$name" = "$FINAL" ] || continue
@@ -61,4 +68,13 @@ if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
       > "$OUT/final.log" 2>&1
     echo "final ($name, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
+  # The shipped checkpoint: fp16, no training state, labelled.
+  graspbag export "$OUT/final.pt" -o graspbag/models/cornell-sample.pt --half --force \
+    --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
+    --measured "object-wise 5-fold CV on the 50-image Cornell sample: $(python3 docs/real_model_table.py "$OUT" --mean "$FINAL")"
+fi
+
+if [ "$STAGE" = all ] || [ "$STAGE" = baseline ]; then
+  # The demo model alone (synthetic data only, never fine-tuned) on every image of the sample.
+  graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --json "$OUT/demo-whole.json" --force > "$OUT/demo-whole.txt"
 fi

@@ -421,6 +421,8 @@ def run_evaluation(
     kind = SplitKind(split)
     if fold is None:
         fold = "all" if oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
+    if whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
+        fold = "0"
     if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < FOLDS[kind]):
         raise ConfigError(
             f"--fold {fold!r}: the {kind.value}-wise split has folds 0..{FOLDS[kind] - 1} (or all)"
