@@ -26,7 +26,7 @@ def pct(v: float) -> str:
 
 def main(out: Path) -> None:
     print(
-        "| recipe | fold 0 | fold 1 | fold 2 | fold 3 | fold 4 | **mean top-1** | mean lower | mean upper | no-grasp rate | training CPU time |"
+        "| recipe | fold 0 | fold 1 | fold 2 | fold 3 | fold 4 | **mean top-1** | mean lower | mean upper | no-grasp rate | training wall time, 5 folds, 1 thread |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in RECIPES:
