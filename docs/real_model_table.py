@@ -36,7 +36,7 @@ def main(out: Path) -> None:
         r = json.loads(path.read_text())
         folds = " | ".join(f"{pct(f['top1'])} / {pct(f['lower'])} / {pct(f['upper'])}" for f in r["folds"])
         took = (
-            (out / f"{name}.time").read_text().split(":")[1].strip()
+            (out / f"{name}.time").read_text().split(":")[1].strip().replace(" of training", "")
             if (out / f"{name}.time").exists()
             else ""
         )
