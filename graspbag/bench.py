@@ -303,6 +303,7 @@ def bench_pipeline(
 
     dev = resolve_device(device)
     batch_size = default_batch_size(dev) if batch_size is None else batch_size
+    random_weights = paper_model and model is None
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
         if paper_model:
             torch.manual_seed(0)
@@ -377,7 +378,7 @@ def bench_pipeline(
         "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
         "overhead_cpu_ms_by_stage": cpu,
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives)"
-        if paper_model and model is None
+        if random_weights
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
         "compression": compression,
