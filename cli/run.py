@@ -266,138 +266,74 @@ class _Signals:
     help="Also write a Foxglove layout for the output (Image panels with the overlays, latency plot, hypotheses).",
 )
 @force_option
-def run(
-    inputs: tuple[Path, ...],
-    output: Path | None,
-    list_file: Path | None,
-    workers: int | None,
-    ray_address: str | None,
-    resume: bool,
-    models: Path | None,
-    topics: tuple[str, ...],
-    batch_size: int | None,
-    device: str,
-    precision: str,
-    roi: tuple[int, int, int] | None,
-    copy_input: bool,
-    start: int | None,
-    end: int | None,
-    score: str,
-    engine: str,
-    heatmaps: str,
-    compression: str,
-    io_threads: int | None,
-    max_opening_px: float | None,
-    summary_json: Path | None,
-    layout: Path | None,
-    force: bool,
-) -> None:
+def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
     from graspbag.cancel import Cancel
 
-    if batch_size is not None and batch_size < 1:
-        raise click.BadParameter(f"must be at least 1, got {batch_size}", param_hint="--batch-size")
-    if start is not None and end is not None and start >= end:
+    inputs, output = opts["inputs"], opts["output"]
+    if opts["batch_size"] is not None and opts["batch_size"] < 1:
+        raise click.BadParameter(f"must be at least 1, got {opts['batch_size']}", param_hint="--batch-size")
+    if opts["start"] is not None and opts["end"] is not None and opts["start"] >= opts["end"]:
         raise click.BadParameter("--start must be before --end", param_hint="--start/--end")
     if output is not None and str(output) in ("", "."):
         raise click.BadParameter("the output path is empty", param_hint="-o/--output")
-    cancel = Cancel()
     fleet = (
-        len(inputs) > 1 or list_file is not None or workers is not None or ray_address is not None or resume
+        len(inputs) > 1
+        or any(opts[k] for k in ("list_file", "workers", "resume"))
+        or opts["ray_address"] is not None
     )
     fleet = fleet or any(p.is_dir() and not (p / "metadata.yaml").is_file() for p in inputs)
-    if fleet:
-        if output is not None and output.exists() and not output.is_dir():
-            raise click.BadParameter(
-                f"{output}: with several recordings -o names a directory", param_hint="-o/--output"
-            )
-        with _Signals(cancel):
-            code = _run_fleet(
-                inputs,
-                list_file,
-                output or Path("graspbag-out"),
-                workers or 1,
-                ray_address,
-                resume,
-                cancel,
-                models=models,
-                topics=topics,
-                batch_size=batch_size,
-                device=device,
-                precision=precision,
-                roi=roi,
-                copy_input=copy_input,
-                start=start,
-                end=end,
-                score=score,
-                engine=engine,
-                max_opening_px=max_opening_px,
-                force=force,
-                heatmaps=heatmaps,
-                compression=compression,
-                io_threads=io_threads,
-            )
-        sys.exit(code)
-    input_path = inputs[0] if inputs else None
+    if fleet and output is not None and output.exists() and not output.is_dir():
+        raise click.BadParameter(
+            f"{output}: with several recordings -o names a directory", param_hint="-o/--output"
+        )
+    cancel = Cancel()
     # The handlers go in before torch is imported: a signal during start-up cancels, never a traceback.
     with _Signals(cancel):
-        summary = _run(
-            input_path,
-            output,
-            models,
-            topics,
-            batch_size,
-            device,
-            precision,
-            roi,
-            copy_input,
-            start,
-            end,
-            score,
-            engine,
-            max_opening_px,
-            summary_json,
-            layout,
-            force,
-            cancel,
-            heatmaps=heatmaps,
-            compression=compression,
-            io_threads=io_threads,
-        )
-    sys.exit(summary)
+        sys.exit(_run_fleet(opts, cancel) if fleet else _run(opts, cancel))
 
 
-def _run(
-    input_path: Path | None,
-    output: Path | None,
-    models: Path | None,
-    topics: tuple[str, ...],
-    batch_size: int | None,
-    device: str,
-    precision: str,
-    roi: tuple[int, int, int] | None,
-    copy_input: bool,
-    start: int | None,
-    end: int | None,
-    score: str,
-    engine: str,
-    max_opening_px: float | None,
-    summary_json: Path | None,
-    layout: Path | None,
-    force: bool,
-    cancel: Any,
-    heatmaps: str = "all",
-    compression: str = "zstd",
-    io_threads: int | None = None,
-) -> int:
-    """The body of ``graspbag run``; returns the exit code."""
-    from graspbag.errors import ConfigError, DamagedInput
+def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: bool) -> Any:
+    """The RunConfig of the command line's options (a usage error when one is out of range)."""
+    from graspbag.errors import ConfigError
     from graspbag.inference import Engine, Precision
-    from graspbag.pipeline import RunConfig, check_output_path, percentile_table
-    from graspbag.pipeline import run as run_pipeline
+    from graspbag.pipeline import RunConfig
     from graspbag.ranking import RankingConfig, Score
+
+    try:
+        return RunConfig(
+            input=input_path,
+            output=output,
+            checkpoint=opts["models"],
+            topics=opts["topics"],
+            batch_size=opts["batch_size"],
+            device=opts["device"],
+            precision=None if opts["precision"] == "auto" else Precision(opts["precision"]),
+            roi=opts["roi"],
+            copy_input=opts["copy_input"],
+            start_ns=opts["start"],
+            end_ns=opts["end"],
+            force=force,
+            engine=Engine(opts["engine"]),
+            ranking=RankingConfig(score=Score(opts["score"])),
+            max_opening_px=opts["max_opening_px"],
+            heatmaps=opts["heatmaps"],
+            compression=opts["compression"],
+            io_threads=opts["io_threads"],
+        )
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
+
+
+def _run(opts: dict[str, Any], cancel: Any) -> int:
+    """One recording; returns the exit code."""
+    from graspbag.errors import DamagedInput
+    from graspbag.pipeline import check_output_path, percentile_table
+    from graspbag.pipeline import run as run_pipeline
     from graspbag.recordings import files_read
 
+    input_path: Path | None = opts["inputs"][0] if opts["inputs"] else None
+    output, summary_json, layout = opts["output"], opts["summary_json"], opts["layout"]
     if input_path is None:
         input_path = _fixture()
         click.echo(
@@ -406,29 +342,7 @@ def _run(
         )
     if output is None:
         output = Path(input_path.name.removesuffix(".mcap").removesuffix(".bag") + ".graspbag.mcap")
-    try:
-        config = RunConfig(
-            input=input_path,
-            output=output,
-            checkpoint=models,
-            topics=topics,
-            batch_size=batch_size,
-            device=device,
-            precision=None if precision == "auto" else Precision(precision),
-            roi=roi,
-            copy_input=copy_input,
-            start_ns=start,
-            end_ns=end,
-            force=force,
-            engine=Engine(engine),
-            ranking=RankingConfig(score=Score(score)),
-            max_opening_px=max_opening_px,
-            heatmaps=heatmaps,
-            compression=compression,
-            io_threads=io_threads,
-        )
-    except ConfigError as err:
-        raise click.UsageError(str(err)) from err
+    config = _run_config(opts, input_path, output, opts["force"])
     reads = files_read(input_path)
     for extra, what in ((summary_json, "summary"), (layout, "layout")):
         if extra is not None:
@@ -490,60 +404,31 @@ def _run(
     return summary.exit_code
 
 
-def _run_fleet(
-    inputs: tuple[Path, ...],
-    list_file: Path | None,
-    out_dir: Path,
-    workers: int,
-    ray_address: str | None,
-    resume: bool,
-    cancel: Any,
-    **options: Any,
-) -> int:
-    """``graspbag run`` over many recordings; returns the exit code."""
+def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
+    """Many recordings; returns the exit code."""
     from graspbag.errors import ConfigError
     from graspbag.fleet import FleetConfig, discover, plan, run_fleet
-    from graspbag.inference import Engine, Precision
-    from graspbag.pipeline import DetectorSpec, RunConfig
-    from graspbag.ranking import RankingConfig, Score
+    from graspbag.pipeline import DetectorSpec
 
-    found = discover(list(inputs), list_file)
+    resume, workers, ray_address = opts["resume"], opts["workers"] or 1, opts["ray_address"]
+    out_dir = opts["output"] or Path("graspbag-out")
+    found = discover(list(opts["inputs"]), opts["list_file"])
     if not found:
         raise click.UsageError("no recordings found (MCAP files, ROS 1 bags, ROS 2 bag directories)")
     items = plan(found, out_dir)
-    precision = None if options["precision"] == "auto" else Precision(options["precision"])
+    template = _run_config(opts, items[0].input, items[0].output, opts["force"] or resume)
     try:
-        template = RunConfig(
-            input=items[0].input,
-            output=items[0].output,
-            checkpoint=options["models"],
-            topics=options["topics"],
-            batch_size=options["batch_size"],
-            device=options["device"],
-            precision=precision,
-            roi=options["roi"],
-            copy_input=options["copy_input"],
-            start_ns=options["start"],
-            end_ns=options["end"],
-            force=options["force"] or resume,
-            engine=Engine(options["engine"]),
-            ranking=RankingConfig(score=Score(options["score"])),
-            max_opening_px=options["max_opening_px"],
-            heatmaps=options["heatmaps"],
-            compression=options["compression"],
-            io_threads=options["io_threads"],
-        )
         config = FleetConfig(
             out_dir,
             executor="ray" if ray_address is not None else "processes" if workers > 1 else "local",
             workers=workers,
             ray_address=ray_address or None,
             resume=resume,
-            gpus_per_worker=1.0 if str(options["device"]).startswith("cuda") else 0.0,
+            gpus_per_worker=1.0 if str(opts["device"]).startswith("cuda") else 0.0,
         )
     except ConfigError as err:
         raise click.UsageError(str(err)) from err
-    if not (options["force"] or resume):
+    if not (opts["force"] or resume):
         existing = [i.output for i in items if i.output.exists()]
         if existing:
             raise click.UsageError(

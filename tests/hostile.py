@@ -195,32 +195,37 @@ def jpeg_declaring(width: int, height: int) -> bytes:
     return bytes(data)
 
 
+def ros_image(ts: object, i: int, t: int, **header: int) -> object:
+    """A sensor_msgs/Image of picture ``i`` stamped ``t`` in a rosbags type store (ROS 1 headers take
+    ``seq``)."""
+    types = ts.types  # type: ignore[attr-defined]
+    rgb = picture(i)
+    sec, nsec = divmod(t, 10**9)
+    stamp = types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+    return types["sensor_msgs/msg/Image"](
+        header=types["std_msgs/msg/Header"](stamp=stamp, frame_id="cam", **header),
+        height=rgb.shape[0],
+        width=rgb.shape[1],
+        encoding="rgb8",
+        is_bigendian=0,
+        step=rgb.shape[1] * 3,
+        data=rgb.reshape(-1),
+    )
+
+
 def ros1_bag(path: Path, n: int, compression: str = "bz2", chunk_threshold: int = 20_000) -> Path:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
-    Image = ts.types["sensor_msgs/msg/Image"]
-    Header = ts.types["std_msgs/msg/Header"]
-    Time = ts.types["builtin_interfaces/msg/Time"]
     w = Writer(path)
     w.set_compression(Writer.CompressionFormat.BZ2 if compression == "bz2" else Writer.CompressionFormat.LZ4)
     w.chunk_threshold = chunk_threshold
     with w:
         conn = w.add_connection("/camera/image", "sensor_msgs/msg/Image", typestore=ts)
         for i in range(n):
-            rgb = picture(i)
             t = T0 + i * PERIOD
-            sec, nsec = divmod(t, 10**9)
-            msg = Image(
-                header=Header(seq=i, stamp=Time(sec=sec, nanosec=nsec), frame_id="cam"),
-                height=rgb.shape[0],
-                width=rgb.shape[1],
-                encoding="rgb8",
-                is_bigendian=0,
-                step=rgb.shape[1] * 3,
-                data=rgb.reshape(-1),
-            )
+            msg = ros_image(ts, i, t, seq=i)
             w.write(conn, t, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
     return path
 
@@ -230,24 +235,11 @@ def ros2_sqlite_bag(path: Path, n: int) -> Path:
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    Image = ts.types["sensor_msgs/msg/Image"]
-    Header = ts.types["std_msgs/msg/Header"]
-    Time = ts.types["builtin_interfaces/msg/Time"]
     with Writer(path, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
         conn = w.add_connection("/camera/image", "sensor_msgs/msg/Image", typestore=ts)
         for i in range(n):
-            rgb = picture(i)
             t = T0 + i * PERIOD
-            sec, nsec = divmod(t, 10**9)
-            msg = Image(
-                header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id="cam"),
-                height=rgb.shape[0],
-                width=rgb.shape[1],
-                encoding="rgb8",
-                is_bigendian=0,
-                step=rgb.shape[1] * 3,
-                data=rgb.reshape(-1),
-            )
+            msg = ros_image(ts, i, t)
             w.write(conn, t, ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
     return path
 
