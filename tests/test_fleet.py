@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from click.testing import CliRunner
+from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
 
 from graspbag.cancel import Cancel
@@ -65,6 +65,12 @@ def test_recordings_are_found_by_content(logs: Path, tmp_path: Path) -> None:
     shutil.copy(FIXTURES / "foxglove_json.mcap", same_stem / "x.mcap")
     names = sorted(i.output.name for i in plan(discover([same_stem]), tmp_path))
     assert names == ["x.bag.graspbag.mcap", "x.mcap.graspbag.mcap"]  # no collision
+
+
+def fleet_run(inputs: list[str], out: Path, model: Path, *extra: str) -> Result:
+    return CliRunner().invoke(
+        cli, ["run", *inputs, "-o", str(out), "--model", str(model), "--device", "cpu", *extra]
+    )
 
 
 def _hypotheses(path: Path) -> list[Any]:
@@ -163,21 +169,7 @@ def test_resume_processes_only_what_was_left(logs: Path, tmp_path: Path, tiny_mo
 @pytest.fixture(scope="module")
 def one_worker(logs: Path, tmp_path_factory: pytest.TempPathFactory, tiny_model: Path) -> Path:
     out = tmp_path_factory.mktemp("w1") / "out"
-    result = CliRunner().invoke(
-        cli,
-        [
-            "run",
-            str(logs / "mon"),
-            "-o",
-            str(out),
-            "--model",
-            str(tiny_model),
-            "--device",
-            "cpu",
-            "--precision",
-            "fp32",
-        ],
-    )
+    result = fleet_run([str(logs / "mon")], out, tiny_model, "--precision", "fp32")
     assert result.exit_code == 0, result.output
     return out
 
@@ -196,23 +188,7 @@ def test_two_worker_processes_give_the_same_hypotheses(
     logs: Path, one_worker: Path, tmp_path: Path, tiny_model: Path
 ) -> None:
     out = tmp_path / "out"
-    result = CliRunner().invoke(
-        cli,
-        [
-            "run",
-            str(logs / "mon"),
-            "-o",
-            str(out),
-            "--model",
-            str(tiny_model),
-            "--device",
-            "cpu",
-            "--precision",
-            "fp32",
-            "--workers",
-            "2",
-        ],
-    )
+    result = fleet_run([str(logs / "mon")], out, tiny_model, "--precision", "fp32", "--workers", "2")
     assert result.exit_code == 0, result.output
     _same_outputs(one_worker, out)
     pids = {e["worker_pid"] for e in json.loads((out / "fleet.json").read_text())["recordings"]}
@@ -224,21 +200,7 @@ def test_a_worker_killed_mid_recording_is_reported_not_lost(
 ) -> None:
     monkeypatch.setenv("GRASPBAG_TEST_KILL_WORKER_ON", "pick")
     out = tmp_path / "out"
-    result = CliRunner().invoke(
-        cli,
-        [
-            "run",
-            str(logs / "mon"),
-            "-o",
-            str(out),
-            "--model",
-            str(tiny_model),
-            "--device",
-            "cpu",
-            "--workers",
-            "2",
-        ],
-    )
+    result = fleet_run([str(logs / "mon")], out, tiny_model, "--workers", "2")
     assert result.exit_code == 3, result.output
     by = {e["recording"]: e for e in json.loads((out / "fleet.json").read_text())["recordings"]}
     assert by["pick"]["status"] == "failed" and "died" in by["pick"]["error"]
@@ -257,24 +219,15 @@ def test_a_local_ray_cluster_gives_the_same_hypotheses(
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = tmp_path / "out"
-        result = CliRunner().invoke(
-            cli,
-            [
-                "run",
-                str(logs / "mon"),
-                str(logs / "tue" / "cut.mcap"),
-                "-o",
-                str(out),
-                "--model",
-                str(tiny_model),
-                "--device",
-                "cpu",
-                "--precision",
-                "fp32",
-                "--ray",
-                "--workers",
-                "2",
-            ],
+        result = fleet_run(
+            [str(logs / "mon"), str(logs / "tue" / "cut.mcap")],
+            out,
+            tiny_model,
+            "--precision",
+            "fp32",
+            "--ray",
+            "--workers",
+            "2",
         )
     finally:
         ray.shutdown()
