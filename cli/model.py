@@ -408,5 +408,7 @@ def models(as_json: bool) -> None:
             f"{row['size_mb']} MB; sha256 {row['sha256'][:12]}"
         )
         click.echo(f"  trained on: {row['trained_on']}")
+        if row["max_opening_px"] is not None:
+            click.echo(f"  too-wide gate: {row['max_opening_px']} px (the widest training positive x 1.25)")
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")
