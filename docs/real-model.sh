@@ -3,7 +3,7 @@
 # sample (50 images, 14 objects: the images of one object are never on both sides), then the shipped
 # cornell-sample model: the best recipe trained on all 50 images. Results: docs/real-model.md.
 #
-#   bash docs/real-model.sh [SAMPLE_DIR] [OUT_DIR]          # about 70 minutes on 2 CPU cores
+#   bash docs/real-model.sh SAMPLE_DIR [OUT_DIR]            # about 70 minutes on 2 CPU cores
 #   STAGE=final bash docs/real-model.sh ...                 # only the shipped model
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -11,7 +11,7 @@
 # pretraining on graspbag's synthetic set (docs/demo-model.md) as the stand-in for ImageNet weights.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-SAMPLE=${1:-../shared/data/cornell-sample}
+SAMPLE=${1:?usage: bash docs/real-model.sh SAMPLE_DIR [OUT_DIR], SAMPLE_DIR the real Cornell sample}
 OUT=${2:-/tmp/graspbag-real}
 STAGE=${STAGE:-all}
 EPOCHS=${EPOCHS:-20}
