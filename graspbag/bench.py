@@ -518,6 +518,7 @@ def bench_fleet(
     each executor (start-up, one model load per worker), and whether the cost grows linearly with frames."""
     import shutil
     import tempfile
+    from dataclasses import replace
 
     from graspbag.cancel import Cancel
     from graspbag.fleet import FleetConfig, discover, plan, run_fleet
@@ -567,7 +568,10 @@ def bench_fleet(
             long = root / f"copies{n}.mcap"
             _concatenate(one, long, n)
             t0 = time.perf_counter()
-            run(replace_io(template, long, root / f"copies{n}.out.mcap"), detector=detector)
+            run(
+                replace(template, input=long, output=root / f"copies{n}.out.mcap", force=True),
+                detector=detector,
+            )
             scaling[str(n)] = round(time.perf_counter() - t0, 3)
         per_copy = {k: round(v / int(k), 3) for k, v in scaling.items()}
         return {
@@ -583,12 +587,6 @@ def bench_fleet(
         }
     finally:
         shutil.rmtree(root, ignore_errors=True)
-
-
-def replace_io(template: Any, inp: Path, out: Path) -> Any:
-    from dataclasses import replace
-
-    return replace(template, input=inp, output=out, force=True)
 
 
 def _concatenate(src: Path, dst: Path, n: int) -> None:

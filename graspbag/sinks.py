@@ -310,11 +310,3 @@ def heatmap_blend(
         )
         out[y0:y1, x0:x1] = cv2.blendLinear(warped, bgr[y0:y1, x0:x1], alpha, 1 - alpha)
     return np.asarray(out, dtype=np.uint8)
-
-
-def heatmap_image(frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine) -> bytes:
-    """:func:`heatmap_blend` as JPEG (quality 85)."""
-    ok, data = cv2.imencode(".jpg", heatmap_blend(frame, maps, hyps, to_map), [cv2.IMWRITE_JPEG_QUALITY, 85])
-    if not ok or data.size == 0:
-        raise ValueError(f"the heatmap of a {frame.width_px}x{frame.height_px} image does not encode as JPEG")
-    return bytes(data.tobytes())

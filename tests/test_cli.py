@@ -95,3 +95,12 @@ def test_a_bad_fold_is_a_usage_error(tmp_path) -> None:
     for fold in ("x", "7", "-1"):
         result = CliRunner().invoke(cli, ["evaluate", str(tmp_path), "--fold", fold])
         assert result.exit_code == 2 and "Traceback" not in result.output, (fold, result.output)
+
+
+def test_bench_fleet_json() -> None:
+    result = CliRunner().invoke(cli, "bench fleet --json --no-ray --frames 4 --recordings 2".split())
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert set(r["executors"]) == {"local-1", "processes-1", "processes-2"}
+    assert all(e["frames"] == 8 for e in r["executors"].values())  # every frame, whichever executor
+    assert set(r["copies_wall_s"]) == {"1", "2", "4", "8"}
