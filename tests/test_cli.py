@@ -98,7 +98,9 @@ def test_a_bad_fold_is_a_usage_error(tmp_path) -> None:
 
 
 def test_bench_fleet_json() -> None:
-    result = CliRunner().invoke(cli, "bench fleet --json --no-ray --frames 4 --recordings 2".split())
+    result = CliRunner().invoke(
+        cli, ["bench", "fleet", "--json", "--no-ray", "--frames", "4", "--recordings", "2"]
+    )
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert set(r["executors"]) == {"local-1", "processes-1", "processes-2"}
