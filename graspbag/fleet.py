@@ -17,6 +17,7 @@ retried once, then reported as failed.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -182,13 +183,25 @@ def _in_worker() -> bool:
     return multiprocessing.parent_process() is not None
 
 
+_WORKER_CANCEL = Cancel()  #: a worker process's own token: its signal handlers set it
+
+
 def _init_worker(spec: Any) -> None:
+    """In each worker process: the Detector, built once, and signal handlers that cancel the recording
+    in hand (the first signal: finish its output marked incomplete; a second: abort), as the CLI does."""
     global _DETECTOR
     import signal
 
     from graspbag.pipeline import Detector
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent cancels; a worker finishes what it has
+    def handle(signum: int, frame: Any) -> None:
+        if _WORKER_CANCEL.cancelled:
+            _WORKER_CANCEL.abort(f"aborted by a second {signal.Signals(signum).name}")
+        else:
+            _WORKER_CANCEL.cancel(f"interrupted by {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handle)
     _DETECTOR = Detector(spec)
 
 
@@ -242,7 +255,7 @@ def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None 
 
 
 def _worker_task(item: Item, template: Any) -> dict[str, Any]:
-    return process_one(item, template, _DETECTOR)
+    return process_one(item, template, _DETECTOR, _WORKER_CANCEL)
 
 
 class _RayWorker:
@@ -420,6 +433,7 @@ def _processes(
                     )
             continue
         with pool(workers) as many:
+            forwarded = False
             running: dict[Future[dict[str, Any]], Item] = {}
             while queue or running:
                 while queue and len(running) < workers and not cancel.cancelled:
@@ -427,6 +441,9 @@ def _processes(
                     running[many.submit(_worker_task, item, template)] = item
                 if not running:
                     break
+                if cancel.cancelled and not forwarded:
+                    forwarded = True
+                    _forward(many, cancel)
                 done, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
                 broken = False
                 for f in done:
@@ -439,6 +456,18 @@ def _processes(
                 if broken:
                     suspects += list(running.values())
                     break
+
+
+def _forward(pool: Any, cancel: Cancel) -> None:
+    """Pass a cancel on to the workers. A Ctrl-C in a terminal reaches them already (the whole process
+    group gets it); a SIGTERM to this process does not, so it is sent on as SIGTERM."""
+    import signal
+
+    if "SIGINT" in cancel.reason:
+        return
+    for pid in list(getattr(pool, "_processes", {}) or {}):  # concurrent.futures keeps them by pid
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGTERM)
 
 
 def _failed(item: Item, why: str) -> dict[str, Any]:

@@ -237,3 +237,50 @@ def test_a_local_ray_cluster_gives_the_same_hypotheses(
     for name in ("arm_bag", "pick", "run1"):
         assert entries[name]["status"] == "ok"
         assert _hypotheses(out / f"{name}.graspbag.mcap") == _hypotheses(one_worker / f"{name}.graspbag.mcap")
+
+
+def test_sigterm_stops_a_fleet_of_worker_processes(tmp_path: Path, tiny_model: Path) -> None:
+    """The parent passes a SIGTERM on to its workers: they finish their outputs marked incomplete."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests import hostile
+
+    (tmp_path / "in").mkdir()
+    for k in range(4):
+        hostile.raw_frames_mcap(tmp_path / "in" / f"r{k}.mcap", 300)
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "graspbag.cli.main",
+        "run",
+        str(tmp_path / "in"),
+        "-o",
+        str(out),
+        "--model",
+        str(tiny_model),
+        "--device",
+        "cpu",
+        "--workers",
+        "2",
+        "--batch-size",
+        "1",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 90
+    while not list(out.glob(".r*.part")):
+        assert proc.poll() is None and time.time() < deadline, "the fleet ended before it started writing"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    output, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 4, output
+    entries = json.loads((out / "fleet.json").read_text())["recordings"]
+    assert {e["status"] for e in entries} == {"interrupted"}
+    assert not list(out.glob("*.part")) and "Traceback" not in output
+    # A recording that was writing has its (valid, incomplete) output; one cancelled before its output
+    # existed has none, and one never started says so.
+    finished = [e for e in entries if e.get("output")]
+    assert finished and all(Path(e["output"]).exists() for e in finished)
