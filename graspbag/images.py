@@ -296,7 +296,7 @@ def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
         )
     check_size(width, height, f"declared {kind}")
     # Decoded straight to RGB: the same pixels as BGR and a channel flip, without the copy that the
-    # flip costs (1.7 against 3.0 ms for a 640x480 JPEG here).
+    # flip costs (the decode stage of graspbag bench pipeline shows the difference).
     rgb = cv2.imdecode(np.frombuffer(f.data, np.uint8), _IMREAD_RGB)
     if rgb is None:
         raise FrameError(f"corrupt {kind} data ({len(f.data)} bytes)")

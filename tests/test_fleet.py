@@ -126,42 +126,31 @@ def test_resume_processes_only_what_was_left(logs: Path, tmp_path: Path, tiny_mo
     statuses = [e["status"] for e in first.entries]
     assert statuses[:2] == ["ok", "ok"] and set(statuses[2:]) == {"interrupted"}
     ran: list[str] = []
-    again = run_fleet(
-        items,
-        replace(template, force=True),
-        spec,
-        FleetConfig(out, resume=True),
-        None,
-        lambda e, d, t: ran.append(e["recording"]),
-    )
+
+    def resume() -> Any:
+        ran.clear()
+        return run_fleet(
+            items,
+            replace(template, force=True),
+            spec,
+            FleetConfig(out, resume=True),
+            None,
+            lambda e, d, t: ran.append(e["recording"]),
+        )
+
+    again = resume()
     assert ran == [i.rel for i in items[2:]]
     assert [e["status"] for e in again.entries][:2] == ["skipped", "skipped"]
     assert Manifest.load(out).entries["mon/arm_bag"]["previous_status"] == "ok"
     # A changed recording is done again.
     changed = logs / "mon" / "pick.bag"
     os.utime(changed, (1, 1))
-    ran.clear()
-    run_fleet(
-        items,
-        replace(template, force=True),
-        spec,
-        FleetConfig(out, resume=True),
-        None,
-        lambda e, d, t: ran.append(e["recording"]),
-    )
+    resume()
     assert "mon/pick" not in ran  # mtime alone changed, the content fingerprint did not
     data = bytearray(changed.read_bytes())
     data[-10] ^= 1
     (logs / "mon" / "pick.bag").write_bytes(bytes(data))
-    ran.clear()
-    run_fleet(
-        items,
-        replace(template, force=True),
-        spec,
-        FleetConfig(out, resume=True),
-        None,
-        lambda e, d, t: ran.append(e["recording"]),
-    )
+    resume()
     assert "mon/pick" in ran
     shutil.copy(FIXTURES / "ros1.bag", changed)
 
