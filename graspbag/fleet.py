@@ -205,12 +205,25 @@ def _init_worker(spec: Any) -> None:
     _DETECTOR = Detector(spec)
 
 
+def _test_kill(item: Item) -> None:
+    """Tests only: ``GRASPBAG_TEST_KILL_WORKER_ON=rel[:other]`` kills the worker that takes recording
+    ``rel`` (once the output of recording ``other`` is being written, when named)."""
+    rel, _, other = os.environ.get("GRASPBAG_TEST_KILL_WORKER_ON", "").partition(":")
+    if rel != item.rel or not _in_worker():
+        return
+    name, deadline = f"{Path(other).name}{OUTPUT_SUFFIX}", time.monotonic() + 60
+    while other and time.monotonic() < deadline and not (item.output.parent / name).exists():
+        if any(item.output.parent.glob(f".{name}.*.part")):
+            break
+        time.sleep(0.01)
+    os._exit(9)
+
+
 def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None = None) -> dict[str, Any]:
     """Run one recording; never raises: the entry says how it ended."""
     from graspbag.pipeline import run
 
-    if os.environ.get("GRASPBAG_TEST_KILL_WORKER_ON") == item.rel and _in_worker():
-        os._exit(9)  # tests only: a worker process dying mid-recording
+    _test_kill(item)
     t0 = time.perf_counter()
     entry: dict[str, Any] = {"recording": item.rel, "input": str(item.input), "output": str(item.output)}
     try:
@@ -375,6 +388,10 @@ def run_fleet(
         _processes(todo, template, spec, config.workers, cancel, finished)
     else:
         _ray(todo, template, spec, config, cancel, finished)
+    for item in items:  # a worker killed mid-write leaves its temporary output; no worker runs now
+        for part in item.output.parent.glob(f".{item.output.name[:200]}.*.part"):
+            with contextlib.suppress(OSError):
+                part.unlink()
     summary = FleetSummary([entries[i.rel] for i in items], time.perf_counter() - t0, manifest.path)
     write_report(summary, config.out_dir)
     return summary
@@ -418,12 +435,15 @@ def _processes(
     def pool(n: int) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(n, mp_context=context, initializer=_init_worker, initargs=(spec,))
 
+    # A broken pool SIGTERMs its other workers, which finish their recording marked incomplete: the
+    # rerun replaces that output (the fleet refused outputs that existed before it started).
+    again = replace(template, force=True)
     while (queue or suspects) and not cancel.cancelled:
         if suspects:
             item = suspects.pop(0)
             with pool(1) as alone:
                 try:
-                    finished(alone.submit(_worker_task, item, template).result())
+                    finished(alone.submit(_worker_task, item, again).result())
                 except BrokenProcessPool:
                     finished(
                         _failed(

@@ -184,16 +184,22 @@ def test_two_worker_processes_give_the_same_hypotheses(
     assert os.getpid() not in pids
 
 
+@pytest.mark.parametrize("kill", ["pick", "pick:arm_bag"], ids=["at-start", "while-another-writes"])
 def test_a_worker_killed_mid_recording_is_reported_not_lost(
-    logs: Path, tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+    logs: Path, tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch, kill: str
 ) -> None:
-    monkeypatch.setenv("GRASPBAG_TEST_KILL_WORKER_ON", "pick")
+    # while-another-writes: the broken pool stops arm_bag's worker mid-output (marked incomplete);
+    # the rerun alone must replace that output, not refuse it as existing.
+    monkeypatch.setenv("GRASPBAG_TEST_KILL_WORKER_ON", kill)
     out = tmp_path / "out"
+    out.mkdir()
+    (out / ".pick.graspbag.mcap.x1y2.part").write_bytes(b"\x89MCAP0\r\n")  # as a killed writer leaves it
     result = fleet_run([str(logs / "mon")], out, tiny_model, "--workers", "2")
     assert result.exit_code == 3, result.output
     by = {e["recording"]: e for e in json.loads((out / "fleet.json").read_text())["recordings"]}
     assert by["pick"]["status"] == "failed" and "died" in by["pick"]["error"]
-    assert by["arm_bag"]["status"] == by["run1"]["status"] == "ok"  # the others were retried or ran
+    assert by["arm_bag"]["status"] == by["run1"]["status"] == "ok", by  # the others were retried or ran
+    assert not list(out.glob(".*.part"))
 
 
 def test_a_local_ray_cluster_gives_the_same_hypotheses(
