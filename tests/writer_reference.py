@@ -1,0 +1,77 @@
+"""The hypotheses ``graspbag run`` wrote before the run path's CPU work was rebuilt (issue 13), kept so
+that every later writer is checked against them (``tests/test_writer_reference.py``).
+
+``python -m tests.writer_reference`` rewrites ``tests/data/writer_reference.json`` from the code checked
+out: do that only when the outputs change on purpose (a new model, a changed ranking), and say so in the
+commit. It was made at commit a18f8c0 (the writer before the rebuild).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "tests" / "data" / "writer_reference.json"
+FIXTURES = ("ros1.bag", "ros2_sqlite3", "ros2_mcap", "foxglove_protobuf.mcap", "foxglove_json.mcap")
+SYNTHETIC = "bench-synthetic-24"  #: also the first 24 frames of ``graspbag bench pipeline``'s recording
+#: demo model, fp32 on the CPU (every CPU computes it the same way), defaults otherwise
+RUN_ARGS = ("--model", "demo", "--precision", "fp32", "--device", "cpu", "--force")
+
+
+def hypotheses_of(output: Path) -> dict[str, list[list[Any]]]:
+    """Per hypotheses topic, one row per frame: the stamp, then every hypothesis best first as
+    ``[index, rank, valid-or-reason, x, y, theta, h, w, template, nll, peak]``."""
+    from mcap.reader import make_reader
+
+    topics: dict[str, list[list[Any]]] = {}
+    with output.open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if not channel.topic.endswith("/hypotheses"):
+                continue
+            record = json.loads(message.data)
+            row: list[Any] = [record["stamp_ns"]]
+            for h in record["hypotheses"]:
+                g = h.get("grasp", {})
+                row.append(
+                    [h["index"], h["rank"], h.get("reason", "valid")]
+                    + [g.get(k) for k in ("x_px", "y_px", "theta_rad", "h_px", "w_px")]
+                    + [h.get("template"), h.get("nll"), h["peak"]]
+                )
+            topics.setdefault(channel.topic, []).append(row)
+    return topics
+
+
+def run_fixture(name: str, out_dir: Path) -> Path:
+    from click.testing import CliRunner
+    from graspbag.cli.main import cli
+
+    from graspbag.bench import synthetic_recording
+
+    if name == SYNTHETIC:
+        source = synthetic_recording(out_dir / "synthetic.mcap", int(name.rsplit("-", 1)[1]))
+    else:
+        source = ROOT / "fixtures" / name
+    output = out_dir / f"{Path(name).stem}.graspbag.mcap"
+    result = CliRunner().invoke(cli, ["run", str(source), "-o", str(output), *RUN_ARGS])
+    if result.exit_code != 0:
+        raise RuntimeError(f"graspbag run {name} failed ({result.exit_code}): {result.output}")
+    return output
+
+
+def main() -> int:
+    reference: dict[str, Any] = {"run_args": list(RUN_ARGS), "fixtures": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in (*FIXTURES, SYNTHETIC):
+            reference["fixtures"][name] = hypotheses_of(run_fixture(name, Path(tmp)))
+    REFERENCE.parent.mkdir(exist_ok=True)
+    REFERENCE.write_text(json.dumps(reference, separators=(",", ":")) + "\n")
+    print(f"wrote {REFERENCE} ({REFERENCE.stat().st_size} bytes)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
