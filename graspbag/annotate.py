@@ -31,7 +31,7 @@ def color(rgba: RGBA) -> Color:
 
 def line_loop(corners: ArrayLike, rgba: RGBA, stamp_ns: int, thickness: float = 2.0) -> PointsAnnotation:
     """A closed polygon in image pixels (Foxglove's image coordinates put pixel centres at +0.5)."""
-    pts = np.asarray(corners, dtype=np.float64)
+    pts = np.asarray(corners, dtype=np.float64).tolist()
     return PointsAnnotation(
         timestamp=timestamp(stamp_ns),
         type=PointsAnnotation.Type.LINE_LOOP,

@@ -111,17 +111,28 @@ class Grasp:
     def area_px2(self) -> float:
         return self.h_px * self.w_px
 
+    # Written in Python floats: built for every hypothesis of every frame, where numpy's per-call cost
+    # on 2-element arrays is most of the work (the same IEEE operations, the same values).
     def plate_centres(self) -> FloatArray:
         """The two plate centres ``c1, c2`` as a ``(2, 2)`` array."""
-        half = self.opening_direction * (self.w_px / 2)
-        return np.stack([self.centre + half, self.centre - half])
+        cos, sin = math.cos(self.theta_rad), math.sin(self.theta_rad)
+        hx, hy = cos * (self.w_px / 2), sin * (self.w_px / 2)
+        return np.array([[self.x_px + hx, self.y_px + hy], [self.x_px - hx, self.y_px - hy]])
 
     def corners(self) -> FloatArray:
         """Four vertices ``p0..p3`` (shape ``(4, 2)``) such that ``from_corners`` gives this grasp back."""
-        c = self.centre
-        d = self.opening_direction * (self.w_px / 2)
-        n = self.plate_direction * (self.h_px / 2)
-        return np.stack([c - d - n, c + d - n, c + d + n, c - d + n])
+        cos, sin = math.cos(self.theta_rad), math.sin(self.theta_rad)
+        dx, dy = cos * (self.w_px / 2), sin * (self.w_px / 2)
+        nx, ny = -sin * (self.h_px / 2), cos * (self.h_px / 2)
+        x, y = self.x_px, self.y_px
+        return np.array(
+            [
+                [x - dx - nx, y - dy - ny],
+                [x + dx - nx, y + dy - ny],
+                [x + dx + nx, y + dy + ny],
+                [x - dx + nx, y - dy + ny],
+            ]
+        )
 
 
 def corner_records(corners: ArrayLike, decimals: int | None = 3) -> list[dict[str, float]]:
@@ -130,7 +141,7 @@ def corner_records(corners: ArrayLike, decimals: int | None = 3) -> list[dict[st
     pts = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     if decimals is not None:
         pts = np.round(pts, decimals)
-    return [{"x": float(x), "y": float(y)} for x, y in pts]
+    return [{"x": x, "y": y} for x, y in pts.tolist()]
 
 
 def corners_from_records(records: list[dict[str, float]]) -> NDArray[np.float64]:

@@ -153,7 +153,7 @@ class Predictor:
         maps: torch.Tensor = out.float()
         return maps
 
-    def rank(self, maps: torch.Tensor) -> RankingResult:
+    def rank(self, maps: torch.Tensor | NDArray[np.float32]) -> RankingResult:
         return rank_maps(maps, self.ranking)
 
     def predict(self, batch: list[Prepared]) -> tuple[torch.Tensor, RankingResult]:

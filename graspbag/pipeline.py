@@ -370,12 +370,10 @@ class _Writer(threading.Thread):
                 pool.shutdown(wait=False, cancel_futures=True)
 
     def _rank(self, batch: _Batch) -> None:
-        # One intra-op thread here (the setting is per thread): the network keeps the others.
-        torch.set_num_threads(1)
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
-            result = self.predictor.rank(batch.maps)
-            maps_np = batch.maps.cpu().numpy()
+            maps_np = batch.maps.cpu().numpy()  # ranked on the CPU, and the heatmaps need them here
+            result = self.predictor.rank(maps_np)
         except Exception as err:  # a ranking failure loses this batch's frames, not the run
             for r in batch.results:
                 self._fail(r, f"ranking failed: {type(err).__name__}: {short(str(err))}")
@@ -528,6 +526,7 @@ class Detector:
         self.crop_px = self.ckpt.trained_with.crop_px
         self.input_px = self.ckpt.config.input_px
         self.label = label_of(self.path, self.ckpt.provenance)
+        self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the EM kernel compiles (or loads) now
 
 
 def run(

@@ -1,9 +1,12 @@
-"""Batched GMM ranking and belief-map decoding (paper Sec. 3.4), in torch, same code on CPU and GPU.
+"""Batched GMM ranking and belief-map decoding (paper Sec. 3.4), in numpy and a compiled EM kernel.
 
 For every predicted map of a ``(B, M, H, W)`` batch a two-component Gaussian mixture is fitted by
 weighted EM: the ``top_k`` strongest pixels are the data points, weighted by their clamped map values.
-All ``B * M`` fits run together as tensors; there is no Python loop over pixels, hypotheses or frames,
-only over EM iterations, which stop when every fit has converged (or at ``max_iterations``).
+Each fit runs to its own convergence in :mod:`graspbag.gmmfit` (compiled, one pass over the points per
+iteration); the seeding, the decoding and the ranking are array operations over the whole batch, with
+no Python loop over pixels, hypotheses or frames. Ranking runs on the CPU whatever device made the
+maps: they are needed there anyway (the heatmaps), and the work is small and sequential, which a GPU
+only launches slower.
 
 The score of a hypothesis is its mean weighted negative log-likelihood (lower is better); the peak
 amplitude is offered as an alternative. The decoded grasp follows the paper: the two means are the plate
@@ -12,9 +15,9 @@ each blob binarised at ``binarise_rel`` of the map's peak (``4 * sqrt`` of its s
 major axis of an ellipse, with the 1/12 px² of a pixel's own extent). A map from which no rectangle can
 honestly be extracted gives "no grasp" with a :class:`NoGrasp` reason and ranks after every valid one.
 
-Initialisation is deterministic: the first seed is the strongest pixel, the second the pixel that
-maximises ``(weight / peak) ** seed_power * distance²`` from it; every pixel then starts in its nearest
-seed's component.
+Initialisation is deterministic: the first seed is the strongest pixel (ties: the first in row-major
+order), the second the pixel that maximises ``(weight / peak) ** seed_power * distance²`` from it; every
+pixel then starts in its nearest seed's component.
 """
 
 from __future__ import annotations
@@ -22,9 +25,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from enum import IntEnum, StrEnum
+from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from graspbag.errors import ConfigError
@@ -199,37 +202,13 @@ class RankingResult:
         """All decoded grasps as ``(B, M, 5)`` in image pixels, through one transform per frame."""
         b = self.reason.shape[0]
         transforms = map_to_image if isinstance(map_to_image, list) else [map_to_image] * b
-        mats = np.stack([t.matrix for t in transforms])  # (B, 2, 3)
-        g = self.grasp_map.astype(np.float64)
-        c1 = self.means[..., 0, :].astype(np.float64)
-        c2 = self.means[..., 1, :].astype(np.float64)
-
-        def move(p: NDArray[np.float64]) -> NDArray[np.float64]:
-            moved: NDArray[np.float64] = np.einsum("bij,bmj->bmi", mats[:, :, :2], p) + mats[:, None, :, 2]
-            return moved
-
-        q1, q2 = move(c1), move(c2)
-        d = q1 - q2
-        scale = np.sqrt(np.abs(np.linalg.det(mats[:, :, :2])))[:, None]
-        theta = np.arctan2(d[..., 1], d[..., 0])
-        theta = (theta + math.pi / 2) % math.pi - math.pi / 2
-        out = np.stack(
-            [
-                (q1[..., 0] + q2[..., 0]) / 2,
-                (q1[..., 1] + q2[..., 1]) / 2,
-                theta,
-                g[..., 3] * scale,
-                np.hypot(d[..., 0], d[..., 1]),
-            ],
-            axis=-1,
-        )
-        out[~self.valid] = np.nan
-        return out
+        return _grasps_through(self.grasp_map, self.means, self.valid, transforms)
 
     def hypotheses(self, frame: int, map_to_image: Affine | None = None) -> list[Hypothesis]:
         """The hypotheses of one frame, best first; grasps in image pixels when a transform is given."""
         t = map_to_image or Affine.identity()
-        g = self.grasps_image([t] * self.reason.shape[0])[frame]
+        f = slice(frame, frame + 1)
+        g = _grasps_through(self.grasp_map[f], self.means[f], self.valid[f], [t])[0]
         out = []
         for i in self.order[frame]:
             reason = NoGrasp(int(self.reason[frame, i]))
@@ -248,31 +227,66 @@ class RankingResult:
         return out
 
 
-def _bilinear(values: torch.Tensor, width: int, pts: torch.Tensor) -> torch.Tensor:
+def _grasps_through(
+    grasp_map: NDArray[np.float32],
+    means: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    transforms: list[Affine],
+) -> NDArray[np.float64]:
+    """``(B, M, 5)`` grasps in map pixels → image pixels: the plate centres are moved, ``h`` scaled."""
+    mats = np.stack([t.matrix for t in transforms])  # (B, 2, 3)
+    c1 = means[..., 0, :].astype(np.float64)
+    c2 = means[..., 1, :].astype(np.float64)
+
+    def move(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        moved: NDArray[np.float64] = np.einsum("bij,bmj->bmi", mats[:, :, :2], p) + mats[:, None, :, 2]
+        return moved
+
+    q1, q2 = move(c1), move(c2)
+    d = q1 - q2
+    scale = np.sqrt(np.abs(np.linalg.det(mats[:, :, :2])))[:, None]
+    theta = np.arctan2(d[..., 1], d[..., 0])
+    theta = (theta + math.pi / 2) % math.pi - math.pi / 2
+    out = np.stack(
+        [
+            (q1[..., 0] + q2[..., 0]) / 2,
+            (q1[..., 1] + q2[..., 1]) / 2,
+            theta,
+            grasp_map[..., 3].astype(np.float64) * scale,
+            np.hypot(d[..., 0], d[..., 1]),
+        ],
+        axis=-1,
+    )
+    out[~valid] = np.nan
+    return out
+
+
+def _bilinear(values: NDArray[np.float64], width: int, pts: NDArray[np.float64]) -> NDArray[np.float64]:
     """Sample ``values`` (N, H*W) at points ``pts`` (N, P, 2) in pixel coordinates, clamped to the map."""
     height = values.shape[1] // width
-    x = pts[..., 0].clamp(0, width - 1)
-    y = pts[..., 1].clamp(0, height - 1)
-    x0 = x.floor().clamp(max=width - 2).long()
-    y0 = y.floor().clamp(max=height - 2).long()
+    x = np.clip(pts[..., 0], 0, width - 1)
+    y = np.clip(pts[..., 1], 0, height - 1)
+    x0 = np.minimum(np.floor(x), width - 2).astype(np.int64)
+    y0 = np.minimum(np.floor(y), height - 2).astype(np.int64)
     fx, fy = x - x0, y - y0
 
-    def at(yy: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
-        return torch.gather(values, 1, yy * width + xx)
+    def at(yy: NDArray[np.int64], xx: NDArray[np.int64]) -> NDArray[np.float64]:
+        return np.take_along_axis(values, yy * width + xx, 1)
 
     top = at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx
     bottom = at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx
-    return top * (1 - fy) + bottom * fy
+    out: NDArray[np.float64] = top * (1 - fy) + bottom * fy
+    return out
 
 
 def _template_misfit(
-    values: torch.Tensor,
-    x: torch.Tensor,
-    y: torch.Tensor,
-    energy: torch.Tensor,
-    grasp: torch.Tensor,
+    values: NDArray[np.float64],
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    energy: NDArray[np.float64],
+    grasp: NDArray[np.float64],
     config: RankingConfig,
-) -> torch.Tensor:
+) -> NDArray[np.float64]:
     """``1 - cos²`` between each map and the belief map its decoded grasp renders to (NaN grasps: inf).
 
     This is the fit "to the same parametric model that was used to create the ground truth" (paper,
@@ -284,261 +298,231 @@ def _template_misfit(
     """
     from graspbag.beliefmaps import SIGMA_TO_H
 
-    g = torch.nan_to_num(grasp, nan=0.0)
+    finite = np.isfinite(grasp).all(1)
+    g = np.nan_to_num(grasp, nan=0.0)
     cx, cy, theta, h, w = (g[:, i, None] for i in range(5))
-    ux, uy = torch.cos(theta), torch.sin(theta)  # opening direction; plates run along (-uy, ux)
-    s_along = (h / SIGMA_TO_H).clamp_min(0.3)
+    ux, uy = np.cos(theta), np.sin(theta)  # opening direction; plates run along (-uy, ux)
+    s_along = np.maximum(h / SIGMA_TO_H, 0.3)
     s_across = config.template_sigma_across_px
-    dot = torch.zeros_like(values[:, 0])
+    dot = np.zeros(len(values))
     for sign in (1.0, -1.0):
         dx = x - (cx + sign * ux * w / 2)
         dy = y - (cy + sign * uy * w / 2)
         along = (-dx * uy + dy * ux) / s_along
         across = (dx * ux + dy * uy) / s_across
-        dot = dot + (values * torch.exp(-0.5 * (along**2 + across**2))).sum(1)
-    t_energy = 2 * math.pi * s_along[:, 0] * s_across * (1 + torch.exp(-(w[:, 0] ** 2) / (4 * s_across**2)))
-    misfit = (1 - dot**2 / (energy * t_energy).clamp_min(1e-12)).clamp_min(0.0)
-    return torch.where(torch.isfinite(grasp).all(1), misfit, torch.full_like(misfit, math.inf))
+        dot += (values * np.exp(-0.5 * (along**2 + across**2))).sum(1)
+    t_energy = 2 * math.pi * s_along[:, 0] * s_across * (1 + np.exp(-(w[:, 0] ** 2) / (4 * s_across**2)))
+    misfit = np.maximum(1 - dot**2 / np.maximum(energy * t_energy, 1e-12), 0.0)
+    return np.where(finite, misfit, math.inf)
 
 
-def _em_step(
-    x: torch.Tensor,
-    y: torch.Tensor,
-    w: torch.Tensor,
-    total: torch.Tensor,
-    resp: torch.Tensor,
-    resp_bg: torch.Tensor,
-    floor: float,
+def _fit_em(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    w: NDArray[np.float64],
+    counts: NDArray[np.int64],
+    near2: NDArray[np.bool_],
+    total: NDArray[np.float64],
     log_area: float,
-    background: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One M step then one E step for ``N`` fits at once.
+    config: RankingConfig,
+) -> NDArray[np.float64]:
+    """Weighted EM of every map from the hard split ``near2`` (:mod:`graspbag.gmmfit`): ``(N, COLUMNS)``."""
+    from graspbag import gmmfit
 
-    Returns the parameters ``(6, N, 2)`` (mx, my, sxx, syy, sxy, nk), the new responsibilities of the
-    two Gaussians ``(N, 2, k)`` and of the background ``(N, k)``, and the mean weighted log-likelihood.
-    """
-    eps = 1e-12
-    xe, ye = x[:, None, :], y[:, None, :]
-    rw = resp * w[:, None, :]
-    nk = rw.sum(2).clamp_min(eps)  # (N, 2)
-    mx = (rw * xe).sum(2) / nk
-    my = (rw * ye).sum(2) / nk
-    dx = xe - mx[..., None]
-    dy = ye - my[..., None]
-    sxx = (rw * dx * dx).sum(2) / nk + floor
-    syy = (rw * dy * dy).sum(2) / nk + floor
-    sxy = (rw * dx * dy).sum(2) / nk
-    # The log-sum-exp over 2 or 3 components is written out: much faster than the op.
-    det = (sxx * syy - sxy * sxy).clamp_min(eps)
-    mahal = (syy[..., None] * dx * dx - 2 * sxy[..., None] * dx * dy + sxx[..., None] * dy * dy) / det[
-        ..., None
-    ]
-    logp = (torch.log(nk / total[:, None]) - 0.5 * torch.log(det) - _LOG_2PI)[..., None] - 0.5 * mahal
-    top = torch.maximum(logp[:, 0], logp[:, 1])
-    if background:
-        nbg = (resp_bg * w).sum(1).clamp_min(eps)
-        logp_bg = (torch.log(nbg / total) - log_area)[:, None].expand_as(top)
-        top = torch.maximum(top, logp_bg)
-        e_bg = torch.exp(logp_bg - top)
-        e = torch.exp(logp - top[:, None, :])
-        norm = e[:, 0] + e[:, 1] + e_bg
-        resp_bg = e_bg / norm
-    else:
-        e = torch.exp(logp - top[:, None, :])
-        norm = e[:, 0] + e[:, 1]
-    ll = (w * (top + torch.log(norm))).sum(1) / total
-    return torch.stack([mx, my, sxx, syy, sxy, nk]), e / norm[:, None, :], resp_bg, ll
+    out = np.empty((len(w), gmmfit.COLUMNS))
+    gmmfit.fit_maps(
+        x,
+        y,
+        w,
+        counts,
+        near2,
+        total,
+        log_area,
+        config.covariance_floor_px2,
+        config.tolerance,
+        config.max_iterations,
+        config.background,
+        out,
+    )
+    return out
 
 
-@torch.no_grad()
-def rank_maps(maps: torch.Tensor, config: RankingConfig = RankingConfig()) -> RankingResult:
-    """Fit, decode and rank every map of a ``(B, M, H, W)`` tensor (any float dtype, any device).
+def _strongest(vals: NDArray[np.float32], k: int) -> NDArray[np.int64]:
+    """Indices of each row's ``k`` strongest pixels, strongest first, ties in pixel order."""
+    hw = vals.shape[1]
+    idx = (
+        np.argpartition(vals, hw - k, axis=1)[:, hw - k :]
+        if k < hw
+        else np.tile(np.arange(hw), (len(vals), 1))
+    )
+    v = np.take_along_axis(vals, idx, 1)
+    # Non-negative float32s order like their bit patterns: one key orders by value, then by index.
+    key = (v.view(np.int32).astype(np.int64) << 32) | (0xFFFFFFFF - idx)
+    order = np.argsort(-key, axis=1)
+    return np.take_along_axis(idx, order, 1)
+
+
+def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResult:
+    """Fit, decode and rank every map of a ``(B, M, H, W)`` batch: an array, or a tensor on any device.
 
     Grasps come out in map pixels; use :meth:`RankingResult.grasps_image` or
     :meth:`RankingResult.hypotheses` with the map→image transform to get image pixels.
     """
-    if maps.ndim != 4:
-        raise ValueError(f"maps must be shaped (B, M, H, W), got {tuple(maps.shape)}")
-    b, m, height, width = maps.shape
+    if hasattr(maps, "detach"):  # a torch tensor, wherever it is (torch itself is not imported here)
+        maps = maps.detach().float().cpu().numpy()
+    arr = np.asarray(maps, dtype=np.float32)
+    if arr.ndim != 4:
+        raise ValueError(f"maps must be shaped (B, M, H, W), got {tuple(arr.shape)}")
+    b, m, height, width = arr.shape
     if height < 2 or width < 2:
         raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
     n = b * m
-    vals = torch.nan_to_num(maps.detach().float(), nan=0.0, posinf=0.0, neginf=0.0)
-    vals = vals.clamp_min(0.0).reshape(n, height * width)
-    peak = vals.amax(dim=1)
-    k = height * width if config.top_k == 0 else min(config.top_k, height * width)
-    w_top, idx = vals.topk(k, dim=1, sorted=False)
-    fit_level = config.fit_rel * peak
-    w = torch.where(w_top >= fit_level[:, None], w_top, torch.zeros_like(w_top))
-    x = (idx % width).float()
-    y = torch.div(idx, width, rounding_mode="floor").float()
     eps = 1e-12
-    total = w.sum(1).clamp_min(eps)
+    vals32 = np.nan_to_num(arr.reshape(n, height * width), nan=0.0, posinf=0.0, neginf=0.0)
+    np.maximum(vals32, 0.0, out=vals32)
+    k = height * width if config.top_k == 0 else min(config.top_k, height * width)
+    idx = _strongest(vals32, k)
+    vals = vals32.astype(np.float64)
+    w_top = np.take_along_axis(vals, idx, 1)  # strongest first
+    peak = w_top[:, 0].copy()
+    fit_level = config.fit_rel * peak
+    fitted = w_top >= fit_level[:, None]
+    w = np.where(fitted, w_top, 0.0)
+    counts = fitted.sum(1)  # the fitted points are each row's first
+    x = (idx % width).astype(np.float64)
+    y = (idx // width).astype(np.float64)
+    total = np.maximum(w.sum(1), eps)
 
-    # Deterministic seeds, then a hard split between them.
-    j1 = w.argmax(dim=1, keepdim=True)
-    s1x, s1y = torch.gather(x, 1, j1), torch.gather(y, 1, j1)
-    far = (w / peak[:, None].clamp_min(eps)) ** config.seed_power * ((x - s1x) ** 2 + (y - s1y) ** 2)
-    j2 = far.argmax(dim=1, keepdim=True)
-    s2x, s2y = torch.gather(x, 1, j2), torch.gather(y, 1, j2)
+    # Deterministic seeds (the strongest pixel; the second maximises (w/peak)^p d² from it), then a
+    # hard split between them.
+    s1x, s1y = x[:, :1], y[:, :1]
+    far = (w / np.maximum(peak, eps)[:, None]) ** config.seed_power * ((x - s1x) ** 2 + (y - s1y) ** 2)
+    j2 = far.argmax(axis=1)[:, None]
+    s2x, s2y = np.take_along_axis(x, j2, 1), np.take_along_axis(y, j2, 1)
     near2 = ((x - s2x) ** 2 + (y - s2y) ** 2) < ((x - s1x) ** 2 + (y - s1y) ** 2)
-    start_bg = 0.1 if config.background else 0.0
-    resp = torch.stack([(~near2).float(), near2.float()], dim=1) * (1 - start_bg)  # (N, 2, k)
-    resp_bg = torch.full_like(w, start_bg)
+    from graspbag import gmmfit as G
 
+    fit = _fit_em(x, y, w, counts, near2, total, math.log(height * width), config)
+    # Columns MX0 .. NK1: mx, my, sxx, syy, sxy, nk, two components each.
+    mx, my, sxx, syy, sxy, nk = (fit[:, G.MX0 + 2 * j : G.MX0 + 2 * j + 2] for j in range(6))
+    background_weight, nll = fit[:, G.BACKGROUND], -fit[:, G.LL]
     floor = config.covariance_floor_px2
-    log_area = math.log(height * width)
-    # Each fit leaves the batch the iteration it converges, so a slow fit does not make every other
-    # fit iterate too, and a fit's result does not depend on what else is in the batch.
-    params = torch.zeros(6, n, 2, device=vals.device)  # mx, my, sxx, syy, sxy, nk
-    ll_out = torch.zeros(n, device=vals.device)
-    bg_out = torch.zeros(n, device=vals.device)
-    converged = torch.zeros(n, dtype=torch.bool, device=vals.device)
-    active = torch.arange(n, device=vals.device)
-    xa, ya, wa, ta = x, y, w, total
-    ll_prev = torch.full((n,), -math.inf, device=vals.device)
-    iterations = 0
-    for iterations in range(1, config.max_iterations + 1):
-        step, resp, resp_bg, ll = _em_step(xa, ya, wa, ta, resp, resp_bg, floor, log_area, config.background)
-        conv = (ll - ll_prev).abs() < config.tolerance
-        done = conv if iterations < config.max_iterations else torch.ones_like(conv)
-        ll_prev = ll
-        if bool(done.any()):
-            rows = active[done]
-            params[:, rows] = step[:, done]
-            ll_out[rows] = ll[done]
-            bg_out[rows] = (resp_bg[done] * wa[done]).sum(1) / ta[done]
-            converged[rows] = conv[done]
-            keep = ~done
-            if not bool(keep.any()):
-                break
-            active, xa, ya, wa, ta = active[keep], xa[keep], ya[keep], wa[keep], ta[keep]
-            resp, resp_bg, ll_prev = resp[keep], resp_bg[keep], ll_prev[keep]
-    mx, my, sxx, syy, sxy, nk = params.unbind(0)
-    background_weight = bg_out
-    nll = -ll_out
 
     # Decoding. Component order is made canonical (leftmost first, then topmost) so results do not
     # depend on which seed a blob happened to get.
-    swap = (mx[:, 1] < mx[:, 0]) | ((mx[:, 1] == mx[:, 0]) & (my[:, 1] < my[:, 0]))
-
-    def canon(t: torch.Tensor) -> torch.Tensor:
-        return torch.where(swap[:, None], t.flip(1), t)
-
-    mx, my, sxx, syy, sxy, nk = (canon(t) for t in (mx, my, sxx, syy, sxy, nk))
-    weights = nk / nk.sum(1, keepdim=True)
+    swap = ((mx[:, 1] < mx[:, 0]) | ((mx[:, 1] == mx[:, 0]) & (my[:, 1] < my[:, 0])))[:, None]
+    mx, my, sxx, syy, sxy, nk = (np.where(swap, t[:, ::-1], t) for t in (mx, my, sxx, syy, sxy, nk))
+    weights = nk / nk.sum(1, keepdims=True)
     midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
     samples = _bilinear(
         vals,
         width,
-        torch.stack(
-            [
-                torch.stack([mx[:, 0], my[:, 0]], 1),
-                torch.stack([mx[:, 1], my[:, 1]], 1),
-                torch.stack([midx, midy], 1),
-            ],
-            dim=1,
+        np.stack(
+            [np.stack([mx[:, 0], my[:, 0]], 1), np.stack([mx[:, 1], my[:, 1]], 1), np.stack([midx, midy], 1)],
+            1,
         ),
     )
     # Only pixels at or above fit_level were fitted: a Gaussian seen above the level at Mahalanobis
     # radius r0 has its covariance shrunk by c = (1 - e^-q (1 + q)) / (1 - e^-q), q = r0² / 2. Undo it.
-    q = torch.log((samples[:, :2] / fit_level[:, None].clamp_min(eps)).clamp_min(1 + 1e-6))
-    shrink = (1 - torch.exp(-q) * (1 + q)) / (1 - torch.exp(-q))
+    # A component whose mean is not above the level is no blob seen above it: no covariance to recover
+    # (NaN, so the fit is reported degenerate).
     if config.fit_rel > 0:
+        ratio = samples[:, :2] / np.maximum(fit_level, eps)[:, None]
+        q = np.log(np.maximum(ratio, 1 + 1e-6))
+        shrink = np.where(ratio > 1 + 1e-6, -np.expm1(-q) - q * np.exp(-q), math.nan) / -np.expm1(-q)
         sxx, syy, sxy = sxx / shrink, syy / shrink, sxy / shrink
     half_trace = (sxx + syy) / 2
-    root = torch.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
+    root = np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
     eig_max, eig_min = half_trace + root, half_trace - root
     ox, oy = mx[:, 0] - mx[:, 1], my[:, 0] - my[:, 1]
-    sep = torch.sqrt(ox**2 + oy**2)
-    ux, uy = ox / sep.clamp_min(eps), oy / sep.clamp_min(eps)  # opening direction
+    sep = np.sqrt(ox**2 + oy**2)
+    ux, uy = ox / np.maximum(sep, eps), oy / np.maximum(sep, eps)  # opening direction
     nx, ny = -uy, ux  # plate direction
 
     # h: each blob's mask (>= binarise_rel * peak), split by the bisector of the means.
-    mask = (w >= config.binarise_rel * peak[:, None]).float()
+    mask = w >= config.binarise_rel * peak[:, None]
     side = (x - midx[:, None]) * ux[:, None] + (y - midy[:, None]) * uy[:, None]
     t_along = (x - midx[:, None]) * nx[:, None] + (y - midy[:, None]) * ny[:, None]
     h_parts = []
     for c, half in enumerate((side > 0, side <= 0)):
         # Stray pixels above the level but far from the blob (noise) are not part of the plate.
         ddx, ddy = x - mx[:, c : c + 1], y - my[:, c : c + 1]
-        det_c = (sxx[:, c] * syy[:, c] - sxy[:, c] ** 2).clamp_min(eps)[:, None]
+        det_c = np.maximum(sxx[:, c] * syy[:, c] - sxy[:, c] ** 2, eps)[:, None]
         mahal_c = (
             syy[:, c : c + 1] * ddx**2 - 2 * sxy[:, c : c + 1] * ddx * ddy + sxx[:, c : c + 1] * ddy**2
         ) / det_c
-        part = mask * half * (mahal_c <= config.mask_mahalanobis**2)
-        m0 = part.sum(1).clamp_min(eps)
-        m1 = (part * t_along).sum(1) / m0
-        m2 = (part * t_along**2).sum(1) / m0
-        h_parts.append(4 * torch.sqrt((m2 - m1**2).clamp_min(0) + 1 / 12))
+        part = mask & half & (mahal_c <= config.mask_mahalanobis**2)
+        m0 = np.maximum(part.sum(1), eps)
+        m1 = np.where(part, t_along, 0.0).sum(1) / m0
+        m2 = np.where(part, t_along**2, 0.0).sum(1) / m0
+        h_parts.append(4 * np.sqrt(np.maximum(m2 - m1**2, 0) + 1 / 12))
     if config.height_from is HeightFrom.MASK:
         h = (h_parts[0] + h_parts[1]) / 2
     else:
         # The fitted blob binarised analytically: a Gaussian of amplitude A crosses binarise_rel * peak
         # at sqrt(2 ln(A / (binarise_rel * peak))) sigmas along the plate. Sub-pixel, unlike the mask.
         var_along = sxx * nx[:, None] ** 2 + 2 * sxy * nx[:, None] * ny[:, None] + syy * ny[:, None] ** 2
-        level = (samples[:, :2] / (config.binarise_rel * peak[:, None]).clamp_min(eps)).clamp_min(1.0)
-        h = (2 * torch.sqrt(var_along.clamp_min(0) * 2 * torch.log(level))).mean(1)
+        level = np.maximum(samples[:, :2] / np.maximum(config.binarise_rel * peak, eps)[:, None], 1.0)
+        h = (2 * np.sqrt(np.maximum(var_along, 0) * 2 * np.log(level))).mean(1)
 
-    weaker = torch.minimum(samples[:, 0], samples[:, 1])
-
-    reason = torch.zeros(n, dtype=torch.int64, device=vals.device)
-    # Later assignments win, so the most basic failure is the one reported.
-    checks = [
-        (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
-        (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
-        (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
-        (
-            (weights.amin(1) < config.min_component_weight)
-            | (eig_min.amin(1) <= 1.5 * floor)
-            | (h_parts[0] <= 0)
-            | (h_parts[1] <= 0)
-            | ~torch.isfinite(h)
-            | ~torch.isfinite(sep)
-            | (h <= 0),
-            NoGrasp.DEGENERATE,
-        ),
-        (
-            (eig_max.amax(1).sqrt() > config.max_sigma_px)
-            | (background_weight > config.max_background_weight),
-            NoGrasp.DIFFUSE,
-        ),
-        ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~torch.isfinite(nll), NoGrasp.EMPTY),
-    ]
-    for failed, code in checks:
-        reason = torch.where(failed, torch.full_like(reason, int(code)), reason)
+    weaker = np.minimum(samples[:, 0], samples[:, 1])
+    with np.errstate(invalid="ignore"):
+        checks = [
+            (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
+            (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
+            (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
+            (
+                (weights.min(1) < config.min_component_weight)
+                | (eig_min.min(1) <= 1.5 * floor)
+                | (h_parts[0] <= 0)
+                | (h_parts[1] <= 0)
+                | ~np.isfinite(h)
+                | ~np.isfinite(sep)
+                | (h <= 0),
+                NoGrasp.DEGENERATE,
+            ),
+            (
+                (np.sqrt(eig_max.max(1)) > config.max_sigma_px)
+                | (background_weight > config.max_background_weight),
+                NoGrasp.DIFFUSE,
+            ),
+            ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~np.isfinite(nll), NoGrasp.EMPTY),
+        ]
+    reason = np.zeros(n, dtype=np.int64)
+    for failed, code in checks:  # later assignments win, so the most basic failure is the one reported
+        reason[failed] = int(code)
     valid = reason == 0
 
-    theta = torch.atan2(uy, ux)
-    theta = torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
-    grasp = torch.stack([midx, midy, theta, h, sep], dim=1)
-    grasp = torch.where(valid[:, None], grasp, torch.full_like(grasp, math.nan))
+    theta = np.arctan2(uy, ux)
+    theta = np.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
+    grasp = np.stack([midx, midy, theta, h, sep], axis=1)
+    grasp[~valid] = math.nan
 
     template = _template_misfit(w_top, x, y, (vals**2).sum(1), grasp, config)
     score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
-    score = torch.where(valid & torch.isfinite(score), score, torch.full_like(score, math.inf)).reshape(b, m)
+    score = np.where(valid & np.isfinite(score), score, math.inf).reshape(b, m)
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
-    order = torch.sort(score, dim=1, stable=True).indices
-    rank = torch.empty_like(order)
-    rank.scatter_(1, order, torch.arange(m, device=order.device).expand(b, m).contiguous())
+    order = np.argsort(score, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(m)[None, :].repeat(b, 0), 1)
 
-    def out(t: torch.Tensor, *shape: int) -> NDArray[np.float32]:
-        return t.reshape(b, m, *shape).float().cpu().numpy()
+    def out(t: NDArray[np.floating], *shape: int) -> NDArray[np.float32]:
+        return np.asarray(t.reshape(b, m, *shape), dtype=np.float32)
 
-    means = torch.stack([mx, my], dim=2)  # (N, 2, 2): component, (x, y)
-    covs = torch.stack([torch.stack([sxx, sxy], 2), torch.stack([sxy, syy], 2)], 3)
+    means = np.stack([mx, my], axis=2)  # (N, 2, 2): component, (x, y)
+    covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)
     return RankingResult(
         nll=out(nll),
         peak=out(peak),
-        reason=reason.reshape(b, m).cpu().numpy(),
+        reason=reason.reshape(b, m),
         grasp_map=out(grasp, 5),
         means=out(means, 2, 2),
         covariances=out(covs, 2, 2, 2),
         weights=out(weights, 2),
         background=out(background_weight),
         template=out(template),
-        rank=rank.cpu().numpy(),
-        order=order.cpu().numpy(),
-        iterations=iterations,
-        converged=converged.reshape(b, m).cpu().numpy(),
+        rank=rank,
+        order=order,
+        iterations=int(fit[:, G.ITERATIONS].max(initial=0)),
+        converged=(fit[:, G.CONVERGED] > 0).reshape(b, m),
     )

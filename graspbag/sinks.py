@@ -19,6 +19,7 @@ The mapping is written into the ``graspbag.run`` metadata (``outputs`` and ``cop
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -170,10 +171,10 @@ class AnnotationsSink:
                 continue
             top = k == 0
             colour = CYAN if top else YELLOW
-            loops.append(line_loop(h.grasp.corners(), colour, f.stamp_ns, 3.0 if top else 1.0))
-            centres = [(float(x), float(y)) for x, y in h.grasp.plate_centres()]
-            pts.append(points(centres, colour, f.stamp_ns, 6.0 if top else 3.0))
-            x, y = h.grasp.corners().min(axis=0)
+            corners = h.grasp.corners()
+            loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0))
+            pts.append(points(h.grasp.plate_centres().tolist(), colour, f.stamp_ns, 6.0 if top else 3.0))
+            x, y = corners.min(axis=0)
             label = f"#{h.rank} h{h.index} misfit {h.template:.2f}"
             texts.append(text(float(x), float(y) - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
         n_valid = sum(h.valid for h in r.hypotheses)
@@ -276,17 +277,33 @@ class LatencySink:
         return [(self.out.json_channel(LATENCY_TOPIC, "latency"), r.message.log_time_ns, _json(record))]
 
 
+_DIM_TO_BGR = np.array([[0, 0, 0.75], [0, 0.75, 0], [0.75, 0, 0]], dtype=np.float32)
+
+
+@functools.cache
+def _turbo() -> NDArray[np.uint8]:
+    """OpenCV's TURBO colour map as a (256, 3) BGR table: applyColorMap rebuilds it on every call."""
+    table = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)
+    return np.ascontiguousarray(table[:, 0])
+
+
 def heatmap_blend(
     frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine
 ) -> NDArray[np.uint8]:
     """The maps (max over ``hyps``' valid ones, else all of them) coloured, warped to the image and
-    blended over it (BGR): a 25 % tint everywhere, 85 % on a blob. The warp and the blend run only over
-    the crop the maps cover; outside it the result is the image at 75 %, done in one pass."""
+    blended over it (BGR): a 25 % tint everywhere, 85 % on a blob.
+
+    The blend ``alpha * colour + (1 - alpha) * image`` is split so that only the image side is per
+    image pixel: ``alpha * colour`` and ``1 - alpha`` are made at map resolution and warped (once each,
+    over the box the maps cover); outside the box the result is the image at 75 %."""
     valid = [h.index for h in hyps if h.valid] or [h.index for h in hyps]
     m = np.clip(maps[valid].max(axis=0), 0, None)
     peak = float(m.max())
     m = m / peak if math.isfinite(peak) and peak > 1e-6 else np.zeros_like(m)
-    coloured = cv2.applyColorMap((m * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    alpha = (0.25 + 0.6 * m)[..., None]
+    coloured = _turbo()[(m * 255).astype(np.uint8)]
+    tint = (coloured * alpha + 0.5).astype(np.uint8)  # alpha * colour, BGR
+    keep = ((1 - alpha[..., 0]) * 255 + 0.5).astype(np.uint8)  # 1 - alpha, in 1/255
     width, height = frame.width_px, frame.height_px
     back = to_map.inverse()
     side = maps.shape[-1]
@@ -294,19 +311,15 @@ def heatmap_blend(
     x0, y0 = (max(0, math.floor(v)) for v in corners.min(axis=0))
     x1, y1 = (math.ceil(v) + 1 for v in corners.max(axis=0))
     x1, y1 = min(width, x1), min(height, y1)
-    bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
-    out = cv2.convertScaleAbs(bgr, alpha=0.75)
+    out = cv2.transform(frame.rgb, _DIM_TO_BGR)  # the image at 75 %, BGR, in one pass
     if x1 > x0 and y1 > y0:
         box = back.then(Affine(1.0, 0.0, -x0, 0.0, 1.0, -y0)).matrix  # map → the box's pixels
         size = (x1 - x0, y1 - y0)
-        warped = cv2.warpAffine(coloured, box, size, flags=cv2.INTER_LINEAR)
-        alpha = cv2.warpAffine(
-            (0.25 + 0.6 * m).astype(np.float32),
-            box,
-            size,
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0.25,
+        tint_px = cv2.warpAffine(tint, box, size, flags=cv2.INTER_LINEAR)  # 0 off the map: no tint
+        keep_px = cv2.warpAffine(
+            keep, box, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=191
         )
-        out[y0:y1, x0:x1] = cv2.blendLinear(warped, bgr[y0:y1, x0:x1], alpha, 1 - alpha)
+        bgr = cv2.cvtColor(frame.rgb[y0:y1, x0:x1], cv2.COLOR_RGB2BGR)
+        image = cv2.multiply(bgr, cv2.merge([keep_px] * 3), scale=1 / 255)
+        out[y0:y1, x0:x1] = cv2.add(image, tint_px)
     return np.asarray(out, dtype=np.uint8)

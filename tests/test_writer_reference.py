@@ -13,9 +13,9 @@ import pytest
 
 from tests.writer_reference import FIXTURES, REFERENCE, SYNTHETIC, hypotheses_of, run_fixture
 
-#: (x, y, theta, h, w, template, nll, peak): what float rounding and an EM stopped one iteration
-#: earlier or later may move, far below what a user could see (a pixel, a degree)
-TOLERANCE = (0.02, 0.02, 1e-3, 0.02, 0.02, 1e-3, 1e-3, 1e-5)
+#: (x, y, theta, h, w, template, nll, peak): float rounding (the reference ranked in float32), far below
+#: what a user could see (measured: at most 2e-4 px, 2e-6 rad, 8e-5 in the NLL)
+TOLERANCE = (2e-3, 2e-3, 1e-4, 2e-3, 2e-3, 1e-4, 5e-4, 1e-6)
 
 
 def _differences(ref: list[Any], got: list[Any], where: str) -> list[float]:
