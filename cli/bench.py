@@ -22,7 +22,12 @@ def bench() -> None:
 @click.option("--batch-size", default=8, show_default=True, help="Frames ranked together.")
 @click.option("--repeats", default=20, show_default=True, help="Timed repeats (median reported).")
 @click.option("--warmup", default=3, show_default=True, help="Untimed warm-up calls.")
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu or cuda.")
+@click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Where the maps start (ranking runs on the CPU; a CUDA device adds the copy back).",
+)
 @click.option("--noise", default=0.01, show_default=True, help="Std of the noise added to the test maps.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
@@ -117,7 +122,8 @@ def model(
 @click.option(
     "--paper-model",
     is_flag=True,
-    help="Time the paper's ResNet-50 FCRN with M = 10 (random weights: same speed, no grasps).",
+    help="Time the paper's ResNet-50 FCRN with M = 10: the model `graspbag bench paper-model` "
+    "cached (maps like a trained model's), else random weights (the same forward speed, noise maps).",
 )
 @engine_option("How the forward pass runs, in both measurements:")
 @click.option(
@@ -273,3 +279,36 @@ def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json:
     click.echo(f"  s per copy, 8 copies against 1: {result['linearity']}")
     if as_json:
         click.echo(json.dumps(result))
+
+
+@bench.command(
+    "paper-model",
+    epilog="Examples:\n\n\b\n  graspbag bench paper-model\n  graspbag bench paper-model --device cuda --force",
+)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Default: the cache.")
+@click.option("--steps", default=None, type=int, help="Training steps (batch 5).  [default: 220]")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--force", is_flag=True, help="Make it again though it exists.")
+def paper_model(output: Path | None, steps: int | None, device: str, force: bool) -> None:
+    """Make, once, the paper-size model that `bench pipeline --paper-model` ranks the maps of: the
+    ResNet-50 FCRN with M = 10 trained a few minutes on synthetic data (for timing, not for grasping).
+    It is cached in $GRASPBAG_CACHE_DIR or ~/.cache/graspbag."""
+    from graspbag.bench import PAPER_MODEL_STEPS, make_paper_model, paper_model_path
+    from graspbag.training import StepEvent
+
+    target = output or paper_model_path()
+    if target.exists() and not force:
+        click.echo(f"{target} exists (pass --force to make it again)")
+        return
+    total = steps or PAPER_MODEL_STEPS
+
+    done = [0]
+
+    def report(event: object) -> None:
+        if isinstance(event, StepEvent):
+            done[0] += 1
+            if done[0] % 20 == 0:
+                click.echo(f"  step {done[0]}/{total}, loss {event.loss:.1f}", err=True)
+
+    path = make_paper_model(target, steps=total, device=device, callback=report)
+    click.echo(f"wrote {path}")

@@ -271,6 +271,60 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
     return Path(path)
 
 
+PAPER_MODEL_STEPS = 220  #: training steps of the cached paper-size model (batch 5; about 8 minutes here)
+
+
+def paper_model_path() -> Path:
+    """Where ``graspbag bench paper-model`` caches its checkpoint: ``$GRASPBAG_CACHE_DIR`` or
+    ``~/.cache/graspbag``."""
+    import os
+
+    root = os.environ.get("GRASPBAG_CACHE_DIR") or Path.home() / ".cache" / "graspbag"
+    return Path(root) / "paper-synth-m10.pt"
+
+
+def make_paper_model(
+    output: str | Path | None = None,
+    steps: int = PAPER_MODEL_STEPS,
+    device: str = "auto",
+    callback: Any = None,
+) -> Path:
+    """The paper's network (ResNet-50 FCRN, M = 10, 256 px), trained ``steps`` steps on a small
+    synthetic set and exported in fp16: not a grasp detector, but maps shaped like a trained model's
+    (blobs, not noise), so that the ranking costs in ``bench pipeline --paper-model`` are a real run's."""
+    import tempfile
+
+    from graspbag.checkpoint import export_checkpoint
+    from graspbag.datasets.preprocess import AugmentConfig
+    from graspbag.datasets.synth import SynthConfig, generate
+    from graspbag.inference import default_precision, resolve_device
+    from graspbag.model import ModelConfig
+    from graspbag.training import TrainConfig, train
+
+    output = Path(output) if output else paper_model_path()
+    precision = default_precision(resolve_device(device))
+    with tempfile.TemporaryDirectory(prefix="graspbag-paper-") as tmp:
+        data = Path(tmp) / "synth"
+        generate(data, SynthConfig(objects_per_class=3, views=4, seed=2))
+        config = TrainConfig(
+            fold=-1,
+            epochs=1 + steps // 30,
+            batch_size=5,
+            optimizer="adam",
+            lr=1e-3,
+            weight_decay=1e-4,
+            sigma_across_px=2.0,
+            augment=AugmentConfig(copies=2),
+            precision=precision,
+            device=device,
+            max_steps=steps,
+        )
+        trained = train(data, Path(tmp) / "paper.pt", ModelConfig(hypotheses=10), config, callback=callback)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        label = f"paper-size FCRN trained {steps} steps on synthetic data: for timing only"
+        return export_checkpoint(trained, output, half=True, label=label)
+
+
 def bench_pipeline(
     model: str | Path | None = None,
     frames: int = 64,
@@ -288,8 +342,9 @@ def bench_pipeline(
     with each number of output-stage threads, and the CPU time per frame of everything but the forward
     pass, by stage (thread CPU time, not wall time).
 
-    ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px) with random
-    weights: the speed is the same as trained weights', the grasps are meaningless.
+    ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px): the cached model
+    of :func:`make_paper_model` when there is one (maps like a trained model's), else random weights
+    (the same forward speed, but noise maps whose EM fits no trained model needs).
     """
     import tempfile
 
@@ -303,9 +358,11 @@ def bench_pipeline(
 
     dev = resolve_device(device)
     batch_size = default_batch_size(dev) if batch_size is None else batch_size
+    if paper_model and model is None and paper_model_path().is_file():
+        model = paper_model_path()
     random_weights = paper_model and model is None
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
-        if paper_model:
+        if random_weights:
             torch.manual_seed(0)
             model = save_checkpoint(
                 Path(tmp) / "paper.pt", Fcrn(ModelConfig(hypotheses=10)), {"data": "random"}
@@ -377,7 +434,8 @@ def bench_pipeline(
         },
         "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
         "overhead_cpu_ms_by_stage": cpu,
-        "maps_from": "random weights (noise maps: slow EM fits no trained model gives)"
+        "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
+        "graspbag bench paper-model makes a trained one)"
         if random_weights
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,

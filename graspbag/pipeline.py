@@ -22,7 +22,9 @@ What a run promises:
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import itertools
 import math
 import os
 import queue
@@ -30,10 +32,11 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Generator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -69,6 +72,9 @@ from graspbag.sinks import (
     Sink,
 )
 from graspbag.transforms import Affine
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
 
 MAX_NAME_BYTES = 200  #: output file names (file systems allow 255, the temporary name adds to it)
 MAX_INFLIGHT_BYTES = 512 * 2**20  #: default bound on the frames held between the stages
@@ -344,8 +350,6 @@ class _Writer(threading.Thread):
                 continue
 
     def run(self) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
         pool = ThreadPoolExecutor(self.io_threads - 1, "graspbag-build") if self.io_threads > 1 else None
         try:
             while (item := self.inbox.get()) is not None:
@@ -353,7 +357,7 @@ class _Writer(threading.Thread):
                     continue  # drain without writing: the output is going to be removed
                 results = item.results if isinstance(item, _Batch) else [item]
                 if isinstance(item, _Batch):
-                    self._rank(item)
+                    self._rank(item, pool)
                 if pool is None or len(results) == 1:
                     for r in results:
                         self._write(r, self._build(r))
@@ -369,25 +373,35 @@ class _Writer(threading.Thread):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
 
-    def _rank(self, batch: _Batch) -> None:
-        t0, c0 = time.perf_counter(), time.thread_time()
+    def _rank(self, batch: _Batch, pool: Any) -> None:
+        """Rank a batch, in as many chunks of frames as there are stage threads (a map's fit does not
+        depend on what it is ranked with), and decode each frame's hypotheses into image pixels."""
+        t0 = time.perf_counter()
+        results, n = batch.results, len(batch.results)
         try:
-            maps_np = batch.maps.cpu().numpy()  # ranked on the CPU, and the heatmaps need them here
-            result = self.predictor.rank(maps_np)
+            maps = np.ascontiguousarray(batch.maps.cpu().numpy())  # ranked on the CPU, as the heatmaps are
+            cuts = np.linspace(0, n, min(self.io_threads, n) + 1).astype(int)  # one part without a pool
+            parts = [(results[a:b], maps[a:b]) for a, b in itertools.pairwise(cuts)]
+            later = [pool.submit(self._rank_part, *part) for part in parts[1:]]
+            cpu = self._rank_part(*parts[0]) + sum(f.result() for f in later)
         except Exception as err:  # a ranking failure loses this batch's frames, not the run
-            for r in batch.results:
+            for r in results:
                 self._fail(r, f"ranking failed: {type(err).__name__}: {short(str(err))}")
             return
-        n = len(batch.results)
         per_frame = (time.perf_counter() - t0) * 1e3 / n
-        for b, r in enumerate(batch.results):
-            assert r.to_map is not None
-            r.hypotheses = result.hypotheses(b, r.to_map.inverse())
-            r.maps = maps_np[b]
+        for r in results:
             r.times["ranking"] = per_frame
-        cpu = (time.thread_time() - c0) * 1e3 / n  # the fits and the decoding into image pixels
-        for r in batch.results:
-            r.cpu_ms["ranking"] = cpu
+            r.cpu_ms["ranking"] = cpu / n
+
+    def _rank_part(self, results: list[FrameResult], maps: NDArray[np.float32]) -> float:
+        """Rank some frames of a batch (any thread); returns the thread CPU time it took, in ms."""
+        c0 = time.thread_time()
+        ranked = self.predictor.rank(maps)
+        for b, r in enumerate(results):
+            assert r.to_map is not None
+            r.hypotheses = ranked.hypotheses(b, r.to_map.inverse())
+            r.maps = maps[b]
+        return (time.thread_time() - c0) * 1e3
 
     def _fail(self, r: FrameResult, why: str) -> None:
         if r.frame is not None:
@@ -433,24 +447,43 @@ class _Writer(threading.Thread):
         self.budget.release(r.nbytes)
 
 
-def _prepare(
-    rec: Recording, r: FrameResult, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
-) -> None:
-    """Decode and crop one message (reader thread); a failure is recorded on the result."""
+def _deserialise(rec: Recording, r: FrameResult) -> Any:
+    """The message's fields (reader thread: deserialisers keep per-schema state); None on failure."""
     message = r.message
-    t0, c0 = time.perf_counter(), time.thread_time()
+    c0 = time.thread_time()
     try:
-        r.frame = to_frame(message, rec.deserialise(message))
+        return rec.deserialise(message)
     except (FrameError, RecordingError) as err:
         r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {short(str(err), 400)}"
-    except Exception as err:  # a decoder library choking on corrupt bytes
+    except Exception as err:  # a deserialiser choking on corrupt bytes
         r.error = (
             f"{message.channel.topic} @ {message.log_time_ns} ns: cannot deserialise "
             f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
         )
+    finally:
+        r.cpu_ms["decode"] = (time.thread_time() - c0) * 1e3
+    return None
+
+
+def _decode(
+    decoded: Any, r: FrameResult, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
+) -> None:
+    """Pixels of the deserialised message, and the network input cropped from them (any thread)."""
+    message = r.message
+    t0, c0 = time.perf_counter(), time.thread_time()
+    if r.error is None:
+        try:
+            r.frame = to_frame(message, decoded)
+        except (FrameError, RecordingError) as err:
+            r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {short(str(err), 400)}"
+        except Exception as err:  # a decoder library choking on corrupt bytes
+            r.error = (
+                f"{message.channel.topic} @ {message.log_time_ns} ns: cannot decode "
+                f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
+            )
     t1, c1 = time.perf_counter(), time.thread_time()
     r.times["decode"] = (t1 - t0) * 1e3
-    r.cpu_ms["decode"] = (c1 - c0) * 1e3
+    r.cpu_ms["decode"] = r.cpu_ms.get("decode", 0.0) + (c1 - c0) * 1e3
     if r.frame is None:
         return
     f = r.frame
@@ -598,7 +631,23 @@ def run(
         ready: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4 * batch_size)
         reader_failure: list[str] = []
 
+        def admit(r: FrameResult) -> None:
+            """Hand a prepared frame on, in order, once the in-flight budget has room for it."""
+            message = r.message
+            r.nbytes = len(message.data) + sum(
+                a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
+            )
+            if not budget.acquire(r.nbytes, cancel):
+                r.frame, r.error = None, f"{message.channel.topic} @ {message.log_time_ns} ns: interrupted"
+                r.release()
+                r.nbytes = 0
+            ready.put(r)
+
         def read() -> None:
+            # Decoding runs on the stage threads, io_threads frames ahead; frames are admitted in order,
+            # so memory stays within the budget plus the frames being decoded.
+            decoding: collections.deque[tuple[FrameResult, Any]] = collections.deque()
+            decoders = ThreadPoolExecutor(io_threads, "graspbag-decode") if io_threads > 1 else None
             try:
                 for message in rec.messages(topics, config.start_ns, config.end_ns):
                     if cancel.cancelled:
@@ -606,21 +655,25 @@ def run(
                     if not is_image_type(message.channel.msgtype):
                         continue  # another type on an image topic: not a frame
                     r = FrameResult(message)
-                    _prepare(rec, r, crop_px, input_px, config.roi)
-                    r.nbytes = len(message.data) + sum(
-                        a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
-                    )
-                    if not budget.acquire(r.nbytes, cancel):
-                        r.frame, r.error = (
-                            None,
-                            f"{message.channel.topic} @ {message.log_time_ns} ns: interrupted",
-                        )
-                        r.release()
-                        r.nbytes = 0
-                    ready.put(r)
+                    fields = _deserialise(rec, r)
+                    if decoders is None:
+                        _decode(fields, r, crop_px, input_px, config.roi)
+                        admit(r)
+                        continue
+                    decoding.append((r, decoders.submit(_decode, fields, r, crop_px, input_px, config.roi)))
+                    if len(decoding) >= io_threads:
+                        r, job = decoding.popleft()
+                        job.result()
+                        admit(r)
+                while decoding:  # also after a cancel: every frame read is accounted for
+                    r, job = decoding.popleft()
+                    job.result()
+                    admit(r)
             except BaseException as err:  # never mistaken for the end of the file
                 reader_failure.append(f"the reader failed: {type(err).__name__}: {short(str(err))}")
             finally:
+                if decoders is not None:
+                    decoders.shutdown(wait=True, cancel_futures=True)
                 ready.put(None)
 
         reader = threading.Thread(target=read, daemon=True, name="graspbag-reader")

@@ -33,10 +33,21 @@ def _differences(ref: list[Any], got: list[Any], where: str) -> list[float]:
     return worst
 
 
-@pytest.mark.parametrize("name", [*FIXTURES, SYNTHETIC])
-def test_the_same_hypotheses_as_the_reference_writer(name: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("name", "extra"),
+    [
+        *((name, ()) for name in FIXTURES),
+        (SYNTHETIC, ()),
+        # Decoding, ranking and building spread over stage threads (the ranking in chunks of a batch).
+        (SYNTHETIC, ("--io-threads", "3", "--batch-size", "7")),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, tuple) else v,
+)
+def test_the_same_hypotheses_as_the_reference_writer(
+    name: str, extra: tuple[str, ...], tmp_path: Path
+) -> None:
     reference = json.loads(REFERENCE.read_text())["fixtures"][name]
-    got = hypotheses_of(run_fixture(name, tmp_path))
+    got = hypotheses_of(run_fixture(name, tmp_path, *extra))
     assert sorted(got) == sorted(reference)
     worst = [0.0] * len(TOLERANCE)
     for topic, frames in reference.items():

@@ -45,7 +45,7 @@ def hypotheses_of(output: Path) -> dict[str, list[list[Any]]]:
     return topics
 
 
-def run_fixture(name: str, out_dir: Path) -> Path:
+def run_fixture(name: str, out_dir: Path, *extra: str) -> Path:
     from click.testing import CliRunner
     from graspbag.cli.main import cli
 
@@ -56,7 +56,7 @@ def run_fixture(name: str, out_dir: Path) -> Path:
     else:
         source = ROOT / "fixtures" / name
     output = out_dir / f"{Path(name).stem}.graspbag.mcap"
-    result = CliRunner().invoke(cli, ["run", str(source), "-o", str(output), *RUN_ARGS])
+    result = CliRunner().invoke(cli, ["run", str(source), "-o", str(output), *RUN_ARGS, *extra])
     if result.exit_code != 0:
         raise RuntimeError(f"graspbag run {name} failed ({result.exit_code}): {result.output}")
     return output
