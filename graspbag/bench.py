@@ -379,10 +379,17 @@ def bench_pipeline(
             if dev.type == "cuda":
                 torch.cuda.synchronize()
 
-        forward_ms = median_ms(forward, repeats=max(5, frames // batch_size), warmup=2)
-        model_fps = batch_size / (forward_ms / 1e3)
+        # The forward pass is timed again before every round of runs, and each run is divided by the
+        # round's own forward-only rate: a shared machine's speed drifts by more than the ratios differ.
+        for _ in range(2):  # warm-up: weight layouts, allocator
+            forward()
+        forward_fps: list[float] = []
+        ratios: dict[int, list[float]] = {n: [] for n in io_threads}
         by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
         for _ in range(repeats):
+            forward_fps.append(
+                batch_size / (median_ms(forward, repeats=max(3, frames // batch_size // 2), warmup=0) / 1e3)
+            )
             for n in io_threads:  # in turns, so a slow spell of the machine falls on each
                 summary = run(
                     RunConfig(
@@ -400,6 +407,8 @@ def bench_pipeline(
                     )
                 )
                 by_threads[n].append(summary)
+                ratios[n].append(summary.fps / forward_fps[-1])
+        model_fps = float(np.median(forward_fps))
         runs = by_threads[io_threads[0]]
         best = max(runs, key=lambda r: r.fps)
         # CPU time per stage: the median over all runs of each stage's per-frame mean
@@ -425,13 +434,12 @@ def bench_pipeline(
         "frames": frames,
         "pipeline_fps": round(best.fps, 2),
         "model_fps": round(model_fps, 2),
-        "ratio": round(best.fps / model_fps, 3),
+        "ratio": round(float(np.median(ratios[io_threads[0]])), 3),  #: the median of the rounds' ratios
         "latency_ms": best.latency_ms,
         "runs_fps": [round(r.fps, 2) for r in runs],
         "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in by_threads.items()},
-        "io_threads_ratio": {
-            str(n): round(max(r.fps for r in rs) / model_fps, 3) for n, rs in by_threads.items()
-        },
+        "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in ratios.items()},
+        "forward_fps_by_round": [round(f, 2) for f in forward_fps],
         "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
         "overhead_cpu_ms_by_stage": cpu,
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "

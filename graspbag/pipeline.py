@@ -1,9 +1,10 @@
 """``graspbag run``: a recording in, batched multi-hypothesis inference, an annotated MCAP out.
 
-Three stages overlap: a reader thread deserialises, decodes and crops frames; the calling thread runs
-the network batch by batch; a writer thread ranks each batch (GMM fits, on the model's device) and
-builds the output messages through the sinks (:mod:`graspbag.sinks`, one per output topic) while the
-network works on the next batch.
+Three stages overlap: a reader thread deserialises each message and has it decoded and cropped (on
+``io_threads`` stage threads, frames in order); the calling thread runs the network batch by batch; a
+writer thread ranks each batch (GMM fits on the CPU, in one chunk per stage thread) and builds the
+output messages through the sinks (:mod:`graspbag.sinks`, one per output topic; frames in parallel,
+written in order) while the network works on the next batch.
 
 What a run promises:
 

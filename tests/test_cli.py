@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -64,6 +65,38 @@ def test_bench_pipeline_json() -> None:
 
     assert set(r["overhead_cpu_ms_by_stage"]) == set(CPU_STAGES)
     assert r["overhead_cpu_ms_by_stage"]["decode"] > 0 and r["overhead_cpu_ms_by_stage"]["ranking"] > 0
+
+
+def test_bench_pipeline_ranks_the_cached_paper_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--paper-model takes the checkpoint `bench paper-model` cached (here the demo weights stand in for
+    it), and says so; without one it says the maps are random weights' noise."""
+    import shutil
+
+    from graspbag.models import demo_checkpoint
+
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path))
+    args = "bench pipeline --json --frames 4 --batch-size 4 --repeats 1 --io-threads 1 --device cpu --paper-model"
+    shutil.copy(demo_checkpoint(), tmp_path / "paper-synth-m10.pt")
+    result = CliRunner().invoke(cli, args.split())
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert r["maps_from"] == "trained model paper-synth-m10.pt" and r["model"] == str(
+        tmp_path / "paper-synth-m10.pt"
+    )
+    assert len(r["forward_fps_by_round"]) == 1
+
+
+def test_bench_paper_model_trains_and_caches(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path))
+    result = CliRunner().invoke(cli, ["bench", "paper-model", "--steps", "1", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    from graspbag.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(tmp_path / "paper-synth-m10.pt")
+    assert ckpt.config.hypotheses == 10 and ckpt.config.backbone == "resnet50" and ckpt.config.input_px == 256
+    assert "trained 1 steps on synthetic data" in ckpt.provenance["label"]
+    again = CliRunner().invoke(cli, ["bench", "paper-model", "--steps", "1", "--device", "cpu"])
+    assert again.exit_code == 0 and "exists" in again.output
 
 
 def test_bench_precision_json() -> None:
