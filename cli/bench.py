@@ -287,7 +287,12 @@ def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json:
     epilog="Examples:\n\n\b\n  graspbag bench paper-model\n  graspbag bench paper-model --device cuda --force",
 )
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Default: the cache.")
-@click.option("--steps", default=None, type=int, help="Training steps (batch 5).  [default: 220]")
+@click.option(
+    "--steps",
+    default=None,
+    type=int,
+    help="Training steps (batch 5; about 17 minutes on 2 CPU cores).  [default: 740]",
+)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--force", is_flag=True, help="Make it again though it exists.")
 def paper_model(output: Path | None, steps: int | None, device: str, force: bool) -> None:

@@ -271,7 +271,7 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
     return Path(path)
 
 
-PAPER_MODEL_STEPS = 220  #: training steps of the cached paper-size model (batch 5; about 8 minutes here)
+PAPER_MODEL_STEPS = 740  #: training steps of the cached paper-size model (batch 5)
 
 
 def paper_model_path() -> Path:

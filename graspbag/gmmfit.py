@@ -170,3 +170,41 @@ def fit_maps(
             background,
             out[i],
         )
+
+
+@njit(cache=True, nogil=True)
+def strongest(vals: NDArray[np.float32], k: int, out: NDArray[np.int64]) -> None:
+    """Each row's ``k`` strongest pixels into ``out`` ``(N, k)``, strongest first, ties in pixel order.
+
+    ``vals`` must be finite and non-negative: such float32s order like their bit patterns. One pass
+    counts the pixels per bin of the top 11 bits (an eighth of an octave each), which gives the lowest
+    bin the ``k`` strongest reach; only pixels from that bin up are keyed and partitioned. A key is the
+    value's bits above the inverted pixel index: keys are unique, so the chosen set and its order do
+    not depend on the selection algorithm."""
+    n, hw = vals.shape
+    hist = np.zeros(2048, dtype=np.int64)
+    for i in range(n):
+        bits = vals[i].view(np.int32)
+        hist[:] = 0
+        for j in range(hw):
+            hist[bits[j] >> 20] += 1
+        count, low = 0, 2047
+        while low > 0:
+            count += hist[low]
+            if count >= k:
+                break
+            low -= 1
+        if low == 0:
+            count = hw
+        floor = low << 20
+        keys = np.empty(count, dtype=np.int64)
+        c = 0
+        for j in range(hw):
+            if bits[j] >= floor:
+                keys[c] = (np.int64(bits[j]) << 32) | (0xFFFFFFFF - j)
+                c += 1
+        if count > k:
+            keys = np.partition(keys, count - k)[count - k :]  # the k largest keys
+        keys = np.sort(keys)[::-1]
+        for j in range(k):
+            out[i, j] = 0xFFFFFFFF - (keys[j] & 0xFFFFFFFF)

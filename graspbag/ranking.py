@@ -261,7 +261,7 @@ def _grasps_through(
     return out
 
 
-def _bilinear(values: NDArray[np.float64], width: int, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+def _bilinear(values: NDArray[np.floating], width: int, pts: NDArray[np.float64]) -> NDArray[np.float64]:
     """Sample ``values`` (N, H*W) at points ``pts`` (N, P, 2) in pixel coordinates, clamped to the map."""
     height = values.shape[1] // width
     x = np.clip(pts[..., 0], 0, width - 1)
@@ -271,7 +271,7 @@ def _bilinear(values: NDArray[np.float64], width: int, pts: NDArray[np.float64])
     fx, fy = x - x0, y - y0
 
     def at(yy: NDArray[np.int64], xx: NDArray[np.int64]) -> NDArray[np.float64]:
-        return np.take_along_axis(values, yy * width + xx, 1)
+        return np.take_along_axis(values, yy * width + xx, 1).astype(np.float64)
 
     top = at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx
     bottom = at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx
@@ -348,18 +348,13 @@ def _fit_em(
 
 
 def _strongest(vals: NDArray[np.float32], k: int) -> NDArray[np.int64]:
-    """Indices of each row's ``k`` strongest pixels, strongest first, ties in pixel order."""
-    hw = vals.shape[1]
-    idx = (
-        np.argpartition(vals, hw - k, axis=1)[:, hw - k :]
-        if k < hw
-        else np.tile(np.arange(hw), (len(vals), 1))
-    )
-    v = np.take_along_axis(vals, idx, 1)
-    # Non-negative float32s order like their bit patterns: one key orders by value, then by index.
-    key = (v.view(np.int32).astype(np.int64) << 32) | (0xFFFFFFFF - idx)
-    order = np.argsort(-key, axis=1)
-    return np.take_along_axis(idx, order, 1)
+    """Indices of each row's ``k`` strongest pixels (finite, non-negative values), strongest first,
+    ties in pixel order (:func:`graspbag.gmmfit.strongest`)."""
+    from graspbag import gmmfit
+
+    out = np.empty((len(vals), k), dtype=np.int64)
+    gmmfit.strongest(np.ascontiguousarray(vals), k, out)
+    return out
 
 
 def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResult:
@@ -378,12 +373,12 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
         raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
     n = b * m
     eps = 1e-12
-    vals32 = np.nan_to_num(arr.reshape(n, height * width), nan=0.0, posinf=0.0, neginf=0.0)
-    np.maximum(vals32, 0.0, out=vals32)
+    vals32 = np.fmax(arr.reshape(n, height * width), 0.0)  # NaN and negative values: 0
+    if not np.isfinite(vals32.max(initial=0.0)):
+        vals32[~np.isfinite(vals32)] = 0.0
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
     idx = _strongest(vals32, k)
-    vals = vals32.astype(np.float64)
-    w_top = np.take_along_axis(vals, idx, 1)  # strongest first
+    w_top = np.take_along_axis(vals32, idx, 1).astype(np.float64)  # strongest first
     peak = w_top[:, 0].copy()
     fit_level = config.fit_rel * peak
     fitted = w_top >= fit_level[:, None]
@@ -415,7 +410,7 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     weights = nk / nk.sum(1, keepdims=True)
     midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
     samples = _bilinear(
-        vals,
+        vals32,
         width,
         np.stack(
             [np.stack([mx[:, 0], my[:, 0]], 1), np.stack([mx[:, 1], my[:, 1]], 1), np.stack([midx, midy], 1)],
@@ -498,7 +493,7 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     grasp = np.stack([midx, midy, theta, h, sep], axis=1)
     grasp[~valid] = math.nan
 
-    template = _template_misfit(w_top, x, y, (vals**2).sum(1), grasp, config)
+    template = _template_misfit(w_top, x, y, np.square(vals32).sum(1, dtype=np.float64), grasp, config)
     score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
     score = np.where(valid & np.isfinite(score), score, math.inf).reshape(b, m)
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
