@@ -347,6 +347,100 @@ def _fit_em(
     return out
 
 
+def _plate_length(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    w: NDArray[np.float64],
+    peak: NDArray[np.float64],
+    fit: tuple[NDArray[np.float64], ...],
+    opening: tuple[NDArray[np.float64], NDArray[np.float64]],
+    samples: NDArray[np.float64],
+    config: RankingConfig,
+) -> tuple[NDArray[np.float64], list[NDArray[np.float64]]]:
+    """``h`` of every fit (``config.height_from``), and each blob's mask-based length (both are checked:
+    a blob with no pixels above the level is degenerate). ``fit``: the canonical (mx, my, sxx, syy, sxy)
+    with the truncation undone; ``opening``: the unit vector from the second mean to the first."""
+    eps = 1e-12
+    mx, my, sxx, syy, sxy = fit
+    ux, uy = opening
+    nx, ny = -uy, ux  # plate direction
+    midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
+    # h: each blob's mask (>= binarise_rel * peak), split by the bisector of the means.
+    mask = w >= config.binarise_rel * peak[:, None]
+    side = (x - midx[:, None]) * ux[:, None] + (y - midy[:, None]) * uy[:, None]
+    t_along = (x - midx[:, None]) * nx[:, None] + (y - midy[:, None]) * ny[:, None]
+    h_parts = []
+    for c, half in enumerate((side > 0, side <= 0)):
+        # Stray pixels above the level but far from the blob (noise) are not part of the plate.
+        ddx, ddy = x - mx[:, c : c + 1], y - my[:, c : c + 1]
+        det_c = np.maximum(sxx[:, c] * syy[:, c] - sxy[:, c] ** 2, eps)[:, None]
+        mahal_c = (
+            syy[:, c : c + 1] * ddx**2 - 2 * sxy[:, c : c + 1] * ddx * ddy + sxx[:, c : c + 1] * ddy**2
+        ) / det_c
+        part = mask & half & (mahal_c <= config.mask_mahalanobis**2)
+        m0 = np.maximum(part.sum(1), eps)
+        m1 = np.where(part, t_along, 0.0).sum(1) / m0
+        m2 = np.where(part, t_along**2, 0.0).sum(1) / m0
+        h_parts.append(4 * np.sqrt(np.maximum(m2 - m1**2, 0) + 1 / 12))
+    if config.height_from is HeightFrom.MASK:
+        h = (h_parts[0] + h_parts[1]) / 2
+    else:
+        # The fitted blob binarised analytically: a Gaussian of amplitude A crosses binarise_rel * peak
+        # at sqrt(2 ln(A / (binarise_rel * peak))) sigmas along the plate. Sub-pixel, unlike the mask.
+        var_along = sxx * nx[:, None] ** 2 + 2 * sxy * nx[:, None] * ny[:, None] + syy * ny[:, None] ** 2
+        level = np.maximum(samples[:, :2] / np.maximum(config.binarise_rel * peak, eps)[:, None], 1.0)
+        h = (2 * np.sqrt(np.maximum(var_along, 0) * 2 * np.log(level))).mean(1)
+
+    return h, h_parts
+
+
+def _reasons(
+    *,
+    sep: NDArray[np.float64],
+    samples: NDArray[np.float64],
+    weights: NDArray[np.float64],
+    eigenvalues: tuple[NDArray[np.float64], NDArray[np.float64]],
+    lengths: tuple[NDArray[np.float64], ...],
+    background: NDArray[np.float64],
+    peak: NDArray[np.float64],
+    total: NDArray[np.float64],
+    nll: NDArray[np.float64],
+    config: RankingConfig,
+) -> NDArray[np.int64]:
+    """The :class:`NoGrasp` code of every fit (``VALID`` where a rectangle can honestly be read off)."""
+    eps = 1e-12
+    eig_min, eig_max = eigenvalues
+    h, *h_parts = lengths
+    background_weight = background
+    weaker = np.minimum(samples[:, 0], samples[:, 1])
+    with np.errstate(invalid="ignore"):
+        checks = [
+            (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
+            (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
+            (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
+            (
+                (weights.min(1) < config.min_component_weight)
+                | (eig_min.min(1) <= 1.5 * config.covariance_floor_px2)
+                | (h_parts[0] <= 0)
+                | (h_parts[1] <= 0)
+                | ~np.isfinite(h)
+                | ~np.isfinite(sep)
+                | (h <= 0),
+                NoGrasp.DEGENERATE,
+            ),
+            (
+                (np.sqrt(eig_max.max(1)) > config.max_sigma_px)
+                | (background_weight > config.max_background_weight),
+                NoGrasp.DIFFUSE,
+            ),
+            ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~np.isfinite(nll), NoGrasp.EMPTY),
+        ]
+    reason = np.zeros(len(sep), dtype=np.int64)
+    for failed, code in checks:  # later assignments win, so the most basic failure is the one reported
+        reason[failed] = int(code)
+    return reason
+
+
 def _strongest(vals: NDArray[np.float32], k: int) -> NDArray[np.int64]:
     """Indices of each row's ``k`` strongest pixels (finite, non-negative values), strongest first,
     ties in pixel order (:func:`graspbag.gmmfit.strongest`)."""
@@ -371,6 +465,8 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     b, m, height, width = arr.shape
     if height < 2 or width < 2:
         raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
+    from graspbag import gmmfit as G
+
     n = b * m
     eps = 1e-12
     vals32 = np.fmax(arr.reshape(n, height * width), 0.0)  # NaN and negative values: 0
@@ -395,13 +491,10 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     j2 = far.argmax(axis=1)[:, None]
     s2x, s2y = np.take_along_axis(x, j2, 1), np.take_along_axis(y, j2, 1)
     near2 = ((x - s2x) ** 2 + (y - s2y) ** 2) < ((x - s1x) ** 2 + (y - s1y) ** 2)
-    from graspbag import gmmfit as G
-
     fit = _fit_em(x, y, w, counts, near2, total, math.log(height * width), config)
     # Columns MX0 .. NK1: mx, my, sxx, syy, sxy, nk, two components each.
     mx, my, sxx, syy, sxy, nk = (fit[:, G.MX0 + 2 * j : G.MX0 + 2 * j + 2] for j in range(6))
     background_weight, nll = fit[:, G.BACKGROUND], -fit[:, G.LL]
-    floor = config.covariance_floor_px2
 
     # Decoding. Component order is made canonical (leftmost first, then topmost) so results do not
     # depend on which seed a blob happened to get.
@@ -432,60 +525,21 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     ox, oy = mx[:, 0] - mx[:, 1], my[:, 0] - my[:, 1]
     sep = np.sqrt(ox**2 + oy**2)
     ux, uy = ox / np.maximum(sep, eps), oy / np.maximum(sep, eps)  # opening direction
-    nx, ny = -uy, ux  # plate direction
 
-    # h: each blob's mask (>= binarise_rel * peak), split by the bisector of the means.
-    mask = w >= config.binarise_rel * peak[:, None]
-    side = (x - midx[:, None]) * ux[:, None] + (y - midy[:, None]) * uy[:, None]
-    t_along = (x - midx[:, None]) * nx[:, None] + (y - midy[:, None]) * ny[:, None]
-    h_parts = []
-    for c, half in enumerate((side > 0, side <= 0)):
-        # Stray pixels above the level but far from the blob (noise) are not part of the plate.
-        ddx, ddy = x - mx[:, c : c + 1], y - my[:, c : c + 1]
-        det_c = np.maximum(sxx[:, c] * syy[:, c] - sxy[:, c] ** 2, eps)[:, None]
-        mahal_c = (
-            syy[:, c : c + 1] * ddx**2 - 2 * sxy[:, c : c + 1] * ddx * ddy + sxx[:, c : c + 1] * ddy**2
-        ) / det_c
-        part = mask & half & (mahal_c <= config.mask_mahalanobis**2)
-        m0 = np.maximum(part.sum(1), eps)
-        m1 = np.where(part, t_along, 0.0).sum(1) / m0
-        m2 = np.where(part, t_along**2, 0.0).sum(1) / m0
-        h_parts.append(4 * np.sqrt(np.maximum(m2 - m1**2, 0) + 1 / 12))
-    if config.height_from is HeightFrom.MASK:
-        h = (h_parts[0] + h_parts[1]) / 2
-    else:
-        # The fitted blob binarised analytically: a Gaussian of amplitude A crosses binarise_rel * peak
-        # at sqrt(2 ln(A / (binarise_rel * peak))) sigmas along the plate. Sub-pixel, unlike the mask.
-        var_along = sxx * nx[:, None] ** 2 + 2 * sxy * nx[:, None] * ny[:, None] + syy * ny[:, None] ** 2
-        level = np.maximum(samples[:, :2] / np.maximum(config.binarise_rel * peak, eps)[:, None], 1.0)
-        h = (2 * np.sqrt(np.maximum(var_along, 0) * 2 * np.log(level))).mean(1)
+    h, h_parts = _plate_length(x, y, w, peak, (mx, my, sxx, syy, sxy), (ux, uy), samples, config)
 
-    weaker = np.minimum(samples[:, 0], samples[:, 1])
-    with np.errstate(invalid="ignore"):
-        checks = [
-            (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
-            (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
-            (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
-            (
-                (weights.min(1) < config.min_component_weight)
-                | (eig_min.min(1) <= 1.5 * floor)
-                | (h_parts[0] <= 0)
-                | (h_parts[1] <= 0)
-                | ~np.isfinite(h)
-                | ~np.isfinite(sep)
-                | (h <= 0),
-                NoGrasp.DEGENERATE,
-            ),
-            (
-                (np.sqrt(eig_max.max(1)) > config.max_sigma_px)
-                | (background_weight > config.max_background_weight),
-                NoGrasp.DIFFUSE,
-            ),
-            ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~np.isfinite(nll), NoGrasp.EMPTY),
-        ]
-    reason = np.zeros(n, dtype=np.int64)
-    for failed, code in checks:  # later assignments win, so the most basic failure is the one reported
-        reason[failed] = int(code)
+    reason = _reasons(
+        sep=sep,
+        samples=samples,
+        weights=weights,
+        eigenvalues=(eig_min, eig_max),
+        lengths=(h, *h_parts),
+        background=background_weight,
+        peak=peak,
+        total=total,
+        nll=nll,
+        config=config,
+    )
     valid = reason == 0
 
     theta = np.arctan2(uy, ux)
