@@ -469,7 +469,8 @@ def _deserialise(rec: Recording, r: FrameResult) -> Any:
 def _decode(
     decoded: Any, r: FrameResult, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
 ) -> None:
-    """Pixels of the deserialised message, and the network input cropped from them (any thread)."""
+    """Pixels of the deserialised message, and the network input cropped from them (any thread); a
+    failure is recorded on the result, never raised."""
     message = r.message
     t0, c0 = time.perf_counter(), time.thread_time()
     if r.error is None:
@@ -488,8 +489,13 @@ def _decode(
     if r.frame is None:
         return
     f = r.frame
-    to_input = crop_for(f.width_px, f.height_px, crop_px, input_px, roi)
-    warped = cv2.warpAffine(f.rgb, to_input.matrix, (input_px, input_px), flags=cv2.INTER_LINEAR)
+    try:
+        to_input = crop_for(f.width_px, f.height_px, crop_px, input_px, roi)
+        warped = cv2.warpAffine(f.rgb, to_input.matrix, (input_px, input_px), flags=cv2.INTER_LINEAR)
+    except Exception as err:  # a frame the crop cannot be made of is an error record, not a lost frame
+        r.frame = None
+        r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: cannot crop: {type(err).__name__}: {short(str(err))}"
+        return
     r.pixels = np.ascontiguousarray(warped.transpose(2, 0, 1))
     r.to_map = to_input.then(Affine.crop_resize(0, 0, input_px, input_px // 2))
     r.times["preprocess"] = (time.perf_counter() - t1) * 1e3
@@ -644,6 +650,10 @@ def run(
                 r.nbytes = 0
             ready.put(r)
 
+        def admit_decoded(r: FrameResult, job: Any) -> None:
+            job.result()  # _decode records its failures on the frame; it does not raise
+            admit(r)
+
         def read() -> None:
             # Decoding runs on the stage threads, io_threads frames ahead; frames are admitted in order,
             # so memory stays within the budget plus the frames being decoded.
@@ -663,16 +673,14 @@ def run(
                         continue
                     decoding.append((r, decoders.submit(_decode, fields, r, crop_px, input_px, config.roi)))
                     if len(decoding) >= io_threads:
-                        r, job = decoding.popleft()
-                        job.result()
-                        admit(r)
-                while decoding:  # also after a cancel: every frame read is accounted for
-                    r, job = decoding.popleft()
-                    job.result()
-                    admit(r)
+                        admit_decoded(*decoding.popleft())
             except BaseException as err:  # never mistaken for the end of the file
                 reader_failure.append(f"the reader failed: {type(err).__name__}: {short(str(err))}")
             finally:
+                # Frames already read are handed on, after a cancel or a failure too: every one is
+                # accounted for.
+                while decoding:
+                    admit_decoded(*decoding.popleft())
                 if decoders is not None:
                     decoders.shutdown(wait=True, cancel_futures=True)
                 ready.put(None)

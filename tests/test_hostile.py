@@ -372,10 +372,14 @@ def test_a_long_encoding_string_is_cut_in_messages(tmp_path: Path, tiny_model: P
     assert "(1000002 characters)" in s["errors"][0]
 
 
-def test_an_absurd_timestamp_is_a_frame_error_and_the_run_goes_on(tmp_path: Path, tiny_model: Path) -> None:
+@pytest.mark.parametrize("threads", ["1", "3"])
+def test_an_absurd_timestamp_is_a_frame_error_and_the_run_goes_on(
+    tmp_path: Path, tiny_model: Path, threads: str
+) -> None:
+    """Also with frames decoded ahead on stage threads: the failed one is an error record in its place."""
     inp = hostile.json_raw_image_mcap(tmp_path / "ts.mcap", [1_700_000_000, 10**20, 1_700_000_001])
     out = tmp_path / "out.mcap"
-    result, s = graspbag_run(inp, out, tiny_model)
+    result, s = graspbag_run(inp, out, tiny_model, "--io-threads", threads)
     assert result.exit_code == 3, result.output
     assert (s["frames_ok"], s["frames_failed"]) == (2, 1)
     assert "outside 0 .. 2**63 ns" in s["errors"][0]
