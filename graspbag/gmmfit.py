@@ -1,9 +1,9 @@
-"""The weighted EM fit of :mod:`graspbag.ranking`, compiled (numba): one map at a time, each to its own
-convergence.
+"""The compiled kernels of :mod:`graspbag.ranking` (numba): the top-k pixel selection and the weighted
+EM fit, one map at a time, each fit to its own convergence.
 
 A batched array version pays for every iteration of the slowest fit in the batch, in many small array
-operations; here a fit costs its own iterations only, one pass over its points each, and the kernel
-releases the GIL, so threads fit different maps at once. The arithmetic is that of the reference
+operations; here a fit costs its own iterations only, one pass over its points each, and the kernels
+release the GIL, so threads fit different maps at once. The arithmetic is that of the reference
 two-pass EM (means, then covariances about them) rewritten as one pass of raw moments about the first
 seed, in float64: the E step of one iteration accumulates the moments of the next M step.
 """
@@ -24,7 +24,8 @@ MX0, MX1, MY0, MY1, SXX0, SXX1, SYY0, SYY1, SXY0, SXY1, NK0, NK1 = range(12)
 LL, BACKGROUND, CONVERGED, ITERATIONS = range(12, 16)
 COLUMNS = 16
 
-# Reassociation and contraction let the compiler vectorise the sums; no assumption about NaN or inf.
+# Reassociation and contraction let the compiler vectorise the sums, and libm's exp/log may be the fast
+# variants; no assumption that values are finite (the fit starts from -inf).
 _FAST = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
 
