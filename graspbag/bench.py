@@ -308,7 +308,7 @@ def make_paper_model(
         generate(data, SynthConfig(objects_per_class=3, views=4, seed=2))
         config = TrainConfig(
             fold=-1,
-            epochs=1 + steps // 30,
+            epochs=steps,  # an upper bound: max_steps ends the training
             batch_size=5,
             optimizer="adam",
             lr=1e-3,
