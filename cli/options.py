@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -9,6 +11,16 @@ from typing import Any
 import click
 
 FC = Callable[..., Any]
+
+
+def sleeping_openmp_threads() -> None:
+    """``OMP_WAIT_POLICY=PASSIVE`` for commands whose CPU stages run beside the forward pass (unless the
+    user set it): torch's OpenMP threads otherwise spin between forward passes on the cores that
+    decoding, ranking and writing need. ``graspbag bench pipeline`` measured the demo model at 0.25 of
+    forward-only frames/s spinning against 0.39 sleeping, the paper's model at 0.79 against 0.90. OpenMP
+    reads the variable once, when torch loads: set before the first import, else it has no effect."""
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def device_option(f: FC) -> FC:

@@ -19,6 +19,7 @@ from .options import (
     force_option,
     model_option,
     precision_option,
+    sleeping_openmp_threads,
 )
 
 EXIT_CODES = (
@@ -268,6 +269,7 @@ class _Signals:
 @force_option
 def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
+    sleeping_openmp_threads()
     from graspbag.cancel import Cancel
 
     inputs, output = opts["inputs"], opts["output"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -448,6 +449,7 @@ def bench_pipeline(
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
         "compression": compression,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
 
 

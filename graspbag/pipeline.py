@@ -32,7 +32,7 @@ import queue
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -593,7 +593,7 @@ def run(
         summary.status, summary.complete = Status.ABORTED.value, False
         return summary
 
-    with open_recording(config.input) as rec:
+    with _one_opencv_thread(), open_recording(config.input) as rec:
         topics = image_topics(rec, config.topics)
         total = sum(
             s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
@@ -751,6 +751,18 @@ def run(
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
     return summary
+
+
+@contextlib.contextmanager
+def _one_opencv_thread() -> Iterator[None]:
+    """OpenCV's own thread pool off during a run: the stage threads are the run's parallelism, and a
+    pool's threads would spend CPU time that the per-stage accounting (thread CPU time) does not see."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 def _account(summary: RunSummary, acc: _Accounts, wall_s: float) -> None:

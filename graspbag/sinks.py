@@ -19,9 +19,7 @@ The mapping is written into the ``graspbag.run`` metadata (``outputs`` and ``cop
 
 from __future__ import annotations
 
-import functools
 import json
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -194,7 +192,11 @@ class HeatmapSink:
     def __init__(self, out: Output, names: OutputNames, mode: str = "all", quality: int = 85) -> None:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
+        from graspbag.heatmap import heatmap_blend
+
         self.out, self.names, self.type, self.mode, self.quality = out, names, CompressedImage, mode, quality
+        self.blend = heatmap_blend
+        heatmap_blend(np.zeros((2, 2, 3), np.uint8), np.zeros((1, 2, 2), np.float32), [0], Affine.identity())
 
     def build(self, r: FrameResult) -> Built:
         from graspbag.annotate import compressed_image
@@ -204,7 +206,8 @@ class HeatmapSink:
             return []
         t0 = time.thread_time()
         hyps = r.hypotheses[:1] if self.mode == "top" else r.hypotheses
-        blend = heatmap_blend(f, r.maps, hyps, r.to_map)
+        chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
+        blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
         t1 = time.thread_time()
         ok, encoded = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok or encoded.size == 0:
@@ -275,51 +278,3 @@ class LatencySink:
             total_ms=round(sum(r.times.get(s, 0.0) for s in STAGES), 4),
         )
         return [(self.out.json_channel(LATENCY_TOPIC, "latency"), r.message.log_time_ns, _json(record))]
-
-
-_DIM_TO_BGR = np.array([[0, 0, 0.75], [0, 0.75, 0], [0.75, 0, 0]], dtype=np.float32)
-
-
-@functools.cache
-def _turbo() -> NDArray[np.uint8]:
-    """OpenCV's TURBO colour map as a (256, 3) BGR table: applyColorMap rebuilds it on every call."""
-    table = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)
-    return np.ascontiguousarray(table[:, 0])
-
-
-def heatmap_blend(
-    frame: Frame, maps: NDArray[np.float32], hyps: list[Hypothesis], to_map: Affine
-) -> NDArray[np.uint8]:
-    """The maps (max over ``hyps``' valid ones, else all of them) coloured, warped to the image and
-    blended over it (BGR): a 25 % tint everywhere, 85 % on a blob.
-
-    The blend ``alpha * colour + (1 - alpha) * image`` is split so that only the image side is per
-    image pixel: ``alpha * colour`` and ``1 - alpha`` are made at map resolution and warped (once each,
-    over the box the maps cover); outside the box the result is the image at 75 %."""
-    valid = [h.index for h in hyps if h.valid] or [h.index for h in hyps]
-    m = np.clip(maps[valid].max(axis=0), 0, None)
-    peak = float(m.max())
-    m = m / peak if math.isfinite(peak) and peak > 1e-6 else np.zeros_like(m)
-    alpha = (0.25 + 0.6 * m)[..., None]
-    coloured = _turbo()[(m * 255).astype(np.uint8)]
-    tint = (coloured * alpha + 0.5).astype(np.uint8)  # alpha * colour, BGR
-    keep = ((1 - alpha[..., 0]) * 255 + 0.5).astype(np.uint8)  # 1 - alpha, in 1/255
-    width, height = frame.width_px, frame.height_px
-    back = to_map.inverse()
-    side = maps.shape[-1]
-    corners = back.apply(np.array([[-1, -1], [side, -1], [side, side], [-1, side]], dtype=np.float64))
-    x0, y0 = (max(0, math.floor(v)) for v in corners.min(axis=0))
-    x1, y1 = (math.ceil(v) + 1 for v in corners.max(axis=0))
-    x1, y1 = min(width, x1), min(height, y1)
-    out = cv2.transform(frame.rgb, _DIM_TO_BGR)  # the image at 75 %, BGR, in one pass
-    if x1 > x0 and y1 > y0:
-        box = back.then(Affine(1.0, 0.0, -x0, 0.0, 1.0, -y0)).matrix  # map → the box's pixels
-        size = (x1 - x0, y1 - y0)
-        tint_px = cv2.warpAffine(tint, box, size, flags=cv2.INTER_LINEAR)  # 0 off the map: no tint
-        keep_px = cv2.warpAffine(
-            keep, box, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=191
-        )
-        bgr = cv2.cvtColor(frame.rgb[y0:y1, x0:x1], cv2.COLOR_RGB2BGR)
-        image = cv2.multiply(bgr, cv2.merge([keep_px] * 3), scale=1 / 255)
-        out[y0:y1, x0:x1] = cv2.add(image, tint_px)
-    return np.asarray(out, dtype=np.uint8)
