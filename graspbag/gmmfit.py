@@ -29,6 +29,77 @@ COLUMNS = 16
 _FAST = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
 
+# exp and log in plain arithmetic, a loop over an array each, so that the compiler vectorises them: the
+# libm calls it would otherwise make (no vector maths library with numba from pip) were 2/3 of a fit.
+# Both are accurate to a few units in the last place over the ranges a fit gives them.
+_LOG2E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_SQRT2 = 1.4142135623730951
+_MANTISSA, _ONE_BITS = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000
+#: the accuracy-preserving subset of fast-math for the elementary functions: fused multiply-adds only
+_EXACT = {"contract", "nsz"}
+
+
+@njit(cache=True, nogil=True, fastmath=_EXACT)
+def _exp_inplace(v: NDArray[np.float64], scale_bits: NDArray[np.int64]) -> None:
+    """``v = exp(v)`` for ``v`` in ``[-708, 709]`` (clamped there): ``2**n * e**r``, ``|r| <= ln 2 / 2``,
+    ``e**r`` by its Taylor series to the 13th power (error below 1e-16 relative)."""
+    scale = scale_bits.view(np.float64)
+    for j in range(len(v)):
+        t = min(max(v[j], -708.0), 709.0)
+        n = math.floor(t * _LOG2E + 0.5)
+        r = (t - n * _LN2_HI) - n * _LN2_LO
+        p = 1 / 6227020800
+        p = p * r + 1 / 479001600
+        p = p * r + 1 / 39916800
+        p = p * r + 1 / 3628800
+        p = p * r + 1 / 362880
+        p = p * r + 1 / 40320
+        p = p * r + 1 / 5040
+        p = p * r + 1 / 720
+        p = p * r + 1 / 120
+        p = p * r + 1 / 24
+        p = p * r + 1 / 6
+        p = p * r + 0.5
+        p = p * r + 1.0
+        p = p * r + 1.0
+        v[j] = p
+        scale_bits[j] = (np.int64(n) + 1023) << 52
+    for j in range(len(v)):
+        v[j] *= scale[j]
+
+
+@njit(cache=True, nogil=True, fastmath=_EXACT)
+def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64]) -> None:
+    """``v = log(v)`` for positive normal ``v``: ``e ln 2 + log m``, ``m`` in ``[sqrt(2)/2, sqrt(2)]``,
+    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, by its series to ``s**23`` (error below 1e-16)."""
+    mant = bits.view(np.float64)
+    raw = v.view(np.int64)
+    for j in range(len(v)):
+        bits[j] = (raw[j] & _MANTISSA) | _ONE_BITS  # the mantissa as a float in [1, 2)
+    for j in range(len(v)):
+        e = np.float64((raw[j] >> 52) - 1023)
+        m = mant[j]
+        if m > _SQRT2:
+            m *= 0.5
+            e += 1.0
+        s = (m - 1.0) / (m + 1.0)
+        s2 = s * s
+        p = 1 / 23
+        p = p * s2 + 1 / 21
+        p = p * s2 + 1 / 19
+        p = p * s2 + 1 / 17
+        p = p * s2 + 1 / 15
+        p = p * s2 + 1 / 13
+        p = p * s2 + 1 / 11
+        p = p * s2 + 1 / 9
+        p = p * s2 + 1 / 7
+        p = p * s2 + 1 / 5
+        p = p * s2 + 1 / 3
+        p = p * s2 + 1.0
+        v[j] = e * _LN2_HI + (2.0 * s * p + e * _LN2_LO)
+
+
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _fit_one(
     x: NDArray[np.float64],
@@ -43,16 +114,23 @@ def _fit_one(
     background: bool,
     row: NDArray[np.float64],
 ) -> None:
-    """One map's fit from the hard split ``near2`` (points nearer the second seed); writes ``row``."""
+    """One map's fit from the hard split ``near2`` (points nearer the second seed); writes ``row``.
+
+    An E step is three flat loops over the points, each vectorised: the components' log densities,
+    their exp (:func:`_exp_inplace`), then the responsibilities with the next M step's moments; the
+    log-likelihood's logs (:func:`_log_inplace`) are one more."""
     k = len(w)
     x0, y0 = x[0], y[0]  # the first seed: coordinates relative to it keep the raw moments small
+    dxs, dys = x - x0, y - y0
+    e0s, e1s, tops, norms = np.empty(k), np.empty(k), np.zeros(k), np.empty(k)
+    bits = np.empty(k, dtype=np.int64)
     start_bg = 0.1 if background else 0.0
     # Raw moments of the two components (count, Σx, Σy, Σx², Σxy, Σy²) and the background's count.
     n0 = sx0 = sy0 = sxx0 = sxy0 = syy0 = 0.0
     n1 = sx1 = sy1 = sxx1 = sxy1 = syy1 = 0.0
     nb = 0.0
     for j in range(k):
-        dx, dy, a = x[j] - x0, y[j] - y0, w[j] * (1 - start_bg)
+        dx, dy, a = dxs[j], dys[j], w[j] * (1 - start_bg)
         if near2[j]:
             n1 += a
             sx1 += a * dx
@@ -91,28 +169,27 @@ def _fit_one(
         log0 = math.log(nk0 / total) - 0.5 * math.log(det0) - _LOG_2PI
         log1 = math.log(nk1 / total) - 0.5 * math.log(det1) - _LOG_2PI
         e_bg = math.exp(math.log(max(nb, _EPS) / total) - log_area) if background else 0.0
-        # E step, and the next M step's moments in the same pass.
-        ll = q_sum = 0.0
+        # E step: the log densities, less their maximum without a background (which bounds the sum
+        # from below with one), their exps, then the responsibilities and the next M step's moments.
+        for j in range(k):
+            u, v = dxs[j] - mx0, dys[j] - my0
+            l0 = log0 - 0.5 * (a0 * u * u + 2 * b0 * u * v + d0 * v * v)
+            u, v = dxs[j] - mx1, dys[j] - my1
+            l1 = log1 - 0.5 * (a1 * u * u + 2 * b1 * u * v + d1 * v * v)
+            top = 0.0 if background else max(l0, l1)
+            e0s[j], e1s[j], tops[j] = l0 - top, l1 - top, top
+        _exp_inplace(e0s, bits)
+        _exp_inplace(e1s, bits)
+        q_sum = 0.0
         n0 = sx0 = sy0 = sxx0 = sxy0 = syy0 = 0.0
         n1 = sx1 = sy1 = sxx1 = sxy1 = syy1 = 0.0
         for j in range(k):
-            dx, dy = x[j] - x0, y[j] - y0
-            u, v = dx - mx0, dy - my0
-            l0 = log0 - 0.5 * (a0 * u * u + 2 * b0 * u * v + d0 * v * v)
-            u, v = dx - mx1, dy - my1
-            l1 = log1 - 0.5 * (a1 * u * u + 2 * b1 * u * v + d1 * v * v)
-            if background:
-                e0, e1 = math.exp(l0), math.exp(l1)  # the background bounds the sum from below
-                norm = e0 + e1 + e_bg
-                ll += w[j] * math.log(norm)
-            else:
-                top = max(l0, l1)
-                e0, e1 = math.exp(l0 - top), math.exp(l1 - top)
-                norm = e0 + e1
-                ll += w[j] * (top + math.log(norm))
+            dx, dy = dxs[j], dys[j]
+            norm = e0s[j] + e1s[j] + e_bg
+            norms[j] = norm
             q = w[j] / norm
             q_sum += q
-            r0, r1 = e0 * q, e1 * q
+            r0, r1 = e0s[j] * q, e1s[j] * q
             n0 += r0
             sx0 += r0 * dx
             sy0 += r0 * dy
@@ -125,6 +202,10 @@ def _fit_one(
             sxx1 += r1 * dx * dx
             sxy1 += r1 * dx * dy
             syy1 += r1 * dy * dy
+        _log_inplace(norms, bits)
+        ll = 0.0
+        for j in range(k):
+            ll += w[j] * (tops[j] + norms[j])
         nb = e_bg * q_sum
         ll /= total
         bg_share = nb / total
@@ -174,38 +255,113 @@ def fit_maps(
 
 
 @njit(cache=True, nogil=True)
-def strongest(vals: NDArray[np.float32], k: int, out: NDArray[np.int64]) -> None:
-    """Each row's ``k`` strongest pixels into ``out`` ``(N, k)``, strongest first, ties in pixel order.
+def _threshold_key(bits: NDArray[np.int32], k: int, hist: NDArray[np.int64]) -> int:
+    """The key of one map's ``k``-th strongest pixel: a pixel is among the ``k`` strongest when its key
+    is at least this. ``bits`` are the map's float32 values viewed as int32; they must be finite and
+    non-negative: such floats order like their bit patterns. A key is the value's bits above the
+    inverted pixel index, so keys are unique and ties go to the first pixel in row-major order.
 
-    ``vals`` must be finite and non-negative: such float32s order like their bit patterns. One pass
-    counts the pixels per bin of the top 11 bits (an eighth of an octave each), which gives the lowest
-    bin the ``k`` strongest reach; only pixels from that bin up are keyed and partitioned. A key is the
-    value's bits above the inverted pixel index: keys are unique, so the chosen set and its order do
-    not depend on the selection algorithm."""
+    One pass counts the pixels per bin of the top 11 bits (an eighth of an octave each), which gives
+    the bin the ``k``-th strongest is in; only that bin's keys are partitioned."""
+    hist[:] = 0
+    for j in range(len(bits)):
+        hist[bits[j] >> 20] += 1
+    above, low = 0, 2047
+    while above + hist[low] < k:
+        above += hist[low]
+        low -= 1
+    keys = np.empty(hist[low], dtype=np.int64)
+    c = 0
+    for j in range(len(bits)):
+        if bits[j] >> 20 == low:
+            keys[c] = (np.int64(bits[j]) << 32) | (0xFFFFFFFF - j)
+            c += 1
+    r = k - above  # how many of this bin are among the k strongest (1 .. its count)
+    return int(np.partition(keys, len(keys) - r)[len(keys) - r])
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _sum_of_squares(row: NDArray[np.float32]) -> float:
+    """Σ v² (squares in float32, as numpy squares a float32 map; summed in float64, vectorised)."""
+    total = 0.0
+    for j in range(len(row)):
+        total += np.float64(row[j] * row[j])
+    return total
+
+
+#: columns of the per-map statistics :func:`select_points` writes
+PEAK, TOTAL, ENERGY = range(3)
+
+
+@njit(cache=True, nogil=True)
+def select_points(
+    vals: NDArray[np.float32],
+    width: int,
+    k: int,
+    fit_rel: float,
+    seed_power: float,
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    w: NDArray[np.float64],
+    w_top: NDArray[np.float64],
+    near2: NDArray[np.bool_],
+    counts: NDArray[np.int64],
+    stats: NDArray[np.float64],
+) -> None:
+    """The data points of every map's fit, from ``vals`` ``(N, H*W)`` (finite, non-negative).
+
+    Per map, the ``k`` strongest pixels (ties: the first in row-major order): the strongest first, then
+    the fitted ones (values at or above ``fit_rel`` of the peak), then the others, each in row-major
+    order; ``x``, ``y`` and their values ``w_top``; ``w`` the fitted weights (the first ``counts``; 0
+    after them); ``near2`` the hard split between the two seeds (the strongest pixel, and the pixel
+    that maximises ``(w / peak) ** seed_power * distance²`` from it, the first of ties); ``stats`` the
+    peak, the fitted mass and the map's energy (the sum of its squares)."""
     n, hw = vals.shape
     hist = np.zeros(2048, dtype=np.int64)
+    chosen = np.empty(k, dtype=np.int64)
+    whole_power = seed_power == math.floor(seed_power) and seed_power <= 16  # no pow() per point
     for i in range(n):
-        bits = vals[i].view(np.int32)
-        hist[:] = 0
-        for j in range(hw):
-            hist[bits[j] >> 20] += 1
-        count, low = 0, 2047
-        while low > 0:
-            count += hist[low]
-            if count >= k:
-                break
-            low -= 1
-        if low == 0:
-            count = hw
-        floor = low << 20
-        keys = np.empty(count, dtype=np.int64)
+        row = vals[i]
+        bits = row.view(np.int32)
+        threshold = _threshold_key(bits, k, hist)
+        t_bits, t_pixel = threshold >> 32, 0xFFFFFFFF - (threshold & 0xFFFFFFFF)
         c = 0
         for j in range(hw):
-            if bits[j] >= floor:
-                keys[c] = (np.int64(bits[j]) << 32) | (0xFFFFFFFF - j)
+            if bits[j] > t_bits or (bits[j] == t_bits and j <= t_pixel):
+                chosen[c] = j
                 c += 1
-        if count > k:
-            keys = np.partition(keys, count - k)[count - k :]  # the k largest keys
-        keys = np.sort(keys)[::-1]
+        strongest = int(np.argmax(row))  # the first of equal maxima
+        peak = np.float64(row[strongest])
+        level = fit_rel * peak
+        x[i, 0], y[i, 0], w[i, 0], w_top[i, 0] = strongest % width, strongest // width, peak, peak
+        c, total = 1, peak
+        for fitted in (True, False):
+            if not fitted:
+                counts[i] = c
+            for px in chosen:
+                v = np.float64(row[px])
+                if px != strongest and (v >= level) == fitted:
+                    x[i, c], y[i, c], w_top[i, c] = px % width, px // width, v
+                    w[i, c] = v if fitted else 0.0
+                    total += w[i, c]
+                    c += 1
+        energy = _sum_of_squares(row)
+        x1, y1 = x[i, 0], y[i, 0]
+        best, j2 = -1.0, 0
         for j in range(k):
-            out[i, j] = 0xFFFFFFFF - (keys[j] & 0xFFFFFFFF)
+            r = w[i, j] / max(peak, _EPS)
+            if whole_power:
+                rp = 1.0
+                for _ in range(int(seed_power)):
+                    rp *= r
+            else:
+                rp = r**seed_power
+            far = rp * ((x[i, j] - x1) ** 2 + (y[i, j] - y1) ** 2)
+            if far > best:
+                best, j2 = far, j
+        x2, y2 = x[i, j2], y[i, j2]
+        for j in range(k):
+            near2[i, j] = (x[i, j] - x2) ** 2 + (y[i, j] - y2) ** 2 < (x[i, j] - x1) ** 2 + (
+                y[i, j] - y1
+            ) ** 2
+        stats[i, PEAK], stats[i, TOTAL], stats[i, ENERGY] = peak, max(total, _EPS), energy

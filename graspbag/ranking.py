@@ -1,12 +1,13 @@
-"""Batched GMM ranking and belief-map decoding (paper Sec. 3.4), in numpy and a compiled EM kernel.
+"""Batched GMM ranking and belief-map decoding (paper Sec. 3.4), in compiled kernels over each map.
 
 For every predicted map of a ``(B, M, H, W)`` batch a two-component Gaussian mixture is fitted by
 weighted EM: the ``top_k`` strongest pixels are the data points, weighted by their clamped map values.
-Each fit runs to its own convergence in :mod:`graspbag.gmmfit` (compiled, one pass over the points per
-iteration); the seeding, the decoding and the ranking are array operations over the whole batch, with
-no Python loop over pixels, hypotheses or frames. Ranking runs on the CPU whatever device made the
-maps: they are needed there anyway (the heatmaps), and the work is small and sequential, which a GPU
-only launches slower.
+Each map is one pass of compiled code (numba) per step, over its own points only: the selection and
+the seeding and each fit to its own convergence in :mod:`graspbag.gmmfit`, the decoding below in
+:mod:`graspbag.gmmdecode`; this module holds the rules, the configuration and the ranking over the
+batch. Ranking runs on the CPU whatever device made the maps: they are needed there anyway (the
+heatmaps), and the work is small and sequential, which a GPU only launches slower; the kernels
+release the GIL, so stage threads rank different frames at once.
 
 The score of a hypothesis is its mean weighted negative log-likelihood (lower is better); the peak
 amplitude is offered as an alternative. The decoded grasp follows the paper: the two means are the plate
@@ -261,194 +262,20 @@ def _grasps_through(
     return out
 
 
-def _bilinear(values: NDArray[np.floating], width: int, pts: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Sample ``values`` (N, H*W) at points ``pts`` (N, P, 2) in pixel coordinates, clamped to the map."""
-    height = values.shape[1] // width
-    x = np.clip(pts[..., 0], 0, width - 1)
-    y = np.clip(pts[..., 1], 0, height - 1)
-    x0 = np.minimum(np.floor(x), width - 2).astype(np.int64)
-    y0 = np.minimum(np.floor(y), height - 2).astype(np.int64)
-    fx, fy = x - x0, y - y0
-
-    def at(yy: NDArray[np.int64], xx: NDArray[np.int64]) -> NDArray[np.float64]:
-        return np.take_along_axis(values, yy * width + xx, 1).astype(np.float64)
-
-    top = at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx
-    bottom = at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx
-    out: NDArray[np.float64] = top * (1 - fy) + bottom * fy
-    return out
-
-
-def _template_misfit(
-    values: NDArray[np.float64],
-    x: NDArray[np.float64],
-    y: NDArray[np.float64],
-    energy: NDArray[np.float64],
-    grasp: NDArray[np.float64],
-    config: RankingConfig,
-) -> NDArray[np.float64]:
-    """``1 - cos²`` between each map and the belief map its decoded grasp renders to (NaN grasps: inf).
-
-    This is the fit "to the same parametric model that was used to create the ground truth" (paper,
-    Sec. 3.4) with the amplitude free: a least-squares scale leaves the misfit
-    ``1 - (m.T)² / (|m|² |T|²)``. ``m.T`` is summed over the strongest pixels (``values`` at ``x, y``;
-    the template is negligible elsewhere), ``|m|²`` (``energy``) over the whole map, so noise counts
-    against a map, and ``|T|²`` is the template's exact integral,
-    ``2 pi s_along s_across (1 + exp(-w² / (4 s_across²)))``.
-    """
+def _decode_params(config: RankingConfig) -> NDArray[np.float64]:
+    """The parameters of :func:`graspbag.gmmdecode.decode_fits`, as its vector."""
+    from graspbag import gmmdecode as D
     from graspbag.beliefmaps import SIGMA_TO_H
 
-    finite = np.isfinite(grasp).all(1)
-    g = np.nan_to_num(grasp, nan=0.0)
-    cx, cy, theta, h, w = (g[:, i, None] for i in range(5))
-    ux, uy = np.cos(theta), np.sin(theta)  # opening direction; plates run along (-uy, ux)
-    s_along = np.maximum(h / SIGMA_TO_H, 0.3)
-    s_across = config.template_sigma_across_px
-    dot = np.zeros(len(values))
-    for sign in (1.0, -1.0):
-        dx = x - (cx + sign * ux * w / 2)
-        dy = y - (cy + sign * uy * w / 2)
-        along = (-dx * uy + dy * ux) / s_along
-        across = (dx * ux + dy * uy) / s_across
-        dot += (values * np.exp(-0.5 * (along**2 + across**2))).sum(1)
-    t_energy = 2 * math.pi * s_along[:, 0] * s_across * (1 + np.exp(-(w[:, 0] ** 2) / (4 * s_across**2)))
-    misfit = np.maximum(1 - dot**2 / np.maximum(energy * t_energy, 1e-12), 0.0)
-    return np.where(finite, misfit, math.inf)
-
-
-def _fit_em(
-    x: NDArray[np.float64],
-    y: NDArray[np.float64],
-    w: NDArray[np.float64],
-    counts: NDArray[np.int64],
-    near2: NDArray[np.bool_],
-    total: NDArray[np.float64],
-    log_area: float,
-    config: RankingConfig,
-) -> NDArray[np.float64]:
-    """Weighted EM of every map from the hard split ``near2`` (:mod:`graspbag.gmmfit`): ``(N, COLUMNS)``."""
-    from graspbag import gmmfit
-
-    out = np.empty((len(w), gmmfit.COLUMNS))
-    gmmfit.fit_maps(
-        x,
-        y,
-        w,
-        counts,
-        near2,
-        total,
-        log_area,
-        config.covariance_floor_px2,
-        config.tolerance,
-        config.max_iterations,
-        config.background,
-        out,
-    )
-    return out
-
-
-def _plate_length(
-    x: NDArray[np.float64],
-    y: NDArray[np.float64],
-    w: NDArray[np.float64],
-    peak: NDArray[np.float64],
-    fit: tuple[NDArray[np.float64], ...],
-    opening: tuple[NDArray[np.float64], NDArray[np.float64]],
-    samples: NDArray[np.float64],
-    config: RankingConfig,
-) -> tuple[NDArray[np.float64], list[NDArray[np.float64]]]:
-    """``h`` of every fit (``config.height_from``), and each blob's mask-based length (both are checked:
-    a blob with no pixels above the level is degenerate). ``fit``: the canonical (mx, my, sxx, syy, sxy)
-    with the truncation undone; ``opening``: the unit vector from the second mean to the first."""
-    eps = 1e-12
-    mx, my, sxx, syy, sxy = fit
-    ux, uy = opening
-    nx, ny = -uy, ux  # plate direction
-    midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
-    # h: each blob's mask (>= binarise_rel * peak), split by the bisector of the means.
-    mask = w >= config.binarise_rel * peak[:, None]
-    side = (x - midx[:, None]) * ux[:, None] + (y - midy[:, None]) * uy[:, None]
-    t_along = (x - midx[:, None]) * nx[:, None] + (y - midy[:, None]) * ny[:, None]
-    h_parts = []
-    for c, half in enumerate((side > 0, side <= 0)):
-        # Stray pixels above the level but far from the blob (noise) are not part of the plate.
-        ddx, ddy = x - mx[:, c : c + 1], y - my[:, c : c + 1]
-        det_c = np.maximum(sxx[:, c] * syy[:, c] - sxy[:, c] ** 2, eps)[:, None]
-        mahal_c = (
-            syy[:, c : c + 1] * ddx**2 - 2 * sxy[:, c : c + 1] * ddx * ddy + sxx[:, c : c + 1] * ddy**2
-        ) / det_c
-        part = mask & half & (mahal_c <= config.mask_mahalanobis**2)
-        m0 = np.maximum(part.sum(1), eps)
-        m1 = np.where(part, t_along, 0.0).sum(1) / m0
-        m2 = np.where(part, t_along**2, 0.0).sum(1) / m0
-        h_parts.append(4 * np.sqrt(np.maximum(m2 - m1**2, 0) + 1 / 12))
-    if config.height_from is HeightFrom.MASK:
-        h = (h_parts[0] + h_parts[1]) / 2
-    else:
-        # The fitted blob binarised analytically: a Gaussian of amplitude A crosses binarise_rel * peak
-        # at sqrt(2 ln(A / (binarise_rel * peak))) sigmas along the plate. Sub-pixel, unlike the mask.
-        var_along = sxx * nx[:, None] ** 2 + 2 * sxy * nx[:, None] * ny[:, None] + syy * ny[:, None] ** 2
-        level = np.maximum(samples[:, :2] / np.maximum(config.binarise_rel * peak, eps)[:, None], 1.0)
-        h = (2 * np.sqrt(np.maximum(var_along, 0) * 2 * np.log(level))).mean(1)
-
-    return h, h_parts
-
-
-def _reasons(
-    *,
-    sep: NDArray[np.float64],
-    samples: NDArray[np.float64],
-    weights: NDArray[np.float64],
-    eigenvalues: tuple[NDArray[np.float64], NDArray[np.float64]],
-    lengths: tuple[NDArray[np.float64], ...],
-    background: NDArray[np.float64],
-    peak: NDArray[np.float64],
-    total: NDArray[np.float64],
-    nll: NDArray[np.float64],
-    config: RankingConfig,
-) -> NDArray[np.int64]:
-    """The :class:`NoGrasp` code of every fit (``VALID`` where a rectangle can honestly be read off)."""
-    eps = 1e-12
-    eig_min, eig_max = eigenvalues
-    h, *h_parts = lengths
-    background_weight = background
-    weaker = np.minimum(samples[:, 0], samples[:, 1])
-    with np.errstate(invalid="ignore"):
-        checks = [
-            (sep > (config.max_opening_px or math.inf), NoGrasp.TOO_WIDE),
-            (sep < config.min_separation_px, NoGrasp.TOO_CLOSE),
-            (samples[:, 2] > config.valley_ratio * weaker, NoGrasp.ONE_BLOB),
-            (
-                (weights.min(1) < config.min_component_weight)
-                | (eig_min.min(1) <= 1.5 * config.covariance_floor_px2)
-                | (h_parts[0] <= 0)
-                | (h_parts[1] <= 0)
-                | ~np.isfinite(h)
-                | ~np.isfinite(sep)
-                | (h <= 0),
-                NoGrasp.DEGENERATE,
-            ),
-            (
-                (np.sqrt(eig_max.max(1)) > config.max_sigma_px)
-                | (background_weight > config.max_background_weight),
-                NoGrasp.DIFFUSE,
-            ),
-            ((peak < max(config.min_peak, 1e-9)) | (total <= eps) | ~np.isfinite(nll), NoGrasp.EMPTY),
-        ]
-    reason = np.zeros(len(sep), dtype=np.int64)
-    for failed, code in checks:  # later assignments win, so the most basic failure is the one reported
-        reason[failed] = int(code)
-    return reason
-
-
-def _strongest(vals: NDArray[np.float32], k: int) -> NDArray[np.int64]:
-    """Indices of each row's ``k`` strongest pixels (finite, non-negative values), strongest first,
-    ties in pixel order (:func:`graspbag.gmmfit.strongest`)."""
-    from graspbag import gmmfit
-
-    out = np.empty((len(vals), k), dtype=np.int64)
-    gmmfit.strongest(np.ascontiguousarray(vals), k, out)
-    return out
+    p = np.empty(14)
+    p[D.FIT_REL], p[D.FLOOR], p[D.MIN_PEAK] = config.fit_rel, config.covariance_floor_px2, config.min_peak
+    p[D.BINARISE_REL], p[D.MASK_MAHALANOBIS] = config.binarise_rel, config.mask_mahalanobis
+    p[D.MAX_SIGMA], p[D.MIN_WEIGHT] = config.max_sigma_px, config.min_component_weight
+    p[D.MIN_SEPARATION], p[D.MAX_OPENING] = config.min_separation_px, config.max_opening_px or math.inf
+    p[D.VALLEY_RATIO], p[D.MAX_BACKGROUND] = config.valley_ratio, config.max_background_weight
+    p[D.HEIGHT_FROM_MASK] = float(config.height_from is HeightFrom.MASK)
+    p[D.SIGMA_ACROSS], p[D.SIGMA_TO_H] = config.template_sigma_across_px, SIGMA_TO_H
+    return p
 
 
 def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResult:
@@ -465,89 +292,43 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     b, m, height, width = arr.shape
     if height < 2 or width < 2:
         raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
+    from graspbag import gmmdecode as D
     from graspbag import gmmfit as G
 
     n = b * m
-    eps = 1e-12
     vals32 = np.fmax(arr.reshape(n, height * width), 0.0)  # NaN and negative values: 0
     if not np.isfinite(vals32.max(initial=0.0)):
         vals32[~np.isfinite(vals32)] = 0.0
+    vals32 = np.ascontiguousarray(vals32)
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
-    idx = _strongest(vals32, k)
-    w_top = np.take_along_axis(vals32, idx, 1).astype(np.float64)  # strongest first
-    peak = w_top[:, 0].copy()
-    fit_level = config.fit_rel * peak
-    fitted = w_top >= fit_level[:, None]
-    w = np.where(fitted, w_top, 0.0)
-    counts = fitted.sum(1)  # the fitted points are each row's first
-    x = (idx % width).astype(np.float64)
-    y = (idx // width).astype(np.float64)
-    total = np.maximum(w.sum(1), eps)
-
-    # Deterministic seeds (the strongest pixel; the second maximises (w/peak)^p d² from it), then a
-    # hard split between them.
-    s1x, s1y = x[:, :1], y[:, :1]
-    far = (w / np.maximum(peak, eps)[:, None]) ** config.seed_power * ((x - s1x) ** 2 + (y - s1y) ** 2)
-    j2 = far.argmax(axis=1)[:, None]
-    s2x, s2y = np.take_along_axis(x, j2, 1), np.take_along_axis(y, j2, 1)
-    near2 = ((x - s2x) ** 2 + (y - s2y) ** 2) < ((x - s1x) ** 2 + (y - s1y) ** 2)
-    fit = _fit_em(x, y, w, counts, near2, total, math.log(height * width), config)
-    # Columns MX0 .. NK1: mx, my, sxx, syy, sxy, nk, two components each.
-    mx, my, sxx, syy, sxy, nk = (fit[:, G.MX0 + 2 * j : G.MX0 + 2 * j + 2] for j in range(6))
-    background_weight, nll = fit[:, G.BACKGROUND], -fit[:, G.LL]
-
-    # Decoding. Component order is made canonical (leftmost first, then topmost) so results do not
-    # depend on which seed a blob happened to get.
-    swap = ((mx[:, 1] < mx[:, 0]) | ((mx[:, 1] == mx[:, 0]) & (my[:, 1] < my[:, 0])))[:, None]
-    mx, my, sxx, syy, sxy, nk = (np.where(swap, t[:, ::-1], t) for t in (mx, my, sxx, syy, sxy, nk))
-    weights = nk / nk.sum(1, keepdims=True)
-    midx, midy = (mx[:, 0] + mx[:, 1]) / 2, (my[:, 0] + my[:, 1]) / 2
-    samples = _bilinear(
-        vals32,
-        width,
-        np.stack(
-            [np.stack([mx[:, 0], my[:, 0]], 1), np.stack([mx[:, 1], my[:, 1]], 1), np.stack([midx, midy], 1)],
-            1,
-        ),
+    x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
+    near2 = np.empty((n, k), dtype=np.bool_)
+    counts = np.empty(n, dtype=np.int64)
+    stats = np.empty((n, 3))
+    G.select_points(vals32, width, k, config.fit_rel, config.seed_power, x, y, w, w_top, near2, counts, stats)
+    fit = np.empty((n, G.COLUMNS))
+    G.fit_maps(
+        x,
+        y,
+        w,
+        counts,
+        near2,
+        np.ascontiguousarray(stats[:, G.TOTAL]),
+        math.log(height * width),
+        config.covariance_floor_px2,
+        config.tolerance,
+        config.max_iterations,
+        config.background,
+        fit,
     )
-    # Only pixels at or above fit_level were fitted: a Gaussian seen above the level at Mahalanobis
-    # radius r0 has its covariance shrunk by c = (1 - e^-q (1 + q)) / (1 - e^-q), q = r0² / 2. Undo it.
-    # A component whose mean is not above the level is no blob seen above it: no covariance to recover
-    # (NaN, so the fit is reported degenerate).
-    if config.fit_rel > 0:
-        ratio = samples[:, :2] / np.maximum(fit_level, eps)[:, None]
-        q = np.log(np.maximum(ratio, 1 + 1e-6))
-        shrink = np.where(ratio > 1 + 1e-6, -np.expm1(-q) - q * np.exp(-q), math.nan) / -np.expm1(-q)
-        sxx, syy, sxy = sxx / shrink, syy / shrink, sxy / shrink
-    half_trace = (sxx + syy) / 2
-    root = np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
-    eig_max, eig_min = half_trace + root, half_trace - root
-    ox, oy = mx[:, 0] - mx[:, 1], my[:, 0] - my[:, 1]
-    sep = np.sqrt(ox**2 + oy**2)
-    ux, uy = ox / np.maximum(sep, eps), oy / np.maximum(sep, eps)  # opening direction
-
-    h, h_parts = _plate_length(x, y, w, peak, (mx, my, sxx, syy, sxy), (ux, uy), samples, config)
-
-    reason = _reasons(
-        sep=sep,
-        samples=samples,
-        weights=weights,
-        eigenvalues=(eig_min, eig_max),
-        lengths=(h, *h_parts),
-        background=background_weight,
-        peak=peak,
-        total=total,
-        nll=nll,
-        config=config,
+    reason = np.empty(n, dtype=np.int64)
+    grasp, blobs, template = np.empty((n, 5)), np.empty((n, 2, 6)), np.empty(n)
+    D.decode_fits(
+        fit, vals32, width, x, y, w, w_top, stats, _decode_params(config), reason, grasp, blobs, template
     )
-    valid = reason == 0
+    nll, peak = -fit[:, G.LL], stats[:, G.PEAK]
+    valid = reason == NoGrasp.VALID
 
-    theta = np.arctan2(uy, ux)
-    theta = np.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
-    grasp = np.stack([midx, midy, theta, h, sep], axis=1)
-    grasp[~valid] = math.nan
-
-    template = _template_misfit(w_top, x, y, np.square(vals32).sum(1, dtype=np.float64), grasp, config)
     score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
     score = np.where(valid & np.isfinite(score), score, math.inf).reshape(b, m)
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
@@ -558,17 +339,17 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     def out(t: NDArray[np.floating], *shape: int) -> NDArray[np.float32]:
         return np.asarray(t.reshape(b, m, *shape), dtype=np.float32)
 
-    means = np.stack([mx, my], axis=2)  # (N, 2, 2): component, (x, y)
-    covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)
+    sxx, syy, sxy = blobs[..., 2], blobs[..., 3], blobs[..., 4]
+    covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)  # (N, 2, 2, 2)
     return RankingResult(
         nll=out(nll),
         peak=out(peak),
         reason=reason.reshape(b, m),
         grasp_map=out(grasp, 5),
-        means=out(means, 2, 2),
+        means=out(blobs[..., :2], 2, 2),
         covariances=out(covs, 2, 2, 2),
-        weights=out(weights, 2),
-        background=out(background_weight),
+        weights=out(blobs[..., 5], 2),
+        background=out(fit[:, G.BACKGROUND]),
         template=out(template),
         rank=rank,
         order=order,

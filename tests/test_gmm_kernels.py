@@ -1,0 +1,56 @@
+"""The compiled kernels of the ranking against plain numpy: the point selection, exp and log, the codes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from graspbag import gmmdecode, gmmfit
+from graspbag.ranking import NoGrasp
+
+
+def test_no_grasp_codes_are_the_kernels_codes() -> None:
+    for reason in NoGrasp:
+        assert getattr(gmmdecode, reason.name) == reason.value
+
+
+@pytest.mark.parametrize("k", [16, 100, 4096])
+def test_selection_is_the_k_strongest_with_ties_in_pixel_order(k: int) -> None:
+    rng = np.random.default_rng(k)
+    vals = rng.uniform(0, 1, (3, 64 * 64)).astype(np.float32)
+    vals[0, ::7] = 0.5  # many ties
+    vals[1] = np.round(vals[1] * 8) / 8  # ties everywhere, the lowest bin shared
+    vals[2] = 0.0  # an empty map
+    n, fit_rel = len(vals), 0.1
+    x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
+    near2, counts, stats = np.empty((n, k), dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, 3))
+    gmmfit.select_points(vals, 64, k, fit_rel, 4.0, x, y, w, w_top, near2, counts, stats)
+    for i in range(n):
+        order = np.lexsort((np.arange(64 * 64), -vals[i].astype(np.float64)))  # strongest, then first
+        want = set(order[:k].tolist())
+        got = (y[i] * 64 + x[i]).astype(int)
+        assert set(got.tolist()) == want and len(set(got.tolist())) == k
+        assert got[0] == order[0]  # the strongest first
+        peak = float(vals[i].max())
+        fitted = w_top[i] >= fit_rel * peak
+        assert fitted[: counts[i]].all() and not fitted[counts[i] :].any()
+        assert (np.diff(got[1 : counts[i]]) > 0).all() and (np.diff(got[counts[i] :]) > 0).all()
+        assert np.array_equal(w[i], np.where(fitted, w_top[i], 0.0))
+        assert stats[i, gmmfit.PEAK] == peak
+        assert stats[i, gmmfit.TOTAL] == pytest.approx(max(w[i].sum(), 1e-12), rel=1e-12)
+        energy = float(np.square(vals[i]).sum(dtype=np.float64))
+        assert stats[i, gmmfit.ENERGY] == pytest.approx(energy, rel=1e-12)
+
+
+def test_exp_and_log_match_libm() -> None:
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.linspace(-708, 709, 100_001), rng.uniform(-40, 15, 10_000)])
+    e = x.copy()
+    gmmfit._exp_inplace(e, np.empty(len(e), dtype=np.int64))
+    assert np.max(np.abs(e / np.exp(x) - 1)) < 1e-15
+    v = np.concatenate([np.exp(rng.uniform(-700, 700, 10_000)), [1.0, 2.0, math.sqrt(2), 0.5, 1e-300]])
+    lg = v.copy()
+    gmmfit._log_inplace(lg, np.empty(len(lg), dtype=np.int64))
+    assert np.max(np.abs(lg - np.log(v))) < 1e-15 * np.max(np.abs(np.log(v))) + 1e-15
