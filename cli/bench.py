@@ -134,7 +134,7 @@ def model(
     help="Output-stage thread counts to time, comma-separated.",
 )
 @click.option("--heatmaps", type=click.Choice(["all", "top", "none"]), default="all", show_default=True)
-@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd", show_default=True)
+@click.option("--compression", type=click.Choice(["lz4", "zstd", "none"]), default="lz4", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def pipeline(
     models: Path | None,

@@ -241,10 +241,11 @@ class _Signals:
 )
 @click.option(
     "--compression",
-    type=click.Choice(["zstd", "lz4", "none"]),
-    default="zstd",
+    type=click.Choice(["lz4", "zstd", "none"]),
+    default="lz4",
     show_default=True,
-    help="MCAP chunk compression (images are compressed already: lz4 costs less CPU, zstd less disk).",
+    help="MCAP chunk compression. The output is mostly JPEG bytes, which neither compresses: lz4 spends a "
+    "third of zstd's CPU time for about 2 % more bytes.",
 )
 @click.option(
     "--io-threads",

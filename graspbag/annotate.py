@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 
 import numpy as np
@@ -19,22 +20,28 @@ RED: RGBA = (0.95, 0.2, 0.15, 1.0)
 YELLOW: RGBA = (1.0, 0.85, 0.0, 1.0)
 CYAN: RGBA = (0.0, 0.8, 1.0, 1.0)
 WHITE: RGBA = (1.0, 1.0, 1.0, 1.0)
+# The enum values as plain ints: the generated enum wrapper's attribute lookup runs Python code per call.
+_LINE_LOOP = PointsAnnotation.Type.Value("LINE_LOOP")
+_POINTS = PointsAnnotation.Type.Value("POINTS")
 
 
 def timestamp(ns: int) -> Timestamp:
     return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
 
+@functools.cache
 def color(rgba: RGBA) -> Color:
+    """A colour message (cached: a message passed to another message's constructor is copied, so a
+    shared one is never changed)."""
     return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
 
 
 def line_loop(corners: ArrayLike, rgba: RGBA, stamp_ns: int, thickness: float = 2.0) -> PointsAnnotation:
     """A closed polygon in image pixels (Foxglove's image coordinates put pixel centres at +0.5)."""
-    pts = np.asarray(corners, dtype=np.float64).tolist()
+    pts = corners if isinstance(corners, list) else np.asarray(corners, dtype=np.float64).tolist()
     return PointsAnnotation(
         timestamp=timestamp(stamp_ns),
-        type=PointsAnnotation.Type.LINE_LOOP,
+        type=_LINE_LOOP,
         points=[_point(x, y) for x, y in pts],
         outline_color=color(rgba),
         thickness=thickness,
@@ -46,7 +53,7 @@ def points(
 ) -> PointsAnnotation:
     return PointsAnnotation(
         timestamp=timestamp(stamp_ns),
-        type=PointsAnnotation.Type.POINTS,
+        type=_POINTS,
         points=[_point(x, y) for x, y in xy],
         outline_color=color(rgba),
         fill_color=color(rgba),

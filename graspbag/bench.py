@@ -337,7 +337,7 @@ def bench_pipeline(
     engine: str = "fused",
     io_threads: tuple[int, ...] = (1, 2),
     heatmaps: str = "all",
-    compression: str = "zstd",
+    compression: str = "lz4",
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
     with each number of output-stage threads, and the CPU time per frame of everything but the forward

@@ -373,7 +373,7 @@ def hypothesis_record(h: Hypothesis, correct: bool | None = None) -> dict[str, A
             "theta_rad": g.theta_rad,
             "h_px": g.h_px,
             "w_px": g.w_px,
-            "corners": corner_records(g.corners()),
+            "corners": corner_records(g.corner_list()),
         }
     if correct is not None:
         rec["correct"] = correct

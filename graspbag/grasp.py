@@ -121,27 +121,33 @@ class Grasp:
 
     def corners(self) -> FloatArray:
         """Four vertices ``p0..p3`` (shape ``(4, 2)``) such that ``from_corners`` gives this grasp back."""
+        return np.array(self.corner_list())
+
+    def corner_list(self) -> list[tuple[float, float]]:
+        """:meth:`corners` as four ``(x, y)`` tuples of Python floats (for the message builders)."""
         cos, sin = math.cos(self.theta_rad), math.sin(self.theta_rad)
         dx, dy = cos * (self.w_px / 2), sin * (self.w_px / 2)
         nx, ny = -sin * (self.h_px / 2), cos * (self.h_px / 2)
         x, y = self.x_px, self.y_px
-        return np.array(
-            [
-                [x - dx - nx, y - dy - ny],
-                [x + dx - nx, y + dy - ny],
-                [x + dx + nx, y + dy + ny],
-                [x - dx + nx, y - dy + ny],
-            ]
-        )
+        return [
+            (x - dx - nx, y - dy - ny),
+            (x + dx - nx, y + dy - ny),
+            (x + dx + nx, y + dy + ny),
+            (x - dx + nx, y - dy + ny),
+        ]
 
 
 def corner_records(corners: ArrayLike, decimals: int | None = 3) -> list[dict[str, float]]:
     """Polygon corners as JSON objects ``{"x", "y"}`` (arrays of arrays are not in the JSON Schema
     subset Foxglove's viewer reads), rounded to ``decimals`` (None: exact)."""
-    pts = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
-    if decimals is not None:
-        pts = np.round(pts, decimals)
-    return [{"x": x, "y": y} for x, y in pts.tolist()]
+    pts = (
+        corners
+        if isinstance(corners, list)
+        else np.asarray(corners, dtype=np.float64).reshape(-1, 2).tolist()
+    )
+    if decimals is None:
+        return [{"x": float(x), "y": float(y)} for x, y in pts]
+    return [{"x": round(float(x), decimals), "y": round(float(y), decimals)} for x, y in pts]
 
 
 def corners_from_records(records: list[dict[str, float]]) -> NDArray[np.float64]:

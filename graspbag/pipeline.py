@@ -113,7 +113,7 @@ class RunConfig:
     #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
     max_opening_px: float | None = None
     heatmaps: str = "all"  #: all (the valid hypotheses' maps), top (the top one's), none (no heatmap topic)
-    compression: str = "zstd"  #: MCAP chunk compression: zstd, lz4 or none
+    compression: str = "lz4"  #: MCAP chunk compression: lz4, zstd or none (see cli/run.py --compression)
     io_threads: int | None = None  #: threads building the output messages; None: the cores the network leaves
 
     def __post_init__(self) -> None:

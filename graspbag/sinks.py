@@ -169,12 +169,12 @@ class AnnotationsSink:
                 continue
             top = k == 0
             colour = CYAN if top else YELLOW
-            corners = h.grasp.corners()
+            corners = h.grasp.corner_list()
             loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0))
             pts.append(points(h.grasp.plate_centres().tolist(), colour, f.stamp_ns, 6.0 if top else 3.0))
-            x, y = corners.min(axis=0)
+            x, y = min(c[0] for c in corners), min(c[1] for c in corners)
             label = f"#{h.rank} h{h.index} misfit {h.template:.2f}"
-            texts.append(text(float(x), float(y) - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
+            texts.append(text(x, y - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
         n_valid = sum(h.valid for h in r.hypotheses)
         status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
         if not n_valid and r.hypotheses:
