@@ -41,6 +41,8 @@ class Frame:
     topic: str
     log_time_ns: int
     encoding: str
+    #: what the JPEG decoder recovered from (data damaged but decodable: the frame is processed anyway)
+    warning: str | None = None
 
     @property
     def width_px(self) -> int:
@@ -283,8 +285,35 @@ def _png_size(data: bytes) -> tuple[int, int]:
 
 
 def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
-    """JPEG or PNG → RGB; the declared size is checked against the limits before decoding, and a
-    decoded size that differs from the declared one is corrupt data."""
+    """JPEG or PNG → RGB (see :func:`decode_compressed_checked`)."""
+    return decode_compressed_checked(f)[0]
+
+
+def _decode_jpeg(data: bytes) -> tuple[NDArray[np.uint8] | None, str | None]:
+    """libjpeg-turbo through simplejpeg, straight to RGB (the same pixels as OpenCV's decoder, 15 %
+    faster, and it reports damage): strict first; where the decoder only recovered from an error (a
+    damaged segment), the lenient decode and the reason; what it cannot decode at all (CMYK, for
+    one) goes to OpenCV (None if that fails too)."""
+    import simplejpeg
+
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True), None
+    except ValueError as strict_error:
+        try:
+            return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=False), str(strict_error)
+        except ValueError:
+            decoded = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB)
+            if decoded is None:
+                return None, None
+            if _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10
+                decoded = decoded[:, :, ::-1]
+            return np.ascontiguousarray(decoded, dtype=np.uint8), None
+
+
+def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | None]:
+    """JPEG or PNG → RGB, and what the JPEG decoder recovered from (None: nothing); the declared size is
+    checked against the limits before decoding, and a decoded size that differs from the declared one
+    is corrupt data."""
     head = f.data[:8]
     if head.startswith(b"\xff\xd8\xff"):
         kind, (width, height) = "JPEG", _jpeg_size(f.data)
@@ -297,16 +326,21 @@ def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
     check_size(width, height, f"declared {kind}")
     # Decoded straight to RGB: the same pixels as BGR and a channel flip, without the copy that the
     # flip costs (the decode stage of graspbag bench pipeline shows the difference).
-    rgb = cv2.imdecode(np.frombuffer(f.data, np.uint8), _IMREAD_RGB)
+    warning = None
+    if kind == "JPEG":
+        rgb, warning = _decode_jpeg(f.data)
+    else:
+        png = cv2.imdecode(np.frombuffer(f.data, np.uint8), _IMREAD_RGB)
+        rgb = None if png is None else np.asarray(png, dtype=np.uint8)
     if rgb is None:
         raise FrameError(f"corrupt {kind} data ({len(f.data)} bytes)")
     if rgb.shape[:2] != (height, width):
         raise FrameError(
             f"corrupt {kind}: declares {width}x{height}, decodes to {rgb.shape[1]}x{rgb.shape[0]}"
         )
-    if _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10: no RGB decoding
+    if kind == "PNG" and _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10: no RGB decoding
         rgb = np.ascontiguousarray(rgb[:, :, ::-1])
-    return np.asarray(rgb, dtype=np.uint8)
+    return np.asarray(rgb, dtype=np.uint8), warning
 
 
 def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
@@ -326,6 +360,6 @@ def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
 def to_frame(message: RawMessage, decoded: Any) -> Frame:
     """A decoded image message → a :class:`Frame` (RGB, stamp, frame id)."""
     f = fields_of(message, decoded)
-    rgb = decode_compressed(f) if f.compressed else decode_pixels(f)
+    rgb, warning = decode_compressed_checked(f) if f.compressed else (decode_pixels(f), None)
     stamp = f.stamp_ns if f.stamp_ns > 0 else message.log_time_ns
-    return Frame(rgb, stamp, f.frame_id, message.channel.topic, message.log_time_ns, f.encoding)
+    return Frame(rgb, stamp, f.frame_id, message.channel.topic, message.log_time_ns, f.encoding, warning)

@@ -290,6 +290,8 @@ class _Accounts:
     times: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
     cpu_ms: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CPU_STAGES, 0.0))
     errors: list[str] = field(default_factory=list)
+    decoder_warnings: int = 0  #: frames decoded from damaged data (processed anyway)
+    first_decoder_warning: str = ""
 
     def add(self, r: FrameResult) -> None:
         self.frames_in += 1
@@ -301,6 +303,11 @@ class _Accounts:
         t["frames_in"] += 1
         t["frames_ok" if ok else "frames_failed"] += 1
         t["no_grasp"] += ok and not (r.hypotheses and r.hypotheses[0].valid)
+        if ok and r.frame is not None and r.frame.warning:
+            self.decoder_warnings += 1
+            if not self.first_decoder_warning:
+                ch = r.message.channel
+                self.first_decoder_warning = f"{ch.topic} @ {r.message.log_time_ns} ns: {r.frame.warning}"
         if ok:
             for stage in STAGES:
                 if stage in r.times:
@@ -769,6 +776,11 @@ def _account(summary: RunSummary, acc: _Accounts, wall_s: float) -> None:
     summary.frames_in, summary.frames_ok = acc.frames_in, acc.frames_ok
     summary.frames_failed = acc.frames_in - acc.frames_ok
     summary.per_topic, summary.errors = acc.per_topic, acc.errors
+    if acc.decoder_warnings:
+        summary.warnings.append(
+            f"{acc.decoder_warnings} frame(s) had damaged JPEG data that the decoder recovered from; "
+            f"they were processed, but their images may be partly grey (first: {acc.first_decoder_warning})"
+        )
     if acc.frames_ok:
         summary.cpu_ms_per_frame = {s: round(ms / acc.frames_ok, 3) for s, ms in acc.cpu_ms.items()}
     summary.fps = summary.frames_ok / wall_s if wall_s > 0 else 0.0

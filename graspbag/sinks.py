@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -192,10 +191,10 @@ class HeatmapSink:
     def __init__(self, out: Output, names: OutputNames, mode: str = "all", quality: int = 85) -> None:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-        from graspbag.heatmap import heatmap_blend
+        from graspbag.heatmap import encode_jpeg, heatmap_blend
 
         self.out, self.names, self.type, self.mode, self.quality = out, names, CompressedImage, mode, quality
-        self.blend = heatmap_blend
+        self.blend, self.encode = heatmap_blend, encode_jpeg
         heatmap_blend(np.zeros((2, 2, 3), np.uint8), np.zeros((1, 2, 2), np.float32), [0], Affine.identity())
 
     def build(self, r: FrameResult) -> Built:
@@ -209,12 +208,10 @@ class HeatmapSink:
         chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
         blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
         t1 = time.thread_time()
-        ok, encoded = cv2.imencode(".jpg", blend, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        if not ok or encoded.size == 0:
-            raise ValueError(f"the heatmap of a {f.width_px}x{f.height_px} image does not encode as JPEG")
+        encoded = self.encode(blend, self.quality)
         r.cpu_ms["heatmap_render"] = (t1 - t0) * 1e3
         r.cpu_ms["heatmap_encode"] = (time.thread_time() - t1) * 1e3
-        msg = compressed_image(bytes(encoded.tobytes()), "jpeg", f.stamp_ns, f.frame_id)
+        msg = compressed_image(encoded, "jpeg", f.stamp_ns, f.frame_id)
         channel = self.out.protobuf_channel(self.names.topic(f.topic, "heatmap"), self.type)
         return [(channel, r.message.log_time_ns, msg.SerializeToString())]
 

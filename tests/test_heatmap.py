@@ -28,7 +28,7 @@ def reference_blend(rgb: np.ndarray, maps: np.ndarray, chosen: list[int], to_map
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0.75,
     )
-    return np.asarray(np.clip(tint_px + keep_px[..., None] * rgb[..., ::-1], 0, 255))
+    return np.asarray(np.clip(tint_px + keep_px[..., None] * rgb, 0, 255))
 
 
 def _case(seed: int, shift: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, Affine]:
@@ -81,3 +81,16 @@ def test_nan_and_empty_maps_give_the_dimmed_image() -> None:
     inside = out[10, 10]
     assert (abs(inside - (tint_of_zero + 75)) <= 1).all()
     assert (abs(out[-1, -1] - 75) <= 1).all()
+
+
+def test_the_encoded_heatmap_keeps_its_colours() -> None:
+    from graspbag.heatmap import encode_jpeg
+
+    rgb = np.zeros((32, 48, 3), dtype=np.uint8)
+    rgb[..., 0] = 220  # red
+    rgb[:, 24:, 2] = 200  # and the right half also blue
+    back = np.asarray(
+        cv2.imdecode(np.frombuffer(encode_jpeg(rgb), np.uint8), cv2.IMREAD_COLOR_RGB), dtype=int
+    )
+    away_from_the_edge = np.r_[0:16, 32:48]  # chroma is subsampled: the edge itself rings
+    assert np.abs(back - rgb)[:, away_from_the_edge].max() <= 8

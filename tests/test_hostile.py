@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
@@ -607,3 +608,24 @@ def test_a_signal_during_start_up_claims_no_output(tmp_path: Path, tiny_model: P
     assert "no output was written" in output and "valid and marked incomplete" not in output
     assert "Traceback" not in output
     assert not (tmp_path / "out.mcap").exists() and not list(tmp_path.glob("*.part"))
+
+
+def test_a_jpeg_damaged_mid_stream_is_processed_and_reported(tmp_path: Path, tiny_model: Path) -> None:
+    """A damaged entropy-coded segment decodes (libjpeg recovers, the rest of the image grey): the frame
+    is processed, and the summary says which frame had damaged data; an intact run has no warning."""
+    rgb = cv2.resize(hostile.picture(3), (320, 240), interpolation=cv2.INTER_NEAREST)
+    good = hostile.jpeg_bytes(rgb)
+    bad = bytearray(good)
+    bad[len(bad) // 2 : len(bad) // 2 + 16] = bytes(16)
+    t0 = 1_700_000_000 * 10**9
+    frames = [good, bytes(bad), good]
+    messages = [("/cam", t0 + i, hostile.compressed_image(d, t0 + i)) for i, d in enumerate(frames)]
+    inp = hostile.write_mcap(tmp_path / "in.mcap", {"/cam": "foxglove.CompressedImage"}, messages)
+    result, s = graspbag_run(inp, tmp_path / "out.mcap", tiny_model)
+    assert result.exit_code == 0, result.output
+    assert (s["frames_ok"], s["frames_failed"]) == (3, 0)
+    (warning,) = [w for w in s["warnings"] if "damaged JPEG data" in w]
+    assert warning.startswith("1 frame(s)") and f"/cam @ {t0 + 1} ns" in warning
+    clean = hostile.write_mcap(tmp_path / "clean.mcap", {"/cam": "foxglove.CompressedImage"}, messages[:1])
+    _, s = graspbag_run(clean, tmp_path / "clean-out.mcap", tiny_model)
+    assert not any("JPEG" in w for w in s["warnings"])
