@@ -30,37 +30,46 @@ def turbo() -> NDArray[np.uint8]:
     return np.ascontiguousarray(table[:, 0, ::-1])
 
 
+@functools.cache
+def palette() -> NDArray[np.uint8]:
+    """(256, 4): per map level ``l`` (a map value of ``l / 255`` of the peak), ``alpha * colour`` (RGB)
+    and ``1 - alpha`` in 1/255, with ``alpha = 0.25 + 0.6 * l / 255``."""
+    alpha = 0.25 + 0.6 * np.arange(256) / 255
+    tint = turbo() * alpha[:, None] + 0.5
+    keep = (1 - alpha) * 255 + 0.5
+    return np.ascontiguousarray(np.concatenate([tint, keep[:, None]], axis=1).astype(np.uint8))
+
+
 @njit(cache=True, nogil=True)
 def _tint_keep(
     maps: NDArray[np.float32],
     chosen: NDArray[np.int64],
-    lut: NDArray[np.uint8],
+    colours: NDArray[np.uint8],
     tint: NDArray[np.uint8],
     keep: NDArray[np.uint8],
 ) -> None:
     """``tint`` (h, w, 3) ``alpha * colour`` (RGB) and ``keep`` (h, w) ``1 - alpha`` (in 1/255) of the
-    pixelwise maximum of the ``chosen`` maps, normalised to its peak; negative and NaN values count as 0."""
+    pixelwise maximum of the ``chosen`` maps, normalised to its peak, from the :func:`palette`
+    ``colours``; negative and NaN values count as 0."""
     h, w = maps.shape[1], maps.shape[2]
-    m = np.zeros((h, w), dtype=np.float32)
+    flat = maps.reshape(maps.shape[0], h * w)
+    tint_flat, keep_flat = tint.reshape(h * w * 3), keep.reshape(h * w)
+    m = np.zeros(h * w, dtype=np.float32)
     for i in chosen:
-        for y in range(h):
-            for x in range(w):
-                v = maps[i, y, x]
-                if v > m[y, x]:
-                    m[y, x] = v
+        row = flat[i]
+        for j in range(h * w):
+            v = row[j]
+            m[j] = v if v > m[j] else m[j]  # (NaN is never greater)
     peak = np.float32(0.0)
-    for y in range(h):
-        for x in range(w):
-            peak = max(peak, m[y, x])
-    scale = np.float32(1.0) / peak if 1e-6 < peak < np.inf else np.float32(0.0)
-    for y in range(h):
-        for x in range(w):
-            u = m[y, x] * scale
-            alpha = np.float32(0.25) + np.float32(0.6) * u
-            colour = lut[int(u * np.float32(255.0))]
-            for c in range(3):
-                tint[y, x, c] = np.uint8(colour[c] * alpha + np.float32(0.5))
-            keep[y, x] = np.uint8((np.float32(1.0) - alpha) * np.float32(255.0) + np.float32(0.5))
+    for j in range(h * w):
+        peak = max(peak, m[j])
+    scale = np.float32(255.0) / peak if 1e-6 < peak < np.inf else np.float32(0.0)
+    for j in range(h * w):
+        level = int(m[j] * scale)
+        tint_flat[3 * j] = colours[level, 0]
+        tint_flat[3 * j + 1] = colours[level, 1]
+        tint_flat[3 * j + 2] = colours[level, 2]
+        keep_flat[j] = colours[level, 3]
 
 
 # Each run of bytes is a slice of its own and a loop from 0: the compiler vectorises such loops.
@@ -118,7 +127,7 @@ def heatmap_blend(
     tint = np.empty((side_y, side_x, 3), dtype=np.uint8)
     keep = np.empty((side_y, side_x), dtype=np.uint8)
     chosen_ = np.asarray(chosen, dtype=np.int64)
-    _tint_keep(np.ascontiguousarray(maps, dtype=np.float32), chosen_, turbo(), tint, keep)
+    _tint_keep(np.ascontiguousarray(maps, dtype=np.float32), chosen_, palette(), tint, keep)
     height, width = rgb.shape[:2]
     back = to_map.inverse()
     corners = back.apply(np.array([[-1, -1], [side_x, -1], [side_x, side_y], [-1, side_y]], dtype=np.float64))

@@ -405,9 +405,10 @@ class _Writer(threading.Thread):
         """Rank some frames of a batch (any thread); returns the thread CPU time it took, in ms."""
         c0 = time.thread_time()
         ranked = self.predictor.rank(maps)
-        for b, r in enumerate(results):
-            assert r.to_map is not None
-            r.hypotheses = ranked.hypotheses(b, r.to_map.inverse())
+        to_image = [r.to_map.inverse() for r in results if r.to_map is not None]
+        assert len(to_image) == len(results)
+        for b, (r, hypotheses) in enumerate(zip(results, ranked.all_hypotheses(to_image), strict=True)):
+            r.hypotheses = hypotheses
             r.maps = maps[b]
         return (time.thread_time() - c0) * 1e3
 

@@ -24,7 +24,7 @@ pixel then starts in its nearest seed's component.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from enum import IntEnum, StrEnum
 from typing import Any
 
@@ -207,25 +207,39 @@ class RankingResult:
 
     def hypotheses(self, frame: int, map_to_image: Affine | None = None) -> list[Hypothesis]:
         """The hypotheses of one frame, best first; grasps in image pixels when a transform is given."""
-        t = map_to_image or Affine.identity()
         f = slice(frame, frame + 1)
-        g = _grasps_through(self.grasp_map[f], self.means[f], self.valid[f], [t])[0]
+        arrays: dict[str, Any] = {k: v[f] for k, v in _fields(self).items() if isinstance(v, np.ndarray)}
+        part = replace(self, **arrays)
+        return part.all_hypotheses([map_to_image or Affine.identity()])[0]
+
+    def all_hypotheses(self, map_to_image: list[Affine]) -> list[list[Hypothesis]]:
+        """The hypotheses of every frame, best first, grasps through each frame's transform to image
+        pixels (one array pass for the batch; Python values, not numpy scalars, in the objects)."""
+        g = _grasps_through(self.grasp_map, self.means, self.valid, map_to_image).tolist()
+        reasons = [list(map(NoGrasp, row)) for row in self.reason.tolist()]
+        rank, nll, peak = self.rank.tolist(), self.nll.tolist(), self.peak.tolist()
+        template = self.template.tolist()
         out = []
-        for i in self.order[frame]:
-            reason = NoGrasp(int(self.reason[frame, i]))
-            grasp = None if reason is not NoGrasp.VALID else Grasp(*(float(v) for v in g[i]))
+        for b, order in enumerate(self.order.tolist()):
             out.append(
-                Hypothesis(
-                    int(i),
-                    int(self.rank[frame, i]),
-                    float(self.nll[frame, i]),
-                    float(self.peak[frame, i]),
-                    float(self.template[frame, i]),
-                    reason,
-                    grasp,
-                )
+                [
+                    Hypothesis(
+                        i,
+                        rank[b][i],
+                        nll[b][i],
+                        peak[b][i],
+                        template[b][i],
+                        reasons[b][i],
+                        Grasp(*g[b][i]) if reasons[b][i] is NoGrasp.VALID else None,
+                    )
+                    for i in order
+                ]
             )
         return out
+
+
+def _fields(result: RankingResult) -> dict[str, Any]:
+    return {f.name: getattr(result, f.name) for f in fields(result)}
 
 
 def _grasps_through(
