@@ -182,7 +182,11 @@ def pipeline(
         )
     for stage, v in r["latency_ms"].items():
         click.echo(f"    {stage:<11} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms")
-    click.echo(f"  CPU time outside the network: {r['overhead_cpu_ms_per_frame']:.2f} ms per frame")
+    click.echo(
+        f"  CPU time outside the network: {r['overhead_cpu_ms_per_frame']:.2f} ms per frame "
+        f"(the machine now: {r['yardstick_jpeg_decode_ms']:.2f} ms to decode one frame alone; "
+        f"OMP_WAIT_POLICY {r['omp_wait_policy']}, {r['compression']} chunks)"
+    )
     for stage, ms in r["overhead_cpu_ms_by_stage"].items():
         click.echo(f"    {stage:<24} {ms:7.3f} ms")
     if as_json:

@@ -387,10 +387,12 @@ def bench_pipeline(
         forward_fps: list[float] = []
         ratios: dict[int, list[float]] = {n: [] for n in io_threads}
         by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
+        yardstick: list[float] = []
         for _ in range(repeats):
             forward_fps.append(
                 batch_size / (median_ms(forward, repeats=max(3, frames // batch_size // 2), warmup=0) / 1e3)
             )
+            yardstick.append(_jpeg_decode_ms(rec))
             for n in io_threads:  # in turns, so a slow spell of the machine falls on each
                 summary = run(
                     RunConfig(
@@ -442,6 +444,8 @@ def bench_pipeline(
         "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in ratios.items()},
         "forward_fps_by_round": [round(f, 2) for f in forward_fps],
         "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
+        # the machine's speed at the time: one thread decoding the recording's JPEGs, alone
+        "yardstick_jpeg_decode_ms": round(float(np.median(yardstick)), 3),
         "overhead_cpu_ms_by_stage": cpu,
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
         "graspbag bench paper-model makes a trained one)"
@@ -451,6 +455,21 @@ def bench_pipeline(
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
+
+
+def _jpeg_decode_ms(rec: Path) -> float:
+    """Thread CPU ms to decode one of the recording's frames, alone: a yardstick of the machine's speed
+    to read the stage times against (a shared machine's speed drifts by more than they differ)."""
+    from graspbag.images import ImageFields, decode_compressed
+    from graspbag.recordings import open_recording
+
+    with open_recording(rec) as r:
+        fields = [r.deserialise(m) for m in r.messages()]
+    images = [ImageFields(0, "", True, bytes(f.data), encoding="jpeg") for f in fields]
+    c0 = time.thread_time()
+    for f in images:
+        decode_compressed(f)
+    return (time.thread_time() - c0) * 1e3 / max(1, len(images))
 
 
 def top1_agreement(a: list[Any], b: list[Any]) -> float:
