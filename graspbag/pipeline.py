@@ -405,11 +405,12 @@ class _Writer(threading.Thread):
         """Rank some frames of a batch (any thread); returns the thread CPU time it took, in ms."""
         c0 = time.thread_time()
         ranked = self.predictor.rank(maps)
-        to_image = [r.to_map.inverse() for r in results if r.to_map is not None]
-        assert len(to_image) == len(results)
+        to_image = []
+        for r in results:
+            assert r.to_map is not None  # every frame of a batch was cropped
+            to_image.append(r.to_map.inverse())
         for b, (r, hypotheses) in enumerate(zip(results, ranked.all_hypotheses(to_image), strict=True)):
-            r.hypotheses = hypotheses
-            r.maps = maps[b]
+            r.hypotheses, r.maps = hypotheses, maps[b]
         return (time.thread_time() - c0) * 1e3
 
     def _fail(self, r: FrameResult, why: str) -> None:
