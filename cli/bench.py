@@ -7,7 +7,13 @@ from pathlib import Path
 
 import click
 
-from .options import batch_size_by_device_option, engine_option, model_option, sleeping_openmp_threads
+from .options import (
+    batch_size_by_device_option,
+    engine_option,
+    keep_freed_memory,
+    model_option,
+    sleeping_openmp_threads,
+)
 
 
 @click.group()
@@ -152,6 +158,7 @@ def pipeline(
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
     sleeping_openmp_threads()  # as graspbag run has them: both measurements run under the same policy
+    keep_freed_memory()
     from graspbag.bench import bench_pipeline
 
     r = bench_pipeline(
@@ -265,6 +272,7 @@ def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json:
     """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
     8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""
     sleeping_openmp_threads()
+    keep_freed_memory()
     from graspbag.bench import bench_fleet
 
     if ray:

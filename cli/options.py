@@ -23,6 +23,24 @@ def sleeping_openmp_threads() -> None:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def keep_freed_memory() -> bool:
+    """Freed heap memory stays in the process (glibc ``mallopt``; elsewhere nothing): a run allocates
+    the same few large buffers for every frame (the decoded image, the heatmap and its warps, about 4 MB),
+    and by default glibc hands them back to the system and takes them again, page by page, every frame.
+    Blocks under 32 MiB come from the heap and up to 256 MiB of freed heap is kept. ``graspbag bench
+    pipeline``: about 10 % less CPU outside the network (decoding most). True when it took effect."""
+    import ctypes
+    import ctypes.util
+
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(m_mmap_threshold, 32 << 20)) and bool(mallopt(m_trim_threshold, 256 << 20))
+
+
 def device_option(f: FC) -> FC:
     return click.option(
         "--device",

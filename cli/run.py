@@ -17,6 +17,7 @@ from .options import (
     device_option,
     engine_option,
     force_option,
+    keep_freed_memory,
     model_option,
     precision_option,
     sleeping_openmp_threads,
@@ -271,6 +272,7 @@ class _Signals:
 def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
     sleeping_openmp_threads()
+    keep_freed_memory()
     from graspbag.cancel import Cancel
 
     inputs, output = opts["inputs"], opts["output"]

@@ -40,3 +40,12 @@ def test_pipeline_commands_make_openmp_threads_sleep_unless_told_otherwise() -> 
     late = "import torch\n" + code
     out = subprocess.run([sys.executable, "-c", late], check=True, capture_output=True, text=True, env=env)
     assert out.stdout.strip() == "None"
+
+
+def test_freed_memory_is_kept_on_glibc() -> None:
+    import platform
+
+    from graspbag.cli.options import keep_freed_memory
+
+    applied = keep_freed_memory()
+    assert applied == (platform.system() == "Linux" and platform.libc_ver()[0] == "glibc")
