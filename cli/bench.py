@@ -181,7 +181,7 @@ def pipeline(
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
     click.echo(
         f"  graspbag run        {r['pipeline_fps']:8.1f} frames/s  ({100 * r['ratio']:.0f}% of forward-only, "
-        "the median of each round's ratio to the forward pass timed just before it)"
+        "the median over runs of each run's ratio to the forward pass timed just before and after it)"
     )
     for n, fps in r["io_threads_fps"].items():
         click.echo(

@@ -380,18 +380,22 @@ def bench_pipeline(
             if dev.type == "cuda":
                 torch.cuda.synchronize()
 
-        # The forward pass is timed again before every round of runs, and each run is divided by the
-        # round's own forward-only rate: a shared machine's speed drifts by more than the ratios differ.
+        # The forward pass is timed again between runs, and each run is divided by the mean of the
+        # forward-only rates timed just before and just after it: a shared machine's speed drifts by
+        # more than the ratios differ.
         for _ in range(2):  # warm-up: weight layouts, allocator
             forward()
-        forward_fps: list[float] = []
+
+        def forward_rate() -> float:
+            return batch_size / (
+                median_ms(forward, repeats=max(3, frames // batch_size // 2), warmup=0) / 1e3
+            )
+
+        forward_fps: list[float] = [forward_rate()]
         ratios: dict[int, list[float]] = {n: [] for n in io_threads}
         by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
         yardstick: list[float] = []
         for _ in range(repeats):
-            forward_fps.append(
-                batch_size / (median_ms(forward, repeats=max(3, frames // batch_size // 2), warmup=0) / 1e3)
-            )
             yardstick.append(_jpeg_decode_ms(rec))
             for n in io_threads:  # in turns, so a slow spell of the machine falls on each
                 summary = run(
@@ -410,7 +414,8 @@ def bench_pipeline(
                     )
                 )
                 by_threads[n].append(summary)
-                ratios[n].append(summary.fps / forward_fps[-1])
+                forward_fps.append(forward_rate())
+                ratios[n].append(summary.fps / ((forward_fps[-2] + forward_fps[-1]) / 2))
         model_fps = float(np.median(forward_fps))
         runs = by_threads[io_threads[0]]
         best = max(runs, key=lambda r: r.fps)
@@ -442,7 +447,7 @@ def bench_pipeline(
         "runs_fps": [round(r.fps, 2) for r in runs],
         "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in by_threads.items()},
         "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in ratios.items()},
-        "forward_fps_by_round": [round(f, 2) for f in forward_fps],
+        "forward_fps_between_runs": [round(f, 2) for f in forward_fps],
         "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
         # the machine's speed at the time: one thread decoding the recording's JPEGs, alone
         "yardstick_jpeg_decode_ms": round(float(np.median(yardstick)), 3),

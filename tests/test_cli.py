@@ -83,7 +83,7 @@ def test_bench_pipeline_ranks_the_cached_paper_model(tmp_path: Path, monkeypatch
     assert r["maps_from"] == "trained model paper-synth-m10.pt" and r["model"] == str(
         tmp_path / "paper-synth-m10.pt"
     )
-    assert len(r["forward_fps_by_round"]) == 1
+    assert len(r["forward_fps_between_runs"]) == 2  # before the one run and after it
 
 
 def test_bench_paper_model_trains_and_caches(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
