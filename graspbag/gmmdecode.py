@@ -2,8 +2,9 @@
 there is none, and the template misfit, one map at a time over its own points.
 
 The arithmetic follows the array formulation that came before it, value for value (NaN where a value
-cannot be had, so that the checks behave as they did); only the order of the sums over a map's points
-differs. The rules themselves are documented in :mod:`graspbag.ranking`.
+cannot be had, so that the checks behave as they did; divisions as IEEE and numpy do them, never an
+exception); only the order of the sums over a map's points differs. The rules themselves are
+documented in :mod:`graspbag.ranking`.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ _EPS = 1e-12
 VALID, EMPTY, DIFFUSE, ONE_BLOB, DEGENERATE, TOO_CLOSE, TOO_WIDE = range(7)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _bilinear(vals: NDArray[np.float32], width: int, px: float, py: float) -> float:
     """The map at a point in pixel coordinates, clamped to the map."""
     height = len(vals) // width
@@ -54,7 +55,7 @@ def _bilinear(vals: NDArray[np.float32], width: int, px: float, py: float) -> fl
     return float(top * (1 - fy) + bottom * fy)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _mask_length(
     x: NDArray[np.float64],
     y: NDArray[np.float64],
@@ -89,7 +90,7 @@ def _mask_length(
     return float(4 * np.sqrt(np.maximum(m2 - m1**2, 0.0) + 1 / 12))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _template_misfit(
     x: NDArray[np.float64],
     y: NDArray[np.float64],
@@ -116,7 +117,7 @@ def _template_misfit(
     return max(1 - dot**2 / max(energy * t_energy, 1e-12), 0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def decode_fits(
     fit: NDArray[np.float64],
     vals: NDArray[np.float32],

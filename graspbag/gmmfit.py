@@ -25,7 +25,9 @@ LL, BACKGROUND, CONVERGED, ITERATIONS = range(12, 16)
 COLUMNS = 16
 
 # Reassociation and contraction let the compiler vectorise the sums, and libm's exp/log may be the fast
-# variants; no assumption that values are finite (the fit starts from -inf).
+# variants; no assumption that values are finite (the fit starts from -inf). Every kernel divides as
+# IEEE does (error_model="numpy": inf or NaN, no ZeroDivisionError): the check numba otherwise puts
+# before each division is a branch that keeps a loop from vectorising. The fits guard their divisors.
 _FAST = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
 
@@ -34,13 +36,13 @@ _FAST = {"reassoc", "contract", "arcp", "nsz", "afn"}
 # Both are accurate to a few units in the last place over the ranges a fit gives them.
 _LOG2E = 1.4426950408889634
 _LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
-_SQRT2 = 1.4142135623730951
-_MANTISSA, _ONE_BITS = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000
+_MANTISSA, _ONE_BITS, _HALF_BITS = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000, 0x3FE0000000000000
+_SQRT2_MANTISSA = 0x6A09E667F3BCD  #: the mantissa bits of sqrt(2)
 #: the accuracy-preserving subset of fast-math for the elementary functions: fused multiply-adds only
 _EXACT = {"contract", "nsz"}
 
 
-@njit(cache=True, nogil=True, fastmath=_EXACT)
+@njit(cache=True, nogil=True, fastmath=_EXACT, error_model="numpy")
 def _exp_inplace(v: NDArray[np.float64], scale_bits: NDArray[np.int64]) -> None:
     """``v = exp(v)`` for ``v`` in ``[-708, 709]`` (clamped there): ``2**n * e**r``, ``|r| <= ln 2 / 2``,
     ``e**r`` by its Taylor series to the 13th power (error below 1e-16 relative)."""
@@ -69,20 +71,21 @@ def _exp_inplace(v: NDArray[np.float64], scale_bits: NDArray[np.int64]) -> None:
         v[j] *= scale[j]
 
 
-@njit(cache=True, nogil=True, fastmath=_EXACT)
-def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64]) -> None:
+@njit(cache=True, nogil=True, fastmath=_EXACT, error_model="numpy")
+def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64], exponents: NDArray[np.float64]) -> None:
     """``v = log(v)`` for positive normal ``v``: ``e ln 2 + log m``, ``m`` in ``[sqrt(2)/2, sqrt(2)]``,
-    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, by its series to ``s**23`` (error below 1e-16)."""
+    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, by its series to ``s**23`` (error below 1e-16).
+    The first loop splits ``v`` in the integer domain (the exponent through int32, which converts to
+    float in vector registers), the second is float arithmetic only; both vectorise."""
     mant = bits.view(np.float64)
     raw = v.view(np.int64)
     for j in range(len(v)):
-        bits[j] = (raw[j] & _MANTISSA) | _ONE_BITS  # the mantissa as a float in [1, 2)
+        m_bits = raw[j] & _MANTISSA
+        big = m_bits > _SQRT2_MANTISSA  # m > sqrt(2): halve it, one more in the exponent
+        bits[j] = m_bits | (_HALF_BITS if big else _ONE_BITS)
+        exponents[j] = np.float64(np.int32((raw[j] >> 52) - 1023 + big))
     for j in range(len(v)):
-        e = np.float64((raw[j] >> 52) - 1023)
-        m = mant[j]
-        if m > _SQRT2:
-            m *= 0.5
-            e += 1.0
+        e, m = exponents[j], mant[j]
         s = (m - 1.0) / (m + 1.0)
         s2 = s * s
         p = 1 / 23
@@ -100,7 +103,23 @@ def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64]) -> None:
         v[j] = e * _LN2_HI + (2.0 * s * p + e * _LN2_LO)
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(cache=True, nogil=True, error_model="numpy")
+def _quadratic(
+    a: float, b: float, d: float, mx: float, my: float, log_norm: float
+) -> tuple[float, float, float, float, float, float]:
+    """``log_norm - (a u² + 2 b u v + d v²) / 2``, ``u = dx - mx``, ``v = dy - my``, as coefficients of
+    ``1, dx, dy, dx², dxdy, dy²``."""
+    return (
+        log_norm - 0.5 * (a * mx * mx + 2 * b * mx * my + d * my * my),
+        a * mx + b * my,
+        b * mx + d * my,
+        -0.5 * a,
+        -b,
+        -0.5 * d,
+    )
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def _fit_one(
     x: NDArray[np.float64],
     y: NDArray[np.float64],
@@ -116,14 +135,16 @@ def _fit_one(
 ) -> None:
     """One map's fit from the hard split ``near2`` (points nearer the second seed); writes ``row``.
 
-    An E step is three flat loops over the points, each vectorised: the components' log densities,
-    their exp (:func:`_exp_inplace`), then the responsibilities with the next M step's moments; the
-    log-likelihood's logs (:func:`_log_inplace`) are one more."""
+    An E step is flat loops over the points, each vectorised: the components' log densities, their
+    exp (:func:`_exp_inplace`, both components in one pass), the responsibilities with the next M
+    step's moments, and the log-likelihood's logs (:func:`_log_inplace`)."""
     k = len(w)
     x0, y0 = x[0], y[0]  # the first seed: coordinates relative to it keep the raw moments small
     dxs, dys = x - x0, y - y0
-    e0s, e1s, tops, norms = np.empty(k), np.empty(k), np.zeros(k), np.empty(k)
-    bits = np.empty(k, dtype=np.int64)
+    dxx, dxy, dyy = dxs * dxs, dxs * dys, dys * dys  # the same every iteration
+    es, tops, norms, exponents = np.empty(2 * k), np.zeros(k), np.empty(k), np.empty(k)
+    e0s, e1s = es[:k], es[k:]  # one exp pass over both components
+    bits = np.empty(2 * k, dtype=np.int64)
     start_bg = 0.1 if background else 0.0
     # Raw moments of the two components (count, Σx, Σy, Σx², Σxy, Σy²) and the background's count.
     n0 = sx0 = sy0 = sxx0 = sxy0 = syy0 = 0.0
@@ -169,17 +190,17 @@ def _fit_one(
         log0 = math.log(nk0 / total) - 0.5 * math.log(det0) - _LOG_2PI
         log1 = math.log(nk1 / total) - 0.5 * math.log(det1) - _LOG_2PI
         e_bg = math.exp(math.log(max(nb, _EPS) / total) - log_area) if background else 0.0
-        # E step: the log densities, less their maximum without a background (which bounds the sum
+        # E step: the log densities (each component's quadratic form expanded in the points' fixed
+        # terms dx, dy, dx², dxdy, dy²), less their maximum without a background (which bounds the sum
         # from below with one), their exps, then the responsibilities and the next M step's moments.
+        q0 = _quadratic(a0, b0, d0, mx0, my0, log0)
+        q1 = _quadratic(a1, b1, d1, mx1, my1, log1)
         for j in range(k):
-            u, v = dxs[j] - mx0, dys[j] - my0
-            l0 = log0 - 0.5 * (a0 * u * u + 2 * b0 * u * v + d0 * v * v)
-            u, v = dxs[j] - mx1, dys[j] - my1
-            l1 = log1 - 0.5 * (a1 * u * u + 2 * b1 * u * v + d1 * v * v)
+            l0 = q0[0] + q0[1] * dxs[j] + q0[2] * dys[j] + q0[3] * dxx[j] + q0[4] * dxy[j] + q0[5] * dyy[j]
+            l1 = q1[0] + q1[1] * dxs[j] + q1[2] * dys[j] + q1[3] * dxx[j] + q1[4] * dxy[j] + q1[5] * dyy[j]
             top = 0.0 if background else max(l0, l1)
             e0s[j], e1s[j], tops[j] = l0 - top, l1 - top, top
-        _exp_inplace(e0s, bits)
-        _exp_inplace(e1s, bits)
+        _exp_inplace(es, bits)
         q_sum = 0.0
         n0 = sx0 = sy0 = sxx0 = sxy0 = syy0 = 0.0
         n1 = sx1 = sy1 = sxx1 = sxy1 = syy1 = 0.0
@@ -193,16 +214,16 @@ def _fit_one(
             n0 += r0
             sx0 += r0 * dx
             sy0 += r0 * dy
-            sxx0 += r0 * dx * dx
-            sxy0 += r0 * dx * dy
-            syy0 += r0 * dy * dy
+            sxx0 += r0 * dxx[j]
+            sxy0 += r0 * dxy[j]
+            syy0 += r0 * dyy[j]
             n1 += r1
             sx1 += r1 * dx
             sy1 += r1 * dy
-            sxx1 += r1 * dx * dx
-            sxy1 += r1 * dx * dy
-            syy1 += r1 * dy * dy
-        _log_inplace(norms, bits)
+            sxx1 += r1 * dxx[j]
+            sxy1 += r1 * dxy[j]
+            syy1 += r1 * dyy[j]
+        _log_inplace(norms, bits[:k], exponents)
         ll = 0.0
         for j in range(k):
             ll += w[j] * (tops[j] + norms[j])
@@ -220,7 +241,7 @@ def _fit_one(
     row[CONVERGED], row[ITERATIONS] = 1.0 if converged else 0.0, iterations
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def fit_maps(
     x: NDArray[np.float64],
     y: NDArray[np.float64],
@@ -254,46 +275,64 @@ def fit_maps(
         )
 
 
-@njit(cache=True, nogil=True)
-def _threshold_key(bits: NDArray[np.int32], k: int, hist: NDArray[np.int64]) -> int:
-    """The key of one map's ``k``-th strongest pixel: a pixel is among the ``k`` strongest when its key
-    is at least this. ``bits`` are the map's float32 values viewed as int32; they must be finite and
-    non-negative: such floats order like their bit patterns. A key is the value's bits above the
-    inverted pixel index, so keys are unique and ties go to the first pixel in row-major order.
+@njit(cache=True, nogil=True, error_model="numpy")
+def _strongest_pixels(
+    row: NDArray[np.float32],
+    k: int,
+    hist: NDArray[np.int64],
+    scratch: NDArray[np.int64],
+    chosen: NDArray[np.int64],
+) -> tuple[int, float]:
+    """One map's ``k`` strongest pixels into ``chosen``, in row-major order (ties: the first pixels);
+    returns the strongest (the first of equal maxima) and the map's energy (the sum of its squares).
 
-    One pass counts the pixels per bin of the top 11 bits (an eighth of an octave each), which gives
-    the bin the ``k``-th strongest is in; only that bin's keys are partitioned."""
+    The values must be finite and non-negative: such float32s order like their bit patterns. One pass
+    counts the pixels per bin of the top 11 bits (an eighth of an octave each) and finds the maximum and
+    the energy; that gives the bin the ``k``-th strongest is in, and a second pass collects the pixels
+    from that bin up. Only that bin's are keyed and partitioned: a key is the value's bits above the
+    inverted pixel index, so keys are unique and the chosen set does not depend on the algorithm."""
+    bits = row.view(np.int32)
     hist[:] = 0
+    best, strongest, energy = -1, 0, 0.0
     for j in range(len(bits)):
-        hist[bits[j] >> 20] += 1
+        b = bits[j]
+        hist[b >> 20] += 1
+        if b > best:
+            best, strongest = b, j
+        energy += np.float64(row[j] * row[j])
     above, low = 0, 2047
     while above + hist[low] < k:
         above += hist[low]
         low -= 1
-    keys = np.empty(hist[low], dtype=np.int64)
+    floor = low << 20
     c = 0
     for j in range(len(bits)):
-        if bits[j] >> 20 == low:
-            keys[c] = (np.int64(bits[j]) << 32) | (0xFFFFFFFF - j)
+        if bits[j] >= floor:
+            scratch[c] = j
             c += 1
-    r = k - above  # how many of this bin are among the k strongest (1 .. its count)
-    return int(np.partition(keys, len(keys) - r)[len(keys) - r])
-
-
-@njit(cache=True, nogil=True, fastmath=_FAST)
-def _sum_of_squares(row: NDArray[np.float32]) -> float:
-    """Σ v² (squares in float32, as numpy squares a float32 map; summed in float64, vectorised)."""
-    total = 0.0
-    for j in range(len(row)):
-        total += np.float64(row[j] * row[j])
-    return total
+    candidates = scratch[:c]
+    keys = np.empty(hist[low], dtype=np.int64)
+    m = 0
+    for j in candidates:
+        if bits[j] >> 20 == low:
+            keys[m] = (np.int64(bits[j]) << 32) | (0xFFFFFFFF - j)
+            m += 1
+    r = k - above  # how many of that bin are among the k strongest (1 .. its count)
+    threshold = np.partition(keys, m - r)[m - r]
+    t_bits, t_pixel = threshold >> 32, 0xFFFFFFFF - (threshold & 0xFFFFFFFF)
+    n = 0
+    for j in candidates:
+        if bits[j] > t_bits or (bits[j] == t_bits and j <= t_pixel):
+            chosen[n] = j
+            n += 1
+    return strongest, energy
 
 
 #: columns of the per-map statistics :func:`select_points` writes
 PEAK, TOTAL, ENERGY = range(3)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def select_points(
     vals: NDArray[np.float32],
     width: int,
@@ -318,19 +357,11 @@ def select_points(
     peak, the fitted mass and the map's energy (the sum of its squares)."""
     n, hw = vals.shape
     hist = np.zeros(2048, dtype=np.int64)
-    chosen = np.empty(k, dtype=np.int64)
+    scratch, chosen = np.empty(hw, dtype=np.int64), np.empty(k, dtype=np.int64)
     whole_power = seed_power == math.floor(seed_power) and seed_power <= 16  # no pow() per point
     for i in range(n):
         row = vals[i]
-        bits = row.view(np.int32)
-        threshold = _threshold_key(bits, k, hist)
-        t_bits, t_pixel = threshold >> 32, 0xFFFFFFFF - (threshold & 0xFFFFFFFF)
-        c = 0
-        for j in range(hw):
-            if bits[j] > t_bits or (bits[j] == t_bits and j <= t_pixel):
-                chosen[c] = j
-                c += 1
-        strongest = int(np.argmax(row))  # the first of equal maxima
+        strongest, energy = _strongest_pixels(row, k, hist, scratch, chosen)
         peak = np.float64(row[strongest])
         level = fit_rel * peak
         x[i, 0], y[i, 0], w[i, 0], w_top[i, 0] = strongest % width, strongest // width, peak, peak
@@ -345,7 +376,6 @@ def select_points(
                     w[i, c] = v if fitted else 0.0
                     total += w[i, c]
                     c += 1
-        energy = _sum_of_squares(row)
         x1, y1 = x[i, 0], y[i, 0]
         best, j2 = -1.0, 0
         for j in range(k):

@@ -52,5 +52,5 @@ def test_exp_and_log_match_libm() -> None:
     assert np.max(np.abs(e / np.exp(x) - 1)) < 1e-15
     v = np.concatenate([np.exp(rng.uniform(-700, 700, 10_000)), [1.0, 2.0, math.sqrt(2), 0.5, 1e-300]])
     lg = v.copy()
-    gmmfit._log_inplace(lg, np.empty(len(lg), dtype=np.int64))
+    gmmfit._log_inplace(lg, np.empty(len(lg), dtype=np.int64), np.empty(len(lg)))
     assert np.max(np.abs(lg - np.log(v))) < 1e-15 * np.max(np.abs(np.log(v))) + 1e-15
