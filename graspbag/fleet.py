@@ -456,16 +456,27 @@ def _processes(
             forwarded = False
             running: dict[Future[dict[str, Any]], Item] = {}
             while queue or running:
+                broken = False
                 while queue and len(running) < workers and not cancel.cancelled:
-                    item = queue.pop(0)
-                    running[many.submit(_worker_task, item, template)] = item
+                    try:
+                        running[many.submit(_worker_task, queue[0], template)] = queue[0]
+                    except BrokenProcessPool:  # a worker died since the last wait: the pool takes no more
+                        broken = True
+                        if not running:  # nothing of ours is in flight to blame: this one goes alone
+                            suspects.append(queue.pop(0))
+                        break
+                    queue.pop(0)
                 if not running:
                     break
                 if cancel.cancelled and not forwarded:
                     forwarded = True
                     _forward(many, cancel)
-                done, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
-                broken = False
+                # A broken pool fails everything in flight at once: wait for all of it then.
+                done, _ = (
+                    wait(running, timeout=60)
+                    if broken
+                    else wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
+                )
                 for f in done:
                     item = running.pop(f)
                     try:

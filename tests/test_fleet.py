@@ -202,6 +202,52 @@ def test_a_worker_killed_mid_recording_is_reported_not_lost(
     assert not list(out.glob(".*.part"))
 
 
+@pytest.mark.parametrize("breaks_at", [2, 1], ids=["with-one-in-flight", "with-none-in-flight"])
+def test_a_pool_that_breaks_between_waits_loses_nothing(
+    logs: Path, tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch, breaks_at: int
+) -> None:
+    """A worker can die after the last wait and before the next submit: submitting then raises, the pool
+    being broken. The recording not yet submitted goes to the next pool (or alone, when nothing was in
+    flight to blame); nothing is lost. The pool runs its tasks in this process, in turn."""
+    import concurrent.futures as cf
+    from concurrent.futures.process import BrokenProcessPool
+
+    from graspbag import fleet
+    from graspbag.pipeline import Detector
+
+    pools: list[Any] = []
+
+    class BreaksOnce:
+        def __init__(
+            self, n: int, mp_context: Any = None, initializer: Any = None, initargs: Any = ()
+        ) -> None:
+            monkeypatch.setattr(fleet, "_DETECTOR", Detector(*initargs))
+            self.submitted = 0
+            pools.append(self)
+
+        def submit(self, fn: Any, *args: Any) -> cf.Future[Any]:
+            self.submitted += 1
+            if len(pools) == 1 and self.submitted == breaks_at:
+                raise BrokenProcessPool("A child process terminated abruptly")
+            done: cf.Future[Any] = cf.Future()
+            done.set_result(fn(*args))
+            return done
+
+        def __enter__(self) -> BreaksOnce:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            return None
+
+    monkeypatch.setattr(cf, "ProcessPoolExecutor", BreaksOnce)
+    out = tmp_path / "out"
+    result = fleet_run([str(logs / "mon")], out, tiny_model, "--workers", "2")
+    assert result.exit_code == 0, result.output
+    by = {e["recording"]: e for e in json.loads((out / "fleet.json").read_text())["recordings"]}
+    assert sorted(by) == ["arm_bag", "pick", "run1"] and all(e["status"] == "ok" for e in by.values()), by
+    assert len(pools) >= 2  # the broken pool was replaced
+
+
 def test_a_local_ray_cluster_gives_the_same_hypotheses(
     logs: Path, one_worker: Path, tmp_path: Path, tiny_model: Path
 ) -> None:
