@@ -63,9 +63,10 @@ def _tint_keep(
     peak = np.float32(0.0)
     for j in range(h * w):
         peak = max(peak, m[j])
-    scale = np.float32(255.0) / peak if 1e-6 < peak < np.inf else np.float32(0.0)
+    scale = np.float32(255.0) / peak if 1e-6 < peak < np.inf else np.float32(0.0)  # inf: all level 0
     for j in range(h * w):
-        level = int(m[j] * scale)
+        u = m[j] * scale
+        level = int(u) if np.float32(0.0) <= u <= np.float32(255.0) else 0  # (inf * 0 is NaN)
         tint_flat[3 * j] = colours[level, 0]
         tint_flat[3 * j + 1] = colours[level, 1]
         tint_flat[3 * j + 2] = colours[level, 2]

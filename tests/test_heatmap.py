@@ -74,9 +74,11 @@ def test_a_blob_is_coloured_and_the_rest_dimmed() -> None:
 
 def test_nan_and_empty_maps_give_the_dimmed_image() -> None:
     rgb = np.full((40, 50, 3), 100, dtype=np.uint8)
-    maps = np.full((2, 8, 8), np.nan, dtype=np.float32)
+    maps = np.full((3, 8, 8), np.nan, dtype=np.float32)
     maps[1] = 0.0
-    out = heatmap_blend(rgb, maps, [0, 1], Affine(0.2, 0.0, 0.0, 0.0, 0.2, 0.0)).astype(int)
+    maps[2, 1:, :] = 0.0
+    maps[2, 0, :] = np.inf  # a broken model's output: no tint beyond level 0, never an index past the table
+    out = heatmap_blend(rgb, maps, [0, 1, 2], Affine(0.2, 0.0, 0.0, 0.0, 0.2, 0.0)).astype(int)
     tint_of_zero = turbo()[0] * 0.25  # alpha 25 % of the colour map's lowest entry
     inside = out[10, 10]
     assert (abs(inside - (tint_of_zero + 75)) <= 1).all()
