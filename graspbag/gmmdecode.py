@@ -35,6 +35,7 @@ _EPS = 1e-12
     SIGMA_ACROSS,
     SIGMA_TO_H,
 ) = range(14)
+PARAMS = 14  #: the parameter vector's length
 #: the no-grasp codes (graspbag.ranking.NoGrasp)
 VALID, EMPTY, DIFFUSE, ONE_BLOB, DEGENERATE, TOO_CLOSE, TOO_WIDE = range(7)
 

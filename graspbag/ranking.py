@@ -281,7 +281,7 @@ def _decode_params(config: RankingConfig) -> NDArray[np.float64]:
     from graspbag import gmmdecode as D
     from graspbag.beliefmaps import SIGMA_TO_H
 
-    p = np.empty(14)
+    p = np.empty(D.PARAMS)
     p[D.FIT_REL], p[D.FLOOR], p[D.MIN_PEAK] = config.fit_rel, config.covariance_floor_px2, config.min_peak
     p[D.BINARISE_REL], p[D.MASK_MAHALANOBIS] = config.binarise_rel, config.mask_mahalanobis
     p[D.MAX_SIGMA], p[D.MIN_WEIGHT] = config.max_sigma_px, config.min_component_weight
