@@ -33,7 +33,10 @@ _FAST = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
 # exp and log in plain arithmetic, a loop over an array each, so that the compiler vectorises them: the
 # libm calls it would otherwise make (no vector maths library with numba from pip) were 2/3 of a fit.
-# Both are accurate to a few units in the last place over the ranges a fit gives them.
+# Both are accurate to a few units in the last place over the ranges a fit gives them. Their series are
+# evaluated by Horner's rule over constant tuples, which numba unrolls.
+_EXP_SERIES = tuple(1 / math.factorial(n) for n in range(13, -1, -1))  #: 1/13!, ..., 1/1!, 1/0!
+_ATANH_SERIES = tuple(1 / (2 * n + 1) for n in range(11, -1, -1))  #: 1/23, 1/21, ..., 1/3, 1
 _LOG2E = 1.4426950408889634
 _LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
 _MANTISSA, _ONE_BITS, _HALF_BITS = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000, 0x3FE0000000000000
@@ -51,20 +54,9 @@ def _exp_inplace(v: NDArray[np.float64], scale_bits: NDArray[np.int64]) -> None:
         t = min(max(v[j], -708.0), 709.0)
         n = math.floor(t * _LOG2E + 0.5)
         r = (t - n * _LN2_HI) - n * _LN2_LO
-        p = 1 / 6227020800
-        p = p * r + 1 / 479001600
-        p = p * r + 1 / 39916800
-        p = p * r + 1 / 3628800
-        p = p * r + 1 / 362880
-        p = p * r + 1 / 40320
-        p = p * r + 1 / 5040
-        p = p * r + 1 / 720
-        p = p * r + 1 / 120
-        p = p * r + 1 / 24
-        p = p * r + 1 / 6
-        p = p * r + 0.5
-        p = p * r + 1.0
-        p = p * r + 1.0
+        p = 0.0
+        for c in _EXP_SERIES:
+            p = p * r + c
         v[j] = p
         scale_bits[j] = (np.int64(n) + 1023) << 52
     for j in range(len(v)):
@@ -88,18 +80,9 @@ def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64], exponents: NDA
         e, m = exponents[j], mant[j]
         s = (m - 1.0) / (m + 1.0)
         s2 = s * s
-        p = 1 / 23
-        p = p * s2 + 1 / 21
-        p = p * s2 + 1 / 19
-        p = p * s2 + 1 / 17
-        p = p * s2 + 1 / 15
-        p = p * s2 + 1 / 13
-        p = p * s2 + 1 / 11
-        p = p * s2 + 1 / 9
-        p = p * s2 + 1 / 7
-        p = p * s2 + 1 / 5
-        p = p * s2 + 1 / 3
-        p = p * s2 + 1.0
+        p = 0.0
+        for c in _ATANH_SERIES:
+            p = p * s2 + c
         v[j] = e * _LN2_HI + (2.0 * s * p + e * _LN2_LO)
 
 
