@@ -290,8 +290,8 @@ def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
 
 
 def _decode_jpeg(data: bytes) -> tuple[NDArray[np.uint8] | None, str | None]:
-    """libjpeg-turbo through simplejpeg, straight to RGB (the same pixels as OpenCV's decoder, 15 %
-    faster, and it reports damage): strict first; where the decoder only recovered from an error (a
+    """libjpeg-turbo through simplejpeg, straight to RGB (the same pixels as OpenCV's decoder, faster,
+    and it reports damage): strict first; where the decoder only recovered from an error (a
     damaged segment), the lenient decode and the reason; what it cannot decode at all (CMYK, for
     one) goes to OpenCV (None if that fails too)."""
     import simplejpeg
@@ -302,12 +302,18 @@ def _decode_jpeg(data: bytes) -> tuple[NDArray[np.uint8] | None, str | None]:
         try:
             return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=False), str(strict_error)
         except ValueError:
-            decoded = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB)
-            if decoded is None:
-                return None, None
-            if _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10
-                decoded = decoded[:, :, ::-1]
-            return np.ascontiguousarray(decoded, dtype=np.uint8), None
+            return _opencv_rgb(data), None
+
+
+def _opencv_rgb(data: bytes) -> NDArray[np.uint8] | None:
+    """OpenCV's decoder, straight to RGB where it can (4.10 on): the same pixels as BGR and a channel
+    flip, without the copy the flip costs."""
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB)
+    if decoded is None:
+        return None
+    if _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10: no RGB decoding
+        decoded = decoded[:, :, ::-1]
+    return np.ascontiguousarray(decoded, dtype=np.uint8)
 
 
 def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | None]:
@@ -324,23 +330,14 @@ def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | 
             f"compressed image is neither JPEG nor PNG (format {short(repr(f.encoding), 60)}, starts with {head!r})"
         )
     check_size(width, height, f"declared {kind}")
-    # Decoded straight to RGB: the same pixels as BGR and a channel flip, without the copy that the
-    # flip costs (the decode stage of graspbag bench pipeline shows the difference).
-    warning = None
-    if kind == "JPEG":
-        rgb, warning = _decode_jpeg(f.data)
-    else:
-        png = cv2.imdecode(np.frombuffer(f.data, np.uint8), _IMREAD_RGB)
-        rgb = None if png is None else np.asarray(png, dtype=np.uint8)
+    rgb, warning = _decode_jpeg(f.data) if kind == "JPEG" else (_opencv_rgb(f.data), None)
     if rgb is None:
         raise FrameError(f"corrupt {kind} data ({len(f.data)} bytes)")
     if rgb.shape[:2] != (height, width):
         raise FrameError(
             f"corrupt {kind}: declares {width}x{height}, decodes to {rgb.shape[1]}x{rgb.shape[0]}"
         )
-    if kind == "PNG" and _IMREAD_RGB == cv2.IMREAD_COLOR:  # an OpenCV before 4.10: no RGB decoding
-        rgb = np.ascontiguousarray(rgb[:, :, ::-1])
-    return np.asarray(rgb, dtype=np.uint8), warning
+    return rgb, warning
 
 
 def fields_of(message: RawMessage, decoded: Any) -> ImageFields:

@@ -452,3 +452,34 @@ def test_a_graspbag_output_can_be_run_again(tmp_path: Path, tiny_model: Path) ->
     assert result.exit_code == 0, result.output
     per_topic = json.loads((tmp_path / "s.json").read_text())["per_topic"]
     assert set(per_topic) == {"/cam/raw", "/cam/compressed"}  # not the heatmaps
+
+
+def test_jpeg_frames_decode_to_opencvs_pixels(tmp_path: Path) -> None:
+    """The JPEG decoder (simplejpeg) gives exactly the pixels OpenCV's gave, so the network's input and
+    the hypotheses are those of the writer before it: every JPEG frame of the fixtures and of the
+    bench's generated recording, and the gray, progressive and 4:4:4 kinds."""
+    from graspbag.bench import synthetic_recording
+
+    datas = []
+    for path in [*sorted(FIXTURES.glob("*.mcap")), FIXTURES / "ros1.bag", FIXTURES / "ros2_sqlite3",
+                 synthetic_recording(tmp_path / "bench.mcap", 8)]:  # fmt: skip
+        with open_recording(path) as rec:
+            for m in rec.messages():
+                data = getattr(rec.deserialise(m), "data", b"")
+                if (
+                    isinstance(data, (bytes, bytearray, memoryview, np.ndarray))
+                    and bytes(data[:3]) == b"\xff\xd8\xff"
+                ):
+                    datas.append(bytes(data))
+    rgb = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    for params in (
+        [cv2.IMWRITE_JPEG_PROGRESSIVE, 1],
+        [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444],
+    ):
+        datas.append(bytes(cv2.imencode(".jpg", rgb, params)[1].tobytes()))
+    datas.append(bytes(cv2.imencode(".jpg", rgb[:, :, 0])[1].tobytes()))  # gray
+    assert len(datas) >= 20
+    for data in datas:
+        ours = decode_compressed(ImageFields(0, "", True, data, encoding="jpeg"))
+        opencv = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+        assert np.array_equal(ours, opencv)
