@@ -481,5 +481,5 @@ def test_jpeg_frames_decode_to_opencvs_pixels(tmp_path: Path) -> None:
     assert len(datas) >= 20
     for data in datas:
         ours = decode_compressed(ImageFields(0, "", True, data, encoding="jpeg"))
-        opencv = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+        opencv = np.asarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))[:, :, ::-1]
         assert np.array_equal(ours, opencv)
