@@ -10,9 +10,8 @@ import click
 from .options import (
     batch_size_by_device_option,
     engine_option,
-    keep_freed_memory,
+    for_the_run_path,
     model_option,
-    sleeping_openmp_threads,
 )
 
 
@@ -157,8 +156,7 @@ def pipeline(
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
-    sleeping_openmp_threads()  # as graspbag run has them: both measurements run under the same policy
-    keep_freed_memory()
+    for_the_run_path()  # as graspbag run has them: both measurements run under the same settings
     from graspbag.bench import bench_pipeline
 
     r = bench_pipeline(
@@ -271,8 +269,7 @@ def precision_cmd(
 def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json: bool) -> None:
     """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
     8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""
-    sleeping_openmp_threads()
-    keep_freed_memory()
+    for_the_run_path()
     from graspbag.bench import bench_fleet
 
     if ray:

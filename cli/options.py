@@ -41,6 +41,13 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(m_mmap_threshold, 32 << 20)) and bool(mallopt(m_trim_threshold, 256 << 20))
 
 
+def for_the_run_path() -> None:
+    """The process settings of the commands that run the pipeline (``run``, ``bench pipeline``, ``bench
+    fleet``): OpenMP threads that sleep, freed memory kept. Before torch loads."""
+    sleeping_openmp_threads()
+    keep_freed_memory()
+
+
 def device_option(f: FC) -> FC:
     return click.option(
         "--device",

@@ -16,11 +16,10 @@ from .options import (
     batch_size_by_device_option,
     device_option,
     engine_option,
+    for_the_run_path,
     force_option,
-    keep_freed_memory,
     model_option,
     precision_option,
-    sleeping_openmp_threads,
 )
 
 EXIT_CODES = (
@@ -271,8 +270,7 @@ class _Signals:
 @force_option
 def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
-    sleeping_openmp_threads()
-    keep_freed_memory()
+    for_the_run_path()
     from graspbag.cancel import Cancel
 
     inputs, output = opts["inputs"], opts["output"]

@@ -395,8 +395,10 @@ def bench_pipeline(
         ratios: dict[int, list[float]] = {n: [] for n in io_threads}
         by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
         yardstick: list[float] = []
+        output_bytes = 0
+        jpegs = _jpeg_fields(rec)
         for _ in range(repeats):
-            yardstick.append(_jpeg_decode_ms(rec))
+            yardstick.append(_jpeg_decode_ms(jpegs))
             for n in io_threads:  # in turns, so a slow spell of the machine falls on each
                 summary = run(
                     RunConfig(
@@ -414,6 +416,7 @@ def bench_pipeline(
                     )
                 )
                 by_threads[n].append(summary)
+                output_bytes = (Path(tmp) / "out.mcap").stat().st_size
                 forward_fps.append(forward_rate())
                 ratios[n].append(summary.fps / ((forward_fps[-2] + forward_fps[-1]) / 2))
         model_fps = float(np.median(forward_fps))
@@ -458,19 +461,25 @@ def bench_pipeline(
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
         "compression": compression,
+        "output_bytes": output_bytes,  #: the annotated MCAP of the last run (same outputs in every run)
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
 
 
-def _jpeg_decode_ms(rec: Path) -> float:
-    """Thread CPU ms to decode one of the recording's frames, alone: a yardstick of the machine's speed
-    to read the stage times against (a shared machine's speed drifts by more than they differ)."""
-    from graspbag.images import ImageFields, decode_compressed
+def _jpeg_fields(rec: Path) -> list[Any]:
+    """The recording's JPEG frames, read once."""
+    from graspbag.images import ImageFields
     from graspbag.recordings import open_recording
 
     with open_recording(rec) as r:
-        fields = [r.deserialise(m) for m in r.messages()]
-    images = [ImageFields(0, "", True, bytes(f.data), encoding="jpeg") for f in fields]
+        return [ImageFields(0, "", True, bytes(r.deserialise(m).data), encoding="jpeg") for m in r.messages()]
+
+
+def _jpeg_decode_ms(images: list[Any]) -> float:
+    """Thread CPU ms to decode one of the recording's frames, alone: a yardstick of the machine's speed
+    to read the stage times against (a shared machine's speed drifts by more than they differ)."""
+    from graspbag.images import decode_compressed
+
     c0 = time.thread_time()
     for f in images:
         decode_compressed(f)

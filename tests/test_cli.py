@@ -84,6 +84,7 @@ def test_bench_pipeline_ranks_the_cached_paper_model(tmp_path: Path, monkeypatch
         tmp_path / "paper-synth-m10.pt"
     )
     assert len(r["forward_fps_between_runs"]) == 2  # before the one run and after it
+    assert r["output_bytes"] > 0 and r["yardstick_jpeg_decode_ms"] > 0
 
 
 def test_bench_paper_model_trains_and_caches(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
