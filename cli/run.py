@@ -244,8 +244,8 @@ class _Signals:
     type=click.Choice(["lz4", "zstd", "none"]),
     default="lz4",
     show_default=True,
-    help="MCAP chunk compression. The output is mostly JPEG bytes, which neither compresses: lz4 spends a "
-    "third of zstd's CPU time for about 2 % more bytes.",
+    help="MCAP chunk compression. The output is mostly JPEG bytes, which neither compresses: lz4 spends "
+    "half to two thirds of zstd's CPU time for about 2 % more bytes.",
 )
 @click.option(
     "--io-threads",
