@@ -56,7 +56,7 @@ from graspbag.inference import (
     resolve_device,
 )
 from graspbag.ranking import RankingConfig
-from graspbag.recordings import Recording, files_read, open_recording, short
+from graspbag.recordings import RawMessage, Recording, files_read, open_recording, short
 from graspbag.sinks import (
     CPU_STAGES,
     HEATMAPS,
@@ -457,19 +457,23 @@ class _Writer(threading.Thread):
         self.budget.release(r.nbytes)
 
 
+def _frame_error(message: RawMessage, err: Exception, doing: str) -> str:
+    """A frame's error record: graspbag's own errors say what is wrong; anything else is a library
+    that choked on the bytes, named with what it was doing."""
+    where = f"{message.channel.topic} @ {message.log_time_ns} ns"
+    if isinstance(err, (FrameError, RecordingError)):
+        return f"{where}: {short(str(err), 400)}"
+    return f"{where}: cannot {doing} {short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
+
+
 def _deserialise(rec: Recording, r: FrameResult) -> Any:
     """The message's fields (reader thread: deserialisers keep per-schema state); None on failure."""
     message = r.message
     c0 = time.thread_time()
     try:
         return rec.deserialise(message)
-    except (FrameError, RecordingError) as err:
-        r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {short(str(err), 400)}"
-    except Exception as err:  # a deserialiser choking on corrupt bytes
-        r.error = (
-            f"{message.channel.topic} @ {message.log_time_ns} ns: cannot deserialise "
-            f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
-        )
+    except Exception as err:  # ours, or a deserialiser choking on corrupt bytes
+        r.error = _frame_error(message, err, "deserialise")
     finally:
         r.cpu_ms["decode"] = (time.thread_time() - c0) * 1e3
     return None
@@ -485,13 +489,8 @@ def _decode(
     if r.error is None:
         try:
             r.frame = to_frame(message, decoded)
-        except (FrameError, RecordingError) as err:
-            r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: {short(str(err), 400)}"
-        except Exception as err:  # a decoder library choking on corrupt bytes
-            r.error = (
-                f"{message.channel.topic} @ {message.log_time_ns} ns: cannot decode "
-                f"{short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
-            )
+        except Exception as err:  # ours, or a decoder library choking on corrupt bytes
+            r.error = _frame_error(message, err, "decode")
     t1, c1 = time.perf_counter(), time.thread_time()
     r.times["decode"] = (t1 - t0) * 1e3
     r.cpu_ms["decode"] = r.cpu_ms.get("decode", 0.0) + (c1 - c0) * 1e3
