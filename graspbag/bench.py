@@ -278,8 +278,6 @@ PAPER_MODEL_STEPS = 740  #: training steps of the cached paper-size model (batch
 def paper_model_path() -> Path:
     """Where ``graspbag bench paper-model`` caches its checkpoint: ``$GRASPBAG_CACHE_DIR`` or
     ``~/.cache/graspbag``."""
-    import os
-
     root = os.environ.get("GRASPBAG_CACHE_DIR") or Path.home() / ".cache" / "graspbag"
     return Path(root) / "paper-synth-m10.pt"
 
@@ -445,7 +443,7 @@ def bench_pipeline(
         "frames": frames,
         "pipeline_fps": round(best.fps, 2),
         "model_fps": round(model_fps, 2),
-        "ratio": round(float(np.median(ratios[io_threads[0]])), 3),  #: the median of the rounds' ratios
+        "ratio": round(float(np.median(ratios[io_threads[0]])), 3),  #: the median of the runs' ratios
         "latency_ms": best.latency_ms,
         "runs_fps": [round(r.fps, 2) for r in runs],
         "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in by_threads.items()},
