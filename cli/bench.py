@@ -15,6 +15,25 @@ from .options import (
 )
 
 
+def _capability(r: dict[str, object]) -> str:
+    machine = r["machine"]
+    assert isinstance(machine, dict)
+    return f"CPU capability {machine['cpu_capability']}"
+
+
+def _skipped(r: dict[str, object], as_json: bool) -> bool:
+    """Print what a bench skipped and why; True when it timed nothing (exit 0 all the same)."""
+    skipped = r.get("skipped") or {}
+    assert isinstance(skipped, dict)
+    for precision, reason in skipped.items():
+        click.echo(f"skipped {precision}: {reason}")
+    if r.get("measured"):
+        return False
+    if as_json:
+        click.echo(json.dumps(r))
+    return True
+
+
 @click.group()
 def bench() -> None:
     """Measure speed on this machine (figures for the README, never asserted in tests)."""
@@ -40,14 +59,15 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
     from graspbag.bench import bench_ranking
 
     result = bench_ranking(batch_size=batch_size, repeats=repeats, warmup=warmup, device=device, noise=noise)
+    r = result.as_dict()
     click.echo(
         f"GMM ranking, {result.map_px}x{result.map_px} maps, batch {result.batch_size}, "
-        f"{result.threads} threads, {result.device}"
+        f"{result.threads} threads, {result.device} ({r['machine']['cpu']}, {_capability(r)})"  # type: ignore[index]
     )
     for m, ms in result.ms_per_frame.items():
         click.echo(f"  M = {m:2d}: {ms:7.3f} ms/frame  ({result.iterations[m]} EM iterations)")
     if as_json:
-        click.echo(json.dumps(result.as_dict()))
+        click.echo(json.dumps(r))
 
 
 @bench.command(
@@ -55,7 +75,14 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
     epilog="Examples:\n\n\b\n  graspbag bench model --json\n  graspbag bench model --precision fp32 --batch-size 1",
 )
 @click.option("--batch-size", default=4, show_default=True)
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
+@click.option(
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
+    "device lacks is reported as skipped, with the reason.",
+)
 @click.option("--hypotheses", default=10, show_default=True)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
@@ -90,9 +117,12 @@ def model(
         warmup=warmup,
         device=device,
     )
+    if _skipped(r, as_json):
+        return
+    precision = r["precision"]
     click.echo(
-        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {batch_size}, "
-        f"{input_px} px, {engine} engine"
+        f"{r['device_name']} ({r['device']}, {r['threads']} threads, {_capability(r)}), {precision}, "
+        f"batch {batch_size}, {input_px} px, {engine} engine"
     )
     click.echo(f"  ResNet-50 forward     {r['resnet50_ms_per_frame']:9.2f} ms/frame")
     click.echo(
@@ -121,7 +151,14 @@ def model(
     "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
 )
 @batch_size_by_device_option
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="bf16", show_default=True)
+@click.option(
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
+    "device lacks is reported as skipped, with the reason.",
+)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
 @click.option(
@@ -172,8 +209,12 @@ def pipeline(
         heatmaps=heatmaps,
         compression=compression,
     )
+    if _skipped(r, as_json):
+        return
+    precision = r["precision"]
     click.echo(
-        f"{r['device_name']} ({r['device']}, {r['threads']} threads), {precision}, batch {r['batch_size']}, "
+        f"{r['device_name']} ({r['device']}, {r['threads']} threads, {_capability(r)}), {precision}, "
+        f"batch {r['batch_size']}, "
         f"{frames} frames 640x480 JPEG, {engine} engine; maps from a {r['maps_from']}"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
@@ -215,7 +256,14 @@ def pipeline(
     default=None,
     help="Recording (default: the shipped fixture).",
 )
-@click.option("--precision", type=click.Choice(["bf16", "fp16"]), default="bf16", show_default=True)
+@click.option(
+    "--precision",
+    type=click.Choice(["auto", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="The reduced precision compared with fp32 (auto: fp16 on CUDA, bf16 on the CPU); one the device "
+    "lacks is reported as skipped, with the reason.",
+)
 @click.option(
     "--generated-frames",
     default=160,
@@ -239,7 +287,10 @@ def precision_cmd(
     r = bench_precision(
         models, data, recording, precision=precision, device=device, synthetic_frames=generated_frames
     )
-    click.echo(f"{precision} against fp32 on {r['device']}")
+    if _skipped(r, as_json):
+        return
+    precision = r["precision"]
+    click.echo(f"{precision} against fp32 on {r['device']} ({r['machine']['cpu']}, {_capability(r)})")
     click.echo(
         f"  evaluation set: {r['eval_images']} images, top-1 agreement {100 * r['eval_agreement']:.1f}%, "
         f"top-1 {100 * r['eval_top1_fp32']:.1f}% (fp32) vs {100 * r[f'eval_top1_{precision}']:.1f}% "

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import click
 
+from graspbag.files import write_atomic
+
 from .options import force_option
 
 EXIT = (
@@ -112,10 +114,10 @@ def compare(
         click.echo(f"  {d.recording} {d.topic} @ {d.stamp_ns}: {d.kind}: {d.detail}")
     click.echo(f"  read {read_s:.2f} s, compared in {result.seconds['compare']:.3f} s")
     if json_path is not None:
-        json_path.write_text(json.dumps(result.as_dict(), indent=2) + "\n", encoding="utf-8")
+        write_atomic(json_path, json.dumps(result.as_dict(), indent=2) + "\n", "report")
     if markdown is not None:
-        markdown.write_text(
-            render(result, strip.name if strip is not None and strip.exists() else None), encoding="utf-8"
+        write_atomic(
+            markdown, render(result, strip.name if strip is not None and strip.exists() else None), "report"
         )
     failed = gates.failures(result)
     for line in failed:
@@ -145,7 +147,7 @@ def baseline(output_mcap: Path, baseline: Path, force: bool) -> None:
 
     check_output_path(baseline, force, [output_mcap], "baseline")
     doc = baseline_of(load_sides(output_mcap))
-    baseline.write_text(dump_baseline(doc), encoding="utf-8")
+    write_atomic(baseline, dump_baseline(doc), "baseline")
     frames = sum(len(rows) for r in doc["recordings"] for rows in r["topics"].values())
     click.echo(
         f"wrote {baseline}: {frames} frames of {len(doc['recordings'])} recording(s), {baseline.stat().st_size} bytes"

@@ -7,7 +7,16 @@ from typing import Any
 
 import click
 
-from .options import ModelRef, device_option, force_option, model_option, precision_option
+from graspbag.files import write_atomic
+
+from .options import (
+    ModelRef,
+    device_option,
+    force_option,
+    model_option,
+    precision_option,
+    require_precision,
+)
 
 SPLITS = click.Choice(["image", "object", "shape"])
 
@@ -165,11 +174,12 @@ def train(
     from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.datasets.splits import SplitKind
     from graspbag.errors import refuse_to_overwrite
-    from graspbag.inference import Precision
     from graspbag.model import ModelConfig
+    from graspbag.precision import Precision
     from graspbag.training import TrainConfig
     from graspbag.training import train as run_training
 
+    require_precision(device, precision)
     refuse_to_overwrite(output, force or output == resume, " (or --resume it)")
     model = ModelConfig(
         backbone=backbone,
@@ -299,6 +309,7 @@ def evaluate(
         raise click.UsageError("--oracle and --model exclude each other")
     if fold is not None and fold != "all" and not fold.isdigit():
         raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...) or all", param_hint="--fold")
+    require_precision(device, precision)
     try:
         report, notes = run_evaluation(
             data,
@@ -331,7 +342,7 @@ def evaluate(
         write_json(report, json_path)
         click.echo(f"wrote {json_path}")
     if markdown:
-        markdown.write_text(report.markdown() + "\n", encoding="utf-8")
+        write_atomic(markdown, report.markdown() + "\n", "report")
         click.echo(f"wrote {markdown}")
 
 

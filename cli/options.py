@@ -65,8 +65,24 @@ def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC]
         type=click.Choice(choices),
         default=default,
         show_default=True,
-        help="Forward-pass precision (bf16 on AVX-512/AMX CPUs; fp16 on CUDA)." + help_auto,
+        help="Forward-pass precision: fp32 everywhere, bf16 on CPUs with bf16 convolutions (AMX, AVX-512; not AVX2-only CPUs), fp16 on CUDA."
+        + help_auto,
     )
+
+
+def require_precision(device: str, precision: str) -> None:
+    """A precision the chosen device cannot compute is a usage error (exit 2) naming the hardware and
+    the precisions it has, before any model loads; ``auto`` always resolves to one it has."""
+    if precision == "auto":
+        return
+    from graspbag.errors import ConfigError
+    from graspbag.inference import resolve_device
+    from graspbag.precision import check
+
+    try:
+        check(resolve_device(device), precision)
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
 
 
 class ModelRef(click.ParamType):  # type: ignore[type-arg]

@@ -20,6 +20,7 @@ from .options import (
     force_option,
     model_option,
     precision_option,
+    require_precision,
 )
 
 EXIT_CODES = (
@@ -299,10 +300,12 @@ def run(**opts: Any) -> None:
 def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: bool) -> Any:
     """The RunConfig of the command line's options (a usage error when one is out of range)."""
     from graspbag.errors import ConfigError
-    from graspbag.inference import Engine, Precision
+    from graspbag.inference import Engine
     from graspbag.pipeline import RunConfig
+    from graspbag.precision import Precision
     from graspbag.ranking import RankingConfig, Score
 
+    require_precision(opts["device"], opts["precision"])
     try:
         return RunConfig(
             input=input_path,
@@ -377,7 +380,9 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         if state.get("bar") is not None:
             state["bar"].__exit__(None, None, None)
     if summary_json:
-        summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n", encoding="utf-8")
+        from graspbag.files import write_atomic
+
+        write_atomic(summary_json, json.dumps(summary.as_dict(), indent=2) + "\n", "summary")
     if summary.status == "aborted":
         click.echo(f"{cancel.reason or 'aborted'}: no output was written", err=True)
         return summary.exit_code
@@ -461,6 +466,8 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     for e in summary.entries:
         if e["status"] in ("failed", "damaged") and e.get("error"):
             click.echo(f"{e['recording']}: {e['status']}: {e['error']}", err=True)
+    for line in summary.write_failures:
+        click.echo(f"graspbag: error: {line}; free space and run again with --resume", err=True)
     return summary.exit_code
 
 

@@ -13,6 +13,35 @@ from typing import Any
 import numpy as np
 
 
+def _machine(device: Any = None) -> dict[str, Any]:
+    from graspbag.precision import machine
+
+    return machine(device)
+
+
+def resolve_precision(device: Any, precision: str, reduced: bool = False) -> tuple[str, str | None]:
+    """The precision a bench times on ``device`` (``auto``: the device's default; with ``reduced``, its
+    reduced precision: fp16 on CUDA, bf16 on the CPU) and, when the device cannot compute it, why."""
+    from graspbag.precision import default_precision, support
+
+    if precision == "auto":
+        precision = ("fp16" if device.type == "cuda" else "bf16") if reduced else default_precision(device)
+    found = support(device, precision)
+    return str(precision), None if found.ok else found.reason
+
+
+def skipped(bench: str, device: Any, precision: str, reason: str) -> dict[str, Any]:
+    """A bench's whole result when its precision cannot run on this machine: nothing timed, and why."""
+    return {
+        "bench": bench,
+        "device": str(device),
+        "precision": precision,
+        "measured": [],
+        "skipped": {precision: reason},
+        "machine": _machine(device),
+    }
+
+
 def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> float:
     """Median wall time of ``fn`` in milliseconds over ``repeats`` calls after ``warmup`` calls."""
     return interleaved_median_ms({"fn": fn}, repeats, warmup)["fn"]
@@ -57,6 +86,7 @@ class RankingBench:
             "threads": self.threads,
             "device": self.device,
             "noise": self.noise,
+            "machine": _machine(),
         }
 
 
@@ -118,7 +148,7 @@ def bench_ranking(
 def _forward(module: Any, x: Any, device: Any, precision: str) -> Callable[[], None]:
     import torch
 
-    from graspbag.inference import autocast
+    from graspbag.precision import autocast
 
     def run() -> None:
         with torch.inference_mode(), autocast(device, precision):
@@ -131,7 +161,7 @@ def _forward(module: Any, x: Any, device: Any, precision: str) -> Callable[[], N
 
 def bench_model(
     batch_size: int = 4,
-    precision: str = "bf16",
+    precision: str = "auto",
     hypotheses: int = 10,
     input_px: int = 256,
     backbone: str = "resnet50",
@@ -147,15 +177,20 @@ def bench_model(
     ``fused`` the ResNet-50 baseline and the naive decoder are folded and packed exactly like the FCRN
     and the fast decoder, so the ratios compare the networks, not the engines. The naive decoder is also
     timed as plain eager modules under autocast (``decoder_naive_eager_ms``): the textbook reference.
-    With ``compiled`` the warm-up includes the compilation."""
+    With ``compiled`` the warm-up includes the compilation. A precision the device lacks is
+    :func:`skipped`, not timed."""
     import torch
     import torchvision
 
     from graspbag.fastpath import optimise_for_inference
-    from graspbag.inference import Engine, Precision, autocast, compile_for_inference, resolve_device
+    from graspbag.inference import Engine, compile_for_inference, resolve_device
     from graspbag.model import FastUpConv, Fcrn, ModelConfig
+    from graspbag.precision import Precision, autocast, cpu_model
 
     dev = resolve_device(device)
+    precision, lacking = resolve_precision(dev, precision)
+    if lacking:
+        return skipped("model", dev, precision, lacking)
     mode = Engine(engine)
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
@@ -207,9 +242,12 @@ def bench_model(
     return {
         "bench": "model",
         "device": str(dev),
-        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
         "threads": threads,
         "precision": precision,
+        "measured": [precision],
+        "skipped": {},
+        "machine": _machine(dev),
         "engine": mode.value,
         "batch_size": batch_size,
         "input_px": input_px,
@@ -226,19 +264,6 @@ def bench_model(
         "decoder_max_abs_diff": float((a - b).abs().max()),
         "decoder_max_abs": float(b.abs().max()),
     }
-
-
-def platform_cpu() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
 
 
 def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
@@ -296,8 +321,9 @@ def make_paper_model(
     from graspbag.checkpoint import export_checkpoint
     from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.datasets.synth import SynthConfig, generate
-    from graspbag.inference import default_precision, resolve_device
+    from graspbag.inference import resolve_device
     from graspbag.model import ModelConfig
+    from graspbag.precision import default_precision
     from graspbag.training import TrainConfig, train
 
     output = Path(output) if output else paper_model_path()
@@ -328,7 +354,7 @@ def bench_pipeline(
     model: str | Path | None = None,
     frames: int = 64,
     batch_size: int | None = None,
-    precision: str = "bf16",
+    precision: str = "auto",
     device: str = "auto",
     repeats: int = 3,
     paper_model: bool = False,
@@ -343,19 +369,24 @@ def bench_pipeline(
 
     ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px): the cached model
     of :func:`make_paper_model` when there is one (maps like a trained model's), else random weights
-    (the same forward speed, but noise maps whose EM fits no trained model needs).
+    (the same forward speed, but noise maps whose EM fits no trained model needs). A precision the
+    device lacks is :func:`skipped`, not timed.
     """
     import tempfile
 
     import torch
 
     from graspbag.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.inference import Engine, Precision, Predictor, default_batch_size, resolve_device
+    from graspbag.inference import Engine, Predictor, default_batch_size, resolve_device
     from graspbag.model import Fcrn, ModelConfig
     from graspbag.models import demo_checkpoint
     from graspbag.pipeline import RunConfig, run
+    from graspbag.precision import Precision, cpu_model
 
     dev = resolve_device(device)
+    precision, lacking = resolve_precision(dev, precision)
+    if lacking:
+        return skipped("pipeline", dev, precision, lacking)
     batch_size = default_batch_size(dev) if batch_size is None else batch_size
     if paper_model and model is None and paper_model_path().is_file():
         model = paper_model_path()
@@ -435,9 +466,12 @@ def bench_pipeline(
         "model": str(ckpt_path),
         "model_config": ckpt.config.as_dict(),
         "device": str(dev),
-        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform_cpu(),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
         "threads": torch.get_num_threads(),
         "precision": precision,
+        "measured": [precision],
+        "skipped": {},
+        "machine": _machine(dev),
         "engine": engine,
         "batch_size": batch_size,
         "frames": frames,
@@ -501,14 +535,15 @@ def bench_precision(
     model: str | Path | None = None,
     data: str | Path | None = None,
     recording: str | Path | None = None,
-    precision: str = "bf16",
+    precision: str = "auto",
     device: str = "auto",
     batch_size: int = 8,
     synthetic_frames: int = 160,
 ) -> dict[str, Any]:
     """Reduced precision against fp32: top-1 agreement on recordings and on an evaluation set, and the
     evaluation accuracy in both (default data: a fresh synthetic set, the shipped fixture and, with
-    ``synthetic_frames``, a generated 640x480 JPEG recording of that many frames)."""
+    ``synthetic_frames``, a generated 640x480 JPEG recording of that many frames). ``auto``: fp16 on
+    CUDA, bf16 on the CPU; a precision the device lacks is :func:`skipped`, not compared."""
     import tempfile
 
     from graspbag.checkpoint import load_checkpoint
@@ -517,13 +552,17 @@ def bench_precision(
     from graspbag.datasets.synth import SynthConfig, generate
     from graspbag.evaluation import evaluate_model, summarise
     from graspbag.fixtures_path import shipped_fixture
-    from graspbag.inference import Precision, Predictor, resolve_device
+    from graspbag.inference import Predictor, resolve_device
     from graspbag.models import demo_checkpoint
     from graspbag.pipeline import RunConfig, run
+    from graspbag.precision import Precision
 
+    dev = resolve_device(device)
+    precision, lacking = resolve_precision(dev, precision, reduced=True)
+    if lacking:
+        return skipped("precision", dev, precision, lacking)
     ckpt_path = Path(model) if model else demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
-    dev = resolve_device(device)
     p = ckpt.provenance.get("preprocess", {})
     pre = PreprocessConfig(
         crop_px=int(p.get("crop_px", 350)), input_px=ckpt.config.input_px, map_px=ckpt.config.map_px
@@ -569,6 +608,9 @@ def bench_precision(
         "model": str(ckpt_path),
         "device": str(dev),
         "precision": precision,
+        "measured": ["fp32", precision],
+        "skipped": {},
+        "machine": _machine(dev),
         "eval_images": len(samples),
         "eval_agreement": round(top1_agreement(tops["fp32"], tops[precision]), 4),
         "eval_top1_fp32": round(acc["fp32"], 4),
@@ -622,6 +664,7 @@ def bench_fleet(
     from graspbag.cancel import Cancel
     from graspbag.fleet import FleetConfig, discover, plan, run_fleet
     from graspbag.pipeline import Detector, DetectorSpec, RunConfig
+    from graspbag.precision import cpu_model
 
     root = Path(tempfile.mkdtemp(prefix="graspbag-bench-fleet-", dir=scratch))
     try:
@@ -675,7 +718,8 @@ def bench_fleet(
         per_copy = {k: round(v / int(k), 3) for k, v in scaling.items()}
         return {
             "bench": "fleet",
-            "cpu": platform_cpu(),
+            "cpu": cpu_model(),
+            "machine": _machine(),
             "recordings": recordings,
             "frames_per_recording": frames,
             "model_load_s": round(load_s, 2),

@@ -8,8 +8,7 @@ which keys are missing or unexpected and which shapes differ.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
+import io
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import torch
 
 from graspbag import __version__
 from graspbag.errors import CheckpointError
+from graspbag.files import write_atomic
 from graspbag.model import Fcrn, ModelConfig
 from graspbag.ranking import RankingConfig
 
@@ -120,17 +120,9 @@ def save_checkpoint(
         "state_dict": state,
         "training_state": training_state,
     }
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    buffer = io.BytesIO()  # serialised first: a full disk is then one OSError of one write
+    torch.save(payload, buffer)
+    return write_atomic(p, buffer.getvalue(), "checkpoint")
 
 
 def file_sha256(path: str | Path) -> str:

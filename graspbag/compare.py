@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from graspbag.errors import ConfigError, RecordingError
+from graspbag.files import write_atomic
 from graspbag.grasp import Grasp, angle_difference
 from graspbag.metric import MetricConfig, polygon_iou
 
@@ -737,5 +738,5 @@ def write_diff(
         ]
         ok, data = cv2.imencode(".png", np.vstack(rows))
         if ok:
-            strip_path.write_bytes(data.tobytes())
+            write_atomic(strip_path, data.tobytes(), "strip")
     return written

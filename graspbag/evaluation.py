@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from graspbag.beliefmaps import BeliefMapConfig, render_map_grasp
 from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
+from graspbag.files import write_atomic, write_image
 from graspbag.grasp import Grasp, corner_records
 from graspbag.inference import Predictor, Prepared, prepare
 from graspbag.metric import MetricConfig, is_correct
@@ -248,7 +249,7 @@ def summarise(fold: int, results: Sequence[ImageResult]) -> FoldResult:
 
 
 def write_json(report: EvalReport, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(report.as_dict(), indent=2, allow_nan=True) + "\n", encoding="utf-8")
+    write_atomic(path, json.dumps(report.as_dict(), indent=2, allow_nan=True) + "\n", "report")
 
 
 def colour_maps(maps: NDArray[np.float32], size: int) -> NDArray[np.uint8]:
@@ -313,7 +314,7 @@ def save_figures(results: Sequence[ImageResult], out_dir: str | Path, pre: Prepr
         canvas[:size] = view
         canvas[size:, : strip.shape[1]] = strip
         path = out / f"{r.sample.name}.png"
-        cv2.imwrite(str(path), canvas)
+        write_image(path, canvas, "figure")
         written.append(path)
     return written
 

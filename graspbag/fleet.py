@@ -21,15 +21,15 @@ import contextlib
 import hashlib
 import json
 import os
-import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from graspbag.cancel import Cancel
 from graspbag.errors import ConfigError, GraspbagError, OutputError
+from graspbag.files import WriteFailed, write_atomic, write_image
 from graspbag.recordings import MCAP_MAGIC, ROS1_MAGIC, short
 
 FLEET_FORMAT = "graspbag-fleet 1"
@@ -162,14 +162,10 @@ class Manifest:
         return Manifest(path, {e["recording"]: e for e in doc["recordings"]})
 
     def write(self) -> None:
-        """Atomically: a temporary file beside it, then a rename."""
+        """Atomically: a temporary file beside it, then a rename; when that fails the last good manifest
+        stays in place (:class:`~graspbag.files.WriteFailed`)."""
         doc = {"format": FLEET_FORMAT, "recordings": [self.entries[k] for k in sorted(self.entries)]}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".fleet.", suffix=".part", dir=self.path.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=1, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, self.path)
+        write_atomic(self.path, json.dumps(doc, indent=1, sort_keys=True) + "\n", "fleet manifest")
 
 
 # --- one recording, in whichever process runs it ---------------------------------------------------------
@@ -238,6 +234,8 @@ def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None 
             status="damaged" if isinstance(err, DamagedInput) else "failed", error=short(str(err), 400)
         )
         entry.update(frames_in=0, frames_ok=0, frames_failed=0, output=None)
+        if isinstance(err, WriteFailed) and err.filesystem_full:
+            entry["output_filesystem_full"] = True
     except Exception as err:  # a bug or a resource error on one recording must not stop the fleet
         entry.update(
             status="failed",
@@ -307,12 +305,16 @@ class FleetSummary:
     entries: list[dict[str, Any]]
     wall_s: float
     manifest: Path
+    #: why the fleet stopped taking recordings, or could not write its manifest or report (exit 1)
+    write_failures: list[str] = field(default_factory=list)
 
     def count(self, status: str) -> int:
         return sum(e["status"] == status for e in self.entries)
 
     @property
     def exit_code(self) -> int:
+        if self.write_failures:
+            return 1
         if self.count("interrupted"):
             return 4
         ran = [e for e in self.entries if e["status"] != "skipped"]
@@ -369,12 +371,27 @@ def run_fleet(
     fingerprints = {item.rel: fingerprint_fields(entries[item.rel]) for item in items}
 
     done = [len(items) - len(todo)]
+    failures: list[str] = []
+
+    def stop_taking(why: str) -> None:
+        """No new recordings (the executors take from ``todo``); those left stay "not started", so a
+        --resume after the cause is fixed runs them."""
+        failures.append(why)
+        for item in todo:
+            entries[item.rel]["error"] = f"not started: {why}"
+        todo.clear()
 
     def finished(entry: dict[str, Any]) -> None:
         entry.update(fingerprints[entry["recording"]])
         entries[entry["recording"]] = entry
         manifest.entries[entry["recording"]] = entry
-        manifest.write()
+        if entry.pop("output_filesystem_full", False) and not failures:
+            stop_taking(f"the output file system is full: {entry['error']}")
+        try:
+            manifest.write()
+        except WriteFailed as err:  # the last manifest written stays in place: --resume reads it
+            if not failures:
+                stop_taking(str(err))
         done[0] += 1
         if progress:
             progress(entry, done[0], len(items))
@@ -392,8 +409,13 @@ def run_fleet(
         for part in item.output.parent.glob(f".{item.output.name[:200]}.*.part"):
             with contextlib.suppress(OSError):
                 part.unlink()
-    summary = FleetSummary([entries[i.rel] for i in items], time.perf_counter() - t0, manifest.path)
-    write_report(summary, config.out_dir)
+    summary = FleetSummary(
+        [entries[i.rel] for i in items], time.perf_counter() - t0, manifest.path, failures
+    )
+    try:
+        write_report(summary, config.out_dir)
+    except WriteFailed as err:
+        summary.write_failures.append(str(err))
     return summary
 
 
@@ -402,15 +424,13 @@ def fingerprint_fields(entry: dict[str, Any]) -> dict[str, Any]:
 
 
 def _local(
-    todo: Iterable[Item], template: Any, spec: Any, cancel: Cancel, finished: Callable[[dict[str, Any]], None]
+    todo: list[Item], template: Any, spec: Any, cancel: Cancel, finished: Callable[[dict[str, Any]], None]
 ) -> None:
     from graspbag.pipeline import Detector
 
     detector = Detector(spec)
-    for item in todo:
-        if cancel.cancelled:
-            break
-        finished(process_one(item, template, detector, cancel))
+    while todo and not cancel.cancelled:
+        finished(process_one(todo.pop(0), template, detector, cancel))
 
 
 def _processes(
@@ -430,7 +450,7 @@ def _processes(
 
     spec = replace(spec, threads=max(1, (os.cpu_count() or 1) // workers))  # N x threads <= cores
     context = multiprocessing.get_context("spawn")
-    queue, suspects = list(todo), list[Item]()
+    queue, suspects = todo, list[Item]()  # the fleet empties todo to stop taking recordings
 
     def pool(n: int) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(n, mp_context=context, initializer=_init_worker, initargs=(spec,))
@@ -543,7 +563,7 @@ def _ray(
         )(_RayWorker)
         spec = replace(spec, threads=max(1, int(cpus)))
         actors: list[Any] = [worker.remote(spec) for _ in range(config.workers)]
-        pending = list(todo)
+        pending = todo  # the fleet empties it to stop taking recordings
         running: dict[Any, tuple[Item, Any]] = {}
         idle = list(actors)
         while (pending or running) and not (cancel.cancelled and not running):
@@ -614,7 +634,7 @@ def write_report(summary: FleetSummary, out_dir: Path) -> Path:
     if png is not None:
         lines += ["", f"![throughput and stage latency]({png.name})"]
     path = out_dir / "fleet.md"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_atomic(path, "\n".join(lines) + "\n", "fleet report")
     return path
 
 
@@ -679,5 +699,5 @@ def _chart(rows: list[dict[str, Any]], path: Path) -> Path | None:
                 y = base - int(150 * v / worst)
                 cv2.circle(img, (x + 30 + dx, y), 3, colour, -1, cv2.LINE_AA)
         cv2.putText(img, stage, (x, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), img)
+    write_image(path, img, "fleet chart")
     return path

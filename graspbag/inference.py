@@ -5,7 +5,6 @@ The same code serves training's validation, ``graspbag evaluate`` and ``graspbag
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -17,18 +16,9 @@ from numpy.typing import NDArray
 from graspbag.datasets.preprocess import PreprocessConfig, warp_image
 from graspbag.errors import ConfigError
 from graspbag.model import Fcrn
+from graspbag.precision import Precision, autocast
 from graspbag.ranking import RankingConfig, RankingResult, rank_maps
 from graspbag.transforms import Affine
-
-
-class Precision(StrEnum):
-    FP32 = "fp32"
-    BF16 = "bf16"
-    FP16 = "fp16"
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[self.value]
 
 
 class Engine(StrEnum):
@@ -59,36 +49,11 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
 
 
-def default_precision(device: torch.device) -> Precision:
-    """fp16 on CUDA; bf16 on CPUs that compute it natively (AMX or AVX-512 BF16, measured 5x faster
-    than fp32 on this project's CPU and the same answers, README "Performance"); fp32 elsewhere."""
-    if device.type == "cuda":
-        return Precision.FP16
-    if device.type == "cpu":
-        native = (
-            getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
-            or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
-        )
-        if native and torch.backends.mkldnn.is_available():  # type: ignore[no-untyped-call]
-            return Precision.BF16
-    return Precision.FP32
-
-
 def default_batch_size(device: torch.device) -> int:
     """Frames per forward pass: 8 on the CPU (the configuration the README's run figures were measured
     in; `graspbag bench model --batch-size` shows the trade-off), 32 on CUDA (a choice for keeping a GPU
     busy at 256 px, not measured: no GPU was available to this work)."""
     return 32 if device.type == "cuda" else 8
-
-
-def autocast(device: torch.device, precision: Precision | str) -> contextlib.AbstractContextManager[Any]:
-    """Reduced-precision autocast for the forward pass (a no-op for fp32)."""
-    precision = Precision(precision)
-    if precision is Precision.FP32:
-        return contextlib.nullcontext()
-    if precision is Precision.FP16 and device.type == "cpu":
-        raise ConfigError("fp16 autocast is for CUDA; on the CPU use bf16 (AVX-512/AMX) or fp32")
-    return torch.autocast(device_type=device.type, dtype=precision.dtype)
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from graspbag.errors import OutputError, RecordingError
+from graspbag.files import write_atomic
 from graspbag.sinks import LATENCY_TOPIC, STAGES
 
 #: the stage colours of the latency plot (Foxglove's own palette order)
@@ -128,7 +129,4 @@ def layout_of_output(path: Path) -> dict[str, Any]:
 
 def write_layout(output: Path, layout_path: Path) -> None:
     text = json.dumps(layout_of_output(output), indent=2, sort_keys=True) + "\n"
-    try:
-        layout_path.write_text(text, encoding="utf-8")
-    except OSError as err:
-        raise OutputError(f"{layout_path}: cannot write the layout: {err.strerror or err}") from err
+    write_atomic(layout_path, text, "layout")

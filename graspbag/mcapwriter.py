@@ -2,16 +2,18 @@
 
 Output goes to a temporary file beside the target and is renamed into place when finished, so a crash
 never leaves a half-written file under the target name; an existing target is replaced only with
-``force``. Foxglove messages are protobuf with their ``FileDescriptorSet`` as schema; graspbag's own
+``force``. An ``OSError`` while writing (disk full, quota, file too large, I/O error) removes the
+temporary file and is one :class:`~graspbag.files.WriteFailed` naming the output. Foxglove messages are protobuf with their ``FileDescriptorSet`` as schema; graspbag's own
 messages are JSON with the JSON Schemas of ``schemas/``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -20,6 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from graspbag import __version__
 from graspbag.errors import OutputError, refuse_to_overwrite
+from graspbag.files import WriteFailed, part_path, publish
 from graspbag.schemas import json_schema_bytes, protobuf_schema
 
 
@@ -45,19 +48,37 @@ class McapOutput:
         if self.path.is_dir():
             raise OutputError(f"{self.path}: is a directory; name an output file")
         self.keep_partial = keep_partial
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name[:200]}.", suffix=".part", dir=self.path.parent)
-        self._tmp = Path(tmp)
-        self._stream: IO[bytes] = os.fdopen(fd, "wb")
         kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in kinds:
             raise OutputError(f"unknown chunk compression {compression!r}; use zstd, lz4 or none")
+        self._closed = False
+        self._failure: WriteFailed | None = None
+        self._tmp: Path | None = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, self._tmp = part_path(self.path)
+        except OSError as err:
+            raise WriteFailed(self.path, err) from err
+        self._stream: IO[bytes] = os.fdopen(fd, "wb")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=kinds[compression])
         self._lock = threading.Lock()  # sinks register channels from several threads
-        self._writer.start(profile="", library=f"graspbag {__version__}")
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, str, int], int] = {}
-        self._closed = False
+        with self._writing():
+            self._writer.start(profile="", library=f"graspbag {__version__}")
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """An ``OSError`` of the stream becomes :class:`WriteFailed` and the temporary file goes; every
+        later write raises the same failure."""
+        if self._failure is not None:
+            raise self._failure
+        try:
+            yield
+        except OSError as err:
+            self._failure = WriteFailed(self.path, err)
+            self._discard()
+            raise self._failure from err
 
     def protobuf_channel(self, topic: str, message_type: Any) -> int:
         return self.raw_channel(
@@ -73,7 +94,7 @@ class McapOutput:
     ) -> int:
         """The channel for (topic, schema, encoding): channels are never keyed by topic alone, so two
         input channels on one topic stay two channels, each with its own schema."""
-        with self._lock:
+        with self._lock, self._writing():
             return self._register(topic, encoding, schema_name, schema_encoding, schema_data)
 
     def _register(
@@ -92,7 +113,7 @@ class McapOutput:
         return channel
 
     def write(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
-        with self._lock:
+        with self._lock, self._writing():
             self._writer.add_message(
                 channel, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns
             )
@@ -105,24 +126,32 @@ class McapOutput:
 
     def metadata(self, name: str, values: dict[str, Any]) -> None:
         """A metadata record; non-string values are stored as JSON."""
-        self._writer.add_metadata(
-            name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
-        )
+        with self._lock, self._writing():
+            self._writer.add_metadata(
+                name,
+                {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()},
+            )
 
     def close(self, keep: bool = True) -> None:
+        """Finish and rename into place (``keep``), or remove. A failure to finish removes the file too."""
         if self._closed:
             return
-        self._closed = True
-        try:
+        if not keep:
+            self._discard()
+            return
+        with self._writing():
             self._writer.finish()  # type: ignore[no-untyped-call]
-        finally:
             self._stream.close()
-        if keep:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private
-            os.replace(self._tmp, self.path)
-        else:
+            assert self._tmp is not None
+            publish(self._tmp, self.path)
+        self._closed = True
+
+    def _discard(self) -> None:
+        """Close without finishing and remove the temporary file: nothing is left behind."""
+        self._closed = True
+        with contextlib.suppress(OSError, ValueError):
+            self._stream.close()  # its buffer may not flush on a full disk: that is the point
+        if self._tmp is not None:
             self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> McapOutput:

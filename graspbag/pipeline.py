@@ -47,14 +47,8 @@ from graspbag import __version__
 from graspbag.cancel import Cancel
 from graspbag.errors import ConfigError, DamagedInput, OutputError, RecordingError, refuse_to_overwrite
 from graspbag.images import FrameError, is_image_type, to_frame
-from graspbag.inference import (
-    Engine,
-    Precision,
-    Predictor,
-    default_batch_size,
-    default_precision,
-    resolve_device,
-)
+from graspbag.inference import Engine, Predictor, default_batch_size, resolve_device
+from graspbag.precision import Precision, default_precision
 from graspbag.ranking import RankingConfig
 from graspbag.recordings import RawMessage, Recording, files_read, open_recording, short
 from graspbag.sinks import (
@@ -101,7 +95,7 @@ class RunConfig:
     topics: tuple[str, ...] = ()  #: empty: every image topic
     batch_size: int | None = None  #: None: :func:`~graspbag.inference.default_batch_size` of the device
     device: str = "auto"
-    precision: Precision | None = None  #: None: :func:`~graspbag.inference.default_precision` of the device
+    precision: Precision | None = None  #: None: :func:`~graspbag.precision.default_precision` of the device
     roi: tuple[int, int, int] | None = None  #: square crop (x0, y0, side) in image pixels
     copy_input: bool = True
     start_ns: int | None = None
@@ -739,6 +733,8 @@ def run(
         reader.join(timeout=10)
         if writer.failure is not None:
             mcap.close(keep=False)
+            if isinstance(writer.failure, OutputError):  # a write that failed names the file already
+                raise writer.failure
             raise OutputError(f"{config.output}: writing failed: {writer.failure}") from writer.failure
         if cancel.aborted:
             mcap.close(keep=False)

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graspbag.errors import OutputError, RecordingError
+from graspbag.files import write_atomic
 from graspbag.images import FrameError, is_image_type, to_frame
 from graspbag.layout import run_metadata
 from graspbag.recordings import open_recording
@@ -206,8 +207,5 @@ def write_preview(
     ok, data = cv2.imencode(suffix, sheet, [cv2.IMWRITE_JPEG_QUALITY, 88] if suffix != ".png" else [])
     if not ok:
         raise OutputError(f"{out}: the contact sheet does not encode as {suffix}")
-    try:
-        out.write_bytes(data.tobytes())
-    except OSError as err:
-        raise OutputError(f"{out}: cannot write: {err.strerror or err}") from err
+    write_atomic(out, data.tobytes(), "contact sheet")
     return len(tiles)

@@ -40,10 +40,11 @@ from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import ImageKey, SplitKind, make_split
 from graspbag.errors import ConfigError
 from graspbag.grasp import Grasp
-from graspbag.inference import Precision, Prepared, autocast, prepare, resolve_device
+from graspbag.inference import Prepared, prepare, resolve_device
 from graspbag.losses import draw_targets, hindsight_loss, hypothesis_dropout, per_hypothesis_l2
 from graspbag.metric import is_correct
 from graspbag.model import Fcrn, ModelConfig, load_backbone_weights
+from graspbag.precision import Precision, autocast
 from graspbag.ranking import RankingConfig, rank_maps
 from graspbag.transforms import Affine
 

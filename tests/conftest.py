@@ -1,4 +1,5 @@
-"""Shared test helpers: the real Cornell sample beside the checkout (skipped when absent)."""
+"""Shared test helpers: the real Cornell sample beside the checkout (skipped when absent), the bf16
+branches of this CPU (skipped, or forced off)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,26 @@ def cornell_sample() -> Path:
             f"the real Cornell sample is not at {CORNELL_SAMPLE} (CI has ../shared beside the checkout)"
         )
     return CORNELL_SAMPLE
+
+
+def bf16_kernels() -> pytest.MarkDecorator:
+    """Skips a test that needs bf16 convolution kernels on a CPU without them, saying why."""
+    from graspbag.precision import cpu_bf16
+
+    found = cpu_bf16()
+    return pytest.mark.skipif(not found.ok, reason=f"needs bf16 convolutions: {found.reason}")
+
+
+@pytest.fixture
+def no_bf16(monkeypatch: pytest.MonkeyPatch) -> str:
+    """This process sees a CPU without bf16 convolutions (whatever the real one has): the fallback
+    branch runs on every machine. Returns the reason the CPU reports."""
+    from graspbag import precision
+
+    reason = "Test CPU (torch CPU capability AVX2) has no bf16 convolution kernels"
+    monkeypatch.setattr(precision, "cpu_bf16", lambda: precision.Support(False, reason))
+    monkeypatch.setattr(precision, "native_bf16", lambda: False)
+    return reason
 
 
 @pytest.fixture(scope="session")

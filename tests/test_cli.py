@@ -9,6 +9,7 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag import __version__
+from tests.conftest import bf16_kernels
 
 
 def test_help_and_version() -> None:
@@ -100,6 +101,7 @@ def test_bench_paper_model_trains_and_caches(tmp_path: Path, monkeypatch: pytest
     assert again.exit_code == 0 and "exists" in again.output
 
 
+@bf16_kernels()
 def test_bench_precision_json() -> None:
     result = CliRunner().invoke(
         cli, ["bench", "precision", "--json", "--generated-frames", "8", "--device", "cpu"]
@@ -107,6 +109,7 @@ def test_bench_precision_json() -> None:
     assert result.exit_code == 0, result.output
     r = last_json(result.output)
     assert r["bench"] == "precision" and r["precision"] == "bf16"
+    assert r["measured"] == ["fp32", "bf16"] and r["skipped"] == {}
     assert r["recording_frames"] == 12 and r["generated_recording_frames"] == 8
     for key in ("eval_agreement", "recording_agreement", "generated_recording_agreement"):
         assert 0.0 <= r[key] <= 1.0
@@ -140,3 +143,46 @@ def test_bench_fleet_json() -> None:
     assert set(r["executors"]) == {"local-1", "processes-1", "processes-2"}
     assert all(e["frames"] == 8 for e in r["executors"].values())  # every frame, whichever executor
     assert set(r["copies_wall_s"]) == {"1", "2", "4", "8"}
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        "bench model --input-px 64 --batch-size 1 --repeats 1 --warmup 0 --device cpu",
+        "bench pipeline --frames 4 --batch-size 4 --repeats 1 --io-threads 1 --device cpu",
+        "bench precision --generated-frames 0 --device cpu",
+    ],
+)
+def test_benches_skip_a_precision_the_cpu_lacks(args: str, no_bf16: str) -> None:
+    """On a CPU without bf16 convolutions a bench asked for bf16 says what it skipped and why, in text
+    and JSON, names the CPU, and exits 0."""
+    result = CliRunner().invoke(cli, [*args.split(), "--precision", "bf16", "--json"])
+    assert result.exit_code == 0, result.output
+    assert f"skipped bf16: {no_bf16}" in result.output
+    r = last_json(result.output)
+    assert r["measured"] == [] and r["skipped"] == {"bf16": no_bf16}
+    assert r["machine"]["cpu_bf16"] is False and r["machine"]["cpu_capability"]
+
+
+def test_bench_auto_precision_is_fp32_without_bf16(no_bf16: str) -> None:
+    args = "bench model --json --input-px 64 --batch-size 1 --repeats 1 --warmup 0 --device cpu"
+    r = last_json(CliRunner().invoke(cli, args.split()).output)
+    assert r["precision"] == "fp32" and r["measured"] == ["fp32"] and r["skipped"] == {}
+    assert r["machine"]["cpu"] == r["device_name"]
+
+
+@pytest.mark.parametrize("command", ["run", "evaluate", "train"])
+def test_bf16_on_a_cpu_without_it_is_a_usage_error(command: str, no_bf16: str, tmp_path: Path) -> None:
+    """Before any model loads: exit 2, the CPU's capability named, the precisions it has listed."""
+    from graspbag.fixtures_path import shipped_fixture
+
+    paths = {
+        "run": [str(shipped_fixture()), "-o", str(tmp_path / "out.mcap")],
+        "evaluate": [str(tmp_path)],
+        "train": [str(tmp_path), "-o", str(tmp_path / "m.pt")],
+    }
+    result = CliRunner().invoke(cli, [command, *paths[command], "--precision", "bf16", "--device", "cpu"])
+    assert result.exit_code == 2, result.output
+    assert "--precision bf16 is not available on cpu" in result.output
+    assert no_bf16 in result.output and "this machine has: fp32" in result.output
+    assert list(tmp_path.iterdir()) == []

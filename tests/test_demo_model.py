@@ -18,6 +18,7 @@ from graspbag.datasets.synth import SynthConfig, generate
 from graspbag.evaluation import evaluate_model, summarise
 from graspbag.inference import Predictor
 from graspbag.models import DEMO_LABEL, demo_checkpoint
+from tests.conftest import bf16_kernels
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +50,7 @@ def test_demo_model_finds_grasps_on_unseen_synthetic_images(unseen: Path) -> Non
     assert fold.upper >= fold.top1
 
 
+@bf16_kernels()
 def test_bf16_agrees_with_fp32(unseen: Path) -> None:
     """Reduced precision must not change the answers: top-1 grasps agree on the small case."""
     ckpt = load_checkpoint(demo_checkpoint())
@@ -70,6 +72,6 @@ def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["complete"] and summary["frames_failed"] == 0 and summary["frames_ok"] == 12
     # --precision auto: bf16 where the CPU computes it natively (AMX / AVX-512 BF16), else fp32.
-    from graspbag.inference import default_precision
+    from graspbag.precision import default_precision
 
     assert summary["precision"] == default_precision(torch.device("cpu")).value

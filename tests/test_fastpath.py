@@ -12,6 +12,7 @@ from torch import nn
 from graspbag.fastpath import PackedConv2d, mkldnn_available, optimise_for_inference
 from graspbag.inference import Engine, Predictor
 from graspbag.model import Fcrn, ModelConfig
+from tests.conftest import bf16_kernels
 
 PATHS = [False, True] if mkldnn_available() else [False]
 
@@ -77,6 +78,7 @@ def test_fused_torchvision_resnet_equals_eager(use_mkldnn: bool) -> None:
     assert torch.allclose(got, expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
 
 
+@bf16_kernels()
 def test_fused_bf16_is_close_to_fp32() -> None:
     torch.manual_seed(0)
     config = ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64)

@@ -13,6 +13,7 @@ from graspbag.checkpoint import load_checkpoint
 from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.synth import SynthConfig, generate
 from graspbag.errors import ConfigError
+from graspbag.precision import cpu_bf16
 
 TINY_ARGS = [
     "--backbone",
@@ -141,6 +142,10 @@ def test_single_hypothesis_baseline_trains(tiny_data: Path, tmp_path: Path) -> N
             *TINY_ARGS,
         ],
     )
+    if not cpu_bf16().ok:  # this CPU has no bf16 convolutions: a usage error before anything is made
+        assert result.exit_code == 2 and cpu_bf16().reason in result.output, result.output
+        assert not ckpt.exists()
+        return
     assert result.exit_code == 0, result.output
     assert "batch 4 per process x 1" in result.output
     assert load_checkpoint(ckpt).config.hypotheses == 1
