@@ -409,9 +409,7 @@ def run_fleet(
         for part in item.output.parent.glob(f".{item.output.name[:200]}.*.part"):
             with contextlib.suppress(OSError):
                 part.unlink()
-    summary = FleetSummary(
-        [entries[i.rel] for i in items], time.perf_counter() - t0, manifest.path, failures
-    )
+    summary = FleetSummary([entries[i.rel] for i in items], time.perf_counter() - t0, manifest.path, failures)
     try:
         write_report(summary, config.out_dir)
     except WriteFailed as err:
