@@ -690,7 +690,11 @@ def write_diff(
                         f"/graspbag/compare{prefix}{topic if topic.startswith('/') else '/' + topic}"
                     )
                     img_ch = out.raw_channel(
-                        f"{image_topic}/image", ch.encoding, ch.msgtype, ch.schema_encoding, ch.schema_data
+                        f"{image_topic}/image",
+                        ch.encoding,
+                        ch.written_schema_name,
+                        ch.schema_encoding,
+                        ch.schema_data,
                     )
                     ann_ch = out.protobuf_channel(f"{image_topic}/annotations", ImageAnnotations)
                     overlays[f"{image_topic}/annotations"] = f"{image_topic}/image"

@@ -124,6 +124,11 @@ class McapOutput:
     def write_json(self, channel: int, log_time_ns: int, value: Any) -> None:
         self.write(channel, log_time_ns, json.dumps(value, separators=(",", ":"), allow_nan=False).encode())
 
+    def attachment(self, name: str, log_time_ns: int, data: bytes) -> None:
+        """Bytes kept in the file outside every channel (input messages that do not decode)."""
+        with self._lock, self._writing():
+            self._writer.add_attachment(log_time_ns, log_time_ns, name, "application/octet-stream", data)
+
     def metadata(self, name: str, values: dict[str, Any]) -> None:
         """A metadata record; non-string values are stored as JSON."""
         with self._lock, self._writing():

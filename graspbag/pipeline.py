@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import itertools
+import json
 import math
 import os
 import queue
@@ -50,7 +51,7 @@ from graspbag.images import FrameError, is_image_type, to_frame
 from graspbag.inference import Engine, Predictor, default_batch_size, resolve_device
 from graspbag.precision import Precision, default_precision
 from graspbag.ranking import RankingConfig
-from graspbag.recordings import RawMessage, Recording, files_read, open_recording, short
+from graspbag.recordings import Container, RawMessage, Recording, files_read, open_recording, short
 from graspbag.sinks import (
     CPU_STAGES,
     HEATMAPS,
@@ -65,6 +66,7 @@ from graspbag.sinks import (
     LatencySink,
     OutputNames,
     Sink,
+    Sources,
 )
 from graspbag.transforms import Affine
 
@@ -175,8 +177,10 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     images = sorted({s.channel.topic for s in stats if is_image_type(s.channel.msgtype)})
     listing = ", ".join(f"{s.channel.topic} ({short(s.channel.msgtype, 80)})" for s in stats[:50]) or "none"
     if not wanted:
-        # graspbag's own heatmaps are images too, but inputs only when asked for by name.
-        inputs = [t for t in images if not t.startswith("/graspbag/")]
+        # graspbag's own heatmaps are images too, but inputs only when asked for by name; every other
+        # image topic is processed, one named like an output too (under a de-collided output name).
+        own = _own_heatmaps(rec)
+        inputs = [t for t in images if t not in own]
         if not inputs:
             if rec.damaged:
                 raise DamagedInput(
@@ -195,6 +199,29 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
             f"image topics: {', '.join(images) or 'none'}; all topics: {listing}"
         )
     return list(dict.fromkeys(wanted))
+
+
+def _own_heatmaps(rec: Recording) -> set[str]:
+    """The heatmap topics of a graspbag output (from its ``graspbag.run`` metadata; when that cannot be
+    read, every ``/graspbag/.../heatmap`` topic); none for any other recording."""
+    if rec.container is not Container.MCAP:
+        return set()
+    from mcap.reader import make_reader
+
+    fallback = {
+        s.channel.topic
+        for s in rec.topics()
+        if s.channel.topic.startswith("/graspbag/") and s.channel.topic.endswith("/heatmap")
+    }
+    try:
+        with rec.path.open("rb") as f:
+            meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        if "graspbag.run" not in meta:
+            return set()  # not a graspbag output: every image topic is an input
+        prefixes = json.loads(meta["graspbag.run"].get("outputs", "{}")).values()
+    except Exception:  # no summary or damaged metadata: go by the names
+        return fallback
+    return {f"{p}/heatmap" for p in prefixes}
 
 
 # --- paths checked before anything is loaded ------------------------------------------------------------
@@ -335,7 +362,7 @@ class _Writer(threading.Thread):
         self.copy = InputCopySink(mcap, names) if config.copy_input else None
         self.frame_sinks: list[Sink] = [AnnotationsSink(mcap, names), HypothesesSink(mcap, names)]
         self.heatmap = HeatmapSink(mcap, names, config.heatmaps) if config.heatmaps != "none" else None
-        self.errors, self.latency = ErrorsSink(mcap), LatencySink(mcap)
+        self.errors, self.latency = ErrorsSink(mcap, config.copy_input), LatencySink(mcap)
         self.io_threads = io_threads
 
     def send(self, item: FrameResult | _Batch | None) -> None:
@@ -468,6 +495,7 @@ def _deserialise(rec: Recording, r: FrameResult) -> Any:
         return rec.deserialise(message)
     except Exception as err:  # ours, or a deserialiser choking on corrupt bytes
         r.error = _frame_error(message, err, "deserialise")
+        r.undecodable = True
     finally:
         r.cpu_ms["decode"] = (time.thread_time() - c0) * 1e3
     return None
@@ -485,6 +513,7 @@ def _decode(
             r.frame = to_frame(message, decoded)
         except Exception as err:  # ours, or a decoder library choking on corrupt bytes
             r.error = _frame_error(message, err, "decode")
+            r.undecodable = True
     t1, c1 = time.perf_counter(), time.thread_time()
     r.times["decode"] = (t1 - t0) * 1e3
     r.cpu_ms["decode"] = r.cpu_ms.get("decode", 0.0) + (c1 - c0) * 1e3
@@ -602,40 +631,14 @@ def run(
         )
         if config.roi is not None:
             summary.warnings += _roi_warnings(rec, topics, config.roi)
-        names = OutputNames(topics)
+        sources = Sources(rec.topics(), topics)
+        names = OutputNames(sources.names)
         mcap = McapOutput(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
         budget = _ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(device)
         writer = _Writer(mcap, names, config, predictor, budget, cancel, io_threads)
-        mcap.metadata(
-            "graspbag.run",
-            {
-                "graspbag_version": __version__,
-                "input": str(config.input),
-                "container": rec.container.value,
-                "topics": topics,
-                "outputs": names.prefixes,
-                "copies": {t: c for t, c in names.copies.items() if config.copy_input},
-                "checkpoint": str(ckpt_path),
-                "checkpoint_sha256": ckpt.sha256,
-                "model_config": ckpt.config.as_dict(),
-                "model_label": detector.label,
-                "ranking": ranking.as_dict(),
-                "preprocess": {
-                    "crop_px_at_480_rows": crop_px,
-                    "input_px": input_px,
-                    "map_px": ckpt.config.map_px,
-                    "roi": list(config.roi) if config.roi else None,
-                },
-                "device": str(device),
-                "precision": predictor.precision.value,
-                "batch_size": str(batch_size),
-                "engine": predictor.engine.value,
-            },
-        )
-        mcap.metadata("graspbag.overlays", names.overlays())
         writer.start()
         ready: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4 * batch_size)
         reader_failure: list[str] = []
@@ -667,7 +670,10 @@ def run(
                         break
                     if not is_image_type(message.channel.msgtype):
                         continue  # another type on an image topic: not a frame
-                    r = FrameResult(message)
+                    routed = sources.route(message)
+                    if routed is not message and routed.channel.topic not in names.prefixes:
+                        names.add(routed.channel.topic)
+                    r = FrameResult(routed)
                     fields = _deserialise(rec, r)
                     if decoders is None:
                         _decode(fields, r, crop_px, input_px, config.roi)
@@ -752,6 +758,35 @@ def run(
             summary.status = Status.DAMAGED.value
         summary.complete = summary.status == Status.OK.value
         summary.output = str(config.output)
+        # At the end: the sources and names found while reading are all known now.
+        mcap.metadata(
+            "graspbag.run",
+            {
+                "graspbag_version": __version__,
+                "input": str(config.input),
+                "container": rec.container.value,
+                "topics": topics,
+                "outputs": names.prefixes,
+                "copies": {t: c for t, c in names.copies.items() if config.copy_input},
+                "sources": sources.aliases,
+                "checkpoint": str(ckpt_path),
+                "checkpoint_sha256": ckpt.sha256,
+                "model_config": ckpt.config.as_dict(),
+                "model_label": detector.label,
+                "ranking": ranking.as_dict(),
+                "preprocess": {
+                    "crop_px_at_480_rows": crop_px,
+                    "input_px": input_px,
+                    "map_px": ckpt.config.map_px,
+                    "roi": list(config.roi) if config.roi else None,
+                },
+                "device": str(device),
+                "precision": predictor.precision.value,
+                "batch_size": str(batch_size),
+                "engine": predictor.engine.value,
+            },
+        )
+        mcap.metadata("graspbag.overlays", names.overlays())
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
     return summary

@@ -9,7 +9,9 @@ not the name (a ROS 2 bag directory called ``run.bag`` is common):
 - a file starting with the MCAP magic: MCAP, read by ``mcap`` with decoders for ``cdr``/``ros2msg``,
   ``ros1``, ``protobuf`` and ``json`` (Foxglove-schema MCAPs, which rosbags refuses).
 
-Bags without embedded message definitions are read with the ROS 2 Humble default type store. MCAP
+Bags without embedded message definitions are read with the ROS 2 Humble default type store, and their
+channels carry the definition that type store holds (never an empty schema: the viewer refuses one);
+``ros1msg`` schemas carry ROS 1 type names (``sensor_msgs/Image``). MCAP
 files are streamed record by record, so a truncated or unindexed file is read as far as it is intact
 and :attr:`Recording.stopped` says where and why reading stopped.
 """
@@ -17,6 +19,7 @@ and :attr:`Recording.stopped` says where and why reading stopped.
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import stat
 from collections.abc import Callable, Iterator, Sequence
@@ -49,6 +52,11 @@ class Channel:
     schema_encoding: str = ""
     schema_data: bytes = b""
     key: int = 0  #: container-specific id
+    schema_name: str = ""  #: the schema's name as written, when not ``msgtype`` (ROS 1 names for ros1msg)
+
+    @property
+    def written_schema_name(self) -> str:
+        return self.schema_name or self.msgtype
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +84,7 @@ class Recording:
     _reader: Any = None
     _decoders: dict[Channel, Callable[[bytes], Any]] = field(default_factory=dict)
     _stats: list[TopicStats] | None = None
+    _bag_channels: dict[int, Channel] = field(default_factory=dict)
     stopped: str | None = None  #: why reading stopped before the end, None when it read everything
     losses: list[Loss] = field(default_factory=list)  #: stretches skipped as damaged, reading went on
     max_chunk_bytes: int = MAX_CHUNK_BYTES
@@ -102,10 +111,10 @@ class Recording:
         return self._stats
 
     def _bag_topics(self) -> list[TopicStats]:
-        out: dict[str, TopicStats] = {}
+        out: dict[tuple[str, str], TopicStats] = {}
         for conn in self._reader.connections:
             ch = _bag_channel(self, conn)
-            stats = out.setdefault(ch.topic, TopicStats(ch))
+            stats = out.setdefault((ch.topic, ch.msgtype), TopicStats(ch))
             stats.count += conn.msgcount
         start, end = self._reader.start_time, self._reader.end_time
         for s in out.values():
@@ -228,17 +237,67 @@ def _open_bag(path: Path, container: Container) -> Recording:
 
 
 def _bag_channel(rec: Recording, conn: Any) -> Channel:
+    """The channel of a rosbags connection, with the full definition of its type (from the bag, else
+    from the type store the bag was read with), made once per connection."""
+    cached = rec._bag_channels.get(conn.id)
+    if cached is not None and cached.topic == conn.topic:
+        return cached
     encoding = "ros1" if rec.container is Container.ROS1 else getattr(conn.ext, "serialization_format", "cdr")
+    schema_encoding = "ros1msg" if encoding == "ros1" else "ros2msg"
     msgdef = getattr(conn, "msgdef", None)
     data = getattr(msgdef, "data", "") if msgdef is not None else ""
-    return Channel(
+    raw = data.encode() if isinstance(data, str) else bytes(data or b"")
+    if not raw.strip():
+        raw = _definition_from(getattr(rec._reader, "typestore", None), conn.msgtype, schema_encoding)
+    ch = Channel(
         conn.topic,
         conn.msgtype,
         encoding,
-        "ros1msg" if encoding == "ros1" else "ros2msg",
-        data.encode() if isinstance(data, str) else bytes(data or b""),
+        schema_encoding,
+        raw,
         conn.id,
+        schema_name=ros1_name(conn.msgtype) if schema_encoding == "ros1msg" else "",
     )
+    rec._bag_channels[conn.id] = ch
+    return ch
+
+
+def ros1_name(msgtype: str) -> str:
+    """``sensor_msgs/msg/Image`` → ``sensor_msgs/Image`` (ROS 1 names have no interface kind)."""
+    parts = msgtype.split("/")
+    return f"{parts[0]}/{parts[2]}" if len(parts) == 3 and parts[1] == "msg" else msgtype
+
+
+def ros2_name(msgtype: str) -> str:
+    """``sensor_msgs/Image`` → ``sensor_msgs/msg/Image`` (how rosbags' type stores name types)."""
+    parts = msgtype.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else msgtype
+
+
+def _definition_from(typestore: Any, msgtype: str, schema_encoding: str) -> bytes:
+    """The full ``ros1msg`` / ``ros2msg`` text of ``msgtype`` with its dependencies (the form rosbag
+    and rosbag2's MCAP storage write), from ``typestore`` or the default one; empty when unknown."""
+    version = 1 if schema_encoding == "ros1msg" else 2
+    if typestore is not None:
+        try:
+            text, _ = typestore.generate_msgdef(ros2_name(msgtype), ros_version=version)
+            return str(text).encode()
+        except Exception:
+            pass
+    return _default_definition(msgtype, schema_encoding)
+
+
+@functools.cache
+def _default_definition(msgtype: str, schema_encoding: str) -> bytes:
+    from rosbags.typesys import Stores, get_typestore
+
+    version = 1 if schema_encoding == "ros1msg" else 2
+    store = get_typestore(Stores.ROS1_NOETIC if version == 1 else Stores.ROS2_HUMBLE)
+    try:
+        text, _ = store.generate_msgdef(ros2_name(msgtype), ros_version=version)
+    except Exception:
+        return b""
+    return str(text).encode()
 
 
 def _bag_messages(
@@ -408,12 +467,18 @@ def short(text: str, limit: int = 200) -> str:
 
 
 def _mcap_channel(schema: Any, channel: Any) -> Channel:
+    """A channel of an MCAP file; a ROS schema stored empty gets the default type store's definition."""
+    encoding = schema.encoding if schema is not None else ""
+    data = bytes(schema.data) if schema is not None else b""
+    name = schema.name if schema is not None else ""
+    if encoding in ("ros1msg", "ros2msg") and not data.strip() and name:
+        data = _default_definition(name, encoding)
     return Channel(
         topic=channel.topic,
-        msgtype=schema.name if schema is not None else "",
+        msgtype=name,
         encoding=channel.message_encoding,
-        schema_encoding=schema.encoding if schema is not None else "",
-        schema_data=bytes(schema.data) if schema is not None else b"",
+        schema_encoding=encoding,
+        schema_data=data,
         key=channel.id,
     )
 

@@ -14,7 +14,12 @@ Output names (:class:`OutputNames`) are part of graspbag's interface:
 - an input topic copied into the output keeps its name, unless that name is one of graspbag's own output
   names: then it is copied as ``/input{T}`` (``~2``... if that is taken too).
 
-The mapping is written into the ``graspbag.run`` metadata (``outputs`` and ``copies``).
+- one output topic carries one schema (the viewer decodes a topic with its first channel's schema): when
+  an input topic ``T`` carries image messages of several schemas, the first (by channel id) is processed
+  as ``T`` and each other as the source ``T~2`` (then ``~3``...), with outputs and a copy of its own
+  (:class:`Sources`).
+
+The mapping is written into the ``graspbag.run`` metadata (``outputs``, ``copies`` and ``sources``).
 """
 
 from __future__ import annotations
@@ -22,15 +27,15 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from graspbag.images import Frame
+from graspbag.images import Frame, is_image_type
 from graspbag.ranking import Hypothesis
-from graspbag.recordings import RawMessage
+from graspbag.recordings import Channel, RawMessage, TopicStats
 from graspbag.transforms import Affine
 
 STAGES = ("decode", "preprocess", "inference", "ranking", "write")
@@ -66,6 +71,9 @@ class FrameResult:
     batch: int = 0
     nbytes: int = 0  #: what it holds in memory, counted against the run's in-flight budget
     cpu_ms: dict[str, float] = field(default_factory=dict)  #: thread CPU time per stage (not wall time)
+    #: the message's bytes did not decode (deserialising or image decoding failed): a copy goes to an
+    #: MCAP attachment, never onto a channel the viewer would fail to decode
+    undecodable: bool = False
 
     def release(self) -> None:
         """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
@@ -80,6 +88,7 @@ class Output(Protocol):
     def raw_channel(
         self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
     ) -> int: ...
+    def attachment(self, name: str, log_time_ns: int, data: bytes) -> None: ...
 
 
 Built = list[tuple[int, int, bytes]]  #: (channel id, log time ns, payload)
@@ -91,28 +100,93 @@ class Sink(Protocol):
     def build(self, r: FrameResult) -> Built: ...
 
 
+def _schema_key(ch: Channel) -> tuple[str, str, str, bytes]:
+    return (ch.encoding, ch.schema_encoding, ch.written_schema_name, ch.schema_data)
+
+
+class Sources:
+    """The source name each input image channel is processed under: a topic's first schema keeps the
+    topic's name, every other schema on it gets ``T~k`` (see the module doc)."""
+
+    def __init__(self, stats: Sequence[TopicStats], topics: Sequence[str]) -> None:
+        self.taken: set[str] = {s.channel.topic for s in stats}
+        self.names: list[str] = list(topics)
+        self.aliases: dict[str, dict[str, str]] = {}  #: source → the input topic and schema it stands for
+        self._by_key: dict[tuple[str, tuple[str, str, str, bytes]], str] = {}
+        self._routed: dict[Channel, Channel] = {}
+        wanted = set(topics)
+        for st in sorted(stats, key=lambda st: (st.channel.topic, st.channel.key)):
+            if st.channel.topic in wanted and is_image_type(st.channel.msgtype):
+                self._name(st.channel)
+
+    def _name(self, ch: Channel) -> str:
+        key = (ch.topic, _schema_key(ch))
+        name = self._by_key.get(key)
+        if name is not None:
+            return name
+        if not any(t == ch.topic for t, _ in self._by_key):
+            name = ch.topic
+        else:
+            k = 2
+            while f"{ch.topic}~{k}" in self.taken:
+                k += 1
+            name = f"{ch.topic}~{k}"
+            self.taken.add(name)
+            self.names.append(name)
+            self.aliases[name] = {
+                "topic": ch.topic,
+                "schema": ch.written_schema_name,
+                "schema_encoding": ch.schema_encoding,
+                "message_encoding": ch.encoding,
+            }
+        self._by_key[key] = name
+        return name
+
+    def route(self, message: RawMessage) -> RawMessage:
+        """``message`` under its source name (the same object when that is its topic)."""
+        ch = message.channel
+        routed = self._routed.get(ch)
+        if routed is None:
+            name = self._name(ch)
+            routed = self._routed[ch] = ch if name == ch.topic else replace(ch, topic=name)
+        return message if routed is ch else RawMessage(routed, message.log_time_ns, message.data)
+
+
 class OutputNames:
     """Collision-free output topic names for a set of input image topics (see the module doc)."""
 
     def __init__(self, image_topics: Sequence[str]) -> None:
         self.claimed: set[str] = {LATENCY_TOPIC, ERRORS_TOPIC}
         self.prefixes: dict[str, str] = {}
-        for topic in sorted(set(image_topics)):
-            natural = "/graspbag" + (topic if topic.startswith("/") else "/" + topic)
-            prefix, k = natural, 1
-            while any(f"{prefix}/{s}" in self.claimed for s in SUFFIXES):
-                k += 1
-                prefix = f"{natural}~{k}"
-            self.prefixes[topic] = prefix
-            self.claimed.update(f"{prefix}/{s}" for s in SUFFIXES)
         self.copies: dict[str, str] = {}
-        sources = set(image_topics)
-        for topic in sorted(sources):
-            name, k = topic, 1
-            while name in self.claimed or (name != topic and name in sources):
-                k += 1
-                name = f"/input{topic if topic.startswith('/') else '/' + topic}" + (f"~{k}" if k > 2 else "")
-            self.copies[topic] = name
+        self.sources: set[str] = set(image_topics)
+        for topic in sorted(self.sources):
+            self._prefix(topic)
+        for topic in sorted(self.sources):
+            self._copy(topic)
+
+    def add(self, source: str) -> None:
+        """A source found after the start (a schema the summary did not list): names of its own."""
+        if source not in self.prefixes:
+            self.sources.add(source)
+            self._prefix(source)
+            self._copy(source)
+
+    def _prefix(self, topic: str) -> None:
+        natural = "/graspbag" + (topic if topic.startswith("/") else "/" + topic)
+        prefix, k = natural, 1
+        while any(f"{prefix}/{s}" in self.claimed for s in SUFFIXES):
+            k += 1
+            prefix = f"{natural}~{k}"
+        self.prefixes[topic] = prefix
+        self.claimed.update(f"{prefix}/{s}" for s in SUFFIXES)
+
+    def _copy(self, topic: str) -> None:
+        name, k = topic, 1
+        while name in self.claimed or (name != topic and name in self.sources):
+            k += 1
+            name = f"/input{topic if topic.startswith('/') else '/' + topic}" + (f"~{k}" if k > 2 else "")
+        self.copies[topic] = name
 
     def topic(self, source: str, suffix: str) -> str:
         return f"{self.prefixes[source]}/{suffix}"
@@ -134,16 +208,30 @@ def _json(value: Any) -> bytes:
 # --- the sinks ---------------------------------------------------------------------------------------
 
 
+def attachment_name(r: FrameResult) -> str:
+    """Where an undecodable input message is kept: an attachment named by its topic and log time."""
+    return f"{r.message.channel.topic}@{r.message.log_time_ns}"
+
+
 class InputCopySink:
-    """The input image messages, byte for byte, on a channel of their own schema and encoding."""
+    """The input image messages, byte for byte, on a channel of their own schema and encoding; one
+    whose bytes did not decode goes to an attachment instead (:func:`attachment_name`), so that every
+    message on the output's channels decodes in the viewer and nothing is lost."""
 
     def __init__(self, out: Output, names: OutputNames) -> None:
         self.out, self.names = out, names
 
     def build(self, r: FrameResult) -> Built:
         ch = r.message.channel
+        if r.undecodable:
+            self.out.attachment(attachment_name(r), r.message.log_time_ns, r.message.data)
+            return []
         channel = self.out.raw_channel(
-            self.names.copies[ch.topic], ch.encoding, ch.msgtype, ch.schema_encoding, ch.schema_data
+            self.names.copies[ch.topic],
+            ch.encoding,
+            ch.written_schema_name,
+            ch.schema_encoding,
+            ch.schema_data,
         )
         return [(channel, r.message.log_time_ns, r.message.data)]
 
@@ -244,8 +332,8 @@ class HypothesesSink:
 class ErrorsSink:
     """``graspbag.FrameError`` JSON on ``/graspbag/errors``: a frame that could not be processed."""
 
-    def __init__(self, out: Output) -> None:
-        self.out = out
+    def __init__(self, out: Output, attachments: bool = False) -> None:
+        self.out, self.attachments = out, attachments
 
     def build(self, r: FrameResult) -> Built:
         ch = r.message.channel
@@ -255,6 +343,8 @@ class ErrorsSink:
             "msgtype": ch.msgtype,
             "error": r.error or "unknown",
         }
+        if r.undecodable and self.attachments:
+            record["attachment"] = attachment_name(r)
         return [(self.out.json_channel(ERRORS_TOPIC, "frame_error"), r.message.log_time_ns, _json(record))]
 
 

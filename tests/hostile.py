@@ -253,3 +253,75 @@ def big_png_mcap(path: Path, n: int, side: int = 8000) -> Path:
         {"/cam": "foxglove.CompressedImage"},
         (("/cam", T0 + i * PERIOD, compressed_image(data, T0 + i * PERIOD, "png")) for i in range(n)),
     )
+
+
+def two_schemas_on_one_topic_mcap(path: Path, n: int, topic: str = "/cam") -> Path:
+    """``topic`` carries ``sensor_msgs/msg/Image`` (CDR, ros2msg) and ``foxglove.RawImage`` (protobuf)
+    on two channels, interleaved: what two drivers publishing one topic record."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    text, _ = ts.generate_msgdef("sensor_msgs/msg/Image", ros_version=2)
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        ros = w.register_channel(
+            topic, "cdr", w.register_schema("sensor_msgs/msg/Image", "ros2msg", text.encode())
+        )
+        fox = w.register_channel(
+            topic, "protobuf", w.register_schema("foxglove.RawImage", "protobuf", protobuf_schema(RawImage))
+        )
+        for i in range(n):
+            t = T0 + i * PERIOD
+            w.add_message(ros, t, bytes(ts.serialize_cdr(ros_image(ts, i, t), "sensor_msgs/msg/Image")), t)
+            w.add_message(fox, t + 1000, raw_image(picture(i + 100), t + 1000), t + 1000)
+        w.finish()
+    return path
+
+
+def ros2_bag_without_definitions(path: Path, n: int) -> Path:
+    """A ROS 2 sqlite3 bag as old rosbag2 recorders (Foxy, Galactic) wrote it: metadata version 5, no
+    type hashes, no ``message_definitions`` table: readers must know the types themselves."""
+    import sqlite3
+
+    import yaml
+
+    full = ros2_sqlite_bag(path.with_name(path.name + "-v8"), n)
+    path.mkdir()
+    db_name = f"{path.name}_0.db3"
+    old = sqlite3.connect(next(full.glob("*.db3")))
+    new = sqlite3.connect(path / db_name)
+    new.execute(
+        "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
+        "serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL)"
+    )
+    new.execute(
+        "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, "
+        "timestamp INTEGER NOT NULL, data BLOB NOT NULL)"
+    )
+    new.execute("CREATE INDEX timestamp_idx ON messages (timestamp ASC)")
+    new.executemany(
+        "INSERT INTO topics VALUES (?,?,?,?,?)",
+        old.execute("SELECT id, name, type, serialization_format, offered_qos_profiles FROM topics"),
+    )
+    new.executemany(
+        "INSERT INTO messages VALUES (?,?,?,?)",
+        old.execute("SELECT id, topic_id, timestamp, data FROM messages"),
+    )
+    new.commit()
+    new.close()
+    old.close()
+    meta = yaml.safe_load((full / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    info["version"] = 5
+    for key in ("custom_data", "ros_distro"):
+        info.pop(key, None)
+    info["relative_file_paths"] = [db_name]
+    info["files"][0]["path"] = db_name
+    for t in info["topics_with_message_count"]:
+        t["topic_metadata"].pop("type_description_hash", None)
+    (path / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    return path

@@ -115,8 +115,10 @@ def test_two_channels_on_one_topic_keep_their_own_schemas(tmp_path: Path, tiny_m
     result, s = graspbag_run(mixed, out, tiny_model)
     assert result.exit_code == 0, result.output
     assert s["frames_ok"] == 6 + 3
-    cam = [c for c in channels_of(out) if c[0] == "/cam"]
-    assert cam == [("/cam", "foxglove.RawImage", "protobuf"), ("/cam", "sensor_msgs/msg/Image", "cdr")]
+    # One schema per output topic (the viewer decodes a topic with its first channel's schema): the
+    # first channel keeps /cam, the second is the source /cam~2 with outputs of its own.
+    cam = sorted(c for c in channels_of(out) if c[0].startswith("/cam"))
+    assert cam == [("/cam", "sensor_msgs/msg/Image", "cdr"), ("/cam~2", "foxglove.RawImage", "protobuf")]
     [report] = viewer_check(out)
     assert report["undecodable"] == 0 and report["unpaired"] == 0
 

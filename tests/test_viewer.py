@@ -220,3 +220,45 @@ def test_preview_matches_the_image_panels_geometry() -> None:
     ys, xs = np.nonzero(drawn)
     assert (xs.min(), xs.max(), ys.min(), ys.max()) == (2, 7, 3, 8)
     assert not drawn[5, 5]  # the inside stays empty
+
+
+CONTROLS = ROOT / "tests" / "foxglove" / "controls"
+EXPECTED = json.loads((CONTROLS / "expected.json").read_text())
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_the_check_refuses_and_accepts_as_the_viewer_does(name: str) -> None:
+    """One control file per rule of the viewer's decoding (tests/foxglove/make_controls.py), each
+    refused or accepted by the check as Lichtblick's parseChannel and MCAP player do."""
+    expected = EXPECTED[name]
+    done = subprocess.run(
+        ["node", str(CHECKER), str(CONTROLS / name)], capture_output=True, text=True, timeout=60
+    )
+    if done.returncode != 0 and "Cannot find package" in done.stderr:
+        pytest.skip("Node packages missing")
+    [report] = [json.loads(line) for line in done.stdout.splitlines()]
+    if expected["viewer"] == "accepts":
+        assert done.returncode == 0 and report["refused"] == {} and report["undecodable"] == 0, report
+        assert report["indexed"] is not expected.get("streamed", False)
+    else:
+        assert done.returncode == 1, report
+        assert expected["because"] in json.dumps(report), report
+
+
+def test_the_controls_are_what_their_generator_makes(tmp_path: Path) -> None:
+    """The committed control files hold what make_controls.py writes (same records, message for message)."""
+    from mcap.stream_reader import StreamReader
+
+    from tests.foxglove.make_controls import make_all
+
+    def records(path: Path) -> list[tuple[str, object]]:
+        with path.open("rb") as f:
+            return [
+                (type(r).__name__, getattr(r, "data", getattr(r, "topic", None)))
+                for r in StreamReader(f).records
+                if type(r).__name__ in ("Schema", "Channel", "Message")
+            ]
+
+    for made in make_all(tmp_path):
+        assert records(made) == records(CONTROLS / made.name), made.name
+    assert {p.name for p in CONTROLS.glob("*.mcap")} == set(EXPECTED)
