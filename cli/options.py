@@ -70,6 +70,18 @@ def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC]
     )
 
 
+def viewer_option(f: FC) -> FC:
+    """``--viewer``: which viewer a layout is written for (their Image panels read different keys)."""
+    return click.option(
+        "--viewer",
+        type=click.Choice(["foxglove", "lichtblick"]),
+        default="foxglove",
+        show_default=True,
+        help="The viewer the layout is for: foxglove (Foxglove's current app: the heatmap as an image "
+        "overlay) or lichtblick (Lichtblick 1.x: the heatmap in its own Image panel beside the camera).",
+    )(f)
+
+
 def require_precision(device: str, precision: str) -> None:
     """A precision the chosen device cannot compute is a usage error (exit 2) naming the hardware and
     the precisions it has, before any model loads; ``auto`` always resolves to one it has."""

@@ -21,6 +21,7 @@ from .options import (
     model_option,
     precision_option,
     require_precision,
+    viewer_option,
 )
 
 EXIT_CODES = (
@@ -266,8 +267,9 @@ class _Signals:
 @click.option(
     "--layout",
     type=click.Path(dir_okay=False, path_type=Path),
-    help="Also write a Foxglove layout for the output (Image panels with the overlays, latency plot, hypotheses).",
+    help="Also write a layout for the output (Image panels with the overlays, latency plot, hypotheses).",
 )
+@viewer_option
 @force_option
 def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
@@ -403,8 +405,8 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     if layout is not None:
         from graspbag.layout import write_layout
 
-        write_layout(Path(summary.output), layout)
-        click.echo(f"wrote {layout}: a Foxglove layout for {summary.output}")
+        write_layout(Path(summary.output), layout, opts["viewer"])
+        click.echo(f"wrote {layout}: a {opts['viewer'].title()} layout for {summary.output}")
     if summary.status == "interrupted":
         click.echo(
             f"{cancel.reason or 'interrupted'}: {summary.output} is valid and marked incomplete", err=True

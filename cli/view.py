@@ -6,12 +6,13 @@ from pathlib import Path
 
 import click
 
-from .options import force_option
+from .options import force_option, viewer_option
 
 
 @click.command(
-    epilog="Examples:\n\n\b\n  graspbag layout pick.graspbag.mcap -o pick.layout.json\n\n"
-    "Import the file in Foxglove (Layouts, Import from file), then open the MCAP."
+    epilog="Examples:\n\n\b\n  graspbag layout pick.graspbag.mcap -o pick.layout.json\n"
+    "  graspbag layout pick.graspbag.mcap -o pick.lichtblick.json --viewer lichtblick\n\n"
+    "Foxglove: Layouts, Import from file. Lichtblick: the layout menu, Import from file. Then open the MCAP."
 )
 @click.argument(
     "output_mcap", metavar="OUT.mcap", type=click.Path(exists=True, dir_okay=False, path_type=Path)
@@ -24,15 +25,17 @@ from .options import force_option
     type=click.Path(dir_okay=False, path_type=Path),
     help="Layout JSON to write.",
 )
+@viewer_option
 @force_option
-def layout(output_mcap: Path, layout_path: Path, force: bool) -> None:
-    """A Foxglove layout for a graspbag run output: an Image panel per camera topic with the grasp
-    annotations and the heatmap overlay, a Plot of the stage latencies, the hypotheses as raw messages."""
+def layout(output_mcap: Path, layout_path: Path, viewer: str, force: bool) -> None:
+    """A Foxglove or Lichtblick layout for a graspbag run output: an Image panel per camera topic with
+    the grasp annotations and the heatmap (an overlay in Foxglove, a panel of its own in Lichtblick), a
+    Plot of the stage latencies, the hypotheses as raw messages."""
     from graspbag.layout import write_layout
     from graspbag.pipeline import check_output_path
 
     check_output_path(layout_path, force, [output_mcap], "layout")
-    write_layout(output_mcap, layout_path)
+    write_layout(output_mcap, layout_path, viewer)
     click.echo(f"wrote {layout_path}")
 
 

@@ -7,14 +7,24 @@ The import format (Foxglove's "Import from file" and Lichtblick's) is one JSON o
 writes; the SDK itself serialises to a newer container format (``{"version": 1, "content": ...}``) rather
 than this one, so graspbag writes the import format directly.
 
-For each camera topic of a ``graspbag run`` output: an Image panel on the copied camera topic with its
-annotations enabled and the heatmap as an overlay (the heatmap itself when the input was not copied);
-below, a Plot of the per-stage latency and a Raw Messages panel on the first camera's hypotheses.
+For each camera topic of a ``graspbag run`` output, per viewer (:class:`Viewer`):
+
+- ``foxglove`` (Foxglove's current app): an Image panel on the copied camera topic with its annotations
+  enabled and the heatmap as an image overlay (``imageMode.overlayTopics``); the heatmap itself when the
+  input was not copied;
+- ``lichtblick`` (Lichtblick, which has no image overlays: its ``imageMode`` takes ``imageTopic``,
+  ``calibrationTopic``, ``annotations`` and display settings only): the camera's Image panel and, beside
+  it, an Image panel on the heatmap, the annotations enabled on both (they share the image's stamp and
+  frame id, so they line up on either).
+
+Below, a Plot of the per-stage latency and a Raw Messages panel on the first camera's hypotheses (the
+same config keys in both viewers).
 """
 
 from __future__ import annotations
 
 import json
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +34,13 @@ from graspbag.sinks import LATENCY_TOPIC, STAGES
 
 #: the stage colours of the latency plot (Foxglove's own palette order)
 _COLOURS = ("#4e98e2", "#f5774d", "#f7df71", "#5cd6a9", "#a395e2", "#61cbff")
+
+
+class Viewer(StrEnum):
+    """Which viewer a layout is for (their Image panels read different config keys)."""
+
+    FOXGLOVE = "foxglove"
+    LICHTBLICK = "lichtblick"
 
 
 def run_metadata(path: Path) -> dict[str, dict[str, str]]:
@@ -50,7 +67,7 @@ def _image_panel(image_topic: str, annotations: str, heatmap: str | None) -> dic
     return {"imageMode": mode}
 
 
-def _split(ids: list[str], direction: str) -> Any:
+def _split(ids: list[Any], direction: str) -> Any:
     """A balanced mosaic tree over ``ids``."""
     if len(ids) == 1:
         return ids[0]
@@ -63,9 +80,12 @@ def _split(ids: list[str], direction: str) -> Any:
     }
 
 
-def layout_for(prefixes: dict[str, str], copies: dict[str, str]) -> dict[str, Any]:
+def layout_for(
+    prefixes: dict[str, str], copies: dict[str, str], viewer: Viewer | str = Viewer.FOXGLOVE
+) -> dict[str, Any]:
     """The layout of a run whose camera topic ``T`` has outputs under ``prefixes[T]`` and its copy
-    (when the input was copied) at ``copies[T]``."""
+    (when the input was copied) at ``copies[T]``, for ``viewer``."""
+    viewer = Viewer(viewer)
     if not prefixes:
         raise OutputError("no camera topics: graspbag run wrote no annotations to lay out")
     config: dict[str, Any] = {}
@@ -73,9 +93,18 @@ def layout_for(prefixes: dict[str, str], copies: dict[str, str]) -> dict[str, An
     for k, (topic, prefix) in enumerate(sorted(prefixes.items())):
         panel = f"Image!graspbag{k}"
         copy = copies.get(topic)
-        heatmap = f"{prefix}/heatmap"
-        config[panel] = _image_panel(copy or heatmap, f"{prefix}/annotations", heatmap if copy else None)
-        images.append(panel)
+        heatmap, annotations = f"{prefix}/heatmap", f"{prefix}/annotations"
+        if viewer is Viewer.FOXGLOVE:
+            config[panel] = _image_panel(copy or heatmap, annotations, heatmap if copy else None)
+            images.append(panel)
+            continue
+        pair = []
+        if copy:
+            config[panel] = _image_panel(copy, annotations, None)
+            pair.append(panel)
+        config[f"{panel}-heatmap"] = _image_panel(heatmap, annotations, None)
+        pair.append(f"{panel}-heatmap")
+        images.append(_split(pair, "column"))  # the camera above its heatmap
     config["Plot!graspbag-latency"] = {
         "paths": [
             {
@@ -117,16 +146,16 @@ def layout_for(prefixes: dict[str, str], copies: dict[str, str]) -> dict[str, An
     }
 
 
-def layout_of_output(path: Path) -> dict[str, Any]:
+def layout_of_output(path: Path, viewer: Viewer | str = Viewer.FOXGLOVE) -> dict[str, Any]:
     """The layout for a ``graspbag run`` output, from its ``graspbag.run`` metadata."""
     meta = run_metadata(path).get("graspbag.run")
     if meta is None or "outputs" not in meta:
         raise RecordingError(
             f"{path}: no graspbag.run metadata with outputs; is it an output of graspbag run?"
         )
-    return layout_for(json.loads(meta["outputs"]), json.loads(meta.get("copies", "{}")))
+    return layout_for(json.loads(meta["outputs"]), json.loads(meta.get("copies", "{}")), viewer)
 
 
-def write_layout(output: Path, layout_path: Path) -> None:
-    text = json.dumps(layout_of_output(output), indent=2, sort_keys=True) + "\n"
+def write_layout(output: Path, layout_path: Path, viewer: Viewer | str = Viewer.FOXGLOVE) -> None:
+    text = json.dumps(layout_of_output(output, viewer), indent=2, sort_keys=True) + "\n"
     write_atomic(layout_path, text, "layout")

@@ -85,6 +85,12 @@ class Recording:
     _decoders: dict[Channel, Callable[[bytes], Any]] = field(default_factory=dict)
     _stats: list[TopicStats] | None = None
     _bag_channels: dict[int, Channel] = field(default_factory=dict)
+    #: the MCAP files read through graspbag's damage-tolerant scanner: the file itself, or a ROS 2 bag's
+    #: mcap storage files in order (empty: the bag is read by rosbags)
+    mcap_files: tuple[Path, ...] = ()
+    #: a ROS 1 bag rosbags could not open, read by walking its records instead (None: rosbags reads it)
+    walk: Any = None
+    index_problem: str = ""  #: why the bag was walked
     stopped: str | None = None  #: why reading stopped before the end, None when it read everything
     losses: list[Loss] = field(default_factory=list)  #: stretches skipped as damaged, reading went on
     max_chunk_bytes: int = MAX_CHUNK_BYTES
@@ -107,7 +113,10 @@ class Recording:
         """Every topic with its message count and time range (scans the file once when there is no
         summary; later calls reuse the result)."""
         if self._stats is None:
-            self._stats = _mcap_topics(self) if self.container is Container.MCAP else self._bag_topics()
+            if self.mcap_files:
+                self._stats = _mcap_topics(self)
+            else:
+                self._stats = _walk_topics(self) if self.walk is not None else self._bag_topics()
         return self._stats
 
     def _bag_topics(self) -> list[TopicStats]:
@@ -128,15 +137,18 @@ class Recording:
         self, topics: Sequence[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
     ) -> Iterator[RawMessage]:
         """Raw messages of ``topics`` (all when None) in file order, within ``[start_ns, end_ns)``."""
-        if self.container is Container.MCAP:
+        if self.mcap_files:
             yield from _mcap_messages(self, topics, start_ns, end_ns)
+            return
+        if self.walk is not None:
+            yield from _walk_messages(self, topics, start_ns, end_ns)
             return
         yield from _bag_messages(self, topics, start_ns, end_ns)
 
     def deserialise(self, message: RawMessage) -> Any:
         """The decoded message object (attribute access; JSON becomes a namespace too)."""
         ch = message.channel
-        if self.container is not Container.MCAP:
+        if not self.mcap_files and self.walk is None:
             return self._reader.deserialize(message.data, ch.msgtype)
         decoder = self._decoders.get(ch)
         if decoder is None:
@@ -145,7 +157,7 @@ class Recording:
         return decoder(message.data)
 
     def close(self) -> None:
-        if self._reader is not None and self.container is not Container.MCAP:
+        if self._reader is not None:
             self._reader.close()
         self._reader = None
 
@@ -176,7 +188,7 @@ def open_recording(path: str | Path) -> Recording:
     if not head:
         raise RecordingError(f"{p}: empty file (0 bytes); expected an MCAP file or a ROS 1 bag")
     if head.startswith(MCAP_MAGIC):
-        return Recording(p, Container.MCAP)
+        return Recording(p, Container.MCAP, mcap_files=(p,))
     if head.startswith(ROS1_MAGIC):
         return _open_bag(p, Container.ROS1)
     if head.startswith(b"SQLite format 3") and (p.parent / "metadata.yaml").is_file():
@@ -217,9 +229,29 @@ class _NoSuffixPath(type(Path())):  # type: ignore[misc]
         return ""
 
 
+def _ros2_mcap_files(path: Path) -> tuple[Path, ...]:
+    """A ROS 2 bag's uncompressed mcap storage files, in the order metadata.yaml lists them."""
+    files = sorted(path.glob("*.mcap"))
+    if not files:
+        return ()
+    listed: list[Path] = []
+    for line in (path / "metadata.yaml").read_text(encoding="utf-8", errors="replace").splitlines():
+        name = line.strip().removeprefix("- ").removeprefix("path: ").strip().strip("'\"")
+        if name.endswith(".mcap") and (path / name) in files and (path / name) not in listed:
+            listed.append(path / name)
+    return tuple(listed) or tuple(files)
+
+
 def _open_bag(path: Path, container: Container) -> Recording:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
+
+    if container is Container.ROS2:
+        # mcap storage goes through graspbag's own scanner: a truncated or damaged file is read as far
+        # as it is intact, as an MCAP file given directly is.
+        files = _ros2_mcap_files(path)
+        if files:
+            return Recording(path, container, "mcap storage", mcap_files=files)
 
     if container is Container.ROS2 and path.suffix == ".bag":
         # AnyReader picks ROS 1 for any path ending in .bag; the content says ROS 2 here.
@@ -228,12 +260,74 @@ def _open_bag(path: Path, container: Container) -> Recording:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as err:  # rosbags raises its own error types per container
+        if container is Container.ROS1:
+            walked = _walked_ros1(path, err)
+            if walked is not None:
+                return walked
         kind = DamagedInput if "malformed" in str(err) or "Corrupt" in type(err).__name__ else RecordingError
         raise kind(f"{path}: cannot open the {container.value}: {short(str(err))}") from err
     storage = ""
     if container is Container.ROS2:
         storage = "mcap storage" if list(path.glob("*.mcap")) else "sqlite3 storage"
     return Recording(path, container, storage, reader)
+
+
+def _walked_ros1(path: Path, err: Exception) -> Recording | None:
+    """A ROS 1 bag rosbags refused (a damaged or missing index, a broken chunk), read by walking its
+    records; None when the walk finds no connection either."""
+    from graspbag.ros1walk import Ros1Walk
+
+    walk = Ros1Walk(path)
+    if not walk.connections:
+        return None
+    rec = Recording(path, Container.ROS1, "no usable index: read by walking its records", walk=walk)
+    rec.index_problem = f"the bag's index could not be used ({type(err).__name__}: {short(str(err))}); its records were walked"
+    return rec
+
+
+def _walk_channel(conn: Any) -> Channel:
+    return Channel(
+        conn.topic,
+        ros2_name(conn.msgtype),
+        "ros1",
+        "ros1msg",
+        conn.definition.encode() or _default_definition(conn.msgtype, "ros1msg"),
+        conn.id,
+        schema_name=conn.msgtype,
+    )
+
+
+def _walk_topics(rec: Recording) -> list[TopicStats]:
+    walk = rec.walk
+    out: dict[tuple[str, str], TopicStats] = {}
+    for conn in walk.connections.values():
+        ch = _walk_channel(conn)
+        stats = out.setdefault((ch.topic, ch.msgtype), TopicStats(ch))
+        stats.count += walk.counts.get(conn.id, 0)
+        if stats.count and walk.time_range is not None:
+            stats.first_ns, stats.last_ns = walk.time_range
+    return sorted(out.values(), key=lambda s: s.channel.topic)
+
+
+def _walk_messages(
+    rec: Recording, topics: Sequence[str] | None, start_ns: int | None, end_ns: int | None
+) -> Iterator[RawMessage]:
+    walk = rec.walk
+    channels: dict[int, Channel] = {}
+    try:
+        for conn_id, t, data in walk.messages():
+            conn = walk.connections[conn_id]
+            if (topics is not None and conn.topic not in topics) or (start_ns is not None and t < start_ns):
+                continue
+            if end_ns is not None and t >= end_ns:
+                continue
+            ch = channels.get(conn_id)
+            if ch is None:
+                ch = channels[conn_id] = _walk_channel(conn)
+            yield RawMessage(ch, t, data)
+    finally:
+        note = Loss(0, 0, rec.index_problem)
+        rec.losses, rec.stopped = [note, *walk.losses], walk.stopped
 
 
 def _bag_channel(rec: Recording, conn: Any) -> Channel:
@@ -484,12 +578,21 @@ def _mcap_channel(schema: Any, channel: Any) -> Channel:
 
 
 def _mcap_stream(rec: Recording) -> Iterator[tuple[Any, Any, Any]]:
-    """(schema, channel, message) in file order; damage is skipped and recorded on ``rec``."""
-    scan = McapScan(rec.path, rec.max_chunk_bytes)
+    """(schema, channel, message) of every file in order; damage is skipped and recorded on ``rec``
+    (a file that ends early is a stop, and the next file is read all the same)."""
+    losses: list[Loss] = []
+    stops: list[str] = []
     try:
-        yield from scan
+        for path in rec.mcap_files:
+            scan = McapScan(path, rec.max_chunk_bytes)
+            try:
+                yield from scan
+            finally:
+                losses += scan.losses
+                if scan.stopped:
+                    stops.append(scan.stopped if len(rec.mcap_files) == 1 else f"{path.name}: {scan.stopped}")
     finally:
-        rec.losses, rec.stopped = scan.losses, scan.stopped
+        rec.losses, rec.stopped = losses, "; ".join(stops) or None
 
 
 def _mcap_topics(rec: Recording) -> list[TopicStats]:
@@ -510,8 +613,10 @@ def _mcap_summary(rec: Recording) -> list[TopicStats] | None:
     """Topic statistics from the summary section, when the file has an intact one."""
     from mcap.reader import SeekingReader
 
+    if len(rec.mcap_files) != 1:
+        return None
     try:
-        with rec.path.open("rb") as f:
+        with rec.mcap_files[0].open("rb") as f:
             summary = SeekingReader(f, validate_crcs=True).get_summary()
     except Exception:  # no or damaged summary: the caller scans the file instead
         return None
@@ -564,7 +669,7 @@ def _mcap_decoder(rec: Recording, ch: Channel) -> Callable[[bytes], Any]:
 
     if ch.encoding == "json":
         return _json_decoder
-    schema = Schema(id=ch.key, name=ch.msgtype, encoding=ch.schema_encoding, data=ch.schema_data)
+    schema = Schema(id=ch.key, name=ch.written_schema_name, encoding=ch.schema_encoding, data=ch.schema_data)
     for factory in (Ros2Decoders(), Ros1Decoders(), ProtobufDecoders()):
         try:
             decoder = factory.decoder_for(ch.encoding, schema)

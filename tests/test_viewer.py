@@ -262,3 +262,37 @@ def test_the_controls_are_what_their_generator_makes(tmp_path: Path) -> None:
     for made in make_all(tmp_path):
         assert records(made) == records(CONTROLS / made.name), made.name
     assert {p.name for p in CONTROLS.glob("*.mcap")} == set(EXPECTED)
+
+
+#: the keys of Lichtblick's ImageModeConfig (packages/suite-base/src/panels/ThreeDeeRender/IRenderer.ts)
+LICHTBLICK_IMAGE_MODE = {
+    "imageTopic", "calibrationTopic", "annotations", "synchronize", "rotation", "brightness", "contrast",
+    "flipHorizontal", "flipVertical", "minValue", "maxValue", "colorMode", "flatColor", "gradient",
+    "colorMap", "explicitAlpha",
+}  # fmt: skip
+
+
+def test_the_lichtblick_layout_shows_the_heatmap_in_its_own_panel(tmp_path: Path, tiny_model: Path) -> None:
+    out, layout = tmp_path / "run.mcap", tmp_path / "lichtblick.json"
+    args = ["run", str(FIXTURE), "-o", str(out), "--model", str(tiny_model), "--layout", str(layout)]
+    result = CliRunner().invoke(cli, [*args, "--viewer", "lichtblick"])
+    assert result.exit_code == 0, result.output
+    assert "a Lichtblick layout" in result.output
+    doc = json.loads(layout.read_text())
+    images = {k: v["imageMode"] for k, v in doc["configById"].items() if k.startswith("Image!")}
+    assert all(set(mode) <= LICHTBLICK_IMAGE_MODE for mode in images.values()), images
+    shown = sorted(mode["imageTopic"] for mode in images.values())
+    assert shown == sorted(
+        ["/cam/raw", "/cam/compressed", "/graspbag/cam/raw/heatmap", "/graspbag/cam/compressed/heatmap"]
+    )
+    for mode in images.values():  # the camera and its heatmap carry the same annotations
+        camera = mode["imageTopic"].removeprefix("/graspbag").removesuffix("/heatmap")
+        assert mode["annotations"] == {f"/graspbag{camera}/annotations": {"visible": True}}
+
+    def leaves(node: Any) -> set[str]:
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(doc["layout"]) == set(doc["configById"])
+    foxglove = CliRunner().invoke(cli, ["layout", str(out), "-o", str(tmp_path / "f.json")])
+    assert foxglove.exit_code == 0
+    assert "overlayTopics" in (tmp_path / "f.json").read_text() and "overlayTopics" not in layout.read_text()
