@@ -76,6 +76,15 @@ def output(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 TWO = [str(FIXTURE), str(FIXTURE.with_name("foxglove_json.mcap"))]
+DEMO = Path(__file__).resolve().parents[1] / "graspbag" / "models" / "demo.pt"
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from graspbag.datasets.synth import SynthConfig, generate
+
+    made = generate(tmp_path_factory.mktemp("synth") / "d", SynthConfig(objects_per_class=1, views=1, seed=3))
+    return Path(made.root)
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc/self/fd to name open files")
@@ -93,14 +102,17 @@ TWO = [str(FIXTURE), str(FIXTURE.with_name("foxglove_json.mcap"))]
         ("fleet/fleet.json", ["run", *TWO, "-o", "{d}/fleet"]),
         ("fleet/fleet.md", ["run", *TWO, "-o", "{d}/fleet"]),
         ("fleet/foxglove_json.graspbag.mcap", ["run", *TWO, "-o", "{d}/fleet"]),
+        ("m.pt", ["export", str(DEMO), "-o", "{d}/m.pt"]),
+        ("e.json", ["evaluate", "{synth}", "--whole", "--json", "{d}/e.json"]),
+        ("e.md", ["evaluate", "{synth}", "--whole", "--markdown", "{d}/e.md"]),
     ],
 )
 def test_no_space_at_each_write_site(
-    target: str, args: list[str], tmp_path: Path, output: Path, full_disk_for: list[str]
+    target: str, args: list[str], tmp_path: Path, output: Path, synth: Path, full_disk_for: list[str]
 ) -> None:
     full_disk_for.append(Path(target).name)
     before = _digest(FIXTURE)
-    result = CliRunner().invoke(cli, [a.format(d=tmp_path, out=output) for a in args])
+    result = CliRunner().invoke(cli, [a.format(d=tmp_path, out=output, synth=synth) for a in args])
     assert result.exit_code == 1, result.output
     assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
     _one_line_error(result.output, tmp_path / target, "ENOSPC")
