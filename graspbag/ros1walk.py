@@ -206,7 +206,11 @@ class Ros1Walk:
         lost = [m for m in waiting if m[0] not in self.connections]
         yield from (m for m in waiting if m[0] in self.connections)
         if lost:
-            self.losses.append(Loss(0, 0, "messages of a connection the bag never defines", lost[0][1], lost[-1][1], len(lost)))
+            self.losses.append(
+                Loss(
+                    0, 0, "messages of a connection the bag never defines", lost[0][1], lost[-1][1], len(lost)
+                )
+            )
 
     def _index_connections(self, buf: memoryview) -> None:
         """The connection records after the chunks, when the bag header points at them (so that a
