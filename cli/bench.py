@@ -56,7 +56,7 @@ def bench() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
     """Time batched GMM ranking per frame for M = 1, 5 and 10 hypotheses at 128x128."""
-    from graspbag.bench import bench_ranking
+    from graspbag.bench.benchmarks import bench_ranking
 
     result = bench_ranking(batch_size=batch_size, repeats=repeats, warmup=warmup, device=device, noise=noise)
     r = result.as_dict()
@@ -104,7 +104,7 @@ def model(
     as_json: bool,
 ) -> None:
     """ResNet-50 FCRN (M heads) against a bare ResNet-50, and the fast decoder against the naive one."""
-    from graspbag.bench import bench_model
+    from graspbag.bench.benchmarks import bench_model
 
     r = bench_model(
         batch_size=batch_size,
@@ -194,7 +194,7 @@ def pipeline(
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
     for_the_run_path()  # as graspbag run has them: both measurements run under the same settings
-    from graspbag.bench import bench_pipeline
+    from graspbag.bench.benchmarks import bench_pipeline
 
     r = bench_pipeline(
         models,
@@ -282,7 +282,7 @@ def precision_cmd(
     as_json: bool,
 ) -> None:
     """Top-1 grasps in reduced precision against fp32, and the evaluation accuracy in both."""
-    from graspbag.bench import bench_precision
+    from graspbag.bench.benchmarks import bench_precision
 
     r = bench_precision(
         models, data, recording, precision=precision, device=device, synthetic_frames=generated_frames
@@ -321,7 +321,7 @@ def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json:
     """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
     8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""
     for_the_run_path()
-    from graspbag.bench import bench_fleet
+    from graspbag.bench.benchmarks import bench_fleet
 
     if ray:
         try:
@@ -361,8 +361,8 @@ def paper_model(output: Path | None, steps: int | None, device: str, force: bool
     """Make, once, the paper-size model that `bench pipeline --paper-model` ranks the maps of: the
     ResNet-50 FCRN with M = 10 trained a few minutes on synthetic data (for timing, not for grasping).
     It is cached in $GRASPBAG_CACHE_DIR or ~/.cache/graspbag."""
-    from graspbag.bench import PAPER_MODEL_STEPS, make_paper_model, paper_model_path
-    from graspbag.training import StepEvent
+    from graspbag.bench.benchmarks import PAPER_MODEL_STEPS, make_paper_model, paper_model_path
+    from graspbag.model.training import StepEvent
 
     target = output or paper_model_path()
     if target.exists() and not force:

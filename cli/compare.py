@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from graspbag.files import write_atomic
+from graspbag.io.files import write_atomic
 
 from .options import force_option
 
@@ -72,10 +72,10 @@ def compare(
 ) -> None:
     """Compare two runs over the same recordings (or a run against a committed baseline): top-1
     agreement, validity flips, hypothesis ranks, latency, and what differs in the run metadata."""
-    from graspbag.compare import Gates, load_sides, write_diff
-    from graspbag.compare import compare as run_compare
-    from graspbag.compare import markdown as render
-    from graspbag.pipeline import check_output_path
+    from graspbag.review.compare import Gates, load_sides, write_diff
+    from graspbag.review.compare import compare as run_compare
+    from graspbag.review.compare import markdown as render
+    from graspbag.run.pipeline import check_output_path
 
     gates = Gates(min_agreement, max_flips, max_slowdown)
     inputs = [base, new]
@@ -142,8 +142,8 @@ def compare(
 def baseline(output_mcap: Path, baseline: Path, force: bool) -> None:
     """The per-frame top-1 grasps and validity of a run output (or a directory of them), as sorted,
     stable JSON to commit and gate against with graspbag compare."""
-    from graspbag.compare import baseline_of, dump_baseline, load_sides
-    from graspbag.pipeline import check_output_path
+    from graspbag.review.compare import baseline_of, dump_baseline, load_sides
+    from graspbag.run.pipeline import check_output_path
 
     check_output_path(baseline, force, [output_mcap], "baseline")
     doc = baseline_of(load_sides(output_mcap))

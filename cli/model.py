@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from graspbag.files import write_atomic
+from graspbag.io.files import write_atomic
 
 from .options import (
     ModelRef,
@@ -29,7 +29,7 @@ class _TrainProgress:
         self.text = ""
 
     def __call__(self, event: Any) -> None:
-        from graspbag.training import EpochEvent, StepEvent
+        from graspbag.model.training import EpochEvent, StepEvent
 
         if isinstance(event, StepEvent):
             if self.bar is None:
@@ -174,10 +174,10 @@ def train(
     from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.datasets.splits import SplitKind
     from graspbag.errors import refuse_to_overwrite
-    from graspbag.model import ModelConfig
-    from graspbag.precision import Precision
-    from graspbag.training import TrainConfig
-    from graspbag.training import train as run_training
+    from graspbag.model.network import ModelConfig
+    from graspbag.model.precision import Precision
+    from graspbag.model.training import TrainConfig
+    from graspbag.model.training import train as run_training
 
     require_precision(device, precision)
     refuse_to_overwrite(output, force or output == resume, " (or --resume it)")
@@ -303,7 +303,7 @@ def evaluate(
 ) -> None:
     """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean."""
     from graspbag.errors import ConfigError
-    from graspbag.evaluation import run_evaluation
+    from graspbag.review.evaluation import run_evaluation
 
     if oracle and models:
         raise click.UsageError("--oracle and --model exclude each other")
@@ -337,7 +337,7 @@ def evaluate(
         click.echo(line)
     click.echo(report.markdown())
     if json_path:
-        from graspbag.evaluation import write_json
+        from graspbag.review.evaluation import write_json
 
         write_json(report, json_path)
         click.echo(f"wrote {json_path}")
@@ -361,8 +361,8 @@ def export(
     checkpoint: Path, output: Path, half: bool, label: str | None, measured: str | None, force: bool
 ) -> None:
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping."""
-    from graspbag.checkpoint import export_checkpoint
     from graspbag.errors import refuse_to_overwrite
+    from graspbag.model.checkpoint import export_checkpoint
 
     refuse_to_overwrite(output, force)
     path = export_checkpoint(checkpoint, output, half=half, label=label, measured=measured)
@@ -375,8 +375,8 @@ def models(as_json: bool) -> None:
     """The shipped models (choose one with --model NAME): label, training data, config, measured accuracy."""
     import json
 
-    from graspbag.checkpoint import load_checkpoint
-    from graspbag.models import DEFAULT_MODEL, SHIPPED, shipped_path
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.shipped import DEFAULT_MODEL, SHIPPED, shipped_path
 
     rows = []
     for name, m in SHIPPED.items():

@@ -88,8 +88,8 @@ def require_precision(device: str, precision: str) -> None:
     if precision == "auto":
         return
     from graspbag.errors import ConfigError
-    from graspbag.inference import resolve_device
-    from graspbag.precision import check
+    from graspbag.model.inference import resolve_device
+    from graspbag.model.precision import check
 
     try:
         check(resolve_device(device), precision)
@@ -104,7 +104,7 @@ class ModelRef(click.ParamType):  # type: ignore[type-arg]
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Path:
         from graspbag.errors import CheckpointError
-        from graspbag.models import resolve_model
+        from graspbag.model.shipped import resolve_model
 
         try:
             return resolve_model(value)

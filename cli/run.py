@@ -33,7 +33,7 @@ EXIT_CODES = (
 
 
 def _fixture() -> Path:
-    from graspbag.fixtures_path import shipped_fixture
+    from graspbag.datasets.fixtures import shipped_fixture
 
     return shipped_fixture()
 
@@ -45,8 +45,8 @@ def _fixture() -> Path:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def info(input_path: Path, as_json: bool) -> None:
     """Container, time range and topics of a recording, and which topics are camera images."""
-    from graspbag.images import is_image_type
-    from graspbag.recordings import open_recording, short
+    from graspbag.io.images import is_image_type
+    from graspbag.io.recordings import open_recording, short
 
     with open_recording(input_path) as rec:
         stats = rec.topics()
@@ -115,7 +115,7 @@ def _parse_time(ctx: click.Context, param: click.Parameter, value: float | None)
     if value is None:
         return None
     from graspbag.errors import ConfigError
-    from graspbag.pipeline import finite_seconds_to_ns
+    from graspbag.run.pipeline import finite_seconds_to_ns
 
     try:
         return finite_seconds_to_ns(value, f"--{param.name}")
@@ -274,7 +274,7 @@ class _Signals:
 def run(**opts: Any) -> None:
     """Run grasp detection over every camera frame of INPUT (MCAP, ROS 1 bag, ROS 2 bag) into an annotated MCAP."""
     for_the_run_path()
-    from graspbag.cancel import Cancel
+    from graspbag.run.cancel import Cancel
 
     inputs, output = opts["inputs"], opts["output"]
     if opts["batch_size"] is not None and opts["batch_size"] < 1:
@@ -301,11 +301,11 @@ def run(**opts: Any) -> None:
 
 def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: bool) -> Any:
     """The RunConfig of the command line's options (a usage error when one is out of range)."""
+    from graspbag.core.ranking import RankingConfig, Score
     from graspbag.errors import ConfigError
-    from graspbag.inference import Engine
-    from graspbag.pipeline import RunConfig
-    from graspbag.precision import Precision
-    from graspbag.ranking import RankingConfig, Score
+    from graspbag.model.inference import Engine
+    from graspbag.model.precision import Precision
+    from graspbag.run.pipeline import RunConfig
 
     require_precision(opts["device"], opts["precision"])
     try:
@@ -335,10 +335,11 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
 
 def _run(opts: dict[str, Any], cancel: Any) -> int:
     """One recording; returns the exit code."""
-    from graspbag.errors import DamagedInput
-    from graspbag.pipeline import check_output_path, percentile_table
-    from graspbag.pipeline import run as run_pipeline
-    from graspbag.recordings import files_read
+    from graspbag.errors import DamagedInput, ExitCode
+    from graspbag.io.recordings import files_read
+    from graspbag.run.pipeline import check_output_path, percentile_table
+    from graspbag.run.pipeline import run as run_pipeline
+    from graspbag.run.status import Status
 
     input_path: Path | None = opts["inputs"][0] if opts["inputs"] else None
     output, summary_json, layout = opts["output"], opts["summary_json"], opts["layout"]
@@ -377,15 +378,15 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         summary = run_pipeline(config, progress, cancel)
     except DamagedInput as err:
         click.echo(f"graspbag: input damaged: {err}", err=True)
-        return 3
+        return ExitCode.DAMAGED
     finally:
         if state.get("bar") is not None:
             state["bar"].__exit__(None, None, None)
     if summary_json:
-        from graspbag.files import write_atomic
+        from graspbag.io.files import write_atomic
 
         write_atomic(summary_json, json.dumps(summary.as_dict(), indent=2) + "\n", "summary")
-    if summary.status == "aborted":
+    if summary.status == Status.ABORTED:
         click.echo(f"{cancel.reason or 'aborted'}: no output was written", err=True)
         return summary.exit_code
     click.echo(
@@ -403,11 +404,11 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     if summary.stopped:
         click.echo(f"input damaged: {summary.stopped}", err=True)
     if layout is not None:
-        from graspbag.layout import write_layout
+        from graspbag.review.layout import write_layout
 
         write_layout(Path(summary.output), layout, opts["viewer"])
         click.echo(f"wrote {layout}: a {opts['viewer'].title()} layout for {summary.output}")
-    if summary.status == "interrupted":
+    if summary.status == Status.INTERRUPTED:
         click.echo(
             f"{cancel.reason or 'interrupted'}: {summary.output} is valid and marked incomplete", err=True
         )
@@ -417,8 +418,10 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
 def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     """Many recordings; returns the exit code."""
     from graspbag.errors import ConfigError
-    from graspbag.fleet import FleetConfig, discover, plan, run_fleet
-    from graspbag.pipeline import DetectorSpec
+    from graspbag.fleet.manifest import FleetConfig, discover, plan
+    from graspbag.fleet.runner import run_fleet
+    from graspbag.run.pipeline import DetectorSpec
+    from graspbag.run.status import Status
 
     resume, workers, ray_address = opts["resume"], opts["workers"] or 1, opts["ray_address"]
     out_dir = opts["output"] or Path("graspbag-out")
@@ -461,12 +464,12 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     summary = run_fleet(items, template, DetectorSpec.of(template), config, cancel, progress)
     counts = ", ".join(
         f"{summary.count(s)} {s}"
-        for s in ("ok", "damaged", "failed", "interrupted", "skipped")
+        for s in (Status.OK, Status.DAMAGED, Status.FAILED, Status.INTERRUPTED, Status.SKIPPED)
         if summary.count(s)
     )
     click.echo(f"wrote {out_dir}/: {counts}; {summary.manifest}, {out_dir / 'fleet.md'}")
     for e in summary.entries:
-        if e["status"] in ("failed", "damaged") and e.get("error"):
+        if e["status"] in (Status.FAILED, Status.DAMAGED) and e.get("error"):
             click.echo(f"{e['recording']}: {e['status']}: {e['error']}", err=True)
     for line in summary.write_failures:
         click.echo(f"graspbag: error: {line}; free space and run again with --resume", err=True)

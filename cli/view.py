@@ -31,8 +31,8 @@ def layout(output_mcap: Path, layout_path: Path, viewer: str, force: bool) -> No
     """A Foxglove or Lichtblick layout for a graspbag run output: an Image panel per camera topic with
     the grasp annotations and the heatmap (an overlay in Foxglove, a panel of its own in Lichtblick), a
     Plot of the stage latencies, the hypotheses as raw messages."""
-    from graspbag.layout import write_layout
-    from graspbag.pipeline import check_output_path
+    from graspbag.review.layout import write_layout
+    from graspbag.run.pipeline import check_output_path
 
     check_output_path(layout_path, force, [output_mcap], "layout")
     write_layout(output_mcap, layout_path, viewer)
@@ -75,8 +75,8 @@ def preview(
 ) -> None:
     """A contact sheet (PNG) of annotated frames, drawn as Foxglove's Image panel draws them: for
     people without a viewer, CI artefacts and reports. Reads outputs of run, convert, evaluate, compare."""
-    from graspbag.pipeline import check_output_path
-    from graspbag.preview import write_preview
+    from graspbag.review.preview import write_preview
+    from graspbag.run.pipeline import check_output_path
 
     check_output_path(sheet, force, [output_mcap], "preview")
     n = write_preview(output_mcap, sheet, topics, every, limit, columns)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The one prepared GPU check of the run path (issue 13), for a CUDA host: the model's forward-only
+# The one prepared GPU check of the run path, for a CUDA host: the model's forward-only
 # speed, the pipeline against it with 1, 4 and 8 stage threads on the paper's model (batch 32), and a
 # plain `graspbag run` on a generated recording. Figures go to $OUT (default /tmp/graspbag-gpu), one
 # file per command; record the card's name (gpu.csv) beside them in the README.
@@ -24,6 +24,6 @@ graspbag bench model --device cuda --precision fp16 --batch-size 32 --json | tee
 graspbag bench pipeline --device cuda --precision fp16 --paper-model --batch-size 32 --frames 512 \
   --io-threads 1,4,8 --json | tee "$OUT/pipeline.txt"
 
-python3 -c "from graspbag.bench import synthetic_recording; synthetic_recording('$OUT/in.mcap', 512)"
+python3 -c "from graspbag.bench.benchmarks import synthetic_recording; synthetic_recording('$OUT/in.mcap', 512)"
 graspbag run "$OUT/in.mcap" -o "$OUT/run.graspbag.mcap" --model "$OUT/cache/paper-synth-m10.pt" \
   --device cuda --force 2>&1 | tail -n 20 | tee "$OUT/run.txt"

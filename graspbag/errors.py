@@ -6,7 +6,18 @@ fix it. Third-party exceptions are translated at the boundary with ``raise ... f
 
 from __future__ import annotations
 
+from enum import IntEnum
 from pathlib import Path
+
+
+class ExitCode(IntEnum):
+    """The exit codes of every graspbag command (``graspbag --help`` says them)."""
+
+    OK = 0
+    ERROR = 1  #: a graspbag error (bad input, output or configuration; a write that failed)
+    USAGE = 2  #: a usage error (click's)
+    DAMAGED = 3  #: finished, but frames failed or the input was damaged (``run``)
+    INTERRUPTED = 4  #: cancelled: the output is valid and marked incomplete, or none was left (``run``)
 
 
 class GraspbagError(Exception):

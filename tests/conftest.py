@@ -23,7 +23,7 @@ def cornell_sample() -> Path:
 
 def bf16_kernels() -> pytest.MarkDecorator:
     """Skips a test that needs bf16 convolution kernels on a CPU without them, saying why."""
-    from graspbag.precision import cpu_bf16
+    from graspbag.model.precision import cpu_bf16
 
     found = cpu_bf16()
     return pytest.mark.skipif(not found.ok, reason=f"needs bf16 convolutions: {found.reason}")
@@ -33,7 +33,7 @@ def bf16_kernels() -> pytest.MarkDecorator:
 def no_bf16(monkeypatch: pytest.MonkeyPatch) -> str:
     """This process sees a CPU without bf16 convolutions (whatever the real one has): the fallback
     branch runs on every machine. Returns the reason the CPU reports."""
-    from graspbag import precision
+    from graspbag.model import precision
 
     reason = "Test CPU (torch CPU capability AVX2) has no bf16 convolution kernels"
     monkeypatch.setattr(precision, "cpu_bf16", lambda: precision.Support(False, reason))
@@ -44,8 +44,8 @@ def no_bf16(monkeypatch: pytest.MonkeyPatch) -> str:
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small random-weight checkpoint: fast, and enough to exercise every output."""
-    from graspbag.checkpoint import save_checkpoint
-    from graspbag.model import Fcrn, ModelConfig
+    from graspbag.model.checkpoint import save_checkpoint
+    from graspbag.model.network import Fcrn, ModelConfig
 
     torch.manual_seed(0)
     model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64))

@@ -7,11 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graspbag.beliefmaps import SIGMA_TO_H, BeliefMapConfig, decode_map, encode, render_map_grasp
+from graspbag.core.beliefmaps import SIGMA_TO_H, BeliefMapConfig, encode, render_map_grasp
+from graspbag.core.grasp import Grasp, angle_difference
+from graspbag.core.metric import is_correct, polygon_iou
+from graspbag.core.ranking import decode_map
+from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError
-from graspbag.grasp import Grasp, angle_difference
-from graspbag.metric import is_correct, polygon_iou
-from graspbag.transforms import Affine
 
 
 def test_peaks_are_one_at_the_plate_centres() -> None:

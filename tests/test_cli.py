@@ -62,7 +62,7 @@ def test_bench_pipeline_json() -> None:
     assert r["bench"] == "pipeline" and r["frames"] == 8
     assert r["pipeline_fps"] > 0 and r["model_fps"] > 0
     assert set(r["io_threads_fps"]) == {"1", "2"} and r["maps_from"] == "trained model demo.pt"
-    from graspbag.sinks import CPU_STAGES
+    from graspbag.run.sinks import CPU_STAGES
 
     assert set(r["overhead_cpu_ms_by_stage"]) == set(CPU_STAGES)
     assert r["overhead_cpu_ms_by_stage"]["decode"] > 0 and r["overhead_cpu_ms_by_stage"]["ranking"] > 0
@@ -73,7 +73,7 @@ def test_bench_pipeline_ranks_the_cached_paper_model(tmp_path: Path, monkeypatch
     it), and says so; without one it says the maps are random weights' noise."""
     import shutil
 
-    from graspbag.models import demo_checkpoint
+    from graspbag.model.shipped import demo_checkpoint
 
     monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path))
     args = "bench pipeline --json --frames 4 --batch-size 4 --repeats 1 --io-threads 1 --device cpu --paper-model"
@@ -92,7 +92,7 @@ def test_bench_paper_model_trains_and_caches(tmp_path: Path, monkeypatch: pytest
     monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path))
     result = CliRunner().invoke(cli, ["bench", "paper-model", "--steps", "1", "--device", "cpu"])
     assert result.exit_code == 0, result.output
-    from graspbag.checkpoint import load_checkpoint
+    from graspbag.model.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(tmp_path / "paper-synth-m10.pt")
     assert ckpt.config.hypotheses == 10 and ckpt.config.backbone == "resnet50" and ckpt.config.input_px == 256
@@ -174,7 +174,7 @@ def test_bench_auto_precision_is_fp32_without_bf16(no_bf16: str) -> None:
 @pytest.mark.parametrize("command", ["run", "evaluate", "train"])
 def test_bf16_on_a_cpu_without_it_is_a_usage_error(command: str, no_bf16: str, tmp_path: Path) -> None:
     """Before any model loads: exit 2, the CPU's capability named, the precisions it has listed."""
-    from graspbag.fixtures_path import shipped_fixture
+    from graspbag.datasets.fixtures import shipped_fixture
 
     paths = {
         "run": [str(shipped_fixture()), "-o", str(tmp_path / "out.mcap")],

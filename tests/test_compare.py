@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
 
-from graspbag.compare import compare, load_sides, read_output
+from graspbag.review.compare import compare, load_sides, read_output
 from tests.test_viewer import node
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,7 +117,7 @@ def test_frames_missing_from_new_count_against_agreement(
     assert c.overall.only_base == 3 and c.overall.paired == 9
     assert c.overall.agreement == pytest.approx(9 / 12)
     assert [d.kind for d in c.disagreements] == ["missing"] * 3
-    from graspbag.compare import Gates
+    from graspbag.review.compare import Gates
 
     assert Gates(min_agreement=0.9).failures(c) and not Gates(min_agreement=0.75).failures(c)
 
@@ -205,7 +205,7 @@ def test_output_stage_options_leave_the_hypotheses_unchanged(options: list[str],
         "0",
     )
     assert result.exit_code == 0, result.output
-    from graspbag.recordings import open_recording
+    from graspbag.io.recordings import open_recording
 
     with open_recording(out) as rec:
         counts = {s.channel.topic: s.count for s in rec.topics()}
@@ -213,13 +213,13 @@ def test_output_stage_options_leave_the_hypotheses_unchanged(options: list[str],
 
 
 def test_no_heatmaps_and_the_cpu_breakdown(tmp_path: Path) -> None:
-    from graspbag.pipeline import RunConfig, run
-    from graspbag.sinks import CPU_STAGES
+    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.sinks import CPU_STAGES
 
     summary = run(
         RunConfig(FIXTURES / "foxglove_protobuf.mcap", tmp_path / "o.mcap", device="cpu", heatmaps="none")
     )
-    from graspbag.recordings import open_recording
+    from graspbag.io.recordings import open_recording
 
     with open_recording(tmp_path / "o.mcap") as rec:
         topics = {s.channel.topic for s in rec.topics()}

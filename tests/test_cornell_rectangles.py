@@ -6,11 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspbag.beliefmaps import BeliefMapConfig, decode_map, encode
+from graspbag.core.beliefmaps import BeliefMapConfig, encode
+from graspbag.core.grasp import Grasp, angle_difference
+from graspbag.core.metric import is_correct, polygon_iou
+from graspbag.core.ranking import decode_map
 from graspbag.datasets.cornell import largest_area_index, parse_rectangles, read_rectangles
 from graspbag.errors import DatasetError
-from graspbag.grasp import Grasp, angle_difference
-from graspbag.metric import is_correct, polygon_iou
 
 TEXT = (
     "253 319.7 \r\n309 324 \r\n307 350 \r\n251 345.7\r\n"

@@ -9,8 +9,8 @@ from pathlib import Path
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.checkpoint import load_checkpoint
-from graspbag.models import CORNELL_SAMPLE_LABEL, resolve_model
+from graspbag.model.checkpoint import load_checkpoint
+from graspbag.model.shipped import CORNELL_SAMPLE_LABEL, resolve_model
 
 
 def test_it_ships_with_its_label_and_gate() -> None:

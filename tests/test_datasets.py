@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
+from graspbag.core.grasp import Grasp, angle_difference
 from graspbag.datasets.cornell import GraspSample, read_cornell
 from graspbag.datasets.cornell_mcap import (
     ANNOTATION_TOPIC,
@@ -25,7 +26,6 @@ from graspbag.datasets.shapes import shape_order, shape_table
 from graspbag.datasets.splits import ImageKey, SplitKind, make_split
 from graspbag.datasets.synth import SHAPES, Shape, SynthConfig, generate
 from graspbag.errors import DatasetError, OutputError
-from graspbag.grasp import Grasp, angle_difference
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,14 @@ import torch
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.bench import top1_agreement
-from graspbag.checkpoint import load_checkpoint
+from graspbag.bench.benchmarks import top1_agreement
 from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.synth import SynthConfig, generate
-from graspbag.evaluation import evaluate_model, summarise
-from graspbag.inference import Predictor
-from graspbag.models import DEMO_LABEL, demo_checkpoint
+from graspbag.model.checkpoint import load_checkpoint
+from graspbag.model.inference import Predictor
+from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
+from graspbag.review.evaluation import evaluate_model, summarise
 from tests.conftest import bf16_kernels
 
 
@@ -72,6 +72,6 @@ def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["complete"] and summary["frames_failed"] == 0 and summary["frames_ok"] == 12
     # --precision auto: bf16 where the CPU computes it natively (AMX / AVX-512 BF16), else fp32.
-    from graspbag.precision import default_precision
+    from graspbag.model.precision import default_precision
 
     assert summary["precision"] == default_precision(torch.device("cpu")).value

@@ -7,10 +7,11 @@ import math
 
 import numpy as np
 
+from graspbag.core.grasp import Grasp
+from graspbag.core.ranking import Hypothesis, NoGrasp
 from graspbag.datasets.cornell import GraspSample
-from graspbag.evaluation import ImageResult, hypothesis_record, summarise
-from graspbag.grasp import Grasp
-from graspbag.ranking import Hypothesis, NoGrasp
+from graspbag.io.outputs import hypothesis_record
+from graspbag.review.evaluation import ImageResult, summarise
 
 
 def hyp(rank: int, valid: bool = True) -> Hypothesis:

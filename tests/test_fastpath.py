@@ -9,9 +9,9 @@ import torch
 import torchvision
 from torch import nn
 
-from graspbag.fastpath import PackedConv2d, mkldnn_available, optimise_for_inference
-from graspbag.inference import Engine, Predictor
-from graspbag.model import Fcrn, ModelConfig
+from graspbag.model.fastpath import PackedConv2d, mkldnn_available, optimise_for_inference
+from graspbag.model.inference import Engine, Predictor
+from graspbag.model.network import Fcrn, ModelConfig
 from tests.conftest import bf16_kernels
 
 PATHS = [False, True] if mkldnn_available() else [False]

@@ -14,9 +14,10 @@ import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
 
-from graspbag.cancel import Cancel
-from graspbag.fleet import FleetConfig, Manifest, discover, plan, run_fleet
-from graspbag.pipeline import DetectorSpec, RunConfig
+from graspbag.fleet.manifest import FleetConfig, Manifest, discover, plan
+from graspbag.fleet.runner import run_fleet
+from graspbag.run.cancel import Cancel
+from graspbag.run.pipeline import DetectorSpec, RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "fixtures"
@@ -74,11 +75,9 @@ def fleet_run(inputs: list[str], out: Path, model: Path, *extra: str) -> Result:
 
 
 def _hypotheses(path: Path) -> list[Any]:
-    from graspbag.recordings import open_recording
+    from graspbag.io.outputs import HYPOTHESES, records
 
-    with open_recording(path) as rec:
-        topics = sorted({s.channel.topic for s in rec.topics() if s.channel.msgtype == "graspbag.Hypotheses"})
-        return [(m.channel.topic, json.loads(m.data)["hypotheses"]) for m in rec.messages(topics)]
+    return [(topic, r["hypotheses"]) for topic, _, r in records(path, HYPOTHESES)]
 
 
 def test_a_directory_becomes_one_output_per_recording(logs: Path, tmp_path: Path, tiny_model: Path) -> None:
@@ -190,7 +189,11 @@ def test_a_worker_killed_mid_recording_is_reported_not_lost(
 ) -> None:
     # while-another-writes: the broken pool stops arm_bag's worker mid-output (marked incomplete);
     # the rerun alone must replace that output, not refuse it as existing.
+    from graspbag.fleet import worker
+    from tests.fleet_killer import killing_task
+
     monkeypatch.setenv("GRASPBAG_TEST_KILL_WORKER_ON", kill)
+    monkeypatch.setattr(worker, "worker_task", killing_task)
     out = tmp_path / "out"
     out.mkdir()
     (out / ".pick.graspbag.mcap.x1y2.part").write_bytes(b"\x89MCAP0\r\n")  # as a killed writer leaves it
@@ -212,8 +215,8 @@ def test_a_pool_that_breaks_between_waits_loses_nothing(
     import concurrent.futures as cf
     from concurrent.futures.process import BrokenProcessPool
 
-    from graspbag import fleet
-    from graspbag.pipeline import Detector
+    from graspbag.fleet import worker as fleet
+    from graspbag.run.pipeline import Detector
 
     pools: list[Any] = []
 
@@ -221,7 +224,7 @@ def test_a_pool_that_breaks_between_waits_loses_nothing(
         def __init__(
             self, n: int, mp_context: Any = None, initializer: Any = None, initargs: Any = ()
         ) -> None:
-            monkeypatch.setattr(fleet, "_DETECTOR", Detector(*initargs))
+            monkeypatch.setattr(fleet, "DETECTOR", Detector(*initargs))
             self.submitted = 0
             pools.append(self)
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from graspbag import gmmdecode, gmmfit
-from graspbag.ranking import NoGrasp
+from graspbag.core import gmmdecode, gmmfit
+from graspbag.core.ranking import NoGrasp
 
 
 def test_no_grasp_codes_are_the_kernels_codes() -> None:

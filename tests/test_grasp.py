@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from graspbag.grasp import Grasp, angle_difference, wrap_angle
+from graspbag.core.grasp import Grasp, angle_difference, wrap_angle
 
 coords = st.floats(-1000, 1000, allow_nan=False)
 angles = st.floats(-10, 10, allow_nan=False)
@@ -57,7 +57,7 @@ def test_theta_and_theta_plus_pi_are_the_same_grasp(g: Grasp) -> None:
 
 
 def test_cornell_edge_convention() -> None:
-    # p0→p1 is the jaw-closing direction; p1–p2 and p3–p0 are the plates (DESIGN.md).
+    # p0→p1 is the jaw-closing direction; p1–p2 and p3–p0 are the plates (docs/design.md).
     corners = [(253, 319.7), (309, 324), (307, 350), (251, 345.7)]
     g = Grasp.from_corners(corners)
     assert g.w_px == pytest.approx(math.hypot(56, 4.3))

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from graspbag.heatmap import heatmap_blend, turbo
-from graspbag.transforms import Affine
+from graspbag.core.transforms import Affine
+from graspbag.run.heatmap import heatmap_blend, turbo
 
 
 def reference_blend(rgb: np.ndarray, maps: np.ndarray, chosen: list[int], to_map: Affine) -> np.ndarray:
@@ -86,7 +86,7 @@ def test_nan_and_empty_maps_give_the_dimmed_image() -> None:
 
 
 def test_the_encoded_heatmap_keeps_its_colours() -> None:
-    from graspbag.heatmap import encode_jpeg
+    from graspbag.run.heatmap import encode_jpeg
 
     rgb = np.zeros((32, 48, 3), dtype=np.uint8)
     rgb[..., 0] = 220  # red

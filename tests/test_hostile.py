@@ -20,8 +20,8 @@ import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
 
-from graspbag.images import FrameError, ImageFields, decode_compressed, decode_pixels
-from graspbag.recordings import open_recording
+from graspbag.io.images import FrameError, ImageFields, decode_compressed, decode_pixels
+from graspbag.io.recordings import open_recording
 from tests import hostile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -422,7 +422,7 @@ def test_frames_in_flight_are_bounded_in_bytes(tmp_path: Path, tiny_model: Path)
         t = hostile.T0 + i * hostile.PERIOD
         frames.append(("/cam", t, hostile.compressed_image(hostile.png_bytes(rgb), t, "png")))
     inp = hostile.write_mcap(tmp_path / "big.mcap", {"/cam": "foxglove.CompressedImage"}, frames)
-    from graspbag.pipeline import RunConfig, run
+    from graspbag.run.pipeline import RunConfig, run
 
     one_frame = 600 * 600 * 3
     summary = run(
@@ -585,8 +585,8 @@ def test_a_second_signal_aborts_and_leaves_nothing(tmp_path: Path, tiny_model: P
 
 
 def test_a_cancel_before_the_output_exists_writes_nothing(tmp_path: Path, tiny_model: Path) -> None:
-    from graspbag.cancel import Cancel
-    from graspbag.pipeline import RunConfig, run
+    from graspbag.run.cancel import Cancel
+    from graspbag.run.pipeline import RunConfig, run
 
     cancel = Cancel()
     cancel.cancel()  # as a signal during start-up (model loading) does

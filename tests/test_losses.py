@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from graspbag.losses import (
+from graspbag.model.losses import (
     draw_targets,
     hindsight_loss,
     hindsight_weights,

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graspbag.grasp import Grasp
-from graspbag.metric import MetricConfig, is_correct, match_grasp, polygon_area, polygon_iou
+from graspbag.core.grasp import Grasp
+from graspbag.core.metric import MetricConfig, is_correct, match_grasp, polygon_area, polygon_iou
 
 grasps = st.builds(
     Grasp,

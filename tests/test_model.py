@@ -5,9 +5,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from graspbag.checkpoint import load_checkpoint, save_checkpoint
 from graspbag.errors import CheckpointError, ConfigError
-from graspbag.model import (
+from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
+from graspbag.model.network import (
     FastUpConv,
     Fcrn,
     ModelConfig,

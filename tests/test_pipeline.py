@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspbag.cancel import Cancel
 from graspbag.errors import ConfigError, OutputError
-from graspbag.pipeline import RunConfig, _ByteBudget, check_output_path, crop_for, image_topics
-from graspbag.recordings import open_recording
-from graspbag.sinks import OutputNames
+from graspbag.io.outputs import OutputNames
+from graspbag.io.recordings import open_recording
+from graspbag.run.cancel import Cancel
+from graspbag.run.pipeline import RunConfig, _ByteBudget, check_output_path, crop_for, image_topics
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 

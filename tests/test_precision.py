@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from graspbag import precision
-from graspbag.fastpath import PackedConv2d, mkldnn_available
-from graspbag.inference import Predictor
-from graspbag.model import Fcrn, ModelConfig
-from graspbag.precision import Precision, PrecisionUnavailable
+from graspbag.model import precision
+from graspbag.model.fastpath import PackedConv2d, mkldnn_available
+from graspbag.model.inference import Predictor
+from graspbag.model.network import Fcrn, ModelConfig
+from graspbag.model.precision import Precision, PrecisionUnavailable
 
 CPU = torch.device("cpu")
 
@@ -75,7 +75,7 @@ def test_the_run_of_auto_precision_uses_fp32_without_bf16(no_bf16: str, tmp_path
     from click.testing import CliRunner
     from graspbag.cli.main import cli
 
-    from graspbag.fixtures_path import shipped_fixture
+    from graspbag.datasets.fixtures import shipped_fixture
 
     out, summary = tmp_path / "out.mcap", tmp_path / "s.json"
     args = [str(shipped_fixture()), "-o", str(out), "--summary-json", str(summary), "--device", "cpu"]

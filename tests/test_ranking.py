@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from graspbag.beliefmaps import render_map_grasp
+from graspbag.core.beliefmaps import render_map_grasp
+from graspbag.core.grasp import Grasp
+from graspbag.core.ranking import NoGrasp, RankingConfig, Score, rank_maps
+from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError
-from graspbag.grasp import Grasp
-from graspbag.ranking import NoGrasp, RankingConfig, Score, rank_maps
-from graspbag.transforms import Affine
 
 
 def gaussian(mean: tuple[float, float], cov: np.ndarray, n: int = 128) -> np.ndarray:
@@ -175,7 +175,7 @@ def test_garbage_maps_never_give_a_non_finite_grasp() -> None:
 
 
 def test_template_score_prefers_the_trained_shape_where_nll_prefers_tight_blobs() -> None:
-    from graspbag.beliefmaps import BeliefMapConfig
+    from graspbag.core.beliefmaps import BeliefMapConfig
 
     g = Grasp(64, 64, 0.3, 12, 30)
     trained = render_map_grasp(g, BeliefMapConfig(sigma_across_px=1.5))

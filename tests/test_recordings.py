@@ -16,8 +16,15 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag.errors import RecordingError
-from graspbag.images import PIXEL_FORMATS, FrameError, ImageFields, decode_compressed, decode_pixels, to_frame
-from graspbag.recordings import Container, open_recording
+from graspbag.io.images import (
+    PIXEL_FORMATS,
+    FrameError,
+    ImageFields,
+    decode_compressed,
+    decode_pixels,
+    to_frame,
+)
+from graspbag.io.recordings import Container, open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "fixtures"
@@ -321,8 +328,9 @@ def test_corrupt_frames_become_error_records(tmp_path: Path, tiny_model: Path) -
     assert any("/cam @ 11 ns: data length 100 does not match" in e for e in s["errors"])
     assert any("unsupported pixel encoding 'xyz16'" in e for e in s["errors"])
     assert any("@ 20 ns: cannot deserialise foxglove.RawImage" in e for e in s["errors"])
-    with open_recording(out) as rec:
-        errors = [json.loads(m.data) for m in rec.messages(["/graspbag/errors"])]
+    from graspbag.io.outputs import FRAME_ERROR, records
+
+    errors = [r for _, _, r in records(out, FRAME_ERROR)]
     assert [e["log_time_ns"] for e in errors] == [11, 12, 20]
 
 
@@ -340,8 +348,8 @@ def test_existing_output_is_kept_without_force(tmp_path: Path, tiny_model: Path)
 def test_interrupted_run_leaves_a_valid_output_marked_incomplete(tmp_path: Path, tiny_model: Path) -> None:
     from mcap.reader import make_reader
 
-    from graspbag.cancel import Cancel
-    from graspbag.pipeline import RunConfig, run
+    from graspbag.run.cancel import Cancel
+    from graspbag.run.pipeline import RunConfig, run
 
     out = tmp_path / "o.mcap"
     cancel = Cancel()
@@ -414,8 +422,8 @@ def test_run_output_pairs_in_foxglove(name: str, tmp_path: Path, tiny_model: Pat
 def test_a_failing_run_leaves_no_half_written_file(
     tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from graspbag.inference import Predictor
-    from graspbag.pipeline import RunConfig, run
+    from graspbag.model.inference import Predictor
+    from graspbag.run.pipeline import RunConfig, run
 
     def broken(self: Predictor, pixels: torch.Tensor) -> torch.Tensor:
         raise RuntimeError("out of memory (simulated)")
@@ -458,7 +466,7 @@ def test_jpeg_frames_decode_to_opencvs_pixels(tmp_path: Path) -> None:
     """The JPEG decoder (simplejpeg) gives exactly the pixels OpenCV's gave, so the network's input and
     the hypotheses are those of the writer before it: every JPEG frame of the fixtures and of the
     bench's generated recording, and the gray, progressive and 4:4:4 kinds."""
-    from graspbag.bench import synthetic_recording
+    from graspbag.bench.benchmarks import synthetic_recording
 
     datas = []
     for path in [*sorted(FIXTURES.glob("*.mcap")), FIXTURES / "ros1.bag", FIXTURES / "ros2_sqlite3",

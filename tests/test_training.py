@@ -9,11 +9,11 @@ import torch
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.checkpoint import load_checkpoint
 from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.synth import SynthConfig, generate
 from graspbag.errors import ConfigError
-from graspbag.precision import cpu_bf16
+from graspbag.model.checkpoint import load_checkpoint
+from graspbag.model.precision import cpu_bf16
 
 TINY_ARGS = [
     "--backbone",
@@ -227,9 +227,9 @@ def test_data_parallel_under_torchrun(tiny_data: Path, tmp_path: Path) -> None:
 
 
 def test_init_copies_every_matching_tensor_and_refreshes_other_heads(tmp_path: Path) -> None:
-    from graspbag.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.model import Fcrn, ModelConfig
-    from graspbag.training import init_from
+    from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
+    from graspbag.model.network import Fcrn, ModelConfig
+    from graspbag.model.training import init_from
 
     torch.manual_seed(1)
     donor = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=5, input_px=64))
@@ -249,13 +249,13 @@ def test_init_copies_every_matching_tensor_and_refreshes_other_heads(tmp_path: P
 
 
 def test_flips_and_colour_jitter_keep_grasps_on_the_object() -> None:
+    from graspbag.core.grasp import Grasp
     from graspbag.datasets.preprocess import (
         AugmentConfig,
         Photometric,
         random_augmentation,
         random_photometric,
     )
-    from graspbag.grasp import Grasp
 
     rng = np.random.default_rng(0)
     config = AugmentConfig(flip=True, brightness=0.3, contrast=0.3, saturation=0.3, blur=0.5)
@@ -277,7 +277,7 @@ def test_flips_and_colour_jitter_keep_grasps_on_the_object() -> None:
 
 def test_a_final_model_trains_on_every_image(tmp_path: Path) -> None:
     from graspbag.datasets.splits import SplitKind
-    from graspbag.training import ALL_TRAIN, split_samples
+    from graspbag.model.training import ALL_TRAIN, split_samples
 
     data = tmp_path / "synth"
     generate(data, SynthConfig(objects_per_class=1, views=2, seed=3, classes=("bar", "disk")))

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from graspbag.grasp import Grasp, angle_difference
-from graspbag.transforms import Affine
+from graspbag.core.grasp import Grasp, angle_difference
+from graspbag.core.transforms import Affine
 
 similarities = st.builds(
     lambda a, s, cx, cy, tx, ty: Affine.similarity(angle_rad=a, scale=s, centre=(cx, cy), shift=(tx, ty)),

@@ -179,10 +179,9 @@ def _attachments(path: Path) -> dict[str, tuple[int, bytes]]:
 
 
 def _errors(path: Path) -> list[dict[str, Any]]:
-    from graspbag.recordings import open_recording
+    from graspbag.io.outputs import FRAME_ERROR, records
 
-    with open_recording(path) as rec:
-        return [json.loads(m.data) for m in rec.messages(["/graspbag/errors"])]
+    return [r for _, _, r in records(path, FRAME_ERROR)]
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

@@ -17,13 +17,13 @@ import pytest
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.layout import layout_of_output
+from graspbag.review.layout import layout_of_output
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMAS = sorted((ROOT / "schemas").glob("*.json"))
 CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
 FIXTURE = ROOT / "fixtures" / "foxglove_protobuf.mcap"
-SHIPPED_LAYOUT = ROOT / "graspbag" / "data" / "foxglove_layout.json"
+SHIPPED_LAYOUT = ROOT / "graspbag" / "review" / "foxglove_layout.json"
 
 
 def node(*args: str) -> list[dict[str, Any]]:
@@ -72,12 +72,10 @@ def test_evaluation_results_carry_the_hypotheses_schema() -> None:
     assert ev["properties"]["hypotheses"] == hyp["properties"]["hypotheses"]
 
 
-def _messages(path: Path, suffix: str) -> list[dict[str, Any]]:
-    from graspbag.recordings import open_recording
+def _messages(path: Path, schema: str) -> list[dict[str, Any]]:
+    from graspbag.io.outputs import records
 
-    with open_recording(path) as rec:
-        topics = sorted({s.channel.topic for s in rec.topics() if s.channel.topic.endswith(suffix)})
-        return [json.loads(m.data) for m in rec.messages(topics)]
+    return [r for _, _, r in records(path, schema)]
 
 
 def test_every_output_decodes_in_the_viewer(tmp_path: Path, tiny_model: Path, cornell_sample: Path) -> None:
@@ -99,13 +97,13 @@ def test_every_output_decodes_in_the_viewer(tmp_path: Path, tiny_model: Path, co
         assert report["undecodable"] == 0 and report["refused"] == {} and report["unpaired"] == 0, report
         assert report["annotations"] > 0
     # The JSON payloads validate against their schemas, as other tools would check them.
-    for path, suffix, name in (
-        (run_out, "/hypotheses", "hypotheses"),
-        (convert_out, "/labels", "cornell_label"),
-        (eval_out, "/results", "eval_result"),
+    for path, title, name in (
+        (run_out, "graspbag.Hypotheses", "hypotheses"),
+        (convert_out, "graspbag.CornellLabel", "cornell_label"),
+        (eval_out, "graspbag.EvalResult", "eval_result"),
     ):
         schema = json.loads((ROOT / "schemas" / f"{name}.json").read_text())
-        messages = _messages(path, suffix)
+        messages = _messages(path, title)
         assert messages
         for m in messages:
             jsonschema.validate(m, schema)
@@ -117,7 +115,7 @@ def test_hypotheses_leave_out_what_does_not_exist(tmp_path: Path, tiny_model: Pa
         CliRunner().invoke(cli, ["run", str(FIXTURE), "-o", str(out), "--model", str(tiny_model)]).exit_code
         == 0
     )
-    records = _messages(out, "/hypotheses")
+    records = _messages(out, "graspbag.Hypotheses")
     text = json.dumps(records)
     assert "null" not in text
     for r in records:
@@ -136,7 +134,7 @@ def test_the_layout_shows_every_camera_with_its_overlays(tmp_path: Path, tiny_mo
     assert result.exit_code == 0, result.output
     doc = json.loads(layout.read_text())
     assert set(doc) == {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"}
-    from graspbag.recordings import open_recording
+    from graspbag.io.recordings import open_recording
 
     with open_recording(out) as rec:
         topics = {s.channel.topic for s in rec.topics()}
@@ -186,12 +184,12 @@ def test_preview_draws_the_annotations(tmp_path: Path, tiny_model: Path) -> None
     assert "wrote" in result.output and "3 frames" in result.output
     img = cv2.imread(str(sheet))
     assert img is not None and img.shape[1] == 3 * 320
-    from graspbag.preview import collect_tiles
-    from graspbag.recordings import open_recording
+    from graspbag.io.recordings import open_recording
+    from graspbag.review.preview import collect_tiles
 
     tiles = collect_tiles(out, ["/cam/compressed"], every=2)
     with open_recording(FIXTURE) as rec:
-        from graspbag.images import to_frame
+        from graspbag.io.images import to_frame
 
         originals = {
             f.stamp_ns: f.rgb[:, :, ::-1]
@@ -211,8 +209,8 @@ def test_preview_matches_the_image_panels_geometry() -> None:
     """A LINE_LOOP around pixels (2..7, 3..8), pixel centres at integers in graspbag = +0.5 in Foxglove."""
     from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 
-    from graspbag.annotate import CYAN, line_loop
-    from graspbag.preview import draw_annotations
+    from graspbag.io.annotate import CYAN, line_loop
+    from graspbag.review.preview import draw_annotations
 
     ann = ImageAnnotations(points=[line_loop([(2, 3), (7, 3), (7, 8), (2, 8)], CYAN, 0, 1.0)])
     out = draw_annotations(np.zeros((12, 12, 3), np.uint8), [ann])

@@ -23,7 +23,7 @@ import pytest
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.fixtures_path import shipped_fixture
+from graspbag.datasets.fixtures import shipped_fixture
 
 FIXTURE = shipped_fixture()
 
@@ -76,7 +76,7 @@ def output(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 TWO = [str(FIXTURE), str(FIXTURE.with_name("foxglove_json.mcap"))]
-DEMO = Path(__file__).resolve().parents[1] / "graspbag" / "models" / "demo.pt"
+DEMO = Path(__file__).resolve().parents[1] / "graspbag" / "model" / "shipped" / "demo.pt"
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +128,7 @@ def test_a_failed_manifest_write_keeps_the_last_good_one_and_resume_finishes(
     for name in ("a", "b", "c"):
         shutil.copy(FIXTURE, inputs / f"{name}.mcap")
     out = tmp_path / "out"
-    from graspbag import fleet
+    from graspbag.fleet import manifest as fleet
 
     real_write = fleet.Manifest.write
     writes = [0]

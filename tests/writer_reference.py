@@ -1,9 +1,9 @@
-"""The hypotheses ``graspbag run`` wrote before the run path's CPU work was rebuilt (issue 13), kept so
-that every later writer is checked against them (``tests/test_writer_reference.py``).
+"""A recorded reference of the hypotheses ``graspbag run`` writes (every fixture and 24 bench frames),
+so that every change to the run path is checked against it (``tests/test_writer_reference.py``).
 
 ``python -m tests.writer_reference`` rewrites ``tests/data/writer_reference.json`` from the code checked
 out: do that only when the outputs change on purpose (a new model, a changed ranking), and say so in the
-commit. It was made at commit a18f8c0 (the writer before the rebuild).
+commit.
 """
 
 from __future__ import annotations
@@ -25,23 +25,19 @@ RUN_ARGS = ("--model", "demo", "--precision", "fp32", "--device", "cpu", "--forc
 def hypotheses_of(output: Path) -> dict[str, list[list[Any]]]:
     """Per hypotheses topic, one row per frame: the stamp, then every hypothesis best first as
     ``[index, rank, valid-or-reason, x, y, theta, h, w, template, nll, peak]``."""
-    from mcap.reader import make_reader
+    from graspbag.io.outputs import HYPOTHESES, records
 
     topics: dict[str, list[list[Any]]] = {}
-    with output.open("rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages():
-            if not channel.topic.endswith("/hypotheses"):
-                continue
-            record = json.loads(message.data)
-            row: list[Any] = [record["stamp_ns"]]
-            for h in record["hypotheses"]:
-                g = h.get("grasp", {})
-                row.append(
-                    [h["index"], h["rank"], h.get("reason", "valid")]
-                    + [g.get(k) for k in ("x_px", "y_px", "theta_rad", "h_px", "w_px")]
-                    + [h.get("template"), h.get("nll"), h["peak"]]
-                )
-            topics.setdefault(channel.topic, []).append(row)
+    for topic, _, record in records(output, HYPOTHESES):
+        row: list[Any] = [record["stamp_ns"]]
+        for h in record["hypotheses"]:
+            g = h.get("grasp", {})
+            row.append(
+                [h["index"], h["rank"], h.get("reason", "valid")]
+                + [g.get(k) for k in ("x_px", "y_px", "theta_rad", "h_px", "w_px")]
+                + [h.get("template"), h.get("nll"), h["peak"]]
+            )
+        topics.setdefault(topic, []).append(row)
     return topics
 
 
@@ -49,7 +45,7 @@ def run_fixture(name: str, out_dir: Path, *extra: str) -> Path:
     from click.testing import CliRunner
     from graspbag.cli.main import cli
 
-    from graspbag.bench import synthetic_recording
+    from graspbag.bench.benchmarks import synthetic_recording
 
     if name == SYNTHETIC:
         source = synthetic_recording(out_dir / "synthetic.mcap", int(name.rsplit("-", 1)[1]))

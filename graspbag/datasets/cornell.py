@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from graspbag.core.grasp import FloatArray, corner_records
 from graspbag.errors import DatasetError
-from graspbag.grasp import FloatArray, corner_records
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,13 +23,13 @@ from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from numpy.typing import NDArray
 
 from graspbag import __version__
-from graspbag.annotate import GREEN, RED, compressed_image, line_loop, text
+from graspbag.core.grasp import corners_from_records
 from graspbag.datasets.cornell import CornellDataset, CornellReport, GraspSample, read_cornell
 from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import FOLDS, ImageKey, SplitKind, make_split
 from graspbag.errors import DatasetError, GraspbagError
-from graspbag.grasp import corners_from_records
-from graspbag.mcapwriter import McapOutput
+from graspbag.io.annotate import GREEN, RED, compressed_image, line_loop, text
+from graspbag.io.mcapwriter import McapOutput
 
 IMAGE_TOPIC = "/cornell/image"
 ANNOTATION_TOPIC = "/cornell/annotations"

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError
-from graspbag.transforms import Affine
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,9 +29,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from graspbag.core.grasp import FloatArray, Grasp
+from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError, DatasetError, refuse_to_overwrite
-from graspbag.grasp import FloatArray, Grasp
-from graspbag.transforms import Affine
 
 WIDTH_PX, HEIGHT_PX = 640, 480
 FIRST_IMAGE_ID = 100

@@ -1,0 +1,170 @@
+"""The Cornell rectangle metric with exact polygon IoU.
+
+A predicted grasp is correct when, for **any** ground-truth positive rectangle, the polygon IoU is
+``> iou_threshold`` (0.25) and the angle difference modulo π is ``<= angle_threshold_deg`` (30°).
+
+IoU is computed exactly by convex polygon clipping (Sutherland–Hodgman in float64), never by
+rasterising: the raster IoU of common grasp codebases is off by up to 0.026 and clips at the image's
+top/left edge only. Ground-truth quadrilaterals are used as annotated (their convex hull, so vertex
+winding and a slightly non-convex annotation do not matter); predictions are exact rectangles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from graspbag.core.grasp import FloatArray, Grasp, angle_difference
+from graspbag.errors import ConfigError
+
+
+def _as_polygon(points: ArrayLike) -> FloatArray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
+        raise ValueError(f"a polygon needs >= 3 vertices of (x, y), got an array of shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("polygon vertices must be finite")
+    return p
+
+
+def polygon_area(points: ArrayLike) -> float:
+    """Unsigned area of a simple polygon (shoelace formula), any winding."""
+    p = _as_polygon(points)
+    x, y = p[:, 0], p[:, 1]
+    return abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))) / 2
+
+
+def convex_hull(points: ArrayLike) -> FloatArray:
+    """Convex hull in counter-clockwise order (maths axes), by Andrew's monotone chain, in float64."""
+    p = _as_polygon(points)
+    pts = sorted(set(map(tuple, p.tolist())))
+    if len(pts) < 3:
+        return np.array(pts, dtype=np.float64).reshape(-1, 2)
+
+    def cross(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple[float, float]] = []
+    upper: list[tuple[float, float]] = []
+    for seq, out in ((pts, lower), (pts[::-1], upper)):
+        for q in seq:
+            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 0:
+                out.pop()
+            out.append(q)
+    return np.array(lower[:-1] + upper[:-1], dtype=np.float64)
+
+
+Point = tuple[float, float]
+
+
+def _area(poly: list[Point]) -> float:
+    """Unsigned shoelace area of plain (x, y) tuples."""
+    n = len(poly)
+    twice = sum(poly[k][0] * poly[(k + 1) % n][1] - poly[(k + 1) % n][0] * poly[k][1] for k in range(n))
+    return abs(twice) / 2
+
+
+def _clip(subject: list[Point], clipper: list[Point]) -> list[Point]:
+    """Sutherland–Hodgman: the part of convex ``subject`` inside convex, counter-clockwise ``clipper``.
+    Plain floats (float64) rather than numpy: a quadrilateral is too small for arrays to pay off."""
+    out = subject
+    for k, (ax, ay) in enumerate(clipper):
+        if not out:
+            break
+        bx, by = clipper[(k + 1) % len(clipper)]
+        ex, ey = bx - ax, by - ay
+        sides = [ex * (py - ay) - ey * (px - ax) for px, py in out]  # >= 0: inside
+        kept: list[Point] = []
+        for m, (px, py) in enumerate(out):
+            qx, qy = out[(m + 1) % len(out)]
+            sp, sq = sides[m], sides[(m + 1) % len(out)]
+            if sp >= 0:
+                kept.append((px, py))
+            if (sp >= 0) != (sq >= 0):
+                t = sp / (sp - sq)
+                kept.append((px + (qx - px) * t, py + (qy - py) * t))
+        out = kept
+    return out
+
+
+def polygon_iou(a: ArrayLike, b: ArrayLike) -> float:
+    """Exact intersection over union of two convex polygons (vertex order and winding are free).
+
+    Each polygon is replaced by its convex hull, so a self-intersecting vertex order still gives the
+    area of the intended quadrilateral. The clipping is done here in float64: OpenCV's
+    ``intersectConvexConvex`` (5.1.0) returns 0 for nested rectangles with nearly collinear edges.
+    """
+    pa, pb = _as_polygon(a), _as_polygon(b)
+    origin = np.minimum(pa.min(axis=0), pb.min(axis=0))  # a local origin keeps the products small
+    ha = [(float(x), float(y)) for x, y in convex_hull(pa - origin)]
+    hb = [(float(x), float(y)) for x, y in convex_hull(pb - origin)]
+    if len(ha) < 3 or len(hb) < 3:
+        return 0.0
+    area_a, area_b = _area(ha), _area(hb)
+    if area_a <= 0.0 or area_b <= 0.0:
+        return 0.0
+    clipped = _clip(ha, hb)
+    inter = _area(clipped) if len(clipped) >= 3 else 0.0
+    inter = min(inter, area_a, area_b)
+    union = area_a + area_b - inter
+    return inter / union if union > 0 else 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class MetricConfig:
+    """Thresholds of the rectangle metric (Jiang et al. 2011)."""
+
+    iou_threshold: float = 0.25
+    angle_threshold_deg: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.iou_threshold < 1.0:
+            raise ConfigError(f"iou_threshold must be in [0, 1), got {self.iou_threshold}")
+        if not 0.0 < self.angle_threshold_deg <= 90.0:
+            raise ConfigError(f"angle_threshold_deg must be in (0, 90], got {self.angle_threshold_deg}")
+
+
+@dataclass(frozen=True, slots=True)
+class Match:
+    """How a prediction compares with the closest ground-truth rectangle."""
+
+    correct: bool
+    best_iou: float
+    angle_error_deg: float
+    truth_index: int
+
+
+def match_grasp(
+    pred: Grasp,
+    truths: Sequence[ArrayLike],
+    config: MetricConfig = MetricConfig(),
+) -> Match:
+    """Compare a prediction with every ground-truth rectangle (each ``(4, 2)`` corners).
+
+    Returns the first ground truth that makes the prediction correct, or else the one with the highest
+    IoU, so that a wrong prediction still reports how close it came. ``truth_index`` is -1 when there is
+    no ground truth at all.
+    """
+    pred_poly = pred.corners()
+    limit = math.radians(config.angle_threshold_deg)
+    best = Match(False, 0.0, 90.0, -1)
+    for i, corners in enumerate(truths):
+        truth = Grasp.from_corners(corners)
+        d_theta = angle_difference(pred.theta_rad, truth.theta_rad)
+        iou = polygon_iou(pred_poly, corners)
+        if iou > config.iou_threshold and d_theta <= limit + 1e-12:
+            return Match(True, iou, math.degrees(d_theta), i)
+        if best.truth_index < 0 or iou > best.best_iou:
+            best = Match(False, iou, math.degrees(d_theta), i)
+    return best
+
+
+def is_correct(
+    pred: Grasp | None, truths: Sequence[ArrayLike], config: MetricConfig = MetricConfig()
+) -> bool:
+    """The rectangle metric; a hypothesis that decoded to "no grasp" (``None``) counts as wrong."""
+    return pred is not None and match_grasp(pred, truths, config).correct

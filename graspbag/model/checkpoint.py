@@ -1,0 +1,184 @@
+"""Checkpoints: one file with a format version, the model config, training provenance and the tensors.
+
+Saved with ``torch.save`` of plain containers and tensors only, and loaded with
+``torch.load(weights_only=True)``, so loading never executes pickled code. Loading is strict and says
+which keys are missing or unexpected and which shapes differ.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from graspbag import __version__
+from graspbag.core.ranking import RankingConfig
+from graspbag.errors import CheckpointError
+from graspbag.io.files import write_atomic
+from graspbag.model.network import Fcrn, ModelConfig
+
+FORMAT = "graspbag-checkpoint"
+VERSION = 1
+
+
+@dataclass(frozen=True, slots=True)
+class TrainedWith:
+    """What inference must reproduce from training, read from the provenance in one place (typed,
+    with the defaults of checkpoints written before a field existed)."""
+
+    crop_px: int = 350  #: the training crop, in pixels of a 480-row image
+    sigma_across_px: float = 1.5  #: belief-map sigma across the plate, map pixels
+    max_opening_px: float | None = None  #: the widest grasp to accept, pixels at the crop's scale
+    widest_positive_px: float | None = None  #: the widest training positive, same pixels
+
+    @staticmethod
+    def of(provenance: dict[str, Any]) -> TrainedWith:
+        pre = provenance.get("preprocess", {})
+        opening = provenance.get("max_opening_px")
+        widest = provenance.get("widest_positive_px")
+        return TrainedWith(
+            crop_px=int(pre.get("crop_px", 350)),
+            sigma_across_px=float(pre.get("sigma_across_px", 1.5)),
+            max_opening_px=None if opening is None else float(opening),
+            widest_positive_px=None if widest is None else float(widest),
+        )
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    config: ModelConfig
+    state_dict: dict[str, torch.Tensor]
+    provenance: dict[str, Any] = field(default_factory=dict)
+    training_state: dict[str, Any] | None = None  #: optimizer, epoch, rng: for --resume
+    sha256: str = ""
+
+    @property
+    def trained_with(self) -> TrainedWith:
+        return TrainedWith.of(self.provenance)
+
+    def ranking(self, base: RankingConfig, max_opening_px: float | None = None) -> RankingConfig:
+        """``base`` with what this model was trained with: the template's sigma across and the
+        too-wide gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale)."""
+        t = self.trained_with
+        opening = max_opening_px if max_opening_px is not None else t.max_opening_px
+        return replace(
+            base,
+            template_sigma_across_px=t.sigma_across_px,
+            max_opening_px=None if opening is None else opening * self.config.map_px / t.crop_px,
+        )
+
+    def build(self, device: str | torch.device = "cpu") -> Fcrn:
+        """The network with these weights, strictly loaded, in eval mode."""
+        model = Fcrn(self.config)
+        load_strict(model, self.state_dict)
+        return model.to(device).eval()
+
+
+def load_strict(model: torch.nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in sorted(set(own) & set(state))
+        if tuple(own[k].shape) != tuple(state[k].shape)
+    ]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing keys (e.g. {', '.join(missing[:3])})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected keys (e.g. {', '.join(unexpected[:3])})")
+        if shapes:
+            parts.append(f"{len(shapes)} shape mismatches (e.g. {'; '.join(shapes[:3])})")
+        raise CheckpointError(f"{source}: the weights do not fit the model config: " + "; ".join(parts))
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: Fcrn,
+    provenance: dict[str, Any],
+    training_state: dict[str, Any] | None = None,
+    half: bool = False,
+) -> Path:
+    """Write a checkpoint atomically (temporary file, then rename). ``half`` stores floats as fp16."""
+    p = Path(path)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "graspbag_version": __version__,
+        "config": model.config.as_dict(),
+        "provenance": provenance,
+        "state_dict": state,
+        "training_state": training_state,
+    }
+    buffer = io.BytesIO()  # serialised first: a full disk is then one OSError of one write
+    torch.save(payload, buffer)
+    return write_atomic(p, buffer.getvalue(), "checkpoint")
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Read a checkpoint without executing pickled code; every failure is a :class:`CheckpointError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: no such checkpoint file")
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds for a file that is not a checkpoint
+        first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{p}: not a graspbag checkpoint (torch.load says: {first})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{p}: not a graspbag checkpoint (no '{FORMAT}' header); train one with graspbag train"
+        )
+    if payload.get("version") != VERSION:
+        raise CheckpointError(
+            f"{p}: checkpoint format version {payload.get('version')} is not supported "
+            f"(this graspbag reads version {VERSION})"
+        )
+    try:
+        config = ModelConfig(**payload["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{p}: bad model config in the checkpoint: {err}") from err
+    return Checkpoint(
+        config,
+        payload["state_dict"],
+        payload.get("provenance") or {},
+        payload.get("training_state"),
+        file_sha256(p),
+    )
+
+
+def export_checkpoint(
+    src: str | Path,
+    dst: str | Path,
+    half: bool = False,
+    label: str | None = None,
+    measured: str | None = None,
+) -> Path:
+    """A deployable copy: the weights and provenance without the training state, optionally in fp16."""
+    ckpt = load_checkpoint(src)
+    model = ckpt.build()
+    provenance = dict(ckpt.provenance)
+    provenance["exported_from_sha256"] = ckpt.sha256
+    if label:
+        provenance["label"] = label
+    if measured:
+        provenance["measured"] = measured
+    return save_checkpoint(dst, model, provenance, training_state=None, half=half)

@@ -1,0 +1,137 @@
+"""From images to ranked hypotheses: preprocessing, the forward pass and ranking, batched.
+
+The same code serves training's validation, ``graspbag evaluate`` and ``graspbag run``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from graspbag.core.ranking import RankingConfig, RankingResult, rank_maps
+from graspbag.core.transforms import Affine
+from graspbag.datasets.preprocess import PreprocessConfig, warp_image
+from graspbag.errors import ConfigError
+from graspbag.model.network import Fcrn
+from graspbag.model.precision import Precision, autocast
+
+
+class Engine(StrEnum):
+    """How the forward pass runs.
+
+    - ``fused``: :func:`graspbag.model.fastpath.optimise_for_inference` — batch norm folded, weights cast once
+      and (CPU) pre-laid-out for oneDNN with fused ReLU/residual post-ops; no warm-up cost;
+    - ``eager``: the training modules as they are, under autocast (the reference);
+    - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first).
+    """
+
+    FUSED = "fused"
+    EAGER = "eager"
+    COMPILED = "compiled"
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` picks CUDA when present, else the CPU; an explicit ``cuda`` without one is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(
+            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
+        )
+    try:
+        return torch.device(device)
+    except RuntimeError as err:
+        raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
+
+
+def default_batch_size(device: torch.device) -> int:
+    """Frames per forward pass: 8 on the CPU (the configuration the README's run figures were measured
+    in; `graspbag bench model --batch-size` shows the trade-off), 32 on CUDA (a choice for keeping a GPU
+    busy at 256 px; not measured on a GPU yet)."""
+    return 32 if device.type == "cuda" else 8
+
+
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """One image ready for the network, and how to get back to its pixels."""
+
+    pixels: NDArray[np.uint8]  #: (3, input_px, input_px) RGB
+    to_map: Affine  #: original image → belief map
+
+
+def prepare(image: NDArray[np.uint8], pre: PreprocessConfig, augment: Affine | None = None) -> Prepared:
+    """Crop and resize an RGB ``(H, W, 3)`` image through the (optionally augmented) standard crop."""
+    h, w = image.shape[:2]
+    warped = warp_image(image, pre.to_input(w, h, augment), pre.input_px)
+    return Prepared(np.ascontiguousarray(warped.transpose(2, 0, 1)), pre.to_map(w, h, augment))
+
+
+class Predictor:
+    """A model on a device with a precision and a ranking config."""
+
+    def __init__(
+        self,
+        model: Fcrn,
+        device: torch.device,
+        precision: Precision | str = Precision.FP32,
+        ranking: RankingConfig = RankingConfig(),
+        channels_last: bool = True,
+        engine: Engine | str = Engine.FUSED,
+    ) -> None:
+        self.device = device
+        self.precision = Precision(precision)
+        autocast(device, self.precision)  # validates the combination early
+        self.ranking = ranking
+        self.engine = Engine(engine)
+        # The fused engine's kernels work on channels-last activations.
+        self.channels_last = channels_last or self.engine is Engine.FUSED
+        self.model = model.to(device).eval()
+        if device.type == "cuda":
+            torch.backends.cudnn.benchmark = True  # fixed input sizes: pick the fastest kernels once
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self._forward: Any
+        if self.engine is Engine.FUSED:
+            from graspbag.model.fastpath import optimise_for_inference
+
+            self._forward = optimise_for_inference(self.model, self.precision.dtype)
+        elif self.engine is Engine.COMPILED:
+            self._forward = compile_for_inference(self.model)
+        else:
+            self._forward = self.model
+
+    @torch.no_grad()
+    def maps(self, pixels: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
+        if self.device.type == "cuda" and pixels.device.type == "cpu":
+            pixels = pixels.pin_memory()  # an asynchronous copy to the GPU
+        x = pixels.to(self.device, non_blocking=True)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with autocast(self.device, self.precision):
+            out = self._forward(x).maps
+        maps: torch.Tensor = out.float()
+        return maps
+
+    def rank(self, maps: torch.Tensor | NDArray[np.float32]) -> RankingResult:
+        return rank_maps(maps, self.ranking)
+
+    def predict(self, batch: list[Prepared]) -> tuple[torch.Tensor, RankingResult]:
+        pixels = torch.from_numpy(np.stack([p.pixels for p in batch]))
+        maps = self.maps(pixels)
+        return maps, self.rank(maps)
+
+
+def compile_for_inference(module: torch.nn.Module) -> Any:
+    """``torch.compile`` with weight freezing: oneDNN lays the convolution weights out once instead of
+    on every call. The first batch pays the compilation (about a minute for the ResNet-50 FCRN on two
+    cores; cached on disk for later runs)."""
+    import torch._inductor.config as inductor
+
+    inductor.freezing = True
+    return torch.compile(module)

@@ -1,0 +1,164 @@
+"""Which forward-pass precisions this machine computes, decided from the hardware, never by crashing.
+
+The CPUs graspbag runs on vary: Intel parts with AMX or AVX-512 BF16 compute bf16 convolutions natively
+(fast); parts with AVX-512BW/VL/DQ emulate them in oneDNN (correct, slower than fp32); AVX2-only parts
+(many AMD EPYC) have no bf16 convolution kernel at all, and oneDNN raises when the fused engine packs a
+bf16 weight. bf16 support is therefore decided by one trial pack of a tiny weight through the same oneDNN
+op the fused engine uses (:func:`graspbag.model.fastpath.optimise_for_inference`), once per process, and the
+torch capability flags only decide whether bf16 is the *default*.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import platform
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import torch
+
+from graspbag.errors import ConfigError
+
+
+class Precision(StrEnum):
+    FP32 = "fp32"
+    BF16 = "bf16"
+    FP16 = "fp16"
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[self.value]
+
+
+class PrecisionUnavailable(ConfigError):
+    """A precision this device cannot compute (the CLI's usage error, exit 2)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Support:
+    """Whether a precision runs here, and the hardware fact that decides it."""
+
+    ok: bool
+    reason: str
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_capability() -> str:
+    """The vector instruction set torch's kernels dispatch to here (``AVX2``, ``AVX512``, ...)."""
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except (AttributeError, RuntimeError):  # older torch
+        return "unknown"
+
+
+def _flag(name: str) -> bool:
+    return bool(getattr(torch.cpu, name, lambda: False)())
+
+
+def native_bf16() -> bool:
+    """AMX tiles or AVX-512 BF16: bf16 convolutions run in hardware (faster than fp32)."""
+    return _flag("_is_amx_tile_supported") or _flag("_is_avx512_bf16_supported")
+
+
+@functools.cache
+def cpu_bf16() -> Support:
+    """Whether bf16 convolutions run on this CPU: one trial pack of a tiny bf16 weight through oneDNN
+    (what the fused engine does with every weight), cached for the process."""
+    where = f"{cpu_model()} (torch CPU capability {cpu_capability()})"
+    mkldnn = bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
+    if not mkldnn or not hasattr(torch._C._nn, "mkldnn_reorder_conv2d_weight"):
+        return Support(False, f"{where}: this torch has no oneDNN bf16 convolutions")
+    try:
+        weight = torch.zeros(8, 8, 3, 3, dtype=torch.bfloat16)
+        torch._C._nn.mkldnn_reorder_conv2d_weight(  # type: ignore[call-arg]
+            weight.to_mkldnn(), [1, 1], [1, 1], [1, 1], 1, [1, 8, 8, 8]
+        )
+    except RuntimeError as err:
+        detail = str(err).split("\n", 1)[0]
+        return Support(False, f"{where} has no bf16 convolution kernels ({detail})")
+    kind = "native (AMX or AVX-512 BF16)" if native_bf16() else "emulated (AVX-512BW/VL/DQ, slower than fp32)"
+    return Support(True, f"{where}: bf16 convolutions {kind}")
+
+
+def support(device: torch.device, precision: Precision | str) -> Support:
+    """Whether ``precision`` runs on ``device``, and why."""
+    precision = Precision(precision)
+    if precision is Precision.FP32:
+        return Support(True, "fp32 runs everywhere")
+    if device.type == "cuda":
+        return Support(True, f"{precision.value} on CUDA")
+    if device.type != "cpu":
+        return Support(False, f"{precision.value} is supported on cpu and cuda devices, not {device.type}")
+    if precision is Precision.FP16:
+        return Support(False, "fp16 autocast is for CUDA; on the CPU use bf16 (where the CPU has it) or fp32")
+    return cpu_bf16()
+
+
+def available(device: torch.device) -> tuple[Precision, ...]:
+    """The precisions ``device`` computes, fp32 first."""
+    return tuple(p for p in Precision if support(device, p).ok)
+
+
+def check(device: torch.device, precision: Precision | str) -> Precision:
+    """``precision`` when ``device`` computes it, else :class:`PrecisionUnavailable` naming the
+    hardware and the precisions there are."""
+    precision = Precision(precision)
+    found = support(device, precision)
+    if not found.ok:
+        names = ", ".join(p.value for p in available(device))
+        raise PrecisionUnavailable(
+            f"--precision {precision.value} is not available on {device.type}: {found.reason}; "
+            f"this machine has: {names}"
+        )
+    return precision
+
+
+def default_precision(device: torch.device) -> Precision:
+    """fp16 on CUDA; bf16 on CPUs that compute it natively (AMX or AVX-512 BF16) and pack it; fp32
+    elsewhere (bf16 emulated on AVX-512 is slower than fp32)."""
+    if device.type == "cuda":
+        return Precision.FP16
+    if device.type == "cpu" and native_bf16() and cpu_bf16().ok:
+        return Precision.BF16
+    return Precision.FP32
+
+
+def autocast(device: torch.device, precision: Precision | str) -> contextlib.AbstractContextManager[Any]:
+    """Reduced-precision autocast for the forward pass (a no-op for fp32); a precision the device
+    lacks is :class:`PrecisionUnavailable`."""
+    precision = check(device, precision)
+    if precision is Precision.FP32:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=precision.dtype)
+
+
+def machine(device: torch.device | None = None) -> dict[str, Any]:
+    """What a figure was measured on: CPU model and capability, bf16 support, threads, the device."""
+    bf16 = cpu_bf16()
+    out: dict[str, Any] = {
+        "cpu": cpu_model(),
+        "cpu_capability": cpu_capability(),
+        "cpu_bf16": bf16.ok,
+        "cpu_bf16_native": native_bf16(),
+        "cpu_bf16_reason": bf16.reason,
+        "cpu_cores": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+    }
+    if device is not None and device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+    return out

@@ -1,0 +1,448 @@
+"""The training loop of the paper: SGD on the (soft hindsight) belief-map loss.
+
+Data: a Cornell-format directory (real or synthetic) or a Cornell MCAP; a split kind and fold pick the
+test images (validated each epoch), the rest train. Each training image gets ``copies`` (6) seeded
+augmentations, drawn once, as in the paper's augmented dataset. At every step one ground-truth grasp is
+drawn at random per image (multi-hypothesis), or the largest-area positive is the target (M = 1).
+
+Runs on the CPU or CUDA, in fp32 or bf16 autocast, and data-parallel under ``torchrun`` (one process per
+GPU, gradients averaged by DistributedDataParallel; rank 0 validates and writes the checkpoint).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from graspbag import __version__
+from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
+from graspbag.core.grasp import Grasp
+from graspbag.core.metric import is_correct
+from graspbag.core.ranking import RankingConfig, rank_maps
+from graspbag.core.transforms import Affine
+from graspbag.datasets.cornell import GraspSample, largest_area_index
+from graspbag.datasets.cornell_mcap import load_dataset
+from graspbag.datasets.preprocess import (
+    AugmentConfig,
+    Photometric,
+    PreprocessConfig,
+    random_augmentation,
+    random_photometric,
+)
+from graspbag.datasets.shapes import shape_order
+from graspbag.datasets.splits import ImageKey, SplitKind, make_split
+from graspbag.errors import ConfigError
+from graspbag.model.checkpoint import Checkpoint, load_checkpoint, load_strict, save_checkpoint
+from graspbag.model.inference import Prepared, prepare, resolve_device
+from graspbag.model.losses import draw_targets, hindsight_loss, hypothesis_dropout, per_hypothesis_l2
+from graspbag.model.network import Fcrn, ModelConfig, load_backbone_weights
+from graspbag.model.precision import Precision, autocast
+
+OPENING_MARGIN = 1.25  #: the too-wide gate: the widest training positive times this
+ALL_TRAIN = -1  #: ``--fold -1``: train on every image (no test fold)
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    """Training hyperparameters; the defaults are the paper's."""
+
+    split: SplitKind = SplitKind.IMAGE
+    fold: int = 0
+    epochs: int = 50
+    batch_size: int | None = None  #: None: 5 for M > 1, 20 for M = 1 (the paper)
+    optimizer: str = "sgd"  #: "sgd" (the paper) or "adam" (trains a randomly initialised encoder far faster)
+    lr: float = 5e-4
+    momentum: float = 0.9
+    weight_decay: float = 5e-4
+    epsilon: float = 0.05
+    hypothesis_dropout: float = 0.05
+    seed: int = 0
+    split_seed: int = 0
+    crop_px: int = 350
+    sigma_across_px: float = 1.5
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    precision: Precision = Precision.FP32
+    device: str = "auto"
+    workers: int = 0
+    max_steps: int | None = None  #: stop early (tests, smoke runs)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "split", SplitKind(self.split))
+        object.__setattr__(self, "precision", Precision(self.precision))
+        if self.epochs < 1:
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
+        if self.optimizer not in ("sgd", "adam"):
+            raise ConfigError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if not 0 <= self.epsilon < 1 or not 0 <= self.hypothesis_dropout < 1:
+            raise ConfigError("epsilon and hypothesis_dropout must be in [0, 1)")
+
+    def batch_for(self, hypotheses: int) -> int:
+        return self.batch_size or (5 if hypotheses > 1 else 20)
+
+
+@dataclass(frozen=True, slots=True)
+class StepEvent:
+    epoch: int
+    step: int
+    steps: int
+    loss: float
+    samples_per_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class EpochEvent:
+    epoch: int
+    epochs: int
+    train_loss: float
+    val_loss: float
+    val_top1: float
+    val_images: int
+    seconds: float
+
+
+Callback = Callable[[StepEvent | EpochEvent], None]
+
+
+class _Items(torch.utils.data.Dataset[dict[str, Any]]):
+    """Training items: (image, augmentation) pairs with every positive's belief map."""
+
+    def __init__(
+        self,
+        images: dict[int, NDArray[np.uint8]],
+        samples: list[GraspSample],
+        augments: list[Affine | None],
+        pre: PreprocessConfig,
+        maps: BeliefMapConfig,
+        colours: list[Photometric] | None = None,
+    ) -> None:
+        self.images, self.samples, self.augments, self.pre, self.maps = images, samples, augments, pre, maps
+        self.colours = colours
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        sample = self.samples[i]
+        prepared = prepare(self.images[sample.image_id], self.pre, self.augments[i])
+        pixels = prepared.pixels if self.colours is None else self.colours[i].apply(prepared.pixels)
+        targets = np.stack(
+            [
+                render_map_grasp(prepared.to_map.apply_grasp(Grasp.from_corners(c)), self.maps)
+                for c in sample.positives
+            ]
+        )
+        return {
+            "pixels": torch.from_numpy(pixels),
+            "targets": torch.from_numpy(targets),
+            "largest": largest_area_index(sample.positives),
+        }
+
+
+def _collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    k = max(it["targets"].shape[0] for it in items)
+    m = items[0]["targets"].shape[-1]
+    targets = torch.zeros(len(items), k, m, m)
+    for b, it in enumerate(items):
+        targets[b, : it["targets"].shape[0]] = it["targets"]
+    return {
+        "pixels": torch.stack([it["pixels"] for it in items]),
+        "targets": targets,
+        "counts": torch.tensor([it["targets"].shape[0] for it in items]),
+        "largest": torch.tensor([it["largest"] for it in items]),
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class Split:
+    train: list[GraspSample]
+    test: list[GraspSample]
+
+
+def split_samples(samples: tuple[GraspSample, ...], kind: SplitKind, fold: int, seed: int) -> Split:
+    if fold == ALL_TRAIN:  # a final model: every image trains, none is held out
+        return Split(list(samples), [])
+    keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
+    folds = make_split(kind, keys, shape_order(), seed=seed)
+    if not 0 <= fold < len(folds):
+        raise ConfigError(
+            f"--fold must be in 0..{len(folds) - 1} for the {kind.value}-wise split, got {fold}"
+        )
+    test = folds[fold].test_ids
+    return Split([s for s in samples if s.image_id not in test], [s for s in samples if s.image_id in test])
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, local rank, world size) under torchrun, else (0, 0, 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+@torch.no_grad()
+def validate(
+    model: Fcrn,
+    images: dict[int, NDArray[np.uint8]],
+    samples: list[GraspSample],
+    pre: PreprocessConfig,
+    maps_config: BeliefMapConfig,
+    device: torch.device,
+    precision: Precision,
+    batch_size: int = 16,
+    ranking: RankingConfig = RankingConfig(),
+) -> tuple[float, float]:
+    """(mean oracle loss: best hypothesis against its closest ground truth; top-1 accuracy)."""
+    if not samples:
+        return math.nan, math.nan
+    was_training = model.training
+    model.eval()
+    losses, correct = [], 0
+    for i in range(0, len(samples), batch_size):
+        chunk = samples[i : i + batch_size]
+        prepared: list[Prepared] = [prepare(images[s.image_id], pre) for s in chunk]
+        pixels = torch.from_numpy(np.stack([p.pixels for p in prepared])).to(device)
+        with autocast(device, precision):
+            out = model(pixels).maps.float()
+        result = rank_maps(out, ranking)
+        for b, (s, p) in enumerate(zip(chunk, prepared, strict=True)):
+            gts = torch.from_numpy(
+                np.stack(
+                    [
+                        render_map_grasp(p.to_map.apply_grasp(Grasp.from_corners(c)), maps_config)
+                        for c in s.positives
+                    ]
+                )
+            ).to(device)
+            per = per_hypothesis_l2(out[b : b + 1].expand(len(gts), -1, -1, -1), gts)
+            losses.append(float(per.min()))
+            top = result.hypotheses(b, p.to_map.inverse())[0]
+            correct += is_correct(top.grasp, list(s.positives))
+    model.train(was_training)
+    return float(np.mean(losses)), correct / len(samples)
+
+
+def train(
+    data: str | Path,
+    output: str | Path,
+    model_config: ModelConfig,
+    config: TrainConfig = TrainConfig(),
+    backbone_weights: str | Path | None = None,
+    resume: str | Path | None = None,
+    callback: Callback | None = None,
+    init: str | Path | None = None,
+) -> Path:
+    """Train a model on ``data`` and write the checkpoint to ``output`` after every epoch."""
+    rank, local_rank, world = _distributed()
+    device = resolve_device(config.device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", local_rank)
+        torch.cuda.set_device(device)
+    torch.manual_seed(config.seed)
+    pre = PreprocessConfig(crop_px=config.crop_px, input_px=model_config.input_px, map_px=model_config.map_px)
+    maps_config = BeliefMapConfig(
+        map_px=model_config.map_px, crop_px=config.crop_px, sigma_across_px=config.sigma_across_px
+    )
+    dataset = load_dataset(data)
+    split = split_samples(dataset.samples, config.split, config.fold, config.split_seed)
+    if not split.train:
+        raise ConfigError(
+            f"fold {config.fold} of the {config.split.value}-wise split leaves no training images"
+        )
+    images = {s.image_id: s.read_image() for s in dataset.samples}
+
+    rng = np.random.default_rng(config.seed)
+    items: list[GraspSample] = []
+    augments: list[Affine | None] = []
+    colours: list[Photometric] = []
+    for s in split.train:
+        h, w = images[s.image_id].shape[:2]
+        for _ in range(config.augment.copies):
+            items.append(s)
+            augments.append(random_augmentation(rng, config.augment, w, h))
+            if config.augment.photometric:
+                colours.append(random_photometric(rng, config.augment))
+    train_set = _Items(images, items, augments, pre, maps_config, colours or None)
+
+    model = Fcrn(model_config)
+    init_note = None
+    if init is not None:
+        init_note = init_from(model, load_checkpoint(init), str(init))
+    if backbone_weights is not None:
+        from graspbag.errors import CheckpointError
+
+        try:
+            state = torch.load(backbone_weights, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise CheckpointError(f"{backbone_weights}: not a torch state dict ({err})") from err
+        load_backbone_weights(model, state)
+    optimizer: torch.optim.Optimizer
+    if config.optimizer == "adam":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(
+            model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+    start_epoch = 0
+    if resume is not None:
+        ckpt = load_checkpoint(resume)
+        if ckpt.config != model_config:
+            raise ConfigError(f"{resume}: was trained with {ckpt.config}, not {model_config}")
+        load_strict(model, ckpt.state_dict, str(resume))
+        if ckpt.training_state:
+            optimizer.load_state_dict(ckpt.training_state["optimizer"])
+            start_epoch = int(ckpt.training_state["epoch"])
+    model.to(device)
+    for group in optimizer.state.values():
+        for k, v in group.items():
+            if isinstance(v, torch.Tensor):
+                group[k] = v.to(device)
+    net: torch.nn.Module = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None
+        )
+
+    batch = config.batch_for(model_config.hypotheses)
+    # The too-wide gate: no grasp wider than the widest training positive, with a margin (pixels at
+    # the crop's scale, i.e. of the training images).
+    widest = max(Grasp.from_corners(c).w_px for s in split.train for c in s.positives)
+    opening = round(widest * OPENING_MARGIN, 1)
+    ranking = RankingConfig(
+        template_sigma_across_px=maps_config.sigma_across_px,
+        max_opening_px=opening * model_config.map_px / config.crop_px,
+    )
+    provenance = {
+        "widest_positive_px": round(widest, 1),
+        "max_opening_px": opening,
+        "init": init_note,
+        "data": str(data),
+        "data_images": len(dataset.samples),
+        "split": config.split.value,
+        "fold": config.fold,
+        "train_images": len(split.train),
+        "test_images": len(split.test),
+        "train_config": _plain(asdict(config)),
+        "preprocess": {
+            "crop_px": pre.crop_px,
+            "input_px": pre.input_px,
+            "map_px": pre.map_px,
+            "sigma_across_px": maps_config.sigma_across_px,
+        },
+        "graspbag_version": __version__,
+        "world_size": world,
+    }
+    out_path = Path(output)
+    step_total = 0
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.perf_counter()
+        order = torch.randperm(
+            len(train_set), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        )
+        order = order[rank::world]
+        loader = torch.utils.data.DataLoader(
+            torch.utils.data.Subset(train_set, order.tolist()),
+            batch_size=batch,
+            shuffle=False,
+            num_workers=config.workers,
+            collate_fn=_collate,
+            drop_last=len(order) > batch,
+        )
+        gen = torch.Generator().manual_seed(config.seed * 7919 + epoch * 31 + rank)
+        net.train()
+        losses = []
+        steps = len(loader)
+        seen = 0
+        for step, b in enumerate(loader, start=1):
+            pixels = b["pixels"].to(device, non_blocking=True)
+            targets = b["targets"].to(device, non_blocking=True)
+            if model_config.hypotheses == 1:
+                target = targets[torch.arange(len(targets)), b["largest"].to(device)]
+                alive = None
+            else:
+                target = draw_targets(targets, b["counts"], gen)
+                alive = hypothesis_dropout(
+                    len(targets), model_config.hypotheses, config.hypothesis_dropout, gen, device
+                )
+            with autocast(device, config.precision):
+                pred = net(pixels).maps
+            loss = hindsight_loss(pred.float(), target, config.epsilon, alive)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            seen += len(pixels)
+            step_total += 1
+            if callback and rank == 0:
+                callback(
+                    StepEvent(epoch + 1, step, steps, losses[-1], seen * world / (time.perf_counter() - t0))
+                )
+            if config.max_steps is not None and step_total >= config.max_steps:
+                break
+        if rank == 0:
+            val_loss, val_top1 = validate(
+                model, images, split.test, pre, maps_config, device, config.precision, ranking=ranking
+            )
+            provenance = {**provenance, "epochs": epoch + 1, "val_loss": val_loss, "val_top1": val_top1}
+            state = {"optimizer": optimizer.state_dict(), "epoch": epoch + 1}
+            save_checkpoint(out_path, model, provenance, training_state=state)
+            if callback:
+                callback(
+                    EpochEvent(
+                        epoch + 1,
+                        config.epochs,
+                        float(np.mean(losses)),
+                        val_loss,
+                        val_top1,
+                        len(split.test),
+                        time.perf_counter() - t0,
+                    )
+                )
+        if config.max_steps is not None and step_total >= config.max_steps:
+            break
+    if world > 1:
+        torch.distributed.barrier()
+    return out_path
+
+
+def init_from(model: Fcrn, ckpt: Checkpoint, source: str) -> str:
+    """Start from another checkpoint's weights (pretraining, then fine-tuning): every tensor whose
+    name and shape match is copied; the rest (heads of another M, say) keep their fresh initialisation."""
+    own = model.state_dict()
+    taken = {
+        k: v.to(own[k].dtype) for k, v in ckpt.state_dict.items() if k in own and own[k].shape == v.shape
+    }
+    encoder = [k for k in own if k.startswith("encoder.")]
+    if not taken or not all(k in taken for k in encoder):
+        raise ConfigError(
+            f"--init {source}: its encoder does not fit this model ({ckpt.config} against {model.config}); "
+            "use the same backbone, encoder stages and widths"
+        )
+    model.load_state_dict({**own, **taken})
+    return f"{source} (sha256 {ckpt.sha256[:12]}): {len(taken)} of {len(own)} tensors"
+
+
+def _plain(value: Any) -> Any:
+    """Plain values only: checkpoints load with ``weights_only=True``, which refuses other classes."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Enum):
+        return value.value
+    return value

@@ -1,0 +1,482 @@
+"""The paper's evaluation: top-1, lower-limit and upper-limit accuracy per split and fold.
+
+- **top-1** (Table 1): the top-ranked hypothesis of each image is correct by the rectangle metric;
+- **lower limit** (Table 2): every hypothesis counted on its own (the fraction of all hypotheses that
+  are correct);
+- **upper limit** (Table 2): an image counts when any of its hypotheses is correct.
+
+A hypothesis that decoded to "no grasp" counts as wrong. Top-1 is also reported under every ranking
+score (GMM NLL and peak amplitude) from the same predictions, so the rankings compare on equal terms.
+``oracle`` evaluates decode(encode(ground truth)) instead of a model: the accuracy ceiling of the
+representation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
+from graspbag.core.grasp import Grasp
+from graspbag.core.metric import MetricConfig, is_correct
+from graspbag.core.ranking import Hypothesis, NoGrasp, RankingConfig, RankingResult, Score, rank_maps
+from graspbag.core.transforms import Affine
+from graspbag.datasets.cornell import GraspSample
+from graspbag.datasets.preprocess import PreprocessConfig
+from graspbag.io.files import write_atomic, write_image
+from graspbag.io.outputs import hypothesis_record
+from graspbag.model.inference import Predictor, Prepared, prepare
+
+
+@dataclass(frozen=True, slots=True)
+class ImageResult:
+    """One evaluated image: its hypotheses best first (image pixels) and which are correct."""
+
+    sample: GraspSample
+    hypotheses: list[Hypothesis]
+    correct: list[bool]  #: per hypothesis, in ``hypotheses`` order
+    top1_by_score: dict[str, bool]
+    maps: NDArray[np.float32] | None = None  #: (M, m, m), kept for figures
+
+
+@dataclass(frozen=True, slots=True)
+class FoldResult:
+    fold: int
+    images: int
+    top1: float
+    lower: float
+    upper: float
+    top1_by_score: dict[str, float]
+    no_grasp_rate: float  #: fraction of hypotheses that decoded to "no grasp"
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
+class EvalReport:
+    split: str
+    mode: str  #: "model" or "oracle"
+    folds: list[FoldResult]
+    score: str
+    models: list[str] = field(default_factory=list)
+    roundtrip: dict[str, float] | None = None  #: oracle mode: decoded against annotated rectangles
+
+    @property
+    def mean(self) -> dict[str, Any]:
+        def avg(key: str) -> float:
+            return float(np.mean([getattr(f, key) for f in self.folds]))
+
+        scores = self.folds[0].top1_by_score.keys() if self.folds else []
+        return {
+            "top1": avg("top1"),
+            "lower": avg("lower"),
+            "upper": avg("upper"),
+            "images": int(sum(f.images for f in self.folds)),
+            "top1_by_score": {s: float(np.mean([f.top1_by_score[s] for f in self.folds])) for s in scores},
+            "no_grasp_rate": avg("no_grasp_rate"),
+        }
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "split": self.split,
+            "mode": self.mode,
+            "score": self.score,
+            "models": self.models,
+            "folds": [f.as_dict() for f in self.folds],
+            "mean": self.mean,
+            **({"oracle_roundtrip": self.roundtrip} if self.roundtrip else {}),
+        }
+
+    def markdown(self) -> str:
+        scores = list(self.folds[0].top1_by_score) if self.folds else []
+        head = (
+            "| fold | images | top-1 | lower | upper | " + " | ".join(f"top-1 ({s})" for s in scores) + " |"
+        )
+        rule = "|" + "---|" * (5 + len(scores))
+        rows = [head, rule]
+
+        def pct(v: float) -> str:
+            return f"{100 * v:.1f}"
+
+        for f in self.folds:
+            rows.append(
+                f"| {f.fold} | {f.images} | {pct(f.top1)} | {pct(f.lower)} | {pct(f.upper)} | "
+                + " | ".join(pct(f.top1_by_score[s]) for s in scores)
+                + " |"
+            )
+        m = self.mean
+        rows.append(
+            f"| mean | {m['images']} | {pct(m['top1'])} | {pct(m['lower'])} | {pct(m['upper'])} | "
+            + " | ".join(pct(m["top1_by_score"][s]) for s in scores)
+            + " |"
+        )
+        return "\n".join(rows)
+
+
+def top_by_score(result: RankingResult, score: Score) -> NDArray[np.int64]:
+    """(B,) the top hypothesis under a score, from one set of fits (invalid ones never win)."""
+    key = {Score.NLL: result.nll, Score.PEAK: -result.peak, Score.TEMPLATE: result.template}[score]
+    key = np.where(result.valid & np.isfinite(key), key, np.inf)
+    top: NDArray[np.int64] = np.argmin(key, axis=1)
+    return top
+
+
+def _image_results(
+    chunk: Sequence[GraspSample],
+    prepared: Sequence[Prepared],
+    maps: torch.Tensor,
+    result: RankingResult,
+    metric: MetricConfig,
+    keep_maps: bool,
+) -> list[ImageResult]:
+    out = []
+    tops = {s.value: top_by_score(result, s) for s in Score}
+    for b, (sample, prep) in enumerate(zip(chunk, prepared, strict=True)):
+        hyps = result.hypotheses(b, prep.to_map.inverse())
+        truths = list(sample.positives)
+        correct = [is_correct(h.grasp, truths, metric) for h in hyps]
+        by_index = {h.index: c for h, c in zip(hyps, correct, strict=True)}
+        top1 = {s: bool(result.valid[b, tops[s][b]]) and by_index[int(tops[s][b])] for s in tops}
+        out.append(
+            ImageResult(sample, hyps, correct, top1, maps[b].float().cpu().numpy() if keep_maps else None)
+        )
+    return out
+
+
+def evaluate_model(
+    predictor: Predictor,
+    samples: Sequence[GraspSample],
+    pre: PreprocessConfig,
+    batch_size: int = 8,
+    metric: MetricConfig = MetricConfig(),
+    keep_maps: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> list[ImageResult]:
+    """Predict, rank and score every sample (centre crop, no augmentation)."""
+    out: list[ImageResult] = []
+    for i in range(0, len(samples), batch_size):
+        chunk = list(samples[i : i + batch_size])
+        prepared = [prepare(s.read_image(), pre) for s in chunk]
+        maps, result = predictor.predict(prepared)
+        out += _image_results(chunk, prepared, maps, result, metric, keep_maps > len(out))
+        if progress:
+            progress(len(chunk))
+    return out
+
+
+def evaluate_oracle(
+    samples: Sequence[GraspSample],
+    pre: PreprocessConfig,
+    maps_config: BeliefMapConfig,
+    ranking: RankingConfig = RankingConfig(),
+    metric: MetricConfig = MetricConfig(),
+    keep_maps: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> list[ImageResult]:
+    """decode(encode(ground truth)): each positive as one hypothesis, through the standard crop."""
+    out: list[ImageResult] = []
+    for sample in samples:
+        h, w = sample.read_image().shape[:2]
+        to_map = pre.to_map(w, h)
+        maps = np.stack(
+            [
+                render_map_grasp(to_map.apply_grasp(Grasp.from_corners(c)), maps_config)
+                for c in sample.positives
+            ]
+        )
+        tensor = torch.from_numpy(maps)[None]
+        result = rank_maps(tensor, ranking)
+        prep = Prepared(np.zeros((3, 1, 1), np.uint8), to_map)
+        out += _image_results([sample], [prep], tensor, result, metric, keep_maps > len(out))
+        if progress:
+            progress(1)
+    return out
+
+
+def oracle_roundtrip(results: Sequence[ImageResult]) -> dict[str, float]:
+    """How close decode(encode(r)) comes to each annotated rectangle r (oracle results: hypothesis k is
+    positive k): IoU against the annotated quadrilateral and angle error."""
+    from graspbag.core.grasp import angle_difference
+    from graspbag.core.metric import polygon_iou
+
+    ious, angles, lost = [], [], 0
+    for r in results:
+        for h in r.hypotheses:
+            truth = r.sample.positives[h.index]
+            if h.grasp is None:
+                lost += 1
+                continue
+            ious.append(polygon_iou(truth, h.grasp.corners()))
+            angles.append(
+                math.degrees(angle_difference(h.grasp.theta_rad, Grasp.from_corners(truth).theta_rad))
+            )
+    iou = np.array(ious) if ious else np.array([math.nan])
+    ang = np.array(angles) if angles else np.array([math.nan])
+    return {
+        "rectangles": float(len(ious) + lost),
+        "no_grasp": float(lost),
+        "iou_median": round(float(np.median(iou)), 4),
+        "iou_p1": round(float(np.percentile(iou, 1)), 4),
+        "iou_min": round(float(iou.min()), 4),
+        "share_iou_0.8_angle_5deg": round(float(np.mean((iou >= 0.8) & (ang <= 5))), 4),
+        "angle_error_max_deg": round(float(ang.max()), 3),
+    }
+
+
+def summarise(fold: int, results: Sequence[ImageResult]) -> FoldResult:
+    if not results:
+        return FoldResult(fold, 0, math.nan, math.nan, math.nan, {s.value: math.nan for s in Score}, math.nan)
+    n = len(results)
+    all_correct = [c for r in results for c in r.correct]
+    no_grasp = [h.reason is not NoGrasp.VALID for r in results for h in r.hypotheses]
+    return FoldResult(
+        fold=fold,
+        images=n,
+        top1=sum(r.correct[0] and r.hypotheses[0].valid for r in results) / n,
+        lower=float(np.mean(all_correct)),
+        upper=sum(any(r.correct) for r in results) / n,
+        top1_by_score={s.value: sum(r.top1_by_score[s.value] for r in results) / n for s in Score},
+        no_grasp_rate=float(np.mean(no_grasp)),
+    )
+
+
+def write_json(report: EvalReport, path: str | Path) -> None:
+    write_atomic(path, json.dumps(report.as_dict(), indent=2, allow_nan=True) + "\n", "report")
+
+
+def colour_maps(maps: NDArray[np.float32], size: int) -> NDArray[np.uint8]:
+    """Maps ``(M, m, m)`` side by side, each coloured (turbo) and resized to ``size``: BGR uint8."""
+    import cv2
+
+    tiles = []
+    for m in maps:
+        v = np.clip(m / max(float(m.max()), 1e-6), 0, 1)
+        tile = cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+        tiles.append(cv2.resize(tile, (size, size), interpolation=cv2.INTER_NEAREST))
+    return np.hstack(tiles)
+
+
+def save_figures(results: Sequence[ImageResult], out_dir: str | Path, pre: PreprocessConfig) -> list[Path]:
+    """PNG per image: ground truth (green), hypotheses (yellow), top-1 (magenta; red when wrong), maps."""
+    import cv2
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for r in results:
+        if r.maps is None:
+            continue
+        image = r.sample.read_image()[:, :, ::-1].copy()
+        h, w = image.shape[:2]
+        to_view = pre.to_input(w, h)
+        size = pre.input_px * 2
+        view = cv2.warpAffine(
+            image,
+            to_view.matrix * 2 + np.array([[0, 0, 0.5], [0, 0, 0.5]]),  # 2x, pixel centres kept
+            (size, size),
+            flags=cv2.INTER_LINEAR,
+        )
+
+        def draw(
+            corners: NDArray[np.float64],
+            colour: tuple[int, int, int],
+            thickness: int,
+            view: Any = view,
+            to_view: Affine = to_view,
+        ) -> None:
+            pts = (to_view.apply(corners) + 0.5) * 2 - 0.5
+            cv2.polylines(
+                view, [np.round(pts * 4).astype(np.int32)], True, colour, thickness, cv2.LINE_AA, shift=2
+            )
+
+        for c in r.sample.positives:
+            draw(c, (60, 200, 60), 1)
+        for h_ in r.hypotheses[1:]:
+            if h_.grasp is not None:
+                draw(h_.grasp.corners(), (0, 220, 255), 1)
+        top = r.hypotheses[0]
+        if top.grasp is not None:
+            draw(top.grasp.corners(), (255, 0, 255) if r.correct[0] else (0, 0, 255), 2)
+        label = f"{r.sample.name} {r.sample.object_name or ''} top-1 {'ok' if r.correct[0] else 'wrong'}"
+        cv2.putText(view, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        # The view on top, the M maps (best first) in a row under it, as wide as the view.
+        ranked = r.maps[[h.index for h in r.hypotheses]]
+        strip = colour_maps(ranked, size // len(ranked))
+        canvas = np.zeros((size + strip.shape[0], size, 3), np.uint8)
+        canvas[:size] = view
+        canvas[size:, : strip.shape[1]] = strip
+        path = out / f"{r.sample.name}.png"
+        write_image(path, canvas, "figure")
+        written.append(path)
+    return written
+
+
+def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: bool = False) -> int:
+    """Predictions against ground truth for Foxglove: image, annotations and a JSON record per image."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+    from graspbag.io.annotate import CYAN, GREEN, RED, YELLOW, compressed_image, line_loop, text
+    from graspbag.io.mcapwriter import McapOutput
+
+    with McapOutput(path, force=force) as mcap:
+        img_ch = mcap.protobuf_channel("/evaluate/image", CompressedImage)
+        ann_ch = mcap.protobuf_channel("/evaluate/annotations", ImageAnnotations)
+        res_ch = mcap.json_channel("/evaluate/results", "eval_result")
+        mcap.metadata("graspbag.overlays", {"/evaluate/annotations": "/evaluate/image"})
+        for i, r in enumerate(results):
+            t = 1_300_000_000 * 10**9 + i * 100_000_000
+            mcap.write_proto(img_ch, t, compressed_image(r.sample.read_png(), "png", t, "camera"))
+            points = [line_loop(c, GREEN, t, 1.0) for c in r.sample.positives]
+            for k, h in enumerate(r.hypotheses):
+                if h.grasp is not None:
+                    colour = (CYAN if r.correct[k] else RED) if k == 0 else YELLOW
+                    points.append(line_loop(h.grasp.corners(), colour, t, 3.0 if k == 0 else 1.0))
+            texts = [text(8, 8, f"{r.sample.name} top-1 {'correct' if r.correct[0] else 'wrong'}", t)]
+            mcap.write_proto(ann_ch, t, ImageAnnotations(points=points, texts=texts))
+            mcap.write_json(
+                res_ch,
+                t,
+                {
+                    "image_id": r.sample.image_id,
+                    "top1_correct": r.correct[0],
+                    "hypotheses": [
+                        hypothesis_record(h, c) for h, c in zip(r.hypotheses, r.correct, strict=True)
+                    ],
+                },
+            )
+    return len(results)
+
+
+def run_evaluation(
+    data: str | Path,
+    models: list[Path],
+    *,
+    oracle: bool = False,
+    split: str | None = None,
+    fold: str | int | None = None,
+    score: str = "template",
+    batch_size: int = 8,
+    device: str = "auto",
+    precision: str = "fp32",
+    figures: Path | None = None,
+    figures_count: int = 12,
+    mcap_path: Path | None = None,
+    force: bool = False,
+    whole: bool = False,
+    progress: Callable[[int], None] | None = None,
+    max_opening_px: float | None = None,
+) -> tuple[EvalReport, list[str]]:
+    """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
+    from graspbag.datasets.cornell_mcap import load_dataset
+    from graspbag.datasets.splits import FOLDS, SplitKind
+    from graspbag.errors import ConfigError, refuse_to_overwrite
+    from graspbag.model.checkpoint import Checkpoint, load_checkpoint
+    from graspbag.model.inference import resolve_device
+    from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
+    from graspbag.model.training import split_samples
+
+    refuse_to_overwrite(mcap_path, force)
+    notes: list[str] = []
+    ckpts: list[tuple[Path, Checkpoint]] = []
+    if not oracle:
+        paths = models or [demo_checkpoint()]
+        if not models:
+            notes.append(f"model: the shipped demo checkpoint ({DEMO_LABEL})")
+        ckpts = [(p, load_checkpoint(p)) for p in paths]
+    if split is None:
+        split = "image" if oracle else str(ckpts[0][1].provenance.get("split", "image"))
+    kind = SplitKind(split)
+    if fold is None:
+        fold = "all" if oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
+    if whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
+        fold = "0"
+    if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < FOLDS[kind]):
+        raise ConfigError(
+            f"--fold {fold!r}: the {kind.value}-wise split has folds 0..{FOLDS[kind] - 1} (or all)"
+        )
+    folds = list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
+    if whole:  # data the model never saw: every image is a test image
+        folds = [0]
+    dataset = load_dataset(data)
+    ranking = RankingConfig(score=Score(score))
+    dev = resolve_device(device)
+
+    fold_results, all_results, used = [], [], []
+    for k in folds:
+        split_seed = 0
+        if oracle:
+            ckpt = None
+            pre = PreprocessConfig()
+            maps_config = BeliefMapConfig()
+        else:
+            matching = [
+                (p, c)
+                for p, c in ckpts
+                if c.provenance.get("split") == kind.value and int(c.provenance.get("fold", -1)) == k
+            ]
+            if whole:
+                matching = ckpts[:1]
+            elif not matching and len(ckpts) == 1 and len(folds) == 1:
+                matching = ckpts
+                notes.append(
+                    f"note: {ckpts[0][0].name} was trained for the {ckpts[0][1].provenance.get('split')}-wise "
+                    f"split fold {ckpts[0][1].provenance.get('fold')}, not {kind.value} fold {k}: "
+                    "its test images may be training images"
+                )
+            if not matching:
+                raise ConfigError(
+                    f"no --model was trained for the {kind.value}-wise split fold {k}; "
+                    f"give one checkpoint per fold (their provenance names split and fold)"
+                )
+            path, ckpt = matching[0]
+            used.append(str(path))
+            p = ckpt.provenance.get("preprocess", {})
+            pre = PreprocessConfig(
+                crop_px=int(p.get("crop_px", 350)), input_px=ckpt.config.input_px, map_px=ckpt.config.map_px
+            )
+            maps_config = BeliefMapConfig(
+                map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=float(p.get("sigma_across_px", 1.5))
+            )
+            split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
+        test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
+        fold_ranking = (
+            replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
+            if ckpt is None
+            else ckpt.ranking(ranking, max_opening_px)
+        )
+        keep = figures_count if (figures or mcap_path) else 0
+        if ckpt is None:
+            results = evaluate_oracle(test, pre, maps_config, fold_ranking, keep_maps=keep, progress=progress)
+        else:
+            predictor = Predictor(ckpt.build(), dev, precision, fold_ranking)
+            results = evaluate_model(predictor, test, pre, batch_size, keep_maps=keep, progress=progress)
+        fold_results.append(summarise(k, results))
+        all_results += results
+        if figures:
+            written = save_figures(results[:figures_count], figures / f"fold{k}", pre)
+            notes.append(f"wrote {len(written)} figures to {figures / f'fold{k}'}")
+    if mcap_path:
+        write_eval_mcap(all_results, mcap_path, force=force)
+        notes.append(f"wrote {mcap_path} ({len(all_results)} images)")
+    roundtrip = oracle_roundtrip(all_results) if oracle else None
+    if roundtrip:
+        notes.append(
+            f"oracle round trip of {int(roundtrip['rectangles'])} positives: IoU against the annotated rectangle "
+            f"median {roundtrip['iou_median']:.3f}, 1st percentile {roundtrip['iou_p1']:.3f}, worst "
+            f"{roundtrip['iou_min']:.3f}; worst angle error {roundtrip['angle_error_max_deg']:.2f} deg; "
+            f"{100 * roundtrip['share_iou_0.8_angle_5deg']:.1f} % with IoU >= 0.8 and angle <= 5 deg"
+        )
+    report = EvalReport(
+        "none" if whole else kind.value, "oracle" if oracle else "model", fold_results, score, used, roundtrip
+    )
+    return report, notes

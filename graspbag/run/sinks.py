@@ -1,0 +1,254 @@
+"""Output sinks of ``graspbag run``: one small class per output topic; the writer only iterates them.
+
+A sink turns one processed frame (:class:`FrameResult`) into zero or more output messages. Sinks build
+bytes and never write: the writer collects every sink's messages for a frame first and writes them
+only when all were built, so a frame that fails while its messages are being built becomes one error
+record instead of a half-written frame.
+
+Output names and sources: :mod:`graspbag.io.outputs`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graspbag.core.ranking import Hypothesis
+from graspbag.core.transforms import Affine
+from graspbag.io.images import Frame
+from graspbag.io.outputs import (
+    ERRORS_TOPIC,
+    LATENCY_TOPIC,
+    STAGES,
+    OutputNames,
+    hypothesis_record,
+    stamp_record,
+)
+from graspbag.io.recordings import RawMessage
+
+#: where the CPU time outside the network goes, per frame (``graspbag bench pipeline``)
+CPU_STAGES = (
+    "decode",
+    "preprocess",
+    "ranking",
+    "heatmap_render",
+    "heatmap_encode",
+    "annotations_hypotheses",
+    "write",
+    "input_copy",
+)
+HEATMAPS = ("all", "top", "none")  #: the valid hypotheses' maps, the top one's, or no heatmap topic
+
+
+@dataclass(slots=True)
+class FrameResult:
+    """One input image message on its way through the run."""
+
+    message: RawMessage
+    frame: Frame | None = None
+    pixels: NDArray[np.uint8] | None = None  #: the network input (3, S, S)
+    to_map: Affine | None = None  #: image → belief map
+    error: str | None = None
+    times: dict[str, float] = field(default_factory=dict)
+    hypotheses: list[Hypothesis] = field(default_factory=list)
+    maps: NDArray[np.float32] | None = None  #: (M, m, m)
+    batch: int = 0
+    nbytes: int = 0  #: what it holds in memory, counted against the run's in-flight budget
+    cpu_ms: dict[str, float] = field(default_factory=dict)  #: thread CPU time per stage (not wall time)
+    #: the message's bytes did not decode (deserialising or image decoding failed): a copy goes to an
+    #: MCAP attachment, never onto a channel the viewer would fail to decode
+    undecodable: bool = False
+
+    def release(self) -> None:
+        """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
+        self.frame = self.pixels = self.maps = None
+
+
+class Output(Protocol):
+    """What sinks write through (``graspbag.io.mcapwriter.McapOutput``)."""
+
+    def protobuf_channel(self, topic: str, message_type: Any) -> int: ...
+    def json_channel(self, topic: str, schema: str) -> int: ...
+    def raw_channel(
+        self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
+    ) -> int: ...
+    def attachment(self, name: str, log_time_ns: int, data: bytes) -> None: ...
+
+
+Built = list[tuple[int, int, bytes]]  #: (channel id, log time ns, payload)
+
+
+class Sink(Protocol):
+    """One output topic: the messages of one frame, built, not written."""
+
+    def build(self, r: FrameResult) -> Built: ...
+
+
+def _json(value: Any) -> bytes:
+    return json.dumps(value, separators=(",", ":"), allow_nan=False).encode()
+
+
+# --- the sinks ---------------------------------------------------------------------------------------
+
+
+def attachment_name(r: FrameResult) -> str:
+    """Where an undecodable input message is kept: an attachment named by its topic and log time."""
+    return f"{r.message.channel.topic}@{r.message.log_time_ns}"
+
+
+class InputCopySink:
+    """The input image messages, byte for byte, on a channel of their own schema and encoding; one
+    whose bytes did not decode goes to an attachment instead (:func:`attachment_name`), so that every
+    message on the output's channels decodes in the viewer and nothing is lost."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        self.out, self.names = out, names
+
+    def build(self, r: FrameResult) -> Built:
+        ch = r.message.channel
+        if r.undecodable:
+            self.out.attachment(attachment_name(r), r.message.log_time_ns, r.message.data)
+            return []
+        channel = self.out.raw_channel(
+            self.names.copies[ch.topic],
+            ch.encoding,
+            ch.written_schema_name,
+            ch.schema_encoding,
+            ch.schema_data,
+        )
+        return [(channel, r.message.log_time_ns, r.message.data)]
+
+
+class AnnotationsSink:
+    """``foxglove.ImageAnnotations``: top rectangle (thick, cyan), other valid ones (thin, yellow),
+    plate centres, ``#rank h<head> misfit`` labels and a status line, at the image's stamp."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+        self.out, self.names, self.type = out, names, ImageAnnotations
+
+    def build(self, r: FrameResult) -> Built:
+        from graspbag.io.annotate import CYAN, YELLOW, line_loop, points, text
+
+        f = r.frame
+        assert f is not None
+        loops, pts, texts = [], [], []
+        for k, h in enumerate(r.hypotheses):
+            if h.grasp is None:
+                continue
+            top = k == 0
+            colour = CYAN if top else YELLOW
+            corners = h.grasp.corner_list()
+            loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0))
+            pts.append(points(h.grasp.plate_centres().tolist(), colour, f.stamp_ns, 6.0 if top else 3.0))
+            x, y = min(c[0] for c in corners), min(c[1] for c in corners)
+            label = f"#{h.rank} h{h.index} misfit {h.template:.2f}"
+            texts.append(text(x, y - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
+        n_valid = sum(h.valid for h in r.hypotheses)
+        status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
+        if not n_valid and r.hypotheses:
+            status += f" (no grasp: {r.hypotheses[0].reason.label})"
+        texts.append(text(4.0, 4.0, status, f.stamp_ns, size=10.0))
+        msg = self.type(points=loops + pts, texts=texts)
+        channel = self.out.protobuf_channel(self.names.topic(f.topic, "annotations"), self.type)
+        return [(channel, r.message.log_time_ns, msg.SerializeToString())]
+
+
+class HeatmapSink:
+    """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps (``all``) or the top one's
+    (``top``) coloured and blended over the image, at the image's size, same stamp and frame id."""
+
+    def __init__(self, out: Output, names: OutputNames, mode: str = "all", quality: int = 85) -> None:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        from graspbag.run.heatmap import encode_jpeg, heatmap_blend
+
+        self.out, self.names, self.type, self.mode, self.quality = out, names, CompressedImage, mode, quality
+        self.blend, self.encode = heatmap_blend, encode_jpeg
+        # The kernels compile (or load from numba's cache) now, not inside the first frame's time.
+        heatmap_blend(np.zeros((2, 2, 3), np.uint8), np.zeros((1, 2, 2), np.float32), [0], Affine.identity())
+
+    def build(self, r: FrameResult) -> Built:
+        from graspbag.io.annotate import compressed_image
+
+        f = r.frame
+        if f is None or r.maps is None or r.to_map is None:
+            return []
+        t0 = time.thread_time()
+        hyps = r.hypotheses[:1] if self.mode == "top" else r.hypotheses
+        chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
+        blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
+        t1 = time.thread_time()
+        encoded = self.encode(blend, self.quality)
+        r.cpu_ms["heatmap_render"] = (t1 - t0) * 1e3
+        r.cpu_ms["heatmap_encode"] = (time.thread_time() - t1) * 1e3
+        msg = compressed_image(encoded, "jpeg", f.stamp_ns, f.frame_id)
+        channel = self.out.protobuf_channel(self.names.topic(f.topic, "heatmap"), self.type)
+        return [(channel, r.message.log_time_ns, msg.SerializeToString())]
+
+
+class HypothesesSink:
+    """``graspbag.Hypotheses`` JSON: all M hypotheses, best first (``schemas/hypotheses.json``)."""
+
+    def __init__(self, out: Output, names: OutputNames) -> None:
+        self.out, self.names = out, names
+
+    def build(self, r: FrameResult) -> Built:
+        f = r.frame
+        assert f is not None
+        record: dict[str, Any] = {
+            "stamp_ns": f.stamp_ns,
+            "stamp": stamp_record(f.stamp_ns),
+            "source_topic": f.topic,
+            "frame_id": f.frame_id,
+            "hypotheses": [hypothesis_record(h) for h in r.hypotheses],
+        }
+        if r.hypotheses and r.hypotheses[0].valid:
+            record["top"] = r.hypotheses[0].index
+        channel = self.out.json_channel(self.names.topic(f.topic, "hypotheses"), "hypotheses")
+        return [(channel, r.message.log_time_ns, _json(record))]
+
+
+class ErrorsSink:
+    """``graspbag.FrameError`` JSON on ``/graspbag/errors``: a frame that could not be processed."""
+
+    def __init__(self, out: Output, attachments: bool = False) -> None:
+        self.out, self.attachments = out, attachments
+
+    def build(self, r: FrameResult) -> Built:
+        ch = r.message.channel
+        record = {
+            "source_topic": ch.topic,
+            "log_time_ns": r.message.log_time_ns,
+            "msgtype": ch.msgtype,
+            "error": r.error or "unknown",
+        }
+        if r.undecodable and self.attachments:
+            record["attachment"] = attachment_name(r)
+        return [(self.out.json_channel(ERRORS_TOPIC, "frame_error"), r.message.log_time_ns, _json(record))]
+
+
+class LatencySink:
+    """``graspbag.Latency`` JSON on ``/graspbag/latency``: per-frame stage times (for a Plot panel)."""
+
+    def __init__(self, out: Output) -> None:
+        self.out = out
+
+    def build(self, r: FrameResult) -> Built:
+        f = r.frame
+        assert f is not None
+        record: dict[str, Any] = {f"{s}_ms": round(r.times.get(s, 0.0), 4) for s in STAGES}
+        record.update(
+            stamp_ns=f.stamp_ns,
+            stamp=stamp_record(f.stamp_ns),
+            source_topic=f.topic,
+            batch_size=r.batch,
+            total_ms=round(sum(r.times.get(s, 0.0) for s in STAGES), 4),
+        )
+        return [(self.out.json_channel(LATENCY_TOPIC, "latency"), r.message.log_time_ns, _json(record))]
