@@ -7,10 +7,13 @@ from pathlib import Path
 
 import click
 
+from graspbag.io.choices import Compression, Heatmaps, values
+
 from .options import (
     batch_size_by_device_option,
     engine_option,
     for_the_run_path,
+    json_flag,
     model_option,
 )
 
@@ -53,7 +56,7 @@ def bench() -> None:
     help="Where the maps start (ranking runs on the CPU; a CUDA device adds the copy back).",
 )
 @click.option("--noise", default=0.01, show_default=True, help="Std of the noise added to the test maps.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@json_flag
 def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
     """Time batched GMM ranking per frame for M = 1, 5 and 10 hypotheses at 128x128."""
     from graspbag.bench.benchmarks import bench_ranking
@@ -90,7 +93,7 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
 @click.option("--device", default="auto", show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@json_flag
 def model(
     batch_size: int,
     precision: str,
@@ -175,9 +178,9 @@ def model(
     show_default=True,
     help="Output-stage thread counts to time, comma-separated.",
 )
-@click.option("--heatmaps", type=click.Choice(["all", "top", "none"]), default="all", show_default=True)
-@click.option("--compression", type=click.Choice(["lz4", "zstd", "none"]), default="lz4", show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@click.option("--heatmaps", type=click.Choice(values(Heatmaps)), default="all", show_default=True)
+@click.option("--compression", type=click.Choice(values(Compression)), default="lz4", show_default=True)
+@json_flag
 def pipeline(
     models: Path | None,
     frames: int,
@@ -271,7 +274,7 @@ def pipeline(
     help="Also compare on a generated 640x480 JPEG recording of this many frames (0: skip).",
 )
 @click.option("--device", default="auto", show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@json_flag
 def precision_cmd(
     models: Path | None,
     data: str | None,
@@ -316,7 +319,7 @@ def precision_cmd(
 @click.option("--frames", default=48, show_default=True, help="Frames per synthetic recording.")
 @click.option("--recordings", default=4, show_default=True, help="Recordings in the fleet.")
 @click.option("--ray/--no-ray", default=True, show_default=True, help="Also time a local Ray cluster.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@json_flag
 def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json: bool) -> None:
     """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
     8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""

@@ -11,7 +11,7 @@ import click
 
 from graspbag.io.files import write_atomic
 
-from .options import force_option
+from .options import force_option, json_file_option, markdown_option, mcap_option
 
 EXIT = (
     "Exit codes: 0 every gate holds (or none was given); 1 a gate fails (each failing gate is named on "
@@ -32,23 +32,9 @@ EXIT = (
 )
 @click.argument("base", type=click.Path(exists=True, path_type=Path))
 @click.argument("new", type=click.Path(exists=True, path_type=Path))
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Write the full report as JSON.",
-)
-@click.option(
-    "--markdown",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Write the report as Markdown, with a PNG strip of the worst disagreements beside it.",
-)
-@click.option(
-    "--mcap",
-    "mcap_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Write the images with both top-1 grasps and a disagreements topic, for Foxglove.",
-)
+@json_file_option("Write the full report as JSON.")
+@markdown_option("Write the report as Markdown, with a PNG strip of the worst disagreements beside it.")
+@mcap_option("Write the images with both top-1 grasps and a disagreements topic, for the viewer.")
 @click.option(
     "--min-agreement", type=click.FloatRange(0, 1), help="Gate: top-1 agreement at least this (0..1)."
 )

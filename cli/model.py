@@ -7,12 +7,18 @@ from typing import Any
 
 import click
 
+from graspbag.core.beliefmaps import SIGMA_ACROSS_PX
 from graspbag.io.files import write_atomic
 
 from .options import (
     ModelRef,
     device_option,
     force_option,
+    json_file_option,
+    json_flag,
+    markdown_option,
+    max_opening_option,
+    mcap_option,
     model_option,
     precision_option,
     require_precision,
@@ -105,7 +111,10 @@ class _TrainProgress:
 @click.option("--momentum", default=0.9, show_default=True)
 @click.option("--weight-decay", default=5e-4, show_default=True)
 @click.option(
-    "--sigma-across", default=1.5, show_default=True, help="Belief-map sigma across the plate (map px)."
+    "--sigma-across",
+    default=SIGMA_ACROSS_PX,
+    show_default=True,
+    help="Belief-map sigma across the plate (map px).",
 )
 @click.option("--seed", default=0, show_default=True)
 @click.option("--workers", default=0, show_default=True, help="Data-loading worker processes.")
@@ -256,29 +265,16 @@ def train(
     help="Ranking score for top-1 (both are reported).",
 )
 @click.option("--batch-size", default=8, show_default=True)
-@click.option(
-    "--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write the results as JSON."
-)
-@click.option(
-    "--markdown", type=click.Path(dir_okay=False, path_type=Path), help="Write the table as Markdown."
-)
+@json_file_option("Write the results as JSON.")
+@markdown_option("Write the table as Markdown.")
 @click.option(
     "--figures",
     type=click.Path(file_okay=False, path_type=Path),
     help="Save PNG figures of predictions here.",
 )
 @click.option("--figures-count", default=12, show_default=True, help="How many images get a figure.")
-@click.option(
-    "--mcap",
-    "mcap_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Write predictions against ground truth as MCAP for Foxglove.",
-)
-@click.option(
-    "--max-opening-px",
-    type=click.FloatRange(min=0, min_open=True),
-    help="The too-wide gate: widest grasp accepted, pixels at the training crop's scale (default: the model's).",
-)
+@mcap_option("Write predictions against ground truth as MCAP for the viewer.")
+@max_opening_option
 @device_option
 @precision_option()
 @force_option
@@ -370,7 +366,7 @@ def export(
 
 
 @click.command(epilog="Examples:\n\n\b\n  graspbag models\n  graspbag models --json")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@json_flag
 def models(as_json: bool) -> None:
     """The shipped models (choose one with --model NAME): label, training data, config, measured accuracy."""
     import json

@@ -70,6 +70,41 @@ def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC]
     )
 
 
+def json_flag(f: FC) -> FC:
+    """``--json``: a command's result as one JSON object, printed last."""
+    return click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")(f)
+
+
+def _file_option(flag: str, dest: str | None, what: str) -> Callable[[FC], FC]:
+    names = (flag, dest) if dest else (flag,)
+    return click.option(*names, type=click.Path(dir_okay=False, path_type=Path), help=what)
+
+
+def json_file_option(what: str) -> Callable[[FC], FC]:
+    """``--json FILE``: write ``what`` as JSON."""
+    return _file_option("--json", "json_path", what)
+
+
+def markdown_option(what: str) -> Callable[[FC], FC]:
+    """``--markdown FILE``: write ``what`` as Markdown."""
+    return _file_option("--markdown", None, what)
+
+
+def mcap_option(what: str) -> Callable[[FC], FC]:
+    """``--mcap FILE``: write ``what`` as an MCAP for the viewer."""
+    return _file_option("--mcap", "mcap_path", what)
+
+
+def max_opening_option(f: FC) -> FC:
+    """``--max-opening-px``: the too-wide gate, overriding the checkpoint's."""
+    return click.option(
+        "--max-opening-px",
+        type=click.FloatRange(min=0, min_open=True),
+        help="The too-wide gate: the widest grasp accepted, in pixels at the training crop's scale (a 480-row "
+        "image; the crop scales with other cameras). Default: the model's, from its training labels.",
+    )(f)
+
+
 def viewer_option(f: FC) -> FC:
     """``--viewer``: which viewer a layout is written for (their Image panels read different keys)."""
     return click.option(

@@ -12,12 +12,16 @@ from typing import Any
 
 import click
 
+from graspbag.io.choices import Compression, Heatmaps, values
+
 from .options import (
     batch_size_by_device_option,
     device_option,
     engine_option,
     for_the_run_path,
     force_option,
+    json_flag,
+    max_opening_option,
     model_option,
     precision_option,
     require_precision,
@@ -42,7 +46,7 @@ def _fixture() -> Path:
     epilog="Examples:\n\n\b\n  graspbag info run.mcap\n  graspbag info ~/bags/pick_2024-05-01 --json"
 )
 @click.argument("input_path", metavar="INPUT", type=click.Path(exists=True, path_type=Path))
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@json_flag
 def info(input_path: Path, as_json: bool) -> None:
     """Container, time range and topics of a recording, and which topics are camera images."""
     from graspbag.io.images import is_image_type
@@ -236,14 +240,14 @@ class _Signals:
 @engine_option()
 @click.option(
     "--heatmaps",
-    type=click.Choice(["all", "top", "none"]),
+    type=click.Choice(values(Heatmaps)),
     default="all",
     show_default=True,
     help="Heatmap topic: the valid hypotheses' maps, the top one's, or no heatmap topic.",
 )
 @click.option(
     "--compression",
-    type=click.Choice(["lz4", "zstd", "none"]),
+    type=click.Choice(values(Compression)),
     default="lz4",
     show_default=True,
     help="MCAP chunk compression. The output is mostly JPEG bytes, which neither compresses: lz4 spends "
@@ -255,12 +259,7 @@ class _Signals:
     default=None,
     help="Threads building the output messages [default: 1 on the CPU, where the network uses every core; the cores left over on CUDA, up to 8].",
 )
-@click.option(
-    "--max-opening-px",
-    type=click.FloatRange(min=0, min_open=True),
-    help="The too-wide gate: the widest grasp accepted, in pixels at the training crop's scale (a 480-row "
-    "image; the crop scales with other cameras). Default: the model's, from its training labels.",
-)
+@max_opening_option
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )

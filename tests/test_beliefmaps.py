@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graspbag.core.beliefmaps import SIGMA_TO_H, BeliefMapConfig, encode, render_map_grasp
+from graspbag.core.beliefmaps import BeliefMapConfig, encode, render_map_grasp
 from graspbag.core.grasp import Grasp, angle_difference
 from graspbag.core.metric import is_correct, polygon_iou
 from graspbag.core.ranking import decode_map
@@ -29,7 +29,6 @@ def test_binarised_at_a_fifth_of_the_peak_the_plate_is_h_long() -> None:
     g = Grasp(64, 64, 0.0, 21, 40)
     column = render_map_grasp(g)[:, 84]
     assert int((column >= 0.2).sum()) == 21
-    assert pytest.approx(2 * math.sqrt(2 * math.log(5))) == SIGMA_TO_H
 
 
 def test_the_long_axis_follows_the_plate() -> None:

@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
 
+from graspbag.io.choices import Heatmaps
 from graspbag.review.compare import compare, load_sides, read_output
 from tests.test_viewer import node
 
@@ -217,7 +218,9 @@ def test_no_heatmaps_and_the_cpu_breakdown(tmp_path: Path) -> None:
     from graspbag.run.sinks import CPU_STAGES
 
     summary = run(
-        RunConfig(FIXTURES / "foxglove_protobuf.mcap", tmp_path / "o.mcap", device="cpu", heatmaps="none")
+        RunConfig(
+            FIXTURES / "foxglove_protobuf.mcap", tmp_path / "o.mcap", device="cpu", heatmaps=Heatmaps.NONE
+        )
     )
     from graspbag.io.recordings import open_recording
 

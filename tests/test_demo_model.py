@@ -71,7 +71,13 @@ def test_the_readme_main_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert (tmp_path / "foxglove_protobuf.graspbag.mcap").is_file()
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["complete"] and summary["frames_failed"] == 0 and summary["frames_ok"] == 12
-    # --precision auto: bf16 where the CPU computes it natively (AMX / AVX-512 BF16), else fp32.
-    from graspbag.model.precision import default_precision
-
-    assert summary["precision"] == default_precision(torch.device("cpu")).value
+    # --precision auto: bf16 where the CPU computes it natively (AMX or AVX-512 BF16: the kernel's CPU
+    # flags, read here independently of torch), else fp32.
+    flags: set[str] = set()
+    with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+        for line in f:
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    native = bool(flags & {"amx_tile", "avx512_bf16"})
+    assert summary["precision"] == ("bf16" if native else "fp32"), flags & {"amx_tile", "avx512_bf16"}

@@ -19,6 +19,8 @@ from graspbag.fleet.runner import run_fleet
 from graspbag.run.cancel import Cancel
 from graspbag.run.pipeline import DetectorSpec, RunConfig
 
+pytestmark = pytest.mark.slow  #: model training / worker processes
+
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "fixtures"
 

@@ -11,30 +11,33 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import ConfigError, OutputError
 from graspbag.io.outputs import OutputNames
 from graspbag.io.recordings import open_recording
 from graspbag.run.cancel import Cancel
-from graspbag.run.pipeline import RunConfig, _ByteBudget, check_output_path, crop_for, image_topics
+from graspbag.run.pipeline import RunConfig, _ByteBudget, check_output_path, image_topics
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
 def test_the_crop_is_centred_and_scales_with_the_image_height() -> None:
     """Pixel centres at integers: the crop's outer edges (x0 - 0.5 .. x0 + side - 0.5) map to the
-    network input's (-0.5 .. S - 0.5), and the image centre to the input's centre."""
-    t = crop_for(640, 480, 350, 256, None)
+    network input's (-0.5 .. S - 0.5), and the image centre to the input's centre (the preprocessing
+    that training, evaluation and runs share)."""
+    pre, small = PreprocessConfig(350, 256, 128), PreprocessConfig(350, 128, 64)
+    t = pre.to_input(640, 480)
     edges = np.array([[144.5, 64.5], [494.5, 414.5], [319.5, 239.5]])  # x0 = (640-350)/2, y0 = (480-350)/2
     assert np.allclose(t.apply(edges), [[-0.5, -0.5], [255.5, 255.5], [127.5, 127.5]], atol=1e-9)
-    tall = crop_for(1280, 960, 350, 256, None)  # twice the rows: a 700 px crop
+    tall = pre.to_input(1280, 960)  # twice the rows: a 700 px crop
     assert np.allclose(
         tall.apply(np.array([[289.5, 129.5], [989.5, 829.5]])), [[-0.5, -0.5], [255.5, 255.5]], atol=1e-9
     )
-    roi = crop_for(640, 480, 350, 128, (10, 20, 64))
+    roi = small.to_input(640, 480, roi=(10, 20, 64))
     assert np.allclose(
         roi.apply(np.array([[9.5, 19.5], [73.5, 83.5]])), [[-0.5, -0.5], [127.5, 127.5]], atol=1e-9
     )
-    tiny = crop_for(3, 1, 350, 64, None)
+    tiny = PreprocessConfig(350, 64, 32).to_input(3, 1)
     assert np.isfinite(tiny.matrix).all()  # a 1-row image still gives a usable crop (side 1)
 
 

@@ -402,7 +402,15 @@ def test_run_output_pairs_in_foxglove(name: str, tmp_path: Path, tiny_model: Pat
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["frames_in"] == s["frames_ok"] == 2 * make_fixtures.FRAMES and s["complete"] is True
     assert set(s["latency_ms"]) == {"decode", "preprocess", "inference", "ranking", "write"}
-    assert all(v["p50"] <= v["p95"] <= v["p99"] for v in s["latency_ms"].values())
+    # The summary's percentiles are those of the per-frame latency records the output carries.
+    from graspbag.io.outputs import LATENCY, records
+
+    frames = [r for _, _, r in records(out, LATENCY)]
+    assert len(frames) == s["frames_ok"]
+    for stage, got in s["latency_ms"].items():
+        values = [f[f"{stage}_ms"] for f in frames]
+        expected = np.percentile(values, [50, 95, 99])
+        assert [got["p50"], got["p95"], got["p99"]] == pytest.approx(expected, abs=2e-3), stage
     with open_recording(out) as rec:
         topics = {st.channel.topic: st.count for st in rec.topics()}
     for t in [t for t in topics if not t.startswith("/graspbag")]:

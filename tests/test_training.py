@@ -15,6 +15,8 @@ from graspbag.errors import ConfigError
 from graspbag.model.checkpoint import load_checkpoint
 from graspbag.model.precision import cpu_bf16
 
+pytestmark = pytest.mark.slow  #: model training / worker processes
+
 TINY_ARGS = [
     "--backbone",
     "resnet18",
@@ -284,3 +286,45 @@ def test_a_final_model_trains_on_every_image(tmp_path: Path) -> None:
     samples = read_cornell(data).samples
     split = split_samples(samples, SplitKind.OBJECT, ALL_TRAIN, 0)
     assert len(split.train) == len(samples) and split.test == []
+
+
+def test_training_learns_one_image_to_the_metric(tmp_path: Path) -> None:
+    """Training is shown to learn: a tiny model trained on one image (no augmentation) ends with its
+    top-1 grasp correct under the rectangle metric, and a loss a small fraction of its first."""
+    from graspbag.datasets.preprocess import AugmentConfig
+    from graspbag.model.inference import Predictor
+    from graspbag.model.network import ModelConfig
+    from graspbag.model.training import StepEvent, TrainConfig, train
+    from graspbag.review.evaluation import evaluate_model
+
+    data = tmp_path / "one"
+    generate(data, SynthConfig(objects_per_class=1, views=1, seed=11))
+    for f in (data / "01").iterdir():
+        if not f.name.startswith("pcd0100"):
+            f.unlink()
+    losses: list[float] = []
+    config = TrainConfig(
+        fold=-1,
+        epochs=1000,
+        batch_size=1,
+        optimizer="adam",
+        lr=1e-3,
+        weight_decay=0.0,
+        augment=AugmentConfig(copies=1, max_rotation_deg=0, max_translation_px=0, min_scale=1, max_scale=1),
+        device="cpu",
+        max_steps=120,
+    )
+    # 128 px in, 64 px maps (the demo model's size): at 32 px the two plates' blobs merge into one
+    model = ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=1, input_px=128)
+    train(
+        data,
+        tmp_path / "m.pt",
+        model,
+        config,
+        callback=lambda e: losses.append(e.loss) if isinstance(e, StepEvent) else None,
+    )
+    ckpt = load_checkpoint(tmp_path / "m.pt")
+    [sample] = read_cornell(data).samples
+    [result] = evaluate_model(Predictor(ckpt.build(), torch.device("cpu")), [sample], ckpt.preprocess())
+    assert len(losses) == 120 and min(losses[-10:]) < 0.2 * losses[0], (losses[0], losses[-10:])
+    assert result.correct[0], result.hypotheses[0]

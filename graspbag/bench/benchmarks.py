@@ -96,9 +96,10 @@ def synthetic_predictions(
     """Maps that look like network output: one random grasp per map plus Gaussian noise of std ``noise``."""
     from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
     from graspbag.core.grasp import Grasp
+    from graspbag.core.transforms import STANDARD_CROP_PX
 
     rng = np.random.default_rng(seed)
-    config = BeliefMapConfig(map_px=map_px, crop_px=max(350, map_px))
+    config = BeliefMapConfig(map_px=map_px, crop_px=max(STANDARD_CROP_PX, map_px))
     maps = np.empty((batch, hypotheses, map_px, map_px), dtype=np.float32)
     for b in range(batch):
         for m in range(hypotheses):
@@ -376,6 +377,7 @@ def bench_pipeline(
 
     import torch
 
+    from graspbag.io.choices import Compression, Heatmaps
     from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
     from graspbag.model.inference import Engine, Predictor, default_batch_size, resolve_device
     from graspbag.model.network import Fcrn, ModelConfig
@@ -440,8 +442,8 @@ def bench_pipeline(
                         force=True,
                         engine=Engine(engine),
                         io_threads=n,
-                        heatmaps=heatmaps,
-                        compression=compression,
+                        heatmaps=Heatmaps(heatmaps),
+                        compression=Compression(compression),
                     )
                 )
                 by_threads[n].append(summary)
@@ -548,7 +550,6 @@ def bench_precision(
 
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.fixtures import shipped_fixture
-    from graspbag.datasets.preprocess import PreprocessConfig
     from graspbag.datasets.synth import SynthConfig, generate
     from graspbag.model.checkpoint import load_checkpoint
     from graspbag.model.inference import Predictor, resolve_device
@@ -563,10 +564,7 @@ def bench_precision(
         return skipped("precision", dev, precision, lacking)
     ckpt_path = Path(model) if model else demo_checkpoint()
     ckpt = load_checkpoint(ckpt_path)
-    p = ckpt.provenance.get("preprocess", {})
-    pre = PreprocessConfig(
-        crop_px=int(p.get("crop_px", 350)), input_px=ckpt.config.input_px, map_px=ckpt.config.map_px
-    )
+    pre = ckpt.preprocess()
     with tempfile.TemporaryDirectory(prefix="graspbag-precision-") as tmp:
         if data is None:
             data = generate(Path(tmp) / "synth", SynthConfig(objects_per_class=2, views=3, seed=77)).root

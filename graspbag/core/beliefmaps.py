@@ -18,11 +18,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graspbag.core.grasp import Grasp
-from graspbag.core.transforms import Affine
+from graspbag.core.transforms import STANDARD_CROP_PX, Affine
 from graspbag.errors import ConfigError
 
 #: ``h = SIGMA_TO_H * sigma_along``: the full width of a Gaussian at 0.2 of its peak, in sigmas.
 SIGMA_TO_H = 2.0 * math.sqrt(2.0 * math.log(5.0))
+#: the belief maps' sigma across the plate, map pixels: the training default and a checkpoint's default
+SIGMA_ACROSS_PX = 1.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,8 +39,8 @@ class BeliefMapConfig:
     """
 
     map_px: int = 128
-    crop_px: int = 350
-    sigma_across_px: float = 1.5
+    crop_px: int = STANDARD_CROP_PX
+    sigma_across_px: float = SIGMA_ACROSS_PX
     min_sigma_along_px: float = 0.3
 
     def __post_init__(self) -> None:

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from graspbag.core.beliefmaps import SIGMA_ACROSS_PX
 from graspbag.core.grasp import Grasp
 from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError
@@ -120,7 +121,7 @@ class RankingConfig:
     background: bool = True
     max_background_weight: float = 0.5
     height_from: HeightFrom = HeightFrom.FIT
-    template_sigma_across_px: float = 1.5
+    template_sigma_across_px: float = SIGMA_ACROSS_PX
     score: Score = Score.TEMPLATE
 
     def __post_init__(self) -> None:

@@ -17,6 +17,9 @@ from numpy.typing import ArrayLike
 from graspbag.core.grasp import FloatArray, Grasp
 
 REFERENCE_HEIGHT_PX = 480  #: crops are given for 480-row images (Cornell) and scale with the image
+#: the side of the standard crop around the image centre, at 480 rows (Cornell's 640x480 images): the
+#: one definition training, evaluation and runs use, and a checkpoint's default
+STANDARD_CROP_PX = 350
 
 
 @dataclass(frozen=True, slots=True)

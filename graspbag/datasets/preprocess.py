@@ -16,15 +16,17 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from graspbag.core.transforms import Affine
+from graspbag.core.transforms import STANDARD_CROP_PX, Affine
 from graspbag.errors import ConfigError
+
+Roi = tuple[int, int, int]  #: a square crop (x0, y0, side) in image pixels
 
 
 @dataclass(frozen=True, slots=True)
 class PreprocessConfig:
     """Crop and output sizes (pixels)."""
 
-    crop_px: int = 350
+    crop_px: int = STANDARD_CROP_PX  #: at 480 rows; scaled with the image's height
     input_px: int = 256
     map_px: int = 128
 
@@ -34,14 +36,18 @@ class PreprocessConfig:
         if self.input_px % self.map_px:
             raise ConfigError(f"input_px ({self.input_px}) must be a multiple of map_px ({self.map_px})")
 
-    def to_input(self, width_px: int, height_px: int, augment: Affine | None = None) -> Affine:
-        """Original image → network input."""
-        crop = Affine.centre_crop(width_px, height_px, self.crop_px, self.input_px)
+    def to_input(
+        self, width_px: int, height_px: int, augment: Affine | None = None, roi: Roi | None = None
+    ) -> Affine:
+        """Original image → network input (the standard crop, or ``roi`` (x0, y0, side) in pixels)."""
+        crop = Affine.centre_crop(width_px, height_px, self.crop_px, self.input_px, roi)
         return crop if augment is None else augment.then(crop)
 
-    def to_map(self, width_px: int, height_px: int, augment: Affine | None = None) -> Affine:
+    def to_map(
+        self, width_px: int, height_px: int, augment: Affine | None = None, roi: Roi | None = None
+    ) -> Affine:
         """Original image → belief map."""
-        crop = Affine.centre_crop(width_px, height_px, self.crop_px, self.map_px)
+        crop = Affine.centre_crop(width_px, height_px, self.crop_px, self.map_px, roi)
         return crop if augment is None else augment.then(crop)
 
 

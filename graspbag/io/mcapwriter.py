@@ -22,6 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from graspbag import __version__
 from graspbag.errors import OutputError, refuse_to_overwrite
+from graspbag.io.choices import Compression, choice
 from graspbag.io.files import WriteFailed, part_path, publish
 from graspbag.schemas import json_schema_bytes, protobuf_schema
 
@@ -48,9 +49,12 @@ class McapOutput:
         if self.path.is_dir():
             raise OutputError(f"{self.path}: is a directory; name an output file")
         self.keep_partial = keep_partial
-        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        if compression not in kinds:
-            raise OutputError(f"unknown chunk compression {compression!r}; use zstd, lz4 or none")
+        kinds = {
+            Compression.ZSTD: CompressionType.ZSTD,
+            Compression.LZ4: CompressionType.LZ4,
+            Compression.NONE: CompressionType.NONE,
+        }
+        compression = choice(Compression, compression, "--compression")
         self._closed = False
         self._failure: WriteFailed | None = None
         self._tmp: Path | None = None

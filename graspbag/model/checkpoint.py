@@ -16,7 +16,10 @@ from typing import Any
 import torch
 
 from graspbag import __version__
+from graspbag.core.beliefmaps import SIGMA_ACROSS_PX, BeliefMapConfig
 from graspbag.core.ranking import RankingConfig
+from graspbag.core.transforms import STANDARD_CROP_PX
+from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import CheckpointError
 from graspbag.io.files import write_atomic
 from graspbag.model.network import Fcrn, ModelConfig
@@ -30,8 +33,8 @@ class TrainedWith:
     """What inference must reproduce from training, read from the provenance in one place (typed,
     with the defaults of checkpoints written before a field existed)."""
 
-    crop_px: int = 350  #: the training crop, in pixels of a 480-row image
-    sigma_across_px: float = 1.5  #: belief-map sigma across the plate, map pixels
+    crop_px: int = STANDARD_CROP_PX  #: the training crop, in pixels of a 480-row image
+    sigma_across_px: float = SIGMA_ACROSS_PX  #: belief-map sigma across the plate, map pixels
     max_opening_px: float | None = None  #: the widest grasp to accept, pixels at the crop's scale
     widest_positive_px: float | None = None  #: the widest training positive, same pixels
 
@@ -41,8 +44,8 @@ class TrainedWith:
         opening = provenance.get("max_opening_px")
         widest = provenance.get("widest_positive_px")
         return TrainedWith(
-            crop_px=int(pre.get("crop_px", 350)),
-            sigma_across_px=float(pre.get("sigma_across_px", 1.5)),
+            crop_px=int(pre.get("crop_px", STANDARD_CROP_PX)),
+            sigma_across_px=float(pre.get("sigma_across_px", SIGMA_ACROSS_PX)),
             max_opening_px=None if opening is None else float(opening),
             widest_positive_px=None if widest is None else float(widest),
         )
@@ -69,6 +72,19 @@ class Checkpoint:
             base,
             template_sigma_across_px=t.sigma_across_px,
             max_opening_px=None if opening is None else opening * self.config.map_px / t.crop_px,
+        )
+
+    def preprocess(self) -> PreprocessConfig:
+        """The crop and sizes this model was trained with: what training, evaluation and runs feed it."""
+        return PreprocessConfig(
+            crop_px=self.trained_with.crop_px, input_px=self.config.input_px, map_px=self.config.map_px
+        )
+
+    def belief_maps(self) -> BeliefMapConfig:
+        """The belief maps this model was trained to produce."""
+        pre = self.preprocess()
+        return BeliefMapConfig(
+            map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=self.trained_with.sigma_across_px
         )
 
     def build(self, device: str | torch.device = "cpu") -> Fcrn:

@@ -25,11 +25,11 @@ import torch
 from numpy.typing import NDArray
 
 from graspbag import __version__
-from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
+from graspbag.core.beliefmaps import SIGMA_ACROSS_PX, BeliefMapConfig, render_map_grasp
 from graspbag.core.grasp import Grasp
 from graspbag.core.metric import is_correct
 from graspbag.core.ranking import RankingConfig, rank_maps
-from graspbag.core.transforms import Affine
+from graspbag.core.transforms import STANDARD_CROP_PX, Affine
 from graspbag.datasets.cornell import GraspSample, largest_area_index
 from graspbag.datasets.cornell_mcap import load_dataset
 from graspbag.datasets.preprocess import (
@@ -68,8 +68,8 @@ class TrainConfig:
     hypothesis_dropout: float = 0.05
     seed: int = 0
     split_seed: int = 0
-    crop_px: int = 350
-    sigma_across_px: float = 1.5
+    crop_px: int = STANDARD_CROP_PX
+    sigma_across_px: float = SIGMA_ACROSS_PX
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     precision: Precision = Precision.FP32
     device: str = "auto"

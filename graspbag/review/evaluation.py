@@ -440,13 +440,7 @@ def run_evaluation(
                 )
             path, ckpt = matching[0]
             used.append(str(path))
-            p = ckpt.provenance.get("preprocess", {})
-            pre = PreprocessConfig(
-                crop_px=int(p.get("crop_px", 350)), input_px=ckpt.config.input_px, map_px=ckpt.config.map_px
-            )
-            maps_config = BeliefMapConfig(
-                map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=float(p.get("sigma_across_px", 1.5))
-            )
+            pre, maps_config = ckpt.preprocess(), ckpt.belief_maps()
             split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
         test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
         fold_ranking = (

@@ -45,8 +45,9 @@ import torch
 
 from graspbag import __version__
 from graspbag.core.ranking import RankingConfig
-from graspbag.core.transforms import Affine
+from graspbag.datasets.preprocess import PreprocessConfig, warp_image
 from graspbag.errors import ConfigError, DamagedInput, OutputError, RecordingError, refuse_to_overwrite
+from graspbag.io.choices import Compression, Heatmaps, choice
 from graspbag.io.images import FrameError, is_image_type, to_frame
 from graspbag.io.outputs import STAGES, OutputNames, Sources
 from graspbag.io.recordings import Container, RawMessage, Recording, files_read, open_recording, short
@@ -55,7 +56,6 @@ from graspbag.model.precision import Precision, default_precision
 from graspbag.run.cancel import Cancel
 from graspbag.run.sinks import (
     CPU_STAGES,
-    HEATMAPS,
     AnnotationsSink,
     Built,
     ErrorsSink,
@@ -96,8 +96,8 @@ class RunConfig:
     max_inflight_bytes: int = MAX_INFLIGHT_BYTES
     #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
     max_opening_px: float | None = None
-    heatmaps: str = "all"  #: all (the valid hypotheses' maps), top (the top one's), none (no heatmap topic)
-    compression: str = "lz4"  #: MCAP chunk compression: lz4, zstd or none (see cli/run.py --compression)
+    heatmaps: Heatmaps = Heatmaps.ALL
+    compression: Compression = Compression.LZ4  #: the output is mostly JPEG bytes: lz4 is the cheap one
     io_threads: int | None = None  #: threads building the output messages; None: the cores the network leaves
 
     def __post_init__(self) -> None:
@@ -116,10 +116,8 @@ class RunConfig:
             raise ConfigError(f"--start ({self.start_ns} ns) must be before --end ({self.end_ns} ns)")
         if self.max_inflight_bytes < 1:
             raise ConfigError("the in-flight byte budget must be positive")
-        if self.heatmaps not in HEATMAPS:
-            raise ConfigError(f"--heatmaps {self.heatmaps!r}: use one of {', '.join(HEATMAPS)}")
-        if self.compression not in ("zstd", "lz4", "none"):
-            raise ConfigError(f"--compression {self.compression!r}: use zstd, lz4 or none")
+        object.__setattr__(self, "heatmaps", choice(Heatmaps, self.heatmaps, "--heatmaps"))
+        object.__setattr__(self, "compression", choice(Compression, self.compression, "--compression"))
         if self.io_threads is not None and self.io_threads < 1:
             raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
 
@@ -151,13 +149,6 @@ class RunSummary:
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__slots__}
-
-
-def crop_for(
-    width: int, height: int, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
-) -> Affine:
-    """Image → network input: :meth:`Affine.centre_crop`, the crop training and evaluation use."""
-    return Affine.centre_crop(width, height, crop_px, input_px, roi)
 
 
 def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
@@ -349,7 +340,9 @@ class _Writer(threading.Thread):
         self.failure: BaseException | None = None
         self.copy = InputCopySink(mcap, names) if config.copy_input else None
         self.frame_sinks: list[Sink] = [AnnotationsSink(mcap, names), HypothesesSink(mcap, names)]
-        self.heatmap = HeatmapSink(mcap, names, config.heatmaps) if config.heatmaps != "none" else None
+        self.heatmap = (
+            HeatmapSink(mcap, names, config.heatmaps) if config.heatmaps is not Heatmaps.NONE else None
+        )
         self.errors, self.latency = ErrorsSink(mcap, config.copy_input), LatencySink(mcap)
         self.io_threads = io_threads
 
@@ -489,9 +482,7 @@ def _deserialise(rec: Recording, r: FrameResult) -> Any:
     return None
 
 
-def _decode(
-    decoded: Any, r: FrameResult, crop_px: int, input_px: int, roi: tuple[int, int, int] | None
-) -> None:
+def _decode(decoded: Any, r: FrameResult, pre: PreprocessConfig, roi: tuple[int, int, int] | None) -> None:
     """Pixels of the deserialised message, and the network input cropped from them (any thread); a
     failure is recorded on the result, never raised."""
     message = r.message
@@ -509,14 +500,15 @@ def _decode(
         return
     f = r.frame
     try:
-        to_input = crop_for(f.width_px, f.height_px, crop_px, input_px, roi)
-        warped = cv2.warpAffine(f.rgb, to_input.matrix, (input_px, input_px), flags=cv2.INTER_LINEAR)
+        # the preprocessing of training and evaluation, exactly (graspbag.model.inference.prepare)
+        to_input = pre.to_input(f.width_px, f.height_px, roi=roi)
+        warped = warp_image(f.rgb, to_input, pre.input_px)
     except Exception as err:  # a frame the crop cannot be made of is an error record, not a lost frame
         r.frame = None
         r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: cannot crop: {type(err).__name__}: {short(str(err))}"
         return
     r.pixels = np.ascontiguousarray(warped.transpose(2, 0, 1))
-    r.to_map = to_input.then(Affine.crop_resize(0, 0, input_px, input_px // 2))
+    r.to_map = pre.to_map(f.width_px, f.height_px, roi=roi)
     r.times["preprocess"] = (time.perf_counter() - t1) * 1e3
     r.cpu_ms["preprocess"] = (time.thread_time() - c1) * 1e3
 
@@ -582,8 +574,7 @@ class Detector:
         self.predictor = Predictor(
             self.ckpt.build(), self.device, precision, self.ranking, engine=spec.engine
         )
-        self.crop_px = self.ckpt.trained_with.crop_px
-        self.input_px = self.ckpt.config.input_px
+        self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         self.label = label_of(self.path, self.ckpt.provenance)
         self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the EM kernel compiles (or loads) now
 
@@ -606,7 +597,7 @@ def run(
     detector = detector or Detector(DetectorSpec.of(config))
     device, ckpt, ranking, predictor = detector.device, detector.ckpt, detector.ranking, detector.predictor
     batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
-    crop_px, input_px = detector.crop_px, detector.input_px
+    pre = detector.pre
     summary = RunSummary(device=str(device), precision=str(predictor.precision.value))
     if cancel.cancelled:  # a signal while the model was loading: nothing was written
         summary.status, summary.complete = Status.ABORTED.value, False
@@ -664,10 +655,10 @@ def run(
                     r = FrameResult(routed)
                     fields = _deserialise(rec, r)
                     if decoders is None:
-                        _decode(fields, r, crop_px, input_px, config.roi)
+                        _decode(fields, r, pre, config.roi)
                         admit(r)
                         continue
-                    decoding.append((r, decoders.submit(_decode, fields, r, crop_px, input_px, config.roi)))
+                    decoding.append((r, decoders.submit(_decode, fields, r, pre, config.roi)))
                     if len(decoding) >= io_threads:
                         admit_decoded(*decoding.popleft())
             except BaseException as err:  # never mistaken for the end of the file
@@ -763,8 +754,8 @@ def run(
                 "model_label": detector.label,
                 "ranking": ranking.as_dict(),
                 "preprocess": {
-                    "crop_px_at_480_rows": crop_px,
-                    "input_px": input_px,
+                    "crop_px_at_480_rows": pre.crop_px,
+                    "input_px": pre.input_px,
                     "map_px": ckpt.config.map_px,
                     "roi": list(config.roi) if config.roi else None,
                 },

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from graspbag.core.ranking import Hypothesis
 from graspbag.core.transforms import Affine
+from graspbag.io.choices import Heatmaps
 from graspbag.io.images import Frame
 from graspbag.io.outputs import (
     ERRORS_TOPIC,
@@ -42,7 +43,6 @@ CPU_STAGES = (
     "write",
     "input_copy",
 )
-HEATMAPS = ("all", "top", "none")  #: the valid hypotheses' maps, the top one's, or no heatmap topic
 
 
 @dataclass(slots=True)
@@ -164,7 +164,9 @@ class HeatmapSink:
     """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps (``all``) or the top one's
     (``top``) coloured and blended over the image, at the image's size, same stamp and frame id."""
 
-    def __init__(self, out: Output, names: OutputNames, mode: str = "all", quality: int = 85) -> None:
+    def __init__(
+        self, out: Output, names: OutputNames, mode: Heatmaps = Heatmaps.ALL, quality: int = 85
+    ) -> None:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
         from graspbag.run.heatmap import encode_jpeg, heatmap_blend
@@ -181,7 +183,7 @@ class HeatmapSink:
         if f is None or r.maps is None or r.to_map is None:
             return []
         t0 = time.thread_time()
-        hyps = r.hypotheses[:1] if self.mode == "top" else r.hypotheses
+        hyps = r.hypotheses[:1] if self.mode == Heatmaps.TOP else r.hypotheses
         chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
         blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
         t1 = time.thread_time()
