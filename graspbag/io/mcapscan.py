@@ -23,33 +23,20 @@ import mmap
 import struct
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.opcode import Opcode
+
 MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 256 * 2**20  #: default bound on one chunk's decompressed size
+_KNOWN = {int(op) for op in Opcode}
 
-_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
-_DATA_END = 0x0F
-_KNOWN = set(range(0x01, 0x10))
-_NAMES = {
-    1: "Header",
-    2: "Footer",
-    3: "Schema",
-    4: "Channel",
-    5: "Message",
-    6: "Chunk",
-    7: "MessageIndex",
-    8: "ChunkIndex",
-    9: "Attachment",
-    10: "AttachmentIndex",
-    11: "Statistics",
-    12: "Metadata",
-    13: "MetadataIndex",
-    14: "SummaryOffset",
-    15: "DataEnd",
-}
+
+def _name(opcode: int) -> str:
+    """``MessageIndex`` for :attr:`Opcode.MESSAGE_INDEX`: the record names of the MCAP specification."""
+    return "".join(part.title() for part in Opcode(opcode).name.split("_"))
 
 
 @dataclass(slots=True)
@@ -133,6 +120,15 @@ def _chunk_header(body: memoryview) -> tuple[int, int, int, int, str, int, int]:
     return start, end, size, crc, compression, offset, dlen
 
 
+@dataclass(slots=True)
+class _ScanState:
+    """What the scan carries from one top-level record to the next."""
+
+    pending: list[Any] = field(default_factory=list)  #: messages read, not yet handed on
+    orphans: list[tuple[int, int, int]] = field(default_factory=list)  #: messages of unknown channels
+    last_loss: Loss | None = None  #: a lost chunk whose message index records may follow
+
+
 class McapScan:
     """Iterate ``(schema, channel, message)`` over an MCAP file, surviving damage (see the module doc).
 
@@ -155,14 +151,14 @@ class McapScan:
         from mcap.records import Channel, Message, Schema
 
         stream = ReadDataStream(io.BytesIO(body))
-        if opcode == _SCHEMA:
+        if opcode == Opcode.SCHEMA:
             schema = Schema.read(stream)
             if schema.id != 0:
                 self.schemas[schema.id] = schema
-        elif opcode == _CHANNEL:
+        elif opcode == Opcode.CHANNEL:
             channel = Channel.read(stream)
             self.channels[channel.id] = channel
-        elif opcode == _MESSAGE:
+        elif opcode == Opcode.MESSAGE:
             if len(body) < 22:
                 raise _Damaged(f"message record of {len(body)} bytes (at least 22)")
             on_message(Message.read(stream, len(body)))
@@ -177,7 +173,8 @@ class McapScan:
             (length,) = struct.unpack_from("<Q", view, pos + 1)
             end = pos + 9 + length
             if end > len(view):
-                raise _Damaged(f"a {_NAMES.get(opcode, 'record')} inside the chunk runs past its end")
+                what = _name(opcode) if opcode in _KNOWN else "record"
+                raise _Damaged(f"a {what} inside the chunk runs past its end")
             self._record(opcode, view[pos + 9 : end], on_message)
             pos = end
 
@@ -198,7 +195,14 @@ class McapScan:
         while pos + 9 <= len(view):
             candidates = [
                 buffer.find(bytes([op]), pos)
-                for op in (_SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _DATA_END)
+                for op in (
+                    Opcode.SCHEMA,
+                    Opcode.CHANNEL,
+                    Opcode.MESSAGE,
+                    Opcode.CHUNK,
+                    Opcode.MESSAGE_INDEX,
+                    Opcode.DATA_END,
+                )
             ]
             found = [c for c in candidates if c >= 0]
             if not found:
@@ -208,19 +212,27 @@ class McapScan:
                 (length,) = struct.unpack_from("<Q", view, pos + 1)
                 end = pos + 9 + length
                 if self._plausible(view, end) and (
-                    view[pos] != _CHUNK or self._chunk_ok(view[pos + 9 : end])
+                    view[pos] != Opcode.CHUNK or self._chunk_ok(view[pos + 9 : end])
                 ):
                     return pos
             pos += 1
         return None
 
+    def _chunk_data(self, body: memoryview) -> bytes:
+        """A chunk record's inner records: header read, inflated within bounds, CRC checked; a
+        :class:`_Damaged` when any of it fails."""
+        _s, _e, size, crc, compression, offset, dlen = _chunk_header(body)
+        data = _inflate(compression, bytes(body[offset : offset + dlen]), size, self.max_chunk_bytes)
+        if crc != 0 and zlib.crc32(data) != crc:
+            raise _Damaged("chunk CRC mismatch")
+        return data
+
     def _chunk_ok(self, body: memoryview) -> bool:
         try:
-            _s, _e, size, crc, compression, offset, dlen = _chunk_header(body)
-            data = _inflate(compression, bytes(body[offset : offset + dlen]), size, self.max_chunk_bytes)
+            self._chunk_data(body)
         except _Damaged:
             return False
-        return crc == 0 or zlib.crc32(data) == crc
+        return True
 
     # -- the scan ----------------------------------------------------------------------------------
 
@@ -255,99 +267,107 @@ class McapScan:
             self.channels.update(summary.channels)
 
     def _scan(self, view: memoryview, size: int) -> Iterator[tuple[Any, Any, Any]]:
-        pending: list[Any] = []
-        orphans: list[tuple[int, int, int]] = []  #: messages whose channel is unknown
-        last_loss: Loss | None = None  #: a lost chunk whose message index records may follow
-
-        def emit(message: Any) -> None:
-            pending.append(message)
-
+        state = _ScanState()
         pos = len(MAGIC)
         try:
             while pos < size:
-                if pos + 9 > size:
-                    self.stopped = f"truncated: the file ends inside a record header at byte {pos} of {size}"
-                    return
-                opcode = view[pos]
-                (length,) = struct.unpack_from("<Q", view, pos + 1)
-                end = pos + 9 + length
-                if opcode not in _KNOWN or opcode == 0:
-                    resume = self._resync(view, pos)
-                    loss = self._lose(
-                        pos,
-                        resume if resume is not None else size,
-                        f"unknown record opcode 0x{opcode:02x}: damaged record header",
-                    )
-                    if resume is None:
-                        self.stopped = f"no readable record after byte {pos}"
-                        return
-                    pos, last_loss = resume, loss  # message index records that follow count its messages
-                    continue
-                if end > size:
-                    loss = self._lose(pos, size, f"truncated: the file ends inside a {_NAMES[opcode]} record")
-                    if opcode == _CHUNK:
-                        self._chunk_times(view[pos + 9 : size], loss)
-                    resume = self._resync(view, pos)
-                    if resume is None or resume <= pos:
-                        self.stopped = f"truncated at byte {size}: the {_NAMES[opcode]} record at byte {pos} needs {end} bytes"
-                        return
-                    loss.byte_end, loss.reason = (
-                        resume,
-                        f"damaged {_NAMES[opcode]} record (its length runs past the file)",
-                    )
-                    pos, last_loss = resume, loss
-                    continue
-                body = view[pos + 9 : end]
-                if opcode in (_FOOTER, _DATA_END):
-                    return
-                if opcode == _CHUNK:
-                    last_loss = None
-                    try:
-                        _s, _e, usize, crc, compression, offset, dlen = _chunk_header(body)
-                        data = _inflate(
-                            compression, bytes(body[offset : offset + dlen]), usize, self.max_chunk_bytes
-                        )
-                        if crc != 0 and zlib.crc32(data) != crc:
-                            raise _Damaged("chunk CRC mismatch")
-                        self._chunk_records(data, emit)
-                    except _Damaged as err:
-                        last_loss = self._lose(pos, end, str(err))
-                        self._chunk_times(body, last_loss)
-                    except Exception as err:  # mcap.records choking on damaged bytes that passed no CRC
-                        last_loss = self._lose(
-                            pos, end, f"unreadable chunk records: {type(err).__name__}: {err}"
-                        )
-                        self._chunk_times(body, last_loss)
-                elif opcode == _MESSAGE_INDEX and last_loss is not None:
-                    last_loss.messages = (last_loss.messages or 0) + self._index_count(body)
-                else:
-                    if opcode != _MESSAGE_INDEX:
-                        last_loss = None
-                    try:
-                        self._record(opcode, body, emit)
-                    except Exception as err:
-                        self._lose(
-                            pos, end, f"unreadable {_NAMES[opcode]} record: {type(err).__name__}: {err}"
-                        )
-                for message in pending:
+                end = self._step(view, size, pos, state)
+                for message in state.pending:
                     channel = self.channels.get(message.channel_id)
                     if channel is None:
-                        orphans.append((pos, end, message.log_time))
+                        state.orphans.append((pos, pos if end is None else end, message.log_time))
                         continue
                     yield self.schemas.get(channel.schema_id), channel, message
-                pending.clear()
+                state.pending.clear()
+                if end is None:
+                    return
                 pos = end
             self.stopped = f"truncated: no footer (the data ends at byte {size})"
         except OSError as err:
             self.stopped = f"read error at byte {pos}: {err}"
         finally:
-            if orphans:
-                times = [t for _s, _e, t in orphans]
+            if state.orphans:
+                times = [t for _s, _e, t in state.orphans]
                 loss = Loss(
-                    orphans[0][0], orphans[-1][1], "messages on channels whose Channel record was lost"
+                    state.orphans[0][0],
+                    state.orphans[-1][1],
+                    "messages on channels whose Channel record was lost",
                 )
-                loss.start_ns, loss.end_ns, loss.messages = min(times), max(times), len(orphans)
+                loss.start_ns, loss.end_ns, loss.messages = min(times), max(times), len(state.orphans)
                 self.losses.append(loss)
+
+    def _step(self, view: memoryview, size: int, pos: int, state: _ScanState) -> int | None:
+        """Read the top-level record at ``pos``: where the next one starts, or None where the scan ends
+        (the footer, or a stop it recorded)."""
+        if pos + 9 > size:
+            self.stopped = f"truncated: the file ends inside a record header at byte {pos} of {size}"
+            return None
+        opcode = view[pos]
+        (length,) = struct.unpack_from("<Q", view, pos + 1)
+        end = pos + 9 + int(length)
+        if opcode not in _KNOWN:
+            return self._on_bad_header(view, size, pos, opcode, state)
+        if end > size:
+            return self._on_past_the_end(view, size, pos, end, opcode, state)
+        body = view[pos + 9 : end]
+        if opcode in (Opcode.FOOTER, Opcode.DATA_END):
+            return None
+        if opcode == Opcode.CHUNK:
+            state.last_loss = self._on_chunk(body, pos, end, state)
+        elif opcode == Opcode.MESSAGE_INDEX and state.last_loss is not None:
+            state.last_loss.messages = (state.last_loss.messages or 0) + self._index_count(body)
+        else:
+            if opcode != Opcode.MESSAGE_INDEX:
+                state.last_loss = None
+            try:
+                self._record(opcode, body, state.pending.append)
+            except Exception as err:
+                self._lose(pos, end, f"unreadable {_name(opcode)} record: {type(err).__name__}: {err}")
+        return end
+
+    def _on_bad_header(
+        self, view: memoryview, size: int, pos: int, opcode: int, state: _ScanState
+    ) -> int | None:
+        resume = self._resync(view, pos)
+        loss = self._lose(
+            pos,
+            resume if resume is not None else size,
+            f"unknown record opcode 0x{opcode:02x}: damaged record header",
+        )
+        if resume is None:
+            self.stopped = f"no readable record after byte {pos}"
+            return None
+        state.last_loss = loss  # the message index records that follow count its messages
+        return resume
+
+    def _on_past_the_end(
+        self, view: memoryview, size: int, pos: int, end: int, opcode: int, state: _ScanState
+    ) -> int | None:
+        loss = self._lose(pos, size, f"truncated: the file ends inside a {_name(opcode)} record")
+        if opcode == Opcode.CHUNK:
+            self._chunk_times(view[pos + 9 : size], loss)
+        resume = self._resync(view, pos)
+        if resume is None or resume <= pos:
+            self.stopped = (
+                f"truncated at byte {size}: the {_name(opcode)} record at byte {pos} needs {end} bytes"
+            )
+            return None
+        loss.byte_end, loss.reason = resume, f"damaged {_name(opcode)} record (its length runs past the file)"
+        state.last_loss = loss
+        return resume
+
+    def _on_chunk(self, body: memoryview, pos: int, end: int, state: _ScanState) -> Loss | None:
+        """The chunk's messages onto ``state.pending``; the chunk's loss when it is damaged."""
+        try:
+            self._chunk_records(self._chunk_data(body), state.pending.append)
+        except _Damaged as err:
+            loss = self._lose(pos, end, str(err))
+        except Exception as err:  # mcap.records choking on damaged bytes that passed no CRC
+            loss = self._lose(pos, end, f"unreadable chunk records: {type(err).__name__}: {err}")
+        else:
+            return None
+        self._chunk_times(body, loss)
+        return loss
 
     def _lose(self, start: int, end: int, reason: str) -> Loss:
         loss = Loss(start, end, reason)
