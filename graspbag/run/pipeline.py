@@ -416,10 +416,7 @@ class _Writer(threading.Thread):
         return (time.thread_time() - c0) * 1e3
 
     def _fail(self, r: FrameResult, why: str) -> None:
-        if r.frame is not None:
-            ch = r.message.channel
-            r.error = f"{ch.topic} @ {r.message.log_time_ns} ns: {why}"
-            r.frame = None
+        _fail(r, why)
 
     def _build(self, r: FrameResult) -> Built:
         """Every sink's messages of one frame (any thread); a failure makes the frame an error record."""
@@ -457,6 +454,14 @@ class _Writer(threading.Thread):
         self.done += 1
         r.release()
         self.budget.release(r.nbytes)
+
+
+def _fail(r: FrameResult, why: str) -> None:
+    """A frame that was decoded becomes an error record (``why`` after its topic and log time)."""
+    if r.frame is not None:
+        ch = r.message.channel
+        r.error = f"{ch.topic} @ {r.message.log_time_ns} ns: {why}"
+        r.frame = None
 
 
 def _frame_error(message: RawMessage, err: Exception, doing: str) -> str:
@@ -579,6 +584,137 @@ class Detector:
         self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the EM kernel compiles (or loads) now
 
 
+class _Reader(threading.Thread):
+    """The reader stage: messages of the image topics, in file order, deserialised here and decoded
+    and cropped ``io_threads`` frames ahead on a pool, handed on in order once the in-flight byte
+    budget has room (the mirror of :class:`_Writer`). Never raises: a failure of the container is
+    :attr:`failure`, and every frame read is handed on, after a cancel or a failure too."""
+
+    def __init__(
+        self,
+        rec: Recording,
+        topics: list[str],
+        sources: Sources,
+        names: OutputNames,
+        config: RunConfig,
+        pre: PreprocessConfig,
+        budget: _ByteBudget,
+        cancel: Cancel,
+        io_threads: int,
+        depth: int,
+    ) -> None:
+        super().__init__(daemon=True, name="graspbag-reader")
+        self.rec, self.topics, self.sources, self.names = rec, topics, sources, names
+        self.config, self.pre, self.budget, self.cancel, self.io_threads = (
+            config,
+            pre,
+            budget,
+            cancel,
+            io_threads,
+        )
+        self.ready: queue.Queue[FrameResult | None] = queue.Queue(maxsize=depth)
+        self.failure: str | None = None
+
+    def run(self) -> None:
+        decoding: collections.deque[tuple[FrameResult, Any]] = collections.deque()
+        pool = ThreadPoolExecutor(self.io_threads, "graspbag-decode") if self.io_threads > 1 else None
+        config = self.config
+        try:
+            for message in self.rec.messages(self.topics, config.start_ns, config.end_ns):
+                if self.cancel.cancelled:
+                    break
+                if not is_image_type(message.channel.msgtype):
+                    continue  # another type on an image topic: not a frame
+                r = FrameResult(self._route(message))
+                fields = _deserialise(self.rec, r)
+                if pool is None:
+                    _decode(fields, r, self.pre, config.roi)
+                    self._admit(r)
+                    continue
+                decoding.append((r, pool.submit(_decode, fields, r, self.pre, config.roi)))
+                if len(decoding) >= self.io_threads:
+                    self._admit_decoded(*decoding.popleft())
+        except BaseException as err:  # never mistaken for the end of the file
+            self.failure = f"the reader failed: {type(err).__name__}: {short(str(err))}"
+        finally:
+            while decoding:
+                self._admit_decoded(*decoding.popleft())
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+            self.ready.put(None)
+
+    def _route(self, message: RawMessage) -> RawMessage:
+        """The message under its source name; a source first seen here gets output names."""
+        routed = self.sources.route(message)
+        if routed is not message and routed.channel.topic not in self.names.prefixes:
+            self.names.add(routed.channel.topic)
+        return routed
+
+    def _admit(self, r: FrameResult) -> None:
+        """Hand a prepared frame on, in order, once the in-flight budget has room for it."""
+        message = r.message
+        r.nbytes = len(message.data) + sum(
+            a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
+        )
+        if not self.budget.acquire(r.nbytes, self.cancel):
+            r.frame, r.error = None, f"{message.channel.topic} @ {message.log_time_ns} ns: interrupted"
+            r.release()
+            r.nbytes = 0
+        self.ready.put(r)
+
+    def _admit_decoded(self, r: FrameResult, job: Any) -> None:
+        job.result()  # _decode records its failures on the frame; it does not raise
+        self._admit(r)
+
+    def drain(self) -> list[FrameResult]:
+        """Everything still handed over until the reader stops (it stops soon after a cancel)."""
+        items: list[FrameResult] = []
+        while self.is_alive() or not self.ready.empty():
+            try:
+                item = self.ready.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if item is not None:
+                items.append(item)
+        return items
+
+
+def _batches(
+    reader: _Reader,
+    writer: _Writer,
+    predictor: Predictor,
+    batch_size: int,
+    cancel: Cancel,
+    progress: Callable[[int, int | None], None] | None,
+    total: int,
+    batch: list[FrameResult],
+) -> None:
+    """Frames from the reader into batches through the network and on to the writer, until the reader
+    ends or the run is cancelled; ``batch`` holds the frames of the batch being filled (the caller
+    accounts for them after a cancel or an interrupt)."""
+    finished = False
+    while not finished and not cancel.cancelled:
+        try:
+            item = reader.ready.get(timeout=0.05)
+        except queue.Empty:
+            # A partial batch goes now when the reader waits for memory the batch holds.
+            if batch and reader.budget.waiting:
+                writer.send(_infer(predictor, list(batch)))
+                batch.clear()
+            continue
+        if item is None:
+            finished = True
+        elif item.frame is None:
+            writer.send(item)
+        else:
+            batch.append(item)
+        if batch and (len(batch) >= batch_size or finished):
+            writer.send(_infer(predictor, list(batch)))
+            batch.clear()
+        if progress:
+            progress(writer.done, total)
+
+
 def run(
     config: RunConfig,
     progress: Callable[[int, int | None], None] | None = None,
@@ -595,10 +731,8 @@ def run(
     ckpt_path = detector.path if detector is not None else config.checkpoint or demo_checkpoint()
     check_output_path(config.output, config.force, [*files_read(config.input), ckpt_path])
     detector = detector or Detector(DetectorSpec.of(config))
-    device, ckpt, ranking, predictor = detector.device, detector.ckpt, detector.ranking, detector.predictor
-    batch_size = default_batch_size(device) if config.batch_size is None else config.batch_size
-    pre = detector.pre
-    summary = RunSummary(device=str(device), precision=str(predictor.precision.value))
+    batch_size = default_batch_size(detector.device) if config.batch_size is None else config.batch_size
+    summary = RunSummary(device=str(detector.device), precision=str(detector.predictor.precision.value))
     if cancel.cancelled:  # a signal while the model was loading: nothing was written
         summary.status, summary.complete = Status.ABORTED.value, False
         return summary
@@ -616,93 +750,22 @@ def run(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
         budget = _ByteBudget(config.max_inflight_bytes)
-        io_threads = config.io_threads or default_io_threads(device)
-        writer = _Writer(mcap, names, config, predictor, budget, cancel, io_threads)
+        io_threads = config.io_threads or default_io_threads(detector.device)
+        writer = _Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
+        reader = _Reader(
+            rec, topics, sources, names, config, detector.pre, budget, cancel, io_threads, 4 * batch_size
+        )
         writer.start()
-        ready: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4 * batch_size)
-        reader_failure: list[str] = []
-
-        def admit(r: FrameResult) -> None:
-            """Hand a prepared frame on, in order, once the in-flight budget has room for it."""
-            message = r.message
-            r.nbytes = len(message.data) + sum(
-                a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
-            )
-            if not budget.acquire(r.nbytes, cancel):
-                r.frame, r.error = None, f"{message.channel.topic} @ {message.log_time_ns} ns: interrupted"
-                r.release()
-                r.nbytes = 0
-            ready.put(r)
-
-        def admit_decoded(r: FrameResult, job: Any) -> None:
-            job.result()  # _decode records its failures on the frame; it does not raise
-            admit(r)
-
-        def read() -> None:
-            # Decoding runs on the stage threads, io_threads frames ahead; frames are admitted in order,
-            # so memory stays within the budget plus the frames being decoded.
-            decoding: collections.deque[tuple[FrameResult, Any]] = collections.deque()
-            decoders = ThreadPoolExecutor(io_threads, "graspbag-decode") if io_threads > 1 else None
-            try:
-                for message in rec.messages(topics, config.start_ns, config.end_ns):
-                    if cancel.cancelled:
-                        break
-                    if not is_image_type(message.channel.msgtype):
-                        continue  # another type on an image topic: not a frame
-                    routed = sources.route(message)
-                    if routed is not message and routed.channel.topic not in names.prefixes:
-                        names.add(routed.channel.topic)
-                    r = FrameResult(routed)
-                    fields = _deserialise(rec, r)
-                    if decoders is None:
-                        _decode(fields, r, pre, config.roi)
-                        admit(r)
-                        continue
-                    decoding.append((r, decoders.submit(_decode, fields, r, pre, config.roi)))
-                    if len(decoding) >= io_threads:
-                        admit_decoded(*decoding.popleft())
-            except BaseException as err:  # never mistaken for the end of the file
-                reader_failure.append(f"the reader failed: {type(err).__name__}: {short(str(err))}")
-            finally:
-                # Frames already read are handed on, after a cancel or a failure too: every one is
-                # accounted for.
-                while decoding:
-                    admit_decoded(*decoding.popleft())
-                if decoders is not None:
-                    decoders.shutdown(wait=True, cancel_futures=True)
-                ready.put(None)
-
-        reader = threading.Thread(target=read, daemon=True, name="graspbag-reader")
         t_start = time.perf_counter()
         reader.start()
-        batch: list[FrameResult] = []
+        left: list[FrameResult] = []
         try:
-            finished = False
-            while not finished and not cancel.cancelled:
-                try:
-                    item = ready.get(timeout=0.05)
-                except queue.Empty:
-                    # A partial batch goes now when the reader waits for memory the batch holds.
-                    if batch and budget.waiting:
-                        writer.send(_infer(predictor, batch))
-                        batch = []
-                    continue
-                if item is None:
-                    finished = True
-                elif item.frame is None:
-                    writer.send(item)
-                else:
-                    batch.append(item)
-                if batch and (len(batch) >= batch_size or finished):
-                    writer.send(_infer(predictor, batch))
-                    batch = []
-                if progress:
-                    progress(writer.done, total)
+            _batches(reader, writer, detector.predictor, batch_size, cancel, progress, total, left)
         except KeyboardInterrupt:  # a library caller without a cancel token: Ctrl-C cancels
             cancel.cancel()
         except BaseException:
             cancel.abort("failed")
-            _drain(ready, reader)
+            reader.drain()
             with contextlib.suppress(BaseException):
                 writer.send(None)
             writer.join(timeout=30)
@@ -710,8 +773,8 @@ def run(
             raise
         if cancel.cancelled:
             # Frames already read but not processed are accounted for as failed, not dropped.
-            for r in batch + _drain(ready, reader):
-                writer._fail(r, "interrupted")
+            for r in left + reader.drain():
+                _fail(r, "interrupted")
                 writer.send(r)
         writer.send(None)
         writer.join()
@@ -726,49 +789,69 @@ def run(
             summary.status, summary.output = Status.ABORTED.value, ""
             _account(summary, writer.accounts, time.perf_counter() - t_start)
             return summary
-        summary.wall_s = time.perf_counter() - t_start
-        summary.inflight_peak_bytes = budget.peak
-        _account(summary, writer.accounts, summary.wall_s)
-        summary.stopped = rec.stopped or (reader_failure[0] if reader_failure else None)
-        summary.damage = [loss.as_dict() for loss in rec.losses]
-        if cancel.cancelled:
-            summary.status = Status.INTERRUPTED.value
-        elif summary.frames_failed or summary.stopped or summary.damage:
-            summary.status = Status.DAMAGED.value
-        summary.complete = summary.status == Status.OK.value
+        _conclude(summary, writer, reader, rec, cancel, time.perf_counter() - t_start)
         summary.output = str(config.output)
         # At the end: the sources and names found while reading are all known now.
         mcap.metadata(
-            "graspbag.run",
-            {
-                "graspbag_version": __version__,
-                "input": str(config.input),
-                "container": rec.container.value,
-                "topics": topics,
-                "outputs": names.prefixes,
-                "copies": {t: c for t, c in names.copies.items() if config.copy_input},
-                "sources": sources.aliases,
-                "checkpoint": str(ckpt_path),
-                "checkpoint_sha256": ckpt.sha256,
-                "model_config": ckpt.config.as_dict(),
-                "model_label": detector.label,
-                "ranking": ranking.as_dict(),
-                "preprocess": {
-                    "crop_px_at_480_rows": pre.crop_px,
-                    "input_px": pre.input_px,
-                    "map_px": ckpt.config.map_px,
-                    "roi": list(config.roi) if config.roi else None,
-                },
-                "device": str(device),
-                "precision": predictor.precision.value,
-                "batch_size": str(batch_size),
-                "engine": predictor.engine.value,
-            },
+            "graspbag.run", _run_metadata(config, detector, rec, topics, sources, names, batch_size)
         )
         mcap.metadata("graspbag.overlays", names.overlays())
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
     return summary
+
+
+def _conclude(
+    summary: RunSummary, writer: _Writer, reader: _Reader, rec: Recording, cancel: Cancel, wall_s: float
+) -> None:
+    """The summary of a run that kept its output: accounts, damage, status."""
+    summary.wall_s = wall_s
+    summary.inflight_peak_bytes = reader.budget.peak
+    _account(summary, writer.accounts, wall_s)
+    summary.stopped = rec.stopped or reader.failure
+    summary.damage = [loss.as_dict() for loss in rec.losses]
+    if cancel.cancelled:
+        summary.status = Status.INTERRUPTED.value
+    elif summary.frames_failed or summary.stopped or summary.damage:
+        summary.status = Status.DAMAGED.value
+    summary.complete = summary.status == Status.OK.value
+
+
+def _run_metadata(
+    config: RunConfig,
+    detector: Detector,
+    rec: Recording,
+    topics: list[str],
+    sources: Sources,
+    names: OutputNames,
+    batch_size: int,
+) -> dict[str, Any]:
+    """The ``graspbag.run`` metadata: how the output was made, and its names."""
+    ckpt, pre, predictor = detector.ckpt, detector.pre, detector.predictor
+    return {
+        "graspbag_version": __version__,
+        "input": str(config.input),
+        "container": rec.container.value,
+        "topics": topics,
+        "outputs": names.prefixes,
+        "copies": {t: c for t, c in names.copies.items() if config.copy_input},
+        "sources": sources.aliases,
+        "checkpoint": str(detector.path),
+        "checkpoint_sha256": ckpt.sha256,
+        "model_config": ckpt.config.as_dict(),
+        "model_label": detector.label,
+        "ranking": detector.ranking.as_dict(),
+        "preprocess": {
+            "crop_px_at_480_rows": pre.crop_px,
+            "input_px": pre.input_px,
+            "map_px": ckpt.config.map_px,
+            "roi": list(config.roi) if config.roi else None,
+        },
+        "device": str(detector.device),
+        "precision": predictor.precision.value,
+        "batch_size": str(batch_size),
+        "engine": predictor.engine.value,
+    }
 
 
 @contextlib.contextmanager
@@ -828,19 +911,6 @@ def _roi_warnings(rec: Recording, topics: list[str], roi: tuple[int, int, int]) 
     if isinstance(messages, Generator):
         messages.close()  # now, not when collected: a late close would overwrite the run's loss record
     return out
-
-
-def _drain(ready: queue.Queue[FrameResult | None], reader: threading.Thread) -> list[FrameResult]:
-    """Everything the reader still hands over until it stops (it stops soon after a cancel)."""
-    items: list[FrameResult] = []
-    while reader.is_alive() or not ready.empty():
-        try:
-            item = ready.get(timeout=0.1)
-        except queue.Empty:
-            continue
-        if item is not None:
-            items.append(item)
-    return items
 
 
 def percentile_table(summary: RunSummary) -> list[str]:
