@@ -499,3 +499,51 @@ def test_jpeg_frames_decode_to_opencvs_pixels(tmp_path: Path) -> None:
         ours = decode_compressed(ImageFields(0, "", True, data, encoding="jpeg"))
         opencv = np.asarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))[:, :, ::-1]
         assert np.array_equal(ours, opencv)
+
+
+RGB = (200, 100, 30)  #: a colour whose channels all differ, so any swap shows
+_BY_LETTER = {"r": RGB[0], "g": RGB[1], "b": RGB[2]}
+
+
+@pytest.mark.parametrize(
+    ("encoding", "pixel"),
+    [
+        ("rgb8", [200, 100, 30]),
+        ("bgr8", [30, 100, 200]),
+        ("rgba8", [200, 100, 30, 255]),
+        ("bgra8", [30, 100, 200, 255]),
+        ("8UC3", [30, 100, 200]),  # OpenCV's order, as cv_bridge writes it
+    ],
+)
+def test_colour_encodings_give_the_colour(encoding: str, pixel: list[int]) -> None:
+    out = decode_pixels(fields(encoding, bytes(pixel * 8)))
+    assert (out == RGB).all(), out[0, 0]
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_bayer_patterns_give_the_colour(pattern: str) -> None:
+    """A uniform colour mosaicked by the pattern's name (first row, then second row) demosaics to it:
+    a pattern taken for another would swap red and blue, or green with one of them."""
+    w, h = 8, 6
+    cell = np.array(
+        [[_BY_LETTER[pattern[0]], _BY_LETTER[pattern[1]]], [_BY_LETTER[pattern[2]], _BY_LETTER[pattern[3]]]]
+    )
+    mosaic = np.tile(cell, (h // 2, w // 2)).astype(np.uint8)
+    out = decode_pixels(fields(f"bayer_{pattern}8", mosaic.tobytes(), w=w, h=h))
+    assert np.abs(out[1:-1, 1:-1].astype(int) - RGB).max() <= 1, out[2, 2]
+
+
+def test_packed_yuv_orders_give_one_colour() -> None:
+    """The same Y, U, V in UYVY (yuv422, uyvy) and YUYV (yuyv, yuv422_yuy2) byte order decode alike,
+    and V above U is a red: a byte order taken for the other would give another colour."""
+    y, u, v = 120, 90, 200
+    uyvy, yuyv = bytes([u, y, v, y] * 4), bytes([y, u, y, v] * 4)
+    colours = [
+        decode_pixels(fields(e, data))
+        for e, data in (("yuv422", uyvy), ("uyvy", uyvy), ("yuyv", yuyv), ("yuv422_yuy2", yuyv))
+    ]
+    assert all(np.array_equal(c, colours[0]) for c in colours)
+    r, g, b = (int(x) for x in colours[0][0, 0])
+    assert r > g and r > b, (r, g, b)
+    swapped = decode_pixels(fields("uyvy", yuyv))  # the wrong order for the bytes
+    assert not np.array_equal(swapped, colours[0])

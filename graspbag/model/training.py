@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -265,48 +265,10 @@ def train(
             f"fold {config.fold} of the {config.split.value}-wise split leaves no training images"
         )
     images = {s.image_id: s.read_image() for s in dataset.samples}
-
-    rng = np.random.default_rng(config.seed)
-    items: list[GraspSample] = []
-    augments: list[Affine | None] = []
-    colours: list[Photometric] = []
-    for s in split.train:
-        h, w = images[s.image_id].shape[:2]
-        for _ in range(config.augment.copies):
-            items.append(s)
-            augments.append(random_augmentation(rng, config.augment, w, h))
-            if config.augment.photometric:
-                colours.append(random_photometric(rng, config.augment))
-    train_set = _Items(images, items, augments, pre, maps_config, colours or None)
-
-    model = Fcrn(model_config)
-    init_note = None
-    if init is not None:
-        init_note = init_from(model, load_checkpoint(init), str(init))
-    if backbone_weights is not None:
-        from graspbag.errors import CheckpointError
-
-        try:
-            state = torch.load(backbone_weights, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise CheckpointError(f"{backbone_weights}: not a torch state dict ({err})") from err
-        load_backbone_weights(model, state)
-    optimizer: torch.optim.Optimizer
-    if config.optimizer == "adam":
-        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    else:
-        optimizer = torch.optim.SGD(
-            model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
-        )
-    start_epoch = 0
-    if resume is not None:
-        ckpt = load_checkpoint(resume)
-        if ckpt.config != model_config:
-            raise ConfigError(f"{resume}: was trained with {ckpt.config}, not {model_config}")
-        load_strict(model, ckpt.state_dict, str(resume))
-        if ckpt.training_state:
-            optimizer.load_state_dict(ckpt.training_state["optimizer"])
-            start_epoch = int(ckpt.training_state["epoch"])
+    train_set = _training_items(images, split.train, config, pre, maps_config)
+    model, optimizer, start_epoch, init_note = _model_and_optimiser(
+        model_config, config, init, backbone_weights, resume
+    )
     model.to(device)
     for group in optimizer.state.values():
         for k, v in group.items():
@@ -317,8 +279,6 @@ def train(
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None
         )
-
-    batch = config.batch_for(model_config.hypotheses)
     # The too-wide gate: no grasp wider than the widest training positive, with a margin (pixels at
     # the crop's scale, i.e. of the training images).
     widest = max(Grasp.from_corners(c).w_px for s in split.train for c in s.positives)
@@ -348,52 +308,10 @@ def train(
         "world_size": world,
     }
     out_path = Path(output)
-    step_total = 0
+    run = _Epochs(net, optimizer, train_set, model_config, config, device, rank, world, callback)
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
-        order = torch.randperm(
-            len(train_set), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        )
-        order = order[rank::world]
-        loader = torch.utils.data.DataLoader(
-            torch.utils.data.Subset(train_set, order.tolist()),
-            batch_size=batch,
-            shuffle=False,
-            num_workers=config.workers,
-            collate_fn=_collate,
-            drop_last=len(order) > batch,
-        )
-        gen = torch.Generator().manual_seed(config.seed * 7919 + epoch * 31 + rank)
-        net.train()
-        losses = []
-        steps = len(loader)
-        seen = 0
-        for step, b in enumerate(loader, start=1):
-            pixels = b["pixels"].to(device, non_blocking=True)
-            targets = b["targets"].to(device, non_blocking=True)
-            if model_config.hypotheses == 1:
-                target = targets[torch.arange(len(targets)), b["largest"].to(device)]
-                alive = None
-            else:
-                target = draw_targets(targets, b["counts"], gen)
-                alive = hypothesis_dropout(
-                    len(targets), model_config.hypotheses, config.hypothesis_dropout, gen, device
-                )
-            with autocast(device, config.precision):
-                pred = net(pixels).maps
-            loss = hindsight_loss(pred.float(), target, config.epsilon, alive)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimizer.step()
-            losses.append(float(loss.detach()))
-            seen += len(pixels)
-            step_total += 1
-            if callback and rank == 0:
-                callback(
-                    StepEvent(epoch + 1, step, steps, losses[-1], seen * world / (time.perf_counter() - t0))
-                )
-            if config.max_steps is not None and step_total >= config.max_steps:
-                break
+        losses = run.epoch(epoch)
         if rank == 0:
             val_loss, val_top1 = validate(
                 model, images, split.test, pre, maps_config, device, config.precision, ranking=ranking
@@ -402,6 +320,7 @@ def train(
             state = {"optimizer": optimizer.state_dict(), "epoch": epoch + 1}
             save_checkpoint(out_path, model, provenance, training_state=state)
             if callback:
+                seconds = time.perf_counter() - t0
                 callback(
                     EpochEvent(
                         epoch + 1,
@@ -410,14 +329,152 @@ def train(
                         val_loss,
                         val_top1,
                         len(split.test),
-                        time.perf_counter() - t0,
+                        seconds,
                     )
                 )
-        if config.max_steps is not None and step_total >= config.max_steps:
+        if run.done:
             break
     if world > 1:
         torch.distributed.barrier()
     return out_path
+
+
+def _training_items(
+    images: dict[int, NDArray[np.uint8]],
+    train: Sequence[GraspSample],
+    config: TrainConfig,
+    pre: PreprocessConfig,
+    maps_config: BeliefMapConfig,
+) -> _Items:
+    """``copies`` seeded augmentations of every training image (geometric, and photometric when asked)."""
+    rng = np.random.default_rng(config.seed)
+    items: list[GraspSample] = []
+    augments: list[Affine | None] = []
+    colours: list[Photometric] = []
+    for s in train:
+        h, w = images[s.image_id].shape[:2]
+        for _ in range(config.augment.copies):
+            items.append(s)
+            augments.append(random_augmentation(rng, config.augment, w, h))
+            if config.augment.photometric:
+                colours.append(random_photometric(rng, config.augment))
+    return _Items(images, items, augments, pre, maps_config, colours or None)
+
+
+def _model_and_optimiser(
+    model_config: ModelConfig,
+    config: TrainConfig,
+    init: str | Path | None,
+    backbone_weights: str | Path | None,
+    resume: str | Path | None,
+) -> tuple[Fcrn, torch.optim.Optimizer, int, str | None]:
+    """The network (initialised from another checkpoint or backbone weights when asked), its optimiser,
+    and the epoch to start at (after ``resume``'s)."""
+    model = Fcrn(model_config)
+    init_note = None
+    if init is not None:
+        init_note = init_from(model, load_checkpoint(init), str(init))
+    if backbone_weights is not None:
+        from graspbag.errors import CheckpointError
+
+        try:
+            state = torch.load(backbone_weights, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise CheckpointError(f"{backbone_weights}: not a torch state dict ({err})") from err
+        load_backbone_weights(model, state)
+    optimizer: torch.optim.Optimizer
+    if config.optimizer == "adam":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(
+            model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+    start_epoch = 0
+    if resume is not None:
+        ckpt = load_checkpoint(resume)
+        if ckpt.config != model_config:
+            raise ConfigError(f"{resume}: was trained with {ckpt.config}, not {model_config}")
+        load_strict(model, ckpt.state_dict, str(resume))
+        if ckpt.training_state:
+            optimizer.load_state_dict(ckpt.training_state["optimizer"])
+            start_epoch = int(ckpt.training_state["epoch"])
+    return model, optimizer, start_epoch, init_note
+
+
+class _Epochs:
+    """One epoch of the paper's loss at a time (this process's share under torchrun); counts the steps
+    against ``max_steps``."""
+
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        train_set: _Items,
+        model_config: ModelConfig,
+        config: TrainConfig,
+        device: torch.device,
+        rank: int,
+        world: int,
+        callback: Callback | None,
+    ) -> None:
+        self.net, self.optimizer, self.train_set = net, optimizer, train_set
+        self.model_config, self.config, self.device = model_config, config, device
+        self.rank, self.world, self.callback = rank, world, callback
+        self.batch = config.batch_for(model_config.hypotheses)
+        self.steps_done = 0
+
+    @property
+    def done(self) -> bool:
+        return self.config.max_steps is not None and self.steps_done >= self.config.max_steps
+
+    def epoch(self, epoch: int) -> list[float]:
+        """Train one epoch; the step losses."""
+        config, t0 = self.config, time.perf_counter()
+        order = torch.randperm(
+            len(self.train_set), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        )
+        order = order[self.rank :: self.world]
+        loader = torch.utils.data.DataLoader(
+            torch.utils.data.Subset(self.train_set, order.tolist()),
+            batch_size=self.batch,
+            shuffle=False,
+            num_workers=config.workers,
+            collate_fn=_collate,
+            drop_last=len(order) > self.batch,
+        )
+        gen = torch.Generator().manual_seed(config.seed * 7919 + epoch * 31 + self.rank)
+        self.net.train()
+        losses: list[float] = []
+        seen = 0
+        for step, b in enumerate(loader, start=1):
+            losses.append(self._step(b, gen))
+            seen += len(b["pixels"])
+            self.steps_done += 1
+            if self.callback and self.rank == 0:
+                rate = seen * self.world / (time.perf_counter() - t0)
+                self.callback(StepEvent(epoch + 1, step, len(loader), losses[-1], rate))
+            if self.done:
+                break
+        return losses
+
+    def _step(self, b: dict[str, Any], gen: torch.Generator) -> float:
+        """One optimiser step: a ground truth drawn per image, the hindsight loss, hypothesis dropout."""
+        hypotheses, device = self.model_config.hypotheses, self.device
+        pixels = b["pixels"].to(device, non_blocking=True)
+        targets = b["targets"].to(device, non_blocking=True)
+        if hypotheses == 1:
+            target = targets[torch.arange(len(targets)), b["largest"].to(device)]
+            alive = None
+        else:
+            target = draw_targets(targets, b["counts"], gen)
+            alive = hypothesis_dropout(len(targets), hypotheses, self.config.hypothesis_dropout, gen, device)
+        with autocast(device, self.config.precision):
+            pred = self.net(pixels).maps
+        loss = hindsight_loss(pred.float(), target, self.config.epsilon, alive)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[no-untyped-call]
+        self.optimizer.step()
+        return float(loss.detach())
 
 
 def init_from(model: Fcrn, ckpt: Checkpoint, source: str) -> str:
