@@ -17,6 +17,15 @@ from .options import (
     model_option,
 )
 
+_precision = click.option(
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
+    "device lacks is reported as skipped, with the reason.",
+)
+
 
 def _capability(r: dict[str, object]) -> str:
     machine = r["machine"]
@@ -78,14 +87,7 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
     epilog="Examples:\n\n\b\n  graspbag bench model --json\n  graspbag bench model --precision fp32 --batch-size 1",
 )
 @click.option("--batch-size", default=4, show_default=True)
-@click.option(
-    "--precision",
-    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
-    default="auto",
-    show_default=True,
-    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
-    "device lacks is reported as skipped, with the reason.",
-)
+@_precision
 @click.option("--hypotheses", default=10, show_default=True)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
@@ -154,14 +156,7 @@ def model(
     "--frames", default=64, show_default=True, help="Frames in the generated 640x480 JPEG recording."
 )
 @batch_size_by_device_option
-@click.option(
-    "--precision",
-    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
-    default="auto",
-    show_default=True,
-    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
-    "device lacks is reported as skipped, with the reason.",
-)
+@_precision
 @click.option("--device", default="auto", show_default=True)
 @click.option("--repeats", default=3, show_default=True, help="Pipeline runs (the best is reported).")
 @click.option(

@@ -14,6 +14,22 @@ import numpy as np
 T0 = 1_700_000_000 * 10**9
 PERIOD = 50_000_000
 
+RAW_IMAGE_JSON_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer"},
+        "height": {"type": "integer"},
+        "encoding": {"type": "string"},
+        "step": {"type": "integer"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}  #: foxglove.RawImage as JSON, in the viewer's subset
+
 
 def picture(i: int, w: int = 64, h: int = 48) -> np.ndarray:
     rng = np.random.default_rng(i)
@@ -133,21 +149,7 @@ def json_raw_image_mcap(path: Path, stamps_sec: list[int]) -> Path:
 
     from mcap.writer import Writer
 
-    schema = {
-        "type": "object",
-        "properties": {
-            "timestamp": {
-                "type": "object",
-                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-            },
-            "frame_id": {"type": "string"},
-            "width": {"type": "integer"},
-            "height": {"type": "integer"},
-            "encoding": {"type": "string"},
-            "step": {"type": "integer"},
-            "data": {"type": "string", "contentEncoding": "base64"},
-        },
-    }
+    schema = RAW_IMAGE_JSON_SCHEMA
     with path.open("wb") as f:
         w = Writer(f)
         w.start()

@@ -59,25 +59,14 @@ def _cdr(i: int) -> bytes:
     return bytes(ts.serialize_cdr(hostile.ros_image(ts, i, T0 + i * PERIOD), "sensor_msgs/msg/Image"))
 
 
-RAW_IMAGE_JSON_SCHEMA = {
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-        },
-        "frame_id": {"type": "string"},
-        "width": {"type": "integer"},
-        "height": {"type": "integer"},
-        "encoding": {"type": "string"},
-        "step": {"type": "integer"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-    },
-}
-
-
 def _json_channel() -> tuple[str, str, str, str, bytes]:
-    return ("/cam", "json", "foxglove.RawImage", "jsonschema", json.dumps(RAW_IMAGE_JSON_SCHEMA).encode())
+    return (
+        "/cam",
+        "json",
+        "foxglove.RawImage",
+        "jsonschema",
+        json.dumps(hostile.RAW_IMAGE_JSON_SCHEMA).encode(),
+    )
 
 
 def _json_image(i: int, sec: int) -> bytes:
