@@ -299,7 +299,7 @@ def evaluate(
 ) -> None:
     """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean."""
     from graspbag.errors import ConfigError
-    from graspbag.review.evaluation import run_evaluation
+    from graspbag.review.evaluation import EvalRequest, run_evaluation
 
     if oracle and models:
         raise click.UsageError("--oracle and --model exclude each other")
@@ -308,22 +308,24 @@ def evaluate(
     require_precision(device, precision)
     try:
         report, notes = run_evaluation(
-            data,
-            list(models),
-            oracle=oracle,
-            split=split,
-            fold=fold,
-            score=score,
-            batch_size=batch_size,
-            device=device,
-            precision=precision,
-            figures=figures,
-            figures_count=figures_count,
-            mcap_path=mcap_path,
-            force=force,
-            whole=whole,
+            EvalRequest(
+                data,
+                tuple(models),
+                oracle=oracle,
+                split=split,
+                fold=fold,
+                whole=whole,
+                score=score,
+                batch_size=batch_size,
+                device=device,
+                precision=precision,
+                max_opening_px=max_opening_px,
+                figures=figures,
+                figures_count=figures_count,
+                mcap_path=mcap_path,
+                force=force,
+            ),
             progress=lambda n: None,
-            max_opening_px=max_opening_px,
         )
     except ConfigError as err:
         if "--fold" in str(err):

@@ -31,8 +31,10 @@ from graspbag.core.ranking import Hypothesis, NoGrasp, RankingConfig, RankingRes
 from graspbag.core.transforms import Affine
 from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
+from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic, write_image
 from graspbag.io.outputs import hypothesis_record
+from graspbag.model.checkpoint import Checkpoint
 from graspbag.model.inference import Predictor, Prepared, prepare
 
 
@@ -357,120 +359,164 @@ def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: boo
     return len(results)
 
 
+@dataclass(frozen=True, slots=True)
+class EvalRequest:
+    """What ``graspbag evaluate`` was asked: the data, the models (none: the demo; or the oracle), the
+    split and folds, and the outputs besides the report."""
+
+    data: Path
+    models: tuple[Path, ...] = ()
+    oracle: bool = False
+    split: str | None = None  #: None: the model's own split (image-wise for the oracle)
+    fold: str | int | None = None  #: None: the model's own fold; "all": every fold
+    whole: bool = False  #: every image is a test image (data the model never saw)
+    score: str = "template"
+    batch_size: int = 8
+    device: str = "auto"
+    precision: str = "fp32"
+    max_opening_px: float | None = None
+    figures: Path | None = None
+    figures_count: int = 12
+    mcap_path: Path | None = None
+    force: bool = False
+
+
 def run_evaluation(
-    data: str | Path,
-    models: list[Path],
-    *,
-    oracle: bool = False,
-    split: str | None = None,
-    fold: str | int | None = None,
-    score: str = "template",
-    batch_size: int = 8,
-    device: str = "auto",
-    precision: str = "fp32",
-    figures: Path | None = None,
-    figures_count: int = 12,
-    mcap_path: Path | None = None,
-    force: bool = False,
-    whole: bool = False,
-    progress: Callable[[int], None] | None = None,
-    max_opening_px: float | None = None,
+    request: EvalRequest, progress: Callable[[int], None] | None = None
 ) -> tuple[EvalReport, list[str]]:
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
     from graspbag.datasets.cornell_mcap import load_dataset
-    from graspbag.datasets.splits import FOLDS, SplitKind
-    from graspbag.errors import ConfigError, refuse_to_overwrite
-    from graspbag.model.checkpoint import Checkpoint, load_checkpoint
-    from graspbag.model.inference import resolve_device
+    from graspbag.errors import refuse_to_overwrite
+    from graspbag.model.checkpoint import load_checkpoint
     from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
-    from graspbag.model.training import split_samples
 
-    refuse_to_overwrite(mcap_path, force)
+    r = request
+    refuse_to_overwrite(r.mcap_path, r.force)
     notes: list[str] = []
     ckpts: list[tuple[Path, Checkpoint]] = []
-    if not oracle:
-        paths = models or [demo_checkpoint()]
-        if not models:
+    if not r.oracle:
+        paths = list(r.models) or [demo_checkpoint()]
+        if not r.models:
             notes.append(f"model: the shipped demo checkpoint ({DEMO_LABEL})")
         ckpts = [(p, load_checkpoint(p)) for p in paths]
+    kind, folds = _folds(r, ckpts)
+    dataset = load_dataset(r.data)
+    fold_results, all_results, used = [], [], []
+    for k in folds:
+        chosen = None if r.oracle else _model_for_fold(r, ckpts, kind, k, len(folds), notes)
+        if chosen is not None:
+            used.append(str(chosen[0]))
+        results = _evaluate_fold(r, dataset.samples, kind, k, None if chosen is None else chosen[1], progress)
+        fold_results.append(summarise(k, results))
+        all_results += results
+        if r.figures:
+            pre = PreprocessConfig() if chosen is None else chosen[1].preprocess()
+            written = save_figures(results[: r.figures_count], r.figures / f"fold{k}", pre)
+            notes.append(f"wrote {len(written)} figures to {r.figures / f'fold{k}'}")
+    if r.mcap_path:
+        write_eval_mcap(all_results, r.mcap_path, force=r.force)
+        notes.append(f"wrote {r.mcap_path} ({len(all_results)} images)")
+    roundtrip = oracle_roundtrip(all_results) if r.oracle else None
+    if roundtrip:
+        notes.append(_roundtrip_note(roundtrip))
+    report = EvalReport(
+        "none" if r.whole else kind.value,
+        "oracle" if r.oracle else "model",
+        fold_results,
+        r.score,
+        used,
+        roundtrip,
+    )
+    return report, notes
+
+
+def _folds(r: EvalRequest, ckpts: list[tuple[Path, Checkpoint]]) -> tuple[SplitKind, list[int]]:
+    """The split and the folds to evaluate: as asked, else the (single) model's own."""
+    from graspbag.datasets.splits import FOLDS
+    from graspbag.errors import ConfigError
+
+    split = r.split
     if split is None:
-        split = "image" if oracle else str(ckpts[0][1].provenance.get("split", "image"))
+        split = "image" if r.oracle else str(ckpts[0][1].provenance.get("split", "image"))
     kind = SplitKind(split)
+    fold = r.fold
     if fold is None:
-        fold = "all" if oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
-    if whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
-        fold = "0"
+        fold = "all" if r.oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
+    if r.whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
+        return kind, [0]
     if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < FOLDS[kind]):
         raise ConfigError(
             f"--fold {fold!r}: the {kind.value}-wise split has folds 0..{FOLDS[kind] - 1} (or all)"
         )
-    folds = list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
-    if whole:  # data the model never saw: every image is a test image
-        folds = [0]
-    dataset = load_dataset(data)
-    ranking = RankingConfig(score=Score(score))
-    dev = resolve_device(device)
+    return kind, list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
 
-    fold_results, all_results, used = [], [], []
-    for k in folds:
-        split_seed = 0
-        if oracle:
-            ckpt = None
-            pre = PreprocessConfig()
-            maps_config = BeliefMapConfig()
-        else:
-            matching = [
-                (p, c)
-                for p, c in ckpts
-                if c.provenance.get("split") == kind.value and int(c.provenance.get("fold", -1)) == k
-            ]
-            if whole:
-                matching = ckpts[:1]
-            elif not matching and len(ckpts) == 1 and len(folds) == 1:
-                matching = ckpts
-                notes.append(
-                    f"note: {ckpts[0][0].name} was trained for the {ckpts[0][1].provenance.get('split')}-wise "
-                    f"split fold {ckpts[0][1].provenance.get('fold')}, not {kind.value} fold {k}: "
-                    "its test images may be training images"
-                )
-            if not matching:
-                raise ConfigError(
-                    f"no --model was trained for the {kind.value}-wise split fold {k}; "
-                    f"give one checkpoint per fold (their provenance names split and fold)"
-                )
-            path, ckpt = matching[0]
-            used.append(str(path))
-            pre, maps_config = ckpt.preprocess(), ckpt.belief_maps()
-            split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
-        test = list(dataset.samples) if whole else split_samples(dataset.samples, kind, k, split_seed).test
-        fold_ranking = (
-            replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
-            if ckpt is None
-            else ckpt.ranking(ranking, max_opening_px)
-        )
-        keep = figures_count if (figures or mcap_path) else 0
-        if ckpt is None:
-            results = evaluate_oracle(test, pre, maps_config, fold_ranking, keep_maps=keep, progress=progress)
-        else:
-            predictor = Predictor(ckpt.build(), dev, precision, fold_ranking)
-            results = evaluate_model(predictor, test, pre, batch_size, keep_maps=keep, progress=progress)
-        fold_results.append(summarise(k, results))
-        all_results += results
-        if figures:
-            written = save_figures(results[:figures_count], figures / f"fold{k}", pre)
-            notes.append(f"wrote {len(written)} figures to {figures / f'fold{k}'}")
-    if mcap_path:
-        write_eval_mcap(all_results, mcap_path, force=force)
-        notes.append(f"wrote {mcap_path} ({len(all_results)} images)")
-    roundtrip = oracle_roundtrip(all_results) if oracle else None
-    if roundtrip:
+
+def _model_for_fold(
+    r: EvalRequest,
+    ckpts: list[tuple[Path, Checkpoint]],
+    kind: SplitKind,
+    k: int,
+    n_folds: int,
+    notes: list[str],
+) -> tuple[Path, Checkpoint]:
+    """The checkpoint trained for fold ``k`` (by its provenance); with one model and one fold, that
+    model with a note when it was trained for another."""
+    from graspbag.errors import ConfigError
+
+    if r.whole:
+        return ckpts[0]
+    matching = [
+        (p, c)
+        for p, c in ckpts
+        if c.provenance.get("split") == kind.value and int(c.provenance.get("fold", -1)) == k
+    ]
+    if not matching and len(ckpts) == 1 and n_folds == 1:
+        path, ckpt = ckpts[0]
         notes.append(
-            f"oracle round trip of {int(roundtrip['rectangles'])} positives: IoU against the annotated rectangle "
-            f"median {roundtrip['iou_median']:.3f}, 1st percentile {roundtrip['iou_p1']:.3f}, worst "
-            f"{roundtrip['iou_min']:.3f}; worst angle error {roundtrip['angle_error_max_deg']:.2f} deg; "
-            f"{100 * roundtrip['share_iou_0.8_angle_5deg']:.1f} % with IoU >= 0.8 and angle <= 5 deg"
+            f"note: {path.name} was trained for the {ckpt.provenance.get('split')}-wise "
+            f"split fold {ckpt.provenance.get('fold')}, not {kind.value} fold {k}: "
+            "its test images may be training images"
         )
-    report = EvalReport(
-        "none" if whole else kind.value, "oracle" if oracle else "model", fold_results, score, used, roundtrip
+        return ckpts[0]
+    if not matching:
+        raise ConfigError(
+            f"no --model was trained for the {kind.value}-wise split fold {k}; "
+            f"give one checkpoint per fold (their provenance names split and fold)"
+        )
+    return matching[0]
+
+
+def _evaluate_fold(
+    r: EvalRequest,
+    samples: tuple[GraspSample, ...],
+    kind: SplitKind,
+    k: int,
+    ckpt: Checkpoint | None,
+    progress: Callable[[int], None] | None,
+) -> list[ImageResult]:
+    """Fold ``k``'s test images through the model (or the oracle), ranked as the model was trained."""
+    from graspbag.model.inference import resolve_device
+    from graspbag.model.training import split_samples
+
+    ranking = RankingConfig(score=Score(r.score))
+    keep = r.figures_count if (r.figures or r.mcap_path) else 0
+    if ckpt is None:
+        pre, maps_config = PreprocessConfig(), BeliefMapConfig()
+        test = list(samples) if r.whole else split_samples(samples, kind, k, 0).test
+        oracle_ranking = replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
+        return evaluate_oracle(test, pre, maps_config, oracle_ranking, keep_maps=keep, progress=progress)
+    split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
+    test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed).test
+    predictor = Predictor(
+        ckpt.build(), resolve_device(r.device), r.precision, ckpt.ranking(ranking, r.max_opening_px)
     )
-    return report, notes
+    return evaluate_model(predictor, test, ckpt.preprocess(), r.batch_size, keep_maps=keep, progress=progress)
+
+
+def _roundtrip_note(roundtrip: dict[str, float]) -> str:
+    return (
+        f"oracle round trip of {int(roundtrip['rectangles'])} positives: IoU against the annotated rectangle "
+        f"median {roundtrip['iou_median']:.3f}, 1st percentile {roundtrip['iou_p1']:.3f}, worst "
+        f"{roundtrip['iou_min']:.3f}; worst angle error {roundtrip['angle_error_max_deg']:.2f} deg; "
+        f"{100 * roundtrip['share_iou_0.8_angle_5deg']:.1f} % with IoU >= 0.8 and angle <= 5 deg"
+    )
