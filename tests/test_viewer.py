@@ -245,17 +245,24 @@ def test_the_check_refuses_and_accepts_as_the_viewer_does(name: str) -> None:
 
 def test_the_controls_are_what_their_generator_makes(tmp_path: Path) -> None:
     """The committed control files hold what make_controls.py writes (same records, message for message)."""
+    from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
     from tests.foxglove.make_controls import make_all
 
-    def records(path: Path) -> list[tuple[str, object]]:
+    def records(path: Path) -> list[tuple[object, ...]]:
+        # Schemas by name and encoding (a protobuf descriptor's bytes follow the installed package's
+        # version), channels by topic and encoding, messages byte for byte.
+        out: list[tuple[object, ...]] = []
         with path.open("rb") as f:
-            return [
-                (type(r).__name__, getattr(r, "data", getattr(r, "topic", None)))
-                for r in StreamReader(f).records
-                if type(r).__name__ in ("Schema", "Channel", "Message")
-            ]
+            for r in StreamReader(f).records:
+                if isinstance(r, Schema):
+                    out.append(("Schema", r.name, r.encoding))
+                elif isinstance(r, Channel):
+                    out.append(("Channel", r.topic, r.message_encoding))
+                elif isinstance(r, Message):
+                    out.append(("Message", r.log_time, bytes(r.data)))
+        return out
 
     for made in make_all(tmp_path):
         assert records(made) == records(CONTROLS / made.name), made.name
