@@ -65,6 +65,7 @@ from graspbag.run.sinks import (
     InputCopySink,
     LatencySink,
     Sink,
+    attachment_name,
 )
 from graspbag.run.status import Status
 
@@ -441,6 +442,8 @@ class _Writer(threading.Thread):
         if self.copy is not None:
             for channel, log_time, data in self.copy.build(r):
                 self.mcap.write(channel, log_time, data)
+            if r.undecodable:  # kept outside every channel: the viewer would fail on these bytes
+                self.mcap.attachment(attachment_name(r), r.message.log_time_ns, r.message.data)
             r.cpu_ms["input_copy"] = (time.thread_time() - c0) * 1e3
         c1 = time.thread_time()
         for channel, log_time, data in built:

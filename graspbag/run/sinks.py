@@ -77,7 +77,6 @@ class Output(Protocol):
     def raw_channel(
         self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
     ) -> int: ...
-    def attachment(self, name: str, log_time_ns: int, data: bytes) -> None: ...
 
 
 Built = list[tuple[int, int, bytes]]  #: (channel id, log time ns, payload)
@@ -111,8 +110,7 @@ class InputCopySink:
 
     def build(self, r: FrameResult) -> Built:
         ch = r.message.channel
-        if r.undecodable:
-            self.out.attachment(attachment_name(r), r.message.log_time_ns, r.message.data)
+        if r.undecodable:  # the writer keeps its bytes as an attachment (attachment_name)
             return []
         channel = self.out.raw_channel(
             self.names.copies[ch.topic],
