@@ -123,7 +123,7 @@ def test_two_schemas_on_a_topic_are_two_sources(tmp_path: Path) -> None:
         ("/graspbag/cam/annotations", "foxglove.ImageAnnotations"),
         ("/graspbag/cam~2/annotations", "foxglove.ImageAnnotations"),
     } <= schemas
-    from graspbag.review.layout import run_metadata
+    from graspbag.io.outputs import run_metadata
 
     run = run_metadata(out)["graspbag.run"]
     assert json.loads(run["sources"]) == {

@@ -28,6 +28,7 @@ from typing import Any
 
 from graspbag.core.grasp import corner_records
 from graspbag.core.ranking import Hypothesis
+from graspbag.errors import RecordingError
 from graspbag.io.images import is_image_type
 from graspbag.io.recordings import Channel, RawMessage, TopicStats, open_recording
 
@@ -40,6 +41,17 @@ SUFFIXES = ("annotations", "heatmap", "hypotheses")  #: per source topic, under 
 HYPOTHESES = "graspbag.Hypotheses"
 LATENCY = "graspbag.Latency"
 FRAME_ERROR = "graspbag.FrameError"
+
+
+def run_metadata(path: Path) -> dict[str, dict[str, str]]:
+    """The metadata records of an MCAP (``graspbag.run``, ``graspbag.overlays``, ...) by name."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except Exception as err:  # not an MCAP, or one without an intact summary
+        raise RecordingError(f"{path}: cannot read its metadata ({type(err).__name__}: {err})") from err
 
 
 def records(path: Path, schema: str) -> Iterator[tuple[str, int, dict[str, Any]]]:

@@ -101,8 +101,7 @@ def _loads(value: str) -> Any:
 
 def read_output(path: Path, recording: str = "") -> Side:
     """A ``graspbag run`` output's hypotheses, latency and metadata."""
-    from graspbag.io.outputs import HYPOTHESES, LATENCY, records
-    from graspbag.review.layout import run_metadata
+    from graspbag.io.outputs import HYPOTHESES, LATENCY, records, run_metadata
 
     meta = run_metadata(path)
     if "graspbag.run" not in meta:

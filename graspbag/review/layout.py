@@ -30,7 +30,7 @@ from typing import Any
 
 from graspbag.errors import OutputError, RecordingError
 from graspbag.io.files import write_atomic
-from graspbag.io.outputs import LATENCY_TOPIC, STAGES
+from graspbag.io.outputs import LATENCY_TOPIC, STAGES, run_metadata
 
 #: the stage colours of the latency plot (Foxglove's own palette order)
 _COLOURS = ("#4e98e2", "#f5774d", "#f7df71", "#5cd6a9", "#a395e2", "#61cbff")
@@ -41,17 +41,6 @@ class Viewer(StrEnum):
 
     FOXGLOVE = "foxglove"
     LICHTBLICK = "lichtblick"
-
-
-def run_metadata(path: Path) -> dict[str, dict[str, str]]:
-    """The metadata records of an MCAP (``graspbag.run``, ``graspbag.overlays``, ...) by name."""
-    from mcap.reader import make_reader
-
-    try:
-        with path.open("rb") as f:
-            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    except Exception as err:  # not an MCAP, or one without an intact summary
-        raise RecordingError(f"{path}: cannot read its metadata ({type(err).__name__}: {err})") from err
 
 
 def _image_panel(image_topic: str, annotations: str, heatmap: str | None) -> dict[str, Any]:

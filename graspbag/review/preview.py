@@ -22,8 +22,8 @@ from numpy.typing import NDArray
 from graspbag.errors import OutputError, RecordingError
 from graspbag.io.files import write_atomic
 from graspbag.io.images import FrameError, is_image_type, to_frame
+from graspbag.io.outputs import run_metadata
 from graspbag.io.recordings import open_recording
-from graspbag.review.layout import run_metadata
 
 _SHIFT = 4  #: fixed-point bits for sub-pixel drawing
 

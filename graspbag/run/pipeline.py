@@ -49,7 +49,7 @@ from graspbag.datasets.preprocess import PreprocessConfig, warp_image
 from graspbag.errors import ConfigError, DamagedInput, OutputError, RecordingError, refuse_to_overwrite
 from graspbag.io.choices import Compression, Heatmaps, choice
 from graspbag.io.images import FrameError, is_image_type, to_frame
-from graspbag.io.outputs import STAGES, OutputNames, Sources
+from graspbag.io.outputs import STAGES, OutputNames, Sources, run_metadata
 from graspbag.io.recordings import Container, RawMessage, Recording, files_read, open_recording, short
 from graspbag.model.inference import Engine, Predictor, default_batch_size, resolve_device
 from graspbag.model.precision import Precision, default_precision
@@ -186,16 +186,13 @@ def _own_heatmaps(rec: Recording) -> set[str]:
     read, every ``/graspbag/.../heatmap`` topic); none for any other recording."""
     if rec.container is not Container.MCAP:
         return set()
-    from mcap.reader import make_reader
-
     fallback = {
         s.channel.topic
         for s in rec.topics()
         if s.channel.topic.startswith("/graspbag/") and s.channel.topic.endswith("/heatmap")
     }
     try:
-        with rec.path.open("rb") as f:
-            meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        meta = run_metadata(rec.path)
         if "graspbag.run" not in meta:
             return set()  # not a graspbag output: every image topic is an input
         prefixes = json.loads(meta["graspbag.run"].get("outputs", "{}")).values()
