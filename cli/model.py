@@ -7,8 +7,10 @@ from typing import Any
 
 import click
 
-from graspbag.core.beliefmaps import SIGMA_ACROSS_PX
+from graspbag.datasets.preprocess import AugmentConfig
+from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic
+from graspbag.model.config import BACKBONES, OPTIMIZERS, ModelConfig, TrainConfig
 
 from .options import (
     ModelRef,
@@ -24,7 +26,9 @@ from .options import (
     require_precision,
 )
 
-SPLITS = click.Choice(["image", "object", "shape"])
+SPLITS = click.Choice([k.value for k in SplitKind])
+#: the options' defaults: the configurations' own (the paper's)
+MODEL, TRAINING, AUGMENT = ModelConfig(), TrainConfig(), AugmentConfig()
 
 
 class _TrainProgress:
@@ -76,48 +80,59 @@ class _TrainProgress:
     type=click.Path(dir_okay=False, path_type=Path),
     help="Checkpoint to write.",
 )
-@click.option("--split", type=SPLITS, default="image", show_default=True)
+@click.option("--split", type=SPLITS, default=TRAINING.split.value, show_default=True)
 @click.option(
-    "--fold", default=0, show_default=True, help="Test fold (validated each epoch); -1: train on every image."
+    "--fold",
+    default=TRAINING.fold,
+    show_default=True,
+    help="Test fold (validated each epoch); -1: train on every image.",
 )
 @click.option(
-    "--hypotheses", "-M", default=5, show_default=True, help="M output maps; 1 is the single-grasp baseline."
+    "--hypotheses",
+    "-M",
+    default=MODEL.hypotheses,
+    show_default=True,
+    help="M output maps; 1 is the single-grasp baseline.",
 )
 @click.option(
     "--backbone",
-    type=click.Choice(["resnet50", "resnet34", "resnet18"]),
-    default="resnet50",
+    type=click.Choice(BACKBONES),
+    default=MODEL.backbone,
     show_default=True,
 )
 @click.option(
     "--encoder-stages",
     type=click.Choice(["3", "4"]),
-    default="4",
+    default=str(MODEL.encoder_stages),
     show_default=True,
     help="ResNet stages kept (4: stride 32, the paper; 3: stride 16, small CPU models).",
 )
-@click.option("--input-px", default=256, show_default=True, help="Network input side; maps are half of it.")
-@click.option("--dropout", default=0.5, show_default=True, help="Dropout before the heads (the paper: 0.5).")
-@click.option("--epochs", default=50, show_default=True)
+@click.option(
+    "--input-px", default=MODEL.input_px, show_default=True, help="Network input side; maps are half of it."
+)
+@click.option(
+    "--dropout", default=MODEL.dropout, show_default=True, help="Dropout before the heads (the paper: 0.5)."
+)
+@click.option("--epochs", default=TRAINING.epochs, show_default=True)
 @click.option("--batch-size", type=int, default=None, help="Default: 5 for M > 1, 20 for M = 1 (the paper).")
 @click.option(
     "--optimizer",
-    type=click.Choice(["sgd", "adam"]),
-    default="sgd",
+    type=click.Choice(OPTIMIZERS),
+    default=TRAINING.optimizer,
     show_default=True,
     help="sgd with momentum (the paper) or AdamW (much faster from a random initialisation).",
 )
-@click.option("--lr", default=5e-4, show_default=True)
-@click.option("--momentum", default=0.9, show_default=True)
-@click.option("--weight-decay", default=5e-4, show_default=True)
+@click.option("--lr", default=TRAINING.lr, show_default=True)
+@click.option("--momentum", default=TRAINING.momentum, show_default=True)
+@click.option("--weight-decay", default=TRAINING.weight_decay, show_default=True)
 @click.option(
     "--sigma-across",
-    default=SIGMA_ACROSS_PX,
+    default=TRAINING.sigma_across_px,
     show_default=True,
     help="Belief-map sigma across the plate (map px).",
 )
-@click.option("--seed", default=0, show_default=True)
-@click.option("--workers", default=0, show_default=True, help="Data-loading worker processes.")
+@click.option("--seed", default=TRAINING.seed, show_default=True)
+@click.option("--workers", default=TRAINING.workers, show_default=True, help="Data-loading worker processes.")
 @click.option("--max-steps", type=int, default=None, help="Stop after this many steps (smoke runs).")
 @click.option(
     "--backbone-weights",
@@ -135,13 +150,26 @@ class _TrainProgress:
     help="Start from this checkpoint's weights (a shipped name or a path): pretrain, then fine-tune. "
     "Tensors of other shapes (heads of another M) start fresh.",
 )
-@click.option("--copies", default=6, show_default=True, help="Augmented copies per image (the paper: 6).")
-@click.option("--rotation", default=60.0, show_default=True, help="Largest augmentation rotation, degrees.")
+@click.option(
+    "--copies", default=AUGMENT.copies, show_default=True, help="Augmented copies per image (the paper: 6)."
+)
+@click.option(
+    "--rotation",
+    default=AUGMENT.max_rotation_deg,
+    show_default=True,
+    help="Largest augmentation rotation, degrees.",
+)
 @click.option("--flip", is_flag=True, help="Mirror half of the augmented copies left-right.")
-@click.option("--brightness", default=0.0, show_default=True, help="Brightness jitter: x(1 ± this).")
-@click.option("--contrast", default=0.0, show_default=True, help="Contrast jitter: x(1 ± this).")
-@click.option("--saturation", default=0.0, show_default=True, help="Saturation jitter: x(1 ± this).")
-@click.option("--blur", default=0.0, show_default=True, help="Share of copies blurred (sigma 0.5..1.5 px).")
+@click.option(
+    "--brightness", default=AUGMENT.brightness, show_default=True, help="Brightness jitter: x(1 ± this)."
+)
+@click.option("--contrast", default=AUGMENT.contrast, show_default=True, help="Contrast jitter: x(1 ± this).")
+@click.option(
+    "--saturation", default=AUGMENT.saturation, show_default=True, help="Saturation jitter: x(1 ± this)."
+)
+@click.option(
+    "--blur", default=AUGMENT.blur, show_default=True, help="Share of copies blurred (sigma 0.5..1.5 px)."
+)
 @device_option
 @precision_option()
 @force_option
@@ -180,12 +208,8 @@ def train(
     force: bool,
 ) -> None:
     """Train the FCRN with M hypothesis heads on DATA and write the checkpoint after every epoch."""
-    from graspbag.datasets.preprocess import AugmentConfig
-    from graspbag.datasets.splits import SplitKind
     from graspbag.errors import refuse_to_overwrite
-    from graspbag.model.network import ModelConfig
-    from graspbag.model.precision import Precision
-    from graspbag.model.training import TrainConfig
+    from graspbag.model.config import Precision
     from graspbag.model.training import train as run_training
 
     require_precision(device, precision)

@@ -302,8 +302,8 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
     """The RunConfig of the command line's options (a usage error when one is out of range)."""
     from graspbag.core.ranking import RankingConfig, Score
     from graspbag.errors import ConfigError
+    from graspbag.model.config import Precision
     from graspbag.model.inference import Engine
-    from graspbag.model.precision import Precision
     from graspbag.run.pipeline import RunConfig
 
     require_precision(opts["device"], opts["precision"])

@@ -5,22 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 dir=${1:-/tmp/graspbag-compare-1000}
 mkdir -p "$dir"
-python3 - "$dir" <<'PY'
-import sys
-from pathlib import Path
-
-import cv2
-
-from tests import hostile
-
-out = Path(sys.argv[1]) / "k1.mcap"
-frames = (
-    ("/cam", hostile.T0 + i * hostile.PERIOD,
-     hostile.compressed_image(hostile.jpeg_bytes(cv2.resize(hostile.picture(i), (320, 240))), hostile.T0 + i * hostile.PERIOD))
-    for i in range(1000)
-)
-hostile.write_mcap(out, {"/cam": "foxglove.CompressedImage"}, frames)
-PY
+python3 docs/make_recording.py "$dir/k1.mcap" --frames 1000 --size 320 240 --format jpeg
 graspbag run "$dir/k1.mcap" -o "$dir/a.mcap" --force > /dev/null 2>&1
 graspbag run "$dir/k1.mcap" -o "$dir/b.mcap" --force --score nll > /dev/null 2>&1
 graspbag compare "$dir/a.mcap" "$dir/b.mcap" | tail -n 1

@@ -1,12 +1,11 @@
-"""Shared test helpers: the real Cornell sample beside the checkout (skipped when absent), the bf16
-branches of this CPU (skipped, or forced off)."""
+"""Shared fixtures: the real Cornell sample beside the checkout (skipped when absent), a CPU without bf16
+(forced), a tiny random-weight model. Helper functions live in tests/helpers.py."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
-import torch
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 CORNELL_SAMPLE = SHARED / "data" / "cornell-sample"
@@ -19,14 +18,6 @@ def cornell_sample() -> Path:
             f"the real Cornell sample is not at {CORNELL_SAMPLE} (CI has ../shared beside the checkout)"
         )
     return CORNELL_SAMPLE
-
-
-def bf16_kernels() -> pytest.MarkDecorator:
-    """Skips a test that needs bf16 convolution kernels on a CPU without them, saying why."""
-    from graspbag.model.precision import cpu_bf16
-
-    found = cpu_bf16()
-    return pytest.mark.skipif(not found.ok, reason=f"needs bf16 convolutions: {found.reason}")
 
 
 @pytest.fixture
@@ -44,8 +35,11 @@ def no_bf16(monkeypatch: pytest.MonkeyPatch) -> str:
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small random-weight checkpoint: fast, and enough to exercise every output."""
+    import torch
+
     from graspbag.model.checkpoint import save_checkpoint
-    from graspbag.model.network import Fcrn, ModelConfig
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
 
     torch.manual_seed(0)
     model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64))

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag import __version__
-from tests.conftest import bf16_kernels
+from tests.helpers import bf16_kernels
 
 
 def test_help_and_version() -> None:
@@ -111,8 +111,9 @@ def test_bench_precision_json() -> None:
     assert r["bench"] == "precision" and r["precision"] == "bf16"
     assert r["measured"] == ["fp32", "bf16"] and r["skipped"] == {}
     assert r["recording_frames"] == 12 and r["generated_recording_frames"] == 8
+    # bf16 keeps the top hypothesis of almost every frame (broken weights or maps would keep few).
     for key in ("eval_agreement", "recording_agreement", "generated_recording_agreement"):
-        assert 0.0 <= r[key] <= 1.0
+        assert r[key] >= 0.75, (key, r[key])
 
 
 def test_models_are_chosen_by_name_and_listed() -> None:

@@ -7,33 +7,19 @@ import shutil
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner, Result
+from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag.io.choices import Heatmaps
-from graspbag.review.compare import compare, load_sides, read_output
-from tests.test_viewer import node
+from graspbag.review.compare import compare, load_sides
+from tests.helpers import FIXTURES, graspbag_run, invoke, viewer
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT / "fixtures"
-BASELINES = FIXTURES / "baselines"
-NAMES = {
-    "ros1.bag": "ros1",
-    "ros2_sqlite3": "ros2_sqlite3",
-    "ros2_mcap": "ros2_mcap",
-    "foxglove_protobuf.mcap": "foxglove_protobuf",
-    "foxglove_json.mcap": "foxglove_json",
-}
+BASELINES = FIXTURES / "baselines"  #: the reference's top-1 (tests/writer_reference.py checks them)
 
 
-def invoke(*args: str) -> Result:
-    return CliRunner().invoke(cli, list(args), catch_exceptions=False)
-
-
-def graspbag_run(fixture: str, out: Path, *extra: str) -> Path:
-    result = invoke(
-        "run", str(FIXTURES / fixture), "-o", str(out), "--device", "cpu", "--precision", "fp32", *extra
-    )
+def shipped_run(fixture: str, out: Path, *extra: str) -> Path:
+    """The shipped model at fp32 on one fixture (the precision the baselines were written at)."""
+    result, _ = graspbag_run(FIXTURES / fixture, out, "demo", "--precision", "fp32", *extra)
     assert result.exit_code == 0, result.output
     return out
 
@@ -41,8 +27,8 @@ def graspbag_run(fixture: str, out: Path, *extra: str) -> Path:
 @pytest.fixture(scope="module")
 def two_scores(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("scores")
-    template = graspbag_run("foxglove_protobuf.mcap", d / "template.mcap")
-    nll = graspbag_run("foxglove_protobuf.mcap", d / "nll.mcap", "--score", "nll")
+    template = shipped_run("foxglove_protobuf.mcap", d / "template.mcap")
+    nll = shipped_run("foxglove_protobuf.mcap", d / "nll.mcap", "--score", "nll")
     return template, nll
 
 
@@ -127,7 +113,7 @@ def test_the_diff_mcap_decodes_in_the_viewer(two_scores: tuple[Path, Path], tmp_
     template, nll = two_scores
     diff = tmp_path / "diff.mcap"
     assert CliRunner().invoke(cli, ["compare", str(template), str(nll), "--mcap", str(diff)]).exit_code == 0
-    [report] = node(str(diff))
+    [report] = viewer(diff)
     assert report["undecodable"] == 0 and report["unpaired"] == 0 and report["annotations"] >= 12
     c = compare(load_sides(template), load_sides(nll))
     assert report["channels"]["/graspbag/compare/disagreements (graspbag.CompareDisagreement, json)"] == len(
@@ -164,23 +150,6 @@ def test_a_baseline_gates_without_latency(two_scores: tuple[Path, Path], tmp_pat
     assert slow.exit_code == 1 and "a baseline has none" in slow.output
 
 
-@pytest.mark.parametrize("fixture", sorted(NAMES))
-def test_every_fixture_passes_its_committed_baseline(fixture: str, tmp_path: Path) -> None:
-    """graspbag's own regression gate: the shipped model on each fixture against fixtures/baselines."""
-    out = graspbag_run(fixture, tmp_path / "out.mcap", "--model", "demo")
-    result = invoke(
-        "compare",
-        str(BASELINES / f"{NAMES[fixture]}.json"),
-        str(out),
-        "--min-agreement",
-        "1",
-        "--max-flips",
-        "0",
-    )
-    assert result.exit_code == 0, result.output
-    assert read_output(out).frames.keys() == load_sides(BASELINES / f"{NAMES[fixture]}.json")[0].frames.keys()
-
-
 @pytest.mark.parametrize(
     "options",
     [
@@ -193,9 +162,7 @@ def test_every_fixture_passes_its_committed_baseline(fixture: str, tmp_path: Pat
 )
 def test_output_stage_options_leave_the_hypotheses_unchanged(options: list[str], tmp_path: Path) -> None:
     """Against the committed baseline of the shipped fixture (the writer's output before these options)."""
-    out = graspbag_run(
-        "foxglove_protobuf.mcap", tmp_path / "out.mcap", "--model", "demo", "--batch-size", "4", *options
-    )
+    out = shipped_run("foxglove_protobuf.mcap", tmp_path / "out.mcap", *options)
     result = invoke(
         "compare",
         str(BASELINES / "foxglove_protobuf.json"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
@@ -23,11 +24,32 @@ def test_it_ships_with_its_label_and_gate() -> None:
 
     assert ckpt.training_state is None
     assert {v.dtype for v in ckpt.state_dict.values() if v.is_floating_point()} == {torch.float16}
-    gate = ckpt.trained_with
-    assert gate.widest_positive_px is not None and gate.max_opening_px == round(
-        gate.widest_positive_px * 1.25, 1
-    )
     assert "object-wise 5-fold CV" in ckpt.provenance["measured"]
+
+
+def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path) -> None:
+    """The stored widest positive is the widest of the sample's own rectangles; a belief map of a grasp
+    that wide decodes, one half as wide again is refused as too wide, with the model's own ranking."""
+    from graspbag.core.beliefmaps import render_map_grasp
+    from graspbag.core.grasp import Grasp
+    from graspbag.core.ranking import NoGrasp, RankingConfig, decode_map
+    from graspbag.core.transforms import Affine
+    from graspbag.datasets.cornell import read_cornell
+
+    ckpt = load_checkpoint(resolve_model("cornell-sample"))
+    widest = max(
+        Grasp.from_corners(c).w_px for s in read_cornell(cornell_sample).samples for c in s.positives
+    )
+    assert ckpt.trained_with.widest_positive_px == pytest.approx(widest, abs=0.05)
+    ranking, maps = ckpt.ranking(RankingConfig()), ckpt.belief_maps()
+    scale = maps.map_px / maps.crop_px
+    centre = maps.map_px / 2
+    for width, refused in ((widest, False), (1.5 * widest, True)):
+        grasp = Grasp(centre, centre, 0.3, 20 * scale, width * scale)
+        got = decode_map(render_map_grasp(grasp, maps), Affine.identity(), ranking)
+        assert (got.reason is NoGrasp.TOO_WIDE) is refused, (width, got.reason)
+        if not refused:
+            assert got.grasp is not None and got.grasp.w_px == pytest.approx(width * scale, rel=0.05)
 
 
 def _top1(sample: Path, model: str, tmp_path: Path) -> float:

@@ -11,9 +11,7 @@ from pathlib import Path
 import pytest
 
 from tests import hostile
-from tests.test_hostile import graspbag_run, viewer_check
-
-FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+from tests.helpers import FIXTURES, graspbag_run, viewer
 
 
 def _chunks(path: Path) -> list[tuple[int, int]]:
@@ -44,7 +42,7 @@ def test_a_ros1_bag_cut_short_keeps_every_intact_chunk(
     expected = sum(n for _, n in chunks[:5])
     assert s["frames_in"] == s["frames_ok"] == expected, s
     assert "records were walked" in result.output and "truncated" in (s["stopped"] or ""), result.output
-    [report] = viewer_check(out)
+    [report] = viewer(out)
     assert report["undecodable"] == 0 and report["unpaired"] == 0
 
 
@@ -81,5 +79,5 @@ def test_a_ros2_bag_with_truncated_mcap_storage_is_salvaged_as_the_file_is(
     direct, d = graspbag_run(storage, tmp_path / "file.out.mcap", tiny_model)
     assert direct.exit_code == 3
     assert s["frames_ok"] == d["frames_ok"] > 0 and s["damage"] == d["damage"]
-    [report] = viewer_check(tmp_path / "bag.out.mcap")
+    [report] = viewer(tmp_path / "bag.out.mcap")
     assert report["undecodable"] == 0 and report["unpaired"] == 0

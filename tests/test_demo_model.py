@@ -18,7 +18,7 @@ from graspbag.model.checkpoint import load_checkpoint
 from graspbag.model.inference import Predictor
 from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
 from graspbag.review.evaluation import evaluate_model, summarise
-from tests.conftest import bf16_kernels
+from tests.helpers import bf16_kernels
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,11 @@ import torch
 import torchvision
 from torch import nn
 
+from graspbag.model.config import ModelConfig
 from graspbag.model.fastpath import PackedConv2d, mkldnn_available, optimise_for_inference
 from graspbag.model.inference import Engine, Predictor
-from graspbag.model.network import Fcrn, ModelConfig
-from tests.conftest import bf16_kernels
+from graspbag.model.network import Fcrn
+from tests.helpers import bf16_kernels
 
 PATHS = [False, True] if mkldnn_available() else [False]
 

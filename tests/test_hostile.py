@@ -11,7 +11,6 @@ import sqlite3
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -23,60 +22,7 @@ from graspbag.cli.main import cli
 from graspbag.io.images import FrameError, ImageFields, decode_compressed, decode_pixels
 from graspbag.io.recordings import open_recording
 from tests import hostile
-
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT / "fixtures"
-CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
-
-
-def run_cli(args: list[str]) -> Result:
-    return CliRunner().invoke(cli, args, catch_exceptions=False)
-
-
-def graspbag_run(inp: Path, out: Path, model: Path, *extra: str) -> tuple[Result, dict[str, Any]]:
-    summary = out.with_suffix(".summary.json")
-    result = run_cli(
-        [
-            "run",
-            str(inp),
-            "-o",
-            str(out),
-            "--model",
-            str(model),
-            "--device",
-            "cpu",
-            "--batch-size",
-            "4",
-            "--summary-json",
-            str(summary),
-            *extra,
-        ]
-    )
-    return result, json.loads(summary.read_text()) if summary.exists() else {}
-
-
-def viewer_check(*paths: Path) -> list[dict[str, Any]]:
-    if shutil.which("node") is None or not (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir():
-        if os.environ.get("CI"):
-            pytest.fail("CI must install the Node packages (npm ci --prefix tests/foxglove)")
-        pytest.skip("node or tests/foxglove/node_modules missing")
-    done = subprocess.run(
-        ["node", str(CHECKER), *map(str, paths)], capture_output=True, text=True, timeout=120
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
-    return [json.loads(line) for line in done.stdout.splitlines()]
-
-
-def channels_of(path: Path) -> list[tuple[str, str, str]]:
-    from mcap.reader import make_reader
-
-    with path.open("rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None
-    return sorted(
-        (c.topic, summary.schemas[c.schema_id].name, c.message_encoding) for c in summary.channels.values()
-    )
-
+from tests.helpers import FIXTURES, channels_of, graspbag_run, invoke, viewer
 
 # --- output channels and names ------------------------------------------------------------------------
 
@@ -119,7 +65,7 @@ def test_two_channels_on_one_topic_keep_their_own_schemas(tmp_path: Path, tiny_m
     # first channel keeps /cam, the second is the source /cam~2 with outputs of its own.
     cam = sorted(c for c in channels_of(out) if c[0].startswith("/cam"))
     assert cam == [("/cam", "sensor_msgs/msg/Image", "cdr"), ("/cam~2", "foxglove.RawImage", "protobuf")]
-    [report] = viewer_check(out)
+    [report] = viewer(out)
     assert report["undecodable"] == 0 and report["unpaired"] == 0
 
 
@@ -186,7 +132,7 @@ def test_input_topics_never_land_in_graspbags_own_channels(tmp_path: Path, tiny_
         counts = {st.channel.topic: st.count for st in rec.topics()}
     assert counts["/graspbag/cam/annotations"] == 3 and counts["/graspbag/cam~2/annotations"] == 3
     assert counts["/graspbag/graspbag/errors/annotations"] == 3
-    viewer_check(out)
+    viewer(out)
 
 
 # --- damaged containers ---------------------------------------------------------------------------------
@@ -241,11 +187,16 @@ def test_a_truncated_single_chunk_is_damage_not_no_image_topic(tmp_path: Path, t
     assert "no image topic" not in result.output and not (tmp_path / "out.mcap").exists()
 
 
-def test_a_chunk_that_inflates_to_512_mib_is_refused_at_once(tmp_path: Path, tiny_model: Path) -> None:
+def test_a_chunk_that_inflates_to_512_mib_is_refused_at_once(
+    tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Refused from its declared size, before a byte is inflated."""
+    import zstandard
+
     bomb = hostile.inflating_chunk_mcap(tmp_path / "bomb.mcap")
-    t0 = time.perf_counter()
-    info = run_cli(["info", str(bomb), "--json"])
-    assert time.perf_counter() - t0 < 10
+    with monkeypatch.context() as m:
+        m.setattr(zstandard, "ZstdDecompressor", lambda *a, **k: pytest.fail("the chunk was inflated"))
+        info = invoke("info", str(bomb), "--json")
     report = json.loads(info.output.splitlines()[0])
     assert "over the 268435456-byte limit" in report["damage"][0]["reason"]
     result, _ = graspbag_run(bomb, tmp_path / "out.mcap", tiny_model)
@@ -332,11 +283,10 @@ def test_the_output_can_never_be_the_input(tmp_path: Path, tiny_model: Path) -> 
     for out in (inp, tmp_path / "link.mcap", tmp_path / "." / "in.mcap"):
         if out.name == "link.mcap":
             out.symlink_to(inp)
-        result = run_cli(["run", str(inp), "-o", str(out), "--model", str(tiny_model), "--force"])
+        result = invoke("run", str(inp), "-o", str(out), "--model", str(tiny_model), "--force")
         assert result.exit_code == 1 and "which this run reads" in result.output, result.output
     assert (
-        run_cli(["run", str(inp), "-o", str(tiny_model), "--model", str(tiny_model), "--force"]).exit_code
-        == 1
+        invoke("run", str(inp), "-o", str(tiny_model), "--model", str(tiny_model), "--force").exit_code == 1
     )
     assert inp.read_bytes() == before
 
@@ -398,10 +348,10 @@ def test_a_fifo_is_refused_without_hanging(tmp_path: Path, tiny_model: Path) -> 
     ):
         done: list[Result] = []
 
-        def invoke(a: list[str] = args, into: list[Result] = done) -> None:
+        def call(a: list[str] = args, into: list[Result] = done) -> None:
             into.append(CliRunner().invoke(cli, a))
 
-        thread = threading.Thread(target=invoke, daemon=True)
+        thread = threading.Thread(target=call, daemon=True)
         thread.start()
         thread.join(timeout=30)
         assert done, f"graspbag {args[0]} hangs on a FIFO"
@@ -499,65 +449,73 @@ def test_unwritable_outputs_fail_before_the_model_loads(tmp_path: Path, where: s
 
 def test_summary_json_in_a_new_directory_is_written(tmp_path: Path, tiny_model: Path) -> None:
     summary = tmp_path / "new" / "dir" / "s.json"
-    result = run_cli(
-        [
-            "run",
-            str(FIXTURES / "foxglove_json.mcap"),
-            "-o",
-            str(tmp_path / "o.mcap"),
-            "--model",
-            str(tiny_model),
-            "--summary-json",
-            str(summary),
-        ]
-    )
+    result = invoke(
+        "run", FIXTURES / "foxglove_json.mcap", "-o", tmp_path / "o.mcap", "--model", tiny_model,
+        "--summary-json", summary,
+    )  # fmt: skip
     assert result.exit_code == 0 and json.loads(summary.read_text())["status"] == "ok"
 
 
 # --- signals --------------------------------------------------------------------------------------------
 
 
-def _slow_input(tmp_path: Path) -> Path:
-    path: Path = hostile.raw_frames_mcap(tmp_path / "long.mcap", 400)
-    return path
+HARNESS = """
+import sys
+from graspbag.cli.main import main
+from graspbag.io import mcapwriter
+from graspbag.model import checkpoint
+
+stage, sys.argv = sys.argv[1], ["graspbag", *sys.argv[2:]]
+if stage == "loading":  # says so once the signal handlers are in, then waits for stdin to close
+    load = checkpoint.load_checkpoint
+    def announcing(*args, **kwargs):
+        print("harness: loading", flush=True)
+        sys.stdin.read()
+        return load(*args, **kwargs)
+    checkpoint.load_checkpoint = announcing
+else:  # says so once a few frames are written
+    write, count = mcapwriter.McapOutput.write, [0]
+    def counting(self, *args, **kwargs):
+        write(self, *args, **kwargs)
+        count[0] += 1
+        if count[0] == 20:
+            print("harness: writing", flush=True)
+    mcapwriter.McapOutput.write = counting
+main()
+"""
 
 
-def _start(tmp_path: Path, inp: Path, model: Path) -> subprocess.Popen[str]:
+def _start(tmp_path: Path, model: Path, stage: str = "writing") -> subprocess.Popen[str]:
+    """``graspbag run`` on a long recording in a process that prints ``harness: STAGE`` when it gets
+    there (the model loading, or frames being written); the test then signals it."""
+    inp = hostile.raw_frames_mcap(tmp_path / "long.mcap", 400)
+    args = [
+        "run", str(inp), "-o", str(tmp_path / "out.mcap"), "--model", str(model), "--device", "cpu",
+        "--batch-size", "1", "--summary-json", str(tmp_path / "s.json"),
+    ]  # fmt: skip
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "graspbag.cli.main",
-            "run",
-            str(inp),
-            "-o",
-            str(tmp_path / "out.mcap"),
-            "--model",
-            str(model),
-            "--device",
-            "cpu",
-            "--batch-size",
-            "1",
-            "--summary-json",
-            str(tmp_path / "s.json"),
-        ],
+        [sys.executable, "-c", HARNESS, stage, *args],
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
     )
 
 
-def _wait_for_part(tmp_path: Path, proc: subprocess.Popen[str]) -> None:
-    deadline = time.time() + 60
-    while not list(tmp_path.glob(".out.mcap.*.part")):
-        assert proc.poll() is None and time.time() < deadline, "the run ended before it started writing"
-        time.sleep(0.05)
-    time.sleep(0.3)
+def _reach(proc: subprocess.Popen[str], stage: str) -> None:
+    """Reads the process's output until it says it reached ``stage`` (it fails if the process ends)."""
+    assert proc.stdout is not None
+    seen = []
+    for line in proc.stdout:
+        if line.strip() == f"harness: {stage}":
+            return
+        seen.append(line)
+    raise AssertionError(f"the run ended before {stage}: {''.join(seen)}")
 
 
 def test_sigterm_finishes_a_valid_output_marked_incomplete(tmp_path: Path, tiny_model: Path) -> None:
-    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
-    _wait_for_part(tmp_path, proc)
+    proc = _start(tmp_path, tiny_model)
+    _reach(proc, "writing")
     proc.send_signal(signal.SIGTERM)
     output, _ = proc.communicate(timeout=60)
     assert proc.returncode == 4, output
@@ -573,8 +531,8 @@ def test_sigterm_finishes_a_valid_output_marked_incomplete(tmp_path: Path, tiny_
 
 
 def test_a_second_signal_aborts_and_leaves_nothing(tmp_path: Path, tiny_model: Path) -> None:
-    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
-    _wait_for_part(tmp_path, proc)
+    proc = _start(tmp_path, tiny_model)
+    _reach(proc, "writing")
     proc.send_signal(signal.SIGINT)
     proc.send_signal(signal.SIGTERM)
     output, _ = proc.communicate(timeout=60)
@@ -599,13 +557,10 @@ def test_a_cancel_before_the_output_exists_writes_nothing(tmp_path: Path, tiny_m
 
 
 def test_a_signal_during_start_up_claims_no_output(tmp_path: Path, tiny_model: Path) -> None:
-    proc = _start(tmp_path, _slow_input(tmp_path), tiny_model)
-    time.sleep(1.0)  # importing torch or loading the model
-    if list(tmp_path.glob(".out.mcap.*.part")):
-        proc.kill()
-        pytest.skip("this machine was fast enough to start writing within a second")
+    proc = _start(tmp_path, tiny_model, "loading")
+    _reach(proc, "loading")
     proc.send_signal(signal.SIGINT)
-    output, _ = proc.communicate(timeout=60)
+    output, _ = proc.communicate(timeout=60)  # closes stdin: the model loads, and the run sees the signal
     assert proc.returncode == 4, output
     assert "no output was written" in output and "valid and marked incomplete" not in output
     assert "Traceback" not in output

@@ -7,10 +7,10 @@ import torch
 
 from graspbag.errors import CheckpointError, ConfigError
 from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
+from graspbag.model.config import ModelConfig
 from graspbag.model.network import (
     FastUpConv,
     Fcrn,
-    ModelConfig,
     NaiveUpConv,
     UpProjection,
     load_backbone_weights,

@@ -60,8 +60,11 @@ def test_the_byte_budget_holds_the_reader_until_frames_are_written() -> None:
     got: list[bool] = []
     waiter = threading.Thread(target=lambda: got.append(budget.acquire(30, cancel)))
     waiter.start()
-    time.sleep(0.3)
-    assert not got and budget.waiting  # over budget: it waits
+    deadline = time.monotonic() + 60
+    while not budget.waiting:  # over budget: it waits (until something is released)
+        assert waiter.is_alive() and time.monotonic() < deadline, "the reader was not held"
+        time.sleep(0.001)
+    assert not got
     budget.release(60)
     waiter.join(5)
     assert got == [True] and budget.used == 70 and budget.peak == 100

@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from graspbag.model import precision
+from graspbag.model.config import ModelConfig, Precision
 from graspbag.model.fastpath import PackedConv2d, mkldnn_available
 from graspbag.model.inference import Predictor
-from graspbag.model.network import Fcrn, ModelConfig
-from graspbag.model.precision import Precision, PrecisionUnavailable
+from graspbag.model.network import Fcrn
+from graspbag.model.precision import PrecisionUnavailable
 
 CPU = torch.device("cpu")
 

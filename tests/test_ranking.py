@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from graspbag.core.beliefmaps import render_map_grasp
 from graspbag.core.grasp import Grasp
@@ -19,8 +18,8 @@ def gaussian(mean: tuple[float, float], cov: np.ndarray, n: int = 128) -> np.nda
     return out
 
 
-def batch(*maps: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.stack(maps).astype(np.float32))[None]
+def batch(*maps: np.ndarray) -> np.ndarray:
+    return np.stack(maps).astype(np.float32)[None]
 
 
 def grasp_map(g: Grasp, amplitude: float = 1.0) -> np.ndarray:
@@ -106,7 +105,7 @@ def test_ranking_ignores_input_order_and_batching() -> None:
     assert [perm[i] for i in rp.order[0]] == r.order[0].tolist()
     assert np.allclose(rp.nll[0], r.nll[0][perm], atol=1e-4)
     # Two frames in one batch give what each gives alone.
-    both = torch.cat([batch(*maps[:3]), batch(*maps[3:])])
+    both = np.concatenate([batch(*maps[:3]), batch(*maps[3:])])
     rb = rank_maps(both)
     alone = rank_maps(batch(*maps[3:]))
     assert np.allclose(rb.grasp_map[1], alone.grasp_map[0], atol=1e-3)
@@ -115,7 +114,7 @@ def test_ranking_ignores_input_order_and_batching() -> None:
 
 def test_deterministic() -> None:
     rng = np.random.default_rng(4)
-    m = torch.from_numpy(rng.uniform(0, 1, (2, 3, 128, 128)).astype(np.float32))
+    m = rng.uniform(0, 1, (2, 3, 128, 128)).astype(np.float32)
     a, b = rank_maps(m), rank_maps(m)
     assert np.array_equal(a.nll, b.nll) and np.array_equal(a.order, b.order)
 
@@ -139,7 +138,7 @@ def test_grasps_come_back_in_image_pixels() -> None:
 
 def test_bad_shapes_and_configs() -> None:
     with pytest.raises(ValueError, match=r"\(B, M, H, W\)"):
-        rank_maps(torch.zeros(3, 128, 128))
+        rank_maps(np.zeros((3, 128, 128)))
     with pytest.raises(ConfigError, match="top_k"):
         RankingConfig(top_k=3)
     with pytest.raises(ConfigError, match="binarise_rel"):
@@ -147,15 +146,19 @@ def test_bad_shapes_and_configs() -> None:
     assert RankingConfig().as_dict()["score"] == "template"
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
-def test_same_answers_on_cuda() -> None:
+def test_same_answers_from_a_tensor_on_every_device() -> None:
+    """The engine hands over a tensor (on the CPU, or on CUDA where there is one)."""
+    torch = pytest.importorskip("torch")
     rng = np.random.default_rng(5)
     maps = batch(
         *[grasp_map(Grasp(64, 60, 0.4, 12, 30 + 5 * i)) + rng.normal(0, 0.01, (128, 128)) for i in range(4)]
     )
-    cpu, gpu = rank_maps(maps), rank_maps(maps.cuda())
-    assert np.allclose(cpu.grasp_map, gpu.grasp_map, atol=1e-2)
-    assert cpu.order.tolist() == gpu.order.tolist()
+    cpu = rank_maps(maps)
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        got = rank_maps(torch.from_numpy(maps).to(device))
+        assert np.allclose(cpu.grasp_map, got.grasp_map, atol=1e-2), device
+        assert cpu.order.tolist() == got.order.tolist(), device
 
 
 def test_garbage_maps_never_give_a_non_finite_grasp() -> None:

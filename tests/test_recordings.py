@@ -2,9 +2,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,12 +23,10 @@ from graspbag.io.images import (
     to_frame,
 )
 from graspbag.io.recordings import Container, open_recording
+from tests.helpers import FIXTURES, viewer
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT / "fixtures"
 NAMES = ["ros1.bag", "ros2_sqlite3", "ros2_mcap", "foxglove_protobuf.mcap", "foxglove_json.mcap"]
 CONTAINERS = [Container.ROS1, Container.ROS2, Container.ROS2, Container.MCAP, Container.MCAP]
-CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
 
 sys.path.insert(0, str(FIXTURES))
 import make_fixtures  # type: ignore[import-not-found]  # noqa: E402
@@ -374,10 +370,6 @@ def test_interrupted_run_leaves_a_valid_output_marked_incomplete(tmp_path: Path,
 # --- graspbag run on every fixture, checked by Foxglove's own reader -------------------------------------
 
 
-def node_ready() -> bool:
-    return shutil.which("node") is not None and (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir()
-
-
 @pytest.mark.parametrize("name", NAMES)
 def test_run_output_pairs_in_foxglove(name: str, tmp_path: Path, tiny_model: Path) -> None:
     out = tmp_path / "out.mcap"
@@ -417,13 +409,7 @@ def test_run_output_pairs_in_foxglove(name: str, tmp_path: Path, tiny_model: Pat
         for suffix in ("annotations", "heatmap", "hypotheses"):
             assert topics[f"/graspbag{t}/{suffix}"] == make_fixtures.FRAMES
     assert topics["/graspbag/latency"] == 2 * make_fixtures.FRAMES
-    if not node_ready():
-        if os.environ.get("CI"):
-            pytest.fail("CI must install the Node packages (npm ci --prefix tests/foxglove)")
-        pytest.skip("node or tests/foxglove/node_modules missing: run npm ci --prefix tests/foxglove")
-    check = subprocess.run(["node", str(CHECKER), str(out)], capture_output=True, text=True, timeout=120)
-    assert check.returncode == 0, check.stdout + check.stderr
-    report = json.loads(check.stdout)
+    [report] = viewer(out)
     assert report["unpaired"] == 0 and report["annotations"] >= 2 * make_fixtures.FRAMES
 
 

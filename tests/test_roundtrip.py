@@ -14,9 +14,7 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from tests import hostile
-from tests.test_viewer import node
-
-FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+from tests.helpers import FIXTURES, viewer
 
 INPUTS: dict[str, Callable[[Path], Path]] = {
     "foxglove_protobuf": lambda tmp: FIXTURES / "foxglove_protobuf.mcap",
@@ -56,7 +54,7 @@ def _schemas(path: Path) -> list[tuple[str, str, str, bytes]]:
 
 
 def test_the_viewer_decodes_every_message_of_every_output(output: Path) -> None:
-    [report] = node(str(output))
+    [report] = viewer(output)
     assert report["undecodable"] == 0 and report["refused"] == {} and report["unpaired"] == 0, report
     assert report["annotations"] > 0
 

@@ -100,7 +100,7 @@ def test_train_resume_and_evaluate(tiny_data: Path, tmp_path: Path) -> None:
             "--figures",
             str(tmp_path / "figs"),
             "--figures-count",
-            "2",
+            str(prov["test_images"]),
             "--mcap",
             str(tmp_path / "eval.mcap"),
         ],
@@ -110,10 +110,16 @@ def test_train_resume_and_evaluate(tiny_data: Path, tmp_path: Path) -> None:
     assert report["split"] == "image" and report["mode"] == "model"
     fold = report["folds"][0]
     assert fold["fold"] == 1 and fold["images"] == prov["test_images"]
-    assert 0 <= fold["lower"] <= fold["upper"] <= 1 and 0 <= fold["top1"] <= fold["upper"]
-    assert set(report["mean"]) >= {"top1", "lower", "upper"}
-    assert len(list((tmp_path / "figs" / "fold1").glob("*.png"))) == 2
-    assert (tmp_path / "eval.mcap").stat().st_size > 0
+    # The figures against the per-image records the evaluation MCAP carries (one per test image).
+    from graspbag.io.outputs import records
+
+    images = [r["hypotheses"] for _, _, r in records(tmp_path / "eval.mcap", "graspbag.EvalResult")]
+    assert len(images) == prov["test_images"]
+    assert fold["top1"] == pytest.approx(np.mean([h[0]["correct"] and h[0]["valid"] for h in images]))
+    assert fold["lower"] == pytest.approx(np.mean([x["correct"] for h in images for x in h]))
+    assert fold["upper"] == pytest.approx(np.mean([any(x["correct"] for x in h) for h in images]))
+    assert report["mean"]["top1"] == fold["top1"]
+    assert len(list((tmp_path / "figs" / "fold1").glob("*.png"))) == prov["test_images"]
 
     wrong_fold = runner.invoke(cli, ["evaluate", str(tiny_data), "--model", str(ckpt), "--fold", "all"])
     assert (
@@ -230,7 +236,8 @@ def test_data_parallel_under_torchrun(tiny_data: Path, tmp_path: Path) -> None:
 
 def test_init_copies_every_matching_tensor_and_refreshes_other_heads(tmp_path: Path) -> None:
     from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.model.network import Fcrn, ModelConfig
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
     from graspbag.model.training import init_from
 
     torch.manual_seed(1)
@@ -279,7 +286,8 @@ def test_flips_and_colour_jitter_keep_grasps_on_the_object() -> None:
 
 def test_a_final_model_trains_on_every_image(tmp_path: Path) -> None:
     from graspbag.datasets.splits import SplitKind
-    from graspbag.model.training import ALL_TRAIN, split_samples
+    from graspbag.model.config import ALL_TRAIN
+    from graspbag.model.training import split_samples
 
     data = tmp_path / "synth"
     generate(data, SynthConfig(objects_per_class=1, views=2, seed=3, classes=("bar", "disk")))
@@ -292,9 +300,9 @@ def test_training_learns_one_image_to_the_metric(tmp_path: Path) -> None:
     """Training is shown to learn: a tiny model trained on one image (no augmentation) ends with its
     top-1 grasp correct under the rectangle metric, and a loss a small fraction of its first."""
     from graspbag.datasets.preprocess import AugmentConfig
+    from graspbag.model.config import ModelConfig, TrainConfig
     from graspbag.model.inference import Predictor
-    from graspbag.model.network import ModelConfig
-    from graspbag.model.training import StepEvent, TrainConfig, train
+    from graspbag.model.training import StepEvent, train
     from graspbag.review.evaluation import evaluate_model
 
     data = tmp_path / "one"
@@ -328,3 +336,26 @@ def test_training_learns_one_image_to_the_metric(tmp_path: Path) -> None:
     [result] = evaluate_model(Predictor(ckpt.build(), torch.device("cpu")), [sample], ckpt.preprocess())
     assert len(losses) == 120 and min(losses[-10:]) < 0.2 * losses[0], (losses[0], losses[-10:])
     assert result.correct[0], result.hypotheses[0]
+
+
+def test_train_options_default_to_the_configurations() -> None:
+    """``graspbag train`` with no option trains what ModelConfig, TrainConfig and AugmentConfig say."""
+    from graspbag.cli.model import train
+
+    from graspbag.datasets.preprocess import AugmentConfig
+    from graspbag.model.config import ModelConfig, TrainConfig
+
+    defaults = {p.name: p.default for p in train.params}
+    model, training, augment = ModelConfig(), TrainConfig(), AugmentConfig()
+    expected = {
+        "backbone": model.backbone, "encoder_stages": str(model.encoder_stages),
+        "hypotheses": model.hypotheses, "input_px": model.input_px, "dropout": model.dropout,
+        "split": training.split.value, "fold": training.fold, "epochs": training.epochs,
+        "batch_size": training.batch_size, "optimizer": training.optimizer, "lr": training.lr,
+        "momentum": training.momentum, "weight_decay": training.weight_decay,
+        "sigma_across": training.sigma_across_px, "seed": training.seed, "workers": training.workers,
+        "max_steps": training.max_steps, "copies": augment.copies, "rotation": augment.max_rotation_deg,
+        "flip": augment.flip, "brightness": augment.brightness, "contrast": augment.contrast,
+        "saturation": augment.saturation, "blur": augment.blur,
+    }  # fmt: skip
+    assert {k: defaults[k] for k in expected} == expected

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from tests import hostile
-from tests.test_hostile import graspbag_run, viewer_check
+from tests.helpers import channels_of, graspbag_run, viewer
 
 T0, PERIOD = hostile.T0, hostile.PERIOD
 
@@ -180,7 +180,7 @@ def test_an_undecodable_message_goes_to_an_attachment(case: str, tmp_path: Path,
     result, s = graspbag_run(src, out, tiny_model)
     assert result.exit_code == 3, result.output  # a frame failed: a damaged input, and every frame counted
     assert s["frames_in"] == 3 and s["frames_ok"] == 2 and s["frames_failed"] == 1, s
-    [report] = viewer_check(out)  # every message of every channel decodes in the viewer
+    [report] = viewer(out)  # every message of every channel decodes in the viewer
     assert report["undecodable"] == 0 and report["refused"] == {} and report["unpaired"] == 0, report
     [error] = _errors(out)
     name = f"{error['source_topic']}@{T0 + PERIOD}"
@@ -208,9 +208,7 @@ def test_an_image_topic_named_like_an_output_is_processed(tmp_path: Path, tiny_m
     result, s = graspbag_run(src, out, tiny_model)
     assert result.exit_code == 0, result.output
     assert s["frames_in"] == 4 and s["frames_ok"] == 4 and set(s["per_topic"]) == {"/graspbag/errors"}
-    from tests.test_hostile import channels_of
-
     topics = {t for t, *_ in channels_of(out)}
     assert {"/input/graspbag/errors", "/graspbag/graspbag/errors/annotations"} <= topics
-    [report] = viewer_check(out)
+    [report] = viewer(out)
     assert report["undecodable"] == 0 and report["unpaired"] == 0, report

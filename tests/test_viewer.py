@@ -4,9 +4,6 @@ output decoded as the viewer decodes it, the shipped layout, and the contact she
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -18,26 +15,15 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag.review.layout import layout_of_output
+from tests.helpers import ROOT, viewer, viewer_process
 
-ROOT = Path(__file__).resolve().parents[1]
 SCHEMAS = sorted((ROOT / "schemas").glob("*.json"))
-CHECKER = ROOT / "tests" / "foxglove" / "check.mjs"
 FIXTURE = ROOT / "fixtures" / "foxglove_protobuf.mcap"
 SHIPPED_LAYOUT = ROOT / "graspbag" / "review" / "foxglove_layout.json"
 
 
-def node(*args: str) -> list[dict[str, Any]]:
-    if shutil.which("node") is None or not (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir():
-        if os.environ.get("CI"):
-            pytest.fail("CI must install the Node packages (npm ci --prefix tests/foxglove)")
-        pytest.skip("node or tests/foxglove/node_modules missing: run npm ci --prefix tests/foxglove")
-    done = subprocess.run(["node", str(CHECKER), *args], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    return [json.loads(line) for line in done.stdout.splitlines()]
-
-
 def test_every_schema_is_in_the_viewers_subset() -> None:
-    [report] = node("--schemas", *map(str, SCHEMAS))
+    [report] = viewer("--schemas", *SCHEMAS)
     assert report == {"schemas": len(SCHEMAS), "failures": []}
 
 
@@ -49,11 +35,7 @@ def test_the_viewer_subset_check_can_fail(tmp_path: Path) -> None:
             {"type": "object", "properties": {"a": {"type": ["string", "null"]}, "b": {"$ref": "#/x"}}}
         )
     )
-    done = subprocess.run(
-        ["node", str(CHECKER), "--schemas", str(bad)], capture_output=True, text=True, timeout=60
-    )
-    if done.returncode != 0 and "Cannot find package" in done.stderr:
-        pytest.skip("Node packages missing")
+    done = viewer_process("--schemas", bad, timeout=60)
     assert done.returncode == 1 and 'Unsupported type [\\"string\\",\\"null\\"] for a' in done.stdout
 
 
@@ -92,7 +74,7 @@ def test_every_output_decodes_in_the_viewer(tmp_path: Path, tiny_model: Path, co
         cli, ["evaluate", str(convert_out), "--model", str(tiny_model), "--whole", "--mcap", str(eval_out)]
     )
     assert result.exit_code == 0, result.output
-    reports = node(str(run_out), str(convert_out), str(eval_out))
+    reports = viewer(run_out, convert_out, eval_out)
     for report in reports:
         assert report["undecodable"] == 0 and report["refused"] == {} and report["unpaired"] == 0, report
         assert report["annotations"] > 0
@@ -229,11 +211,7 @@ def test_the_check_refuses_and_accepts_as_the_viewer_does(name: str) -> None:
     """One control file per rule of the viewer's decoding (tests/foxglove/make_controls.py), each
     refused or accepted by the check as Lichtblick's parseChannel and MCAP player do."""
     expected = EXPECTED[name]
-    done = subprocess.run(
-        ["node", str(CHECKER), str(CONTROLS / name)], capture_output=True, text=True, timeout=60
-    )
-    if done.returncode != 0 and "Cannot find package" in done.stderr:
-        pytest.skip("Node packages missing")
+    done = viewer_process(CONTROLS / name, timeout=60)
     [report] = [json.loads(line) for line in done.stdout.splitlines()]
     if expected["viewer"] == "accepts":
         assert done.returncode == 0 and report["refused"] == {} and report["undecodable"] == 0, report

@@ -1,9 +1,12 @@
-"""A recorded reference of the hypotheses ``graspbag run`` writes (every fixture and 24 bench frames),
-so that every change to the run path is checked against it (``tests/test_writer_reference.py``).
+"""The one golden oracle of ``graspbag run``: every hypothesis it writes for every fixture and 24 bench
+frames, to full precision (``tests/data/writer_reference.json``; checked by
+``tests/test_writer_reference.py``).
 
-``python -m tests.writer_reference`` rewrites ``tests/data/writer_reference.json`` from the code checked
-out: do that only when the outputs change on purpose (a new model, a changed ranking), and say so in the
-commit.
+The committed baselines ``fixtures/baselines/*.json`` (the CI gate's example, in ``graspbag compare``'s
+format: top-1 per frame, rounded, with the run's metadata) are derived from the same runs, and the suite
+checks that they are the reference's top-1. ``python -m tests.writer_reference`` rewrites both from the
+code checked out: do that only when the outputs change on purpose (a new model, a changed ranking), and
+say so in the commit.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "tests" / "data" / "writer_reference.json"
+BASELINES = ROOT / "fixtures" / "baselines"
 FIXTURES = ("ros1.bag", "ros2_sqlite3", "ros2_mcap", "foxglove_protobuf.mcap", "foxglove_json.mcap")
 SYNTHETIC = "bench-synthetic-24"  #: also the first 24 frames of ``graspbag bench pipeline``'s recording
 #: demo model, fp32 on the CPU (every CPU computes it the same way), defaults otherwise
@@ -58,11 +62,24 @@ def run_fixture(name: str, out_dir: Path, *extra: str) -> Path:
     return output
 
 
+def baseline_path(fixture: str) -> Path:
+    """The committed baseline of a fixture (``ros1.bag`` → ``fixtures/baselines/ros1.json``)."""
+    return BASELINES / f"{Path(fixture).stem}.json"
+
+
 def main() -> int:
+    from click.testing import CliRunner
+    from graspbag.cli.main import cli
+
     reference: dict[str, Any] = {"run_args": list(RUN_ARGS), "fixtures": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name in (*FIXTURES, SYNTHETIC):
-            reference["fixtures"][name] = hypotheses_of(run_fixture(name, Path(tmp)))
+            output = run_fixture(name, Path(tmp))
+            reference["fixtures"][name] = hypotheses_of(output)
+            if name in FIXTURES:
+                args = ["baseline", str(output), "-o", str(baseline_path(name)), "--force"]
+                assert CliRunner().invoke(cli, args).exit_code == 0, args
+                print(f"wrote {baseline_path(name)}")
     REFERENCE.parent.mkdir(exist_ok=True)
     REFERENCE.write_text(json.dumps(reference, separators=(",", ":")) + "\n")
     print(f"wrote {REFERENCE} ({REFERENCE.stat().st_size} bytes)")

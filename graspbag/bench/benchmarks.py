@@ -6,7 +6,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -183,10 +183,11 @@ def bench_model(
     import torch
     import torchvision
 
+    from graspbag.model.config import ModelConfig, Precision
     from graspbag.model.fastpath import optimise_for_inference
     from graspbag.model.inference import Engine, compile_for_inference, resolve_device
-    from graspbag.model.network import FastUpConv, Fcrn, ModelConfig
-    from graspbag.model.precision import Precision, autocast, cpu_model
+    from graspbag.model.network import FastUpConv, Fcrn
+    from graspbag.model.precision import autocast, cpu_model
 
     dev = resolve_device(device)
     precision, lacking = resolve_precision(dev, precision)
@@ -322,10 +323,10 @@ def make_paper_model(
     from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.datasets.synth import SynthConfig, generate
     from graspbag.model.checkpoint import export_checkpoint
+    from graspbag.model.config import ModelConfig, TrainConfig
     from graspbag.model.inference import resolve_device
-    from graspbag.model.network import ModelConfig
     from graspbag.model.precision import default_precision
-    from graspbag.model.training import TrainConfig, train
+    from graspbag.model.training import train
 
     output = Path(output) if output else paper_model_path()
     precision = default_precision(resolve_device(device))
@@ -349,6 +350,104 @@ def make_paper_model(
         output.parent.mkdir(parents=True, exist_ok=True)
         label = f"paper-size FCRN trained {steps} steps on synthetic data: for timing only"
         return export_checkpoint(trained, output, half=True, label=label)
+
+
+class _ForwardClock:
+    """The model's forward-only rate on one batch of random pixels, timed again between runs."""
+
+    def __init__(
+        self, ckpt: Any, dev: Any, precision: str, engine: str, batch_size: int, frames: int
+    ) -> None:
+        import torch
+
+        from graspbag.model.inference import Predictor
+
+        self.predictor = Predictor(ckpt.build(), dev, precision, engine=engine)
+        s = ckpt.config.input_px
+        self.pixels = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8)
+        self.cuda = dev.type == "cuda"
+        self.batch_size, self.repeats = batch_size, max(3, frames // batch_size // 2)
+        for _ in range(2):  # warm-up: weight layouts, allocator
+            self.forward()
+
+    def forward(self) -> None:
+        import torch
+
+        self.predictor.maps(self.pixels)
+        if self.cuda:
+            torch.cuda.synchronize()
+
+    def rate(self) -> float:
+        """Frames per second, the median of a few batches."""
+        return self.batch_size / (median_ms(self.forward, repeats=self.repeats, warmup=0) / 1e3)
+
+
+@dataclass
+class _PipelineRuns:
+    """Every run of a pipeline bench, each divided by the mean of the forward-only rates timed just
+    before and just after it: a shared machine's speed drifts by more than the ratios differ."""
+
+    io_threads: tuple[int, ...]
+    forward_fps: list[float] = field(default_factory=list)
+    summaries: dict[int, list[Any]] = field(default_factory=dict)
+    ratios: dict[int, list[float]] = field(default_factory=dict)
+    yardstick: list[float] = field(default_factory=list)
+    output_bytes: int = 0
+
+    def add(self, n: int, summary: Any, output: Path, forward_fps: float) -> None:
+        self.summaries.setdefault(n, []).append(summary)
+        self.output_bytes = output.stat().st_size
+        self.forward_fps.append(forward_fps)
+        self.ratios.setdefault(n, []).append(summary.fps / ((self.forward_fps[-2] + forward_fps) / 2))
+
+    def stage_cpu(self) -> dict[str, float]:
+        """CPU time per stage: the median over all runs of each stage's per-frame mean."""
+        runs = [r for rs in self.summaries.values() for r in rs]
+        stages = max(runs, key=lambda r: r.fps).cpu_ms_per_frame
+        return {
+            stage: round(float(np.median([r.cpu_ms_per_frame.get(stage, 0.0) for r in runs])), 3)
+            for stage in stages
+        }
+
+    def figures(self) -> dict[str, Any]:
+        first = self.io_threads[0]
+        best = max(self.summaries[first], key=lambda r: r.fps)
+        cpu = self.stage_cpu()
+        return {
+            "pipeline_fps": round(best.fps, 2),
+            "model_fps": round(float(np.median(self.forward_fps)), 2),
+            "ratio": round(float(np.median(self.ratios[first])), 3),  #: the median of the runs' ratios
+            "latency_ms": best.latency_ms,
+            "runs_fps": [round(r.fps, 2) for r in self.summaries[first]],
+            "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in self.summaries.items()},
+            "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in self.ratios.items()},
+            "forward_fps_between_runs": [round(f, 2) for f in self.forward_fps],
+            "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
+            # the machine's speed at the time: one thread decoding the recording's JPEGs, alone
+            "yardstick_jpeg_decode_ms": round(float(np.median(self.yardstick)), 3),
+            "overhead_cpu_ms_by_stage": cpu,
+            "output_bytes": self.output_bytes,  #: the annotated MCAP of the last run (same in every run)
+        }
+
+
+def _pipeline_model(model: str | Path | None, paper_model: bool, tmp: Path) -> tuple[Path, bool]:
+    """The checkpoint a pipeline bench times, and whether it has random weights: the one named, else
+    the cached paper model or a random-weight paper-size one (``paper_model``), else the demo."""
+    import torch
+
+    from graspbag.model.checkpoint import save_checkpoint
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
+    from graspbag.model.shipped import demo_checkpoint
+
+    if model is not None:
+        return Path(model), False
+    if not paper_model:
+        return demo_checkpoint(), False
+    if paper_model_path().is_file():
+        return paper_model_path(), False
+    torch.manual_seed(0)
+    return save_checkpoint(tmp / "paper.pt", Fcrn(ModelConfig(hypotheses=10)), {"data": "random"}), True
 
 
 def bench_pipeline(
@@ -378,11 +477,10 @@ def bench_pipeline(
     import torch
 
     from graspbag.io.choices import Compression, Heatmaps
-    from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
-    from graspbag.model.inference import Engine, Predictor, default_batch_size, resolve_device
-    from graspbag.model.network import Fcrn, ModelConfig
-    from graspbag.model.precision import Precision, cpu_model
-    from graspbag.model.shipped import demo_checkpoint
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.config import Precision
+    from graspbag.model.inference import Engine, default_batch_size, resolve_device
+    from graspbag.model.precision import cpu_model
     from graspbag.run.pipeline import RunConfig, run
 
     dev = resolve_device(device)
@@ -390,79 +488,22 @@ def bench_pipeline(
     if lacking:
         return skipped("pipeline", dev, precision, lacking)
     batch_size = default_batch_size(dev) if batch_size is None else batch_size
-    if paper_model and model is None and paper_model_path().is_file():
-        model = paper_model_path()
-    random_weights = paper_model and model is None
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
-        if random_weights:
-            torch.manual_seed(0)
-            model = save_checkpoint(
-                Path(tmp) / "paper.pt", Fcrn(ModelConfig(hypotheses=10)), {"data": "random"}
-            )
-        ckpt_path = Path(model) if model else demo_checkpoint()
+        ckpt_path, random_weights = _pipeline_model(model, paper_model, Path(tmp))
         ckpt = load_checkpoint(ckpt_path)
-        rec = synthetic_recording(Path(tmp) / "in.mcap", frames)
-        predictor = Predictor(ckpt.build(), dev, precision, engine=engine)
-        s = ckpt.config.input_px
-        pixels = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8)
-
-        def forward() -> None:
-            predictor.maps(pixels)
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-
-        # The forward pass is timed again between runs, and each run is divided by the mean of the
-        # forward-only rates timed just before and just after it: a shared machine's speed drifts by
-        # more than the ratios differ.
-        for _ in range(2):  # warm-up: weight layouts, allocator
-            forward()
-
-        def forward_rate() -> float:
-            return batch_size / (
-                median_ms(forward, repeats=max(3, frames // batch_size // 2), warmup=0) / 1e3
-            )
-
-        forward_fps: list[float] = [forward_rate()]
-        ratios: dict[int, list[float]] = {n: [] for n in io_threads}
-        by_threads: dict[int, list[Any]] = {n: [] for n in io_threads}
-        yardstick: list[float] = []
-        output_bytes = 0
+        rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames), Path(tmp) / "out.mcap"
+        clock = _ForwardClock(ckpt, dev, precision, engine, batch_size, frames)
+        runs = _PipelineRuns(io_threads, forward_fps=[clock.rate()])
         jpegs = _jpeg_fields(rec)
         for _ in range(repeats):
-            yardstick.append(_jpeg_decode_ms(jpegs))
+            runs.yardstick.append(_jpeg_decode_ms(jpegs))
             for n in io_threads:  # in turns, so a slow spell of the machine falls on each
-                summary = run(
-                    RunConfig(
-                        rec,
-                        Path(tmp) / "out.mcap",
-                        checkpoint=ckpt_path,
-                        batch_size=batch_size,
-                        device=device,
-                        precision=Precision(precision),
-                        force=True,
-                        engine=Engine(engine),
-                        io_threads=n,
-                        heatmaps=Heatmaps(heatmaps),
-                        compression=Compression(compression),
-                    )
-                )
-                by_threads[n].append(summary)
-                output_bytes = (Path(tmp) / "out.mcap").stat().st_size
-                forward_fps.append(forward_rate())
-                ratios[n].append(summary.fps / ((forward_fps[-2] + forward_fps[-1]) / 2))
-        model_fps = float(np.median(forward_fps))
-        runs = by_threads[io_threads[0]]
-        best = max(runs, key=lambda r: r.fps)
-        # CPU time per stage: the median over all runs of each stage's per-frame mean
-        cpu = {
-            stage: round(
-                float(
-                    np.median([r.cpu_ms_per_frame.get(stage, 0.0) for rs in by_threads.values() for r in rs])
-                ),
-                3,
-            )
-            for stage in best.cpu_ms_per_frame
-        }
+                config = RunConfig(
+                    rec, out, checkpoint=ckpt_path, batch_size=batch_size, device=device,
+                    precision=Precision(precision), force=True, engine=Engine(engine), io_threads=n,
+                    heatmaps=Heatmaps(heatmaps), compression=Compression(compression),
+                )  # fmt: skip
+                runs.add(n, run(config), out, clock.rate())
     return {
         "bench": "pipeline",
         "model": str(ckpt_path),
@@ -477,25 +518,13 @@ def bench_pipeline(
         "engine": engine,
         "batch_size": batch_size,
         "frames": frames,
-        "pipeline_fps": round(best.fps, 2),
-        "model_fps": round(model_fps, 2),
-        "ratio": round(float(np.median(ratios[io_threads[0]])), 3),  #: the median of the runs' ratios
-        "latency_ms": best.latency_ms,
-        "runs_fps": [round(r.fps, 2) for r in runs],
-        "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in by_threads.items()},
-        "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in ratios.items()},
-        "forward_fps_between_runs": [round(f, 2) for f in forward_fps],
-        "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
-        # the machine's speed at the time: one thread decoding the recording's JPEGs, alone
-        "yardstick_jpeg_decode_ms": round(float(np.median(yardstick)), 3),
-        "overhead_cpu_ms_by_stage": cpu,
+        **runs.figures(),
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
         "graspbag bench paper-model makes a trained one)"
         if random_weights
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
         "compression": compression,
-        "output_bytes": output_bytes,  #: the annotated MCAP of the last run (same outputs in every run)
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
 
@@ -552,8 +581,8 @@ def bench_precision(
     from graspbag.datasets.fixtures import shipped_fixture
     from graspbag.datasets.synth import SynthConfig, generate
     from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.config import Precision
     from graspbag.model.inference import Predictor, resolve_device
-    from graspbag.model.precision import Precision
     from graspbag.model.shipped import demo_checkpoint
     from graspbag.review.evaluation import evaluate_model, summarise
     from graspbag.run.pipeline import RunConfig, run

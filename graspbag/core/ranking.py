@@ -381,8 +381,6 @@ def decode_map(
     The result's ``grasp`` is ``None`` and its ``reason`` says why when no rectangle can honestly be
     extracted. For batches use :func:`rank_maps`.
     """
-    import torch
-
-    maps = torch.as_tensor(np.asarray(belief_map, dtype=np.float32))[None, None]
+    maps = np.asarray(belief_map, dtype=np.float32)[None, None]
     result = rank_maps(maps, config or RankingConfig())
     return result.hypotheses(0, transform.inverse())[0]

@@ -22,7 +22,8 @@ from graspbag.core.transforms import STANDARD_CROP_PX
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import CheckpointError
 from graspbag.io.files import write_atomic
-from graspbag.model.network import Fcrn, ModelConfig
+from graspbag.model.config import ModelConfig
+from graspbag.model.network import Fcrn
 
 FORMAT = "graspbag-checkpoint"
 VERSION = 1

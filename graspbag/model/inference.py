@@ -17,8 +17,9 @@ from graspbag.core.ranking import RankingConfig, RankingResult, rank_maps
 from graspbag.core.transforms import Affine
 from graspbag.datasets.preprocess import PreprocessConfig, warp_image
 from graspbag.errors import ConfigError
+from graspbag.model.config import Precision
 from graspbag.model.network import Fcrn
-from graspbag.model.precision import Precision, autocast
+from graspbag.model.precision import autocast
 
 
 class Engine(StrEnum):

@@ -21,66 +21,16 @@ equal.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from graspbag.errors import ConfigError
+from graspbag.model.config import ModelConfig
 
-BACKBONES = ("resnet18", "resnet34", "resnet50")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclass(frozen=True, slots=True)
-class ModelConfig:
-    """Everything needed to rebuild the network (stored in every checkpoint).
-
-    Attributes:
-        backbone: torchvision ResNet variant; ``resnet50`` is the paper's.
-        encoder_stages: residual stages kept (4: stride 32, the paper; 3: stride 16, for small CPU models).
-        hypotheses: M, the number of output maps (1 is the single-grasp baseline).
-        input_px: side of the square network input; maps are ``input_px / 2``.
-        dropout: dropout before the heads (the paper: 0.5).
-        fast_upprojection: compute unpool + 5x5 conv as four small interleaved convolutions.
-    """
-
-    backbone: str = "resnet50"
-    encoder_stages: int = 4
-    hypotheses: int = 5
-    input_px: int = 256
-    dropout: float = 0.5
-    fast_upprojection: bool = True
-
-    def __post_init__(self) -> None:
-        if self.backbone not in BACKBONES:
-            raise ConfigError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
-        if self.encoder_stages not in (3, 4):
-            raise ConfigError(f"encoder_stages must be 3 or 4, got {self.encoder_stages}")
-        if self.hypotheses < 1:
-            raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
-        stride = 2 ** (self.encoder_stages + 1)
-        if self.input_px % stride or self.input_px < stride * 2:
-            raise ConfigError(
-                f"input_px must be a multiple of {stride} and >= {2 * stride}, got {self.input_px}"
-            )
-        if not 0 <= self.dropout < 1:
-            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
-
-    @property
-    def map_px(self) -> int:
-        return self.input_px // 2
-
-    @property
-    def encoder_channels(self) -> int:
-        base = 256 if self.backbone == "resnet50" else 64
-        return int(base * 2 ** (self.encoder_stages - 1))
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def unpool2x(x: torch.Tensor) -> torch.Tensor:

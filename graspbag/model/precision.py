@@ -15,22 +15,12 @@ import functools
 import os
 import platform
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 import torch
 
 from graspbag.errors import ConfigError
-
-
-class Precision(StrEnum):
-    FP32 = "fp32"
-    BF16 = "bf16"
-    FP16 = "fp16"
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[self.value]
+from graspbag.model.config import Precision
 
 
 class PrecisionUnavailable(ConfigError):

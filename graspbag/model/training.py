@@ -15,7 +15,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -25,15 +25,14 @@ import torch
 from numpy.typing import NDArray
 
 from graspbag import __version__
-from graspbag.core.beliefmaps import SIGMA_ACROSS_PX, BeliefMapConfig, render_map_grasp
+from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
 from graspbag.core.grasp import Grasp
 from graspbag.core.metric import is_correct
 from graspbag.core.ranking import RankingConfig, rank_maps
-from graspbag.core.transforms import STANDARD_CROP_PX, Affine
+from graspbag.core.transforms import Affine
 from graspbag.datasets.cornell import GraspSample, largest_area_index
 from graspbag.datasets.cornell_mcap import load_dataset
 from graspbag.datasets.preprocess import (
-    AugmentConfig,
     Photometric,
     PreprocessConfig,
     random_augmentation,
@@ -43,55 +42,11 @@ from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import ImageKey, SplitKind, make_split
 from graspbag.errors import ConfigError
 from graspbag.model.checkpoint import Checkpoint, load_checkpoint, load_strict, save_checkpoint
+from graspbag.model.config import ALL_TRAIN, OPENING_MARGIN, ModelConfig, Precision, TrainConfig
 from graspbag.model.inference import Prepared, prepare, resolve_device
 from graspbag.model.losses import draw_targets, hindsight_loss, hypothesis_dropout, per_hypothesis_l2
-from graspbag.model.network import Fcrn, ModelConfig, load_backbone_weights
-from graspbag.model.precision import Precision, autocast
-
-OPENING_MARGIN = 1.25  #: the too-wide gate: the widest training positive times this
-ALL_TRAIN = -1  #: ``--fold -1``: train on every image (no test fold)
-
-
-@dataclass(frozen=True, slots=True)
-class TrainConfig:
-    """Training hyperparameters; the defaults are the paper's."""
-
-    split: SplitKind = SplitKind.IMAGE
-    fold: int = 0
-    epochs: int = 50
-    batch_size: int | None = None  #: None: 5 for M > 1, 20 for M = 1 (the paper)
-    optimizer: str = "sgd"  #: "sgd" (the paper) or "adam" (trains a randomly initialised encoder far faster)
-    lr: float = 5e-4
-    momentum: float = 0.9
-    weight_decay: float = 5e-4
-    epsilon: float = 0.05
-    hypothesis_dropout: float = 0.05
-    seed: int = 0
-    split_seed: int = 0
-    crop_px: int = STANDARD_CROP_PX
-    sigma_across_px: float = SIGMA_ACROSS_PX
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    precision: Precision = Precision.FP32
-    device: str = "auto"
-    workers: int = 0
-    max_steps: int | None = None  #: stop early (tests, smoke runs)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "split", SplitKind(self.split))
-        object.__setattr__(self, "precision", Precision(self.precision))
-        if self.epochs < 1:
-            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
-        if self.batch_size is not None and self.batch_size < 1:
-            raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
-        if self.optimizer not in ("sgd", "adam"):
-            raise ConfigError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
-        if self.lr <= 0:
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
-        if not 0 <= self.epsilon < 1 or not 0 <= self.hypothesis_dropout < 1:
-            raise ConfigError("epsilon and hypothesis_dropout must be in [0, 1)")
-
-    def batch_for(self, hypotheses: int) -> int:
-        return self.batch_size or (5 if hypotheses > 1 else 20)
+from graspbag.model.network import Fcrn, load_backbone_weights
+from graspbag.model.precision import autocast
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,7 +20,7 @@ import json
 import math
 import time
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -630,6 +630,92 @@ def _annotations(stamp_ns: int, base: Grasp | None, new: Grasp | None, status: s
     return ImageAnnotations(points=loops, texts=[text(4.0, 4.0, status, stamp_ns, size=10.0)])
 
 
+def _paired_frames(base: list[Side], new: list[Side]) -> Iterator[tuple[str, Key, Any, Any, Frame, Frame]]:
+    """(recording, key, raw image message, decoded, BASE frame, NEW frame) of every frame both sides
+    have, with the image from whichever side copied its input (NEW first)."""
+    for rec, b, n in pair_sides(base, new):
+        source = n if n is not None and n.run.get("copies") else b
+        if source is None or b is None or n is None:
+            continue
+        for key, message, decoded in _images(source):
+            fb, fn = b.frames.get(key), n.frames.get(key)
+            if fb is not None and fn is not None:
+                yield rec, key, message, decoded, fb, fn
+
+
+class _DiffMcap:
+    """The diff MCAP: each input image under ``/graspbag/compare/...`` with both top-1 grasps drawn,
+    and a record per disagreeing frame; removed unless :meth:`close` is told to keep it."""
+
+    def __init__(self, path: Path, force: bool, several: bool) -> None:
+        from graspbag.io.mcapwriter import McapOutput
+
+        self.out = McapOutput(path, force=force)
+        self.disagreements = self.out.json_channel(DISAGREEMENTS_TOPIC, "compare_disagreement")
+        self.overlays: dict[str, str] = {}
+        self.several = several  #: several recordings: topics are prefixed by the recording
+        self.written = 0
+
+    def add(self, rec: str, topic: str, stamp: int, message: Any, ann: Any, d: Disagreement | None) -> None:
+        from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+        prefix = f"/{rec}" if self.several else ""
+        image_topic = f"/graspbag/compare{prefix}{topic if topic.startswith('/') else '/' + topic}"
+        ch = message.channel
+        img_ch = self.out.raw_channel(
+            f"{image_topic}/image", ch.encoding, ch.written_schema_name, ch.schema_encoding, ch.schema_data
+        )
+        ann_ch = self.out.protobuf_channel(f"{image_topic}/annotations", ImageAnnotations)
+        self.overlays[f"{image_topic}/annotations"] = f"{image_topic}/image"
+        self.out.write(img_ch, message.log_time_ns, message.data)
+        self.out.write(ann_ch, message.log_time_ns, ann.SerializeToString())
+        if d is not None:
+            record = {
+                "recording": rec, "source_topic": topic, "stamp_ns": stamp, "kind": d.kind,
+                "iou": round(d.iou, 4), "detail": d.detail,
+            }  # fmt: skip
+            self.out.write(self.disagreements, message.log_time_ns, json.dumps(record).encode())
+        self.written += 1
+
+    def close(self, c: Comparison | None) -> None:
+        """Finish with the overlays and the comparison's report (``c``), or remove it (``None``)."""
+        if c is None:
+            self.out.close(keep=False)
+            return
+        self.out.metadata("graspbag.overlays", self.overlays)
+        self.out.metadata(
+            "graspbag.review.compare", {"overall": c.overall.report(), "metadata_differences": c.metadata}
+        )
+        self.out.close(keep=True)
+
+
+def _side_by_side(message: Any, decoded: Any, topic: str, stamp: int, fb: Frame, fn: Frame, kind: str) -> Any:
+    """One tile of the strip: the image with BASE's top-1 left and NEW's right."""
+    from graspbag.io.images import to_frame
+    from graspbag.review.preview import draw_annotations
+
+    bgr = np.ascontiguousarray(to_frame(message, decoded).rgb[:, :, ::-1])
+    left = draw_annotations(bgr, [_annotations(stamp, fb.top, None, f"BASE: {topic} {stamp / 1e9:.3f} s")])
+    right = draw_annotations(bgr, [_annotations(stamp, None, fn.top, f"NEW: {kind}")])
+    return np.hstack([left, right])
+
+
+def _write_strip(rows: list[Any], path: Path) -> None:
+    """The tiles stacked at one width (at most :data:`STRIP_WIDTH_PX`) into a PNG."""
+    import cv2
+
+    if not rows:
+        raise RecordingError("no disagreeing frame has its image in the outputs (run with --copy-input)")
+    width = min(STRIP_WIDTH_PX, max(r.shape[1] for r in rows))
+    rows = [
+        cv2.resize(r, (width, round(r.shape[0] * width / r.shape[1])), interpolation=cv2.INTER_AREA)
+        for r in rows
+    ]
+    ok, data = cv2.imencode(".png", np.vstack(rows))
+    if ok:
+        write_atomic(path, data.tobytes(), "strip")
+
+
 def write_diff(
     c: Comparison,
     base: list[Side],
@@ -642,95 +728,27 @@ def write_diff(
     """The images with BASE's top-1 (orange) and NEW's (cyan) and a status per frame, plus one
     message per disagreeing frame on ``/graspbag/compare/disagreements``; and/or a PNG strip of the
     worst disagreements side by side. Returns the number of frames written."""
-    import cv2
-
-    from graspbag.io.images import to_frame
-    from graspbag.io.mcapwriter import McapOutput
-    from graspbag.review.preview import draw_annotations
-
-    worst = {(d.recording, d.topic, d.stamp_ns): d for d in c.disagreements if d.kind != "missing"}
-    wanted_strip = [(d.recording, d.topic, d.stamp_ns) for d in c.disagreements if d.kind != "missing"][
-        :strip_count
-    ]
+    shown = [d for d in c.disagreements if d.kind != "missing"]
+    worst = {(d.recording, d.topic, d.stamp_ns): d for d in shown}
+    wanted_strip = [(d.recording, d.topic, d.stamp_ns) for d in shown][:strip_count]
     tiles: dict[tuple[str, str, int], Any] = {}
-    out = McapOutput(mcap_path, force=force) if mcap_path is not None else None
-    written = 0
+    diff = _DiffMcap(mcap_path, force, len(c.recordings) > 1) if mcap_path is not None else None
     try:
-        if out is not None:
-            from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-
-            dis_ch = out.json_channel(DISAGREEMENTS_TOPIC, "compare_disagreement")
-        overlays: dict[str, str] = {}
-        for rec, b, n in pair_sides(base, new):
-            source = n if n is not None and n.run.get("copies") else b
-            if source is None or b is None or n is None:
-                continue
-            prefix = f"/{rec}" if len(c.recordings) > 1 else ""
-            for key, message, decoded in _images(source):
-                fb, fn = b.frames.get(key), n.frames.get(key)
-                if fb is None or fn is None:
-                    continue
-                topic, stamp = key
-                d = worst.get((rec, topic, stamp))
+        for rec, (topic, stamp), message, decoded, fb, fn in _paired_frames(base, new):
+            d = worst.get((rec, topic, stamp))
+            if diff is not None:
                 status = "agree" if d is None else f"{d.kind}: {d.detail}"
                 ann = _annotations(stamp, fb.top, fn.top, f"BASE orange, NEW cyan: {status}")
-                if out is not None:
-                    ch = message.channel
-                    image_topic = (
-                        f"/graspbag/compare{prefix}{topic if topic.startswith('/') else '/' + topic}"
-                    )
-                    img_ch = out.raw_channel(
-                        f"{image_topic}/image",
-                        ch.encoding,
-                        ch.written_schema_name,
-                        ch.schema_encoding,
-                        ch.schema_data,
-                    )
-                    ann_ch = out.protobuf_channel(f"{image_topic}/annotations", ImageAnnotations)
-                    overlays[f"{image_topic}/annotations"] = f"{image_topic}/image"
-                    out.write(img_ch, message.log_time_ns, message.data)
-                    out.write(ann_ch, message.log_time_ns, ann.SerializeToString())
-                    if d is not None:
-                        record = {
-                            "recording": rec,
-                            "source_topic": topic,
-                            "stamp_ns": stamp,
-                            "kind": d.kind,
-                            "iou": round(d.iou, 4),
-                            "detail": d.detail,
-                        }
-                        out.write(dis_ch, message.log_time_ns, json.dumps(record).encode())
-                    written += 1
-                if (rec, topic, stamp) in wanted_strip and strip_path is not None:
-                    bgr = np.ascontiguousarray(to_frame(message, decoded).rgb[:, :, ::-1])
-                    left = draw_annotations(
-                        bgr, [_annotations(stamp, fb.top, None, f"BASE: {topic} {stamp / 1e9:.3f} s")]
-                    )
-                    right = draw_annotations(
-                        bgr, [_annotations(stamp, None, fn.top, f"NEW: {d.kind if d else ''}")]
-                    )
-                    tiles[(rec, topic, stamp)] = np.hstack([left, right])
-        if out is not None:
-            out.metadata("graspbag.overlays", overlays)
-            out.metadata(
-                "graspbag.review.compare", {"overall": c.overall.report(), "metadata_differences": c.metadata}
-            )
+                diff.add(rec, topic, stamp, message, ann, d)
+            if strip_path is not None and (rec, topic, stamp) in wanted_strip:
+                tile = _side_by_side(message, decoded, topic, stamp, fb, fn, d.kind if d else "")
+                tiles[(rec, topic, stamp)] = tile
     except BaseException:
-        if out is not None:
-            out.close(keep=False)
+        if diff is not None:
+            diff.close(None)
         raise
-    if out is not None:
-        out.close(keep=True)
+    if diff is not None:
+        diff.close(c)
     if strip_path is not None:
-        rows = [tiles[k] for k in wanted_strip if k in tiles]
-        if not rows:
-            raise RecordingError("no disagreeing frame has its image in the outputs (run with --copy-input)")
-        width = min(STRIP_WIDTH_PX, max(r.shape[1] for r in rows))
-        rows = [
-            cv2.resize(r, (width, round(r.shape[0] * width / r.shape[1])), interpolation=cv2.INTER_AREA)
-            for r in rows
-        ]
-        ok, data = cv2.imencode(".png", np.vstack(rows))
-        if ok:
-            write_atomic(strip_path, data.tobytes(), "strip")
-    return written
+        _write_strip([tiles[k] for k in wanted_strip if k in tiles], strip_path)
+    return diff.written if diff is not None else 0

@@ -51,8 +51,9 @@ from graspbag.io.choices import Compression, Heatmaps, choice
 from graspbag.io.images import FrameError, is_image_type, to_frame
 from graspbag.io.outputs import STAGES, OutputNames, Sources, run_metadata
 from graspbag.io.recordings import Container, RawMessage, Recording, files_read, open_recording, short
+from graspbag.model.config import Precision
 from graspbag.model.inference import Engine, Predictor, default_batch_size, resolve_device
-from graspbag.model.precision import Precision, default_precision
+from graspbag.model.precision import default_precision
 from graspbag.run.cancel import Cancel
 from graspbag.run.sinks import (
     CPU_STAGES,
