@@ -378,3 +378,35 @@ def paper_model(output: Path | None, steps: int | None, device: str, force: bool
 
     path = make_paper_model(target, steps=total, device=device, callback=report)
     click.echo(f"wrote {path}")
+
+
+@bench.command(
+    epilog="Examples:\n\n\b\n  graspbag bench startup\n  graspbag bench startup --json --warm 3",
+)
+@click.option(
+    "--recording",
+    type=click.Path(exists=True, path_type=Path),
+    help="Default: the shipped fixture (what a bare graspbag run reads).",
+)
+@model_option()
+@click.option(
+    "--warm", default=2, show_default=True, help="Warm processes after the cold one (median reported)."
+)
+@json_flag
+def startup(recording: Path | None, models: Path | None, warm: int, as_json: bool) -> None:
+    """Time graspbag's start in fresh processes: graspbag run on a recording, cold (every compile cache
+    empty, as on a fresh install) then warm, with the imports, model load, first frame and whole
+    recording of each."""
+    from graspbag.bench.benchmarks import bench_startup
+
+    r = bench_startup(recording, models, warm)
+    click.echo(f"graspbag startup on {r['machine']['cpu']} ({_capability(r)}), {r['recording']}")
+    for row in r["runs"]:
+        click.echo(
+            f"  {row['state']:<4}  graspbag run {row['graspbag_run_s']:6.2f} s   | probe: import {row['import_s']:5.2f} s, "
+            f"model {row['model_load_s']:5.2f} s, first frame {row['first_frame_s']:5.2f} s, "
+            f"{row['frames']} frames {row['whole_recording_s']:5.2f} s"
+        )
+    click.echo(f"  first run / second run: {r['first_over_second']}")
+    if as_json:
+        click.echo(json.dumps(r))

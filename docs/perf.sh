@@ -22,3 +22,4 @@ for i in 1 2 3; do
 done
 echo "precision $(graspbag bench precision --json 2>/dev/null | last)"
 echo "fleet $(graspbag bench fleet --json 2>/dev/null | last)"
+echo "startup $(graspbag bench startup --json 2>/dev/null | last)"

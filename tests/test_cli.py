@@ -187,3 +187,17 @@ def test_bf16_on_a_cpu_without_it_is_a_usage_error(command: str, no_bf16: str, t
     assert "--precision bf16 is not available on cpu" in result.output
     assert no_bf16 in result.output and "this machine has: fp32" in result.output
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_bench_startup_times_cold_and_warm_processes() -> None:
+    """One cold and one warm process of each kind; the probe's stages fit in its process's wall time."""
+    result = CliRunner().invoke(cli, ["bench", "startup", "--warm", "1", "--json"])
+    assert result.exit_code == 0, result.output
+    r = last_json(result.output)
+    assert [row["state"] for row in r["runs"]] == ["cold", "warm"]
+    for row in r["runs"]:
+        assert row["frames"] == 12  # every frame of the shipped fixture
+        stages = row["import_s"] + row["model_load_s"] + row["first_frame_s"] + row["whole_recording_s"]
+        assert stages < row["probe_process_s"]
+    assert r["first_over_second"] == pytest.approx(r["first_run_s"] / r["second_run_s"], rel=1e-2)

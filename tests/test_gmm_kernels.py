@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
@@ -54,3 +55,48 @@ def test_exp_and_log_match_libm() -> None:
     lg = v.copy()
     gmmfit._log_inplace(lg, np.empty(len(lg), dtype=np.int64), np.empty(len(lg)))
     assert np.max(np.abs(lg - np.log(v))) < 1e-15 * np.max(np.abs(np.log(v))) + 1e-15
+
+
+def test_the_kernels_refuse_what_they_cannot_read_safely() -> None:
+    """The C code trusts its sizes: the wrappers check every shape, dtype and layout first."""
+    n, k = 2, 16
+    x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
+    near2, counts, stats = np.empty((n, k), dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, 3))
+    good = np.ones((n, 64), dtype=np.float32)
+    for vals, message in (
+        (np.full((n, 64), -0.0, dtype=np.float32), "finite and non-negative"),
+        (np.full((n, 64), np.nan, dtype=np.float32), "finite and non-negative"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            gmmfit.select_points(vals, 8, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+    with pytest.raises(ValueError, match="width dividing"):
+        gmmfit.select_points(good, 7, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+    with pytest.raises(ValueError, match="k <= 64"):
+        gmmfit.select_points(good, 8, 65, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+    with pytest.raises(ValueError, match="x must be shaped"):
+        gmmfit.select_points(good, 8, k, 0.1, 4.0, x[:, :8], y, w, w_top, near2, counts, stats)
+    with pytest.raises(ctypes.ArgumentError):  # a float32 where float64 is needed
+        gmmfit.select_points(good, 8, k, 0.1, 4.0, x.astype(np.float32), y, w, w_top, near2, counts, stats)
+    with pytest.raises(ctypes.ArgumentError):  # not C-ordered
+        gmmfit.select_points(np.asfortranarray(good), 8, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+    with pytest.raises(ValueError, match="out must be shaped"):
+        gmmfit.fit_maps(x, y, w, counts, near2, np.ones(n), 1.0, 0.01, 1e-6, 10, True, np.empty((n, 3)))
+
+
+def test_the_kernels_come_from_the_installed_library() -> None:
+    """Built by the install (nothing compiles when graspbag runs): a shared library in the package."""
+    from pathlib import Path
+
+    from graspbag.core.native import library
+
+    for module, source in (
+        ("graspbag.core._gmm", "core/_gmm.c"),
+        ("graspbag.run._heatmap", "run/_heatmap.c"),
+    ):
+        path = Path(library(module)._name)
+        assert path.suffix == ".so" and "graspbag" in path.parts, path
+        c = Path(gmmfit.__file__).parents[1] / source
+        if c.exists():  # a checkout: the library must be built from the sources there
+            assert path.stat().st_mtime >= c.stat().st_mtime, (
+                f"{c} changed since {path.name}: pip install -e ."
+            )

@@ -96,3 +96,14 @@ def test_the_encoded_heatmap_keeps_its_colours() -> None:
     )
     away_from_the_edge = np.r_[0:16, 32:48]  # chroma is subsampled: the edge itself rings
     assert np.abs(back - rgb)[:, away_from_the_edge].max() <= 8
+
+
+def test_a_chosen_index_that_is_not_a_map_is_refused() -> None:
+    """The kernel reads only the maps it has: an index past them is an error, not a read past the array."""
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    maps = np.ones((3, 16, 16), np.float32)
+    to_map = Affine.centre_crop(64, 48, 35, 16)
+    with pytest.raises(IndexError, match="not one of 3 maps"):
+        heatmap_blend(rgb, maps, [0, 3], to_map)
+    with pytest.raises(IndexError, match="not one of 3 maps"):
+        heatmap_blend(rgb, maps, [-1], to_map)

@@ -2,7 +2,7 @@
 
 For every predicted map of a ``(B, M, H, W)`` batch a two-component Gaussian mixture is fitted by
 weighted EM: the ``top_k`` strongest pixels are the data points, weighted by their clamped map values.
-Each map is one pass of compiled code (numba) per step, over its own points only: the selection and
+Each map is one pass of compiled code (C, built at install) per step, over its own points only: the selection and
 the seeding and each fit to its own convergence in :mod:`graspbag.core.gmmfit`, the decoding below in
 :mod:`graspbag.core.gmmdecode`; this module holds the rules, the configuration and the ranking over the
 batch. Ranking runs on the CPU whatever device made the maps: they are needed there anyway (the

@@ -4,8 +4,8 @@ The blend ``alpha * colour + (1 - alpha) * image`` (RGB, ``alpha`` 25 % where th
 on a blob's peak) is split so that only the image side is per image pixel: ``alpha * colour`` and
 ``1 - alpha`` are made at map resolution (:func:`_tint_keep`), warped once each over the box the maps
 cover, and composed with the image in one pass into the output (:func:`_compose`), which also dims the
-image outside the box to 75 %. The kernels are compiled (numba) and release the GIL, so stage threads
-blend frames at once; :func:`encode_jpeg` encodes the RGB result without a channel swap.
+image outside the box to 75 %. The kernels are C (``_heatmap.c``, built at install) and release the GIL,
+so stage threads blend frames at once; :func:`encode_jpeg` encodes the RGB result without a channel swap.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import math
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from graspbag.core.native import I64, INT, array, bind
 from graspbag.core.transforms import Affine
 
 KEEP_OFF_MAP = 191  #: ``1 - alpha`` in 1/255 where there is no map: the image at 75 %
@@ -40,7 +40,29 @@ def palette() -> NDArray[np.uint8]:
     return np.ascontiguousarray(np.concatenate([tint, keep[:, None]], axis=1).astype(np.uint8))
 
 
-@njit(cache=True, nogil=True)
+_HEATMAP = "graspbag.run._heatmap"
+_U8_1 = array(np.uint8, 1)
+_c_tint_keep = bind(
+    _HEATMAP, "graspbag_tint_keep", INT, array(np.float32, 3), I64, I64, array(np.int64, 1), I64,
+    array(np.uint8, 2), array(np.uint8, 3, True), array(np.uint8, 2, True), array(np.float32, 1, True),
+)  # fmt: skip
+_c_compose = bind(
+    _HEATMAP,
+    "graspbag_compose",
+    INT,
+    _U8_1,
+    array(np.uint8, 1, True),
+    I64,
+    I64,
+    _U8_1,
+    _U8_1,
+    I64,
+    I64,
+    I64,
+    I64,
+)
+
+
 def _tint_keep(
     maps: NDArray[np.float32],
     chosen: NDArray[np.int64],
@@ -50,50 +72,15 @@ def _tint_keep(
 ) -> None:
     """``tint`` (h, w, 3) ``alpha * colour`` (RGB) and ``keep`` (h, w) ``1 - alpha`` (in 1/255) of the
     pixelwise maximum of the ``chosen`` maps, normalised to its peak, from the :func:`palette`
-    ``colours``; negative and NaN values count as 0."""
-    h, w = maps.shape[1], maps.shape[2]
-    flat = maps.reshape(maps.shape[0], h * w)
-    tint_flat, keep_flat = tint.reshape(h * w * 3), keep.reshape(h * w)
-    m = np.zeros(h * w, dtype=np.float32)
-    for i in chosen:
-        row = flat[i]
-        for j in range(h * w):
-            v = row[j]
-            m[j] = v if v > m[j] else m[j]  # (NaN is never greater)
-    peak = np.float32(0.0)
-    for j in range(h * w):
-        peak = max(peak, m[j])
-    scale = np.float32(255.0) / peak if 1e-6 < peak < np.inf else np.float32(0.0)  # inf: all level 0
-    for j in range(h * w):
-        u = m[j] * scale
-        level = int(u) if np.float32(0.0) <= u <= np.float32(255.0) else 0  # (inf * 0 is NaN)
-        tint_flat[3 * j] = colours[level, 0]
-        tint_flat[3 * j + 1] = colours[level, 1]
-        tint_flat[3 * j + 2] = colours[level, 2]
-        keep_flat[j] = colours[level, 3]
+    ``colours``; negative and NaN values count as 0, an infinite peak gives level 0."""
+    n_maps, h, w = maps.shape
+    if tint.shape != (h, w, 3) or keep.shape != (h, w) or colours.shape != (256, 4):
+        raise ValueError(f"tint, keep and colours must be ({h}, {w}, 3), ({h}, {w}) and (256, 4)")
+    scratch = np.empty(h * w, dtype=np.float32)
+    if _c_tint_keep(maps, n_maps, h * w, chosen, len(chosen), colours, tint, keep, scratch):
+        raise IndexError(f"a chosen map index is not one of {n_maps} maps: {chosen.tolist()}")
 
 
-# Each run of bytes is a slice of its own and a loop from 0: the compiler vectorises such loops.
-
-
-@njit(cache=True, nogil=True)
-def _dim(src: NDArray[np.uint8], dst: NDArray[np.uint8], a: int, b: int) -> None:
-    image, out = src[a:b], dst[a:b]
-    for i in range(len(out)):
-        v = np.uint32(image[i]) * np.uint32(KEEP_OFF_MAP) + np.uint32(128)
-        out[i] = np.uint8((v + (v >> np.uint32(8))) >> np.uint32(8))
-
-
-@njit(cache=True, nogil=True)
-def _blend(
-    image: NDArray[np.uint8], out: NDArray[np.uint8], tint: NDArray[np.uint8], keep: NDArray[np.uint8]
-) -> None:
-    for i in range(len(out)):
-        v = np.uint32(image[i]) * np.uint32(keep[i]) + np.uint32(128)
-        out[i] = np.uint8(np.uint32(tint[i]) + ((v + (v >> np.uint32(8))) >> np.uint32(8)))
-
-
-@njit(cache=True, nogil=True)
 def _compose(
     image: NDArray[np.uint8],
     out: NDArray[np.uint8],
@@ -106,17 +93,11 @@ def _compose(
     (flat, three bytes a pixel) cover, the image at 75 % elsewhere; ``image`` and ``out`` flat, ``width``
     pixels a row, three bytes a pixel. ``round(v * k / 255)`` exactly, without a division."""
     x0, y0, bw, bh = box
-    row = 3 * width
-    rows = len(out) // row
-    for y in range(rows):
-        start = y * row
-        if y0 <= y < y0 + bh:
-            _dim(image, out, start, start + 3 * x0)
-            o, t = start + 3 * x0, (y - y0) * 3 * bw
-            _blend(image[o : o + 3 * bw], out[o : o + 3 * bw], tint[t : t + 3 * bw], keep[t : t + 3 * bw])
-            _dim(image, out, start + 3 * (x0 + bw), start + row)
-        else:
-            _dim(image, out, start, start + row)
+    rows = len(out) // (3 * width)
+    if len(image) != len(out) or len(out) != 3 * width * rows or not len(tint) == len(keep) == 3 * bw * bh:
+        raise ValueError(f"image, out ({rows} rows of {width}) and the box {box} do not agree")
+    if _c_compose(image, out, rows, width, tint, keep, x0, y0, bw, bh):
+        raise ValueError(f"the box {box} is not inside the {width}x{rows} image")
 
 
 def heatmap_blend(

@@ -582,7 +582,7 @@ class Detector:
         )
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         self.label = label_of(self.path, self.ckpt.provenance)
-        self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the EM kernel compiles (or loads) now
+        self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
 
 
 class _Reader(threading.Thread):

@@ -171,7 +171,7 @@ class HeatmapSink:
 
         self.out, self.names, self.type, self.mode, self.quality = out, names, CompressedImage, mode, quality
         self.blend, self.encode = heatmap_blend, encode_jpeg
-        # The kernels compile (or load from numba's cache) now, not inside the first frame's time.
+        # The kernels' library loads and the palette is built now, not inside the first frame's time.
         heatmap_blend(np.zeros((2, 2, 3), np.uint8), np.zeros((1, 2, 2), np.float32), [0], Affine.identity())
 
     def build(self, r: FrameResult) -> Built:
