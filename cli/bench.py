@@ -19,11 +19,13 @@ from .options import (
 
 _precision = click.option(
     "--precision",
-    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    type=click.Choice(["auto", "fp32", "bf16", "fp16", "int8", "all"]),
     default="auto",
     show_default=True,
-    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); one the "
-    "device lacks is reported as skipped, with the reason.",
+    help="auto: the device's default (bf16 on CPUs with native bf16, fp16 on CUDA, else fp32); all: every "
+    "one of fp32, bf16 and int8 the device computes, in one run (int8: the model calibrated on the bench's "
+    "own inputs unless it carries an int8 network); one the device lacks is reported as skipped, with the "
+    "reason.",
 )
 
 
@@ -256,10 +258,11 @@ def pipeline(
 )
 @click.option(
     "--precision",
-    type=click.Choice(["auto", "bf16", "fp16"]),
+    type=click.Choice(["auto", "bf16", "fp16", "int8"]),
     default="auto",
     show_default=True,
-    help="The reduced precision compared with fp32 (auto: fp16 on CUDA, bf16 on the CPU); one the device "
+    help="The reduced precision compared with fp32 (auto: fp16 on CUDA, bf16 on the CPU; int8 needs a "
+    "--model exported with graspbag export --int8); one the device "
     "lacks is reported as skipped, with the reason.",
 )
 @click.option(

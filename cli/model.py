@@ -171,7 +171,7 @@ class _TrainProgress:
     "--blur", default=AUGMENT.blur, show_default=True, help="Share of copies blurred (sigma 0.5..1.5 px)."
 )
 @device_option
-@precision_option()
+@precision_option(int8=False)
 @force_option
 def train(
     data: Path,
@@ -371,23 +371,60 @@ def evaluate(
 @click.command(
     "export",
     epilog="Examples:\n\n\b\n  graspbag export m5.pt -o m5-deploy.pt --half\n"
-    "  graspbag export m5.pt -o demo.pt --half --label 'synthetic-data demo weights, not for real robots'",
+    "  graspbag export m5.pt -o demo.pt --half --label 'synthetic-data demo weights, not for real robots'\n"
+    "  graspbag export demo -o demo-int8.pt --int8 --calibrate ~/data/cornell\n"
+    "  graspbag run pick.bag --model demo-int8.pt --precision int8",
 )
-@click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("checkpoint", type=ModelRef())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
 @click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
+@click.option(
+    "--int8",
+    is_flag=True,
+    help="Also store an int8 network (post-training static quantisation, x86 CPUs) for --precision int8.",
+)
+@click.option(
+    "--calibrate",
+    type=click.Path(exists=True, path_type=Path),
+    help="With --int8: the images its ranges are measured on: a Cornell directory or MCAP, or a recording "
+    "(like the ones it will run on).",
+)
+@click.option(
+    "--calibration-images",
+    default=64,
+    show_default=True,
+    help="With --int8: at most this many, spread over it.",
+)
 @force_option
 def export(
-    checkpoint: Path, output: Path, half: bool, label: str | None, measured: str | None, force: bool
+    checkpoint: Path,
+    output: Path,
+    half: bool,
+    label: str | None,
+    measured: str | None,
+    int8: bool,
+    calibrate: Path | None,
+    calibration_images: int,
+    force: bool,
 ) -> None:
-    """Copy a checkpoint without its training state (optimizer, epoch), for shipping."""
+    """Copy a checkpoint without its training state (optimizer, epoch), for shipping; with --int8, with a
+    quantised network calibrated on the images you name."""
     from graspbag.errors import refuse_to_overwrite
     from graspbag.model.checkpoint import export_checkpoint
 
+    if int8 != (calibrate is not None):
+        raise click.UsageError("--int8 needs --calibrate DATA (and --calibrate is for --int8)")
+    if int8:
+        require_precision("cpu", "int8")
+    if calibration_images < 1:
+        raise click.UsageError("--calibration-images must be at least 1")
     refuse_to_overwrite(output, force)
-    path = export_checkpoint(checkpoint, output, half=half, label=label, measured=measured)
+    path = export_checkpoint(
+        checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
+        calibration_images=calibration_images,
+    )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -57,15 +57,17 @@ def device_option(f: FC) -> FC:
     )(f)
 
 
-def precision_option(default: str = "fp32", auto: bool = False) -> Callable[[FC], FC]:
-    choices = ["auto", "fp32", "bf16", "fp16"] if auto else ["fp32", "bf16", "fp16"]
+def precision_option(default: str = "fp32", auto: bool = False, int8: bool = True) -> Callable[[FC], FC]:
+    choices = (["auto"] if auto else []) + ["fp32", "bf16", "fp16"] + (["int8"] if int8 else [])
     help_auto = " auto: fp16 on CUDA, bf16 on CPUs with AMX or AVX-512 BF16, else fp32." if auto else ""
+    help_int8 = " int8 on x86 CPUs, with a model exported by graspbag export --int8." if int8 else ""
     return click.option(
         "--precision",
         type=click.Choice(choices),
         default=default,
         show_default=True,
         help="Forward-pass precision: fp32 everywhere, bf16 on CPUs with bf16 convolutions (AMX, AVX-512; not AVX2-only CPUs), fp16 on CUDA."
+        + help_int8
         + help_auto,
     )
 

@@ -32,6 +32,9 @@ def test_bf16_detection_agrees_with_the_kernels() -> None:
             packed(x)
 
 
+INT8_HERE = (Precision.INT8,) if precision.cpu_int8().ok else ()  #: x86 CPUs with AVX2
+
+
 def test_the_reason_names_the_cpu_and_its_capability() -> None:
     found = precision.cpu_bf16()
     assert precision.cpu_model() in found.reason
@@ -40,7 +43,7 @@ def test_the_reason_names_the_cpu_and_its_capability() -> None:
 
 def test_without_bf16_the_default_is_fp32_and_bf16_is_refused(no_bf16: str) -> None:
     assert precision.default_precision(CPU) is Precision.FP32
-    assert precision.available(CPU) == (Precision.FP32,)
+    assert precision.available(CPU) == (Precision.FP32, *INT8_HERE)
     with pytest.raises(PrecisionUnavailable, match=r"--precision bf16 is not available on cpu: .*has: fp32"):
         precision.check(CPU, "bf16")
     model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=2, input_px=64))
@@ -54,7 +57,7 @@ def test_with_native_bf16_it_is_the_default(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setattr(precision, "cpu_bf16", lambda: precision.Support(True, "test: native"))
     monkeypatch.setattr(precision, "native_bf16", lambda: True)
     assert precision.default_precision(CPU) is Precision.BF16
-    assert precision.available(CPU) == (Precision.FP32, Precision.BF16)
+    assert precision.available(CPU) == (Precision.FP32, Precision.BF16, *INT8_HERE)
 
 
 def test_emulated_bf16_runs_when_asked_but_is_not_the_default(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -32,6 +32,35 @@ def resolve_precision(device: Any, precision: str, reduced: bool = False) -> tup
     return str(precision), None if found.ok else found.reason
 
 
+def bench_precisions(device: Any, precision: str) -> tuple[list[str], dict[str, str]]:
+    """The precisions a bench times (``all``: every one of fp32, bf16 and int8 this device computes,
+    fp32 first; otherwise the one :func:`resolve_precision` gives) and the skipped ones with why."""
+    from graspbag.model.precision import support
+
+    if precision != "all":
+        chosen, lacking = resolve_precision(device, precision)
+        return ([], {chosen: lacking}) if lacking else ([chosen], {})
+    measured: list[str] = []
+    skipped_: dict[str, str] = {}
+    for p in ("fp32", "bf16", "int8"):
+        found = support(device, p)
+        if found.ok:
+            measured.append(p)
+        else:
+            skipped_[p] = found.reason
+    return measured, skipped_
+
+
+def int8_checkpoint(ckpt_path: Path, calibrate: Path, out: Path, images: int = 32) -> Path:
+    """``ckpt_path`` itself when it carries an int8 network, else an export of it calibrated on up to
+    ``images`` of ``calibrate`` (a bench times speed: its own recording calibrates well enough)."""
+    from graspbag.model.checkpoint import export_checkpoint, load_checkpoint
+
+    if load_checkpoint(ckpt_path).int8_state_dict is not None:
+        return ckpt_path
+    return export_checkpoint(ckpt_path, out, calibrate=calibrate, calibration_images=images)
+
+
 def skipped(bench: str, device: Any, precision: str, reason: str) -> dict[str, Any]:
     """A bench's whole result when its precision cannot run on this machine: nothing timed, and why."""
     return {
@@ -192,9 +221,11 @@ def bench_model(
     from graspbag.model.precision import autocast, cpu_model
 
     dev = resolve_device(device)
-    precision, lacking = resolve_precision(dev, precision)
-    if lacking:
-        return skipped("model", dev, precision, lacking)
+    measured, lacking = bench_precisions(dev, precision)
+    if not measured:
+        [(chosen, why)] = lacking.items()
+        return skipped("model", dev, chosen, why)
+    precision = measured[0]
     mode = Engine(engine)
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
@@ -235,7 +266,16 @@ def bench_model(
     }
     if mode is not Engine.EAGER:
         fns["naive_eager"] = _forward(naive.decoder, feats, dev, precision)
+    for p in measured[1:]:  # the FCRN in every other precision, timed in the same turns
+        if p == "int8":
+            from graspbag.model import int8
+
+            calibration = (torch.randint(0, 256, images.shape, dtype=torch.uint8) for _ in range(4))
+            fns[f"fcrn_{p}"] = _forward(int8.quantise(fast, calibration)[0], images, dev, p)
+        else:
+            fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
+    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in measured[1:]}}
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
     with torch.inference_mode():
@@ -249,10 +289,12 @@ def bench_model(
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
         "threads": threads,
         "precision": precision,
-        "measured": [precision],
-        "skipped": {},
+        "measured": measured,
+        "skipped": lacking,
         "machine": _machine(dev),
         "engine": mode.value,
+        "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
+        "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
         "batch_size": batch_size,
         "input_px": input_px,
         "hypotheses": hypotheses,
@@ -364,7 +406,7 @@ class _ForwardClock:
 
         from graspbag.model.inference import Predictor
 
-        self.predictor = Predictor(ckpt.build(), dev, precision, engine=engine)
+        self.predictor = Predictor(ckpt.build_for(precision), dev, precision, engine=engine)
         s = ckpt.config.input_px
         self.pixels = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8)
         self.cuda = dev.type == "cuda"
@@ -486,26 +528,36 @@ def bench_pipeline(
     from graspbag.run.pipeline import RunConfig, run
 
     dev = resolve_device(device)
-    precision, lacking = resolve_precision(dev, precision)
-    if lacking:
-        return skipped("pipeline", dev, precision, lacking)
+    measured, lacking = bench_precisions(dev, precision)
+    if not measured:
+        [(chosen, why)] = lacking.items()
+        return skipped("pipeline", dev, chosen, why)
     batch_size = default_batch_size(dev) if batch_size is None else batch_size
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
         ckpt_path, random_weights = _pipeline_model(model, paper_model, Path(tmp))
         ckpt = load_checkpoint(ckpt_path)
         rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames), Path(tmp) / "out.mcap"
-        clock = _ForwardClock(ckpt, dev, precision, engine, batch_size, frames)
-        runs = _PipelineRuns(io_threads, forward_fps=[clock.rate()])
+        paths = {
+            p: int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if p == "int8" else ckpt_path
+            for p in measured
+        }
+        clocks = {
+            p: _ForwardClock(load_checkpoint(paths[p]), dev, p, engine, batch_size, frames) for p in measured
+        }
+        runs = {p: _PipelineRuns(io_threads, forward_fps=[clocks[p].rate()]) for p in measured}
         jpegs = _jpeg_fields(rec)
         for _ in range(repeats):
-            runs.yardstick.append(_jpeg_decode_ms(jpegs))
-            for n in io_threads:  # in turns, so a slow spell of the machine falls on each
-                config = RunConfig(
-                    rec, out, checkpoint=ckpt_path, batch_size=batch_size, device=device,
-                    precision=Precision(precision), force=True, engine=Engine(engine), io_threads=n,
-                    heatmaps=Heatmaps(heatmaps), compression=Compression(compression),
-                )  # fmt: skip
-                runs.add(n, run(config), out, clock.rate())
+            for p in measured:  # in turns, so a slow spell of the machine falls on each
+                runs[p].yardstick.append(_jpeg_decode_ms(jpegs))
+                for n in io_threads:
+                    config = RunConfig(
+                        rec, out, checkpoint=paths[p], batch_size=batch_size, device=device,
+                        precision=Precision(p), force=True, engine=Engine(engine), io_threads=n,
+                        heatmaps=Heatmaps(heatmaps), compression=Compression(compression),
+                    )  # fmt: skip
+                    runs[p].add(n, run(config), out, clocks[p].rate())
+    precision = measured[0]
+    figures = {p: r.figures() for p, r in runs.items()}
     return {
         "bench": "pipeline",
         "model": str(ckpt_path),
@@ -514,13 +566,14 @@ def bench_pipeline(
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
         "threads": torch.get_num_threads(),
         "precision": precision,
-        "measured": [precision],
-        "skipped": {},
+        "measured": measured,
+        "skipped": lacking,
         "machine": _machine(dev),
         "engine": engine,
         "batch_size": batch_size,
         "frames": frames,
-        **runs.figures(),
+        **figures[precision],
+        "by_precision": figures,
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
         "graspbag bench paper-model makes a trained one)"
         if random_weights
@@ -602,7 +655,7 @@ def bench_precision(
         samples = read_cornell(data).samples
         results = {}
         for prec in ("fp32", precision):
-            predictor = Predictor(ckpt.build(), dev, prec)
+            predictor = Predictor(ckpt.build_for(prec), dev, prec)
             results[prec] = evaluate_model(predictor, samples, pre, batch_size)
         tops = {k: [r.hypotheses[0].grasp for r in v] for k, v in results.items()}
         acc = {k: summarise(0, v).top1 for k, v in results.items()}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from graspbag.core.transforms import STANDARD_CROP_PX
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import CheckpointError
 from graspbag.io.files import write_atomic
-from graspbag.model.config import ModelConfig
+from graspbag.model.config import ModelConfig, Precision
 from graspbag.model.network import Fcrn
 
 FORMAT = "graspbag-checkpoint"
@@ -59,6 +60,7 @@ class Checkpoint:
     provenance: dict[str, Any] = field(default_factory=dict)
     training_state: dict[str, Any] | None = None  #: optimizer, epoch, rng: for --resume
     sha256: str = ""
+    int8_state_dict: dict[str, Any] | None = None  #: the quantised network (``graspbag export --int8``)
 
     @property
     def trained_with(self) -> TrainedWith:
@@ -87,6 +89,23 @@ class Checkpoint:
         return BeliefMapConfig(
             map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=self.trained_with.sigma_across_px
         )
+
+    def build_for(self, precision: Precision | str) -> torch.nn.Module:
+        """The network to run at ``precision``: the int8 one this checkpoint carries (int8), else the
+        float one (:meth:`build`)."""
+        if Precision(precision) is not Precision.INT8:
+            return self.build()
+        if self.int8_state_dict is None:
+            raise CheckpointError(
+                "this checkpoint has no int8 network: make one with "
+                "graspbag export CKPT -o CKPT-int8.pt --int8 --calibrate DATA"
+            )
+        from graspbag.model import int8
+
+        try:
+            return int8.build(self.config, self.int8_state_dict)
+        except (RuntimeError, KeyError) as err:
+            raise CheckpointError(f"the checkpoint's int8 network does not load: {str(err)[:300]}") from err
 
     def build(self, device: str | torch.device = "cpu") -> Fcrn:
         """The network with these weights, strictly loaded, in eval mode."""
@@ -122,8 +141,10 @@ def save_checkpoint(
     provenance: dict[str, Any],
     training_state: dict[str, Any] | None = None,
     half: bool = False,
+    int8_state: dict[str, Any] | None = None,
 ) -> Path:
-    """Write a checkpoint atomically (temporary file, then rename). ``half`` stores floats as fp16."""
+    """Write a checkpoint atomically (temporary file, then rename). ``half`` stores floats as fp16;
+    ``int8_state`` is the quantised network's state (:mod:`graspbag.model.int8`)."""
     p = Path(path)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     if half:
@@ -137,6 +158,8 @@ def save_checkpoint(
         "state_dict": state,
         "training_state": training_state,
     }
+    if int8_state is not None:
+        payload["int8_state_dict"] = int8_state
     buffer = io.BytesIO()  # serialised first: a full disk is then one OSError of one write
     torch.save(payload, buffer)
     return write_atomic(p, buffer.getvalue(), "checkpoint")
@@ -156,7 +179,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not p.is_file():
         raise CheckpointError(f"{p}: no such checkpoint file")
     try:
-        payload = torch.load(p, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch deprecates the quantised tensors an int8 export holds
+            for message in (r".*TypedStorage is deprecated.*", r".*quantized tensor creation functions.*"):
+                warnings.filterwarnings("ignore", message=message)
+            payload = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds for a file that is not a checkpoint
         first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
         raise CheckpointError(f"{p}: not a graspbag checkpoint (torch.load says: {first})") from err
@@ -179,6 +205,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         payload.get("provenance") or {},
         payload.get("training_state"),
         file_sha256(p),
+        payload.get("int8_state_dict"),
     )
 
 
@@ -188,8 +215,12 @@ def export_checkpoint(
     half: bool = False,
     label: str | None = None,
     measured: str | None = None,
+    calibrate: str | Path | None = None,
+    calibration_images: int = 64,
 ) -> Path:
-    """A deployable copy: the weights and provenance without the training state, optionally in fp16."""
+    """A deployable copy: the weights and provenance without the training state, optionally in fp16,
+    and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
+    up to ``calibration_images`` of its images, the calibration's provenance under ``int8``."""
     ckpt = load_checkpoint(src)
     model = ckpt.build()
     provenance = dict(ckpt.provenance)
@@ -198,4 +229,19 @@ def export_checkpoint(
         provenance["label"] = label
     if measured:
         provenance["measured"] = measured
-    return save_checkpoint(dst, model, provenance, training_state=None, half=half)
+    int8_state = ckpt.int8_state_dict
+    if calibrate is not None:
+        from graspbag.model import int8
+        from graspbag.model.calibration import calibration_batches
+
+        quantised, images = int8.quantise(
+            model, calibration_batches(calibrate, ckpt.preprocess(), calibration_images)
+        )
+        int8_state = quantised.state_dict()
+        provenance["int8"] = {
+            "calibration": str(calibrate),
+            "calibration_images": images,
+            "flow": int8.FLOW,
+            "torch": str(torch.__version__),
+        }
+    return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_state=int8_state)

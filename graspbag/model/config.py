@@ -24,12 +24,16 @@ class Precision(StrEnum):
     FP32 = "fp32"
     BF16 = "bf16"
     FP16 = "fp16"
+    INT8 = "int8"  #: a statically quantised model (``graspbag export --int8``), CPU only
 
     @property
     def dtype(self) -> torch.dtype:
+        """The activations' float type (int8: the maps come out dequantised, in fp32)."""
         import torch
 
-        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[self.value]
+        return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16, "int8": torch.float32}[
+            self.value
+        ]
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,7 +18,6 @@ from graspbag.core.transforms import Affine
 from graspbag.datasets.preprocess import PreprocessConfig, warp_image
 from graspbag.errors import ConfigError
 from graspbag.model.config import Precision
-from graspbag.model.network import Fcrn
 from graspbag.model.precision import autocast
 
 
@@ -77,7 +76,7 @@ class Predictor:
 
     def __init__(
         self,
-        model: Fcrn,
+        model: torch.nn.Module,
         device: torch.device,
         precision: Precision | str = Precision.FP32,
         ranking: RankingConfig = RankingConfig(),
@@ -94,10 +93,13 @@ class Predictor:
         self.model = model.to(device).eval()
         if device.type == "cuda":
             torch.backends.cudnn.benchmark = True  # fixed input sizes: pick the fastest kernels once
-        if self.channels_last:
+        quantised = self.precision is Precision.INT8  # the int8 network runs its own kernels, as it is
+        if self.channels_last and not quantised:
             self.model = self.model.to(memory_format=torch.channels_last)
         self._forward: Any
-        if self.engine is Engine.FUSED:
+        if quantised:
+            self._forward = self.model
+        elif self.engine is Engine.FUSED:
             from graspbag.model.fastpath import optimise_for_inference
 
             self._forward = optimise_for_inference(self.model, self.precision.dtype)

@@ -84,17 +84,35 @@ def cpu_bf16() -> Support:
     return Support(True, f"{where}: bf16 convolutions {kind}")
 
 
+@functools.cache
+def cpu_int8() -> Support:
+    """Whether this CPU runs torch's x86 int8 kernels (fbgemm and oneDNN: every x86-64 CPU with AVX2;
+    VNNI and AMX make them faster)."""
+    engines = torch.backends.quantized.supported_engines
+    if platform.machine().lower() not in ("x86_64", "amd64") or "x86" not in engines:
+        return Support(
+            False, f"int8 needs torch's x86 quantized engine (this machine has: {', '.join(engines)})"
+        )
+    if cpu_capability() == "DEFAULT":
+        return Support(False, f"{cpu_model()} has no AVX2: torch's x86 int8 kernels need it")
+    return Support(True, f"{cpu_model()} (torch CPU capability {cpu_capability()}) runs the x86 int8 kernels")
+
+
 def support(device: torch.device, precision: Precision | str) -> Support:
     """Whether ``precision`` runs on ``device``, and why."""
     precision = Precision(precision)
     if precision is Precision.FP32:
         return Support(True, "fp32 runs everywhere")
     if device.type == "cuda":
+        if precision is Precision.INT8:
+            return Support(False, "int8 runs on the CPU (torch's x86 int8 kernels); on CUDA use fp16")
         return Support(True, f"{precision.value} on CUDA")
     if device.type != "cpu":
         return Support(False, f"{precision.value} is supported on cpu and cuda devices, not {device.type}")
     if precision is Precision.FP16:
         return Support(False, "fp16 autocast is for CUDA; on the CPU use bf16 (where the CPU has it) or fp32")
+    if precision is Precision.INT8:
+        return cpu_int8()
     return cpu_bf16()
 
 
@@ -131,7 +149,7 @@ def autocast(device: torch.device, precision: Precision | str) -> contextlib.Abs
     """Reduced-precision autocast for the forward pass (a no-op for fp32); a precision the device
     lacks is :class:`PrecisionUnavailable`."""
     precision = check(device, precision)
-    if precision is Precision.FP32:
+    if precision in (Precision.FP32, Precision.INT8):  # int8: the quantised model's own kernels
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=precision.dtype)
 

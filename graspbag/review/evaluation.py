@@ -508,7 +508,10 @@ def _evaluate_fold(
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed).test
     predictor = Predictor(
-        ckpt.build(), resolve_device(r.device), r.precision, ckpt.ranking(ranking, r.max_opening_px)
+        ckpt.build_for(r.precision),
+        resolve_device(r.device),
+        r.precision,
+        ckpt.ranking(ranking, r.max_opening_px),
     )
     return evaluate_model(predictor, test, ckpt.preprocess(), r.batch_size, keep_maps=keep, progress=progress)
 

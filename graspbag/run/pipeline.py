@@ -578,7 +578,7 @@ class Detector:
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
         precision = default_precision(self.device) if spec.precision is None else spec.precision
         self.predictor = Predictor(
-            self.ckpt.build(), self.device, precision, self.ranking, engine=spec.engine
+            self.ckpt.build_for(precision), self.device, precision, self.ranking, engine=spec.engine
         )
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         self.label = label_of(self.path, self.ckpt.provenance)

@@ -1,0 +1,94 @@
+"""int8: a checkpoint exported with a network quantised on named images, run with --precision int8 by
+run, evaluate and the benches; its maps near the float network's; refused clearly where it cannot run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from graspbag.model import precision
+from graspbag.model.checkpoint import load_checkpoint
+from graspbag.model.config import Precision
+from tests.helpers import FIXTURES, graspbag_run, invoke
+
+pytestmark = pytest.mark.skipif(
+    not precision.cpu_int8().ok, reason=f"needs int8: {precision.cpu_int8().reason}"
+)
+
+
+@pytest.fixture(scope="module")
+def int8_model(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("int8") / "tiny-int8.pt"
+    result = invoke(
+        "export", tiny_model, "-o", out, "--int8", "--calibrate", FIXTURES / "foxglove_protobuf.mcap",
+        "--calibration-images", "6",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_the_export_stores_the_int8_network_and_its_calibration(int8_model: Path, tiny_model: Path) -> None:
+    ckpt = load_checkpoint(int8_model)
+    assert ckpt.int8_state_dict is not None and ckpt.training_state is None
+    cal = ckpt.provenance["int8"]
+    assert cal["calibration"].endswith("foxglove_protobuf.mcap") and cal["calibration_images"] == 6
+    assert "FX graph mode" in cal["flow"]
+    assert ckpt.provenance["exported_from_sha256"] == load_checkpoint(tiny_model).sha256
+    # The loaded int8 network computes the float network's maps to within the quantisation's error.
+    torch.manual_seed(0)
+    x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        q = ckpt.build_for(Precision.INT8)(x).maps
+        f = ckpt.build()(x).maps
+    assert q.dtype == torch.float32 and q.shape == f.shape
+    assert float((q - f).abs().max()) < 0.25 * float(f.abs().max()) + 1e-3
+
+
+def test_run_and_evaluate_at_int8(int8_model: Path, tmp_path: Path) -> None:
+    result, summary = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", int8_model, "--precision", "int8"
+    )
+    assert result.exit_code == 0, result.output
+    assert summary["frames_ok"] == summary["frames_in"] > 0
+    from graspbag.io.outputs import run_metadata
+
+    assert run_metadata(tmp_path / "o.mcap")["graspbag.run"]["precision"] == "int8"
+    evaluated = invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1")
+    assert evaluated.exit_code == 0, evaluated.output
+    report = tmp_path / "eval.json"
+    ev = invoke(
+        "evaluate", tmp_path / "data", "--model", int8_model, "--precision", "int8", "--whole",
+        "--json", report, "--device", "cpu",
+    )  # fmt: skip
+    assert ev.exit_code == 0, ev.output
+    assert json.loads(report.read_text())["folds"][0]["images"] > 0
+
+
+def test_int8_without_an_int8_network_or_calibration_is_refused(tiny_model: Path, tmp_path: Path) -> None:
+    result, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--precision", "int8")
+    assert result.exit_code != 0 and "has no int8 network" in result.output
+    assert "graspbag export CKPT" in result.output and not (tmp_path / "o.mcap").exists()
+    no_data = invoke("export", tiny_model, "-o", tmp_path / "x.pt", "--int8")
+    assert no_data.exit_code == 2 and "--int8 needs --calibrate" in no_data.output
+    missing = invoke("export", tiny_model, "-o", tmp_path / "x.pt", "--int8", "--calibrate", tmp_path)
+    assert missing.exit_code != 0 and not (tmp_path / "x.pt").exists()
+
+
+def test_int8_is_for_the_cpu() -> None:
+    found = precision.support(torch.device("cuda"), "int8")
+    assert not found.ok and "on CUDA use fp16" in found.reason
+
+
+def test_bench_model_times_every_precision_in_one_run() -> None:
+    result = invoke(
+        "bench", "model", "--precision", "all", "--hypotheses", "2", "--input-px", "64", "--batch-size", "1",
+        "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    assert r["measured"][0] == "fp32" and "int8" in r["measured"]
+    assert set(r["fcrn_ms_per_frame_by_precision"]) == set(r["measured"])
+    assert r["speedup_over_first"]["fp32"] == 1.0
