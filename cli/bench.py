@@ -145,6 +145,13 @@ def model(
             f"  decoder, naive, eager {r['decoder_naive_eager_ms']:9.2f} ms/frame  "
             f"({r['decoder_speedup_vs_eager_naive']:.2f}x slower than the fast {engine} decoder)"
         )
+    for p, ms in r["fcrn_ms_per_frame_by_precision"].items():
+        if p != precision:
+            click.echo(
+                f"  FCRN forward, {p:<7} {ms:9.2f} ms/frame  ({r['speedup_over_first'][p]:.2f}x {precision})"
+            )
+    for p, why in r["skipped"].items():
+        click.echo(f"  skipped {p}: {why}")
     if as_json:
         click.echo(json.dumps(r))
 
@@ -235,6 +242,14 @@ def pipeline(
     )
     for stage, ms in r["overhead_cpu_ms_by_stage"].items():
         click.echo(f"    {stage:<24} {ms:7.3f} ms")
+    for p, f in r["by_precision"].items():
+        if p != precision:
+            click.echo(
+                f"  {p}: graspbag run {f['pipeline_fps']:8.1f} frames/s, forward only {f['model_fps']:8.1f} "
+                f"({100 * f['ratio']:.0f}%), CPU outside the network {f['overhead_cpu_ms_per_frame']:.2f} ms/frame"
+            )
+    for p, why in r["skipped"].items():
+        click.echo(f"  skipped {p}: {why}")
     if as_json:
         click.echo(json.dumps(r))
 

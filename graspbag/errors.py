@@ -36,6 +36,10 @@ class RecordingError(GraspbagError):
     """A recording (MCAP, ROS bag) cannot be read: bad container, unknown encoding, corrupt data."""
 
 
+class UndecodableMessage(RecordingError):
+    """A message whose bytes its decoder cannot read (one frame's error, not the recording's)."""
+
+
 class DamagedInput(RecordingError):
     """The input is so damaged that nothing could be processed (``graspbag run`` exit code 3)."""
 

@@ -92,3 +92,26 @@ def test_bench_model_times_every_precision_in_one_run() -> None:
     assert r["measured"][0] == "fp32" and "int8" in r["measured"]
     assert set(r["fcrn_ms_per_frame_by_precision"]) == set(r["measured"])
     assert r["speedup_over_first"]["fp32"] == 1.0
+
+
+def test_the_quantised_form_is_the_same_network_in_fp32() -> None:
+    """Each fast up-convolution and its batch norm as one 3x3 convolution and a pixel shuffle: the same
+    maps (batch norms with their own statistics, so the folding is exercised)."""
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.int8 import ShuffleUpConv, int8_form
+    from graspbag.model.network import Fcrn
+
+    torch.manual_seed(1)
+    model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64)).eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            assert m.running_mean is not None and m.running_var is not None
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    shuffled = int8_form(model)
+    assert sum(isinstance(m, ShuffleUpConv) for m in shuffled.modules()) == 2 * len(model.decoder)
+    x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        torch.testing.assert_close(shuffled(x).maps, model(x).maps, rtol=1e-4, atol=1e-5)

@@ -4,9 +4,10 @@ frames, to full precision (``tests/data/writer_reference.json``; checked by
 
 The committed baselines ``fixtures/baselines/*.json`` (the CI gate's example, in ``graspbag compare``'s
 format: top-1 per frame, rounded, with the run's metadata) are derived from the same runs, and the suite
-checks that they are the reference's top-1. ``python -m tests.writer_reference`` rewrites both from the
-code checked out: do that only when the outputs change on purpose (a new model, a changed ranking), and
-say so in the commit.
+checks that they are the reference's top-1. ``python -m tests.writer_reference`` rewrites the reference
+and ``bash fixtures/make_baselines.sh`` the baselines from the code checked out (the same runs: demo
+model, fp32, CPU): do both, and only when the outputs change on purpose (a new model, a changed
+ranking), and say so in the commit.
 """
 
 from __future__ import annotations
@@ -68,18 +69,10 @@ def baseline_path(fixture: str) -> Path:
 
 
 def main() -> int:
-    from click.testing import CliRunner
-    from graspbag.cli.main import cli
-
     reference: dict[str, Any] = {"run_args": list(RUN_ARGS), "fixtures": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name in (*FIXTURES, SYNTHETIC):
-            output = run_fixture(name, Path(tmp))
-            reference["fixtures"][name] = hypotheses_of(output)
-            if name in FIXTURES:
-                args = ["baseline", str(output), "-o", str(baseline_path(name)), "--force"]
-                assert CliRunner().invoke(cli, args).exit_code == 0, args
-                print(f"wrote {baseline_path(name)}")
+            reference["fixtures"][name] = hypotheses_of(run_fixture(name, Path(tmp)))
     REFERENCE.parent.mkdir(exist_ok=True)
     REFERENCE.write_text(json.dumps(reference, separators=(",", ":")) + "\n")
     print(f"wrote {REFERENCE} ({REFERENCE.stat().st_size} bytes)")

@@ -211,6 +211,8 @@ def bench_model(
     timed as plain eager modules under autocast (``decoder_naive_eager_ms``): the textbook reference.
     With ``compiled`` the warm-up includes the compilation. A precision the device lacks is
     :func:`skipped`, not timed."""
+    import copy
+
     import torch
     import torchvision
 
@@ -244,6 +246,7 @@ def bench_model(
                 fast_conv: FastUpConv = getattr(fast_block, name)
                 fast_conv.load_from_5x5(getattr(slow_block, name).conv.weight)
     resnet = torchvision.models.resnet50(weights=None).eval()
+    pristine = copy.deepcopy(fast) if "int8" in measured else None  # the engine folds the modules it packs
     for m in (fast, naive, resnet):
         m.to(dev).to(memory_format=fmt)
     images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
@@ -271,7 +274,8 @@ def bench_model(
             from graspbag.model import int8
 
             calibration = (torch.randint(0, 256, images.shape, dtype=torch.uint8) for _ in range(4))
-            fns[f"fcrn_{p}"] = _forward(int8.quantise(fast, calibration)[0], images, dev, p)
+            assert pristine is not None
+            fns[f"fcrn_{p}"] = _forward(int8.quantise(pristine, calibration)[0], images, dev, p)
         else:
             fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))

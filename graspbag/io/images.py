@@ -276,12 +276,26 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
+    """The size the IHDR chunk declares, once every chunk is seen to lie within the data: a chunk whose
+    length runs past the end would have the decoder allocate what it declares (a 200-byte PNG made
+    OpenCV take 3.4 GB)."""
     if len(data) < 24 or data[12:16] != b"IHDR":
         raise FrameError(f"corrupt PNG ({len(data)} bytes): no IHDR chunk")
     width, height = struct.unpack_from(">II", data, 16)
-    if data.rfind(b"IEND") < 0:
-        raise FrameError(f"truncated PNG ({len(data)} bytes): no IEND chunk")
-    return width, height
+    pos = 8
+    while True:
+        if pos + 12 > len(data):
+            raise FrameError(f"truncated PNG ({len(data)} bytes): no IEND chunk")
+        (length,) = struct.unpack_from(">I", data, pos)
+        kind = data[pos + 4 : pos + 8]
+        if not kind.isalpha() or pos + 12 + length > len(data):
+            raise FrameError(
+                f"corrupt PNG ({len(data)} bytes): the chunk at byte {pos} ({kind!r}) declares {length} bytes, "
+                f"{len(data) - pos - 12} remain"
+            )
+        if kind == b"IEND":
+            return width, height
+        pos += 12 + length
 
 
 def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:

@@ -29,7 +29,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from graspbag.errors import DamagedInput, RecordingError
+from graspbag.errors import DamagedInput, GraspbagError, RecordingError, UndecodableMessage
 from graspbag.io.mcapscan import MAX_CHUNK_BYTES, Loss, McapScan
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -146,15 +146,25 @@ class Recording:
         yield from _bag_messages(self, topics, start_ns, end_ns)
 
     def deserialise(self, message: RawMessage) -> Any:
-        """The decoded message object (attribute access; JSON becomes a namespace too)."""
+        """The decoded message object (attribute access; JSON becomes a namespace too); bytes its
+        decoder cannot read are :class:`UndecodableMessage`, naming the topic and time."""
         ch = message.channel
-        if not self.mcap_files and self.walk is None:
-            return self._reader.deserialize(message.data, ch.msgtype)
-        decoder = self._decoders.get(ch)
-        if decoder is None:
-            decoder = _mcap_decoder(self, ch)
-            self._decoders[ch] = decoder
-        return decoder(message.data)
+        try:
+            if not self.mcap_files and self.walk is None:
+                return self._reader.deserialize(message.data, ch.msgtype)
+            decoder = self._decoders.get(ch)
+            if decoder is None:
+                decoder = _mcap_decoder(self, ch)
+                self._decoders[ch] = decoder
+            return decoder(message.data)
+        except GraspbagError:
+            raise
+        except Exception as err:  # the decoder libraries raise many kinds on corrupt bytes
+            raise UndecodableMessage(
+                f"{self.path}: the {ch.encoding} message on {short(ch.topic, 120)} at log time "
+                f"{message.log_time_ns} ns ({short(ch.msgtype, 80)}, {len(message.data)} bytes) does not "
+                f"decode: {short(str(err) or type(err).__name__, 200)}"
+            ) from err
 
     def close(self) -> None:
         if self._reader is not None:

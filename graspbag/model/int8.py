@@ -26,10 +26,12 @@ from collections.abc import Iterable
 from typing import Any
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from graspbag.errors import ConfigError
 from graspbag.model.config import ModelConfig
-from graspbag.model.network import Fcrn
+from graspbag.model.network import FastUpConv, Fcrn, UpProjection
 
 BACKEND = "x86"
 FLOW = "torch.ao FX graph mode, static post-training quantisation, x86 backend default mapping"
@@ -44,13 +46,53 @@ for _message in (
     warnings.filterwarnings("ignore", message=_message)
 
 
+class ShuffleUpConv(nn.Module):
+    """A fast up-convolution (:class:`~graspbag.model.network.FastUpConv`) and the batch norm after it
+    as one 3x3 convolution to four times the channels and a pixel shuffle: the four sub-kernels sit in
+    the 3x3 window at their offsets (the 2-row and 2-column ones at its bottom and right), output
+    channel ``4c + 2p + q`` is sub-pixel ``(p, q)`` of channel ``c``. The same map in fp32; in int8 the
+    four outputs share one scale (four separately quantised outputs interleaved by ``torch.stack``
+    would not), and one large convolution runs faster than four small ones."""
+
+    def __init__(self, up: FastUpConv, bn: nn.BatchNorm2d) -> None:
+        super().__init__()
+        cout, cin = up.a.weight.shape[:2]
+        w = torch.zeros(cout, 4, cin, 3, 3)
+        w[:, 0] = up.a.weight  # (0, 0): rows i-1..i+1, columns j-1..j+1
+        w[:, 1, :, :, 1:] = up.c.weight  # (0, 1): columns j..j+1
+        w[:, 2, :, 1:, :] = up.b.weight  # (1, 0): rows i..i+1
+        w[:, 3, :, 1:, 1:] = up.d.weight  # (1, 1)
+        assert bn.running_var is not None and bn.running_mean is not None  # tracked: eval-mode statistics
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        self.conv = nn.Conv2d(cin, 4 * cout, 3, padding=1, bias=True)
+        bias = (bn.bias - bn.running_mean * scale).repeat_interleave(4)
+        with torch.no_grad():
+            self.conv.weight.copy_((w * scale.view(cout, 1, 1, 1, 1)).reshape(4 * cout, cin, 3, 3))
+            self.conv.bias.copy_(bias)  # type: ignore[union-attr]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.pixel_shuffle(self.conv(x), 2)
+
+
+def int8_form(model: Fcrn) -> Fcrn:
+    """A copy of ``model`` (eval mode) with every fast up-convolution and its batch norm as a
+    :class:`ShuffleUpConv`: what is quantised. The naive form is quantised as it is."""
+    out = copy.deepcopy(model).cpu().eval()
+    for block in out.decoder:
+        if isinstance(block, UpProjection):
+            for up, bn in (("up1", "bn1"), ("up_skip", "bn_skip")):
+                conv = getattr(block, up)
+                if isinstance(conv, FastUpConv):
+                    setattr(block, up, ShuffleUpConv(conv, getattr(block, bn)))
+                    setattr(block, bn, nn.Identity())
+    return out
+
+
 def _mapping() -> Any:
-    """The x86 default, but the fast up-projection's interleave (``torch.stack`` of four convolutions'
-    outputs, each with its own int8 scale) runs on dequantised values: a quantised stack would put them
-    all on one scale without requantising (torch warns of "large numerical inaccuracies")."""
+    """The x86 default, with the heads (the maps the ranking fits) kept in fp32."""
     from torch.ao.quantization import get_default_qconfig_mapping
 
-    return get_default_qconfig_mapping(BACKEND).set_object_type(torch.stack, None)
+    return get_default_qconfig_mapping(BACKEND).set_module_name("heads", None)
 
 
 def _example(config: ModelConfig) -> tuple[torch.Tensor]:
@@ -68,7 +110,7 @@ def quantise(model: Fcrn, batches: Iterable[torch.Tensor]) -> tuple[torch.nn.Mod
     from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
     _engine()
-    prepared = prepare_fx(copy.deepcopy(model).cpu().eval(), _mapping(), _example(model.config))
+    prepared = prepare_fx(int8_form(model), _mapping(), _example(model.config))
     images = 0
     with torch.no_grad():
         for batch in batches:
@@ -84,6 +126,6 @@ def build(config: ModelConfig, state: dict[str, Any]) -> torch.nn.Module:
     from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
     _engine()
-    graph = convert_fx(prepare_fx(Fcrn(config).eval(), _mapping(), _example(config)))
+    graph = convert_fx(prepare_fx(int8_form(Fcrn(config)), _mapping(), _example(config)))
     graph.load_state_dict(state, strict=True)
     return graph.eval()

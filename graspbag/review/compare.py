@@ -31,6 +31,7 @@ from graspbag.core.grasp import Grasp, angle_difference
 from graspbag.core.metric import MetricConfig, polygon_iou
 from graspbag.errors import ConfigError, RecordingError
 from graspbag.io.files import write_atomic
+from graspbag.io.recordings import short
 
 BASELINE_FORMAT = "graspbag-baseline 1"
 Key = tuple[str, int]  #: (source topic, image stamp ns)
@@ -133,22 +134,51 @@ def read_baseline(path: Path) -> list[Side]:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as err:
         raise RecordingError(f"{path}: not a readable baseline JSON ({err})") from err
-    if doc.get("format") != BASELINE_FORMAT:
+    if not isinstance(doc, dict) or doc.get("format") != BASELINE_FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise RecordingError(
-            f"{path}: not a graspbag baseline (format {doc.get('format')!r}, expected {BASELINE_FORMAT!r})"
+            f"{path}: not a graspbag baseline (format {found!r}, expected {BASELINE_FORMAT!r})"
         )
+    recordings = doc.get("recordings")
+    if not isinstance(recordings, list) or not all(isinstance(r, dict) for r in recordings):
+        raise RecordingError(f"{path}: a baseline's 'recordings' is a list of objects")
     sides = []
-    for rec in doc["recordings"]:
+    for rec in recordings:
+        topics = rec.get("topics")
+        if not isinstance(topics, dict):
+            raise RecordingError(f"{path}: recording {rec.get('recording', '')!r} has no 'topics' object")
         frames: dict[Key, Frame] = {}
-        for topic, rows in rec["topics"].items():
-            for row in rows:
-                stamp, valid, *rest = row
-                if len(rest) == 1:  # [stamp, valid, reason]
-                    frames[(topic, int(stamp))] = Frame(None, str(rest[0]), int(valid))
-                else:  # [stamp, valid, x, y, theta, h, w]
-                    frames[(topic, int(stamp))] = Frame(Grasp(*map(float, rest)), "", int(valid))
-        sides.append(Side(path, frames, rec.get("run", {}), {}, rec.get("recording", ""), baseline=True))
+        for topic, rows in topics.items():
+            for i, row in enumerate(rows if isinstance(rows, list) else [rows]):
+                stamp, frame = _baseline_frame(row, f"{path}: topic {short(topic, 80)} row {i}")
+                frames[(topic, stamp)] = frame
+        run = rec.get("run", {})
+        sides.append(
+            Side(
+                path,
+                frames,
+                run if isinstance(run, dict) else {},
+                {},
+                str(rec.get("recording", "")),
+                baseline=True,
+            )
+        )
     return sides
+
+
+def _baseline_frame(row: Any, where: str) -> tuple[int, Frame]:
+    """One row of a baseline: ``[stamp, valid, reason]`` or ``[stamp, valid, x, y, theta, h, w]``."""
+    try:
+        stamp, valid, *rest = row
+        if len(rest) == 1:
+            return int(stamp), Frame(None, str(rest[0]), int(valid))
+        if len(rest) != 5:
+            raise ValueError(f"{len(rest) + 2} values")
+        return int(stamp), Frame(Grasp(*map(float, rest)), "", int(valid))
+    except (TypeError, ValueError, OverflowError) as err:
+        raise RecordingError(
+            f"{where}: not a baseline row ([stamp, valid, reason] or [stamp, valid, x, y, theta, h, w]): {err}"
+        ) from err
 
 
 def baseline_of(outputs: Sequence[Side]) -> dict[str, Any]:

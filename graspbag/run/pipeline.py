@@ -46,7 +46,14 @@ import torch
 from graspbag import __version__
 from graspbag.core.ranking import RankingConfig
 from graspbag.datasets.preprocess import PreprocessConfig, warp_image
-from graspbag.errors import ConfigError, DamagedInput, OutputError, RecordingError, refuse_to_overwrite
+from graspbag.errors import (
+    ConfigError,
+    DamagedInput,
+    OutputError,
+    RecordingError,
+    UndecodableMessage,
+    refuse_to_overwrite,
+)
 from graspbag.io.choices import Compression, Heatmaps, choice
 from graspbag.io.images import FrameError, is_image_type, to_frame
 from graspbag.io.outputs import STAGES, OutputNames, Sources, run_metadata
@@ -469,6 +476,8 @@ def _frame_error(message: RawMessage, err: Exception, doing: str) -> str:
     """A frame's error record: graspbag's own errors say what is wrong; anything else is a library
     that choked on the bytes, named with what it was doing."""
     where = f"{message.channel.topic} @ {message.log_time_ns} ns"
+    if isinstance(err, UndecodableMessage) and isinstance(err.__cause__, Exception):
+        err = err.__cause__  # the record names the topic and time itself: the decoder's own words
     if isinstance(err, (FrameError, RecordingError)):
         return f"{where}: {short(str(err), 400)}"
     return f"{where}: cannot {doing} {short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"

@@ -1,0 +1,123 @@
+"""``python -m fuzz TARGET|all [--time S] [--jobs N]``: coverage-guided fuzzing of graspbag's parsers.
+
+Each target runs in its own process (atheris + libFuzzer) for ``--time`` seconds from a corpus seeded
+with the shipped fixtures and generated cases (``fuzz/corpus/TARGET``, kept between runs), with a
+dictionary of the format's magic and markers, a per-input time limit and an address-space limit.
+A crash, hang or out-of-memory input is saved under ``fuzz/findings/TARGET/``; minimise it
+(``--minimise FILE``) and add it to ``tests/data/fuzz/TARGET/``, where the suite replays it.
+Prints a table (executions, executions/s, coverage, corpus, crashes, hangs, out-of-memory);
+exit 1 when anything was found.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+PER_INPUT_S = 20  #: an input that takes longer is a hang
+RSS_LIMIT_MB = 3072  #: libFuzzer's own memory limit per process
+ADDRESS_SPACE = 16 << 30  #: the process's address-space limit (torch maps a lot of virtual memory)
+
+
+def _seed(target: str, corpus: Path) -> None:
+    from fuzz.targets import seeds
+
+    corpus.mkdir(parents=True, exist_ok=True)
+    for i, data in enumerate(seeds(target)):
+        (corpus / f"seed-{i}").write_bytes(data)
+
+
+def _limit() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
+
+
+def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
+    corpus, findings = HERE / "corpus" / target, HERE / "findings" / target
+    if not corpus.is_dir() or not any(corpus.iterdir()):
+        _seed(target, corpus)
+    findings.mkdir(parents=True, exist_ok=True)
+    dictionary = HERE / "dicts" / f"{target}.dict"
+    args = [
+        sys.executable, "-m", "fuzz.worker", target, str(corpus),
+        f"-max_total_time={seconds}", f"-timeout={PER_INPUT_S}", f"-rss_limit_mb={RSS_LIMIT_MB}",
+        f"-artifact_prefix={findings}/", "-print_final_stats=1", "-max_len=1048576",
+    ]  # fmt: skip
+    if dictionary.exists():
+        args.append(f"-dict={dictionary}")
+    if jobs > 1:
+        args += [f"-jobs={jobs}", f"-workers={jobs}"]
+    before = {p.name for p in findings.iterdir()}
+    t0 = time.monotonic()
+    done = subprocess.run(
+        args, cwd=ROOT, capture_output=True, text=True, errors="replace", preexec_fn=_limit, check=False,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    wall = time.monotonic() - t0
+    log = done.stdout + done.stderr
+    new = sorted(p for p in findings.iterdir() if p.name not in before)
+    stats = {k: int(v) for k, v in re.findall(r"stat::(\w+):\s+(\d+)", log)}
+    cov = re.findall(r"cov: (\d+)", log)
+    return {
+        "target": target,
+        "seconds": round(wall, 1),
+        "executions": stats.get("number_of_executed_units", 0),
+        "exec_per_s": stats.get("average_exec_per_sec", 0),
+        "coverage": int(cov[-1]) if cov else 0,
+        "corpus": sum(1 for _ in corpus.iterdir()),
+        "crashes": sum(p.name.startswith("crash-") for p in new),
+        "hangs": sum(p.name.startswith("timeout-") for p in new),
+        "oom": sum(p.name.startswith("oom-") for p in new),
+        "found": [str(p.relative_to(ROOT)) for p in new],
+        "log_tail": log[-3000:] if new or done.returncode not in (0, 1, 70, 71, 72, 77) else "",
+    }
+
+
+def main() -> int:
+    from fuzz.targets import TARGETS
+
+    parser = argparse.ArgumentParser(prog="python -m fuzz", description=__doc__.splitlines()[0])
+    parser.add_argument("target", choices=[*TARGETS, "all"])
+    parser.add_argument("--time", type=int, default=60, help="seconds per target")
+    parser.add_argument("--jobs", type=int, default=1, help="fuzzing processes per target")
+    parser.add_argument("--json", action="store_true", help="one JSON line per target too")
+    parser.add_argument("--minimise", type=Path, metavar="FILE", help="shrink a found input (for --time s)")
+    a = parser.parse_args()
+    if a.minimise:
+        out = a.minimise.with_name(a.minimise.name + ".min")
+        subprocess.run(
+            [sys.executable, "-m", "fuzz.worker", a.target, "-minimize_crash=1", f"-max_total_time={a.time}",
+             f"-exact_artifact_path={out}", f"-timeout={PER_INPUT_S}", str(a.minimise)],
+            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, check=False,
+        )  # fmt: skip
+        print(f"{out} ({out.stat().st_size if out.exists() else 0} bytes)")
+        return 0
+    names = list(TARGETS) if a.target == "all" else [a.target]
+    print(f"{'target':<11} {'seconds':>8} {'executions':>11} {'exec/s':>7} {'coverage':>9} {'corpus':>7} "
+          f"{'crashes':>8} {'hangs':>6} {'oom':>4}")  # fmt: skip
+    found = False
+    for name in names:
+        r = run(name, a.time, a.jobs)
+        print(f"{name:<11} {r['seconds']:>8} {r['executions']:>11} {r['exec_per_s']:>7} {r['coverage']:>9} "
+              f"{r['corpus']:>7} {r['crashes']:>8} {r['hangs']:>6} {r['oom']:>4}", flush=True)  # fmt: skip
+        if a.json:
+            import json
+
+            print(json.dumps({k: v for k, v in r.items() if k != "log_tail"}), flush=True)
+        for path in r["found"]:  # type: ignore[attr-defined]
+            print(f"  found {path}")
+        if r["log_tail"]:
+            print(r["log_tail"])
+        found = found or bool(r["found"])
+    return 1 if found else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""One target per parser of untrusted bytes, each feeding the bytes through graspbag's own entry point.
+
+The invariant of every target: the input ends as a result or as one of graspbag's own errors
+(:class:`~graspbag.errors.GraspbagError`), never another exception; the runner adds a time limit per
+input and an address-space limit. The targets need no fuzzer (``replay`` runs one on an input): the
+suite replays every regression input under ``tests/data/fuzz/<target>/``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import struct
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from graspbag.errors import GraspbagError
+
+ROOT = Path(__file__).resolve().parents[1]
+_SCRATCH = Path(tempfile.mkdtemp(prefix="graspbag-fuzz-"))
+
+
+class Reader:
+    """Structured values from the front of an input, so that one byte string drives several fields
+    (a stand-in for libFuzzer's data provider that needs no fuzzer, for replay)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data, self.at = data, 0
+
+    def take(self, n: int) -> bytes:
+        out = self.data[self.at : self.at + n]
+        self.at += len(out)
+        return out
+
+    def int(self, n: int) -> int:
+        return int.from_bytes(self.take(n).ljust(n, b"\0"), "little")
+
+    def rest(self) -> bytes:
+        return self.take(len(self.data))
+
+
+def _file(name: str, data: bytes) -> Path:
+    path = _SCRATCH / name
+    path.write_bytes(data)
+    return path
+
+
+def _read_recording(path: Path) -> None:
+    """Everything ``graspbag info`` and ``run`` read of a recording: its topics, every message and its
+    decoding, the damage found."""
+    from graspbag.io.recordings import open_recording
+
+    with open_recording(path) as rec:
+        topics = [s.channel.topic for s in rec.topics()]
+        for m in rec.messages(topics):
+            with contextlib.suppress(GraspbagError):  # an undecodable message: the reading goes on
+                rec.deserialise(m)
+        rec.losses  # noqa: B018 - the damage report is read too
+
+
+def mcap(data: bytes) -> None:
+    """An MCAP file (indexed or not, damaged or not) through ``open_recording`` and the scanner."""
+    _read_recording(
+        _file("input.mcap", b"\x89MCAP0\r\n" + data if not data.startswith(b"\x89MCAP") else data)
+    )
+
+
+def ros1(data: bytes) -> None:
+    """A ROS 1 bag (records, bz2/lz4 chunks, the index) through graspbag's reader."""
+    header = b"#ROSBAG V2.0\n"
+    _read_recording(_file("input.bag", data if data.startswith(b"#ROSBAG") else header + data))
+
+
+def ros2(data: bytes) -> None:
+    """A ROS 2 bag directory: ``metadata.yaml`` (the first field) and an sqlite3 database (the rest)."""
+    r = Reader(data)
+    yaml = r.take(r.int(2))
+    directory = _SCRATCH / "bag"
+    directory.mkdir(exist_ok=True)
+    for old in directory.iterdir():
+        old.unlink()
+    (directory / "metadata.yaml").write_bytes(yaml)
+    (directory / "bag_0.db3").write_bytes(r.rest())
+    _read_recording(directory)
+
+
+_ENCODINGS = (
+    "rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "8UC1", "8UC3", "16UC1", "bayer_rggb8",
+    "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8", "yuv422", "uyvy", "yuyv", "jpeg", "png", "RGB8", "",
+)  # fmt: skip
+
+
+def images(data: bytes) -> None:
+    """An image message's fields as every supported message type carries them: raw pixels with width,
+    height, step, encoding and endianness, or compressed bytes with a format (JPEG and PNG declared
+    sizes, decoding), or a JSON ``foxglove.*`` image."""
+    from graspbag.io.images import ImageFields, decode_compressed_checked, decode_pixels
+
+    r = Reader(data)
+    kind = r.int(1) % 3
+    if kind == 2:  # a JSON foxglove image, as the MCAP reader decodes it
+        from graspbag.io.images import to_frame
+        from graspbag.io.recordings import Channel, RawMessage
+
+        try:
+            decoded = json.loads(r.rest().decode("utf-8", "replace"))
+        except ValueError:
+            return
+        msgtype = ("foxglove.RawImage", "foxglove.CompressedImage")[data[0] >> 7 if data else 0]
+        channel = Channel(topic="/cam", msgtype=msgtype, encoding="json", schema_encoding="jsonschema")
+        to_frame(RawMessage(channel, 0, b""), decoded)
+        return
+    width, height, step = r.int(2), r.int(2), r.int(4)
+    name = r.int(1)
+    encoding = _ENCODINGS[name % len(_ENCODINGS)] if name < 200 else r.take(name - 200).decode("latin-1")
+    fields = ImageFields(
+        stamp_ns=0, frame_id="cam", compressed=kind == 1, data=r.rest(), width=width, height=height,
+        encoding=encoding, step=step, big_endian=bool(name & 1),
+    )  # fmt: skip
+    if kind == 1:
+        decode_compressed_checked(fields)
+    else:
+        decode_pixels(fields)
+
+
+def cornell(data: bytes) -> None:
+    """Cornell's rectangle files (``cpos``/``cneg``) and ``z.txt``, and the background mapping."""
+    from graspbag.datasets.cornell import parse_background_mapping, parse_rectangles, parse_z
+
+    text = data.decode("latin-1")
+    parse_rectangles(text, "pcd0100cpos.txt")
+    parse_z(text)
+    parse_background_mapping(text)
+
+
+def checkpoint(data: bytes) -> None:
+    """A checkpoint (``load_checkpoint`` and building its network, float and int8), and the files people
+    pass around besides: a baseline and a compare input read back, a layout's output."""
+    r = Reader(data)
+    which = r.int(1) % 3
+    body = r.rest()
+    if which == 0:
+        from graspbag.model.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(_file("model.pt", body))
+        if sum(v.numel() for v in ckpt.state_dict.values() if hasattr(v, "numel")) < 50_000_000:
+            ckpt.build_for("int8" if ckpt.int8_state_dict is not None else "fp32")
+    elif which == 1:
+        from graspbag.review.compare import load_sides
+
+        load_sides(_file("baseline.json", body))
+    else:
+        from graspbag.review.layout import layout_of_output
+
+        layout_of_output(_file("output.mcap", body))
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    run: Callable[[bytes], None]
+    modules: tuple[str, ...]  #: the modules it exercises (what its coverage is of)
+
+
+TARGETS = {
+    t.name: t
+    for t in (
+        Target("mcap", mcap, ("graspbag.io.mcapscan", "graspbag.io.recordings")),
+        Target("ros1", ros1, ("graspbag.io.ros1walk", "graspbag.io.recordings")),
+        Target("ros2", ros2, ("graspbag.io.recordings",)),
+        Target("images", images, ("graspbag.io.images",)),
+        Target("cornell", cornell, ("graspbag.datasets.cornell",)),
+        Target("checkpoint", checkpoint, ("graspbag.model.checkpoint", "graspbag.review.compare")),
+    )
+}
+
+
+def replay(target: str, data: bytes) -> None:
+    """One input through one target: graspbag's own errors are results; anything else propagates."""
+    with contextlib.suppress(GraspbagError):
+        TARGETS[target].run(data)
+
+
+def seeds(target: str) -> list[bytes]:
+    """Starting inputs: the shipped fixtures and small generated cases, per target."""
+    fixtures = ROOT / "fixtures"
+    if target == "mcap":
+        return [p.read_bytes() for p in sorted(fixtures.glob("*.mcap"))] + [
+            p.read_bytes() for p in sorted((fixtures / "ros2_mcap").glob("*.mcap"))
+        ]
+    if target == "ros1":
+        return [(fixtures / "ros1.bag").read_bytes()]
+    if target == "ros2":
+        yaml = (fixtures / "ros2_sqlite3" / "metadata.yaml").read_bytes()
+        db = next((fixtures / "ros2_sqlite3").glob("*.db3")).read_bytes()
+        return [struct.pack("<H", len(yaml)) + yaml + db]
+    if target == "images":
+        import cv2
+        import numpy as np
+
+        rgb = (np.arange(8 * 6 * 3) % 251).astype(np.uint8).reshape(6, 8, 3)
+        raw = [bytes([0]) + struct.pack("<HHI", 8, 6, 24) + bytes([i]) + rgb.tobytes() for i in range(16)]
+        jpeg = (
+            bytes([1]) + struct.pack("<HHI", 0, 0, 0) + bytes([16]) + cv2.imencode(".jpg", rgb)[1].tobytes()
+        )
+        png = bytes([1]) + struct.pack("<HHI", 0, 0, 0) + bytes([17]) + cv2.imencode(".png", rgb)[1].tobytes()
+        js = (
+            bytes([2])
+            + json.dumps(
+                {"width": 2, "height": 1, "encoding": "rgb8", "step": 6, "data": "AAECAwQF", "frame_id": "c"}
+            ).encode()
+        )
+        return [*raw, jpeg, png, js]
+    if target == "cornell":
+        return [b"253.0 319.7\n309.0 324.0\n307.0 350.0\n251.0 345.0\n", b"1 0 1 bowl\n2 0 1 mug\n"]
+    if target == "checkpoint":
+        from graspbag.model.shipped import demo_checkpoint
+
+        baseline = (fixtures / "baselines" / "foxglove_protobuf.json").read_bytes()
+        return [b"\0" + demo_checkpoint().read_bytes()[:400_000], b"\1" + baseline,
+                b"\2" + (fixtures / "foxglove_json.mcap").read_bytes()]  # fmt: skip
+    raise KeyError(target)

@@ -1,0 +1,48 @@
+"""Every input the fuzzers found (tests/data/fuzz/<target>/, each a bug fixed) and every seed, replayed
+through its target: each ends as a result or as one of graspbag's own errors. The image inputs run in
+a process with a 2 GiB address space (one was a 115-byte PNG that made the decoder take 3.4 GB)."""
+
+from __future__ import annotations
+
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fuzz.targets import TARGETS, replay, seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+FOUND = sorted((ROOT / "tests" / "data" / "fuzz").glob("*/*"))
+
+
+@pytest.mark.parametrize("path", FOUND, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_a_found_input_ends_as_a_result_or_graspbags_own_error(path: Path) -> None:
+    replay(path.parent.name, path.read_bytes())
+
+
+def _address_space() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+
+@pytest.mark.parametrize("path", [p for p in FOUND if p.parent.name == "images"], ids=lambda p: p.name)
+def test_a_found_image_stays_within_its_memory(path: Path) -> None:
+    code = f"from fuzz.targets import replay; replay('images', open({str(path)!r}, 'rb').read())"
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, preexec_fn=_address_space
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("target", sorted(TARGETS))
+def test_every_seed_runs_through_its_target(target: str) -> None:
+    found = seeds(target)
+    assert found
+    for data in found:
+        replay(target, data)
+
+
+def test_the_regression_inputs_cover_what_was_found() -> None:
+    """One input per fixed bug at least: the ros1 decoder error, the baseline row, the PNG chunk."""
+    assert {p.parent.name for p in FOUND} >= {"ros1", "checkpoint", "images"}
