@@ -23,6 +23,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 PER_INPUT_S = 20  #: an input that takes longer is a hang
+MAX_LEN = {"ros2": 262144, "checkpoint": 524288}  #: bytes per input (others: 64 KiB)
 RSS_LIMIT_MB = 3072  #: libFuzzer's own memory limit per process
 ADDRESS_SPACE = 16 << 30  #: the process's address-space limit (torch maps a lot of virtual memory)
 
@@ -48,7 +49,7 @@ def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
     args = [
         sys.executable, "-m", "fuzz.worker", target, str(corpus),
         f"-max_total_time={seconds}", f"-timeout={PER_INPUT_S}", f"-rss_limit_mb={RSS_LIMIT_MB}",
-        f"-artifact_prefix={findings}/", "-print_final_stats=1", "-max_len=1048576",
+        f"-artifact_prefix={findings}/", "-print_final_stats=1", f"-max_len={MAX_LEN.get(target, 65536)}",
     ]  # fmt: skip
     if dictionary.exists():
         args.append(f"-dict={dictionary}")

@@ -183,15 +183,66 @@ def replay(target: str, data: bytes) -> None:
         TARGETS[target].run(data)
 
 
+def _tiny_mcap(chunk_size: int, indexed: bool) -> bytes:
+    """Two 4x3 RGB frames (foxglove.RawImage, protobuf) and a JSON one, chunked or not, with or without
+    the summary: small inputs run thousands of times a second."""
+    import io
+
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.writer import IndexType, Writer
+
+    out = io.BytesIO()
+    w = Writer(out, chunk_size=chunk_size, index_types=IndexType.ALL if indexed else IndexType.NONE,
+               use_summary_offsets=indexed, use_statistics=indexed, use_chunking=chunk_size > 0)  # fmt: skip
+    w.start()
+    proto = w.register_schema("foxglove.RawImage", "protobuf", protobuf_schema(RawImage))
+    js = w.register_schema("foxglove.RawImage", "jsonschema", b'{"type": "object"}')
+    cam = w.register_channel("/cam", "protobuf", proto)
+    cam_json = w.register_channel("/cam_json", "json", js)
+    for i in range(2):
+        m = RawImage(width=4, height=3, encoding="rgb8", step=12, data=bytes(range(i, i + 36)), frame_id="c")
+        w.add_message(cam, i, m.SerializeToString(), i)
+    doc = {"timestamp": {"sec": 0, "nsec": 1}, "frame_id": "c", "width": 1, "height": 1, "encoding": "mono8",
+           "step": 1, "data": "AA=="}  # fmt: skip
+    w.add_message(cam_json, 2, json.dumps(doc).encode(), 2)
+    w.finish()  # type: ignore[no-untyped-call]
+    return out.getvalue()
+
+
+def _tiny_bag(compression: str) -> bytes:
+    """A ROS 1 bag of two 4x3 sensor_msgs/Image frames (rosbags' writer), bz2, lz4 or uncompressed."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    path = _SCRATCH / f"seed-{compression}.bag"
+    path.unlink(missing_ok=True)
+    w = Writer(path)
+    if compression != "none":
+        w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    t = ts.types
+    with w:
+        conn = w.add_connection("/cam", "sensor_msgs/msg/Image", typestore=ts)
+        for i in range(2):
+            header = t["std_msgs/msg/Header"](
+                seq=i, stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=i), frame_id="c"
+            )
+            import numpy as np
+
+            msg = t["sensor_msgs/msg/Image"](header=header, height=3, width=4, encoding="rgb8", is_bigendian=0,
+                                             step=12, data=np.arange(36, dtype=np.uint8))  # fmt: skip
+            w.write(conn, 1_000_000_000 + i, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+    return path.read_bytes()
+
+
 def seeds(target: str) -> list[bytes]:
-    """Starting inputs: the shipped fixtures and small generated cases, per target."""
+    """Starting inputs: small generated cases (and the small fixtures), per target."""
     fixtures = ROOT / "fixtures"
     if target == "mcap":
-        return [p.read_bytes() for p in sorted(fixtures.glob("*.mcap"))] + [
-            p.read_bytes() for p in sorted((fixtures / "ros2_mcap").glob("*.mcap"))
-        ]
+        return [_tiny_mcap(0, False), _tiny_mcap(200, True), _tiny_mcap(1 << 20, True)]
     if target == "ros1":
-        return [(fixtures / "ros1.bag").read_bytes()]
+        return [_tiny_bag(c) for c in ("none", "bz2", "lz4")]
     if target == "ros2":
         yaml = (fixtures / "ros2_sqlite3" / "metadata.yaml").read_bytes()
         db = next((fixtures / "ros2_sqlite3").glob("*.db3")).read_bytes()
