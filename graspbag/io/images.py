@@ -176,6 +176,7 @@ class PixelFormat:
     dtype: str  #: numpy dtype of one channel
     to_rgb: Convert
     width_divisor: int = 1  #: packed formats (yuv422: 2 bytes per pixel as 1 "channel" pair)
+    even_width: bool = False  #: 4:2:2 packing: two pixels share their chroma
 
 
 def _cvt(code: int) -> Convert:
@@ -197,10 +198,10 @@ PIXEL_FORMATS: dict[str, PixelFormat] = {
     "bayer_bggr8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerRG2RGB)),
     "bayer_gbrg8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerGR2RGB)),
     "bayer_grbg8": PixelFormat(1, "u1", _cvt(cv2.COLOR_BayerGB2RGB)),
-    "yuv422": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY)),
-    "uyvy": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY)),
-    "yuyv": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV)),
-    "yuv422_yuy2": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV)),
+    "yuv422": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY), even_width=True),
+    "uyvy": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_UYVY), even_width=True),
+    "yuyv": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV), even_width=True),
+    "yuv422_yuy2": PixelFormat(2, "u1", _cvt(cv2.COLOR_YUV2RGB_YUYV), even_width=True),
 }
 
 
@@ -212,6 +213,10 @@ def decode_pixels(f: ImageFields) -> NDArray[np.uint8]:
             f"unsupported pixel encoding {short(repr(f.encoding), 60)}; supported: {', '.join(PIXEL_FORMATS)}"
         )
     check_size(f.width, f.height)
+    if fmt.even_width and f.width % 2:
+        raise FrameError(
+            f"{f.encoding} packs two pixels in four bytes: its width must be even, got {f.width}"
+        )
     itemsize = np.dtype(fmt.dtype).itemsize
     row = f.width * fmt.channels * itemsize
     step = f.step or row
