@@ -82,7 +82,7 @@ def ros2(data: bytes) -> None:
     for old in directory.iterdir():
         old.unlink()
     (directory / "metadata.yaml").write_bytes(yaml)
-    (directory / "bag_0.db3").write_bytes(r.rest())
+    (directory / "ros2_sqlite3.db3").write_bytes(r.rest())  # the name the seed's metadata lists
     _read_recording(directory)
 
 
