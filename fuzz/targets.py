@@ -212,6 +212,7 @@ def _tiny_mcap(chunk_size: int, indexed: bool) -> bytes:
 
 def _tiny_bag(compression: str) -> bytes:
     """A ROS 1 bag of two 4x3 sensor_msgs/Image frames (rosbags' writer), bz2, lz4 or uncompressed."""
+    import numpy as np
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -228,8 +229,6 @@ def _tiny_bag(compression: str) -> bytes:
             header = t["std_msgs/msg/Header"](
                 seq=i, stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=i), frame_id="c"
             )
-            import numpy as np
-
             msg = t["sensor_msgs/msg/Image"](header=header, height=3, width=4, encoding="rgb8", is_bigendian=0,
                                              step=12, data=np.arange(36, dtype=np.uint8))  # fmt: skip
             w.write(conn, 1_000_000_000 + i, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))

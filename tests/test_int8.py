@@ -115,3 +115,11 @@ def test_the_quantised_form_is_the_same_network_in_fp32() -> None:
     x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
     with torch.no_grad():
         torch.testing.assert_close(shuffled(x).maps, model(x).maps, rtol=1e-4, atol=1e-5)
+
+
+def test_int8_is_not_a_training_precision() -> None:
+    from graspbag.errors import ConfigError
+    from graspbag.model.config import TrainConfig
+
+    with pytest.raises(ConfigError, match="int8 is for inference"):
+        TrainConfig(precision=Precision.INT8)

@@ -293,10 +293,12 @@ def _png_size(data: bytes) -> tuple[int, int]:
             raise FrameError(f"truncated PNG ({len(data)} bytes): no IEND chunk")
         (length,) = struct.unpack_from(">I", data, pos)
         kind = data[pos + 4 : pos + 8]
-        if not kind.isalpha() or pos + 12 + length > len(data):
+        if not kind.isalpha():
+            raise FrameError(f"corrupt PNG ({len(data)} bytes): no chunk type at byte {pos + 4} ({kind!r})")
+        if pos + 12 + length > len(data):
             raise FrameError(
-                f"corrupt PNG ({len(data)} bytes): the chunk at byte {pos} ({kind!r}) declares {length} bytes, "
-                f"{len(data) - pos - 12} remain"
+                f"truncated PNG ({len(data)} bytes): the {kind.decode()} chunk at byte {pos} declares "
+                f"{length} bytes, {max(len(data) - pos - 12, 0)} remain"
             )
         if kind == b"IEND":
             return width, height

@@ -115,6 +115,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", SplitKind(self.split))
         object.__setattr__(self, "precision", Precision(self.precision))
+        if self.precision is Precision.INT8:
+            raise ConfigError("int8 is for inference (graspbag export --int8): train in fp32 or bf16")
         if self.epochs < 1:
             raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size is not None and self.batch_size < 1:
