@@ -77,7 +77,8 @@ def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
         "hangs": sum(p.name.startswith("timeout-") for p in new),
         "oom": sum(p.name.startswith("oom-") for p in new),
         "found": [str(p.relative_to(ROOT)) for p in new],
-        "log_tail": log[-3000:] if new or done.returncode not in (0, 1, 70, 71, 72, 77) else "",
+        "exit": done.returncode,  #: 0 when the time ran out with nothing found
+        "log_tail": log[-3000:] if new or done.returncode else "",
     }
 
 
@@ -116,7 +117,7 @@ def main() -> int:
             print(f"  found {path}")
         if r["log_tail"]:
             print(r["log_tail"])
-        found = found or bool(r["found"])
+        found = found or bool(r["found"]) or r["exit"] != 0  # a fuzzer that did not run is a failure too
     return 1 if found else 0
 
 
