@@ -8,8 +8,10 @@ suite replays every regression input under ``tests/data/fuzz/<target>/``.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
+import shutil
 import struct
 import tempfile
 from collections.abc import Callable
@@ -19,7 +21,8 @@ from pathlib import Path
 from graspbag.errors import GraspbagError
 
 ROOT = Path(__file__).resolve().parents[1]
-_SCRATCH = Path(tempfile.mkdtemp(prefix="graspbag-fuzz-"))
+_SCRATCH = Path(tempfile.mkdtemp(prefix="graspbag-fuzz-"))  #: one per process, removed at its exit
+atexit.register(shutil.rmtree, _SCRATCH, ignore_errors=True)
 
 
 class Reader:

@@ -12,7 +12,7 @@ import torch
 from graspbag.model import precision
 from graspbag.model.checkpoint import load_checkpoint
 from graspbag.model.config import Precision
-from tests.helpers import FIXTURES, graspbag_run, invoke
+from tests.helpers import FIXTURES, graspbag_run, invoke, viewer
 
 pytestmark = pytest.mark.skipif(
     not precision.cpu_int8().ok, reason=f"needs int8: {precision.cpu_int8().reason}"
@@ -56,6 +56,8 @@ def test_run_and_evaluate_at_int8(int8_model: Path, tmp_path: Path) -> None:
     from graspbag.io.outputs import run_metadata
 
     assert run_metadata(tmp_path / "o.mcap")["graspbag.run"]["precision"] == "int8"
+    [seen] = viewer(tmp_path / "o.mcap")  # every channel decodes as the viewer decodes it
+    assert seen["undecodable"] == 0 and seen["unpaired"] == 0, seen
     evaluated = invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1")
     assert evaluated.exit_code == 0, evaluated.output
     report = tmp_path / "eval.json"

@@ -89,3 +89,28 @@ def test_the_run_of_auto_precision_uses_fp32_without_bf16(no_bf16: str, tmp_path
     import json
 
     assert json.loads(summary.read_text())["precision"] == "fp32"
+
+
+def test_without_int8_kernels_int8_is_refused_and_skipped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A CPU without torch's x86 int8 engine (whatever this one has): int8 is a usage error naming why
+    before any model loads, and the benches report it as skipped."""
+    import json
+
+    from click.testing import CliRunner
+    from graspbag.cli.main import cli
+
+    reason = "int8 needs torch's x86 quantized engine (this machine has: qnnpack)"
+    monkeypatch.setattr(precision, "cpu_int8", lambda: precision.Support(False, reason))
+    assert Precision.INT8 not in precision.available(CPU)
+    with pytest.raises(PrecisionUnavailable, match="--precision int8 is not available on cpu: int8 needs"):
+        precision.check(CPU, "int8")
+    result = CliRunner().invoke(
+        cli, ["run", "--precision", "int8", "--device", "cpu", "-o", "/nonexistent/o.mcap"]
+    )
+    assert result.exit_code == 2 and reason in result.output
+    bench = CliRunner().invoke(
+        cli, ["bench", "model", "--precision", "int8", "--device", "cpu", "--json", "--repeats", "1"]
+    )
+    assert bench.exit_code == 0, bench.output
+    r = json.loads(bench.output.strip().splitlines()[-1])
+    assert r["measured"] == [] and r["skipped"] == {"int8": reason}

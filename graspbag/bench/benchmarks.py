@@ -545,9 +545,8 @@ def bench_pipeline(
             p: int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if p == "int8" else ckpt_path
             for p in measured
         }
-        clocks = {
-            p: _ForwardClock(load_checkpoint(paths[p]), dev, p, engine, batch_size, frames) for p in measured
-        }
+        ckpts = {p: ckpt if paths[p] == ckpt_path else load_checkpoint(paths[p]) for p in measured}
+        clocks = {p: _ForwardClock(ckpts[p], dev, p, engine, batch_size, frames) for p in measured}
         runs = {p: _PipelineRuns(io_threads, forward_fps=[clocks[p].rate()]) for p in measured}
         jpegs = _jpeg_fields(rec)
         for _ in range(repeats):

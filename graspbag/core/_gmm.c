@@ -8,21 +8,13 @@
  * semantics (the first argument unless the second is strictly better: NaN stays NaN when it comes
  * first) and numpy's (NaN propagates) are kept where the reference kernels used them. */
 
+#include "_native.h" /* Python.h first, as Python asks */
+
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-#include <Python.h>
-
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__linux__)
-#define CLONED __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define CLONED
-#endif
-#define EXPORT __attribute__((visibility("default")))
-/* compiled into each clone of the entry point that calls it (so at that clone's instruction set) */
-#define HOT static inline __attribute__((always_inline))
 
 #define EPS 1e-12
 #define LOG_2PI 1.8378770664093453

@@ -3,17 +3,11 @@
  * frames at once). The loops are plain byte loops the compiler vectorises; the entry points are cloned
  * for AVX2 and AVX-512 besides the baseline, the loader picking one for the CPU. */
 
+#include "../core/_native.h" /* Python.h first, as Python asks */
+
 #include <stdint.h>
 #include <string.h>
 
-#include <Python.h>
-
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__linux__)
-#define CLONED __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define CLONED
-#endif
-#define EXPORT __attribute__((visibility("default")))
 
 #define KEEP_OFF_MAP 191u
 
