@@ -1,4 +1,4 @@
-"""``python -m fuzz TARGET|all [--time S] [--jobs N]``: coverage-guided fuzzing of graspbag's parsers.
+"""``python -m fuzz TARGET|all [--time S] [--runs N] [--seed S] [--jobs N] [--ci]``: coverage-guided fuzzing of graspbag's parsers.
 
 Each target runs in its own process (atheris + libFuzzer) for ``--time`` seconds from a corpus seeded
 with the shipped fixtures and generated cases (``fuzz/corpus/TARGET``, kept between runs), with a
@@ -17,6 +17,7 @@ import re
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +26,11 @@ ROOT = HERE.parent
 PER_INPUT_S = 20  #: an input that takes longer is a hang
 MAX_LEN = {"ros2": 262144, "checkpoint": 524288}  #: bytes per input (others: 64 KiB)
 RSS_LIMIT_MB = 3072  #: libFuzzer's own memory limit per process
+#: ``--ci``: executions per target (about 15 s each on a 2-core AVX2 machine) from the seeds alone with
+#: a fixed seed, so that the step's outcome is the commit's, not the machine's speed or the luck of the
+#: draw; ``--time`` stays a cap.
+CI_RUNS = {"mcap": 8000, "ros1": 3000, "ros2": 5000, "images": 400000, "cornell": 400000, "checkpoint": 30000}
+CI_SEED = 1
 ADDRESS_SPACE = 16 << 30  #: the process's address-space limit (torch maps a lot of virtual memory)
 
 
@@ -40,8 +46,12 @@ def _limit() -> None:
     resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
 
 
-def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
-    corpus, findings = HERE / "corpus" / target, HERE / "findings" / target
+def run(
+    target: str, seconds: int, jobs: int, runs: int = 0, seed: int = 0, corpus: Path | None = None
+) -> dict[str, object]:
+    """One target for ``seconds`` (or ``runs`` executions, whichever ends first; libFuzzer's ``seed``,
+    0 for a random one) from ``corpus`` (``fuzz/corpus/TARGET`` when not given)."""
+    corpus, findings = corpus or HERE / "corpus" / target, HERE / "findings" / target
     if not corpus.is_dir() or not any(corpus.iterdir()):
         _seed(target, corpus)
     findings.mkdir(parents=True, exist_ok=True)
@@ -53,13 +63,17 @@ def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
     ]  # fmt: skip
     if dictionary.exists():
         args.append(f"-dict={dictionary}")
+    if runs:
+        args.append(f"-runs={runs}")
+    if seed:
+        args.append(f"-seed={seed}")
     if jobs > 1:
         args += [f"-jobs={jobs}", f"-workers={jobs}"]
     before = {p.name for p in findings.iterdir()}
     t0 = time.monotonic()
     done = subprocess.run(
         args, cwd=ROOT, capture_output=True, text=True, errors="replace", preexec_fn=_limit, check=False,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "0"},  # the same paths for a seed
     )  # fmt: skip
     wall = time.monotonic() - t0
     log = done.stdout + done.stderr
@@ -82,6 +96,32 @@ def run(target: str, seconds: int, jobs: int) -> dict[str, object]:
     }
 
 
+def line_coverage(target: str, corpus: Path | None = None) -> dict[str, float]:
+    """The line coverage (percent) of the target's modules when its corpus is replayed, by coverage.py:
+    what the fuzzer's inputs reach of the code they are aimed at (libFuzzer's own count is of edges,
+    in every instrumented module)."""
+    import importlib.util
+
+    import coverage
+
+    from fuzz.targets import TARGETS, replay
+
+    files = {m: str(importlib.util.find_spec(m).origin) for m in TARGETS[target].modules}  # type: ignore[union-attr]
+    cov = coverage.Coverage(include=list(files.values()), data_file=None)
+    cov.start()
+    for path in sorted((corpus or HERE / "corpus" / target).iterdir()):
+        try:
+            replay(target, path.read_bytes())
+        except Exception:
+            continue
+    cov.stop()
+    out = {}
+    for module, file in files.items():
+        _, statements, _, missing, _ = cov.analysis2(file)
+        out[module] = round(100 * (1 - len(missing) / max(len(statements), 1)), 1)
+    return out
+
+
 def main() -> int:
     from fuzz.targets import TARGETS
 
@@ -89,7 +129,17 @@ def main() -> int:
     parser.add_argument("target", choices=[*TARGETS, "all"])
     parser.add_argument("--time", type=int, default=60, help="seconds per target")
     parser.add_argument("--jobs", type=int, default=1, help="fuzzing processes per target")
+    parser.add_argument("--runs", type=int, default=0, help="executions per target (0: until --time)")
+    parser.add_argument("--seed", type=int, default=0, help="libFuzzer's random seed (0: a random one)")
+    parser.add_argument(
+        "--ci", action="store_true",
+        help="the CI step: fixed executions per target and seed, from the seeds in a fresh corpus",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="one JSON line per target too")
+    parser.add_argument(
+        "--coverage", action="store_true",
+        help="no fuzzing: the line coverage of each target's modules when its kept corpus is replayed",
+    )  # fmt: skip
     parser.add_argument("--minimise", type=Path, metavar="FILE", help="shrink a found input (for --time s)")
     a = parser.parse_args()
     if a.minimise:
@@ -102,11 +152,20 @@ def main() -> int:
         print(f"{out} ({out.stat().st_size if out.exists() else 0} bytes)")
         return 0
     names = list(TARGETS) if a.target == "all" else [a.target]
+    if a.coverage:
+        for name in names:
+            for module, percent in line_coverage(name).items():
+                print(f"{name:<11} {module:<28} {percent:>5.1f} % of lines")
+        return 0
     print(f"{'target':<11} {'seconds':>8} {'executions':>11} {'exec/s':>7} {'coverage':>9} {'corpus':>7} "
           f"{'crashes':>8} {'hangs':>6} {'oom':>4}")  # fmt: skip
     found = False
     for name in names:
-        r = run(name, a.time, a.jobs)
+        if a.ci:
+            with tempfile.TemporaryDirectory(prefix=f"graspbag-fuzz-{name}-") as fresh:
+                r = run(name, a.time, 1, CI_RUNS[name], CI_SEED, Path(fresh))
+        else:
+            r = run(name, a.time, a.jobs, a.runs, a.seed)
         print(f"{name:<11} {r['seconds']:>8} {r['executions']:>11} {r['exec_per_s']:>7} {r['coverage']:>9} "
               f"{r['corpus']:>7} {r['crashes']:>8} {r['hangs']:>6} {r['oom']:>4}", flush=True)  # fmt: skip
         if a.json:

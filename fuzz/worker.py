@@ -9,10 +9,17 @@ import sys
 
 import atheris
 
-with atheris.instrument_imports(include=["graspbag"]):
+#: the libraries graspbag hands untrusted bytes to, instrumented too, so that the fuzzer is guided by
+#: their branches as well as graspbag's (a bag record's fields, an MCAP record's opcode)
+LIBRARIES = ("mcap", "mcap_ros1", "mcap_ros2", "mcap_protobuf", "rosbags")
+
+with atheris.instrument_imports(include=["graspbag", *LIBRARIES]):
     from fuzz import targets
 
     for _module in (
+        "mcap.reader", "mcap.stream_reader", "mcap.data_stream", "mcap_ros1.decoder", "mcap_ros2.decoder",
+        "mcap_protobuf.decoder", "rosbags.highlevel", "rosbags.rosbag1", "rosbags.rosbag2",
+        "rosbags.serde", "rosbags.typesys",
         "graspbag.io.recordings", "graspbag.io.mcapscan", "graspbag.io.ros1walk", "graspbag.io.images",
         "graspbag.datasets.cornell", "graspbag.model.checkpoint", "graspbag.review.compare",
         "graspbag.review.layout",

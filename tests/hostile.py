@@ -183,6 +183,13 @@ def png_declaring(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
 
 
+def png_with_iend_holding_data(rgb: np.ndarray) -> bytes:
+    """A real PNG whose IEND chunk holds four bytes, followed by a chunk that declares 3 GB: OpenCV
+    reads past such an IEND and allocates what the next chunk declares (a fuzzer's find)."""
+    body = png_bytes(rgb)[:-12]
+    return body + struct.pack(">I", 4) + b"IEND" + b"data" + b"crc!" + struct.pack(">I", 3 << 30) + b"IEND"
+
+
 def jpeg_declaring(width: int, height: int) -> bytes:
     """A real small JPEG whose frame header is rewritten to declare ``width`` x ``height``."""
     data = bytearray(jpeg_bytes(picture(0, 16, 16)))

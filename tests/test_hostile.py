@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 import sqlite3
+import struct
 import subprocess
 import sys
 import threading
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 import pytest
 from click.testing import CliRunner, Result
 from graspbag.cli.main import cli
@@ -298,12 +300,23 @@ def test_the_output_can_never_be_the_input(tmp_path: Path, tiny_model: Path) -> 
         (hostile.jpeg_declaring(12000, 12000), "declared JPEG size 12000x12000 is over the limit"),
         (hostile.jpeg_bytes(hostile.picture(1))[:-300], "truncated JPEG"),
         (hostile.png_bytes(hostile.picture(1))[:-20], "truncated PNG"),
+        (
+            hostile.png_with_iend_holding_data(hostile.picture(1)),
+            r"the IEND chunk at byte \d+ declares 4 bytes",
+        ),
         (hostile.jpeg_declaring(1, 65535), "a side is over the limit of 65500"),
     ],
 )
 def test_compressed_bombs_are_refused_before_decoding(data: bytes, message: str) -> None:
     with pytest.raises(FrameError, match=message):
         decode_compressed(ImageFields(0, "", True, data, encoding="jpeg"))
+
+
+def test_bytes_after_an_empty_iend_are_ignored() -> None:
+    """What follows a PNG's (empty) IEND is not read, by OpenCV or by the chunk walk: such a file decodes."""
+    rgb = hostile.picture(1)
+    data = hostile.png_bytes(rgb) + struct.pack(">I", 3 << 30) + b"IDAT" + b"\0" * 16
+    assert np.array_equal(decode_compressed(ImageFields(0, "", True, data, encoding="png")), rgb)
 
 
 def test_a_long_thin_raw_image_is_a_frame_error() -> None:

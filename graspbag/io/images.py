@@ -281,9 +281,10 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
-    """The size the IHDR chunk declares, once every chunk is seen to lie within the data: a chunk whose
-    length runs past the end would have the decoder allocate what it declares (a 200-byte PNG made
-    OpenCV take 3.4 GB)."""
+    """The size the IHDR chunk declares, once every chunk up to an empty IEND is seen to lie within the
+    data: a chunk whose length runs past the end would have the decoder allocate what it declares (a
+    200-byte PNG made OpenCV take 3.4 GB), and so would one after an IEND that holds data, which
+    OpenCV reads past (a 105-byte PNG, 3 GB)."""
     if len(data) < 24 or data[12:16] != b"IHDR":
         raise FrameError(f"corrupt PNG ({len(data)} bytes): no IHDR chunk")
     width, height = struct.unpack_from(">II", data, 16)
@@ -301,6 +302,11 @@ def _png_size(data: bytes) -> tuple[int, int]:
                 f"{length} bytes, {max(len(data) - pos - 12, 0)} remain"
             )
         if kind == b"IEND":
+            if length:  # OpenCV reads on past an IEND that holds data, into whatever follows
+                raise FrameError(
+                    f"corrupt PNG ({len(data)} bytes): the IEND chunk at byte {pos} declares {length} "
+                    "bytes (it holds none)"
+                )
             return width, height
         pos += 12 + length
 
