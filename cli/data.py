@@ -9,25 +9,37 @@ import click
 
 @click.command(
     epilog="Examples:\n\n\b\n  graspbag synth data/synth\n"
-    "  graspbag synth data/synth-big --objects-per-class 6 --views 8 --seed 1 --force"
+    "  graspbag synth data/synth-big --objects-per-class 6 --views 8 --seed 1 --force\n"
+    "  graspbag synth data/cornell-like --scene cornell --objects-per-class 4 --views 6"
 )
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--objects-per-class", default=3, show_default=True, help="Objects per shape class.")
 @click.option("--views", default=4, show_default=True, help="Views (poses) per object.")
 @click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives the same bytes.")
 @click.option(
-    "--classes", default=None, help="Comma-separated subset of: bar,disk,ring,ell,tee,cross,box,ellipse."
+    "--scene",
+    type=click.Choice(["textured", "cornell"]),
+    default="textured",
+    show_default=True,
+    help="textured: plain shapes on textured backgrounds (the demo model's data); cornell: everyday "
+    "objects on a light table as Cornell's camera sees them, labelled as its annotators label.",
+)
+@click.option(
+    "--classes",
+    default=None,
+    help="Comma-separated subset of the scene's classes (textured: bar,disk,ring,ell,tee,cross,box,"
+    "ellipse; cornell adds tool,utensil,bottle,mug,blob,glasses,slab,carton,tape).",
 )
 @click.option("--force", is_flag=True, help="Replace OUT_DIR if it exists.")
 def synth(
-    out_dir: Path, objects_per_class: int, views: int, seed: int, classes: str | None, force: bool
+    out_dir: Path, objects_per_class: int, views: int, seed: int, scene: str, classes: str | None, force: bool
 ) -> None:
     """Write a synthetic grasp dataset in Cornell's exact on-disk layout to OUT_DIR."""
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.synth import SynthConfig, generate
 
     kwargs = {"classes": tuple(c.strip() for c in classes.split(","))} if classes else {}
-    config = SynthConfig(objects_per_class=objects_per_class, views=views, seed=seed, **kwargs)  # type: ignore[arg-type]
+    config = SynthConfig(objects_per_class=objects_per_class, views=views, seed=seed, scene=scene, **kwargs)  # type: ignore[arg-type]
     summary = generate(out_dir, config, force=force)
     click.echo(
         f"wrote {summary.images} images of {summary.objects} objects ({', '.join(summary.classes)}) "

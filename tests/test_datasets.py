@@ -348,7 +348,7 @@ def test_cli_synth(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "wrote 2 images of 2 objects (bar, disk)" in result.output
     bad = CliRunner().invoke(cli, ["synth", str(tmp_path / "t"), "--classes", "blob"])
-    assert bad.exit_code == 1 and "unknown synthetic classes ['blob']" in bad.output
+    assert bad.exit_code == 1 and "unknown classes ['blob'] for the textured scene" in bad.output
 
 
 def test_load_dataset_refuses_other_files(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -31,10 +31,16 @@ from numpy.typing import NDArray
 
 from graspbag.core.grasp import FloatArray, Grasp
 from graspbag.core.transforms import Affine
+from graspbag.datasets import scenes
+from graspbag.datasets.scenes import PARTS
 from graspbag.errors import ConfigError, DatasetError, refuse_to_overwrite
 
 WIDTH_PX, HEIGHT_PX = 640, 480
 FIRST_IMAGE_ID = 100
+TEXTURED_CLASSES = ("bar", "disk", "ring", "ell", "tee", "cross", "box", "ellipse")
+#: everyday objects, and the plain shapes that look like some (a pen, a coin, a box, a soap)
+CORNELL_CLASSES = (*PARTS, "bar", "disk", "box", "ellipse")
+SCENES = {"textured": TEXTURED_CLASSES, "cornell": CORNELL_CLASSES}
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,16 +50,24 @@ class SynthConfig:
     objects_per_class: int = 3
     views: int = 4
     seed: int = 0
-    classes: tuple[str, ...] = ("bar", "disk", "ring", "ell", "tee", "cross", "box", "ellipse")
+    classes: tuple[str, ...] = ()  #: empty: the scene's own (TEXTURED_CLASSES or CORNELL_CLASSES)
     max_opening_px: float = 100.0
     plate_px: float = 18.0
     margin_px: float = 7.0
     backgrounds: int = 4
+    scene: str = "textured"  #: "textured" (the demo model's data) or "cornell" (datasets/scenes.py)
 
     def __post_init__(self) -> None:
-        unknown = [c for c in self.classes if c not in SHAPES]
+        if self.scene not in SCENES:
+            raise ConfigError(f"unknown scene {self.scene!r}; supported: {', '.join(SCENES)}")
+        if not self.classes:
+            object.__setattr__(self, "classes", SCENES[self.scene])
+        known = SHAPES if self.scene == "textured" else {**SHAPES, **PARTS}
+        unknown = [c for c in self.classes if c not in known]
         if unknown:
-            raise ConfigError(f"unknown synthetic classes {unknown}; supported: {sorted(SHAPES)}")
+            raise ConfigError(
+                f"unknown classes {unknown} for the {self.scene} scene; supported: {', '.join(known)}"
+            )
         if self.objects_per_class < 1 or self.views < 1:
             raise ConfigError("objects_per_class and views must be >= 1")
         if self.backgrounds < 1:
@@ -338,8 +352,60 @@ def generate(out_dir: str | Path, config: SynthConfig = SynthConfig(), force: bo
     return SynthSummary(str(out), *summary)
 
 
+def _cornell_view(
+    cls: str,
+    obj_rng: np.random.Generator,
+    rng: np.random.Generator,
+    table: NDArray[np.float32],
+    config: SynthConfig,
+) -> tuple[NDArray[np.uint8], list[Grasp], list[Grasp]]:
+    """One Cornell-like view of an object (its random numbers drawn from ``obj_rng`` the same way for
+    every view): image, positives and negatives in image pixels."""
+    plate, margin = obj_rng.uniform(15, 38), obj_rng.uniform(2, 9)
+    if cls in PARTS:
+        part, size = PARTS[cls](obj_rng), obj_rng.uniform(0.85, 1.15)
+    else:  # a plain shape, made Cornell-sized
+        size = obj_rng.uniform(0.5, 0.85)
+        shape = SHAPES[cls](obj_rng, replace(config, plate_px=plate / size, margin_px=margin / size))
+        part = scenes.Part(shape.outer, shape.holes, [])
+    scale = size * rng.uniform(0.95, 1.05)
+    if part.segments:
+        positives = scenes.label(part, rng, plate / scale, margin / scale, config.max_opening_px / scale)
+    else:
+        positives = [Grasp(g.x_px + rng.normal(0, 1.5 / scale), g.y_px + rng.normal(0, 1.5 / scale),
+                           g.theta_rad + math.radians(rng.normal(0, 4)), g.h_px, g.w_px) for g in shape.positives]  # fmt: skip
+    pose = scenes.object_pose(rng, scale)
+    image = scenes.camera(scenes.render_object(table, part, pose, rng), rng)
+    pts = np.concatenate(part.outer)
+    extent = float(np.linalg.norm(pts, axis=1).max())
+    negatives = (
+        _negatives(rng, positives, extent, replace(config, plate_px=plate / scale)) if positives else []
+    )
+    return image, [pose.apply_grasp(g) for g in positives], [pose.apply_grasp(g) for g in negatives]
+
+
+def _write_view(
+    root: Path, image_id: int, image: NDArray[np.uint8], positives: list[Grasp], negatives: list[Grasp]
+) -> None:
+    folder = root / f"{image_id // 100:02d}"
+    folder.mkdir(exist_ok=True)
+    name = f"pcd{image_id:04d}"
+    ok, png = cv2.imencode(".png", image[:, :, ::-1])
+    if not ok:
+        raise DatasetError(f"{folder / name}r.png: PNG encoding failed")
+    (folder / f"{name}r.png").write_bytes(png.tobytes())
+    (folder / f"{name}cpos.txt").write_bytes(_rect_lines(positives).encode("ascii"))
+    (folder / f"{name}cneg.txt").write_bytes(_rect_lines(negatives).encode("ascii"))
+
+
 def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[str, ...]]:
-    backgrounds = [background_texture((config.seed, 1000, b)) for b in range(config.backgrounds)]
+    cornell = config.scene == "cornell"
+    backgrounds = [
+        scenes.table_scene(np.random.default_rng([config.seed, 1000, b]))
+        if cornell
+        else background_texture((config.seed, 1000, b))
+        for b in range(config.backgrounds)
+    ]
     z_lines, bg_lines = [], []
     image_id = FIRST_IMAGE_ID
     n_pos = n_neg = 0
@@ -347,6 +413,23 @@ def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[s
         for oi in range(config.objects_per_class):
             object_id = ci * config.objects_per_class + oi
             obj_rng = np.random.default_rng([config.seed, ci, oi])
+            if cornell:
+                for vi in range(config.views):
+                    b = int(np.random.default_rng([config.seed, ci, oi, vi, 1]).integers(config.backgrounds))
+                    image, positives, negatives = _cornell_view(
+                        cls, np.random.default_rng([config.seed, ci, oi]), np.random.default_rng([config.seed, ci, oi, vi]),
+                        backgrounds[b], config,
+                    )  # fmt: skip
+                    positives = [g for g in positives if _in_frame(g)]
+                    negatives = [g for g in negatives if _in_frame(g)]
+                    _write_view(root, image_id, image, positives, negatives)
+                    background = f"pcdb_{b:04d}"
+                    z_lines += [f"{image_id:04d} {object_id} synth_{cls} {background}"] * max(
+                        1, len(positives)
+                    )
+                    bg_lines.append(f"pcd{image_id:04d}r.png {background}r.png")
+                    n_pos, n_neg, image_id = n_pos + len(positives), n_neg + len(negatives), image_id + 1
+                continue
             shape = SHAPES[cls](obj_rng, config)
             hsv = np.array(
                 [[[obj_rng.integers(0, 180), obj_rng.integers(90, 230), obj_rng.integers(60, 200)]]],
@@ -365,15 +448,8 @@ def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[s
                 image = render_view(shape, pose, backgrounds[b], colour, rng)
                 positives = [g for g in (pose.apply_grasp(g) for g in shape.positives) if _in_frame(g)]
                 negatives = [g for g in (pose.apply_grasp(g) for g in shape.negatives) if _in_frame(g)]
-                folder = root / f"{image_id // 100:02d}"
-                folder.mkdir(exist_ok=True)
+                _write_view(root, image_id, image, positives, negatives)
                 name = f"pcd{image_id:04d}"
-                ok, png = cv2.imencode(".png", image[:, :, ::-1])
-                if not ok:
-                    raise DatasetError(f"{folder / name}r.png: PNG encoding failed")
-                (folder / f"{name}r.png").write_bytes(png.tobytes())
-                (folder / f"{name}cpos.txt").write_bytes(_rect_lines(positives).encode("ascii"))
-                (folder / f"{name}cneg.txt").write_bytes(_rect_lines(negatives).encode("ascii"))
                 background = f"pcdb_{b:04d}"
                 z_lines += [f"{image_id:04d} {object_id} synth_{cls} {background}"] * max(1, len(positives))
                 bg_lines.append(f"{name}r.png {background}r.png")
