@@ -299,6 +299,14 @@ def train(
 @click.option("--figures-count", default=12, show_default=True, help="How many images get a figure.")
 @mcap_option("Write predictions against ground truth as MCAP for the viewer.")
 @max_opening_option
+@click.option(
+    "--tta",
+    type=click.IntRange(1, 8),
+    default=1,
+    show_default=True,
+    help="Test-time augmentation: average each head's maps over the first N of identity, mirror, "
+    "half turn, flip, quarter turns, diagonal mirrors (the maps mapped back), then rank.",
+)
 @device_option
 @precision_option()
 @force_option
@@ -317,6 +325,7 @@ def evaluate(
     figures_count: int,
     mcap_path: Path | None,
     max_opening_px: float | None,
+    tta: int,
     device: str,
     precision: str,
     force: bool,
@@ -344,6 +353,7 @@ def evaluate(
                 device=device,
                 precision=precision,
                 max_opening_px=max_opening_px,
+                tta=tta,
                 figures=figures,
                 figures_count=figures_count,
                 mcap_path=mcap_path,

@@ -5,6 +5,7 @@
 #
 #   bash docs/real-model.sh SAMPLE_DIR [OUT_DIR]            # about 70 minutes on 2 CPU cores
 #   STAGE=final bash docs/real-model.sh ...                 # only the shipped model
+#   STAGE=gap bash docs/real-model.sh ...                   # synthetic-only models on the real sample
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
 # 64 px maps) and the same epoch budget; "demo" as --init is the shipped synthetic-data model, i.e.
@@ -72,6 +73,29 @@ if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
   graspbag export "$OUT/final.pt" -o graspbag/models/cornell-sample.pt --half --force \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "object-wise 5-fold CV on the 50-image Cornell sample: $(python3 docs/real_model_table.py "$OUT" --mean "$FINAL")"
+fi
+
+if [ "$STAGE" = gap ]; then
+  # The domain gap: a model trained on synthetic data only, evaluated on the real sample with no
+  # fine-tuning, for each generator (the demo model's textured scenes, then the Cornell-like ones),
+  # with the same network, budget and seed; GAP_EPOCHS keeps it within a CPU session.
+  GAP_EPOCHS=${GAP_EPOCHS:-8}
+  PRECISION=${PRECISION:-fp32}  # bf16 where the CPU has bf16 convolutions (graspbag bench precision)
+  for scene in ${SCENES:-textured cornell}; do
+    data="$OUT/synth-$scene"
+    if [ "$scene" = textured ]; then
+      graspbag synth "$data" --objects-per-class 5 --views 6 --seed 1 --force > /dev/null  # 240 images
+    else
+      graspbag synth "$data" --scene cornell --objects-per-class 3 --views 6 --seed 1 --force > /dev/null  # 234
+    fi
+    start=$(date +%s)
+    graspbag train "$data" -o "$OUT/gap-$scene.pt" --split image --fold -1 -M 5 "${NET[@]}" \
+      --epochs "$GAP_EPOCHS" --batch-size 8 --optimizer adam --lr 1e-3 --weight-decay 1e-4 \
+      --precision "$PRECISION" --device cpu --force > "$OUT/gap-$scene.log" 2>&1
+    echo "gap-$scene: $(( $(date +%s) - start )) s of training" | tee "$OUT/gap-$scene.time"
+    graspbag evaluate "$SAMPLE" --model "$OUT/gap-$scene.pt" --whole --device cpu \
+      --json "$OUT/gap-$scene.json" --force | tee "$OUT/gap-$scene.eval.txt"
+  done
 fi
 
 if [ "$STAGE" = all ] || [ "$STAGE" = baseline ]; then

@@ -4,14 +4,22 @@ arithmetic of paper Tables 1 and 2."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 
+from graspbag.core.beliefmaps import BeliefMapConfig, encode
 from graspbag.core.grasp import Grasp
-from graspbag.core.ranking import Hypothesis, NoGrasp
+from graspbag.core.ranking import Hypothesis, NoGrasp, RankingConfig
 from graspbag.datasets.cornell import GraspSample
+from graspbag.datasets.preprocess import PreprocessConfig
+from graspbag.errors import ConfigError
 from graspbag.io.outputs import hypothesis_record
+from graspbag.model.inference import TTA_TRANSFORMS, Predictor, map_back, prepare, tta_transform
 from graspbag.review.evaluation import ImageResult, summarise
+from tests import hostile
 
 
 def hyp(rank: int, valid: bool = True) -> Hypothesis:
@@ -57,3 +65,41 @@ def test_top1_lower_and_upper() -> None:
     assert fold.top1_by_score == {"template": 0.5, "nll": 0.0, "peak": 0.25}
     empty = summarise(0, [])
     assert empty.images == 0 and math.isnan(empty.top1)
+
+
+@pytest.mark.parametrize("name", TTA_TRANSFORMS)
+def test_a_transformed_inputs_maps_map_back_onto_the_plain_crops(name: str) -> None:
+    """The belief map of a grasp seen through a test-time transform, mapped back, is the plain crop's
+    map of the same grasp: the crop maps onto itself and the resampling is exact."""
+    pre = PreprocessConfig(input_px=128, map_px=64)
+    grasp = Grasp(290.0, 260.0, 0.4, 20.0, 45.0)
+    plain = pre.to_map(640, 480)
+    moved = pre.to_map(640, 480, tta_transform(name, 640, 480))
+    config = BeliefMapConfig(map_px=64)
+    seen = encode(grasp, moved, config)
+    back = map_back(seen[None], plain, moved, 64)[0]
+    assert np.abs(back - encode(grasp, plain, config)).max() < 1e-5
+    if name != "identity":
+        assert np.abs(seen - encode(grasp, plain, config)).max() > 0.5  # the transform moved it
+
+
+def test_an_unknown_transform_is_refused() -> None:
+    with pytest.raises(ConfigError, match="unknown test-time transform 'shear'"):
+        tta_transform("shear", 640, 480)
+
+
+def test_one_transform_is_the_plain_prediction(tiny_model: Path) -> None:
+    """--tta 1 is the plain path; --tta 2 averages in the mirror image's maps (different values)."""
+    from graspbag.model.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(tiny_model)
+    predictor = Predictor(ckpt.build(), torch.device("cpu"), "fp32", ckpt.ranking(RankingConfig()))
+    pre = ckpt.preprocess()
+    images = [hostile.picture(s) for s in (1, 2)]
+    maps, _ = predictor.predict([prepare(im, pre) for im in images])
+    _, once, _ = predictor.predict_augmented(images, pre, 1)
+    _, twice, _ = predictor.predict_augmented(images, pre, 2)
+    assert torch.allclose(maps, once)
+    assert not torch.allclose(maps, twice, atol=1e-4)
+    with pytest.raises(ConfigError, match=r"--tta must be 1\.\.8, got 9"):
+        predictor.predict_augmented(images, pre, 9)

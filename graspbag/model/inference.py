@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -71,6 +72,39 @@ def prepare(image: NDArray[np.uint8], pre: PreprocessConfig, augment: Affine | N
     return Prepared(np.ascontiguousarray(warped.transpose(2, 0, 1)), pre.to_map(w, h, augment))
 
 
+#: Test-time transforms about the image centre, the dihedral group's elements in the order ``--tta N``
+#: takes the first N: the identity, the left-right mirror, the half turn, the up-down flip, the
+#: quarter turns and the two diagonal mirrors. Each maps the centred square crop onto itself.
+TTA_TRANSFORMS = ("identity", "mirror", "half-turn", "flip", "quarter-turn", "three-quarter-turn",
+                  "transpose", "anti-transpose")  # fmt: skip
+
+
+def tta_transform(name: str, width_px: int, height_px: int) -> Affine:
+    """One of :data:`TTA_TRANSFORMS` as an image → image transform about the image's centre."""
+    cx, cy = (width_px - 1) / 2, (height_px - 1) / 2
+    linear = {
+        "identity": (1, 0, 0, 1), "mirror": (-1, 0, 0, 1), "half-turn": (-1, 0, 0, -1),
+        "flip": (1, 0, 0, -1), "quarter-turn": (0, 1, -1, 0), "three-quarter-turn": (0, -1, 1, 0),
+        "transpose": (0, 1, 1, 0), "anti-transpose": (0, -1, -1, 0),
+    }  # fmt: skip
+    if name not in linear:
+        raise ConfigError(f"unknown test-time transform {name!r}; supported: {', '.join(TTA_TRANSFORMS)}")
+    a, b, c, d = linear[name]
+    return Affine(a, b, cx - a * cx - b * cy, c, d, cy - c * cx - d * cy)
+
+
+def map_back(
+    maps: NDArray[np.float32], reference: Affine, transformed: Affine, side: int
+) -> NDArray[np.float32]:
+    """``(M, S, S)`` maps predicted from a transformed input, resampled into the reference input's map
+    frame (``reference``/``transformed``: original image → each map)."""
+    into = reference.inverse().then(transformed)  # reference map → transformed map
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    return np.stack(
+        [cv2.warpAffine(m, into.matrix, (side, side), flags=flags, borderValue=0.0) for m in maps]
+    )
+
+
 class Predictor:
     """A model on a device with a precision and a ranking config."""
 
@@ -128,6 +162,30 @@ class Predictor:
         pixels = torch.from_numpy(np.stack([p.pixels for p in batch]))
         maps = self.maps(pixels)
         return maps, self.rank(maps)
+
+    def predict_augmented(
+        self, images: list[NDArray[np.uint8]], pre: PreprocessConfig, transforms: int
+    ) -> tuple[list[Prepared], torch.Tensor, RankingResult]:
+        """Test-time augmentation: the first ``transforms`` of :data:`TTA_TRANSFORMS` applied to each
+        image, each transform's maps mapped back into the plain crop's map frame and averaged head by
+        head, then ranked: still M hypotheses, for the plain crop (what is returned to map back)."""
+        if not 1 <= transforms <= len(TTA_TRANSFORMS):
+            raise ConfigError(f"--tta must be 1..{len(TTA_TRANSFORMS)}, got {transforms}")
+        plain = [prepare(im, pre) for im in images]
+        total: NDArray[np.float32] | None = None
+        for name in TTA_TRANSFORMS[:transforms]:
+            moved = [prepare(im, pre, tta_transform(name, im.shape[1], im.shape[0])) for im in images]
+            maps = self.maps(torch.from_numpy(np.stack([p.pixels for p in moved]))).cpu().numpy()
+            back = np.stack(
+                [
+                    map_back(m, p.to_map, q.to_map, pre.map_px)
+                    for m, p, q in zip(maps, plain, moved, strict=True)
+                ]
+            )
+            total = back if total is None else total + back
+        assert total is not None
+        averaged = torch.from_numpy(total / np.float32(transforms))
+        return plain, averaged, self.rank(averaged)
 
 
 def compile_for_inference(module: torch.nn.Module) -> Any:

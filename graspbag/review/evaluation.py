@@ -162,13 +162,18 @@ def evaluate_model(
     metric: MetricConfig = MetricConfig(),
     keep_maps: int = 0,
     progress: Callable[[int], None] | None = None,
+    tta: int = 1,
 ) -> list[ImageResult]:
-    """Predict, rank and score every sample (centre crop, no augmentation)."""
+    """Predict, rank and score every sample (the centre crop; with ``tta`` > 1, the maps averaged over
+    that many test-time transforms, :meth:`Predictor.predict_augmented`)."""
     out: list[ImageResult] = []
     for i in range(0, len(samples), batch_size):
         chunk = list(samples[i : i + batch_size])
-        prepared = [prepare(s.read_image(), pre) for s in chunk]
-        maps, result = predictor.predict(prepared)
+        if tta > 1:
+            prepared, maps, result = predictor.predict_augmented([s.read_image() for s in chunk], pre, tta)
+        else:
+            prepared = [prepare(s.read_image(), pre) for s in chunk]
+            maps, result = predictor.predict(prepared)
         out += _image_results(chunk, prepared, maps, result, metric, keep_maps > len(out))
         if progress:
             progress(len(chunk))
@@ -375,6 +380,7 @@ class EvalRequest:
     device: str = "auto"
     precision: str = "fp32"
     max_opening_px: float | None = None
+    tta: int = 1  #: test-time transforms whose maps are averaged (1: none)
     figures: Path | None = None
     figures_count: int = 12
     mcap_path: Path | None = None
@@ -513,7 +519,9 @@ def _evaluate_fold(
         r.precision,
         ckpt.ranking(ranking, r.max_opening_px),
     )
-    return evaluate_model(predictor, test, ckpt.preprocess(), r.batch_size, keep_maps=keep, progress=progress)
+    return evaluate_model(
+        predictor, test, ckpt.preprocess(), r.batch_size, keep_maps=keep, progress=progress, tta=r.tta
+    )
 
 
 def _roundtrip_note(roundtrip: dict[str, float]) -> str:
