@@ -362,25 +362,30 @@ def _cornell_view(
     """One Cornell-like view of an object (its random numbers drawn from ``obj_rng`` the same way for
     every view): image, positives and negatives in image pixels."""
     plate, margin = obj_rng.uniform(15, 38), obj_rng.uniform(2, 9)
+    drawn: list[Grasp] = []  #: a plain shape's own positives, in its frame
     if cls in PARTS:
         part, size = PARTS[cls](obj_rng), obj_rng.uniform(0.85, 1.15)
     else:  # a plain shape, made Cornell-sized
         size = obj_rng.uniform(0.5, 0.85)
-        shape = SHAPES[cls](obj_rng, replace(config, plate_px=plate / size, margin_px=margin / size))
-        part = scenes.Part(shape.outer, shape.holes, [])
-    scale = size * rng.uniform(0.95, 1.05)
+        own = replace(
+            config,
+            plate_px=plate / size,
+            margin_px=margin / size,
+            max_opening_px=config.max_opening_px / size,
+        )
+        shape = SHAPES[cls](obj_rng, own)
+        part, drawn = scenes.Part(shape.outer, shape.holes, []), shape.positives
+    scale = size * rng.uniform(0.95, 1.05)  # object frame → image pixels
     if part.segments:
         positives = scenes.label(part, rng, plate / scale, margin / scale, config.max_opening_px / scale)
-    else:
+    else:  # with the annotator's jitter too
         positives = [Grasp(g.x_px + rng.normal(0, 1.5 / scale), g.y_px + rng.normal(0, 1.5 / scale),
-                           g.theta_rad + math.radians(rng.normal(0, 4)), g.h_px, g.w_px) for g in shape.positives]  # fmt: skip
+                           g.theta_rad + math.radians(rng.normal(0, 4)), g.h_px, g.w_px) for g in drawn]  # fmt: skip
     pose = scenes.object_pose(rng, scale)
     image = scenes.camera(scenes.render_object(table, part, pose, rng), rng)
-    pts = np.concatenate(part.outer)
-    extent = float(np.linalg.norm(pts, axis=1).max())
-    negatives = (
-        _negatives(rng, positives, extent, replace(config, plate_px=plate / scale)) if positives else []
-    )
+    extent = float(np.linalg.norm(np.concatenate(part.outer), axis=1).max())
+    in_frame = replace(config, plate_px=plate / scale, max_opening_px=config.max_opening_px / scale)
+    negatives = _negatives(rng, positives, extent, in_frame) if positives else []
     return image, [pose.apply_grasp(g) for g in positives], [pose.apply_grasp(g) for g in negatives]
 
 
