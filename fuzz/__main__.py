@@ -42,6 +42,11 @@ def _seed(target: str, corpus: Path) -> None:
         (corpus / f"seed-{i}").write_bytes(data)
 
 
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _limit() -> None:
     resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
 
@@ -70,12 +75,12 @@ def run(
     if jobs > 1:
         args += [f"-jobs={jobs}", f"-workers={jobs}"]
     before = {p.name for p in findings.iterdir()}
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), _children_cpu()
     done = subprocess.run(
         args, cwd=ROOT, capture_output=True, text=True, errors="replace", preexec_fn=_limit, check=False,
         env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "0"},  # the same paths for a seed
     )  # fmt: skip
-    wall = time.monotonic() - t0
+    wall, cpu = time.monotonic() - t0, _children_cpu() - cpu0
     log = done.stdout + done.stderr
     new = sorted(p for p in findings.iterdir() if p.name not in before)
     stats = {k: int(v) for k, v in re.findall(r"stat::(\w+):\s+(\d+)", log)}
@@ -83,6 +88,7 @@ def run(
     return {
         "target": target,
         "seconds": round(wall, 1),
+        "cpu_seconds": round(cpu, 1),  #: the fuzzing process's user + system time (the CPU-hour criterion)
         "executions": stats.get("number_of_executed_units", 0),
         "exec_per_s": stats.get("average_exec_per_sec", 0),
         "coverage": int(cov[-1]) if cov else 0,
@@ -157,8 +163,8 @@ def main() -> int:
             for module, percent in line_coverage(name).items():
                 print(f"{name:<11} {module:<28} {percent:>5.1f} % of lines")
         return 0
-    print(f"{'target':<11} {'seconds':>8} {'executions':>11} {'exec/s':>7} {'coverage':>9} {'corpus':>7} "
-          f"{'crashes':>8} {'hangs':>6} {'oom':>4}")  # fmt: skip
+    print(f"{'target':<11} {'seconds':>8} {'cpu s':>7} {'executions':>11} {'exec/s':>7} {'coverage':>9} "
+          f"{'corpus':>7} {'crashes':>8} {'hangs':>6} {'oom':>4}")  # fmt: skip
     found = False
     for name in names:
         if a.ci:
@@ -166,8 +172,8 @@ def main() -> int:
                 r = run(name, a.time, 1, CI_RUNS[name], CI_SEED, Path(fresh))
         else:
             r = run(name, a.time, a.jobs, a.runs, a.seed)
-        print(f"{name:<11} {r['seconds']:>8} {r['executions']:>11} {r['exec_per_s']:>7} {r['coverage']:>9} "
-              f"{r['corpus']:>7} {r['crashes']:>8} {r['hangs']:>6} {r['oom']:>4}", flush=True)  # fmt: skip
+        print(f"{name:<11} {r['seconds']:>8} {r['cpu_seconds']:>7} {r['executions']:>11} {r['exec_per_s']:>7} "
+              f"{r['coverage']:>9} {r['corpus']:>7} {r['crashes']:>8} {r['hangs']:>6} {r['oom']:>4}", flush=True)  # fmt: skip
         if a.json:
             import json
 
