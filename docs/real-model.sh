@@ -76,25 +76,37 @@ if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
 fi
 
 if [ "$STAGE" = gap ]; then
-  # The domain gap: a model trained on synthetic data only, evaluated on the real sample with no
-  # fine-tuning, for each generator (the demo model's textured scenes, then the Cornell-like ones),
-  # with the same network, budget and seed; GAP_EPOCHS keeps it within a CPU session.
-  GAP_EPOCHS=${GAP_EPOCHS:-8}
+  # The domain gap: models trained on synthetic data only, evaluated on the real sample with no
+  # fine-tuning, one per generator (the demo model's textured scenes, the Cornell-like ones) with the
+  # same network, budget, seed and start. The start is the demo model (GAP_INIT=demo): a few more
+  # epochs on each generator's data, so that the one difference is the data; from scratch
+  # (GAP_INIT=none), a CPU session's budget of epochs leaves a model that finds no grasp at all.
+  GAP_EPOCHS=${GAP_EPOCHS:-6}
+  GAP_INIT=${GAP_INIT:-demo}
   PRECISION=${PRECISION:-fp32}  # bf16 where the CPU has bf16 convolutions (graspbag bench precision)
+  if [ "$GAP_INIT" = none ]; then START=(--lr 1e-3); else START=(--init "$GAP_INIT" --lr 3e-4); fi
   for scene in ${SCENES:-textured cornell}; do
     data="$OUT/synth-$scene"
     if [ "$scene" = textured ]; then
-      graspbag synth "$data" --objects-per-class 5 --views 6 --seed 1 --force > /dev/null  # 240 images
+      graspbag synth "$data" --objects-per-class 5 --views 6 --seed 1 --force > /dev/null  # the demo's 240
     else
       graspbag synth "$data" --scene cornell --objects-per-class 3 --views 6 --seed 1 --force > /dev/null  # 234
     fi
+    name="gap-$scene-$GAP_INIT-e$GAP_EPOCHS"
     start=$(date +%s)
-    graspbag train "$data" -o "$OUT/gap-$scene.pt" --split image --fold -1 -M 5 "${NET[@]}" \
-      --epochs "$GAP_EPOCHS" --batch-size 8 --optimizer adam --lr 1e-3 --weight-decay 1e-4 \
-      --precision "$PRECISION" --device cpu --force > "$OUT/gap-$scene.log" 2>&1
-    echo "gap-$scene: $(( $(date +%s) - start )) s of training" | tee "$OUT/gap-$scene.time"
-    graspbag evaluate "$SAMPLE" --model "$OUT/gap-$scene.pt" --whole --device cpu \
-      --json "$OUT/gap-$scene.json" --force | tee "$OUT/gap-$scene.eval.txt"
+    graspbag train "$data" -o "$OUT/$name.pt" --split image --fold -1 -M 5 "${NET[@]}" "${START[@]}" \
+      --epochs "$GAP_EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 \
+      --precision "$PRECISION" --device cpu --force > "$OUT/$name.log" 2>&1
+    echo "$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/$name.time"
+    graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu \
+      --json "$OUT/$name.json" --force | tee "$OUT/$name.eval.txt"
+    for n in 2 4; do  # test-time augmentation: each head's maps averaged over N flips and turns
+      graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" \
+        --json "$OUT/$name-tta$n.json" --force | tee "$OUT/$name-tta$n.eval.txt"
+    done
+  done
+  for n in 1 2 4 8; do  # the demo model itself, with and without test-time augmentation
+    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --force | grep '^| mean'
   done
 fi
 
