@@ -4,6 +4,7 @@ pure-numpy tests import this module too."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -78,3 +79,13 @@ def bf16_kernels() -> pytest.MarkDecorator:
 
     found = cpu_bf16()
     return pytest.mark.skipif(not found.ok, reason=f"needs bf16 convolutions: {found.reason}")
+
+
+def tree_digest(root: Path) -> str:
+    """One hash of a directory's file names and bytes (a generated dataset, byte for byte)."""
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import hashlib
 import math
 import shutil
 from pathlib import Path
@@ -26,6 +25,7 @@ from graspbag.datasets.shapes import shape_order, shape_table
 from graspbag.datasets.splits import ImageKey, SplitKind, make_split
 from graspbag.datasets.synth import SHAPES, Shape, SynthConfig, generate
 from graspbag.errors import DatasetError, OutputError
+from tests.helpers import tree_digest
 
 
 @pytest.fixture(scope="module")
@@ -33,15 +33,6 @@ def synth_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "ds"
     generate(out, SynthConfig(objects_per_class=2, views=2, seed=3))
     return out
-
-
-def tree_digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def same_samples(a: tuple[GraspSample, ...], b: tuple[GraspSample, ...]) -> None:

@@ -14,7 +14,7 @@ from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.scenes import PARTS, _object_mask, label, table_scene
 from graspbag.datasets.synth import CORNELL_CLASSES, TEXTURED_CLASSES, SynthConfig, generate
 from graspbag.errors import ConfigError
-from tests.test_datasets import tree_digest
+from tests.helpers import tree_digest
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "cornell-sample"
 
