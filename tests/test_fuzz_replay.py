@@ -30,9 +30,10 @@ def _address_space() -> None:
 def test_a_found_image_stays_within_its_memory(path: Path) -> None:
     """Peak memory, not only the outcome: under an address-space limit an oversized allocation fails
     cleanly and the input would end as an error either way."""
+    # VmHWM, the process's own high-water mark (ru_maxrss would start from the forking suite's).
     code = (
-        f"import resource; from fuzz.targets import replay; replay('images', open({str(path)!r}, 'rb').read()); "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)"
+        f"from fuzz.targets import replay; replay('images', open({str(path)!r}, 'rb').read()); "
+        "print(next(int(l.split()[1]) // 1024 for l in open('/proc/self/status') if l.startswith('VmHWM')))"
     )
     done = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, preexec_fn=_address_space
