@@ -192,15 +192,12 @@ def _chord(
 ) -> tuple[FloatArray, float] | None:
     """The stretch of the object through ``p`` along ``d``: its centre and length, or None off it."""
 
-    def inside(q: FloatArray) -> bool:
-        return _on(mask, origin, q)
-
-    if not inside(p):
+    if not _on(mask, origin, p):
         return None
     ends = []
     for sign in (-1.0, 1.0):
         s = 0.0
-        while inside(p + sign * (s + 0.5) * d) and s < 400:
+        while _on(mask, origin, p + sign * (s + 0.5) * d) and s < 400:
             s += 0.5
         ends.append(p + sign * s * d)
     return (ends[0] + ends[1]) / 2, float(np.linalg.norm(ends[1] - ends[0])) + 1.0

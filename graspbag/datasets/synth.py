@@ -417,8 +417,7 @@ def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[s
     for ci, cls in enumerate(config.classes):
         for oi in range(config.objects_per_class):
             object_id = ci * config.objects_per_class + oi
-            obj_rng = np.random.default_rng([config.seed, ci, oi])
-            if cornell:
+            if cornell:  # each view draws the object afresh from the same numbers
                 for vi in range(config.views):
                     b = int(np.random.default_rng([config.seed, ci, oi, vi, 1]).integers(config.backgrounds))
                     image, positives, negatives = _cornell_view(
@@ -435,6 +434,7 @@ def _write(root: Path, config: SynthConfig) -> tuple[int, int, int, int, tuple[s
                     bg_lines.append(f"pcd{image_id:04d}r.png {background}r.png")
                     n_pos, n_neg, image_id = n_pos + len(positives), n_neg + len(negatives), image_id + 1
                 continue
+            obj_rng = np.random.default_rng([config.seed, ci, oi])
             shape = SHAPES[cls](obj_rng, config)
             hsv = np.array(
                 [[[obj_rng.integers(0, 180), obj_rng.integers(90, 230), obj_rng.integers(60, 200)]]],

@@ -174,6 +174,10 @@ class Predictor:
         plain = [prepare(im, pre) for im in images]
         total: NDArray[np.float32] | None = None
         for name in TTA_TRANSFORMS[:transforms]:
+            if name == "identity":  # the plain crop itself: nothing to warp or map back
+                back = self.maps(torch.from_numpy(np.stack([p.pixels for p in plain]))).cpu().numpy()
+                total = back if total is None else total + back
+                continue
             moved = [prepare(im, pre, tta_transform(name, im.shape[1], im.shape[0])) for im in images]
             maps = self.maps(torch.from_numpy(np.stack([p.pixels for p in moved]))).cpu().numpy()
             back = np.stack(
