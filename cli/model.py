@@ -85,7 +85,14 @@ class _TrainProgress:
     "--fold",
     default=TRAINING.fold,
     show_default=True,
-    help="Test fold (validated each epoch); -1: train on every image.",
+    help="Test fold (validated each epoch); -1: train on every image (of the half not held out).",
+)
+@click.option(
+    "--holdout",
+    type=click.IntRange(0, 1),
+    default=TRAINING.holdout,
+    help="Nested cross-validation (object-wise): never use this half of the objects; --fold is then "
+    "an inner fold (0..2) of the other half, or -1 for all of it (then: evaluate --fold estimate).",
 )
 @click.option(
     "--hypotheses",
@@ -151,6 +158,17 @@ class _TrainProgress:
     "Tensors of other shapes (heads of another M) start fresh.",
 )
 @click.option(
+    "--mix",
+    type=click.Path(exists=True, path_type=Path),
+    help="Co-train: also draw from this data (a synth directory, say) in every batch; training only.",
+)
+@click.option(
+    "--mix-share",
+    default=TRAINING.mix_share,
+    show_default=True,
+    help="The share of every batch drawn from --mix.",
+)
+@click.option(
     "--copies", default=AUGMENT.copies, show_default=True, help="Augmented copies per image (the paper: 6)."
 )
 @click.option(
@@ -178,6 +196,7 @@ def train(
     output: Path,
     split: str,
     fold: int,
+    holdout: int | None,
     hypotheses: int,
     backbone: str,
     encoder_stages: str,
@@ -196,6 +215,8 @@ def train(
     backbone_weights: Path | None,
     resume: Path | None,
     init: Path | None,
+    mix: Path | None,
+    mix_share: float,
     copies: int,
     rotation: float,
     flip: bool,
@@ -224,6 +245,8 @@ def train(
     config = TrainConfig(
         split=SplitKind(split),
         fold=fold,
+        holdout=holdout,
+        mix_share=mix_share,
         epochs=epochs,
         batch_size=batch_size,
         optimizer=optimizer,
@@ -253,9 +276,13 @@ def train(
     if lead:
         click.echo(
             f"training {model.backbone} FCRN, M = {model.hypotheses}, {model.input_px} px input, "
-            f"{split}-wise split fold {fold}, batch {config.batch_for(hypotheses)} per process x {world}, {precision}"
+            f"{split}-wise split fold {fold}{'' if holdout is None else f' outside held-out half {holdout}'}, "
+            f"batch {config.batch_for(hypotheses)} per process x {world}, {precision}"
+            + ("" if mix is None else f", {mix_share:.0%} of every batch from {mix}")
         )
-    path = run_training(data, output, model, config, backbone_weights, resume, _TrainProgress(), init=init)
+    path = run_training(
+        data, output, model, config, backbone_weights, resume, _TrainProgress(), init=init, mix=mix
+    )
     if lead:
         click.echo(f"wrote {path}")
 
@@ -276,7 +303,17 @@ def train(
     "--split", type=SPLITS, default=None, help="Default: the model's own split (image for --oracle)."
 )
 @click.option(
-    "--fold", default=None, help="A fold number or 'all'. Default: the model's own fold (all for --oracle)."
+    "--fold",
+    default=None,
+    help="A fold number, 'all', or with --holdout 'estimate' (the held-out half). Default: the model's "
+    "own fold (all for --oracle; estimate for a model trained on all of a held-out half's complement).",
+)
+@click.option(
+    "--holdout",
+    type=click.IntRange(0, 1),
+    default=None,
+    help="Nested cross-validation: the half of the objects held out (default: the model's own); "
+    "--fold then picks inner folds of the rest, or the held-out half itself.",
 )
 @click.option(
     "--whole", is_flag=True, help="Evaluate every image of DATA, with no split (data the model never saw)."
@@ -316,6 +353,7 @@ def evaluate(
     oracle: bool,
     split: str | None,
     fold: str | None,
+    holdout: int | None,
     whole: bool,
     score: str,
     batch_size: int,
@@ -336,8 +374,8 @@ def evaluate(
 
     if oracle and models:
         raise click.UsageError("--oracle and --model exclude each other")
-    if fold is not None and fold != "all" and not fold.isdigit():
-        raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...) or all", param_hint="--fold")
+    if fold is not None and fold not in ("all", "estimate") and not fold.isdigit():
+        raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...), all or estimate", param_hint="--fold")
     require_precision(device, precision)
     try:
         report, notes = run_evaluation(
@@ -347,6 +385,7 @@ def evaluate(
                 oracle=oracle,
                 split=split,
                 fold=fold,
+                holdout=holdout,
                 whole=whole,
                 score=score,
                 batch_size=batch_size,

@@ -356,6 +356,7 @@ def test_train_options_default_to_the_configurations() -> None:
         "sigma_across": training.sigma_across_px, "seed": training.seed, "workers": training.workers,
         "max_steps": training.max_steps, "copies": augment.copies, "rotation": augment.max_rotation_deg,
         "flip": augment.flip, "brightness": augment.brightness, "contrast": augment.contrast,
-        "saturation": augment.saturation, "blur": augment.blur,
+        "saturation": augment.saturation, "blur": augment.blur, "holdout": training.holdout,
+        "mix_share": training.mix_share,
     }  # fmt: skip
     assert {k: defaults[k] for k in expected} == expected

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import math
 import re
+import struct
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +21,8 @@ from numpy.typing import NDArray
 
 from graspbag.core.grasp import FloatArray, corner_records
 from graspbag.errors import DatasetError
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +149,53 @@ class GraspSample:
             "positives": [{"corners": corner_records(r, decimals=None)} for r in self.positives],
             "negatives": [{"corners": corner_records(r, decimals=None)} for r in self.negatives],
         }
+
+
+class ImageStore(Mapping[int, NDArray[np.uint8]]):
+    """Decoded images by id, read when first used and kept while they fit ``budget_bytes``: every
+    image of a real sample stays decoded; of a synthetic set of tens of thousands (0.9 MB each
+    decoded, 18 GB for 20 000), the most recently used, the rest read again when next needed."""
+
+    def __init__(self, samples: Iterable[GraspSample], budget_bytes: int = 1 << 30) -> None:
+        self._samples = {s.image_id: s for s in samples}
+        self._budget = budget_bytes
+        self._cache: OrderedDict[int, NDArray[np.uint8]] = OrderedDict()
+        self._bytes = 0
+
+    def __getitem__(self, image_id: int) -> NDArray[np.uint8]:
+        hit = self._cache.get(image_id)
+        if hit is not None:
+            self._cache.move_to_end(image_id)
+            return hit
+        image = self._samples[image_id].read_image()
+        self._cache[image_id] = image
+        self._bytes += image.nbytes
+        while self._bytes > self._budget and len(self._cache) > 1:
+            _, old = self._cache.popitem(last=False)
+            self._bytes -= old.nbytes
+        return image
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._samples)
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+    @property
+    def decoded(self) -> int:
+        """How many images are held decoded now."""
+        return len(self._cache)
+
+    def size(self, image_id: int) -> tuple[int, int]:
+        """(width, height), from a PNG's header where it is not decoded yet."""
+        hit = self._cache.get(image_id)
+        if hit is None:
+            data = self._samples[image_id].read_png()
+            if data[:8] == PNG_MAGIC and data[12:16] == b"IHDR":
+                width, height = struct.unpack_from(">II", data, 16)
+                return int(width), int(height)
+            hit = self[image_id]
+        return hit.shape[1], hit.shape[0]
 
 
 @dataclass(slots=True)

@@ -1,6 +1,7 @@
 """Cross-validation splits of the paper: image-wise and object-wise 5-fold, shape-wise 2-fold.
 
 Every split is a list of folds; each fold names the image ids it tests on (everything else trains).
+Nested cross-validation holds half of the objects out and cuts the other half into inner folds.
 Folds of a split cover every image exactly once (image- and object-wise) or, shape-wise, are the
 paper's two test sets: the first ≈20% of objects walking the shape classes in order, then the same
 walking the reversed order. The shape-wise cut is always moved to a class boundary (the one nearest
@@ -43,6 +44,8 @@ class Fold:
 
 
 FOLDS = {SplitKind.IMAGE: 5, SplitKind.OBJECT: 5, SplitKind.SHAPE: 2}
+HALVES = 2  #: nested cross-validation's outer split: the objects in two halves
+INNER_FOLDS = 3  #: its inner object-wise folds, within the half that is not held out
 
 
 def make_split(
@@ -51,8 +54,9 @@ def make_split(
     shape_order: Sequence[str] = (),
     seed: int = 0,
     test_fraction: float = 0.2,
+    object_folds: int = FOLDS[SplitKind.OBJECT],
 ) -> list[Fold]:
-    """Build the folds of one split kind over ``images``."""
+    """Build the folds of one split kind over ``images`` (``object_folds`` of them object-wise)."""
     kind = SplitKind(kind)
     ids = [im.image_id for im in images]
     if len(set(ids)) != len(ids):
@@ -77,8 +81,15 @@ def make_split(
 
     if kind is SplitKind.OBJECT:
         obj_ids = sorted(objects)
+        if len(obj_ids) < object_folds:
+            raise DatasetError(
+                f"{object_folds} object-wise folds need as many objects; there are {len(obj_ids)}"
+            )
         shuffled = [obj_ids[i] for i in rng.permutation(len(obj_ids))]
-        return [Fold(k, frozenset(i for o in shuffled[k::5] for i in objects[o])) for k in range(5)]
+        return [
+            Fold(k, frozenset(i for o in shuffled[k::object_folds] for i in objects[o]))
+            for k in range(object_folds)
+        ]
 
     unknown = sorted({str(s) for s in shape_of.values() if s is None or s not in shape_order})
     if unknown:
@@ -103,3 +114,18 @@ def _whole_classes(walk: list[int], shape_of: dict[int, str | None], fraction: f
         raise DatasetError("shape-wise split needs at least two shape classes")
     cut = min(boundaries, key=lambda b: (abs(b - target), b))
     return walk[:cut]
+
+
+def nested_split(
+    images: Sequence[ImageKey], holdout: int, seed: int = 0
+) -> tuple[frozenset[int], list[Fold]]:
+    """Nested object-wise cross-validation: the objects in ``HALVES`` halves; half ``holdout`` is held
+    out of everything but the one measurement of the recipe chosen without it, and the rest is cut
+    into ``INNER_FOLDS`` object-wise folds, on which recipes and their settings are compared.
+
+    Returns (the held-out image ids, the inner folds over the rest)."""
+    if not 0 <= holdout < HALVES:
+        raise DatasetError(f"the held-out half must be in 0..{HALVES - 1}, got {holdout}")
+    held = make_split(SplitKind.OBJECT, images, seed=seed, object_folds=HALVES)[holdout].test_ids
+    rest = [im for im in images if im.image_id not in held]
+    return held, make_split(SplitKind.OBJECT, rest, seed=seed, object_folds=INNER_FOLDS)

@@ -86,6 +86,7 @@ class ModelConfig:
 
 OPENING_MARGIN = 1.25  #: the too-wide gate: the widest training positive times this
 ALL_TRAIN = -1  #: ``--fold -1``: train on every image (no test fold)
+ESTIMATE = -2  #: with a held-out half: test on that half (evaluation only; training never sees it)
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +112,8 @@ class TrainConfig:
     device: str = "auto"
     workers: int = 0
     max_steps: int | None = None  #: stop early (tests, smoke runs)
+    holdout: int | None = None  #: nested CV: this half of the objects is never used; folds are inner
+    mix_share: float = 0.5  #: co-training: the share of every batch drawn from the mixed-in data
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", SplitKind(self.split))
@@ -125,6 +128,12 @@ class TrainConfig:
             raise ConfigError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if not 0 < self.mix_share < 1:
+            raise ConfigError(f"mix share must be in (0, 1), got {self.mix_share}")
+        if self.fold < ALL_TRAIN:
+            raise ConfigError(f"fold must be >= -1 (-1: train on every image), got {self.fold}")
+        if self.holdout is not None and self.split is not SplitKind.OBJECT:
+            raise ConfigError("a held-out half (nested cross-validation) needs the object-wise split")
         if not 0 <= self.epsilon < 1 or not 0 <= self.hypothesis_dropout < 1:
             raise ConfigError("epsilon and hypothesis_dropout must be in [0, 1)")
 

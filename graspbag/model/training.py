@@ -14,8 +14,8 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ from graspbag.core.grasp import Grasp
 from graspbag.core.metric import is_correct
 from graspbag.core.ranking import RankingConfig, rank_maps
 from graspbag.core.transforms import Affine
-from graspbag.datasets.cornell import GraspSample, largest_area_index
+from graspbag.datasets.cornell import GraspSample, ImageStore, largest_area_index
 from graspbag.datasets.cornell_mcap import load_dataset
 from graspbag.datasets.preprocess import (
     Photometric,
@@ -39,10 +39,10 @@ from graspbag.datasets.preprocess import (
     random_photometric,
 )
 from graspbag.datasets.shapes import shape_order
-from graspbag.datasets.splits import ImageKey, SplitKind, make_split
+from graspbag.datasets.splits import ImageKey, SplitKind, make_split, nested_split
 from graspbag.errors import ConfigError
 from graspbag.model.checkpoint import Checkpoint, load_checkpoint, load_strict, save_checkpoint
-from graspbag.model.config import ALL_TRAIN, OPENING_MARGIN, ModelConfig, Precision, TrainConfig
+from graspbag.model.config import ALL_TRAIN, ESTIMATE, OPENING_MARGIN, ModelConfig, Precision, TrainConfig
 from graspbag.model.inference import Prepared, prepare, resolve_device
 from graspbag.model.losses import draw_targets, hindsight_loss, hypothesis_dropout, per_hypothesis_l2
 from graspbag.model.network import Fcrn, load_backbone_weights
@@ -77,7 +77,7 @@ class _Items(torch.utils.data.Dataset[dict[str, Any]]):
 
     def __init__(
         self,
-        images: dict[int, NDArray[np.uint8]],
+        images: Mapping[int, NDArray[np.uint8]],
         samples: list[GraspSample],
         augments: list[Affine | None],
         pre: PreprocessConfig,
@@ -127,15 +127,31 @@ class Split:
     test: list[GraspSample]
 
 
-def split_samples(samples: tuple[GraspSample, ...], kind: SplitKind, fold: int, seed: int) -> Split:
+def split_samples(
+    samples: Sequence[GraspSample], kind: SplitKind, fold: int, seed: int, holdout: int | None = None
+) -> Split:
+    """Fold ``fold``'s training and test images; with ``holdout``, of nested cross-validation: the
+    inner fold within the objects outside that half, all of them (ALL_TRAIN), or, to measure a model
+    trained on all of them, the held-out half as the test images (ESTIMATE)."""
+    keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
+    if holdout is not None:
+        held, folds = nested_split(keys, holdout, seed)
+        if fold == ESTIMATE:
+            return Split(
+                [s for s in samples if s.image_id not in held], [s for s in samples if s.image_id in held]
+            )
+        samples = [s for s in samples if s.image_id not in held]
+    elif fold == ESTIMATE:
+        raise ConfigError("--fold estimate measures a held-out half: name it with --holdout")
     if fold == ALL_TRAIN:  # a final model: every image trains, none is held out
         return Split(list(samples), [])
-    keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
-    folds = make_split(kind, keys, shape_order(), seed=seed)
+    if holdout is None:
+        folds = make_split(kind, keys, shape_order(), seed=seed)
     if not 0 <= fold < len(folds):
-        raise ConfigError(
-            f"--fold must be in 0..{len(folds) - 1} for the {kind.value}-wise split, got {fold}"
+        what = (
+            f"the {kind.value}-wise split" if holdout is None else f"the inner folds outside half {holdout}"
         )
+        raise ConfigError(f"--fold must be in 0..{len(folds) - 1} for {what}, got {fold}")
     test = folds[fold].test_ids
     return Split([s for s in samples if s.image_id not in test], [s for s in samples if s.image_id in test])
 
@@ -153,7 +169,7 @@ def _distributed() -> tuple[int, int, int]:
 @torch.no_grad()
 def validate(
     model: Fcrn,
-    images: dict[int, NDArray[np.uint8]],
+    images: Mapping[int, NDArray[np.uint8]],
     samples: list[GraspSample],
     pre: PreprocessConfig,
     maps_config: BeliefMapConfig,
@@ -201,8 +217,11 @@ def train(
     resume: str | Path | None = None,
     callback: Callback | None = None,
     init: str | Path | None = None,
+    mix: str | Path | None = None,
 ) -> Path:
-    """Train a model on ``data`` and write the checkpoint to ``output`` after every epoch."""
+    """Train a model on ``data`` and write the checkpoint to ``output`` after every epoch; with
+    ``mix``, co-train: a share of every batch (``config.mix_share``) comes from that data, each of
+    its images once in turn with one seeded augmentation; epochs still count ``data``'s images."""
     rank, local_rank, world = _distributed()
     device = resolve_device(config.device)
     if world > 1 and device.type == "cuda":
@@ -214,13 +233,18 @@ def train(
         map_px=model_config.map_px, crop_px=config.crop_px, sigma_across_px=config.sigma_across_px
     )
     dataset = load_dataset(data)
-    split = split_samples(dataset.samples, config.split, config.fold, config.split_seed)
+    split = split_samples(dataset.samples, config.split, config.fold, config.split_seed, config.holdout)
     if not split.train:
         raise ConfigError(
             f"fold {config.fold} of the {config.split.value}-wise split leaves no training images"
         )
-    images = {s.image_id: s.read_image() for s in dataset.samples}
+    images = ImageStore(split.train + split.test)
     train_set = _training_items(images, split.train, config, pre, maps_config)
+    mix_set = None
+    if mix is not None:  # co-training: every batch also draws from this data (training only)
+        mixed = load_dataset(mix).samples
+        one_copy = replace(config, augment=replace(config.augment, copies=1))
+        mix_set = _training_items(ImageStore(mixed), list(mixed), one_copy, pre, maps_config)
     model, optimizer, start_epoch, init_note = _model_and_optimiser(
         model_config, config, init, backbone_weights, resume
     )
@@ -250,6 +274,9 @@ def train(
         "data_images": len(dataset.samples),
         "split": config.split.value,
         "fold": config.fold,
+        "holdout": config.holdout,
+        "mix": None if mix is None else str(mix),
+        "mix_images": 0 if mix_set is None else len(mix_set),
         "train_images": len(split.train),
         "test_images": len(split.test),
         "train_config": _plain(asdict(config)),
@@ -263,7 +290,7 @@ def train(
         "world_size": world,
     }
     out_path = Path(output)
-    run = _Epochs(net, optimizer, train_set, model_config, config, device, rank, world, callback)
+    run = _Epochs(net, optimizer, train_set, mix_set, model_config, config, device, rank, world, callback)
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
         losses = run.epoch(epoch)
@@ -295,7 +322,7 @@ def train(
 
 
 def _training_items(
-    images: dict[int, NDArray[np.uint8]],
+    images: ImageStore,
     train: Sequence[GraspSample],
     config: TrainConfig,
     pre: PreprocessConfig,
@@ -307,7 +334,7 @@ def _training_items(
     augments: list[Affine | None] = []
     colours: list[Photometric] = []
     for s in train:
-        h, w = images[s.image_id].shape[:2]
+        w, h = images.size(s.image_id)
         for _ in range(config.augment.copies):
             items.append(s)
             augments.append(random_augmentation(rng, config.augment, w, h))
@@ -365,6 +392,7 @@ class _Epochs:
         net: torch.nn.Module,
         optimizer: torch.optim.Optimizer,
         train_set: _Items,
+        mix_set: _Items | None,
         model_config: ModelConfig,
         config: TrainConfig,
         device: torch.device,
@@ -372,10 +400,19 @@ class _Epochs:
         world: int,
         callback: Callback | None,
     ) -> None:
-        self.net, self.optimizer, self.train_set = net, optimizer, train_set
+        self.net, self.optimizer, self.train_set, self.mix_set = net, optimizer, train_set, mix_set
         self.model_config, self.config, self.device = model_config, config, device
         self.rank, self.world, self.callback = rank, world, callback
         self.batch = config.batch_for(model_config.hypotheses)
+        self.mixed = (
+            0 if mix_set is None else min(self.batch - 1, max(1, round(self.batch * config.mix_share)))
+        )
+        if mix_set is not None and self.batch < 2:
+            raise ConfigError("co-training (--mix) needs a batch of at least 2: one of each")
+        if mix_set is not None and len(mix_set) < world:
+            raise ConfigError(f"co-training (--mix): {len(mix_set)} mixed-in images for {world} processes")
+        self._mix_order: list[int] = []
+        self._mix_cycles = 0
         self.steps_done = 0
 
     @property
@@ -388,14 +425,17 @@ class _Epochs:
         order = torch.randperm(
             len(self.train_set), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
         )
-        order = order[self.rank :: self.world]
+        mine = order[self.rank :: self.world].tolist()
+        own = self.batch - self.mixed
+        batches = [mine[i : i + own] for i in range(0, len(mine), own)]
+        if len(mine) > own and len(batches[-1]) < own:
+            batches.pop()  # the last, partial batch, as DataLoader's drop_last
+        dataset: torch.utils.data.Dataset[dict[str, Any]] = self.train_set
+        if self.mix_set is not None:
+            dataset = torch.utils.data.ConcatDataset([self.train_set, self.mix_set])
+            batches = [b + [len(self.train_set) + j for j in self._next_mixed()] for b in batches]
         loader = torch.utils.data.DataLoader(
-            torch.utils.data.Subset(self.train_set, order.tolist()),
-            batch_size=self.batch,
-            shuffle=False,
-            num_workers=config.workers,
-            collate_fn=_collate,
-            drop_last=len(order) > self.batch,
+            dataset, batch_sampler=batches, num_workers=config.workers, collate_fn=_collate
         )
         gen = torch.Generator().manual_seed(config.seed * 7919 + epoch * 31 + self.rank)
         self.net.train()
@@ -411,6 +451,21 @@ class _Epochs:
             if self.done:
                 break
         return losses
+
+    def _next_mixed(self) -> list[int]:
+        """The next ``mixed`` items of the mixed-in data: each once in turn (this process's share of a
+        seeded order), then a new order."""
+        assert self.mix_set is not None
+        taken: list[int] = []
+        while len(taken) < self.mixed:
+            if not self._mix_order:
+                gen = torch.Generator().manual_seed(self.config.seed * 1000 + 500 + self._mix_cycles)
+                self._mix_order = torch.randperm(len(self.mix_set), generator=gen)[
+                    self.rank :: self.world
+                ].tolist()
+                self._mix_cycles += 1
+            taken.append(self._mix_order.pop())
+        return taken
 
     def _step(self, b: dict[str, Any], gen: torch.Generator) -> float:
         """One optimiser step: a ground truth drawn per image, the hindsight loss, hypothesis dropout."""

@@ -35,6 +35,7 @@ from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic, write_image
 from graspbag.io.outputs import hypothesis_record
 from graspbag.model.checkpoint import Checkpoint
+from graspbag.model.config import ALL_TRAIN, ESTIMATE
 from graspbag.model.inference import Predictor, Prepared, prepare
 
 
@@ -111,7 +112,7 @@ class EvalReport:
 
         for f in self.folds:
             rows.append(
-                f"| {f.fold} | {f.images} | {pct(f.top1)} | {pct(f.lower)} | {pct(f.upper)} | "
+                f"| {'estimate' if f.fold == ESTIMATE else f.fold} | {f.images} | {pct(f.top1)} | {pct(f.lower)} | {pct(f.upper)} | "
                 + " | ".join(pct(f.top1_by_score[s]) for s in scores)
                 + " |"
             )
@@ -373,7 +374,8 @@ class EvalRequest:
     models: tuple[Path, ...] = ()
     oracle: bool = False
     split: str | None = None  #: None: the model's own split (image-wise for the oracle)
-    fold: str | int | None = None  #: None: the model's own fold; "all": every fold
+    fold: str | int | None = None  #: None: the model's own fold; "all": every fold; "estimate": see holdout
+    holdout: int | None = None  #: nested CV: the held-out half (None: the model's own, if it has one)
     whole: bool = False  #: every image is a test image (data the model never saw)
     score: str = "template"
     batch_size: int = 8
@@ -405,14 +407,15 @@ def run_evaluation(
         if not r.models:
             notes.append(f"model: the shipped demo checkpoint ({DEMO_LABEL})")
         ckpts = [(p, load_checkpoint(p)) for p in paths]
-    kind, folds = _folds(r, ckpts)
+    kind, folds, holdout = _folds(r, ckpts)
     dataset = load_dataset(r.data)
     fold_results, all_results, used = [], [], []
     for k in folds:
-        chosen = None if r.oracle else _model_for_fold(r, ckpts, kind, k, len(folds), notes)
+        chosen = None if r.oracle else _model_for_fold(r, ckpts, kind, k, holdout, len(folds), notes)
         if chosen is not None:
             used.append(str(chosen[0]))
-        results = _evaluate_fold(r, dataset.samples, kind, k, None if chosen is None else chosen[1], progress)
+        model = None if chosen is None else chosen[1]
+        results = _evaluate_fold(r, dataset.samples, kind, k, holdout, model, progress)
         fold_results.append(summarise(k, results))
         all_results += results
         if r.figures:
@@ -426,7 +429,7 @@ def run_evaluation(
     if roundtrip:
         notes.append(_roundtrip_note(roundtrip))
     report = EvalReport(
-        "none" if r.whole else kind.value,
+        "none" if r.whole else kind.value if holdout is None else f"{kind.value}, half {holdout} held out",
         "oracle" if r.oracle else "model",
         fold_results,
         r.score,
@@ -436,25 +439,43 @@ def run_evaluation(
     return report, notes
 
 
-def _folds(r: EvalRequest, ckpts: list[tuple[Path, Checkpoint]]) -> tuple[SplitKind, list[int]]:
-    """The split and the folds to evaluate: as asked, else the (single) model's own."""
-    from graspbag.datasets.splits import FOLDS
+def _folds(r: EvalRequest, ckpts: list[tuple[Path, Checkpoint]]) -> tuple[SplitKind, list[int], int | None]:
+    """The split, the folds to evaluate and the held-out half (nested cross-validation): as asked,
+    else the (first) model's own. A model trained on all of a half's complement (fold -1) is measured
+    on the held-out half (ESTIMATE)."""
+    from graspbag.datasets.splits import FOLDS, INNER_FOLDS
     from graspbag.errors import ConfigError
 
-    split = r.split
-    if split is None:
-        split = "image" if r.oracle else str(ckpts[0][1].provenance.get("split", "image"))
+    own = {} if r.oracle or not ckpts else ckpts[0][1].provenance
+    split = r.split or str(own.get("split", "image"))
     kind = SplitKind(split)
+    holdout = r.holdout if r.holdout is not None else own.get("holdout")
     fold = r.fold
     if fold is None:
-        fold = "all" if r.oracle or len(ckpts) > 1 else str(ckpts[0][1].provenance.get("fold", 0))
+        fold = "all" if r.oracle or len(ckpts) > 1 else str(own.get("fold", 0))
+    if holdout is not None and str(fold) == str(ALL_TRAIN):
+        fold = "estimate"
     if r.whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
-        return kind, [0]
-    if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < FOLDS[kind]):
-        raise ConfigError(
-            f"--fold {fold!r}: the {kind.value}-wise split has folds 0..{FOLDS[kind] - 1} (or all)"
-        )
-    return kind, list(range(FOLDS[kind])) if str(fold) == "all" else [int(fold)]
+        return kind, [0], None
+    if holdout is None:
+        if str(fold) == "estimate":
+            raise ConfigError(
+                "--fold estimate measures the held-out half of nested cross-validation: give --holdout"
+            )
+        n, what = FOLDS[kind], f"the {kind.value}-wise split"
+    else:
+        if kind is not SplitKind.OBJECT:
+            raise ConfigError("--holdout: nested cross-validation is object-wise (--split object)")
+        if str(fold) == "estimate":
+            return kind, [ESTIMATE], int(holdout)
+        n, what = INNER_FOLDS, f"nested cross-validation outside half {holdout}"
+    if str(fold) != "all" and not (str(fold).isdigit() and int(fold) < n):
+        raise ConfigError(f"--fold {fold!r}: {what} has folds 0..{n - 1} (or all)")
+    return (
+        kind,
+        list(range(n)) if str(fold) == "all" else [int(fold)],
+        None if holdout is None else int(holdout),
+    )
 
 
 def _model_for_fold(
@@ -462,6 +483,7 @@ def _model_for_fold(
     ckpts: list[tuple[Path, Checkpoint]],
     kind: SplitKind,
     k: int,
+    holdout: int | None,
     n_folds: int,
     notes: list[str],
 ) -> tuple[Path, Checkpoint]:
@@ -471,25 +493,34 @@ def _model_for_fold(
 
     if r.whole:
         return ckpts[0]
+    trained_for = ALL_TRAIN if k == ESTIMATE else k
     matching = [
         (p, c)
         for p, c in ckpts
-        if c.provenance.get("split") == kind.value and int(c.provenance.get("fold", -1)) == k
+        if c.provenance.get("split") == kind.value
+        and int(c.provenance.get("fold", -1)) == trained_for
+        and c.provenance.get("holdout") == holdout
     ]
     if not matching and len(ckpts) == 1 and n_folds == 1:
         path, ckpt = ckpts[0]
+        own = ckpt.provenance
         notes.append(
-            f"note: {path.name} was trained for the {ckpt.provenance.get('split')}-wise "
-            f"split fold {ckpt.provenance.get('fold')}, not {kind.value} fold {k}: "
-            "its test images may be training images"
+            f"note: {path.name} was trained for {_trained_for(own.get('split'), own.get('fold'), own.get('holdout'))}, "
+            f"not {_trained_for(kind.value, trained_for, holdout)}: its test images may be training images"
         )
         return ckpts[0]
     if not matching:
         raise ConfigError(
-            f"no --model was trained for the {kind.value}-wise split fold {k}; "
-            f"give one checkpoint per fold (their provenance names split and fold)"
+            f"no --model was trained for {_trained_for(kind.value, trained_for, holdout)}; "
+            f"give one checkpoint per fold (their provenance names split, fold and held-out half)"
         )
     return matching[0]
+
+
+def _trained_for(split: object, fold: object, holdout: object) -> str:
+    """What a model was (or should have been) trained for, in words."""
+    which = "" if holdout is None else f" outside held-out half {holdout}"
+    return f"the {split}-wise split fold {'-1 (all of it)' if fold == ALL_TRAIN else fold}{which}"
 
 
 def _evaluate_fold(
@@ -497,6 +528,7 @@ def _evaluate_fold(
     samples: tuple[GraspSample, ...],
     kind: SplitKind,
     k: int,
+    holdout: int | None,
     ckpt: Checkpoint | None,
     progress: Callable[[int], None] | None,
 ) -> list[ImageResult]:
@@ -508,11 +540,11 @@ def _evaluate_fold(
     keep = r.figures_count if (r.figures or r.mcap_path) else 0
     if ckpt is None:
         pre, maps_config = PreprocessConfig(), BeliefMapConfig()
-        test = list(samples) if r.whole else split_samples(samples, kind, k, 0).test
+        test = list(samples) if r.whole else split_samples(samples, kind, k, 0, holdout).test
         oracle_ranking = replace(ranking, template_sigma_across_px=maps_config.sigma_across_px)
         return evaluate_oracle(test, pre, maps_config, oracle_ranking, keep_maps=keep, progress=progress)
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
-    test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed).test
+    test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     predictor = Predictor(
         ckpt.build_for(r.precision),
         resolve_device(r.device),
