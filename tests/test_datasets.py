@@ -65,6 +65,21 @@ def test_synth_refuses_to_overwrite(synth_dir: Path) -> None:
         generate(synth_dir, SynthConfig(objects_per_class=1, views=1))
 
 
+def test_image_ids_past_four_digits_read(tmp_path: Path) -> None:
+    """A synthetic set of over 9 900 images names its last ones pcd10000...: they are read like the rest."""
+    root = tmp_path / "big"
+    root.mkdir()
+    corners = "10 10\n40 10\n40 30\n10 30\n"
+    for image_id, folder in ((9999, "99"), (10000, "100"), (123456, "1234")):
+        (root / folder).mkdir()
+        _ok, png = cv2.imencode(".png", np.zeros((48, 64, 3), np.uint8))
+        (root / folder / f"pcd{image_id:04d}r.png").write_bytes(png.tobytes())
+        (root / folder / f"pcd{image_id:04d}cpos.txt").write_text(corners)
+    dataset = read_cornell(root)
+    assert [s.image_id for s in dataset.samples] == [9999, 10000, 123456]
+    assert dataset.report.other_files == {}
+
+
 @pytest.mark.parametrize("cls", sorted(SHAPES))
 def test_synthetic_grasps_follow_the_shape(cls: str) -> None:
     cfg = SynthConfig()

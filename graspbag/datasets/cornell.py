@@ -89,8 +89,9 @@ def largest_area_index(corners: FloatArray) -> int:
 
 # --- The dataset directory -------------------------------------------------------------------------
 
-_IMAGE = re.compile(r"^pcd(\d{4})r\.png$")
-_RECTS = re.compile(r"^pcd(\d{4})c(pos|neg)\.txt$")
+# Four digits in Cornell's own files; more in a synthetic set of over 9 900 images (pcd10000...).
+_IMAGE = re.compile(r"^pcd(\d{4,})r\.png$")
+_RECTS = re.compile(r"^pcd(\d{4,})c(pos|neg)\.txt$")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
