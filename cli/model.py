@@ -344,6 +344,12 @@ def train(
     help="Test-time augmentation: average each head's maps over the first N of identity, mirror, "
     "half turn, flip, quarter turns, diagonal mirrors (the maps mapped back), then rank.",
 )
+@click.option(
+    "--tta-pool",
+    is_flag=True,
+    help="With --tta: rank all M x N mapped-back hypotheses instead of averaging each head "
+    "(lower and upper limits are then over M x N).",
+)
 @device_option
 @precision_option()
 @force_option
@@ -364,6 +370,7 @@ def evaluate(
     mcap_path: Path | None,
     max_opening_px: float | None,
     tta: int,
+    tta_pool: bool,
     device: str,
     precision: str,
     force: bool,
@@ -393,6 +400,7 @@ def evaluate(
                 precision=precision,
                 max_opening_px=max_opening_px,
                 tta=tta,
+                tta_pool=tta_pool,
                 figures=figures,
                 figures_count=figures_count,
                 mcap_path=mcap_path,

@@ -6,6 +6,10 @@
 #   bash docs/real-model.sh SAMPLE_DIR [OUT_DIR]            # about 70 minutes on 2 CPU cores
 #   STAGE=final bash docs/real-model.sh ...                 # only the shipped model
 #   STAGE=gap bash docs/real-model.sh ...                   # synthetic-only models on the real sample
+#   STAGE=pretrain bash docs/real-model.sh ...              # 20 010 synthetic images, one pass
+#   STAGE=nested bash docs/real-model.sh ...                # the recipes on inner folds, per half
+#   STAGE=estimate bash docs/real-model.sh ...              # the chosen recipe, on the held-out half
+# (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
 # 64 px maps) and the same epoch budget; "demo" as --init is the shipped synthetic-data model, i.e.
@@ -107,6 +111,72 @@ if [ "$STAGE" = gap ]; then
   done
   for n in 1 2 4 8; do  # the demo model itself, with and without test-time augmentation
     graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --force | grep '^| mean'
+  done
+fi
+
+# Issue 22: pretraining at scale, co-training, and recipes chosen without leakage (nested CV).
+BIG=${BIG:-$OUT/big}  # the large synthetic sets (20 010 images, 8.8 GB)
+PRECISION=${PRECISION:-fp32}  # bf16 where the CPU has bf16 convolutions (graspbag bench precision)
+if [ "$STAGE" = pretrain ]; then
+  # 10 000 textured scenes (the demo's generator, other seeds) and 10 010 Cornell-like ones; then one
+  # pass over both from the demo model: half of every batch from each, each image once.
+  [ -d "$BIG/synth-textured" ] || graspbag synth "$BIG/synth-textured" --objects-per-class 125 --views 10 --seed 11
+  [ -d "$BIG/synth-cornell" ] || graspbag synth "$BIG/synth-cornell" --scene cornell --objects-per-class 77 --views 10 --seed 12
+  start=$(date +%s)
+  graspbag train "$BIG/synth-textured" -o "$OUT/big.pt" --split image --fold -1 -M 5 "${NET[@]}" \
+    --init demo --lr 3e-4 --epochs 1 --copies 1 --batch-size 8 --optimizer adam --weight-decay 1e-4 \
+    --mix "$BIG/synth-cornell" --mix-share 0.5 --precision "$PRECISION" --device cpu --force > "$OUT/big.log" 2>&1
+  echo "big: $(( $(date +%s) - start )) s of training" | tee "$OUT/big.time"
+  # The domain gap after pretraining at scale: synthetic only, on every real image.
+  graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --json "$OUT/big-whole.json" --force \
+    | tee "$OUT/big-whole.txt"
+fi
+
+# name | options besides the shared network and budget; "big" is the pretrain stage's model
+N_EPOCHS=${N_EPOCHS:-10}
+NESTED=(
+  "synthinit|--init demo --lr 3e-4"
+  "cotrain|--init demo --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
+  "bigsynth|--init $OUT/big.pt --lr 3e-4"
+  "bigsynth-cotrain|--init $OUT/big.pt --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
+)
+N_OPT=(--epochs "$N_EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force)
+if [ "$STAGE" = nested ]; then
+  # Nested object-wise cross-validation: the sample's 14 objects in two halves; with one half held
+  # out, every recipe is compared on three object-wise inner folds of the other; the best of them
+  # (inner mean top-1) is trained on all of the other half and measured once on the held-out half.
+  for half in ${HALVES:-0 1}; do
+    for r in "${NESTED[@]}"; do
+      IFS='|' read -r name extra <<<"$r"
+      if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
+      start=$(date +%s)
+      models=()
+      for fold in 0 1 2; do
+        # shellcheck disable=SC2086
+        graspbag train "$SAMPLE" -o "$OUT/n$half-$name-f$fold.pt" --split object --holdout "$half" --fold "$fold" \
+          -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/n$half-$name-f$fold.log" 2>&1
+        models+=(--model "$OUT/n$half-$name-f$fold.pt")
+      done
+      echo "n$half-$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-$name.time"
+      graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
+        --json "$OUT/n$half-$name.json" --force > "$OUT/n$half-$name.eval.txt"
+    done
+  done
+fi
+if [ "$STAGE" = estimate ]; then
+  for half in ${HALVES:-0 1}; do
+    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")
+    for r in "${NESTED[@]}"; do
+      IFS='|' read -r name extra <<<"$r"
+      [ "$name" = "$chosen" ] || continue
+      start=$(date +%s)
+      # shellcheck disable=SC2086
+      graspbag train "$SAMPLE" -o "$OUT/n$half-selected.pt" --split object --holdout "$half" --fold -1 \
+        -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/n$half-selected.log" 2>&1
+      echo "n$half-selected ($name): $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-selected.time"
+      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu \
+        --json "$OUT/n$half-estimate.json" --force | tee "$OUT/n$half-estimate.eval.txt"
+    done
   done
 fi
 

@@ -103,3 +103,21 @@ def test_one_transform_is_the_plain_prediction(tiny_model: Path) -> None:
     assert not torch.allclose(maps, twice, atol=1e-4)
     with pytest.raises(ConfigError, match=r"--tta must be 1\.\.8, got 9"):
         predictor.predict_augmented(images, pre, 9)
+
+
+def test_pooled_transforms_keep_every_head_of_every_transform(tiny_model: Path) -> None:
+    """--tta-pool ranks M x N hypotheses: the plain crop's M maps, then each transform's M mapped
+    back; their mean is the averaged prediction, and the ranking sees all of them."""
+    from graspbag.model.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(tiny_model)
+    predictor = Predictor(ckpt.build(), torch.device("cpu"), "fp32", ckpt.ranking(RankingConfig()))
+    pre, m = ckpt.preprocess(), ckpt.config.hypotheses
+    images = [hostile.picture(s) for s in (1, 2)]
+    plain, _ = predictor.predict([prepare(im, pre) for im in images])
+    _, averaged, _ = predictor.predict_augmented(images, pre, 4)
+    _, pooled, result = predictor.predict_augmented(images, pre, 4, pool=True)
+    assert pooled.shape == (2, 4 * m, pre.map_px, pre.map_px)
+    assert torch.allclose(pooled[:, :m], plain)
+    assert torch.allclose(pooled.reshape(2, 4, m, pre.map_px, pre.map_px).mean(dim=1), averaged, atol=1e-6)
+    assert result.valid.shape == (2, 4 * m)

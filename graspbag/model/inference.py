@@ -164,19 +164,21 @@ class Predictor:
         return maps, self.rank(maps)
 
     def predict_augmented(
-        self, images: list[NDArray[np.uint8]], pre: PreprocessConfig, transforms: int
+        self, images: list[NDArray[np.uint8]], pre: PreprocessConfig, transforms: int, pool: bool = False
     ) -> tuple[list[Prepared], torch.Tensor, RankingResult]:
         """Test-time augmentation: the first ``transforms`` of :data:`TTA_TRANSFORMS` applied to each
-        image, each transform's maps mapped back into the plain crop's map frame and averaged head by
-        head, then ranked: still M hypotheses, for the plain crop (what is returned to map back)."""
+        image and each transform's maps mapped back into the plain crop's map frame; then averaged head
+        by head (still M hypotheses) or, with ``pool``, kept side by side (M x transforms hypotheses,
+        transform-major), and ranked, for the plain crop (what is returned to map back). Averaging
+        assumes head k of a turned image is head k turned, which a winner-takes-most head need not be;
+        pooling assumes nothing and lets the ranking choose."""
         if not 1 <= transforms <= len(TTA_TRANSFORMS):
             raise ConfigError(f"--tta must be 1..{len(TTA_TRANSFORMS)}, got {transforms}")
         plain = [prepare(im, pre) for im in images]
-        total: NDArray[np.float32] | None = None
+        each: list[NDArray[np.float32]] = []
         for name in TTA_TRANSFORMS[:transforms]:
             if name == "identity":  # the plain crop itself: nothing to warp or map back
-                back = self.maps(torch.from_numpy(np.stack([p.pixels for p in plain]))).cpu().numpy()
-                total = back if total is None else total + back
+                each.append(self.maps(torch.from_numpy(np.stack([p.pixels for p in plain]))).cpu().numpy())
                 continue
             moved = [prepare(im, pre, tta_transform(name, im.shape[1], im.shape[0])) for im in images]
             maps = self.maps(torch.from_numpy(np.stack([p.pixels for p in moved]))).cpu().numpy()
@@ -186,10 +188,12 @@ class Predictor:
                     for m, p, q in zip(maps, plain, moved, strict=True)
                 ]
             )
-            total = back if total is None else total + back
-        assert total is not None
-        averaged = torch.from_numpy(total / np.float32(transforms))
-        return plain, averaged, self.rank(averaged)
+            each.append(back)
+        if pool:
+            combined = torch.from_numpy(np.ascontiguousarray(np.concatenate(each, axis=1)))
+        else:
+            combined = torch.from_numpy(np.sum(each, axis=0, dtype=np.float32) / np.float32(transforms))
+        return plain, combined, self.rank(combined)
 
 
 def compile_for_inference(module: torch.nn.Module) -> Any:

@@ -164,6 +164,7 @@ def evaluate_model(
     keep_maps: int = 0,
     progress: Callable[[int], None] | None = None,
     tta: int = 1,
+    tta_pool: bool = False,
 ) -> list[ImageResult]:
     """Predict, rank and score every sample (the centre crop; with ``tta`` > 1, the maps averaged over
     that many test-time transforms, :meth:`Predictor.predict_augmented`)."""
@@ -171,7 +172,8 @@ def evaluate_model(
     for i in range(0, len(samples), batch_size):
         chunk = list(samples[i : i + batch_size])
         if tta > 1:
-            prepared, maps, result = predictor.predict_augmented([s.read_image() for s in chunk], pre, tta)
+            images = [s.read_image() for s in chunk]
+            prepared, maps, result = predictor.predict_augmented(images, pre, tta, pool=tta_pool)
         else:
             prepared = [prepare(s.read_image(), pre) for s in chunk]
             maps, result = predictor.predict(prepared)
@@ -383,6 +385,7 @@ class EvalRequest:
     precision: str = "fp32"
     max_opening_px: float | None = None
     tta: int = 1  #: test-time transforms whose maps are averaged (1: none)
+    tta_pool: bool = False  #: pool the transforms' hypotheses (M x tta) instead of averaging maps
     figures: Path | None = None
     figures_count: int = 12
     mcap_path: Path | None = None
@@ -552,7 +555,14 @@ def _evaluate_fold(
         ckpt.ranking(ranking, r.max_opening_px),
     )
     return evaluate_model(
-        predictor, test, ckpt.preprocess(), r.batch_size, keep_maps=keep, progress=progress, tta=r.tta
+        predictor,
+        test,
+        ckpt.preprocess(),
+        r.batch_size,
+        keep_maps=keep,
+        progress=progress,
+        tta=r.tta,
+        tta_pool=r.tta_pool,
     )
 
 
