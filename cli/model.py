@@ -319,6 +319,12 @@ def train(
     "--whole", is_flag=True, help="Evaluate every image of DATA, with no split (data the model never saw)."
 )
 @click.option(
+    "--every-fold",
+    is_flag=True,
+    help="Use the one --model for every fold's test images: it was trained on none of DATA "
+    "(synthetic data only, say), so it can be compared fold by fold with models that were.",
+)
+@click.option(
     "--score",
     type=click.Choice(["nll", "peak", "template"]),
     default="template",
@@ -361,6 +367,7 @@ def evaluate(
     fold: str | None,
     holdout: int | None,
     whole: bool,
+    every_fold: bool,
     score: str,
     batch_size: int,
     json_path: Path | None,
@@ -394,6 +401,7 @@ def evaluate(
                 fold=fold,
                 holdout=holdout,
                 whole=whole,
+                every_fold=every_fold,
                 score=score,
                 batch_size=batch_size,
                 device=device,

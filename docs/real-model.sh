@@ -9,6 +9,7 @@
 #   STAGE=pretrain bash docs/real-model.sh ...              # 20 010 synthetic images, one pass
 #   STAGE=nested bash docs/real-model.sh ...                # the recipes on inner folds, per half
 #   STAGE=estimate bash docs/real-model.sh ...              # the chosen recipe, on the held-out half
+#   STAGE=ship bash docs/real-model.sh ...                  # the shipped model, with the nested estimate
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -104,13 +105,16 @@ if [ "$STAGE" = gap ]; then
     echo "$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/$name.time"
     graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu \
       --json "$OUT/$name.json" --force | tee "$OUT/$name.eval.txt"
-    for n in 2 4; do  # test-time augmentation: each head's maps averaged over N flips and turns
+    for n in 2 4; do  # test-time augmentation: each head's maps averaged over N flips and turns, or pooled
       graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" \
         --json "$OUT/$name-tta$n.json" --force | tee "$OUT/$name-tta$n.eval.txt"
+      graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" --tta-pool \
+        --json "$OUT/$name-pool$n.json" --force | tee "$OUT/$name-pool$n.eval.txt"
     done
   done
   for n in 1 2 4 8; do  # the demo model itself, with and without test-time augmentation
     graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --force | grep '^| mean'
+    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --tta-pool --force | grep '^| mean'
   done
 fi
 
@@ -130,11 +134,18 @@ if [ "$STAGE" = pretrain ]; then
   # The domain gap after pretraining at scale: synthetic only, on every real image.
   graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --json "$OUT/big-whole.json" --force \
     | tee "$OUT/big-whole.txt"
+  for n in 2 4; do  # test-time augmentation, averaged and pooled
+    graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --force | grep '^| mean'
+    graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --tta-pool --force | grep '^| mean'
+  done
 fi
 
-# name | options besides the shared network and budget; "big" is the pretrain stage's model
+# name | options besides the shared network and budget; "big" is the pretrain stage's model;
+# "model:M": no training on real images, M used as it is (synthetic data only)
 N_EPOCHS=${N_EPOCHS:-10}
 NESTED=(
+  "demo-only|model:demo"
+  "big-only|model:$OUT/big.pt"
   "synthinit|--init demo --lr 3e-4"
   "cotrain|--init demo --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
   "bigsynth|--init $OUT/big.pt --lr 3e-4"
@@ -149,6 +160,14 @@ if [ "$STAGE" = nested ]; then
     for r in "${NESTED[@]}"; do
       IFS='|' read -r name extra <<<"$r"
       if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
+      if [[ "$extra" == model:* ]]; then  # trained on none of the sample: the same model for every fold
+        for tta in "" "+pool4"; do
+          flags=(); [ -n "$tta" ] && flags=(--tta 4 --tta-pool)
+          graspbag evaluate "$SAMPLE" --model "${extra#model:}" --every-fold --split object --holdout "$half" \
+            --fold all --device cpu "${flags[@]}" --json "$OUT/n$half-$name$tta.json" --force > "$OUT/n$half-$name$tta.eval.txt"
+        done
+        continue
+      fi
       start=$(date +%s)
       models=()
       for fold in 0 1 2; do
@@ -160,24 +179,61 @@ if [ "$STAGE" = nested ]; then
       echo "n$half-$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-$name.time"
       graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
         --json "$OUT/n$half-$name.json" --force > "$OUT/n$half-$name.eval.txt"
+      # The same models with pooled test-time augmentation: an inference option chosen like a recipe.
+      graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
+        --tta 4 --tta-pool --json "$OUT/n$half-$name+pool4.json" --force > "$OUT/n$half-$name+pool4.eval.txt"
     done
   done
 fi
 if [ "$STAGE" = estimate ]; then
   for half in ${HALVES:-0 1}; do
-    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")
+    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")  # recipe[+pool4], the best inner mean
     for r in "${NESTED[@]}"; do
       IFS='|' read -r name extra <<<"$r"
-      [ "$name" = "$chosen" ] || continue
+      [ "$name" = "${chosen%+pool4}" ] || continue
+      if [[ "$extra" == model:* ]]; then
+        graspbag export "${extra#model:}" -o "$OUT/n$half-selected.pt" --force > /dev/null  # as it is
+        for tta in plain pool4; do
+          flags=(); [ "$tta" = pool4 ] && flags=(--tta 4 --tta-pool)
+          graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --every-fold --split object --holdout "$half" \
+            --fold estimate --device cpu "${flags[@]}" --json "$OUT/n$half-estimate-$tta.json" --force \
+            | tee "$OUT/n$half-estimate-$tta.eval.txt"
+        done
+        continue
+      fi
       start=$(date +%s)
       # shellcheck disable=SC2086
       graspbag train "$SAMPLE" -o "$OUT/n$half-selected.pt" --split object --holdout "$half" --fold -1 \
         -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/n$half-selected.log" 2>&1
-      echo "n$half-selected ($name): $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-selected.time"
+      echo "n$half-selected ($chosen): $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-selected.time"
+      # Its own fold is the held-out half: measured once with the chosen inference (the estimate),
+      # and, for the record only, with the other.
       graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu \
-        --json "$OUT/n$half-estimate.json" --force | tee "$OUT/n$half-estimate.eval.txt"
+        --json "$OUT/n$half-estimate-plain.json" --force | tee "$OUT/n$half-estimate-plain.eval.txt"
+      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu --tta 4 --tta-pool \
+        --json "$OUT/n$half-estimate-pool4.json" --force | tee "$OUT/n$half-estimate-pool4.eval.txt"
     done
   done
+fi
+
+if [ "$STAGE" = ship ]; then
+  # The shipped cornell-sample (replacing STAGE=final's): the recipe and inference with the best mean
+  # over both halves' inner folds, trained on all 50 images; graspbag models carries the nested estimate.
+  chosen=$(python3 docs/real_model_table.py "$OUT" --select all)
+  for r in "${NESTED[@]}"; do
+    IFS='|' read -r name extra <<<"$r"
+    [ "$name" = "${chosen%+pool4}" ] || continue
+    if [[ "$extra" == model:* ]]; then graspbag export "${extra#model:}" -o "$OUT/final.pt" --force; continue; fi
+    start=$(date +%s)
+    # shellcheck disable=SC2086
+    graspbag train "$SAMPLE" -o "$OUT/final.pt" --split object --fold -1 -M 5 "${NET[@]}" "${N_OPT[@]}" $extra \
+      > "$OUT/final.log" 2>&1
+    echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
+  done
+  graspbag export "$OUT/final.pt" -o graspbag/models/cornell-sample.pt --half --force \
+    --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
+    --measured "$(python3 docs/real_model_table.py "$OUT" --measured)"
+  graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --force | tee "$OUT/final-whole.txt"
 fi
 
 if [ "$STAGE" = all ] || [ "$STAGE" = baseline ]; then

@@ -1,6 +1,8 @@
 """Print docs/real-model.md's tables from the JSON that docs/real-model.sh writes.
 
-python3 docs/real_model_table.py /tmp/graspbag-real
+python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold recipes (issue 14)
+python3 docs/real_model_table.py OUT --nested                   # nested cross-validation (issue 22)
+python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 RECIPES = [
     "scratch",
@@ -56,6 +59,104 @@ def main(out: Path) -> None:
             )
 
 
+NESTED = ["demo-only", "big-only", "synthinit", "cotrain", "bigsynth", "bigsynth-cotrain"]
+INFERENCE = {"": "plain", "+pool4": "pooled TTA x4"}
+
+
+def _report(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def select(out: Path, half: str) -> str:
+    """The recipe and inference with the best mean inner-fold top-1 (ties: the simpler, listed first);
+    ``half`` "all": the best mean over both halves' inner folds (the shipped model's choice)."""
+    best, key = -1.0, ""
+    halves = ("0", "1") if half == "all" else (half,)
+    for name in NESTED:
+        for suffix in INFERENCE:
+            reports = [_report(out / f"n{h}-{name}{suffix}.json") for h in halves]
+            if all(r is not None for r in reports):
+                top1 = sum(r["mean"]["top1"] for r in reports if r is not None) / len(reports)
+                if top1 > best:
+                    best, key = top1, name + suffix
+    if not key:
+        raise SystemExit(f"{out}: no inner-fold results for half {half} (run STAGE=nested first)")
+    return key
+
+
+def estimate(out: Path) -> tuple[int, float, list[float]] | None:
+    """(images, top-1, per half) of the recipes chosen without their held-out half, measured on it."""
+    halves = []
+    for half in ("0", "1"):
+        chosen = select(out, half)
+        r = _report(out / f"n{half}-estimate-{'pool4' if chosen.endswith('+pool4') else 'plain'}.json")
+        if r is None:
+            return None
+        halves.append((r["folds"][0]["images"], r["folds"][0]["top1"]))
+    images = sum(n for n, _ in halves)
+    return images, sum(n * t for n, t in halves) / images, [t for _, t in halves]
+
+
+def measured_line(out: Path) -> str:
+    """What ``graspbag models`` says of the shipped model."""
+    found = estimate(out)
+    if found is None:
+        raise SystemExit(f"{out}: no held-out estimate (run STAGE=estimate first)")
+    images, top1, halves = found
+    chosen = select(out, "all")
+    inference = " with --tta 4 --tta-pool" if chosen.endswith("+pool4") else ""
+    return (
+        f"nested object-wise CV on the 50-image Cornell sample (recipe and inference chosen on inner folds "
+        f"only): {pct(top1)} % top-1 on {images} held-out images of unseen objects (halves "
+        f"{' / '.join(pct(t) for t in halves)} %); shipped: recipe {chosen.removesuffix('+pool4')}{inference}"
+    )
+
+
+def nested(out: Path) -> None:
+    for half in (0, 1):
+        print(f"Held-out half {half}: inner folds (top-1 per fold, percent)")
+        print()
+        print("| recipe | inference | inner fold 0 | 1 | 2 | **inner mean** | training, 3 folds |")
+        print("|---|---|---|---|---|---|---|")
+        for name in NESTED:
+            took = out / f"n{half}-{name}.time"
+            for suffix, label in INFERENCE.items():
+                r = _report(out / f"n{half}-{name}{suffix}.json")
+                if r is None:
+                    continue
+                folds = " | ".join(pct(f["top1"]) for f in r["folds"])
+                t = (
+                    took.read_text().split(":")[1].strip().replace(" of training", "")
+                    if took.exists()
+                    else ""
+                )
+                print(
+                    f"| {name} | {label} | {folds} | **{pct(r['mean']['top1'])}** | {t if not suffix else ''} |"
+                )
+        chosen = select(out, str(half))
+        name, suffix = chosen.removesuffix("+pool4"), "+pool4" if chosen.endswith("+pool4") else ""
+        inner = _report(out / f"n{half}-{chosen}.json")
+        assert inner is not None
+        est = _report(out / f"n{half}-estimate-{'pool4' if suffix else 'plain'}.json")
+        other = _report(out / f"n{half}-estimate-{'plain' if suffix else 'pool4'}.json")
+        print()
+        line = f"Chosen: {name}, {INFERENCE[suffix]}; its inner mean (the old-style figure) {pct(inner['mean']['top1'])} %"
+        if est is not None:
+            f = est["folds"][0]
+            line += f"; on the held-out half ({f['images']} images): **{pct(f['top1'])} %** top-1"
+            line += f", lower {pct(f['lower'])}, upper {pct(f['upper'])}"
+            if other is not None:
+                line += f" (with the other inference, not chosen: {pct(other['folds'][0]['top1'])} %)"
+        print(line + ".")
+        print()
+    found = estimate(out)
+    if found is not None:
+        images, top1, halves = found
+        each = " and ".join(pct(t) for t in halves)
+        print(f"Nested estimate: {pct(top1)} % top-1 over the {images} held-out images ({each} % per half).")
+        print(f"The shipped model's choice (best mean over both halves' inner folds): {select(out, 'all')}.")
+
+
 def mean_line(out: Path, name: str) -> str:
     m = json.loads((out / f"{name}.json").read_text())["mean"]
     return f"recipe {name}: top-1 {pct(m['top1'])} %, lower {pct(m['lower'])} %, upper {pct(m['upper'])} %"
@@ -64,5 +165,11 @@ def mean_line(out: Path, name: str) -> str:
 if __name__ == "__main__":
     if len(sys.argv) > 3 and sys.argv[2] == "--mean":
         print(mean_line(Path(sys.argv[1]), sys.argv[3]))
+    elif len(sys.argv) > 3 and sys.argv[2] == "--select":
+        print(select(Path(sys.argv[1]), sys.argv[3]))
+    elif len(sys.argv) > 2 and sys.argv[2] == "--measured":
+        print(measured_line(Path(sys.argv[1])))
+    elif len(sys.argv) > 2 and sys.argv[2] == "--nested":
+        nested(Path(sys.argv[1]))
     else:
         main(Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/graspbag-real"))

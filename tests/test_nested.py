@@ -202,6 +202,24 @@ def test_nested_models_are_measured_on_their_inner_folds_and_the_held_out_half(
     assert "no --model was trained for the object-wise split fold -1 (all of it) outside held-out half 1" in (
         result.output
     )
+    # A model trained on none of the data is measured fold by fold when the user says so.
+    args = [
+        "evaluate",
+        str(data),
+        "--model",
+        str(inner[0]),
+        "--holdout",
+        "1",
+        "--fold",
+        "all",
+        "--device",
+        "cpu",
+    ]
+    result = runner.invoke(cli, [*args, "--every-fold"])
+    assert result.exit_code == 0, result.output
+    assert "| 0 |" in result.output and "| 2 |" in result.output
+    result = runner.invoke(cli, [*args, "--every-fold", "--model", str(inner[1])])
+    assert result.exit_code != 0 and "--every-fold evaluates one model on every fold" in result.output
     result = runner.invoke(
         cli, ["evaluate", str(data), "--oracle", "--split", "object", "--fold", "estimate"]
     )

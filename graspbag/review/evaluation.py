@@ -379,6 +379,7 @@ class EvalRequest:
     fold: str | int | None = None  #: None: the model's own fold; "all": every fold; "estimate": see holdout
     holdout: int | None = None  #: nested CV: the held-out half (None: the model's own, if it has one)
     whole: bool = False  #: every image is a test image (data the model never saw)
+    every_fold: bool = False  #: the one model for every fold's test images (it was trained on none of them)
     score: str = "template"
     batch_size: int = 8
     device: str = "auto"
@@ -397,7 +398,7 @@ def run_evaluation(
 ) -> tuple[EvalReport, list[str]]:
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
     from graspbag.datasets.cornell_mcap import load_dataset
-    from graspbag.errors import refuse_to_overwrite
+    from graspbag.errors import ConfigError, refuse_to_overwrite
     from graspbag.model.checkpoint import load_checkpoint
     from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
 
@@ -405,6 +406,8 @@ def run_evaluation(
     refuse_to_overwrite(r.mcap_path, r.force)
     notes: list[str] = []
     ckpts: list[tuple[Path, Checkpoint]] = []
+    if r.every_fold and len(r.models) > 1:
+        raise ConfigError("--every-fold evaluates one model on every fold: give one --model")
     if not r.oracle:
         paths = list(r.models) or [demo_checkpoint()]
         if not r.models:
@@ -494,7 +497,7 @@ def _model_for_fold(
     model with a note when it was trained for another."""
     from graspbag.errors import ConfigError
 
-    if r.whole:
+    if r.whole or r.every_fold:
         return ckpts[0]
     trained_for = ALL_TRAIN if k == ESTIMATE else k
     matching = [
