@@ -32,5 +32,5 @@ graspbag evaluate "$OUT/unseen" --model "$OUT/m5-f0.pt" --whole --json "$OUT/m5-
 graspbag evaluate "$OUT/unseen" --model "$OUT/m1-f0.pt" --whole --json "$OUT/m1-unseen.json" --device cpu
 
 # The demo checkpoint shipped in the package: the fold-0 M = 5 model, fp16, no training state.
-graspbag export "$OUT/m5-f0.pt" -o graspbag/models/demo.pt --half --force \
+graspbag export "$OUT/m5-f0.pt" -o graspbag/model/shipped/demo.pt --half --force \
     --label "synthetic-data demo weights, not for real robots"

@@ -75,7 +75,7 @@ if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
     echo "final ($name, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
   # The shipped checkpoint: fp16, no training state, labelled.
-  graspbag export "$OUT/final.pt" -o graspbag/models/cornell-sample.pt --half --force \
+  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "object-wise 5-fold CV on the 50-image Cornell sample: $(python3 docs/real_model_table.py "$OUT" --mean "$FINAL")"
 fi
@@ -230,7 +230,7 @@ if [ "$STAGE" = ship ]; then
       > "$OUT/final.log" 2>&1
     echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
-  graspbag export "$OUT/final.pt" -o graspbag/models/cornell-sample.pt --half --force \
+  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "$(python3 docs/real_model_table.py "$OUT" --measured)"
   graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --force | tee "$OUT/final-whole.txt"

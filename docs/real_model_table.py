@@ -84,12 +84,13 @@ def select(out: Path, half: str) -> str:
     return key
 
 
-def estimate(out: Path) -> tuple[int, float, list[float]] | None:
-    """(images, top-1, per half) of the recipes chosen without their held-out half, measured on it."""
+def estimate(out: Path, inference: str = "chosen") -> tuple[int, float, list[float]] | None:
+    """(images, top-1, per half) of the recipes chosen without their held-out half, measured on it with
+    the chosen inference (or "plain": the same models with plain inference)."""
     halves = []
     for half in ("0", "1"):
-        chosen = select(out, half)
-        r = _report(out / f"n{half}-estimate-{'pool4' if chosen.endswith('+pool4') else 'plain'}.json")
+        pooled = select(out, half).endswith("+pool4") and inference == "chosen"
+        r = _report(out / f"n{half}-estimate-{'pool4' if pooled else 'plain'}.json")
         if r is None:
             return None
         halves.append((r["folds"][0]["images"], r["folds"][0]["top1"]))
@@ -103,12 +104,15 @@ def measured_line(out: Path) -> str:
     if found is None:
         raise SystemExit(f"{out}: no held-out estimate (run STAGE=estimate first)")
     images, top1, halves = found
+    plain = estimate(out, "plain")
+    assert plain is not None
     chosen = select(out, "all")
-    inference = " with --tta 4 --tta-pool" if chosen.endswith("+pool4") else ""
+    inference = " (evaluate --tta 4 --tta-pool)" if chosen.endswith("+pool4") else ""
     return (
         f"nested object-wise CV on the 50-image Cornell sample (recipe and inference chosen on inner folds "
         f"only): {pct(top1)} % top-1 on {images} held-out images of unseen objects (halves "
-        f"{' / '.join(pct(t) for t in halves)} %); shipped: recipe {chosen.removesuffix('+pool4')}{inference}"
+        f"{' / '.join(pct(t) for t in halves)} %), {pct(plain[1])} % with plain inference (graspbag run); "
+        f"shipped: recipe {chosen.removesuffix('+pool4')}{inference}"
     )
 
 

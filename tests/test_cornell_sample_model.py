@@ -24,7 +24,9 @@ def test_it_ships_with_its_label_and_gate() -> None:
 
     assert ckpt.training_state is None
     assert {v.dtype for v in ckpt.state_dict.values() if v.is_floating_point()} == {torch.float16}
-    assert "object-wise 5-fold CV" in ckpt.provenance["measured"]
+    # What held-out objects measure of it: the nested estimate, with the inference it holds for.
+    assert "nested object-wise CV" in ckpt.provenance["measured"]
+    assert "with plain inference" in ckpt.provenance["measured"]
 
 
 def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path) -> None:
@@ -63,6 +65,6 @@ def _top1(sample: Path, model: str, tmp_path: Path) -> float:
 
 def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: Path) -> None:
     # These are its training images: a check that the shipped file works end to end, not a measure of
-    # generalisation (docs/real-model.md has the object-wise cross-validation).
+    # generalisation (docs/real-model.md has the nested cross-validation).
     real, demo = _top1(cornell_sample, "cornell-sample", tmp_path), _top1(cornell_sample, "demo", tmp_path)
     assert real >= 0.5 and real > demo
