@@ -24,7 +24,7 @@ EPOCHS=${EPOCHS:-20}
 mkdir -p "$OUT"
 
 NET=(--backbone resnet18 --encoder-stages 3 --input-px 128 --dropout 0.1 --sigma-across 2.0)
-OPT=(--epochs "$EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision bf16 --device cpu --force)
+OPT=(--epochs "$EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "${CV_PRECISION:-bf16}" --device cpu --force)  # CV_PRECISION=fp32 on CPUs without bf16 convolutions
 STRONG=(--flip --rotation 90 --brightness 0.25 --contrast 0.25 --saturation 0.3 --blur 0.3)
 
 # name | M | extra options
