@@ -7,6 +7,7 @@
 #   STAGE=final bash docs/real-model.sh ...                 # only the shipped model
 #   STAGE=gap bash docs/real-model.sh ...                   # synthetic-only models on the real sample
 #   STAGE=pretrain bash docs/real-model.sh ...              # 20 010 synthetic images, one pass
+#   STAGE=pretrain-textured bash docs/real-model.sh ...     # the 10 000 textured ones only, lr 1e-4
 #   STAGE=nested bash docs/real-model.sh ...                # the recipes on inner folds, per half
 #   STAGE=estimate bash docs/real-model.sh ...              # the chosen recipe, on the held-out half
 #   STAGE=ship bash docs/real-model.sh ...                  # the shipped model, with the nested estimate
@@ -137,6 +138,19 @@ if [ "$STAGE" = pretrain ]; then
   for n in 2 4; do  # test-time augmentation, averaged and pooled
     graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --force | grep '^| mean'
     graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --tta-pool --force | grep '^| mean'
+  done
+fi
+if [ "$STAGE" = pretrain-textured ]; then
+  # The pass that separates why the first one hurt: the 10 000 textured scenes only, a third of the rate.
+  start=$(date +%s)
+  graspbag train "$BIG/synth-textured" -o "$OUT/big-textured.pt" --split image --fold -1 -M 5 "${NET[@]}" \
+    --init demo --lr 1e-4 --epochs 1 --copies 1 --batch-size 8 --optimizer adam --weight-decay 1e-4 \
+    --precision "$PRECISION" --device cpu --force > "$OUT/big-textured.log" 2>&1
+  echo "big-textured: $(( $(date +%s) - start )) s of training" | tee "$OUT/big-textured.time"
+  graspbag evaluate "$SAMPLE" --model "$OUT/big-textured.pt" --whole --device cpu --force | grep '^| mean'
+  for n in 2 4; do
+    graspbag evaluate "$SAMPLE" --model "$OUT/big-textured.pt" --whole --device cpu --tta "$n" --tta-pool --force \
+      | grep '^| mean'
   done
 fi
 
