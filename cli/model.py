@@ -8,7 +8,7 @@ from typing import Any
 import click
 
 from graspbag.datasets.preprocess import AugmentConfig
-from graspbag.datasets.splits import SplitKind
+from graspbag.datasets.splits import HALVES, SplitKind
 from graspbag.io.files import write_atomic
 from graspbag.model.config import BACKBONES, OPTIMIZERS, ModelConfig, TrainConfig
 
@@ -89,7 +89,7 @@ class _TrainProgress:
 )
 @click.option(
     "--holdout",
-    type=click.IntRange(0, 1),
+    type=click.IntRange(0, HALVES - 1),
     default=TRAINING.holdout,
     help="Nested cross-validation (object-wise): never use this half of the objects; --fold is then "
     "an inner fold (0..2) of the other half, or -1 for all of it (then: evaluate --fold estimate).",
@@ -310,7 +310,7 @@ def train(
 )
 @click.option(
     "--holdout",
-    type=click.IntRange(0, 1),
+    type=click.IntRange(0, HALVES - 1),
     default=None,
     help="Nested cross-validation: the half of the objects held out (default: the model's own); "
     "--fold then picks inner folds of the rest, or the held-out half itself.",

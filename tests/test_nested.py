@@ -56,10 +56,18 @@ def test_nested_split_holds_half_the_objects_out_of_every_inner_fold(data: Path)
         assert {s.image_id for s in estimate.test} == held
         assert not _objects(samples, held) & _objects(samples, rest)  # whole objects are held out
     assert not halves[0] & halves[1] and halves[0] | halves[1] == everything
-    # The plain object-wise split is the one it always was (nested CV changes nothing outside it).
-    assert [len(f.test_ids) for f in make_split(SplitKind.OBJECT, keys)] == [
-        len(f.test_ids) for f in make_split(SplitKind.OBJECT, keys, object_folds=5)
-    ]
+
+
+def test_the_real_samples_splits_are_the_documented_ones(cornell_sample: Path) -> None:
+    """docs/real-model.md's folds: the 5-fold object-wise split of issue 14 is unchanged by nested CV
+    (11/9/10/12/8 test images), and the halves hold 23 and 27 images, cut into 12/7/8 and 9/8/6."""
+    samples = read_cornell(cornell_sample).samples
+    keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]
+    assert [len(f.test_ids) for f in make_split(SplitKind.OBJECT, keys)] == [11, 9, 10, 12, 8]
+    for holdout, (held_images, inner) in enumerate([(23, [12, 7, 8]), (27, [9, 8, 6])]):
+        held, folds = nested_split(keys, holdout)
+        assert len(held) == held_images and [len(f.test_ids) for f in folds] == inner
+        assert len({s.object_id for s in samples if s.image_id in held}) == 7
 
 
 def test_nested_split_refuses_what_it_cannot_cut(data: Path) -> None:

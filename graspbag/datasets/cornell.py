@@ -7,9 +7,9 @@ CRLF and carry trailing spaces, so lines are split on whitespace. A group with a
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
-import struct
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -21,8 +21,7 @@ from numpy.typing import NDArray
 
 from graspbag.core.grasp import FloatArray, corner_records
 from graspbag.errors import DatasetError
-
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+from graspbag.io.images import PNG_SIGNATURE, FrameError, png_size
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,10 +191,10 @@ class ImageStore(Mapping[int, NDArray[np.uint8]]):
         hit = self._cache.get(image_id)
         if hit is None:
             data = self._samples[image_id].read_png()
-            if data[:8] == PNG_MAGIC and data[12:16] == b"IHDR":
-                width, height = struct.unpack_from(">II", data, 16)
-                return int(width), int(height)
-            hit = self[image_id]
+            if data.startswith(PNG_SIGNATURE):
+                with contextlib.suppress(FrameError):
+                    return png_size(data)
+            hit = self[image_id]  # a JPEG, or a PNG that does not hold up: decoding says what is wrong
         return hit.shape[1], hit.shape[0]
 
 

@@ -29,6 +29,9 @@ MAX_SIDE_PX = 65_500  #: longer sides are refused: the heatmap is a JPEG, whose 
 MAX_STAMP_NS = 2**63 - 1  #: MCAP log times and protobuf timestamps end here (year 2262)
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
 class FrameError(GraspbagError):
     """One image message cannot be decoded; the run records it and goes on."""
 
@@ -280,7 +283,7 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
     raise FrameError(f"corrupt JPEG ({len(data)} bytes): no frame header before the image data")
 
 
-def _png_size(data: bytes) -> tuple[int, int]:
+def png_size(data: bytes) -> tuple[int, int]:
     """The size the IHDR chunk declares, once every chunk up to an empty IEND is seen to lie within the
     data: a chunk whose length runs past the end would have the decoder allocate what it declares (a
     200-byte PNG made OpenCV take 3.4 GB), and so would one after an IEND that holds data, which
@@ -350,8 +353,8 @@ def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | 
     head = f.data[:8]
     if head.startswith(b"\xff\xd8\xff"):
         kind, (width, height) = "JPEG", _jpeg_size(f.data)
-    elif head.startswith(b"\x89PNG\r\n\x1a\n"):
-        kind, (width, height) = "PNG", _png_size(f.data)
+    elif head.startswith(PNG_SIGNATURE):
+        kind, (width, height) = "PNG", png_size(f.data)
     else:
         raise FrameError(
             f"compressed image is neither JPEG nor PNG (format {short(repr(f.encoding), 60)}, starts with {head!r})"
