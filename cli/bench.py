@@ -15,6 +15,7 @@ from .options import (
     for_the_run_path,
     json_flag,
     model_option,
+    tta_option,
 )
 
 _precision = click.option(
@@ -70,7 +71,7 @@ def bench() -> None:
 @json_flag
 def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
     """Time batched GMM ranking per frame for M = 1, 5 and 10 hypotheses at 128x128."""
-    from graspbag.bench.benchmarks import bench_ranking
+    from graspbag.bench.ranking import bench_ranking
 
     result = bench_ranking(batch_size=batch_size, repeats=repeats, warmup=warmup, device=device, noise=noise)
     r = result.as_dict()
@@ -111,7 +112,7 @@ def model(
     as_json: bool,
 ) -> None:
     """ResNet-50 FCRN (M heads) against a bare ResNet-50, and the fast decoder against the naive one."""
-    from graspbag.bench.benchmarks import bench_model
+    from graspbag.bench.model import bench_model
 
     r = bench_model(
         batch_size=batch_size,
@@ -184,6 +185,7 @@ def model(
 )
 @click.option("--heatmaps", type=click.Choice(values(Heatmaps)), default="all", show_default=True)
 @click.option("--compression", type=click.Choice(values(Compression)), default="lz4", show_default=True)
+@tta_option
 @json_flag
 def pipeline(
     models: Path | None,
@@ -197,11 +199,12 @@ def pipeline(
     io_threads: str,
     heatmaps: str,
     compression: str,
+    tta: int | None,
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
     for_the_run_path()  # as graspbag run has them: both measurements run under the same settings
-    from graspbag.bench.benchmarks import bench_pipeline
+    from graspbag.bench.pipeline import bench_pipeline
 
     r = bench_pipeline(
         models,
@@ -215,13 +218,14 @@ def pipeline(
         io_threads=tuple(int(n) for n in io_threads.split(",")),
         heatmaps=heatmaps,
         compression=compression,
+        tta=tta,
     )
     if _skipped(r, as_json):
         return
     precision = r["precision"]
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads, {_capability(r)}), {precision}, "
-        f"batch {r['batch_size']}, "
+        f"batch {r['batch_size']}, {r['tta']} test-time transform(s) per frame, "
         f"{frames} frames 640x480 JPEG, {engine} engine; maps from a {r['maps_from']}"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
@@ -298,7 +302,7 @@ def precision_cmd(
     as_json: bool,
 ) -> None:
     """Top-1 grasps in reduced precision against fp32, and the evaluation accuracy in both."""
-    from graspbag.bench.benchmarks import bench_precision
+    from graspbag.bench.precision import bench_precision
 
     r = bench_precision(
         models, data, recording, precision=precision, device=device, synthetic_frames=generated_frames
@@ -337,7 +341,7 @@ def fleet(models: Path | None, frames: int, recordings: int, ray: bool, as_json:
     """The same recordings through each executor (one process, 1 and 2 worker processes, Ray), and 1, 2, 4,
     8 copies of a recording: frames/s, each executor's fixed cost, and linearity in frames."""
     for_the_run_path()
-    from graspbag.bench.benchmarks import bench_fleet
+    from graspbag.bench.fleet import bench_fleet
 
     if ray:
         try:
@@ -377,7 +381,7 @@ def paper_model(output: Path | None, steps: int | None, device: str, force: bool
     """Make, once, the paper-size model that `bench pipeline --paper-model` ranks the maps of: the
     ResNet-50 FCRN with M = 10 trained a few minutes on synthetic data (for timing, not for grasping).
     It is cached in $GRASPBAG_CACHE_DIR or ~/.cache/graspbag."""
-    from graspbag.bench.benchmarks import PAPER_MODEL_STEPS, make_paper_model, paper_model_path
+    from graspbag.bench.papermodel import PAPER_MODEL_STEPS, make_paper_model, paper_model_path
     from graspbag.model.training import StepEvent
 
     target = output or paper_model_path()
@@ -415,7 +419,7 @@ def startup(recording: Path | None, models: Path | None, warm: int, as_json: boo
     """Time graspbag's start in fresh processes: graspbag run on a recording, cold (every compile cache
     empty, as on a fresh install) then warm, with the imports, model load, first frame and whole
     recording of each."""
-    from graspbag.bench.benchmarks import bench_startup
+    from graspbag.bench.startup import bench_startup
 
     r = bench_startup(recording, models, warm)
     click.echo(f"graspbag startup on {r['machine']['cpu']} ({_capability(r)}), {r['recording']}")

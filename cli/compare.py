@@ -61,7 +61,7 @@ def compare(
     from graspbag.review.compare import Gates, load_sides, write_diff
     from graspbag.review.compare import compare as run_compare
     from graspbag.review.compare import markdown as render
-    from graspbag.run.pipeline import check_output_path
+    from graspbag.run.paths import check_output_path
 
     gates = Gates(min_agreement, max_flips, max_slowdown)
     inputs = [base, new]
@@ -129,7 +129,7 @@ def baseline(output_mcap: Path, baseline: Path, force: bool) -> None:
     """The per-frame top-1 grasps and validity of a run output (or a directory of them), as sorted,
     stable JSON to commit and gate against with graspbag compare."""
     from graspbag.review.compare import baseline_of, dump_baseline, load_sides
-    from graspbag.run.pipeline import check_output_path
+    from graspbag.run.paths import check_output_path
 
     check_output_path(baseline, force, [output_mcap], "baseline")
     doc = baseline_of(load_sides(output_mcap))

@@ -24,6 +24,7 @@ from .options import (
     model_option,
     precision_option,
     require_precision,
+    tta_option,
 )
 
 SPLITS = click.Choice([k.value for k in SplitKind])
@@ -326,10 +327,10 @@ def train(
 )
 @click.option(
     "--score",
-    type=click.Choice(["nll", "peak", "template"]),
+    type=click.Choice(["nll", "peak", "template", "consensus"]),
     default="template",
     show_default=True,
-    help="Ranking score for top-1 (both are reported).",
+    help="Ranking score for top-1 (top-1 under every score is reported too).",
 )
 @click.option("--batch-size", default=8, show_default=True)
 @json_file_option("Write the results as JSON.")
@@ -342,19 +343,13 @@ def train(
 @click.option("--figures-count", default=12, show_default=True, help="How many images get a figure.")
 @mcap_option("Write predictions against ground truth as MCAP for the viewer.")
 @max_opening_option
+@tta_option
 @click.option(
-    "--tta",
-    type=click.IntRange(1, 8),
-    default=1,
+    "--tta-pool/--tta-average",
+    default=True,
     show_default=True,
-    help="Test-time augmentation: average each head's maps over the first N of identity, mirror, "
-    "half turn, flip, quarter turns, diagonal mirrors (the maps mapped back), then rank.",
-)
-@click.option(
-    "--tta-pool",
-    is_flag=True,
-    help="With --tta: rank all M x N mapped-back hypotheses instead of averaging each head "
-    "(lower and upper limits are then over M x N).",
+    help="With --tta N > 1: rank all M x N mapped-back hypotheses together (as graspbag run does; lower "
+    "and upper limits are then over M x N), or average each head's maps over the transforms and rank M.",
 )
 @device_option
 @precision_option()
@@ -376,7 +371,7 @@ def evaluate(
     figures_count: int,
     mcap_path: Path | None,
     max_opening_px: float | None,
-    tta: int,
+    tta: int | None,
     tta_pool: bool,
     device: str,
     precision: str,
@@ -446,6 +441,13 @@ def evaluate(
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
 @click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
 @click.option(
+    "--tta",
+    type=click.IntRange(1, 8),
+    default=None,
+    help="The inference it was measured with, which run and evaluate then use by default: N test-time "
+    "transforms ranked together (1: the single pass) [default: what the checkpoint carries].",
+)
+@click.option(
     "--int8",
     is_flag=True,
     help="Also store an int8 network (post-training static quantisation, x86 CPUs) for --precision int8.",
@@ -469,6 +471,7 @@ def export(
     half: bool,
     label: str | None,
     measured: str | None,
+    tta: int | None,
     int8: bool,
     calibrate: Path | None,
     calibration_images: int,
@@ -488,7 +491,7 @@ def export(
     refuse_to_overwrite(output, force)
     path = export_checkpoint(
         checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
-        calibration_images=calibration_images,
+        calibration_images=calibration_images, tta=tta,
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
 
@@ -523,6 +526,7 @@ def models(as_json: bool) -> None:
                 f"{p.get('split', '?')}-wise split fold {p.get('fold', '?')}, {p.get('epochs', '?')} epochs",
                 max_opening_px=p.get("max_opening_px"),
                 measured=p.get("measured", ""),
+                inference={"tta": ckpt.trained_with.tta, "pooling": "ranked together"},
             )
         else:
             row["path"] = None
@@ -545,5 +549,11 @@ def models(as_json: bool) -> None:
         click.echo(f"  trained on: {row['trained_on']}")
         if row["max_opening_px"] is not None:
             click.echo(f"  too-wide gate: {row['max_opening_px']} px (the widest training positive x 1.25)")
+        tta = row["inference"]["tta"]
+        click.echo(
+            "  inference: "
+            + ("the single pass" if tta == 1 else f"{tta} test-time transforms per frame, ranked together")
+            + " (run and evaluate use it; --tta 1 is the single pass)"
+        )
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")

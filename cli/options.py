@@ -161,6 +161,18 @@ def model_option(multiple: bool = False) -> Callable[[FC], FC]:
     )
 
 
+def tta_option(f: FC) -> FC:
+    return click.option(
+        "--tta",
+        type=click.IntRange(1, 8),
+        default=None,
+        help="Test-time transforms per frame: the first N of identity, mirror, half turn, flip, quarter "
+        "turns, diagonal mirrors, through the network in one batch, the maps mapped back and the M x N "
+        "hypotheses ranked together (N times the network's work). 1 is the single pass "
+        "[default: the inference the model was measured with, shown by graspbag models].",
+    )(f)
+
+
 def force_option(f: FC) -> FC:
     return click.option("--force", is_flag=True, help="Overwrite existing outputs.")(f)
 

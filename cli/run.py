@@ -25,6 +25,7 @@ from .options import (
     model_option,
     precision_option,
     require_precision,
+    tta_option,
     viewer_option,
 )
 
@@ -119,7 +120,7 @@ def _parse_time(ctx: click.Context, param: click.Parameter, value: float | None)
     if value is None:
         return None
     from graspbag.errors import ConfigError
-    from graspbag.run.pipeline import finite_seconds_to_ns
+    from graspbag.run.config import finite_seconds_to_ns
 
     try:
         return finite_seconds_to_ns(value, f"--{param.name}")
@@ -232,10 +233,11 @@ class _Signals:
 @click.option("--end", type=float, callback=_parse_time, help="End time, seconds since the epoch (log time).")
 @click.option(
     "--score",
-    type=click.Choice(["template", "nll", "peak"]),
+    type=click.Choice(["template", "nll", "peak", "consensus"]),
     default="template",
     show_default=True,
-    help="Ranking score (template: misfit to the re-rendered belief map, measured best).",
+    help="Ranking score (template: misfit to the re-rendered belief map, measured best; consensus: the "
+    "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement).",
 )
 @engine_option()
 @click.option(
@@ -260,6 +262,7 @@ class _Signals:
     help="Threads building the output messages [default: 1 on the CPU, where the network uses every core; the cores left over on CUDA, up to 8].",
 )
 @max_opening_option
+@tta_option
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )
@@ -304,7 +307,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
     from graspbag.errors import ConfigError
     from graspbag.model.config import Precision
     from graspbag.model.inference import Engine
-    from graspbag.run.pipeline import RunConfig
+    from graspbag.run.config import RunConfig
 
     require_precision(opts["device"], opts["precision"])
     try:
@@ -327,6 +330,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             heatmaps=opts["heatmaps"],
             compression=opts["compression"],
             io_threads=opts["io_threads"],
+            tta=opts["tta"],
         )
     except ConfigError as err:
         raise click.UsageError(str(err)) from err
@@ -336,7 +340,8 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     """One recording; returns the exit code."""
     from graspbag.errors import DamagedInput, ExitCode
     from graspbag.io.recordings import files_read
-    from graspbag.run.pipeline import check_output_path, percentile_table
+    from graspbag.run.config import percentile_table
+    from graspbag.run.paths import check_output_path
     from graspbag.run.pipeline import run as run_pipeline
     from graspbag.run.status import Status
 
@@ -344,10 +349,12 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     output, summary_json, layout = opts["output"], opts["summary_json"], opts["layout"]
     if input_path is None:
         input_path = _fixture()
-        click.echo(
-            f"no INPUT: running the shipped fixture {input_path.name} with the demo model "
-            "(synthetic-data demo weights, not for real robots)"
+        model = (
+            "the demo model (synthetic-data demo weights, not for real robots)"
+            if opts["models"] is None
+            else opts["models"]
         )
+        click.echo(f"no INPUT: running the shipped fixture {input_path.name} with {model}")
     if output is None:
         output = Path(input_path.name.removesuffix(".mcap").removesuffix(".bag") + ".graspbag.mcap")
     config = _run_config(opts, input_path, output, opts["force"])
@@ -390,7 +397,8 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         return summary.exit_code
     click.echo(
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
-        f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision})"
+        f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision}), "
+        f"{_inference(summary.tta)}"
     )
     for line in percentile_table(summary):
         click.echo("  " + line)
@@ -419,7 +427,7 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     from graspbag.errors import ConfigError
     from graspbag.fleet.manifest import FleetConfig, discover, plan
     from graspbag.fleet.runner import run_fleet
-    from graspbag.run.pipeline import DetectorSpec
+    from graspbag.run.detector import DetectorSpec
     from graspbag.run.status import Status
 
     resume, workers, ray_address = opts["resume"], opts["workers"] or 1, opts["ray_address"]
@@ -473,6 +481,10 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     for line in summary.write_failures:
         click.echo(f"graspbag: error: {line}; free space and run again with --resume", err=True)
     return summary.exit_code
+
+
+def _inference(tta: int) -> str:
+    return "single pass" if tta == 1 else f"{tta} test-time transforms per frame, ranked together"
 
 
 def _describe_loss(loss: dict[str, Any]) -> str:

@@ -32,7 +32,7 @@ def layout(output_mcap: Path, layout_path: Path, viewer: str, force: bool) -> No
     the grasp annotations and the heatmap (an overlay in Foxglove, a panel of its own in Lichtblick), a
     Plot of the stage latencies, the hypotheses as raw messages."""
     from graspbag.review.layout import write_layout
-    from graspbag.run.pipeline import check_output_path
+    from graspbag.run.paths import check_output_path
 
     check_output_path(layout_path, force, [output_mcap], "layout")
     write_layout(output_mcap, layout_path, viewer)
@@ -76,7 +76,7 @@ def preview(
     """A contact sheet (PNG) of annotated frames, drawn as Foxglove's Image panel draws them: for
     people without a viewer, CI artefacts and reports. Reads outputs of run, convert, evaluate, compare."""
     from graspbag.review.preview import write_preview
-    from graspbag.run.pipeline import check_output_path
+    from graspbag.run.paths import check_output_path
 
     check_output_path(sheet, force, [output_mcap], "preview")
     n = write_preview(output_mcap, sheet, topics, every, limit, columns)

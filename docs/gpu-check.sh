@@ -24,6 +24,6 @@ graspbag bench model --device cuda --precision fp16 --batch-size 32 --json | tee
 graspbag bench pipeline --device cuda --precision fp16 --paper-model --batch-size 32 --frames 512 \
   --io-threads 1,4,8 --json | tee "$OUT/pipeline.txt"
 
-python3 -c "from graspbag.bench.benchmarks import synthetic_recording; synthetic_recording('$OUT/in.mcap', 512)"
+python3 -c "from graspbag.bench.common import synthetic_recording; synthetic_recording('$OUT/in.mcap', 512)"
 graspbag run "$OUT/in.mcap" -o "$OUT/run.graspbag.mcap" --model "$OUT/cache/paper-synth-m10.pt" \
   --device cuda --force 2>&1 | tail -n 20 | tee "$OUT/run.txt"

@@ -75,8 +75,8 @@ if [ "$STAGE" = all ] || [ "$STAGE" = final ]; then
       > "$OUT/final.log" 2>&1
     echo "final ($name, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
-  # The shipped checkpoint: fp16, no training state, labelled.
-  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force \
+  # The shipped checkpoint: fp16, no training state, labelled (the single pass: 5-fold CV measured it).
+  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force --tta 1 \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "object-wise 5-fold CV on the 50-image Cornell sample: $(python3 docs/real_model_table.py "$OUT" --mean "$FINAL")"
 fi
@@ -107,19 +107,19 @@ if [ "$STAGE" = gap ]; then
     graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu \
       --json "$OUT/$name.json" --force | tee "$OUT/$name.eval.txt"
     for n in 2 4; do  # test-time augmentation: each head's maps averaged over N flips and turns, or pooled
-      graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" \
+      graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" --tta-average \
         --json "$OUT/$name-tta$n.json" --force | tee "$OUT/$name-tta$n.eval.txt"
       graspbag evaluate "$SAMPLE" --model "$OUT/$name.pt" --whole --device cpu --tta "$n" --tta-pool \
         --json "$OUT/$name-pool$n.json" --force | tee "$OUT/$name-pool$n.eval.txt"
     done
   done
   for n in 1 2 4 8; do  # the demo model itself, with and without test-time augmentation
-    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --force | grep '^| mean'
+    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --tta-average --force | grep '^| mean'
     graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --tta-pool --force | grep '^| mean'
   done
 fi
 
-# Issue 22: pretraining at scale, co-training, and recipes chosen without leakage (nested CV).
+# Pretraining at scale, co-training, and recipes chosen without leakage (nested CV).
 BIG=${BIG:-$OUT/big}  # the large synthetic sets (20 010 images, 8.8 GB)
 PRECISION=${PRECISION:-fp32}  # bf16 where the CPU has bf16 convolutions (graspbag bench precision)
 if [ "$STAGE" = pretrain ]; then
@@ -136,7 +136,7 @@ if [ "$STAGE" = pretrain ]; then
   graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --json "$OUT/big-whole.json" --force \
     | tee "$OUT/big-whole.txt"
   for n in 2 4; do  # test-time augmentation, averaged and pooled
-    graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --force | grep '^| mean'
+    graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --tta-average --force | grep '^| mean'
     graspbag evaluate "$SAMPLE" --model "$OUT/big.pt" --whole --device cpu --tta "$n" --tta-pool --force | grep '^| mean'
   done
 fi
@@ -244,10 +244,46 @@ if [ "$STAGE" = ship ]; then
       > "$OUT/final.log" 2>&1
     echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
-  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force \
+  inference=(--tta 1); [[ "$chosen" == *+pool4 ]] && inference=(--tta 4)  # the inference it was chosen with
+  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force "${inference[@]}" \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "$(python3 docs/real_model_table.py "$OUT" --measured)"
   graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --force | tee "$OUT/final-whole.txt"
+  graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --tta 1 --force | grep '^| mean'
+fi
+
+# The ensemble in the run path and its levers: each recipe fine-tuned on the three inner folds of each half
+# (as STAGE=nested), then measured on the inner folds at 1, 4 and 8 pooled test-time transforms with
+# top-1 under every ranking score (template, nll, peak, consensus) in each JSON; "circle" turns the
+# training copies over the whole circle and mirrors half of them (the single pass covering orientations
+# itself). The demo model (no real image) is measured on all 50 images the same way.
+ENSEMBLE=(
+  "synthinit|--init demo --lr 3e-4"
+  "synthinit-circle|--init demo --lr 3e-4 --rotation 180 --flip"
+)
+if [ "$STAGE" = ensemble ]; then
+  for n in 1 2 4 8; do
+    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --json "$OUT/e-demo-x$n.json" \
+      --force > "$OUT/e-demo-x$n.txt"
+  done
+  for half in ${HALVES:-0 1}; do
+    for r in "${ENSEMBLE[@]}"; do
+      IFS='|' read -r name extra <<<"$r"
+      if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
+      models=()
+      for fold in 0 1 2; do
+        [ -f "$OUT/e$half-$name-f$fold.pt" ] || \
+          graspbag train "$SAMPLE" -o "$OUT/e$half-$name-f$fold.pt" --split object --holdout "$half" --fold "$fold" \
+            -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/e$half-$name-f$fold.log" 2>&1
+        models+=(--model "$OUT/e$half-$name-f$fold.pt")
+      done
+      for n in 1 4 8; do
+        graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
+          --tta "$n" --json "$OUT/e$half-$name-x$n.json" --force > "$OUT/e$half-$name-x$n.txt"
+      done
+    done
+  done
+  python3 docs/real_model_table.py "$OUT" --ensemble
 fi
 
 if [ "$STAGE" = all ] || [ "$STAGE" = baseline ]; then

@@ -1,7 +1,7 @@
 """Print docs/real-model.md's tables from the JSON that docs/real-model.sh writes.
 
-python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold recipes (issue 14)
-python3 docs/real_model_table.py OUT --nested                   # nested cross-validation (issue 22)
+python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold object-wise recipes
+python3 docs/real_model_table.py OUT --nested                   # nested cross-validation
 python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
 """
 

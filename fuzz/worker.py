@@ -20,8 +20,9 @@ with atheris.instrument_imports(include=["graspbag", *LIBRARIES]):
         "mcap.reader", "mcap.stream_reader", "mcap.data_stream", "mcap_ros1.decoder", "mcap_ros2.decoder",
         "mcap_protobuf.decoder", "rosbags.highlevel", "rosbags.rosbag1", "rosbags.rosbag2",
         "rosbags.serde", "rosbags.typesys",
-        "graspbag.io.recordings", "graspbag.io.mcapscan", "graspbag.io.ros1walk", "graspbag.io.images",
-        "graspbag.datasets.cornell", "graspbag.model.checkpoint", "graspbag.review.compare",
+        "graspbag.io.recordings", "graspbag.io.mcapreader", "graspbag.io.bagreader", "graspbag.io.mcapscan",
+        "graspbag.io.ros1walk", "graspbag.io.images",
+        "graspbag.datasets.cornell", "graspbag.model.checkpoint", "graspbag.review.compare.sides",
         "graspbag.review.layout",
     ):  # fmt: skip
         importlib.import_module(_module)  # imported (so instrumented) before the targets import them

@@ -181,7 +181,8 @@ def test_output_stage_options_leave_the_hypotheses_unchanged(options: list[str],
 
 
 def test_no_heatmaps_and_the_cpu_breakdown(tmp_path: Path) -> None:
-    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
     from graspbag.run.sinks import CPU_STAGES
 
     summary = run(

@@ -26,7 +26,8 @@ def test_it_ships_with_its_label_and_gate() -> None:
     assert {v.dtype for v in ckpt.state_dict.values() if v.is_floating_point()} == {torch.float16}
     # What held-out objects measure of it: the nested estimate, with the inference it holds for.
     assert "nested object-wise CV" in ckpt.provenance["measured"]
-    assert "with plain inference" in ckpt.provenance["measured"]
+    assert "with the single pass" in ckpt.provenance["measured"]
+    assert ckpt.trained_with.tta == 4 and "4 test-time transforms" in ckpt.provenance["measured"]
 
 
 def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path) -> None:

@@ -46,7 +46,8 @@ def test_a_hypothesis_record_leaves_out_what_does_not_exist() -> None:
 def _result(correct: list[bool], valid: list[bool]) -> ImageResult:
     sample = GraspSample(image_id=1, positives=np.zeros((1, 4, 2)), negatives=np.zeros((0, 4, 2)))
     hyps = [hyp(k, v) for k, v in enumerate(valid)]
-    return ImageResult(sample, hyps, correct, {"template": correct[0], "nll": False, "peak": correct[-1]})
+    by_score = {"template": correct[0], "nll": False, "peak": correct[-1], "consensus": correct[1]}
+    return ImageResult(sample, hyps, correct, by_score)
 
 
 def test_top1_lower_and_upper() -> None:
@@ -62,7 +63,7 @@ def test_top1_lower_and_upper() -> None:
     assert fold.upper == 0.75  # 0, 1 and 3
     assert fold.lower == 5 / 12  # every hypothesis counted
     assert fold.no_grasp_rate == 4 / 12
-    assert fold.top1_by_score == {"template": 0.5, "nll": 0.0, "peak": 0.25}
+    assert fold.top1_by_score == {"template": 0.5, "nll": 0.0, "peak": 0.25, "consensus": 0.5}
     empty = summarise(0, [])
     assert empty.images == 0 and math.isnan(empty.top1)
 

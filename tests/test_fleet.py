@@ -17,7 +17,8 @@ from graspbag.cli.main import cli
 from graspbag.fleet.manifest import FleetConfig, Manifest, discover, plan
 from graspbag.fleet.runner import run_fleet
 from graspbag.run.cancel import Cancel
-from graspbag.run.pipeline import DetectorSpec, RunConfig
+from graspbag.run.config import RunConfig
+from graspbag.run.detector import DetectorSpec
 
 pytestmark = pytest.mark.slow  #: model training / worker processes
 
@@ -218,7 +219,7 @@ def test_a_pool_that_breaks_between_waits_loses_nothing(
     from concurrent.futures.process import BrokenProcessPool
 
     from graspbag.fleet import worker as fleet
-    from graspbag.run.pipeline import Detector
+    from graspbag.run.detector import Detector
 
     pools: list[Any] = []
 
@@ -283,6 +284,40 @@ def test_a_local_ray_cluster_gives_the_same_hypotheses(
     for name in ("arm_bag", "pick", "run1"):
         assert entries[name]["status"] == "ok"
         assert _hypotheses(out / f"{name}.graspbag.mcap") == _hypotheses(one_worker / f"{name}.graspbag.mcap")
+
+
+@pytest.mark.parametrize("executor", ["local", "processes", "ray"])
+def test_the_ensemble_runs_through_every_executor(
+    logs: Path, tmp_path: Path, tiny_model: Path, executor: str
+) -> None:
+    """--tta reaches the detector wherever it is built: the same M x N hypotheses from each executor."""
+    flags = {"local": [], "processes": ["--workers", "2"], "ray": ["--ray", "--workers", "2"]}[executor]
+    if executor == "ray":
+        if not os.environ.get("CI"):
+            pytest.importorskip("ray", reason="Ray is the optional extra: pip install -e '.[ray]'")
+        import ray
+
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / executor
+        result = fleet_run([str(logs / "mon")], out, tiny_model, "--precision", "fp32", "--tta", "2", *flags)
+    finally:
+        if executor == "ray":
+            ray.shutdown()
+    assert result.exit_code == 0, result.output
+    for name in ("arm_bag", "pick", "run1"):
+        frames = _hypotheses(out / f"{name}.graspbag.mcap")
+        assert frames and all(len(hyps) == 2 * 3 for _, hyps in frames), name
+        assert {h["transform"] for _, hyps in frames for h in hyps} == {"identity", "mirror"}
+    if executor != "local":  # the same outputs as in this process
+        local = tmp_path / "here"
+        assert (
+            fleet_run([str(logs / "mon")], local, tiny_model, "--precision", "fp32", "--tta", "2").exit_code
+            == 0
+        )
+        for name in ("arm_bag", "pick", "run1"):
+            rel = Path(f"{name}.graspbag.mcap")
+            assert _hypotheses(out / rel) == _hypotheses(local / rel), name
 
 
 def test_sigterm_stops_a_fleet_of_worker_processes(tmp_path: Path, tiny_model: Path) -> None:

@@ -385,7 +385,8 @@ def test_frames_in_flight_are_bounded_in_bytes(tmp_path: Path, tiny_model: Path)
         t = hostile.T0 + i * hostile.PERIOD
         frames.append(("/cam", t, hostile.compressed_image(hostile.png_bytes(rgb), t, "png")))
     inp = hostile.write_mcap(tmp_path / "big.mcap", {"/cam": "foxglove.CompressedImage"}, frames)
-    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
 
     one_frame = 600 * 600 * 3
     summary = run(
@@ -557,7 +558,8 @@ def test_a_second_signal_aborts_and_leaves_nothing(tmp_path: Path, tiny_model: P
 
 def test_a_cancel_before_the_output_exists_writes_nothing(tmp_path: Path, tiny_model: Path) -> None:
     from graspbag.run.cancel import Cancel
-    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
 
     cancel = Cancel()
     cancel.cancel()  # as a signal during start-up (model loading) does

@@ -59,7 +59,7 @@ def test_nested_split_holds_half_the_objects_out_of_every_inner_fold(data: Path)
 
 
 def test_the_real_samples_splits_are_the_documented_ones(cornell_sample: Path) -> None:
-    """docs/real-model.md's folds: the 5-fold object-wise split of issue 14 is unchanged by nested CV
+    """docs/real-model.md's folds: the 5-fold object-wise split is unchanged by nested CV
     (11/9/10/12/8 test images), and the halves hold 23 and 27 images, cut into 12/7/8 and 9/8/6."""
     samples = read_cornell(cornell_sample).samples
     keys = [ImageKey(s.image_id, s.object_id, s.shape_class) for s in samples]

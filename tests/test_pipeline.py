@@ -16,7 +16,10 @@ from graspbag.errors import ConfigError, OutputError
 from graspbag.io.outputs import OutputNames
 from graspbag.io.recordings import open_recording
 from graspbag.run.cancel import Cancel
-from graspbag.run.pipeline import RunConfig, _ByteBudget, check_output_path, image_topics
+from graspbag.run.config import RunConfig
+from graspbag.run.inputs import image_topics
+from graspbag.run.paths import check_output_path
+from graspbag.run.reader import ByteBudget
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
@@ -55,7 +58,7 @@ def test_output_names_never_collide() -> None:
 
 
 def test_the_byte_budget_holds_the_reader_until_frames_are_written() -> None:
-    budget, cancel = _ByteBudget(100), Cancel()
+    budget, cancel = ByteBudget(100), Cancel()
     assert budget.acquire(60, cancel) and budget.acquire(40, cancel)
     got: list[bool] = []
     waiter = threading.Thread(target=lambda: got.append(budget.acquire(30, cancel)))

@@ -345,7 +345,8 @@ def test_interrupted_run_leaves_a_valid_output_marked_incomplete(tmp_path: Path,
     from mcap.reader import make_reader
 
     from graspbag.run.cancel import Cancel
-    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
 
     out = tmp_path / "o.mcap"
     cancel = Cancel()
@@ -417,7 +418,8 @@ def test_a_failing_run_leaves_no_half_written_file(
     tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from graspbag.model.inference import Predictor
-    from graspbag.run.pipeline import RunConfig, run
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
 
     def broken(self: Predictor, pixels: torch.Tensor) -> torch.Tensor:
         raise RuntimeError("out of memory (simulated)")
@@ -460,7 +462,7 @@ def test_jpeg_frames_decode_to_opencvs_pixels(tmp_path: Path) -> None:
     """The JPEG decoder (simplejpeg) gives exactly the pixels OpenCV's gave, so the network's input and
     the hypotheses are those of the writer before it: every JPEG frame of the fixtures and of the
     bench's generated recording, and the gray, progressive and 4:4:4 kinds."""
-    from graspbag.bench.benchmarks import synthetic_recording
+    from graspbag.bench.common import synthetic_recording
 
     datas = []
     for path in [*sorted(FIXTURES.glob("*.mcap")), FIXTURES / "ros1.bag", FIXTURES / "ros2_sqlite3",

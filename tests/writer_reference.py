@@ -50,7 +50,7 @@ def run_fixture(name: str, out_dir: Path, *extra: str) -> Path:
     from click.testing import CliRunner
     from graspbag.cli.main import cli
 
-    from graspbag.bench.benchmarks import synthetic_recording
+    from graspbag.bench.common import synthetic_recording
 
     if name == SYNTHETIC:
         source = synthetic_recording(out_dir / "synthetic.mcap", int(name.rsplit("-", 1)[1]))

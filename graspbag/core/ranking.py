@@ -44,6 +44,8 @@ class Score(StrEnum):
     PEAK = "peak"  #: the map's peak amplitude, highest first
     TEMPLATE = "template"  #: misfit to the training parametrisation: 1 - cos² between the map and the
     #: belief map re-rendered from the decoded grasp (sigma along from h, sigma across as in training)
+    CONSENSUS = "consensus"  #: the mean misfit of a hypothesis and those that match it under the
+    #: rectangle metric (the test-time transforms' agreement: :mod:`graspbag.core.consensus`)
 
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -123,6 +125,7 @@ class RankingConfig:
     height_from: HeightFrom = HeightFrom.FIT
     template_sigma_across_px: float = SIGMA_ACROSS_PX
     score: Score = Score.TEMPLATE
+    consensus_candidates: int = 10  #: the best by misfit that the consensus score scores
 
     def __post_init__(self) -> None:
         checks = [
@@ -141,6 +144,7 @@ class RankingConfig:
             (0 < self.valley_ratio <= 1, "valley_ratio must be in (0, 1]"),
             (self.seed_power >= 1, "seed_power must be >= 1"),
             (0 < self.max_background_weight <= 1, "max_background_weight must be in (0, 1]"),
+            (self.consensus_candidates >= 1, "consensus_candidates must be >= 1"),
         ]
         for ok, message in checks:
             if not ok:
@@ -293,6 +297,26 @@ def _decode_params(config: RankingConfig) -> NDArray[np.float64]:
     return p
 
 
+def score_values(
+    score: Score,
+    nll: NDArray[np.floating],
+    peak: NDArray[np.floating],
+    template: NDArray[np.floating],
+    grasp_map: NDArray[np.floating],
+    valid: NDArray[np.bool_],
+    config: RankingConfig = RankingConfig(),
+) -> NDArray[np.float64]:
+    """``(B, M)`` values of a ranking score, lower is better, +inf where a hypothesis is invalid: the one
+    place a score is defined (ranking and evaluation's per-score top-1 both use it)."""
+    if score is Score.CONSENSUS:
+        from graspbag.core.consensus import consensus_scores
+
+        return consensus_scores(grasp_map, valid, template, config.consensus_candidates)
+    value = {Score.NLL: nll, Score.PEAK: -np.asarray(peak), Score.TEMPLATE: template}[score]
+    out: NDArray[np.float64] = np.where(valid & np.isfinite(value), value, math.inf).astype(np.float64)
+    return out
+
+
 def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResult:
     """Fit, decode and rank every map of a ``(B, M, H, W)`` batch: an array, or a tensor on any device.
 
@@ -344,8 +368,15 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     nll, peak = -fit[:, G.LL], stats[:, G.PEAK]
     valid = reason == NoGrasp.VALID
 
-    score = {Score.NLL: nll, Score.PEAK: -peak, Score.TEMPLATE: template}[config.score]
-    score = np.where(valid & np.isfinite(score), score, math.inf).reshape(b, m)
+    score = score_values(
+        config.score,
+        nll.reshape(b, m),
+        peak.reshape(b, m),
+        template.reshape(b, m),
+        grasp.reshape(b, m, 5),
+        valid.reshape(b, m),
+        config,
+    )
     # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
     order = np.argsort(score, axis=1, kind="stable")
     rank = np.empty_like(order)

@@ -20,7 +20,7 @@ from graspbag.run.cancel import Cancel
 def local(
     todo: list[Item], template: Any, spec: Any, cancel: Cancel, finished: Callable[[dict[str, Any]], None]
 ) -> None:
-    from graspbag.run.pipeline import Detector
+    from graspbag.run.detector import Detector
 
     detector = Detector(spec)
     while todo and not cancel.cancelled:

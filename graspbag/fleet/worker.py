@@ -33,7 +33,7 @@ def init_worker(spec: Any) -> None:
     global DETECTOR
     import signal
 
-    from graspbag.run.pipeline import Detector
+    from graspbag.run.detector import Detector
 
     def handle(signum: int, frame: Any) -> None:
         if WORKER_CANCEL.cancelled:
@@ -103,7 +103,7 @@ class RayWorker:
     """A Ray actor holding one Detector (built once, on the node Ray places it)."""
 
     def __init__(self, spec: Any) -> None:
-        from graspbag.run.pipeline import Detector
+        from graspbag.run.detector import Detector
 
         self.detector = Detector(spec)
 

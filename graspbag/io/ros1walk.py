@@ -14,12 +14,16 @@ from __future__ import annotations
 
 import bz2
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
+from typing import Any
 
+from graspbag.io.mcapreader import decoder_for
 from graspbag.io.mcapscan import MAX_CHUNK_BYTES, Loss
+from graspbag.io.msgdefs import default_definition, ros2_name
+from graspbag.io.records import Channel, RawMessage, TopicStats
 
 MAGIC = b"#ROSBAG V2.0\n"
 _U32 = struct.Struct("<I")
@@ -272,3 +276,70 @@ def _resync(buf: memoryview, start: int) -> int | None:
                 return begin
         at = raw.find(marker, at + 1)
     return None
+
+
+class WalkReader:
+    """The reader of a ROS 1 bag rosbags refused (a damaged or missing index, a broken chunk): its
+    records walked; every pass notes first why the bag was walked (``index_problem``)."""
+
+    storage = "no usable index: read by walking its records"
+
+    def __init__(self, walk: Ros1Walk, index_problem: str) -> None:
+        self.walk, self.index_problem = walk, index_problem
+        self.losses: list[Loss] = []
+        self.stopped: str | None = None
+        self._decoders: dict[Channel, Any] = {}
+
+    def topics(self) -> list[TopicStats]:
+        walk = self.walk
+        out: dict[tuple[str, str], TopicStats] = {}
+        for conn in walk.connections.values():
+            ch = _channel(conn)
+            stats = out.setdefault((ch.topic, ch.msgtype), TopicStats(ch))
+            stats.count += walk.counts.get(conn.id, 0)
+            if stats.count and walk.time_range is not None:
+                stats.first_ns, stats.last_ns = walk.time_range
+        return sorted(out.values(), key=lambda s: s.channel.topic)
+
+    def messages(
+        self, topics: Sequence[str] | None, start_ns: int | None, end_ns: int | None
+    ) -> Iterator[RawMessage]:
+        walk = self.walk
+        channels: dict[int, Channel] = {}
+        try:
+            for conn_id, t, data in walk.messages():
+                conn = walk.connections[conn_id]
+                if (topics is not None and conn.topic not in topics) or (
+                    start_ns is not None and t < start_ns
+                ):
+                    continue
+                if end_ns is not None and t >= end_ns:
+                    continue
+                ch = channels.get(conn_id)
+                if ch is None:
+                    ch = channels[conn_id] = _channel(conn)
+                yield RawMessage(ch, t, data)
+        finally:
+            self.losses, self.stopped = [Loss(0, 0, self.index_problem), *walk.losses], walk.stopped
+
+    def deserialise(self, message: RawMessage) -> Any:
+        ch = message.channel
+        decoder = self._decoders.get(ch)
+        if decoder is None:
+            decoder = self._decoders[ch] = decoder_for(self.walk.path, ch)
+        return decoder(message.data)
+
+    def close(self) -> None:
+        pass
+
+
+def _channel(conn: Connection) -> Channel:
+    return Channel(
+        conn.topic,
+        ros2_name(conn.msgtype),
+        "ros1",
+        "ros1msg",
+        conn.definition.encode() or default_definition(conn.msgtype, "ros1msg"),
+        conn.id,
+        schema_name=conn.msgtype,
+    )

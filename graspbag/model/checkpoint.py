@@ -39,6 +39,9 @@ class TrainedWith:
     sigma_across_px: float = SIGMA_ACROSS_PX  #: belief-map sigma across the plate, map pixels
     max_opening_px: float | None = None  #: the widest grasp to accept, pixels at the crop's scale
     widest_positive_px: float | None = None  #: the widest training positive, same pixels
+    #: the inference the model was measured with: test-time transforms whose M x N hypotheses are
+    #: ranked together (``graspbag export --tta``; 1: the single pass)
+    tta: int = 1
 
     @staticmethod
     def of(provenance: dict[str, Any]) -> TrainedWith:
@@ -50,6 +53,7 @@ class TrainedWith:
             sigma_across_px=float(pre.get("sigma_across_px", SIGMA_ACROSS_PX)),
             max_opening_px=None if opening is None else float(opening),
             widest_positive_px=None if widest is None else float(widest),
+            tta=int(provenance.get("inference", {}).get("tta", 1)),
         )
 
 
@@ -217,6 +221,7 @@ def export_checkpoint(
     measured: str | None = None,
     calibrate: str | Path | None = None,
     calibration_images: int = 64,
+    tta: int | None = None,
 ) -> Path:
     """A deployable copy: the weights and provenance without the training state, optionally in fp16,
     and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
@@ -229,6 +234,8 @@ def export_checkpoint(
         provenance["label"] = label
     if measured:
         provenance["measured"] = measured
+    if tta is not None:  # the inference it was measured with, which run and evaluate use by default
+        provenance["inference"] = {"tta": tta, "pooling": "ranked together"}
     int8_state = ckpt.int8_state_dict
     if calibrate is not None:
         from graspbag.model import int8

@@ -141,10 +141,10 @@ class PackedConv2d(nn.Module):
                 )
                 return y
             other = other.to(self.dtype).contiguous(memory_format=_CL)
-            y = ops._convolution_pointwise.binary(
+            z: torch.Tensor = ops._convolution_pointwise.binary(
                 x, other, w, self.bias, *args, "add", 1.0, "relu" if self.relu else None, [], None
             )
-            return y
+            return z
         y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if other is not None:
             y = y.add_(other)

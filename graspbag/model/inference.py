@@ -79,9 +79,16 @@ TTA_TRANSFORMS = ("identity", "mirror", "half-turn", "flip", "quarter-turn", "th
                   "transpose", "anti-transpose")  # fmt: skip
 
 
-def tta_transform(name: str, width_px: int, height_px: int) -> Affine:
-    """One of :data:`TTA_TRANSFORMS` as an image → image transform about the image's centre."""
-    cx, cy = (width_px - 1) / 2, (height_px - 1) / 2
+def tta_transform(
+    name: str, width_px: int, height_px: int, roi: tuple[int, int, int] | None = None
+) -> Affine:
+    """One of :data:`TTA_TRANSFORMS` as an image → image transform about the crop's centre: the image's
+    centre for the standard crop, the square's centre for ``roi`` (x0, y0, side)."""
+    if roi is None:
+        cx, cy = (width_px - 1) / 2, (height_px - 1) / 2
+    else:
+        x0, y0, side = roi
+        cx, cy = x0 + (side - 1) / 2, y0 + (side - 1) / 2
     linear = {
         "identity": (1, 0, 0, 1), "mirror": (-1, 0, 0, 1), "half-turn": (-1, 0, 0, -1),
         "flip": (1, 0, 0, -1), "quarter-turn": (0, 1, -1, 0), "three-quarter-turn": (0, -1, 1, 0),
@@ -93,6 +100,50 @@ def tta_transform(name: str, width_px: int, height_px: int) -> Affine:
     return Affine(a, b, cx - a * cx - b * cy, c, d, cy - c * cx - d * cy)
 
 
+def check_tta(transforms: int) -> int:
+    """``--tta N``: how many of :data:`TTA_TRANSFORMS` (1 is the plain pass)."""
+    if not 1 <= transforms <= len(TTA_TRANSFORMS):
+        raise ConfigError(f"--tta must be 1..{len(TTA_TRANSFORMS)}, got {transforms}")
+    return transforms
+
+
+@dataclass(frozen=True, slots=True)
+class View:
+    """One test-time transform of an image: its name, and the image → network input and image → map
+    transforms of the crop it gives (the identity's are the plain crop's)."""
+
+    name: str
+    to_input: Affine
+    to_map: Affine
+
+
+def tta_views(
+    pre: PreprocessConfig,
+    width_px: int,
+    height_px: int,
+    transforms: int,
+    roi: tuple[int, int, int] | None = None,
+) -> list[View]:
+    """The first ``transforms`` of :data:`TTA_TRANSFORMS` for an image, the plain crop first: the one
+    definition of the ensemble that ``evaluate`` and ``run`` share."""
+    views = []
+    for name in TTA_TRANSFORMS[: check_tta(transforms)]:
+        augment = None if name == "identity" else tta_transform(name, width_px, height_px, roi)
+        views.append(
+            View(
+                name,
+                pre.to_input(width_px, height_px, augment, roi=roi),
+                pre.to_map(width_px, height_px, augment, roi=roi),
+            )
+        )
+    return views
+
+
+def view_pixels(image: NDArray[np.uint8], views: list[View], input_px: int) -> NDArray[np.uint8]:
+    """``(N, 3, S, S)`` network inputs of an RGB ``(H, W, 3)`` image, one per view."""
+    return np.stack([warp_image(image, v.to_input, input_px).transpose(2, 0, 1) for v in views])
+
+
 def map_back(
     maps: NDArray[np.float32], reference: Affine, transformed: Affine, side: int
 ) -> NDArray[np.float32]:
@@ -102,6 +153,19 @@ def map_back(
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     return np.stack(
         [cv2.warpAffine(m, into.matrix, (side, side), flags=flags, borderValue=0.0) for m in maps]
+    )
+
+
+def pool_views(maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
+    """``(N, M, S, S)`` maps of one image's views → ``(N x M, S, S)`` in the plain crop's map frame,
+    transform-major (hypothesis ``k`` is head ``k % M`` of view ``k // M``); the plain view's maps are
+    taken as they are."""
+    if len(views) == 1:
+        only: NDArray[np.float32] = maps[0]
+        return only
+    plain = views[0].to_map
+    return np.concatenate(
+        [maps[0], *(map_back(m, plain, v.to_map, side) for m, v in zip(maps[1:], views[1:], strict=True))]
     )
 
 
@@ -166,34 +230,24 @@ class Predictor:
     def predict_augmented(
         self, images: list[NDArray[np.uint8]], pre: PreprocessConfig, transforms: int, pool: bool = False
     ) -> tuple[list[Prepared], torch.Tensor, RankingResult]:
-        """Test-time augmentation: the first ``transforms`` of :data:`TTA_TRANSFORMS` applied to each
-        image and each transform's maps mapped back into the plain crop's map frame; then averaged head
-        by head (still M hypotheses) or, with ``pool``, kept side by side (M x transforms hypotheses,
-        transform-major), and ranked, for the plain crop (what is returned to map back). Averaging
-        assumes head k of a turned image is head k turned, which a winner-takes-most head need not be;
-        pooling assumes nothing and lets the ranking choose."""
-        if not 1 <= transforms <= len(TTA_TRANSFORMS):
-            raise ConfigError(f"--tta must be 1..{len(TTA_TRANSFORMS)}, got {transforms}")
-        plain = [prepare(im, pre) for im in images]
-        each: list[NDArray[np.float32]] = []
-        for name in TTA_TRANSFORMS[:transforms]:
-            if name == "identity":  # the plain crop itself: nothing to warp or map back
-                each.append(self.maps(torch.from_numpy(np.stack([p.pixels for p in plain]))).cpu().numpy())
-                continue
-            moved = [prepare(im, pre, tta_transform(name, im.shape[1], im.shape[0])) for im in images]
-            maps = self.maps(torch.from_numpy(np.stack([p.pixels for p in moved]))).cpu().numpy()
-            back = np.stack(
-                [
-                    map_back(m, p.to_map, q.to_map, pre.map_px)
-                    for m, p, q in zip(maps, plain, moved, strict=True)
-                ]
-            )
-            each.append(back)
-        if pool:
-            combined = torch.from_numpy(np.ascontiguousarray(np.concatenate(each, axis=1)))
-        else:
-            combined = torch.from_numpy(np.sum(each, axis=0, dtype=np.float32) / np.float32(transforms))
-        return plain, combined, self.rank(combined)
+        """Test-time augmentation: the first ``transforms`` of :data:`TTA_TRANSFORMS` of each image
+        through the network in one batch, each transform's maps mapped back into the plain crop's map
+        frame; then averaged head by head (still M hypotheses) or, with ``pool``, kept side by side
+        (M x transforms hypotheses, transform-major: :func:`pool_views`), and ranked, for the plain
+        crop (what is returned to map back). Averaging assumes head k of a turned image is head k
+        turned, which a winner-takes-most head need not be; pooling assumes nothing and lets the
+        ranking choose."""
+        views = [tta_views(pre, im.shape[1], im.shape[0], transforms) for im in images]
+        pixels = np.concatenate(
+            [view_pixels(im, v, pre.input_px) for im, v in zip(images, views, strict=True)]
+        )
+        maps = self.maps(torch.from_numpy(pixels)).cpu().numpy()
+        maps = maps.reshape(len(images), transforms, *maps.shape[1:])
+        each = np.stack([pool_views(m, v, pre.map_px) for m, v in zip(maps, views, strict=True)])
+        if not pool:
+            each = each.reshape(maps.shape).sum(axis=1, dtype=np.float32) / np.float32(transforms)
+        plain = [Prepared(pixels[i * transforms], v[0].to_map) for i, v in enumerate(views)]
+        return plain, torch.from_numpy(np.ascontiguousarray(each)), self.rank(each)
 
 
 def compile_for_inference(module: torch.nn.Module) -> Any:

@@ -27,7 +27,15 @@ from numpy.typing import NDArray
 from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
 from graspbag.core.grasp import Grasp
 from graspbag.core.metric import MetricConfig, is_correct
-from graspbag.core.ranking import Hypothesis, NoGrasp, RankingConfig, RankingResult, Score, rank_maps
+from graspbag.core.ranking import (
+    Hypothesis,
+    NoGrasp,
+    RankingConfig,
+    RankingResult,
+    Score,
+    rank_maps,
+    score_values,
+)
 from graspbag.core.transforms import Affine
 from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
@@ -125,10 +133,13 @@ class EvalReport:
         return "\n".join(rows)
 
 
-def top_by_score(result: RankingResult, score: Score) -> NDArray[np.int64]:
+def top_by_score(
+    result: RankingResult, score: Score, ranking: RankingConfig = RankingConfig()
+) -> NDArray[np.int64]:
     """(B,) the top hypothesis under a score, from one set of fits (invalid ones never win)."""
-    key = {Score.NLL: result.nll, Score.PEAK: -result.peak, Score.TEMPLATE: result.template}[score]
-    key = np.where(result.valid & np.isfinite(key), key, np.inf)
+    key = score_values(
+        score, result.nll, result.peak, result.template, result.grasp_map, result.valid, ranking
+    )
     top: NDArray[np.int64] = np.argmin(key, axis=1)
     return top
 
@@ -385,8 +396,8 @@ class EvalRequest:
     device: str = "auto"
     precision: str = "fp32"
     max_opening_px: float | None = None
-    tta: int = 1  #: test-time transforms whose maps are averaged (1: none)
-    tta_pool: bool = False  #: pool the transforms' hypotheses (M x tta) instead of averaging maps
+    tta: int | None = None  #: test-time transforms (1: the single pass); None: the model's own inference
+    tta_pool: bool = True  #: rank the transforms' M x tta hypotheses together (else average the maps)
     figures: Path | None = None
     figures_count: int = 12
     mcap_path: Path | None = None
@@ -413,6 +424,7 @@ def run_evaluation(
         if not r.models:
             notes.append(f"model: the shipped demo checkpoint ({DEMO_LABEL})")
         ckpts = [(p, load_checkpoint(p)) for p in paths]
+        notes += sorted({_inference_note(r, c) for _, c in ckpts})
     kind, folds, holdout = _folds(r, ckpts)
     dataset = load_dataset(r.data)
     fold_results, all_results, used = [], [], []
@@ -564,9 +576,20 @@ def _evaluate_fold(
         r.batch_size,
         keep_maps=keep,
         progress=progress,
-        tta=r.tta,
+        tta=ckpt.trained_with.tta if r.tta is None else r.tta,
         tta_pool=r.tta_pool,
     )
+
+
+def _inference_note(r: EvalRequest, ckpt: Checkpoint) -> str:
+    n = ckpt.trained_with.tta if r.tta is None else r.tta
+    how = (
+        "the single pass"
+        if n == 1
+        else f"{n} test-time transforms, "
+        + ("M x N hypotheses ranked together" if r.tta_pool else "each head's maps averaged")
+    )
+    return f"inference: {how} ({'the model' if r.tta is None else '--tta'})"
 
 
 def _roundtrip_note(roundtrip: dict[str, float]) -> str:

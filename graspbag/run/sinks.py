@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +31,9 @@ from graspbag.io.outputs import (
     stamp_record,
 )
 from graspbag.io.recordings import RawMessage
+
+if TYPE_CHECKING:
+    from graspbag.model.inference import View
 
 #: where the CPU time outside the network goes, per frame (``graspbag bench pipeline``)
 CPU_STAGES = (
@@ -51,12 +54,15 @@ class FrameResult:
 
     message: RawMessage
     frame: Frame | None = None
-    pixels: NDArray[np.uint8] | None = None  #: the network input (3, S, S)
-    to_map: Affine | None = None  #: image → belief map
+    pixels: NDArray[np.uint8] | None = None  #: the network inputs (N, 3, S, S), one per view
+    to_map: Affine | None = None  #: image → belief map (the plain crop's)
+    #: the test-time views of the frame, the plain crop first (one: the single pass); the maps of the
+    #: others are mapped back into the plain crop's map frame and ranked with its own
+    views: list[View] = field(default_factory=list)
     error: str | None = None
     times: dict[str, float] = field(default_factory=dict)
     hypotheses: list[Hypothesis] = field(default_factory=list)
-    maps: NDArray[np.float32] | None = None  #: (M, m, m)
+    maps: NDArray[np.float32] | None = None  #: (N x M, m, m) in the plain crop's map frame
     batch: int = 0
     nbytes: int = 0  #: what it holds in memory, counted against the run's in-flight budget
     cpu_ms: dict[str, float] = field(default_factory=dict)  #: thread CPU time per stage (not wall time)
@@ -90,6 +96,14 @@ class Sink(Protocol):
 
 def _json(value: Any) -> bytes:
     return json.dumps(value, separators=(",", ":"), allow_nan=False).encode()
+
+
+def head_label(r: FrameResult, h: Hypothesis) -> str:
+    """``h<head>``, and with test-time transforms the transform it came from (``h3 mirror``)."""
+    if len(r.views) <= 1:
+        return f"h{h.index}"
+    heads = len(r.hypotheses) // len(r.views)
+    return f"h{h.index % heads} {r.views[h.index // heads].name}"
 
 
 # --- the sinks ---------------------------------------------------------------------------------------
@@ -146,7 +160,7 @@ class AnnotationsSink:
             loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0))
             pts.append(points(h.grasp.plate_centres().tolist(), colour, f.stamp_ns, 6.0 if top else 3.0))
             x, y = min(c[0] for c in corners), min(c[1] for c in corners)
-            label = f"#{h.rank} h{h.index} misfit {h.template:.2f}"
+            label = f"#{h.rank} {head_label(r, h)} misfit {h.template:.2f}"
             texts.append(text(x, y - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
         n_valid = sum(h.valid for h in r.hypotheses)
         status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
@@ -209,6 +223,10 @@ class HypothesesSink:
             "frame_id": f.frame_id,
             "hypotheses": [hypothesis_record(h) for h in r.hypotheses],
         }
+        if len(r.views) > 1:  # the ensemble: which transform and head each hypothesis came from
+            heads = len(r.hypotheses) // len(r.views)
+            for rec, h in zip(record["hypotheses"], r.hypotheses, strict=True):
+                rec["transform"], rec["head"] = r.views[h.index // heads].name, h.index % heads
         if r.hypotheses and r.hypotheses[0].valid:
             record["top"] = r.hypotheses[0].index
         channel = self.out.json_channel(self.names.topic(f.topic, "hypotheses"), "hypotheses")

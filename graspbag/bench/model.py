@@ -1,0 +1,162 @@
+"""``graspbag bench model``: the FCRN against a bare ResNet-50 and the fast decoder against the naive
+one, each precision the machine has, in one run."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from graspbag.bench.common import (
+    bench_precisions,
+    interleaved_median_ms,
+    machine,
+    skipped,
+)
+
+
+def _forward(module: Any, x: Any, device: Any, precision: str) -> Callable[[], None]:
+    import torch
+
+    from graspbag.model.precision import autocast
+
+    def run() -> None:
+        with torch.inference_mode(), autocast(device, precision):
+            module(x)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return run
+
+
+def _fast_and_naive(config: Any) -> tuple[Any, Any]:
+    """The FCRN of ``config`` with the fast up-projection and with the naive one, the same weights in
+    both decoders (the naive 5x5 kernels carry the fast form's sub-kernels)."""
+    import dataclasses
+
+    import torch
+
+    from graspbag.model.network import FastUpConv, Fcrn
+
+    fast = Fcrn(config).eval()
+    naive = Fcrn(dataclasses.replace(config, fast_upprojection=False)).eval()
+    fast_state = fast.decoder.state_dict()
+    with torch.no_grad():
+        for key, value in naive.decoder.state_dict().items():
+            if key in fast_state:
+                fast_state[key].copy_(value)
+        for slow_block, fast_block in zip(naive.decoder, fast.decoder, strict=True):
+            for name in ("up1", "up_skip"):
+                fast_conv: FastUpConv = getattr(fast_block, name)
+                fast_conv.load_from_5x5(getattr(slow_block, name).conv.weight)
+    return fast, naive
+
+
+def bench_model(
+    batch_size: int = 4,
+    precision: str = "auto",
+    hypotheses: int = 10,
+    input_px: int = 256,
+    backbone: str = "resnet50",
+    channels_last: bool = True,
+    repeats: int = 5,
+    warmup: int = 2,
+    device: str = "auto",
+    engine: str = "fused",
+) -> dict[str, Any]:
+    """Bare torchvision ResNet-50 against the full FCRN, and the decoder fast against naive, in one run.
+
+    Every module is timed through the same ``engine`` (:class:`~graspbag.model.inference.Engine`): with
+    ``fused`` the ResNet-50 baseline and the naive decoder are folded and packed exactly like the FCRN
+    and the fast decoder, so the ratios compare the networks, not the engines. The naive decoder is also
+    timed as plain eager modules under autocast (``decoder_naive_eager_ms``): the textbook reference.
+    With ``compiled`` the warm-up includes the compilation. A precision the device lacks is
+    :func:`skipped`, not timed."""
+    import copy
+
+    import torch
+    import torchvision
+
+    from graspbag.model.config import ModelConfig, Precision
+    from graspbag.model.fastpath import optimise_for_inference
+    from graspbag.model.inference import Engine, compile_for_inference, resolve_device
+    from graspbag.model.precision import autocast, cpu_model
+
+    dev = resolve_device(device)
+    measured, lacking = bench_precisions(dev, precision)
+    if not measured:
+        [(chosen, why)] = lacking.items()
+        return skipped("model", dev, chosen, why)
+    precision = measured[0]
+    mode = Engine(engine)
+    torch.manual_seed(0)
+    fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
+    fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
+    resnet = torchvision.models.resnet50(weights=None).eval()
+    pristine = copy.deepcopy(fast) if "int8" in measured else None  # the engine folds the modules it packs
+    for m in (fast, naive, resnet):
+        m.to(dev).to(memory_format=fmt)
+    images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
+    normalised = fast.normalise(images).contiguous(memory_format=fmt)
+    with torch.inference_mode():
+        feats = fast.forward_features(normalised).contiguous(memory_format=fmt)
+    dtype = Precision(precision).dtype
+
+    def prepare(module: Any) -> Any:
+        if mode is Engine.FUSED:
+            return optimise_for_inference(module, dtype)
+        return compile_for_inference(module) if mode is Engine.COMPILED else module
+
+    fast_decoder = prepare(fast.decoder)
+    fns: dict[str, Callable[[], None]] = {
+        "resnet": _forward(prepare(resnet), normalised, dev, precision),
+        "fcrn": _forward(prepare(fast), images, dev, precision),
+        "fast": _forward(fast_decoder, feats, dev, precision),
+        "naive": _forward(prepare(naive.decoder), feats, dev, precision),
+    }
+    if mode is not Engine.EAGER:
+        fns["naive_eager"] = _forward(naive.decoder, feats, dev, precision)
+    for p in measured[1:]:  # the FCRN in every other precision, timed in the same turns
+        if p == "int8":
+            from graspbag.model import int8
+
+            calibration = (torch.randint(0, 256, images.shape, dtype=torch.uint8) for _ in range(4))
+            assert pristine is not None
+            fns[f"fcrn_{p}"] = _forward(int8.quantise(pristine, calibration)[0], images, dev, p)
+        else:
+            fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
+    ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
+    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in measured[1:]}}
+    resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
+    dec_naive_eager = ms.get("naive_eager", dec_naive)
+    with torch.inference_mode():
+        with autocast(dev, precision):
+            a = fast_decoder(feats).float()
+        b = naive.decoder(feats.float()).float()
+    threads = torch.get_num_threads()
+    return {
+        "bench": "model",
+        "device": str(dev),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
+        "threads": threads,
+        "precision": precision,
+        "measured": measured,
+        "skipped": lacking,
+        "machine": machine(dev),
+        "engine": mode.value,
+        "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
+        "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
+        "batch_size": batch_size,
+        "input_px": input_px,
+        "hypotheses": hypotheses,
+        "channels_last": fmt is torch.channels_last,
+        "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
+        "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),
+        "ratio": round(fcrn_ms / resnet_ms, 3),
+        "decoder_fast_ms": round(dec_fast / batch_size, 3),
+        "decoder_naive_ms": round(dec_naive / batch_size, 3),
+        "decoder_speedup": round(dec_naive / dec_fast, 3),
+        "decoder_naive_eager_ms": round(dec_naive_eager / batch_size, 3),
+        "decoder_speedup_vs_eager_naive": round(dec_naive_eager / dec_fast, 3),
+        "decoder_max_abs_diff": float((a - b).abs().max()),
+        "decoder_max_abs": float(b.abs().max()),
+    }

@@ -1,0 +1,235 @@
+"""``graspbag bench pipeline``: ``graspbag run`` end to end against the network's forward pass alone,
+timed in turns, with where the CPU time outside the network goes."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from graspbag.bench.common import (
+    bench_precisions,
+    int8_checkpoint,
+    machine,
+    median_ms,
+    skipped,
+    synthetic_recording,
+)
+from graspbag.bench.papermodel import paper_model_path
+
+
+class _ForwardClock:
+    """The model's forward-only rate on one batch of random pixels (``views`` inputs per frame, as the
+    test-time transforms give), timed again between runs."""
+
+    def __init__(
+        self, ckpt: Any, dev: Any, precision: str, engine: str, batch_size: int, frames: int, views: int = 1
+    ) -> None:
+        import torch
+
+        from graspbag.model.inference import Predictor
+
+        self.predictor = Predictor(ckpt.build_for(precision), dev, precision, engine=engine)
+        s = ckpt.config.input_px
+        self.pixels = torch.randint(0, 256, (batch_size * views, 3, s, s), dtype=torch.uint8)
+        self.cuda = dev.type == "cuda"
+        self.batch_size, self.repeats = batch_size, max(3, frames // batch_size // 2)
+        for _ in range(2):  # warm-up: weight layouts, allocator
+            self.forward()
+
+    def forward(self) -> None:
+        import torch
+
+        self.predictor.maps(self.pixels)
+        if self.cuda:
+            torch.cuda.synchronize()
+
+    def rate(self) -> float:
+        """Frames per second, the median of a few batches."""
+        return self.batch_size / (median_ms(self.forward, repeats=self.repeats, warmup=0) / 1e3)
+
+
+@dataclass
+class _PipelineRuns:
+    """Every run of a pipeline bench, each divided by the mean of the forward-only rates timed just
+    before and just after it: a shared machine's speed drifts by more than the ratios differ."""
+
+    io_threads: tuple[int, ...]
+    forward_fps: list[float] = field(default_factory=list)
+    summaries: dict[int, list[Any]] = field(default_factory=dict)
+    ratios: dict[int, list[float]] = field(default_factory=dict)
+    yardstick: list[float] = field(default_factory=list)
+    output_bytes: int = 0
+
+    def add(self, n: int, summary: Any, output: Path, forward_fps: float) -> None:
+        self.summaries.setdefault(n, []).append(summary)
+        self.output_bytes = output.stat().st_size
+        self.forward_fps.append(forward_fps)
+        self.ratios.setdefault(n, []).append(summary.fps / ((self.forward_fps[-2] + forward_fps) / 2))
+
+    def stage_cpu(self) -> dict[str, float]:
+        """CPU time per stage: the median over all runs of each stage's per-frame mean."""
+        runs = [r for rs in self.summaries.values() for r in rs]
+        stages = max(runs, key=lambda r: r.fps).cpu_ms_per_frame
+        return {
+            stage: round(float(np.median([r.cpu_ms_per_frame.get(stage, 0.0) for r in runs])), 3)
+            for stage in stages
+        }
+
+    def figures(self) -> dict[str, Any]:
+        first = self.io_threads[0]
+        best = max(self.summaries[first], key=lambda r: r.fps)
+        cpu = self.stage_cpu()
+        return {
+            "pipeline_fps": round(best.fps, 2),
+            "model_fps": round(float(np.median(self.forward_fps)), 2),
+            "ratio": round(float(np.median(self.ratios[first])), 3),  #: the median of the runs' ratios
+            "latency_ms": best.latency_ms,
+            "runs_fps": [round(r.fps, 2) for r in self.summaries[first]],
+            "io_threads_fps": {str(n): round(max(r.fps for r in rs), 2) for n, rs in self.summaries.items()},
+            "io_threads_ratio": {str(n): round(float(np.median(rs)), 3) for n, rs in self.ratios.items()},
+            "forward_fps_between_runs": [round(f, 2) for f in self.forward_fps],
+            "overhead_cpu_ms_per_frame": round(sum(cpu.values()), 3),
+            # the machine's speed at the time: one thread decoding the recording's JPEGs, alone
+            "yardstick_jpeg_decode_ms": round(float(np.median(self.yardstick)), 3),
+            "overhead_cpu_ms_by_stage": cpu,
+            "output_bytes": self.output_bytes,  #: the annotated MCAP of the last run (same in every run)
+        }
+
+
+def _pipeline_model(model: str | Path | None, paper_model: bool, tmp: Path) -> tuple[Path, bool]:
+    """The checkpoint a pipeline bench times, and whether it has random weights: the one named, else
+    the cached paper model or a random-weight paper-size one (``paper_model``), else the demo."""
+    import torch
+
+    from graspbag.model.checkpoint import save_checkpoint
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
+    from graspbag.model.shipped import demo_checkpoint
+
+    if model is not None:
+        return Path(model), False
+    if not paper_model:
+        return demo_checkpoint(), False
+    if paper_model_path().is_file():
+        return paper_model_path(), False
+    torch.manual_seed(0)
+    return save_checkpoint(tmp / "paper.pt", Fcrn(ModelConfig(hypotheses=10)), {"data": "random"}), True
+
+
+def bench_pipeline(
+    model: str | Path | None = None,
+    frames: int = 64,
+    batch_size: int | None = None,
+    precision: str = "auto",
+    device: str = "auto",
+    repeats: int = 3,
+    paper_model: bool = False,
+    engine: str = "fused",
+    io_threads: tuple[int, ...] = (1, 2),
+    heatmaps: str = "all",
+    compression: str = "lz4",
+    tta: int | None = None,
+) -> dict[str, Any]:
+    """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
+    with each number of output-stage threads, and the CPU time per frame of everything but the forward
+    pass, by stage (thread CPU time, not wall time).
+
+    ``paper_model`` times the paper's configuration (ResNet-50 FCRN, M = 10, 256 px): the cached model
+    of :func:`make_paper_model` when there is one (maps like a trained model's), else random weights
+    (the same forward speed, but noise maps whose EM fits no trained model needs). A precision the
+    device lacks is :func:`skipped`, not timed. ``tta``: the test-time transforms per frame in both
+    measurements (None: the model's own inference).
+    """
+    import tempfile
+
+    import torch
+
+    from graspbag.io.choices import Compression, Heatmaps
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.config import Precision
+    from graspbag.model.inference import Engine, default_batch_size, resolve_device
+    from graspbag.model.precision import cpu_model
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
+
+    dev = resolve_device(device)
+    measured, lacking = bench_precisions(dev, precision)
+    if not measured:
+        [(chosen, why)] = lacking.items()
+        return skipped("pipeline", dev, chosen, why)
+    batch_size = default_batch_size(dev) if batch_size is None else batch_size
+    with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
+        ckpt_path, random_weights = _pipeline_model(model, paper_model, Path(tmp))
+        ckpt = load_checkpoint(ckpt_path)
+        views = ckpt.trained_with.tta if tta is None else tta
+        rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames), Path(tmp) / "out.mcap"
+        paths = {
+            p: int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if p == "int8" else ckpt_path
+            for p in measured
+        }
+        ckpts = {p: ckpt if paths[p] == ckpt_path else load_checkpoint(paths[p]) for p in measured}
+        clocks = {p: _ForwardClock(ckpts[p], dev, p, engine, batch_size, frames, views) for p in measured}
+        runs = {p: _PipelineRuns(io_threads, forward_fps=[clocks[p].rate()]) for p in measured}
+        jpegs = _jpeg_fields(rec)
+        for _ in range(repeats):
+            for p in measured:  # in turns, so a slow spell of the machine falls on each
+                runs[p].yardstick.append(_jpeg_decode_ms(jpegs))
+                for n in io_threads:
+                    config = RunConfig(
+                        rec, out, checkpoint=paths[p], batch_size=batch_size, device=device,
+                        precision=Precision(p), force=True, engine=Engine(engine), io_threads=n,
+                        heatmaps=Heatmaps(heatmaps), compression=Compression(compression), tta=views,
+                    )  # fmt: skip
+                    runs[p].add(n, run(config), out, clocks[p].rate())
+    precision = measured[0]
+    figures = {p: r.figures() for p, r in runs.items()}
+    return {
+        "bench": "pipeline",
+        "model": str(ckpt_path),
+        "model_config": ckpt.config.as_dict(),
+        "device": str(dev),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
+        "threads": torch.get_num_threads(),
+        "precision": precision,
+        "measured": measured,
+        "skipped": lacking,
+        "machine": machine(dev),
+        "engine": engine,
+        "batch_size": batch_size,
+        "frames": frames,
+        "tta": views,
+        **figures[precision],
+        "by_precision": figures,
+        "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
+        "graspbag bench paper-model makes a trained one)"
+        if random_weights
+        else f"trained model {ckpt_path.name}",
+        "heatmaps": heatmaps,
+        "compression": compression,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
+    }
+
+
+def _jpeg_fields(rec: Path) -> list[Any]:
+    """The recording's JPEG frames, read once."""
+    from graspbag.io.images import ImageFields
+    from graspbag.io.recordings import open_recording
+
+    with open_recording(rec) as r:
+        return [ImageFields(0, "", True, bytes(r.deserialise(m).data), encoding="jpeg") for m in r.messages()]
+
+
+def _jpeg_decode_ms(images: list[Any]) -> float:
+    """Thread CPU ms to decode one of the recording's frames, alone: a yardstick of the machine's speed
+    to read the stage times against (a shared machine's speed drifts by more than they differ)."""
+    from graspbag.io.images import decode_compressed
+
+    c0 = time.thread_time()
+    for f in images:
+        decode_compressed(f)
+    return (time.thread_time() - c0) * 1e3 / max(1, len(images))

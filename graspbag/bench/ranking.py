@@ -1,0 +1,95 @@
+"""``graspbag bench ranking``: the GMM ranking's time per frame for each hypothesis count."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from graspbag.bench.common import (
+    machine,
+    median_ms,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class RankingBench:
+    """Per-frame GMM ranking time for each hypothesis count."""
+
+    ms_per_frame: dict[int, float]
+    iterations: dict[int, int]
+    batch_size: int
+    map_px: int
+    threads: int
+    device: str
+    noise: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "bench": "ranking",
+            "ms_per_frame": {str(m): round(v, 4) for m, v in self.ms_per_frame.items()},
+            "em_iterations": {str(m): v for m, v in self.iterations.items()},
+            "batch_size": self.batch_size,
+            "map_px": self.map_px,
+            "threads": self.threads,
+            "device": self.device,
+            "noise": self.noise,
+            "machine": machine(),
+        }
+
+
+def synthetic_predictions(
+    batch: int, hypotheses: int, map_px: int, seed: int = 0, noise: float = 0.01
+) -> np.ndarray:
+    """Maps that look like network output: one random grasp per map plus Gaussian noise of std ``noise``."""
+    from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
+    from graspbag.core.grasp import Grasp
+    from graspbag.core.transforms import STANDARD_CROP_PX
+
+    rng = np.random.default_rng(seed)
+    config = BeliefMapConfig(map_px=map_px, crop_px=max(STANDARD_CROP_PX, map_px))
+    maps = np.empty((batch, hypotheses, map_px, map_px), dtype=np.float32)
+    for b in range(batch):
+        for m in range(hypotheses):
+            g = Grasp(
+                x_px=rng.uniform(0.3, 0.7) * map_px,
+                y_px=rng.uniform(0.3, 0.7) * map_px,
+                theta_rad=rng.uniform(-np.pi / 2, np.pi / 2),
+                h_px=rng.uniform(0.05, 0.12) * map_px,
+                w_px=rng.uniform(0.08, 0.25) * map_px,
+            )
+            maps[b, m] = render_map_grasp(g, config) * rng.uniform(0.5, 1.0)
+    maps += rng.normal(0.0, noise, size=maps.shape).astype(np.float32)
+    return maps
+
+
+def bench_ranking(
+    hypotheses: Sequence[int] = (1, 5, 10),
+    batch_size: int = 8,
+    map_px: int = 128,
+    repeats: int = 20,
+    warmup: int = 3,
+    device: str = "cpu",
+    noise: float = 0.01,
+) -> RankingBench:
+    """Time :func:`graspbag.core.ranking.rank_maps` per frame (median over repeats, warm-up excluded)."""
+    import torch
+
+    from graspbag.core.ranking import RankingConfig, rank_maps
+
+    config = RankingConfig()
+    per_frame: dict[int, float] = {}
+    iterations: dict[int, int] = {}
+    for m in hypotheses:
+        maps = torch.from_numpy(synthetic_predictions(batch_size, m, map_px, seed=m, noise=noise)).to(device)
+
+        def run(maps: torch.Tensor = maps) -> object:
+            result = rank_maps(maps, config)
+            if maps.is_cuda:
+                torch.cuda.synchronize()
+            return result
+
+        per_frame[m] = median_ms(run, repeats, warmup) / batch_size
+        iterations[m] = rank_maps(maps, config).iterations
+    return RankingBench(per_frame, iterations, batch_size, map_px, torch.get_num_threads(), device, noise)

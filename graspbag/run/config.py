@@ -1,0 +1,117 @@
+"""What a run is told (:class:`RunConfig`, checked on construction) and what it reports
+(:class:`RunSummary`), with the renderings the CLI prints."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from graspbag.core.ranking import RankingConfig
+from graspbag.errors import (
+    ConfigError,
+)
+from graspbag.io.choices import Compression, Heatmaps, choice
+from graspbag.model.config import Precision
+from graspbag.model.inference import TTA_TRANSFORMS, Engine
+from graspbag.run.status import Status
+
+MAX_INFLIGHT_BYTES = 512 * 2**20  #: default bound on the frames held between the stages
+TTA_COUNT = len(TTA_TRANSFORMS)  #: the most test-time transforms a frame can have
+
+
+@dataclass(frozen=True, slots=True)
+class RunConfig:
+    input: Path
+    output: Path
+    checkpoint: Path | None = None  #: None: the shipped demo weights
+    topics: tuple[str, ...] = ()  #: empty: every image topic
+    #: None: :func:`~graspbag.model.inference.default_batch_size` of the device
+    batch_size: int | None = None
+    device: str = "auto"
+    #: None: :func:`~graspbag.model.precision.default_precision` of the device
+    precision: Precision | None = None
+    roi: tuple[int, int, int] | None = None  #: square crop (x0, y0, side) in image pixels
+    copy_input: bool = True
+    start_ns: int | None = None
+    end_ns: int | None = None
+    force: bool = False
+    engine: Engine = Engine.FUSED  #: how the forward pass runs (:class:`~graspbag.model.inference.Engine`)
+    ranking: RankingConfig = field(default_factory=RankingConfig)
+    max_inflight_bytes: int = MAX_INFLIGHT_BYTES
+    #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
+    max_opening_px: float | None = None
+    heatmaps: Heatmaps = Heatmaps.ALL
+    compression: Compression = Compression.LZ4  #: the output is mostly JPEG bytes: lz4 is the cheap one
+    io_threads: int | None = None  #: threads building the output messages; None: the cores the network leaves
+    #: test-time transforms per frame, their M x N hypotheses ranked together (1: the single pass);
+    #: None: the inference the model carries (``graspbag models``)
+    tta: int | None = None
+
+    def __post_init__(self) -> None:
+        if str(self.output) in ("", "."):
+            raise ConfigError("the output path is empty; name an output file with -o")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.roi is not None:
+            x0, y0, side = self.roi
+            if side < 2 or x0 < 0 or y0 < 0:
+                raise ConfigError(f"--roi {x0},{y0},{side}: X0 and Y0 must be >= 0 and SIDE >= 2 pixels")
+        for name, value in (("--start", self.start_ns), ("--end", self.end_ns)):
+            if value is not None and not 0 <= value < 2**63:
+                raise ConfigError(f"{name} is outside the range of recording times (0 .. 2**63 ns)")
+        if self.start_ns is not None and self.end_ns is not None and self.start_ns >= self.end_ns:
+            raise ConfigError(f"--start ({self.start_ns} ns) must be before --end ({self.end_ns} ns)")
+        if self.max_inflight_bytes < 1:
+            raise ConfigError("the in-flight byte budget must be positive")
+        object.__setattr__(self, "heatmaps", choice(Heatmaps, self.heatmaps, "--heatmaps"))
+        object.__setattr__(self, "compression", choice(Compression, self.compression, "--compression"))
+        if self.tta is not None and not 1 <= self.tta <= TTA_COUNT:
+            raise ConfigError(f"--tta must be 1..{TTA_COUNT}, got {self.tta}")
+        if self.io_threads is not None and self.io_threads < 1:
+            raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
+
+
+@dataclass(slots=True)
+class RunSummary:
+    frames_in: int = 0
+    frames_ok: int = 0
+    frames_failed: int = 0
+    complete: bool = False
+    status: str = Status.OK.value
+    wall_s: float = 0.0
+    fps: float = 0.0
+    latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+    per_topic: dict[str, dict[str, int]] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)  #: the first few, one line each
+    stopped: str | None = None  #: where a damaged input stopped being readable
+    damage: list[dict[str, Any]] = field(default_factory=list)  #: stretches of the input skipped as damaged
+    output: str = ""  #: the file written; empty when none was (aborted, or cancelled before it existed)
+    device: str = ""
+    precision: str = ""
+    tta: int = 1  #: test-time transforms per frame (1: the single pass)
+    warnings: list[str] = field(default_factory=list)
+    inflight_peak_bytes: int = 0  #: the most frame memory held between the stages at once
+    cpu_ms_per_frame: dict[str, float] = field(default_factory=dict)  #: thread CPU time outside the network
+
+    @property
+    def exit_code(self) -> int:
+        return int(Status(self.status).exit_code)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+def percentile_table(summary: RunSummary) -> list[str]:
+    rows = [f"{'stage':<11}{'p50 ms':>10}{'p95 ms':>10}{'p99 ms':>10}"]
+    for stage, v in summary.latency_ms.items():
+        rows.append(f"{stage:<11}{v['p50']:>10.2f}{v['p95']:>10.2f}{v['p99']:>10.2f}")
+    return rows
+
+
+def finite_seconds_to_ns(seconds: float, name: str) -> int:
+    """``--start``/``--end`` seconds → ns, refusing NaN, infinities and times no recording has."""
+    if not math.isfinite(seconds) or not 0 <= seconds < 2**63 / 1e9:
+        raise ConfigError(f"{name} {seconds!r} is not a time in seconds since the epoch (0 .. 9.2e9)")
+    return round(seconds * 1e9)

@@ -1,0 +1,106 @@
+"""The detector: a checkpoint made ready once (network, engine, device, preprocessing, ranking), and
+the network's pass over one batch of frames."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from graspbag.core.ranking import RankingConfig
+from graspbag.model.config import Precision
+from graspbag.model.inference import TTA_TRANSFORMS, Engine, Predictor, check_tta, resolve_device
+from graspbag.model.precision import default_precision
+from graspbag.run.config import RunConfig
+from graspbag.run.sinks import (
+    FrameResult,
+)
+
+
+@dataclass(slots=True)
+class Batch:
+    results: list[FrameResult]
+    maps: torch.Tensor  #: (B x N, M, m, m) on the model's device: each frame's N views, frame-major
+    views: int = 1  #: N, the test-time transforms of each frame
+
+
+def infer(predictor: Predictor, batch: list[FrameResult]) -> Batch:
+    """The network on one batch (calling thread), every view of every frame in one pass; ranking
+    follows in the writer thread, overlapped."""
+    t0 = time.perf_counter()
+    pixels = torch.from_numpy(np.concatenate([r.pixels for r in batch if r.pixels is not None]))
+    maps = predictor.maps(pixels)
+    if maps.is_cuda:
+        torch.cuda.synchronize()
+    per_frame = (time.perf_counter() - t0) * 1e3 / len(batch)
+    for r in batch:
+        r.batch = len(batch)
+        r.times["inference"] = per_frame
+    return Batch(batch, maps, len(batch[0].views))
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorSpec:
+    """What a :class:`Detector` is built from (plain values: it travels to worker processes)."""
+
+    checkpoint: Path | None = None  #: None: the shipped demo model
+    device: str = "auto"
+    precision: Precision | None = None
+    engine: Engine = Engine.FUSED
+    ranking: RankingConfig = field(default_factory=RankingConfig)
+    max_opening_px: float | None = None
+    threads: int | None = None  #: intra-op threads of the forward pass (None: torch's default)
+    tta: int | None = None  #: test-time transforms ranked together (1: the single pass); None: the model's
+
+    @staticmethod
+    def of(config: RunConfig) -> DetectorSpec:
+        return DetectorSpec(
+            config.checkpoint,
+            config.device,
+            config.precision,
+            config.engine,
+            config.ranking,
+            config.max_opening_px,
+            tta=config.tta,
+        )
+
+
+class Detector:
+    """A checkpoint made ready once: the network in its inference engine on its device, the
+    preprocessing and the ranking configuration from the checkpoint's typed provenance. Reused for
+    every recording of a run, a worker process or a Ray actor."""
+
+    def __init__(self, spec: DetectorSpec) -> None:
+        from graspbag.model.checkpoint import load_checkpoint
+        from graspbag.model.shipped import demo_checkpoint, label_of
+
+        if spec.threads is not None:
+            torch.set_num_threads(spec.threads)
+        self.spec = spec
+        self.path = spec.checkpoint or demo_checkpoint()
+        self.device = resolve_device(spec.device)
+        self.ckpt = load_checkpoint(self.path)
+        self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
+        precision = default_precision(self.device) if spec.precision is None else spec.precision
+        self.predictor = Predictor(
+            self.ckpt.build_for(precision), self.device, precision, self.ranking, engine=spec.engine
+        )
+        self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
+        #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
+        self.tta = check_tta(self.ckpt.trained_with.tta if spec.tta is None else spec.tta)
+        self.label = label_of(self.path, self.ckpt.provenance)
+        self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
+
+
+def inference_record(detector: Detector) -> dict[str, object]:
+    """How a run infers, for its metadata and summary: the transforms, and how they are pooled."""
+    n = detector.tta
+    return {
+        "tta": n,
+        "transforms": list(TTA_TRANSFORMS[:n]),
+        "pooling": "none: the single pass" if n == 1 else "the M x N mapped-back hypotheses ranked together",
+        "from": "the command line" if detector.spec.tta is not None else "the model",
+    }

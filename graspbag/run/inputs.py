@@ -1,0 +1,90 @@
+"""Which topics of a recording a run reads: its image topics (not graspbag's own heatmaps of an
+output fed back in), and the checks of ``--roi`` against the first image."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Generator
+
+from graspbag.errors import (
+    DamagedInput,
+    RecordingError,
+)
+from graspbag.io.images import is_image_type, to_frame
+from graspbag.io.outputs import run_metadata
+from graspbag.io.recordings import Container, Recording, short
+
+
+def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
+    stats = rec.topics()
+    images = sorted({s.channel.topic for s in stats if is_image_type(s.channel.msgtype)})
+    listing = ", ".join(f"{s.channel.topic} ({short(s.channel.msgtype, 80)})" for s in stats[:50]) or "none"
+    if not wanted:
+        # graspbag's own heatmaps are images too, but inputs only when asked for by name; every other
+        # image topic is processed, one named like an output too (under a de-collided output name).
+        own = _own_heatmaps(rec)
+        inputs = [t for t in images if t not in own]
+        if not inputs:
+            if rec.damaged:
+                raise DamagedInput(
+                    f"{rec.path}: no image message could be read: the input is damaged: "
+                    + "; ".join(rec.damage_report()[:3])
+                )
+            raise RecordingError(
+                f"{rec.path}: no image topic; topics here: {listing}. Supported image types: "
+                "sensor_msgs Image/CompressedImage, foxglove RawImage/CompressedImage"
+            )
+        return inputs
+    missing = [t for t in wanted if t not in images]
+    if missing:
+        raise RecordingError(
+            f"{rec.path}: --topic {short(missing[0], 200)} is not an image topic of this recording; "
+            f"image topics: {', '.join(images) or 'none'}; all topics: {listing}"
+        )
+    return list(dict.fromkeys(wanted))
+
+
+def _own_heatmaps(rec: Recording) -> set[str]:
+    """The heatmap topics of a graspbag output (from its ``graspbag.run`` metadata; when that cannot be
+    read, every ``/graspbag/.../heatmap`` topic); none for any other recording."""
+    if rec.container is not Container.MCAP:
+        return set()
+    fallback = {
+        s.channel.topic
+        for s in rec.topics()
+        if s.channel.topic.startswith("/graspbag/") and s.channel.topic.endswith("/heatmap")
+    }
+    try:
+        meta = run_metadata(rec.path)
+        if "graspbag.run" not in meta:
+            return set()  # not a graspbag output: every image topic is an input
+        prefixes = json.loads(meta["graspbag.run"].get("outputs", "{}")).values()
+    except Exception:  # no summary or damaged metadata: go by the names
+        return fallback
+    return {f"{p}/heatmap" for p in prefixes}
+
+
+def roi_warnings(rec: Recording, topics: list[str], roi: tuple[int, int, int]) -> list[str]:
+    """--roi outside the first image of a topic is legal (the outside reads as black) but suspicious."""
+    x0, y0, side = roi
+    out: list[str] = []
+    seen: set[str] = set()
+    messages = rec.messages(topics)
+    with contextlib.suppress(Exception):
+        for message in messages:
+            if message.channel.topic in seen or not is_image_type(message.channel.msgtype):
+                continue
+            seen.add(message.channel.topic)
+            with contextlib.suppress(Exception):
+                f = to_frame(message, rec.deserialise(message))
+                if x0 + side > f.width_px or y0 + side > f.height_px:
+                    out.append(
+                        f"--roi {x0},{y0},{side} reaches outside the {f.width_px}x{f.height_px} images of "
+                        f"{message.channel.topic}; the part outside is black"
+                    )
+            if len(seen) == len(topics):
+                break
+    if isinstance(messages, Generator):
+        messages.close()  # now, not when collected: a late close would overwrite the run's loss record
+    return out

@@ -1,0 +1,194 @@
+"""The rotation ensemble in the run path: ``graspbag run --tta N`` puts a frame's N transformed copies
+through the network in one batch, maps them back exactly as ``evaluate`` does and ranks the M x N
+hypotheses together; a model carries the inference it was measured with; the consensus score."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from graspbag.io.outputs import HYPOTHESES, records, run_metadata
+from graspbag.model.inference import TTA_TRANSFORMS
+from tests.helpers import FIXTURES, graspbag_run, invoke, viewer
+
+FIXTURE = FIXTURES / "foxglove_protobuf.mcap"
+HEADS = 3  #: the tiny model's M
+
+
+def _frames(path: Path) -> list[dict[str, Any]]:
+    return [r for _, _, r in records(path, HYPOTHESES)]
+
+
+def test_run_ranks_every_views_hypotheses_together(tmp_path: Path, tiny_model: Path) -> None:
+    out = tmp_path / "tta.mcap"
+    result, summary = graspbag_run(FIXTURE, out, tiny_model, "--tta", "4")
+    assert result.exit_code == 0, result.output
+    assert "4 test-time transforms per frame, ranked together" in result.output
+    frames = _frames(out)
+    assert len(frames) == summary["frames_in"] == summary["frames_ok"] == 12 and summary["tta"] == 4
+    for f in frames:
+        hyps = f["hypotheses"]
+        assert [h["rank"] for h in hyps] == list(range(4 * HEADS))
+        assert sorted((h["transform"], h["head"]) for h in hyps) == sorted(
+            (t, k) for t in TTA_TRANSFORMS[:4] for k in range(HEADS)
+        )
+        for h in hyps:
+            assert h["index"] == TTA_TRANSFORMS.index(h["transform"]) * HEADS + h["head"]
+    inference = json.loads(run_metadata(out)["graspbag.run"]["inference"])
+    assert inference == {
+        "tta": 4,
+        "transforms": list(TTA_TRANSFORMS[:4]),
+        "pooling": "the M x N mapped-back hypotheses ranked together",
+        "from": "the command line",
+    }
+    viewer(out)  # every channel decodes as the viewer decodes it, the new fields included
+
+
+def test_the_single_pass_writes_no_transform(tmp_path: Path, tiny_model: Path) -> None:
+    out = tmp_path / "plain.mcap"
+    result, summary = graspbag_run(FIXTURE, out, tiny_model, "--tta", "1")
+    assert result.exit_code == 0 and summary["tta"] == 1
+    for f in _frames(out):
+        assert len(f["hypotheses"]) == HEADS
+        assert not any("transform" in h or "head" in h for h in f["hypotheses"])
+    assert json.loads(run_metadata(out)["graspbag.run"]["inference"])["transforms"] == ["identity"]
+
+
+def test_run_gives_what_evaluate_ranks(tmp_path: Path, tiny_model: Path) -> None:
+    """One frame a batch: the network sees exactly the views evaluate's ensemble makes of that image,
+    and the ranked hypotheses are the same, in image pixels."""
+    import torch
+
+    from graspbag.io.images import to_frame
+    from graspbag.io.recordings import open_recording
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.inference import Predictor
+
+    out = tmp_path / "tta.mcap"
+    result, _ = graspbag_run(
+        FIXTURE, out, tiny_model, "--tta", "3", "--batch-size", "1", "--precision", "fp32"
+    )
+    assert result.exit_code == 0, result.output
+    with open_recording(FIXTURE) as rec:
+        message = next(iter(rec.messages(["/cam/compressed"])))
+        image = to_frame(message, rec.deserialise(message)).rgb
+    ckpt = load_checkpoint(tiny_model)
+    predictor = Predictor(ckpt.build_for("fp32"), torch.device("cpu"), "fp32", ckpt.ranking(ckpt_ranking()))
+    prepared, _, ranked = predictor.predict_augmented([image], ckpt.preprocess(), 3, pool=True)
+    want = ranked.hypotheses(0, prepared[0].to_map.inverse())
+    got = next(f for f in _frames(out) if f["source_topic"] == "/cam/compressed")["hypotheses"]
+    assert [h["index"] for h in got] == [h.index for h in want]
+    for g, w in zip(got, want, strict=True):
+        assert g["valid"] == w.valid
+        if w.grasp is not None:
+            assert math.isclose(g["grasp"]["x_px"], w.grasp.x_px, abs_tol=1e-3)
+            assert math.isclose(g["grasp"]["theta_rad"], w.grasp.theta_rad, abs_tol=1e-4)
+
+
+def ckpt_ranking() -> Any:
+    from graspbag.core.ranking import RankingConfig
+
+    return RankingConfig()
+
+
+def test_a_model_carries_the_inference_it_was_measured_with(tmp_path: Path, tiny_model: Path) -> None:
+    ensemble = tmp_path / "ensemble.pt"
+    assert invoke("export", tiny_model, "-o", ensemble, "--tta", "2").exit_code == 0
+    out = tmp_path / "own.mcap"
+    result, summary = graspbag_run(FIXTURE, out, ensemble)
+    assert result.exit_code == 0 and summary["tta"] == 2
+    assert all(len(f["hypotheses"]) == 2 * HEADS for f in _frames(out))
+    assert json.loads(run_metadata(out)["graspbag.run"]["inference"])["from"] == "the model"
+    plain = tmp_path / "plain.mcap"
+    result, summary = graspbag_run(FIXTURE, plain, ensemble, "--tta", "1")
+    assert result.exit_code == 0 and summary["tta"] == 1
+    assert all(len(f["hypotheses"]) == HEADS for f in _frames(plain))
+
+
+def test_the_shipped_real_image_model_lists_its_inference() -> None:
+    result = invoke("models", "--json")
+    rows = {r["name"]: r for r in json.loads(result.output)["models"]}
+    assert rows["cornell-sample"]["inference"]["tta"] > 1  # measured with the ensemble: run uses it
+    assert rows["demo"]["inference"]["tta"] == 1  # the synthetic fixtures' baselines are the single pass
+    assert "inference:" in invoke("models").output
+
+
+def test_an_ensemble_output_compares_with_a_single_pass(tmp_path: Path, tiny_model: Path) -> None:
+    plain, tta = tmp_path / "plain.mcap", tmp_path / "tta.mcap"
+    assert graspbag_run(FIXTURE, plain, tiny_model, "--tta", "1")[0].exit_code == 0
+    assert graspbag_run(FIXTURE, tta, tiny_model, "--tta", "2")[0].exit_code == 0
+    report = tmp_path / "r.json"
+    result = invoke("compare", plain, tta, "--json", report)
+    assert result.exit_code == 0, result.output
+    r = json.loads(report.read_text())
+    assert r["overall"]["frames"]["paired"] == 12
+    assert r["metadata_differences"]["tta.mcap"]["inference.tta"] == [1, 2]
+
+
+@pytest.mark.parametrize("bad", ["0", "9"])
+def test_tta_outside_the_transforms_is_a_usage_error(tmp_path: Path, tiny_model: Path, bad: str) -> None:
+    result, _ = graspbag_run(FIXTURE, tmp_path / "o.mcap", tiny_model, "--tta", bad)
+    assert result.exit_code == 2 and "--tta" in result.output
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_bench_pipeline_times_the_ensemble(tiny_model: Path) -> None:
+    result = invoke(
+        "bench", "pipeline", "--model", tiny_model, "--frames", "8", "--repeats", "1", "--io-threads", "1",
+        "--tta", "2", "--device", "cpu", "--precision", "fp32", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.splitlines()[-1])
+    assert r["tta"] == 2 and r["pipeline_fps"] > 0 and r["model_fps"] > 0
+
+
+# --- the consensus score -------------------------------------------------------------------------------
+
+
+def test_consensus_is_the_mean_misfit_of_those_that_agree() -> None:
+    from graspbag.core.consensus import NOT_A_CANDIDATE, consensus_scores
+
+    g = np.array(
+        [
+            [
+                [10.0, 10.0, 0.0, 4.0, 8.0],  # alone
+                [40.0, 40.0, 0.1, 4.0, 8.0],  # b and c: the same grasp twice
+                [40.5, 40.0, 0.05, 4.0, 8.0],
+                [40.0, 40.0, 1.4, 4.0, 8.0],  # where b is, but turned: no agreement
+                [0.0, 0.0, 0.0, 0.0, 0.0],  # invalid
+            ]
+        ]
+    )
+    valid = np.array([[True, True, True, True, False]])
+    template = np.array([[0.2, 0.3, 0.1, 0.25, 0.0]])
+    s = consensus_scores(g, valid, template, candidates=10)[0]
+    assert s[0] == pytest.approx(0.2) and s[3] == pytest.approx(0.25)
+    assert s[1] == pytest.approx(0.2) and s[2] == pytest.approx(0.2) and s[4] == math.inf
+    few = consensus_scores(g, valid, template, candidates=2)[0]  # c (0.1) and a (0.2) are scored
+    assert few[2] == pytest.approx(0.2) and few[0] == pytest.approx(0.2)
+    assert few[1] == pytest.approx(0.3 + NOT_A_CANDIDATE) and few[3] == pytest.approx(0.25 + NOT_A_CANDIDATE)
+
+
+def test_consensus_ranks_through_rank_maps() -> None:
+    from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
+    from graspbag.core.grasp import Grasp
+    from graspbag.core.ranking import RankingConfig, Score, rank_maps, score_values
+
+    cfg = BeliefMapConfig(map_px=64, crop_px=64)
+    grasps = [Grasp(20, 20, 0.0, 6, 14), Grasp(44, 44, 0.0, 6, 14), Grasp(44.5, 44, 0.0, 6, 14)]
+    maps = np.stack([render_map_grasp(g, cfg) for g in grasps])[None].astype(np.float32)
+    maps[0, 0] *= 0.6  # the lone grasp: a weaker map, the same shape (its misfit is no worse)
+    plain = rank_maps(maps, RankingConfig())
+    agreed = rank_maps(maps, RankingConfig(score=Score.CONSENSUS))
+    assert np.all(plain.valid) and plain.iterations > 0
+    # The fits do not depend on the score; the order is the consensus scores' of those fits.
+    np.testing.assert_array_equal(plain.template, agreed.template)
+    want = score_values(
+        Score.CONSENSUS, plain.nll, plain.peak, plain.template, plain.grasp_map, plain.valid, RankingConfig()
+    )
+    assert agreed.order[0].tolist() == np.argsort(want[0], kind="stable").tolist()
