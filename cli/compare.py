@@ -88,6 +88,13 @@ def compare(
             f"  both with a grasp: {r['both_grasp']}, IoU mean {r['iou']['mean']:.3f} (p5 {r['iou']['p5']:.3f}), "
             f"angle median {r['angle_deg']['median']:.1f} deg, centre shift median {r['centre_shift_px']['median']:.1f} px"
         )
+    acc = result.accuracy.report()
+    if acc["base"]["labelled_frames"] or acc["new"]["labelled_frames"]:
+        click.echo(
+            f"  against the labels: top-1 right BASE {acc['base']['top1_correct']}/{acc['base']['labelled_frames']}, "
+            f"NEW {acc['new']['top1_correct']}/{acc['new']['labelled_frames']}; right only in BASE "
+            f"{acc['right_only_in_base']}, only in NEW {acc['right_only_in_new']}"
+        )
     ratio = r["latency_ms"]["p50_ratio"].get("total")
     if ratio is not None:
         click.echo(

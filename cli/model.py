@@ -377,9 +377,15 @@ def evaluate(
     precision: str,
     force: bool,
 ) -> None:
-    """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean."""
+    """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean; or,
+    when DATA is an output of graspbag run, its hypotheses scored against the labels it carries."""
     from graspbag.errors import ConfigError
     from graspbag.review.evaluation import EvalRequest, run_evaluation
+    from graspbag.review.scoring import is_run_output
+
+    if is_run_output(data):
+        _score_output(data, models, oracle, json_path, markdown, force)
+        return
 
     if oracle and models:
         raise click.UsageError("--oracle and --model exclude each other")
@@ -425,6 +431,45 @@ def evaluate(
         click.echo(f"wrote {json_path}")
     if markdown:
         write_atomic(markdown, report.markdown() + "\n", "report")
+        click.echo(f"wrote {markdown}")
+
+
+def _score_output(
+    data: Path,
+    models: tuple[Path, ...],
+    oracle: bool,
+    json_path: Path | None,
+    markdown: Path | None,
+    force: bool,
+) -> None:
+    """``evaluate OUT.mcap``: what the run wrote, scored without running again."""
+    import json
+
+    from graspbag.errors import refuse_to_overwrite
+    from graspbag.review.scoring import score_output
+
+    if models or oracle:
+        raise click.UsageError(
+            f"{data} is an output of graspbag run: it is scored as it is (drop --model/--oracle), or "
+            "evaluate the recording it was made from"
+        )
+    for path in (json_path, markdown):
+        refuse_to_overwrite(path, force)
+    scored = score_output(data)
+    if not scored.total.frames:
+        raise click.UsageError(
+            f"{data}: no frame of this output is labelled (label topics: graspbag.GraspLabels or "
+            "graspbag.CornellLabel, copied from its input); run graspbag run on a labelled recording"
+        )
+    click.echo(f"{data}: {scored.total.frames} labelled frames, {scored.unlabelled_frames} unlabelled")
+    for line in scored.problems.lines():
+        click.echo(f"labels: {line}", err=True)
+    click.echo(scored.markdown())
+    if json_path:
+        write_atomic(json_path, json.dumps(scored.as_dict(), indent=2) + "\n", "report")
+        click.echo(f"wrote {json_path}")
+    if markdown:
+        write_atomic(markdown, scored.markdown() + "\n", "report")
         click.echo(f"wrote {markdown}")
 
 

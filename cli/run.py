@@ -50,7 +50,10 @@ def _fixture() -> Path:
 @json_flag
 def info(input_path: Path, as_json: bool) -> None:
     """Container, time range and topics of a recording, and which topics are camera images."""
+    from collections import Counter
+
     from graspbag.io.images import is_image_type
+    from graspbag.io.labels import LABEL_SCHEMAS, index_labels
     from graspbag.io.recordings import open_recording, short
 
     with open_recording(input_path) as rec:
@@ -80,6 +83,14 @@ def info(input_path: Path, as_json: bool) -> None:
             "stopped": stopped,
             "damage": [loss.as_dict() for loss in rec.losses],
         }
+        label_topics = sorted({s.channel.topic for s in stats if s.channel.msgtype in LABEL_SCHEMAS})
+        if label_topics:  # ground truth: which image topic's frames the labels cover
+            index = index_labels(rec.messages(label_topics), report["image_topics"], rec.deserialise)
+            report["labels"] = {
+                "topics": label_topics,
+                "frames_labelled": dict(Counter(topic for topic, _ in index.by_frame)),
+                "problems": index.problems.as_dict(),
+            }
     if as_json:
         click.echo(json.dumps(report))
         return
@@ -92,12 +103,21 @@ def info(input_path: Path, as_json: bool) -> None:
         click.echo(f"time: {report['start_ns']} .. {report['end_ns']} ns ({dur:.3f} s)")
     width = max([len(t["topic"]) for t in report["topics"]] + [5])
     for t in report["topics"]:
-        mark = "image" if t["image"] else ""
+        mark = "image" if t["image"] else "labels" if t["type"] in LABEL_SCHEMAS else ""
         click.echo(
             f"  {t['topic']:<{width}}  {short(t['type'], 60):<34} {t['encoding']:<9} {t['count']:>7}  {mark}"
         )
     if not report["image_topics"]:
         click.echo("no camera image topics graspbag can read")
+    labels = report.get("labels")
+    if labels:
+        covered = (
+            ", ".join(f"{n} frames of {t}" for t, n in sorted(labels["frames_labelled"].items()))
+            or "no frame"
+        )
+        click.echo(f"labels on {', '.join(labels['topics'])}: {covered} (graspbag run scores them)")
+        for kind, p in labels["problems"].items():
+            click.echo(f"warning: labels: {p['count']} {kind} (first: {'; '.join(p['first'])})", err=True)
     for loss in report["damage"]:
         click.echo(f"warning: damaged, skipped {_describe_loss(loss)}", err=True)
     if stopped:
@@ -402,6 +422,17 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     )
     for line in percentile_table(summary):
         click.echo("  " + line)
+    if summary.accuracy:
+        a = summary.accuracy
+        click.echo(
+            f"labelled frames: {a['labelled_frames']} (labels from {', '.join(summary.label_topics)}): "
+            f"top-1 {100 * a['top1']:.1f} %, lower {100 * a['lower']:.1f} %, upper {100 * a['upper']:.1f} % "
+            "(rectangle metric)"
+        )
+    elif summary.label_topics:
+        click.echo(f"no frame matched a label of {', '.join(summary.label_topics)}", err=True)
+    for kind, p in summary.label_problems.items():
+        click.echo(f"labels: {p['count']} {kind} (first: {'; '.join(p['first'])})", err=True)
     for line in summary.warnings:
         click.echo(f"warning: {line}", err=True)
     for line in summary.errors[:5]:

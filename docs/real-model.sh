@@ -283,6 +283,21 @@ if [ "$STAGE" = ensemble ]; then
       done
     done
   done
+  # The held-out halves with the nested selection's choices (half 0: synthinit trained on the other
+  # half; half 1: the demo model as it is), at each number of transforms: the estimate of each inference.
+  for half in ${HALVES:-0 1}; do
+    if [ "$half" = 0 ]; then
+      [ -f "$OUT/e0-selected.pt" ] || graspbag train "$SAMPLE" -o "$OUT/e0-selected.pt" --split object --holdout 0 \
+        --fold -1 -M 5 "${NET[@]}" "${N_OPT[@]}" --init demo --lr 3e-4 > "$OUT/e0-selected.log" 2>&1
+      chosen=(--model "$OUT/e0-selected.pt")
+    else
+      chosen=(--model demo --every-fold --split object --holdout 1)
+    fi
+    for n in 1 4 8; do
+      graspbag evaluate "$SAMPLE" "${chosen[@]}" --fold estimate --device cpu --tta "$n" \
+        --json "$OUT/e$half-estimate-x$n.json" --force > "$OUT/e$half-estimate-x$n.txt"
+    done
+  done
   python3 docs/real_model_table.py "$OUT" --ensemble
 fi
 

@@ -3,6 +3,7 @@
 python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold object-wise recipes
 python3 docs/real_model_table.py OUT --nested                   # nested cross-validation
 python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
+python3 docs/real_model_table.py OUT --ensemble                 # test-time transforms and ranking scores
 """
 
 from __future__ import annotations
@@ -166,7 +167,50 @@ def mean_line(out: Path, name: str) -> str:
     return f"recipe {name}: top-1 {pct(m['top1'])} %, lower {pct(m['lower'])} %, upper {pct(m['upper'])} %"
 
 
+SCORES = ("template", "nll", "peak", "consensus")
+
+
+def _ensemble_row(label: str, files: list[Path]) -> str | None:
+    """One row: top-1 under each score and the upper limit, pooled over the files' images."""
+    found = [json.loads(f.read_text()) for f in files if f.exists()]
+    if not found:
+        return None
+    images = sum(r["mean"]["images"] for r in found)
+
+    def mean(get: Any) -> float:
+        return sum(get(r["mean"]) * r["mean"]["images"] for r in found) / images
+
+    cells = [pct(mean(lambda m, s=s: m["top1_by_score"][s])) for s in SCORES]
+    return f"| {label} | {images} | " + " | ".join(cells) + f" | {pct(mean(lambda m: m['upper']))} |"
+
+
+def ensemble(out: Path) -> None:
+    """STAGE=ensemble: top-1 under each ranking score at 1, 2, 4, 8 pooled transforms, and the best
+    hypothesis (upper limit); the recipes' rows pool both halves' inner folds (every image once per half)."""
+    print(
+        "| model, transforms | images | "
+        + " | ".join(f"top-1 {s}" for s in SCORES)
+        + " | upper (best hypothesis) |"
+    )
+    print("|---|---|" + "---|" * (len(SCORES) + 1))
+    rows = [_ensemble_row(f"demo (no real image), x{n}", [out / f"e-demo-x{n}.json"]) for n in (1, 2, 4, 8)]
+    for name in ("synthinit", "synthinit-circle"):
+        for n in (1, 4, 8):
+            rows.append(
+                _ensemble_row(f"{name}, inner folds, x{n}", [out / f"e{h}-{name}-x{n}.json" for h in (0, 1)])
+            )
+    for n in (1, 4, 8):
+        files = [out / f"e{h}-estimate-x{n}.json" for h in (0, 1)]
+        rows.append(_ensemble_row(f"**nested estimate**, held-out halves, x{n}", files))
+    for row in rows:
+        if row is not None:
+            print(row)
+
+
 if __name__ == "__main__":
+    if len(sys.argv) > 2 and sys.argv[2] == "--ensemble":
+        ensemble(Path(sys.argv[1]))
+        sys.exit(0)
     if len(sys.argv) > 3 and sys.argv[2] == "--mean":
         print(mean_line(Path(sys.argv[1]), sys.argv[3]))
     elif len(sys.argv) > 3 and sys.argv[2] == "--select":

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -168,3 +169,99 @@ def is_correct(
 ) -> bool:
     """The rectangle metric; a hypothesis that decoded to "no grasp" (``None``) counts as wrong."""
     return pred is not None and match_grasp(pred, truths, config).correct
+
+
+@dataclass(frozen=True, slots=True)
+class FrameScore:
+    """One labelled frame's hypotheses under the rectangle metric (best first, as ranked)."""
+
+    correct: tuple[bool, ...]  #: per hypothesis, in rank order ("no grasp" is wrong)
+    rectangles: int  #: ground-truth positives it was scored against
+    best_iou: float  #: of the best-matching hypothesis (a correct one when there is one); NaN if none
+    best_angle_deg: float
+
+    @property
+    def top1(self) -> bool:
+        return bool(self.correct) and self.correct[0]
+
+    @property
+    def any_correct(self) -> bool:
+        return any(self.correct)
+
+    def as_record(self) -> dict[str, object]:
+        """Plain JSON values (NaN left out: the viewer reads no nullable types)."""
+        rec: dict[str, object] = {
+            "rectangles": self.rectangles,
+            "top1_correct": self.top1,
+            "any_correct": self.any_correct,
+            "correct_share": sum(self.correct) / len(self.correct) if self.correct else 0.0,
+        }
+        if math.isfinite(self.best_iou):
+            rec["best_iou"], rec["best_angle_deg"] = self.best_iou, self.best_angle_deg
+        return rec
+
+
+def score_frame(
+    grasps: Sequence[Grasp | None], truths: Sequence[ArrayLike], config: MetricConfig = MetricConfig()
+) -> FrameScore:
+    """Every hypothesis of a frame (``None``: no grasp) against its ground truth; the best match is the
+    first correct hypothesis, else the one of highest IoU."""
+    matches = [None if g is None else match_grasp(g, truths, config) for g in grasps]
+    found = [m for m in matches if m is not None and m.truth_index >= 0]
+    best = next((m for m in found if m.correct), max(found, key=lambda m: m.best_iou, default=None))
+    return FrameScore(
+        tuple(m is not None and m.correct for m in matches),
+        len(truths),
+        math.nan if best is None else best.best_iou,
+        math.nan if best is None else best.angle_error_deg,
+    )
+
+
+@dataclass(slots=True)
+class Accuracy:
+    """Top-1, lower- and upper-limit accuracy over labelled frames (paper Tables 1 and 2)."""
+
+    frames: int = 0
+    top1: int = 0
+    upper: int = 0
+    correct: int = 0
+    hypotheses: int = 0
+
+    def add(self, score: FrameScore) -> None:
+        self.frames += 1
+        self.top1 += score.top1
+        self.upper += score.any_correct
+        self.correct += sum(score.correct)
+        self.hypotheses += len(score.correct)
+
+    def merge(self, other: Accuracy) -> None:
+        for name in ("frames", "top1", "upper", "correct", "hypotheses"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
+    def as_dict(self) -> dict[str, float | int]:
+        """Counts (exact, to add up across recordings) and shares (when a frame was labelled)."""
+        out: dict[str, float | int] = {
+            "labelled_frames": self.frames,
+            "top1_correct": self.top1,
+            "any_correct": self.upper,
+            "correct_hypotheses": self.correct,
+            "hypotheses": self.hypotheses,
+        }
+        if self.frames:
+            out.update(
+                top1=round(self.top1 / self.frames, 4),
+                lower=round(self.correct / max(self.hypotheses, 1), 4),
+                upper=round(self.upper / self.frames, 4),
+            )
+        return out
+
+    @staticmethod
+    def of(d: dict[str, Any]) -> Accuracy:
+        """Back from :meth:`as_dict`."""
+        return Accuracy(
+            int(d.get("labelled_frames", 0)),
+            int(d.get("top1_correct", 0)),
+            int(d.get("any_correct", 0)),
+            int(d.get("correct_hypotheses", 0)),
+            int(d.get("hypotheses", 0)),
+        )

@@ -5,7 +5,8 @@ Per image, at one log time (the image's timestamp, 100 ms apart from a fixed epo
 - ``/cornell/image``: ``foxglove.CompressedImage``, the original PNG bytes untouched;
 - ``/cornell/annotations``: ``foxglove.ImageAnnotations``, positives green and negatives red as
   LINE_LOOPs plus the image name, with the image's timestamp so Foxglove overlays them;
-- ``/cornell/labels``: ``graspbag.CornellLabel`` JSON (``schemas/cornell_label.json``).
+- ``/cornell/labels``: ``graspbag.CornellLabel`` JSON (``schemas/cornell_label.json``), naming the image
+  topic and stamp it labels, so ``graspbag run`` over the file scores every frame (:mod:`graspbag.io.labels`).
 
 Metadata ``graspbag.dataset`` holds the reader's report and ``graspbag.splits`` the fold of every image
 for each split kind. Chunks are zstd-compressed; the same input gives the same bytes.
@@ -72,7 +73,11 @@ def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = F
                 texts=[text(8, 8, f"{sample.name} {sample.object_name or ''}".strip(), t)],
             )
             mcap.write_proto(ann_ch, t, ann)
-            mcap.write_json(label_ch, t, sample.label())
+            # The image topic and stamp it labels: graspbag run scores the frame (graspbag.io.labels).
+            stamp = {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+            mcap.write_json(
+                label_ch, t, {**sample.label(), "image_topic": IMAGE_TOPIC, "stamp_ns": t, "stamp": stamp}
+            )
         summary = report.as_dict()
         summary["root"] = Path(report.root).name  # not the absolute path: same input, same bytes
         mcap.metadata(

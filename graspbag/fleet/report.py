@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from graspbag.core.metric import Accuracy
 from graspbag.fleet.manifest import FleetSummary
 from graspbag.io.files import write_atomic, write_image
 from graspbag.run.status import Status
@@ -44,6 +45,7 @@ def write_report(summary: FleetSummary, out_dir: Path) -> Path:
         lines.append(
             "Most failing: " + ", ".join(f"{e['recording']} ({e['frames_failed']} frames)" for e in failing)
         )
+    lines += _accuracy_table(rows)
     topics: dict[str, list[int]] = {}
     for e in rows:
         for topic, t in (e.get("per_topic") or {}).items():
@@ -60,6 +62,33 @@ def write_report(summary: FleetSummary, out_dir: Path) -> Path:
     path = out_dir / "fleet.md"
     write_atomic(path, "\n".join(lines) + "\n", "fleet report")
     return path
+
+
+def _accuracy_table(rows: list[dict[str, Any]]) -> list[str]:
+    """Accuracy over the labelled frames, per recording that has some and in total (the counts add up)."""
+    labelled = [e for e in rows if (e.get("accuracy") or {}).get("labelled_frames")]
+    if not labelled:
+        return []
+    total = Accuracy()
+    out = ["", "| recording | labelled frames | top-1 | lower | upper |", "|---|---|---|---|---|"]
+    for e in labelled:
+        acc = Accuracy.of(e["accuracy"])
+        total.merge(acc)
+        out.append(_accuracy_row(e["recording"], acc))
+    out.append(_accuracy_row("**all**", total))
+    problems = sum(int(p["count"]) for e in rows for p in (e.get("label_problems") or {}).values())
+    if problems:
+        out.append(f"\n{problems} label problems (each recording's are in fleet.json)")
+    return out
+
+
+def _accuracy_row(name: str, acc: Accuracy) -> str:
+    d = acc.as_dict()
+    return (
+        f"| {name} | {acc.frames} | "
+        + " | ".join(f"{100 * float(d[k]):.1f} %" for k in ("top1", "lower", "upper"))
+        + " |"
+    )
 
 
 def _chart(rows: list[dict[str, Any]], path: Path) -> Path | None:

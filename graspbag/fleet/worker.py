@@ -86,6 +86,8 @@ def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None 
             fps=round(summary.fps, 2),
             latency_ms=summary.latency_ms,
             per_topic=summary.per_topic,
+            accuracy=summary.accuracy or None,
+            label_problems=summary.label_problems or None,
             error=(summary.errors[0] if summary.errors else summary.stopped) or None,
             output=summary.output or None,
         )

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from graspbag.errors import OutputError, RecordingError
 from graspbag.io.files import write_atomic
 from graspbag.io.images import FrameError, is_image_type, to_frame
-from graspbag.io.outputs import run_metadata
+from graspbag.io.outputs import HYPOTHESES, records, run_metadata
 from graspbag.io.recordings import open_recording
 
 _SHIFT = 4  #: fixed-point bits for sub-pixel drawing
@@ -33,6 +33,7 @@ class Tile:
     image: NDArray[np.uint8]  #: BGR, annotations drawn
     topic: str
     stamp_ns: int
+    top1_correct: bool | None = None  #: a labelled frame's verdict (None: not labelled)
 
 
 def _bgr(c: Any) -> tuple[float, float, float]:
@@ -142,6 +143,7 @@ def collect_tiles(path: Path, topics: Sequence[str] = (), every: int = 1, limit:
                     annotations.setdefault((image_of[topic], stamp), []).append(ann)
             elif is_image_type(message.channel.msgtype):
                 frames.setdefault(topic, []).append((message.log_time_ns, message, rec.deserialise(message)))
+    verdicts = _verdicts(path)
     tiles: list[Tile] = []
     for topic in sorted(frames):
         for k, (_t, message, decoded) in enumerate(frames[topic]):
@@ -154,12 +156,24 @@ def collect_tiles(path: Path, topics: Sequence[str] = (), every: int = 1, limit:
             bgr = np.ascontiguousarray(frame.rgb[:, :, ::-1])
             tiles.append(
                 Tile(
-                    draw_annotations(bgr, annotations.get((topic, frame.stamp_ns), [])), topic, frame.stamp_ns
+                    draw_annotations(bgr, annotations.get((topic, frame.stamp_ns), [])),
+                    topic,
+                    frame.stamp_ns,
+                    verdicts.get((topic, frame.stamp_ns)),
                 )
             )
             if len(tiles) >= limit:
                 return tiles
     return tiles
+
+
+def _verdicts(path: Path) -> dict[tuple[str, int], bool]:
+    """(image topic, stamp) → whether the top-ranked hypothesis of a labelled frame was right."""
+    return {
+        (r["source_topic"], int(r["stamp_ns"])): bool(r["labels"]["top1_correct"])
+        for _, _, r in records(path, HYPOTHESES)
+        if "labels" in r
+    }
 
 
 def contact_sheet(tiles: Sequence[Tile], columns: int = 4, width_px: int = 320) -> NDArray[np.uint8]:
@@ -173,9 +187,14 @@ def contact_sheet(tiles: Sequence[Tile], columns: int = 4, width_px: int = 320) 
             tile.image, (width_px, max(1, round(h * width_px / w))), interpolation=cv2.INTER_AREA
         )
         caption = np.full((18, width_px, 3), 30, np.uint8)
+        if tile.top1_correct is not None:  # a labelled frame: judged wrong frames stand out in red
+            colour = (60, 170, 60) if tile.top1_correct else (40, 40, 220)
+            cv2.rectangle(scaled, (0, 0), (width_px - 1, scaled.shape[0] - 1), colour, 4)
+            caption[:] = colour
+        verdict = "" if tile.top1_correct is None else "  right" if tile.top1_correct else "  WRONG"
         cv2.putText(
             caption,
-            f"{tile.topic}  {tile.stamp_ns / 1e9:.3f} s",
+            f"{tile.topic}  {tile.stamp_ns / 1e9:.3f} s{verdict}",
             (4, 13),
             cv2.FONT_HERSHEY_SIMPLEX,
             0.38,

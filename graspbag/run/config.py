@@ -91,6 +91,12 @@ class RunSummary:
     device: str = ""
     precision: str = ""
     tta: int = 1  #: test-time transforms per frame (1: the single pass)
+    #: over the frames the recording labels (graspbag.io.labels): counts, and top-1 / lower / upper
+    accuracy: dict[str, Any] = field(default_factory=dict)
+    accuracy_per_topic: dict[str, dict[str, Any]] = field(default_factory=dict)
+    label_topics: list[str] = field(default_factory=list)
+    label_problems: dict[str, Any] = field(default_factory=dict)  #: what was wrong with the labels
+    image_sizes: dict[str, list[int]] = field(default_factory=dict)  #: (w, h) of each topic's first frame
     warnings: list[str] = field(default_factory=list)
     inflight_peak_bytes: int = 0  #: the most frame memory held between the stages at once
     cpu_ms_per_frame: dict[str, float] = field(default_factory=dict)  #: thread CPU time outside the network

@@ -12,8 +12,9 @@ from graspbag.errors import (
     RecordingError,
 )
 from graspbag.io.images import is_image_type, to_frame
+from graspbag.io.labels import LABEL_SCHEMAS, LabelIndex, index_labels
 from graspbag.io.outputs import run_metadata
-from graspbag.io.recordings import Container, Recording, short
+from graspbag.io.recordings import Container, RawMessage, Recording, short
 
 
 def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
@@ -88,3 +89,16 @@ def roi_warnings(rec: Recording, topics: list[str], roi: tuple[int, int, int]) -
     if isinstance(messages, Generator):
         messages.close()  # now, not when collected: a late close would overwrite the run's loss record
     return out
+
+
+def read_labels(rec: Recording, topics: list[str]) -> tuple[LabelIndex, list[RawMessage]]:
+    """The recording's label messages (``graspbag.GraspLabels``, ``graspbag.CornellLabel``), indexed for
+    the image topics the run processes, and the messages themselves (to copy); one pass over the label
+    topics before the frames are read, so a label anywhere in the file scores its frame."""
+    found = sorted({s.channel.topic for s in rec.topics() if s.channel.msgtype in LABEL_SCHEMAS})
+    if not found:
+        return LabelIndex(), []
+    messages = [m for m in rec.messages(found) if m.channel.msgtype in LABEL_SCHEMAS]
+    index = index_labels(messages, topics, rec.deserialise)
+    index.topics = found
+    return index, messages

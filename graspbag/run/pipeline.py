@@ -45,7 +45,7 @@ from graspbag.model.inference import Predictor, default_batch_size
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
 from graspbag.run.detector import Detector, DetectorSpec, infer, inference_record
-from graspbag.run.inputs import image_topics, roi_warnings
+from graspbag.run.inputs import image_topics, read_labels, roi_warnings
 from graspbag.run.paths import check_output_path
 from graspbag.run.reader import ByteBudget, Reader
 from graspbag.run.sinks import (
@@ -122,11 +122,19 @@ def run(
         )
         if config.roi is not None:
             summary.warnings += roi_warnings(rec, topics, config.roi)
+        labels, label_messages = read_labels(rec, topics)
         sources = Sources(rec.topics(), topics)
         names = OutputNames(sources.names)
         mcap = McapOutput(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
+        if config.copy_input:  # the ground truth goes with the images it labels
+            for m in label_messages:
+                ch = m.channel
+                copy = mcap.raw_channel(
+                    ch.topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, ch.schema_data
+                )
+                mcap.write(copy, m.log_time_ns, m.data)
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
@@ -142,6 +150,7 @@ def run(
             io_threads,
             4 * batch_size,
             tta=detector.tta,
+            labels=labels if len(labels) else None,
         )
         writer.start()
         t_start = time.perf_counter()
@@ -178,6 +187,8 @@ def run(
             _account(summary, writer.accounts, time.perf_counter() - t_start)
             return summary
         _conclude(summary, writer, reader, rec, cancel, time.perf_counter() - t_start)
+        labels.finish()
+        summary.label_topics, summary.label_problems = labels.topics, labels.problems.as_dict()
         summary.output = str(config.output)
         # At the end: the sources and names found while reading are all known now.
         mcap.metadata(
@@ -267,6 +278,10 @@ def _account(summary: RunSummary, acc: Accounts, wall_s: float) -> None:
     if acc.frames_ok:
         summary.cpu_ms_per_frame = {s: round(ms / acc.frames_ok, 3) for s, ms in acc.cpu_ms.items()}
     summary.fps = summary.frames_ok / wall_s if wall_s > 0 else 0.0
+    summary.image_sizes = acc.image_sizes
+    if acc.accuracy.frames:
+        summary.accuracy = acc.accuracy.as_dict()
+        summary.accuracy_per_topic = {t: a.as_dict() for t, a in acc.accuracy_per_topic.items()}
     for stage, values in acc.times.items():
         if values:
             p50, p95, p99 = np.percentile(values, [50, 95, 99])

@@ -16,6 +16,7 @@ from graspbag.errors import (
     UndecodableMessage,
 )
 from graspbag.io.images import FrameError, is_image_type, to_frame
+from graspbag.io.labels import LabelIndex, inside
 from graspbag.io.outputs import OutputNames, Sources
 from graspbag.io.recordings import RawMessage, Recording, short
 from graspbag.model.inference import tta_views, view_pixels
@@ -128,8 +129,10 @@ class Reader(threading.Thread):
         io_threads: int,
         depth: int,
         tta: int = 1,
+        labels: LabelIndex | None = None,
     ) -> None:
         super().__init__(daemon=True, name="graspbag-reader")
+        self.labels = labels  #: the recording's ground truth, handed to the frames it labels
         self.tta = tta  #: views of each frame (the detector's test-time transforms)
         self.rec, self.topics, self.sources, self.names = rec, topics, sources, names
         self.config, self.pre, self.budget, self.cancel, self.io_threads = (
@@ -178,8 +181,14 @@ class Reader(threading.Thread):
         return routed
 
     def _admit(self, r: FrameResult) -> None:
-        """Hand a prepared frame on, in order, once the in-flight budget has room for it."""
+        """Hand a prepared frame on, in order, once the in-flight budget has room for it (with its
+        labels, when it has some: taken here, in this one thread, in order)."""
         message = r.message
+        f = r.frame
+        if self.labels is not None and f is not None:
+            r.labels = self.labels.take(f.topic, f.stamp_ns)
+            if r.labels is not None:
+                r.truths = inside(r.labels, f.width_px, f.height_px, self.labels.problems)
         r.nbytes = len(message.data) + sum(
             a.nbytes for a in (r.frame.rgb if r.frame else None, r.pixels) if a is not None
         )

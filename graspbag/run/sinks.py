@@ -33,6 +33,8 @@ from graspbag.io.outputs import (
 from graspbag.io.recordings import RawMessage
 
 if TYPE_CHECKING:
+    from graspbag.core.metric import FrameScore
+    from graspbag.io.labels import FrameLabels
     from graspbag.model.inference import View
 
 #: where the CPU time outside the network goes, per frame (``graspbag bench pipeline``)
@@ -69,6 +71,9 @@ class FrameResult:
     #: the message's bytes did not decode (deserialising or image decoding failed): a copy goes to an
     #: MCAP attachment, never onto a channel the viewer would fail to decode
     undecodable: bool = False
+    labels: FrameLabels | None = None  #: the frame's ground truth, when the recording labels it
+    truths: NDArray[np.float64] | None = None  #: its positives that reach into the image, (K, 4, 2)
+    score: FrameScore | None = None  #: the hypotheses under the rectangle metric (labelled frames)
 
     def release(self) -> None:
         """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
@@ -146,7 +151,7 @@ class AnnotationsSink:
         self.out, self.names, self.type = out, names, ImageAnnotations
 
     def build(self, r: FrameResult) -> Built:
-        from graspbag.io.annotate import CYAN, YELLOW, line_loop, points, text
+        from graspbag.io.annotate import CYAN, GREEN, YELLOW, line_loop, points, text
 
         f = r.frame
         assert f is not None
@@ -166,6 +171,11 @@ class AnnotationsSink:
         status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
         if not n_valid and r.hypotheses:
             status += f" (no grasp: {r.hypotheses[0].reason.label})"
+        if r.truths is not None:  # the ground truth in its own colour, under the hypotheses
+            loops = [line_loop(c.tolist(), GREEN, f.stamp_ns, 1.5) for c in r.truths] + loops
+        if r.score is not None:
+            status += f"; labelled: top-1 {'right' if r.score.top1 else 'WRONG'}"
+            status += f", {sum(r.score.correct)}/{len(r.score.correct)} hypotheses right"
         texts.append(text(4.0, 4.0, status, f.stamp_ns, size=10.0))
         msg = self.type(points=loops + pts, texts=texts)
         channel = self.out.protobuf_channel(self.names.topic(f.topic, "annotations"), self.type)
@@ -229,6 +239,10 @@ class HypothesesSink:
                 rec["transform"], rec["head"] = r.views[h.index // heads].name, h.index % heads
         if r.hypotheses and r.hypotheses[0].valid:
             record["top"] = r.hypotheses[0].index
+        if r.score is not None:  # a labelled frame: each hypothesis judged, and the frame's score
+            for rec, correct in zip(record["hypotheses"], r.score.correct, strict=True):
+                rec["correct"] = correct
+            record["labels"] = r.score.as_record()
         channel = self.out.json_channel(self.names.topic(f.topic, "hypotheses"), "hypotheses")
         return [(channel, r.message.log_time_ns, _json(record))]
 

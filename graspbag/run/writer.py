@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from graspbag.core.metric import Accuracy, score_frame
 from graspbag.io.choices import Heatmaps
 from graspbag.io.outputs import STAGES, OutputNames
 from graspbag.io.recordings import short
@@ -51,6 +52,9 @@ class Accounts:
     errors: list[str] = field(default_factory=list)
     decoder_warnings: int = 0  #: frames decoded from damaged data (processed anyway)
     first_decoder_warning: str = ""
+    accuracy: Accuracy = field(default_factory=Accuracy)  #: over the labelled frames
+    accuracy_per_topic: dict[str, Accuracy] = field(default_factory=dict)
+    image_sizes: dict[str, list[int]] = field(default_factory=dict)  #: each topic's first frame (w, h)
 
     def add(self, r: FrameResult) -> None:
         self.frames_in += 1
@@ -67,6 +71,11 @@ class Accounts:
             if not self.first_decoder_warning:
                 ch = r.message.channel
                 self.first_decoder_warning = f"{ch.topic} @ {r.message.log_time_ns} ns: {r.frame.warning}"
+        if ok and r.frame is not None:
+            self.image_sizes.setdefault(r.frame.topic, [r.frame.width_px, r.frame.height_px])
+        if r.score is not None:
+            self.accuracy.add(r.score)
+            self.accuracy_per_topic.setdefault(r.message.channel.topic, Accuracy()).add(r.score)
         if ok:
             for stage in STAGES:
                 if stage in r.times:
@@ -176,6 +185,8 @@ class Writer(threading.Thread):
             to_image.append(r.to_map.inverse())
         for b, (r, hypotheses) in enumerate(zip(results, ranked.all_hypotheses(to_image), strict=True)):
             r.hypotheses, r.maps = hypotheses, pooled[b]
+            if r.truths is not None:  # a labelled frame: judged as evaluate judges it
+                r.score = score_frame([h.grasp for h in hypotheses], list(r.truths))
         return (time.thread_time() - c0) * 1e3
 
     def _build(self, r: FrameResult) -> Built:

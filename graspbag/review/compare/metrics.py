@@ -147,6 +147,40 @@ class Disagreement:
 
 
 @dataclass(slots=True)
+class LabelledPairs:
+    """Both sides against the ground truth their recordings carry: top-1 right on each side, over the
+    frames each has labelled, and the paired frames one got right and the other did not."""
+
+    base: list[int] = field(default_factory=lambda: [0, 0])  #: [right, labelled]
+    new: list[int] = field(default_factory=lambda: [0, 0])
+    only_base: int = 0
+    only_new: int = 0
+
+    def add(self, b: bool | None, n: bool | None) -> None:
+        for side, verdict in ((self.base, b), (self.new, n)):
+            if verdict is not None:
+                side[0] += verdict
+                side[1] += 1
+        if b is not None and n is not None:
+            self.only_base += b and not n
+            self.only_new += n and not b
+
+    def report(self) -> dict[str, Any]:
+        def side(counts: list[int]) -> dict[str, Any]:
+            out: dict[str, Any] = {"labelled_frames": counts[1], "top1_correct": counts[0]}
+            if counts[1]:
+                out["top1"] = round(counts[0] / counts[1], 4)
+            return out
+
+        return {
+            "base": side(self.base),
+            "new": side(self.new),
+            "right_only_in_base": self.only_base,
+            "right_only_in_new": self.only_new,
+        }
+
+
+@dataclass(slots=True)
 class Comparison:
     overall: Tally
     recordings: dict[str, Tally]
@@ -155,10 +189,12 @@ class Comparison:
     metadata: dict[str, dict[str, list[Any]]]  #: recording → key → [base, new]
     fps: dict[str, float | None]
     seconds: dict[str, float]
+    accuracy: LabelledPairs = field(default_factory=lambda: LabelledPairs())
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "overall": self.overall.report(),
+            "accuracy": self.accuracy.report(),
             "recordings": {k: t.report() for k, t in sorted(self.recordings.items())},
             "topics": {k: t.report() for k, t in sorted(self.topics.items())},
             "metadata_differences": self.metadata,

@@ -18,6 +18,21 @@ from graspbag.review.compare.pairing import pair_sides
 from graspbag.review.compare.sides import Frame, Key, Side
 
 
+def _accuracy_lines(c: Comparison) -> list[str]:
+    a = c.accuracy.report()
+    if not (a["base"]["labelled_frames"] or a["new"]["labelled_frames"]):
+        return []
+
+    def side(s: dict[str, Any]) -> str:
+        share = f"{100 * s['top1']:.1f} %" if "top1" in s else "-"
+        return f"{share} ({s['top1_correct']} of {s['labelled_frames']} labelled frames)"
+
+    return [
+        f"- top-1 against the labels: BASE {side(a['base'])}, NEW {side(a['new'])}; right only in BASE "
+        f"{a['right_only_in_base']}, right only in NEW {a['right_only_in_new']}"
+    ]
+
+
 def markdown(c: Comparison, strip: str | None = None) -> str:
     r = c.overall.report()
     lines = [
@@ -29,6 +44,7 @@ def markdown(c: Comparison, strip: str | None = None) -> str:
         f"- validity flips: {r['flips']['total']} (grasp -> no grasp {r['flips']['grasp_to_no_grasp']}, no grasp -> grasp {r['flips']['no_grasp_to_grasp']})",
         f"- hypotheses valid per frame: {r['hypotheses']['valid_per_frame']['base']} -> {r['hypotheses']['valid_per_frame']['new']}; {r['hypotheses']['matched']} matched, {r['hypotheses']['rank_changed']} changed rank",
         f"- frames/s: {c.fps['base']} -> {c.fps['new']}",
+        *_accuracy_lines(c),
         "",
         "| stage | BASE p50 ms | NEW p50 ms | ratio |",
         "|---|---|---|---|",

@@ -11,7 +11,14 @@ from typing import Any
 import numpy as np
 
 from graspbag.core.metric import MetricConfig
-from graspbag.review.compare.metrics import Comparison, Disagreement, Tally, match, metadata_diff
+from graspbag.review.compare.metrics import (
+    Comparison,
+    Disagreement,
+    LabelledPairs,
+    Tally,
+    match,
+    metadata_diff,
+)
 from graspbag.review.compare.sides import Frame, Key, Side
 
 
@@ -97,11 +104,14 @@ def compare(base: list[Side], new: list[Side], metric: MetricConfig = MetricConf
     disagreements: list[Disagreement] = []
     metadata: dict[str, dict[str, list[Any]]] = {}
     fps: dict[str, float | None] = {"base": None, "new": None}
+    labelled = LabelledPairs()
     for rec, b, n in pair_sides(base, new):
         tally = recordings[rec] = Tally()
         bf = b.frames if b else {}
         nf = n.frames if n else {}
         for key in sorted(set(bf) | set(nf)):
+            fb, fn = bf.get(key), nf.get(key)
+            labelled.add(fb.top1_correct if fb else None, fn.top1_correct if fn else None)
             _compare_pair(
                 key, bf.get(key), nf.get(key), rec, (overall, tally, topics[key[0]]), disagreements, metric
             )
@@ -123,4 +133,5 @@ def compare(base: list[Side], new: list[Side], metric: MetricConfig = MetricConf
         metadata,
         fps,
         {"compare": round(time.perf_counter() - t0, 4)},
+        labelled,
     )

@@ -49,6 +49,7 @@ class Frame:
     n_valid: int
     hyps: list[Hyp] = field(default_factory=list)
     latency_ms: dict[str, float] = field(default_factory=dict)
+    top1_correct: bool | None = None  #: a labelled frame's verdict (None: not labelled)
 
     @staticmethod
     def of(hyps: list[Hyp]) -> Frame:
@@ -104,7 +105,9 @@ def read_output(path: Path, recording: str = "") -> Side:
             Hyp(int(h["rank"]), _grasp(h.get("grasp")) if h["valid"] else None, h.get("reason"))
             for h in r["hypotheses"]
         ]
-        frames[(r["source_topic"], int(r["stamp_ns"]))] = Frame.of(hyps)
+        frame = frames[(r["source_topic"], int(r["stamp_ns"]))] = Frame.of(hyps)
+        if "labels" in r:
+            frame.top1_correct = bool(r["labels"]["top1_correct"])
     for key, times in latency.items():
         if key in frames:
             frames[key].latency_ms = times
