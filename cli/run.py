@@ -12,7 +12,7 @@ from typing import Any
 
 import click
 
-from graspbag.io.choices import Compression, Heatmaps, values
+from graspbag.io.choices import Compression, Copy, Heatmaps, values
 
 from .options import (
     batch_size_by_device_option,
@@ -242,10 +242,16 @@ class _Signals:
     help="Square region of interest X0,Y0,SIDE in image pixels (default: the training crop, centred).",
 )
 @click.option(
+    "--copy",
+    type=click.Choice(values(Copy)),
+    default=None,
+    help="Input topics copied into the output: images (the default: the camera images and their labels), "
+    "all (every topic: the whole recording plus the annotations) or none.",
+)
+@click.option(
     "--copy-input/--no-copy-input",
-    default=True,
-    show_default=True,
-    help="Copy the input images into the output.",
+    default=None,
+    help="The same as --copy images / --copy none.",
 )
 @click.option(
     "--start", type=float, callback=_parse_time, help="Start time, seconds since the epoch (log time)."
@@ -340,7 +346,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             device=opts["device"],
             precision=None if opts["precision"] == "auto" else Precision(opts["precision"]),
             roi=opts["roi"],
-            copy_input=opts["copy_input"],
+            copy=Copy(_copy(opts)),
             start_ns=opts["start"],
             end_ns=opts["end"],
             force=force,
@@ -512,6 +518,15 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     for line in summary.write_failures:
         click.echo(f"graspbag: error: {line}; free space and run again with --resume", err=True)
     return summary.exit_code
+
+
+def _copy(opts: dict[str, Any]) -> str:
+    """--copy, or its older spelling --copy-input/--no-copy-input."""
+    if opts["copy"] is not None and opts["copy_input"] is not None:
+        raise click.UsageError("--copy and --copy-input/--no-copy-input say the same thing: use --copy")
+    if opts["copy"] is not None:
+        return str(opts["copy"])
+    return "none" if opts["copy_input"] is False else "images"
 
 
 def _inference(tta: int) -> str:

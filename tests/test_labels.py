@@ -218,3 +218,30 @@ def test_an_output_without_labels_is_a_usage_error_for_evaluate(tmp_path: Path, 
     assert graspbag_run(bag, out, tiny_model)[0].exit_code == 0
     result = invoke("evaluate", out)
     assert result.exit_code == 2 and "no frame of this output is labelled" in result.output
+
+
+@pytest.mark.parametrize(("copy", "kept"), [("all", True), ("images", False), ("none", False)])
+def test_copy_all_gives_the_whole_recording(tmp_path: Path, tiny_model: Path, copy: str, kept: bool) -> None:
+    from graspbag.io.recordings import open_recording
+    from tests.helpers import FIXTURES
+
+    out = tmp_path / f"{copy}.mcap"
+    result, summary = graspbag_run(FIXTURES / "ros1.bag", out, tiny_model, "--copy", copy)
+    assert result.exit_code == 0, result.output
+    with open_recording(out) as rec:
+        counts = {s.channel.topic: s.count for s in rec.topics()}
+    assert (counts.get("/robot/status") == 6) is kept and (
+        summary["copied_topics"] == ["/robot/status"]
+    ) is kept
+    assert ("/camera/rgb/image_raw" in counts) is (copy != "none")
+    if kept:
+        viewer(out)  # the whole recording plus the annotations, as the viewer decodes it
+
+
+def test_copy_and_its_older_spelling_exclude_each_other(tmp_path: Path, tiny_model: Path) -> None:
+    from tests.helpers import FIXTURES
+
+    result, _ = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--copy", "all", "--no-copy-input"
+    )
+    assert result.exit_code == 2 and "--copy" in result.output

@@ -24,6 +24,15 @@ class Heatmaps(StrEnum):
     NONE = "none"
 
 
+class Copy(StrEnum):
+    """Which input topics an output carries besides graspbag's own: the images (and their labels),
+    every topic (the whole recording plus the annotations), or none."""
+
+    IMAGES = "images"
+    ALL = "all"
+    NONE = "none"
+
+
 E = TypeVar("E", bound=StrEnum)
 
 

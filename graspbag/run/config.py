@@ -12,7 +12,7 @@ from graspbag.core.ranking import RankingConfig
 from graspbag.errors import (
     ConfigError,
 )
-from graspbag.io.choices import Compression, Heatmaps, choice
+from graspbag.io.choices import Compression, Copy, Heatmaps, choice
 from graspbag.model.config import Precision
 from graspbag.model.inference import TTA_TRANSFORMS, Engine
 from graspbag.run.status import Status
@@ -33,7 +33,7 @@ class RunConfig:
     #: None: :func:`~graspbag.model.precision.default_precision` of the device
     precision: Precision | None = None
     roi: tuple[int, int, int] | None = None  #: square crop (x0, y0, side) in image pixels
-    copy_input: bool = True
+    copy: Copy = Copy.IMAGES  #: the input topics copied into the output (``--copy``)
     start_ns: int | None = None
     end_ns: int | None = None
     force: bool = False
@@ -66,11 +66,17 @@ class RunConfig:
         if self.max_inflight_bytes < 1:
             raise ConfigError("the in-flight byte budget must be positive")
         object.__setattr__(self, "heatmaps", choice(Heatmaps, self.heatmaps, "--heatmaps"))
+        object.__setattr__(self, "copy", choice(Copy, self.copy, "--copy"))
         object.__setattr__(self, "compression", choice(Compression, self.compression, "--compression"))
         if self.tta is not None and not 1 <= self.tta <= TTA_COUNT:
             raise ConfigError(f"--tta must be 1..{TTA_COUNT}, got {self.tta}")
         if self.io_threads is not None and self.io_threads < 1:
             raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
+
+    @property
+    def copy_input(self) -> bool:
+        """Whether the input images (and their labels) are copied."""
+        return self.copy is not Copy.NONE
 
 
 @dataclass(slots=True)
@@ -95,6 +101,7 @@ class RunSummary:
     accuracy: dict[str, Any] = field(default_factory=dict)
     accuracy_per_topic: dict[str, dict[str, Any]] = field(default_factory=dict)
     label_topics: list[str] = field(default_factory=list)
+    copied_topics: list[str] = field(default_factory=list)  #: ``--copy all``: the other topics copied
     label_problems: dict[str, Any] = field(default_factory=dict)  #: what was wrong with the labels
     image_sizes: dict[str, list[int]] = field(default_factory=dict)  #: (w, h) of each topic's first frame
     warnings: list[str] = field(default_factory=list)

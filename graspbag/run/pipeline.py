@@ -24,10 +24,11 @@ What a run promises:
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from typing import Any
 
 import cv2
@@ -38,9 +39,10 @@ from graspbag import __version__
 from graspbag.errors import (
     OutputError,
 )
+from graspbag.io.choices import Copy
 from graspbag.io.images import is_image_type
 from graspbag.io.outputs import OutputNames, Sources
-from graspbag.io.recordings import Recording, files_read, open_recording
+from graspbag.io.recordings import RawMessage, Recording, files_read, open_recording
 from graspbag.model.inference import Predictor, default_batch_size
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
@@ -129,12 +131,9 @@ def run(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
         if config.copy_input:  # the ground truth goes with the images it labels
-            for m in label_messages:
-                ch = m.channel
-                copy = mcap.raw_channel(
-                    ch.topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, ch.schema_data
-                )
-                mcap.write(copy, m.log_time_ns, m.data)
+            _copy_raw(mcap, label_messages)
+        if config.copy is Copy.ALL:
+            summary.copied_topics = _copy_the_rest(rec, mcap, topics, labels.topics, config, cancel)
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
@@ -198,6 +197,42 @@ def run(
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
     return summary
+
+
+def _copy_raw(mcap: Any, messages: Iterable[RawMessage]) -> None:
+    """Input messages byte for byte on channels of their own topic, schema and encoding."""
+    for m in messages:
+        ch = m.channel
+        channel = mcap.raw_channel(
+            ch.topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, ch.schema_data
+        )
+        mcap.write(channel, m.log_time_ns, m.data)
+
+
+def _copy_the_rest(
+    rec: Recording, mcap: Any, images: list[str], labels: list[str], config: RunConfig, cancel: Cancel
+) -> list[str]:
+    """``--copy all``: every input topic but the images and labels (copied with the frames) and
+    graspbag's own namespace (an output run again would collide with the new one), in the run's time
+    range, before the frames; the topics copied."""
+    skip = set(images) | set(labels)
+    rest = sorted(
+        {
+            s.channel.topic
+            for s in rec.topics()
+            if s.channel.topic not in skip and not s.channel.topic.startswith("/graspbag")
+        }
+    )
+
+    if not rest:
+        return rest
+    messages = rec.messages(rest, config.start_ns, config.end_ns)
+    try:
+        _copy_raw(mcap, itertools.takewhile(lambda _: not cancel.cancelled, messages))
+    finally:
+        if isinstance(messages, Generator):  # now: a late close would overwrite the main pass's loss record
+            messages.close()
+    return rest
 
 
 def _conclude(
