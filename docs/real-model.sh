@@ -11,6 +11,7 @@
 #   STAGE=nested bash docs/real-model.sh ...                # the recipes on inner folds, per half
 #   STAGE=estimate bash docs/real-model.sh ...              # the chosen recipe, on the held-out half
 #   STAGE=ship bash docs/real-model.sh ...                  # the shipped model, with the nested estimate
+#   STAGE=ensemble bash docs/real-model.sh ...              # test-time transforms, single-pass levers, scores
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -256,15 +257,18 @@ fi
 # (as STAGE=nested), then measured on the inner folds at 1, 4 and 8 pooled test-time transforms with
 # top-1 under every ranking score (template, nll, peak, consensus) in each JSON; "circle" turns the
 # training copies over the whole circle and mirrors half of them (the single pass covering orientations
-# itself). The demo model (no real image) is measured on all 50 images the same way.
+# itself); "m10" has the paper's ten heads (the five new ones start fresh); "192" a 192 px input (96 px
+# maps) from the same encoder. The demo model (no real image) is measured on all 50 images the same way.
 ENSEMBLE=(
   "synthinit|--init demo --lr 3e-4"
   "synthinit-circle|--init demo --lr 3e-4 --rotation 180 --flip"
+  "synthinit-m10|--init demo --lr 3e-4 -M 10"
+  "synthinit-192|--init demo --lr 3e-4 --input-px 192"
 )
 if [ "$STAGE" = ensemble ]; then
   for n in 1 2 4 8; do
-    graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" --json "$OUT/e-demo-x$n.json" \
-      --force > "$OUT/e-demo-x$n.txt"
+    [ -f "$OUT/e-demo-x$n.json" ] || graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --tta "$n" \
+      --json "$OUT/e-demo-x$n.json" --force > "$OUT/e-demo-x$n.txt"
   done
   for half in ${HALVES:-0 1}; do
     for r in "${ENSEMBLE[@]}"; do
@@ -278,8 +282,9 @@ if [ "$STAGE" = ensemble ]; then
         models+=(--model "$OUT/e$half-$name-f$fold.pt")
       done
       for n in 1 4 8; do
-        graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
-          --tta "$n" --json "$OUT/e$half-$name-x$n.json" --force > "$OUT/e$half-$name-x$n.txt"
+        [ -f "$OUT/e$half-$name-x$n.json" ] || graspbag evaluate "$SAMPLE" "${models[@]}" --split object \
+          --holdout "$half" --fold all --device cpu --tta "$n" --json "$OUT/e$half-$name-x$n.json" --force \
+          > "$OUT/e$half-$name-x$n.txt"
       done
     done
   done
@@ -294,8 +299,8 @@ if [ "$STAGE" = ensemble ]; then
       chosen=(--model demo --every-fold --split object --holdout 1)
     fi
     for n in 1 4 8; do
-      graspbag evaluate "$SAMPLE" "${chosen[@]}" --fold estimate --device cpu --tta "$n" \
-        --json "$OUT/e$half-estimate-x$n.json" --force > "$OUT/e$half-estimate-x$n.txt"
+      [ -f "$OUT/e$half-estimate-x$n.json" ] || graspbag evaluate "$SAMPLE" "${chosen[@]}" --fold estimate \
+        --device cpu --tta "$n" --json "$OUT/e$half-estimate-x$n.json" --force > "$OUT/e$half-estimate-x$n.txt"
     done
   done
   python3 docs/real_model_table.py "$OUT" --ensemble

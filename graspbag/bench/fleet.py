@@ -7,10 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from graspbag.bench.common import (
-    machine,
-    synthetic_recording,
-)
+from graspbag.bench.common import machine, synthetic_recording
 
 
 def bench_fleet(

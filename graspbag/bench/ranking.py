@@ -7,10 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graspbag.bench.common import (
-    machine,
-    median_ms,
-)
+from graspbag.bench.common import machine, median_ms
 
 
 @dataclass(frozen=True, slots=True)

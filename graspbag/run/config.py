@@ -9,9 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from graspbag.core.ranking import RankingConfig
-from graspbag.errors import (
-    ConfigError,
-)
+from graspbag.errors import ConfigError
 from graspbag.io.choices import Compression, Copy, Heatmaps, choice
 from graspbag.model.config import Precision
 from graspbag.model.inference import TTA_TRANSFORMS, Engine

@@ -15,9 +15,7 @@ from graspbag.model.config import Precision
 from graspbag.model.inference import TTA_TRANSFORMS, Engine, Predictor, check_tta, resolve_device
 from graspbag.model.precision import default_precision
 from graspbag.run.config import RunConfig
-from graspbag.run.sinks import (
-    FrameResult,
-)
+from graspbag.run.sinks import FrameResult
 
 
 @dataclass(slots=True)

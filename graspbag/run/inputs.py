@@ -7,10 +7,7 @@ import contextlib
 import json
 from collections.abc import Generator
 
-from graspbag.errors import (
-    DamagedInput,
-    RecordingError,
-)
+from graspbag.errors import DamagedInput, RecordingError
 from graspbag.io.images import is_image_type, to_frame
 from graspbag.io.labels import LABEL_SCHEMAS, LabelIndex, index_labels
 from graspbag.io.outputs import run_metadata

@@ -8,10 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from graspbag.errors import (
-    OutputError,
-    refuse_to_overwrite,
-)
+from graspbag.errors import OutputError, refuse_to_overwrite
 
 MAX_NAME_BYTES = 200  #: output file names (file systems allow 255, the temporary name adds to it)
 

@@ -36,9 +36,7 @@ import numpy as np
 import torch
 
 from graspbag import __version__
-from graspbag.errors import (
-    OutputError,
-)
+from graspbag.errors import OutputError
 from graspbag.io.choices import Copy
 from graspbag.io.images import is_image_type
 from graspbag.io.outputs import OutputNames, Sources
@@ -50,9 +48,7 @@ from graspbag.run.detector import Detector, DetectorSpec, infer, inference_recor
 from graspbag.run.inputs import image_topics, read_labels, roi_warnings
 from graspbag.run.paths import check_output_path
 from graspbag.run.reader import ByteBudget, Reader
-from graspbag.run.sinks import (
-    FrameResult,
-)
+from graspbag.run.sinks import FrameResult
 from graspbag.run.status import Status
 from graspbag.run.writer import Accounts, Writer, fail
 

@@ -11,10 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from graspbag.datasets.preprocess import PreprocessConfig
-from graspbag.errors import (
-    RecordingError,
-    UndecodableMessage,
-)
+from graspbag.errors import RecordingError, UndecodableMessage
 from graspbag.io.images import FrameError, is_image_type, to_frame
 from graspbag.io.labels import LabelIndex, inside
 from graspbag.io.outputs import OutputNames, Sources
@@ -22,9 +19,7 @@ from graspbag.io.recordings import RawMessage, Recording, short
 from graspbag.model.inference import tta_views, view_pixels
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig
-from graspbag.run.sinks import (
-    FrameResult,
-)
+from graspbag.run.sinks import FrameResult
 
 
 class ByteBudget:
