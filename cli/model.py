@@ -14,6 +14,7 @@ from graspbag.model.config import BACKBONES, OPTIMIZERS, ModelConfig, TrainConfi
 
 from .options import (
     ModelRef,
+    ProgressLines,
     device_option,
     force_option,
     json_file_option,
@@ -22,6 +23,7 @@ from .options import (
     max_opening_option,
     mcap_option,
     model_option,
+    on_a_terminal,
     precision_option,
     require_precision,
     tta_option,
@@ -38,11 +40,18 @@ class _TrainProgress:
     def __init__(self) -> None:
         self.bar: Any = None
         self.text = ""
+        self.lines = None if on_a_terminal() else ProgressLines("steps")  #: a log: a line every 5 s
 
     def __call__(self, event: Any) -> None:
         from graspbag.model.training import EpochEvent, StepEvent
 
-        if isinstance(event, StepEvent):
+        if isinstance(event, StepEvent) and self.lines is not None:
+            self.lines(
+                event.step,
+                event.steps,
+                f"epoch {event.epoch}, loss {event.loss:.3f}, {event.samples_per_s:.1f} samples/s",
+            )
+        elif isinstance(event, StepEvent):
             if self.bar is None:
                 self.bar = click.progressbar(
                     length=event.steps,
@@ -54,6 +63,8 @@ class _TrainProgress:
             self.text = f"loss {event.loss:9.3f}  {event.samples_per_s:6.1f} samples/s"
             self.bar.update(1)
         elif isinstance(event, EpochEvent):
+            if self.lines is not None:  # the next epoch's steps are counted from its start
+                self.lines = ProgressLines("steps")
             if self.bar is not None:
                 self.bar.__exit__(None, None, None)
                 self.bar = None

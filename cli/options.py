@@ -200,3 +200,32 @@ def batch_size_by_device_option(f: FC) -> FC:
         default=None,
         help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
     )(f)
+
+
+def on_a_terminal() -> bool:
+    """Whether stderr is a terminal (progress bars) or a log file or pipe (progress lines)."""
+    return click.get_text_stream("stderr").isatty()
+
+
+class ProgressLines:
+    """Progress for a log: one line on stderr every ``every_s`` seconds (a bar redraws in a terminal
+    but writes nothing readable to a file), and never more often."""
+
+    def __init__(self, what: str, every_s: float = 5.0) -> None:
+        import time
+
+        self.what, self.every_s, self.clock = what, every_s, time.monotonic
+        self.start: float | None = None  #: the first call: the work starts (not the model loading)
+        self.last = 0.0
+
+    def __call__(self, done: int, total: int | None, detail: str = "") -> None:
+        now = self.clock()
+        if self.start is None:
+            self.start = self.last = now
+        if now - self.last < self.every_s:
+            return
+        self.last = now
+        rate = done / max(now - self.start, 1e-9)
+        of = f"/{total}" if total else ""
+        eta = f", ETA {(total - done) / rate:.0f} s" if total and rate > 0 else ""
+        click.echo(f"{self.what} {done}{of} ({rate:.1f}/s{eta}){'; ' + detail if detail else ''}", err=True)

@@ -15,6 +15,7 @@ import click
 from graspbag.io.choices import Compression, Copy, Heatmaps, values
 
 from .options import (
+    ProgressLines,
     batch_size_by_device_option,
     device_option,
     engine_option,
@@ -23,6 +24,7 @@ from .options import (
     json_flag,
     max_opening_option,
     model_option,
+    on_a_terminal,
     precision_option,
     require_precision,
     tta_option,
@@ -389,8 +391,12 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         if extra is not None:
             check_output_path(extra, True, [*reads, output], what)
     state: dict[str, Any] = {}
+    lines = None if on_a_terminal() else ProgressLines("frames")
 
     def progress(done: int, total: int | None) -> None:
+        if lines is not None:  # a log file: a line every few seconds instead of a bar
+            lines(done, total)
+            return
         bar = state.get("bar")
         if bar is None and total:
             bar = click.progressbar(

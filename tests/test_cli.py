@@ -201,3 +201,17 @@ def test_bench_startup_times_cold_and_warm_processes() -> None:
         stages = row["import_s"] + row["model_load_s"] + row["first_frame_s"] + row["whole_recording_s"]
         assert stages < row["probe_process_s"]
     assert r["first_over_second"] == pytest.approx(r["first_run_s"] / r["second_run_s"], rel=1e-2)
+
+
+def test_progress_in_a_log_is_a_line_every_few_seconds(capsys: pytest.CaptureFixture[str]) -> None:
+    """Without a terminal (a log file, CI), run and train print a progress line every few seconds."""
+    from graspbag.cli.options import ProgressLines
+
+    now = [100.0]
+    lines = ProgressLines("frames", every_s=5.0)
+    lines.clock = lambda: now[0]
+    for done, t in ((0, 100.0), (10, 102.0), (50, 105.0), (60, 106.0), (100, 110.0)):
+        now[0] = t
+        lines(done, 200, "epoch 1")
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["frames 50/200 (10.0/s, ETA 15 s); epoch 1", "frames 100/200 (10.0/s, ETA 10 s); epoch 1"]

@@ -31,6 +31,7 @@ from graspbag.core.ranking import Hypothesis
 from graspbag.errors import RecordingError
 from graspbag.io.images import is_image_type
 from graspbag.io.recordings import Channel, RawMessage, TopicStats, open_recording
+from graspbag.schemas import json_schema_bytes
 
 #: the per-frame stages of ``/graspbag/latency`` (milliseconds each)
 STAGES = ("decode", "preprocess", "inference", "ranking", "write")
@@ -159,6 +160,52 @@ class OutputNames:
     def overlays(self) -> dict[str, str]:
         """Annotation topic → the image topics it overlays (the copy, and the heatmap)."""
         return {self.topic(t, "annotations"): self.copies[t] for t in self.prefixes}
+
+
+#: JSON types whose standard schema graspbag writes on a copy when the input's own has no
+#: ``properties`` object (Foxglove's reader refuses such a channel; Lichtblick accepts it)
+STANDARD_JSON_SCHEMAS = {
+    "foxglove.RawImage": "foxglove_raw_image",
+    "foxglove.CompressedImage": "foxglove_compressed_image",
+}
+REPLACED, REFUSED = "replaced", "refused"  #: what :func:`copy_schema` did about a schema
+
+
+def copy_schema(ch: Channel) -> tuple[bytes, str | None]:
+    """The schema to write on a byte-for-byte copy of ``ch``'s messages, and what was wrong with its
+    own: None (nothing), :data:`REPLACED` (a JSON Schema without ``properties`` of a type in
+    :data:`STANDARD_JSON_SCHEMAS`: the standard one is written instead) or :data:`REFUSED` (one
+    graspbag cannot replace: kept, and the viewer will refuse the copy)."""
+    if ch.encoding != "json" or ch.schema_encoding != "jsonschema":
+        return ch.schema_data, None
+    try:
+        doc = json.loads(ch.schema_data)
+        fine = isinstance(doc, dict) and isinstance(doc.get("properties"), dict)
+    except ValueError:  # not JSON at all
+        fine = False
+    if fine:
+        return ch.schema_data, None
+    standard = STANDARD_JSON_SCHEMAS.get(ch.msgtype)
+    if standard is None:
+        return ch.schema_data, REFUSED
+    return json_schema_bytes(standard), REPLACED
+
+
+def schema_notes(notes: dict[str, str]) -> list[str]:
+    """Summary warnings for the copies :func:`copy_schema` had to do something about."""
+    out = []
+    for topic, what in sorted(notes.items()):
+        if what == REPLACED:
+            out.append(
+                f"{topic}: the input's JSON Schema has no properties object, which Foxglove refuses; the copy "
+                "carries the type's standard schema (the messages are unchanged)"
+            )
+        else:
+            out.append(
+                f"{topic}: the input's JSON Schema has no properties object and graspbag does not know the "
+                "type's standard one: Foxglove will refuse the copy (Lichtblick shows it)"
+            )
+    return out
 
 
 def stamp_record(stamp_ns: int) -> dict[str, int]:

@@ -39,7 +39,7 @@ from graspbag import __version__
 from graspbag.errors import OutputError
 from graspbag.io.choices import Copy
 from graspbag.io.images import is_image_type
-from graspbag.io.outputs import OutputNames, Sources
+from graspbag.io.outputs import OutputNames, Sources, copy_schema, schema_notes
 from graspbag.io.recordings import RawMessage, Recording, files_read, open_recording
 from graspbag.model.inference import Predictor, default_batch_size
 from graspbag.run.cancel import Cancel
@@ -121,15 +121,18 @@ def run(
         if config.roi is not None:
             summary.warnings += roi_warnings(rec, topics, config.roi)
         labels, label_messages = read_labels(rec, topics)
+        copy_notes: dict[str, str] = {}  #: copied topics whose schema the viewer would refuse
         sources = Sources(rec.topics(), topics)
         names = OutputNames(sources.names)
         mcap = McapOutput(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
         if config.copy_input:  # the ground truth goes with the images it labels
-            _copy_raw(mcap, label_messages)
+            _copy_raw(mcap, label_messages, copy_notes)
         if config.copy is Copy.ALL:
-            summary.copied_topics = _copy_the_rest(rec, mcap, topics, labels.topics, config, cancel)
+            summary.copied_topics = _copy_the_rest(
+                rec, mcap, topics, labels.topics, config, cancel, copy_notes
+            )
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
@@ -183,6 +186,9 @@ def run(
             return summary
         _conclude(summary, writer, reader, rec, cancel, time.perf_counter() - t_start)
         labels.finish()
+        if writer.copy is not None:
+            copy_notes.update(writer.copy.schema_notes)
+        summary.warnings += schema_notes(copy_notes)
         summary.label_topics, summary.label_problems = labels.topics, labels.problems.as_dict()
         summary.output = str(config.output)
         # At the end: the sources and names found while reading are all known now.
@@ -195,18 +201,26 @@ def run(
     return summary
 
 
-def _copy_raw(mcap: Any, messages: Iterable[RawMessage]) -> None:
-    """Input messages byte for byte on channels of their own topic, schema and encoding."""
+def _copy_raw(mcap: Any, messages: Iterable[RawMessage], notes: dict[str, str]) -> None:
+    """Input messages byte for byte on channels of their own topic, schema and encoding (a schema the
+    viewer refuses replaced where graspbag knows the type's: :func:`copy_schema`, noted in ``notes``)."""
     for m in messages:
         ch = m.channel
-        channel = mcap.raw_channel(
-            ch.topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, ch.schema_data
-        )
+        schema, note = copy_schema(ch)
+        if note is not None:
+            notes[ch.topic] = note
+        channel = mcap.raw_channel(ch.topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, schema)
         mcap.write(channel, m.log_time_ns, m.data)
 
 
 def _copy_the_rest(
-    rec: Recording, mcap: Any, images: list[str], labels: list[str], config: RunConfig, cancel: Cancel
+    rec: Recording,
+    mcap: Any,
+    images: list[str],
+    labels: list[str],
+    config: RunConfig,
+    cancel: Cancel,
+    notes: dict[str, str],
 ) -> list[str]:
     """``--copy all``: every input topic but the images and labels (copied with the frames) and
     graspbag's own namespace (an output run again would collide with the new one), in the run's time
@@ -224,7 +238,7 @@ def _copy_the_rest(
         return rest
     messages = rec.messages(rest, config.start_ns, config.end_ns)
     try:
-        _copy_raw(mcap, itertools.takewhile(lambda _: not cancel.cancelled, messages))
+        _copy_raw(mcap, itertools.takewhile(lambda _: not cancel.cancelled, messages), notes)
     finally:
         if isinstance(messages, Generator):  # now: a late close would overwrite the main pass's loss record
             messages.close()

@@ -27,6 +27,7 @@ from graspbag.io.outputs import (
     LATENCY_TOPIC,
     STAGES,
     OutputNames,
+    copy_schema,
     hypothesis_record,
     stamp_record,
 )
@@ -126,18 +127,17 @@ class InputCopySink:
 
     def __init__(self, out: Output, names: OutputNames) -> None:
         self.out, self.names = out, names
+        self.schema_notes: dict[str, str] = {}  #: copied topic → what :func:`copy_schema` did
 
     def build(self, r: FrameResult) -> Built:
         ch = r.message.channel
         if r.undecodable:  # the writer keeps its bytes as an attachment (attachment_name)
             return []
-        channel = self.out.raw_channel(
-            self.names.copies[ch.topic],
-            ch.encoding,
-            ch.written_schema_name,
-            ch.schema_encoding,
-            ch.schema_data,
-        )
+        schema, note = copy_schema(ch)
+        topic = self.names.copies[ch.topic]
+        if note is not None:
+            self.schema_notes[topic] = note
+        channel = self.out.raw_channel(topic, ch.encoding, ch.written_schema_name, ch.schema_encoding, schema)
         return [(channel, r.message.log_time_ns, r.message.data)]
 
 
