@@ -489,6 +489,7 @@ def _score_output(
     epilog="Examples:\n\n\b\n  graspbag export m5.pt -o m5-deploy.pt --half\n"
     "  graspbag export m5.pt -o demo.pt --half --label 'synthetic-data demo weights, not for real robots'\n"
     "  graspbag export demo -o demo-int8.pt --int8 --calibrate ~/data/cornell\n"
+    "  graspbag export cornell-sample --onnx -o cornell-sample.onnx\n"
     "  graspbag run pick.bag --model demo-int8.pt --precision int8",
 )
 @click.argument("checkpoint", type=ModelRef())
@@ -496,6 +497,13 @@ def _score_output(
 @click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
 @click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
+@click.option(
+    "--onnx",
+    "as_onnx",
+    is_flag=True,
+    help="Write the network as ONNX instead (pip install 'graspbag[onnx]'): uint8 pixels in, belief maps "
+    "out, a dynamic batch, the normalisation inside, the provenance in its metadata; checked against torch.",
+)
 @click.option(
     "--tta",
     type=click.IntRange(1, 8),
@@ -527,6 +535,7 @@ def export(
     half: bool,
     label: str | None,
     measured: str | None,
+    as_onnx: bool,
     tta: int | None,
     int8: bool,
     calibrate: Path | None,
@@ -538,6 +547,9 @@ def export(
     from graspbag.errors import refuse_to_overwrite
     from graspbag.model.checkpoint import export_checkpoint
 
+    if as_onnx:
+        _export_onnx(checkpoint, output, force, half=half, int8=int8, label=label, measured=measured, tta=tta)
+        return
     if int8 != (calibrate is not None):
         raise click.UsageError("--int8 needs --calibrate DATA (and --calibrate is for --int8)")
     if int8:
@@ -550,6 +562,26 @@ def export(
         calibration_images=calibration_images, tta=tta,
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+def _export_onnx(checkpoint: Path, output: Path, force: bool, **others: Any) -> None:
+    """``export --onnx``: the network only (no training state, no int8, the provenance as metadata)."""
+    from graspbag.errors import ConfigError, refuse_to_overwrite
+    from graspbag.model.onnx_export import export_onnx, require_onnx
+
+    given = sorted(f"--{k.replace('_', '-')}" for k, v in others.items() if v)
+    if given:
+        raise click.UsageError(f"--onnx writes the network as it is: {', '.join(given)} do not apply to it")
+    try:
+        require_onnx()
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
+    refuse_to_overwrite(output, force)
+    path, worst = export_onnx(checkpoint, output)
+    checked = (
+        "not checked: pip install onnxruntime" if worst != worst else f"max difference to torch {worst:.2g}"
+    )
+    click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB; {checked})")
 
 
 @click.command(epilog="Examples:\n\n\b\n  graspbag models\n  graspbag models --json")

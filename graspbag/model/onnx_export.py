@@ -1,0 +1,131 @@
+"""A checkpoint's network as ONNX, for deployment outside graspbag (``graspbag export CKPT --onnx``).
+
+The graph takes ``pixels``, uint8 RGB ``(N, 3, S, S)`` — the image's standard crop (or ROI) resized to
+the network input, as graspbag's preprocessing makes it — with the network's own normalisation
+inside, and gives ``maps``, float32 ``(N, M, S/2, S/2)`` belief maps; the batch is dynamic. The
+up-projections are exported in their pixel-shuffle form (:func:`graspbag.model.int8.int8_form`, the
+same map to float rounding): the fast form's strided interleave is exported wrongly by torch's
+TorchScript-based exporter (0.52 off on maps that peak at 0.53, measured on the demo model). The
+model's config, the checkpoint's sha256, the preprocessing and the inference it was measured with
+are in the ONNX metadata; the export is checked against torch's own output before it is written.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from graspbag import __version__
+from graspbag.errors import CheckpointError, ConfigError
+from graspbag.io.files import write_atomic
+
+OPSET = 17
+TOLERANCE = 1e-4  #: the largest difference to torch's maps an export may have
+
+
+def require_onnx() -> None:
+    """A usage error (before any model loads) when the ``onnx`` extra is not installed."""
+    try:
+        import onnx  # noqa: F401
+    except ImportError as err:
+        raise ConfigError(
+            "--onnx needs the onnx package: pip install 'graspbag[onnx]' (onnx, and onnxruntime to check "
+            "the export)"
+        ) from err
+
+
+class _Maps(torch.nn.Module):
+    """The network with one named output: the belief maps."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        maps: torch.Tensor = self.model(pixels).maps
+        return maps
+
+
+def metadata(ckpt: Any) -> dict[str, str]:
+    """What the ONNX file says about itself (``metadata_props``; values are strings)."""
+    pre = ckpt.preprocess()
+    return {
+        "graspbag_version": __version__,
+        "checkpoint_sha256": ckpt.sha256,
+        "model_config": json.dumps(ckpt.config.as_dict(), sort_keys=True),
+        "preprocess": json.dumps(
+            {
+                "input": "pixels: uint8 RGB (N, 3, input_px, input_px): the centred square crop of "
+                "crop_px_at_480_rows pixels of a 480-row image (scaled with the height), resized",
+                "crop_px_at_480_rows": pre.crop_px,
+                "input_px": pre.input_px,
+                "map_px": ckpt.config.map_px,
+            },
+            sort_keys=True,
+        ),
+        "output": "maps: float32 (N, M, map_px, map_px) belief maps, one per hypothesis head",
+        "inference": json.dumps({"tta": ckpt.trained_with.tta}),
+        "label": str(ckpt.provenance.get("label", "")),
+    }
+
+
+def export_onnx(src: str | Path, dst: str | Path, batch: int = 2) -> tuple[Path, float]:
+    """Write ``src``'s network as ONNX at ``dst``; returns the path and the largest difference to torch's
+    maps on a random batch (checked with onnxruntime when it is installed; else NaN)."""
+    import onnx
+
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.int8 import int8_form
+
+    ckpt = load_checkpoint(src)
+    net = _Maps(int8_form(ckpt.build().eval())).eval()
+    s = ckpt.config.input_px
+    example = torch.randint(
+        0, 256, (batch, 3, s, s), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
+        raw = Path(tmp) / "model.onnx"
+        torch.onnx.export(
+            net,
+            (example,),
+            str(raw),
+            input_names=["pixels"],
+            output_names=["maps"],
+            dynamic_axes={"pixels": {0: "batch"}, "maps": {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+        graph = onnx.load(str(raw))
+    for key, value in metadata(ckpt).items():
+        entry = graph.metadata_props.add()
+        entry.key, entry.value = key, value
+    graph.doc_string = f"graspbag {__version__}: {ckpt.provenance.get('label', 'a grasp detector')}"
+    data = graph.SerializeToString()
+    worst = _check(data, net, s)
+    if worst > TOLERANCE:
+        raise CheckpointError(
+            f"{src}: the ONNX export's maps differ from torch's by {worst:.3g} (more than {TOLERANCE}); "
+            "not written"
+        )
+    return write_atomic(dst, data, "ONNX model"), worst
+
+
+def _check(data: bytes, net: torch.nn.Module, side: int) -> float:
+    """The largest difference between onnxruntime's maps and torch's on another batch size."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return float("nan")
+    session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    pixels = torch.randint(
+        0, 256, (3, 3, side, side), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    got = session.run(["maps"], {"pixels": pixels.numpy()})[0]
+    with torch.no_grad():
+        want = net(pixels).numpy()
+    return float(np.abs(got - want).max())

@@ -1,0 +1,71 @@
+"""``graspbag export CKPT --onnx``: the network outside graspbag, uint8 pixels in and belief maps out,
+a dynamic batch, the provenance in the metadata, the same maps as torch (onnxruntime)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.helpers import invoke
+
+
+def _onnx() -> None:
+    if os.environ.get("CI"):  # CI installs the extra: a missing package is a failure there
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    else:
+        pytest.importorskip("onnx", reason="the onnx extra: pip install -e '.[onnx]'")
+        pytest.importorskip("onnxruntime", reason="the onnx extra: pip install -e '.[onnx]'")
+
+
+def test_the_export_gives_torchs_maps_for_any_batch(tmp_path: Path, tiny_model: Path) -> None:
+    _onnx()
+    import onnx
+    import onnxruntime as ort
+    import torch
+
+    from graspbag.model.checkpoint import load_checkpoint
+
+    out = tmp_path / "tiny.onnx"
+    result = invoke("export", tiny_model, "--onnx", "-o", out)
+    assert result.exit_code == 0, result.output
+    assert "max difference to torch" in result.output
+    graph = onnx.load(str(out))
+    meta = {p.key: p.value for p in graph.metadata_props}
+    ckpt = load_checkpoint(tiny_model)
+    assert meta["checkpoint_sha256"] == ckpt.sha256
+    assert json.loads(meta["model_config"]) == ckpt.config.as_dict()
+    assert json.loads(meta["preprocess"])["input_px"] == ckpt.config.input_px
+    assert json.loads(meta["inference"]) == {"tta": 1}
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    [inp], [outp] = session.get_inputs(), session.get_outputs()
+    assert (inp.name, inp.type, outp.name) == ("pixels", "tensor(uint8)", "maps")
+    model = ckpt.build().eval()
+    s = ckpt.config.input_px
+    for n in (1, 5):
+        pixels = torch.randint(0, 256, (n, 3, s, s), dtype=torch.uint8)
+        got = session.run(["maps"], {"pixels": pixels.numpy()})[0]
+        with torch.no_grad():
+            want = model(pixels).maps.numpy()  # the training modules themselves, fast up-projection
+        assert got.shape == (n, ckpt.config.hypotheses, ckpt.config.map_px, ckpt.config.map_px)
+        assert float(np.abs(got - want).max()) < 1e-4
+
+
+def test_onnx_options_that_do_not_apply_are_usage_errors(tmp_path: Path, tiny_model: Path) -> None:
+    result = invoke("export", tiny_model, "--onnx", "--half", "-o", tmp_path / "m.onnx")
+    assert result.exit_code == 2 and "--half do not apply" in result.output
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_without_the_extra_it_says_how_to_install_it(
+    tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now raises ImportError
+    result = invoke("export", tiny_model, "--onnx", "-o", tmp_path / "m.onnx")
+    assert result.exit_code == 2 and "pip install 'graspbag[onnx]'" in result.output
+    assert not (tmp_path / "m.onnx").exists()
