@@ -14,7 +14,8 @@ from graspbag.errors import GraspbagError
 from .bench import bench
 from .compare import baseline, compare
 from .data import convert, synth
-from .model import evaluate, export, models, train
+from .evaluate import evaluate
+from .model import export, models, train
 from .run import info, run
 from .view import layout, preview
 

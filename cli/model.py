@@ -1,4 +1,4 @@
-"""``graspbag train`` and ``graspbag evaluate``: the paper's protocol from the terminal."""
+"""``graspbag train``, ``export`` and ``models``: the paper's training from the terminal, and the checkpoints it makes."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import click
 
 from graspbag.datasets.preprocess import AugmentConfig
 from graspbag.datasets.splits import HALVES, SplitKind
-from graspbag.io.files import write_atomic
 from graspbag.model.config import BACKBONES, OPTIMIZERS, ModelConfig, TrainConfig
 
 from .options import (
@@ -17,16 +16,10 @@ from .options import (
     ProgressLines,
     device_option,
     force_option,
-    json_file_option,
     json_flag,
-    markdown_option,
-    max_opening_option,
-    mcap_option,
-    model_option,
     on_a_terminal,
     precision_option,
     require_precision,
-    tta_option,
 )
 
 SPLITS = click.Choice([k.value for k in SplitKind])
@@ -297,191 +290,6 @@ def train(
     )
     if lead:
         click.echo(f"wrote {path}")
-
-
-@click.command(
-    epilog="Examples:\n\n\b\n"
-    "  graspbag evaluate --oracle ~/data/cornell --split image --fold all\n"
-    "  graspbag evaluate data/synth --model m5-f0.pt --model m5-f1.pt --split shape --fold all --json out.json\n"
-    "  graspbag evaluate data/synth --figures figs/ --mcap eval.mcap   # the demo model\n\n"
-    "Each model is used for the fold it was trained for (its checkpoint says which).",
-)
-@click.argument("data", type=click.Path(exists=True, path_type=Path))
-@model_option(multiple=True)
-@click.option(
-    "--oracle", is_flag=True, help="Evaluate decode(encode(ground truth)): the representation's ceiling."
-)
-@click.option(
-    "--split", type=SPLITS, default=None, help="Default: the model's own split (image for --oracle)."
-)
-@click.option(
-    "--fold",
-    default=None,
-    help="A fold number, 'all', or with --holdout 'estimate' (the held-out half). Default: the model's "
-    "own fold (all for --oracle; estimate for a model trained on all of a held-out half's complement).",
-)
-@click.option(
-    "--holdout",
-    type=click.IntRange(0, HALVES - 1),
-    default=None,
-    help="Nested cross-validation: the half of the objects held out (default: the model's own); "
-    "--fold then picks inner folds of the rest, or the held-out half itself.",
-)
-@click.option(
-    "--whole", is_flag=True, help="Evaluate every image of DATA, with no split (data the model never saw)."
-)
-@click.option(
-    "--every-fold",
-    is_flag=True,
-    help="Use the one --model for every fold's test images: it was trained on none of DATA "
-    "(synthetic data only, say), so it can be compared fold by fold with models that were.",
-)
-@click.option(
-    "--score",
-    type=click.Choice(["nll", "peak", "template", "consensus"]),
-    default="template",
-    show_default=True,
-    help="Ranking score for top-1 (top-1 under every score is reported too).",
-)
-@click.option("--batch-size", default=8, show_default=True)
-@json_file_option("Write the results as JSON.")
-@markdown_option("Write the table as Markdown.")
-@click.option(
-    "--figures",
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Save PNG figures of predictions here.",
-)
-@click.option("--figures-count", default=12, show_default=True, help="How many images get a figure.")
-@mcap_option("Write predictions against ground truth as MCAP for the viewer.")
-@max_opening_option
-@tta_option
-@click.option(
-    "--tta-pool/--tta-average",
-    default=True,
-    show_default=True,
-    help="With --tta N > 1: rank all M x N mapped-back hypotheses together (as graspbag run does; lower "
-    "and upper limits are then over M x N), or average each head's maps over the transforms and rank M.",
-)
-@device_option
-@precision_option()
-@force_option
-def evaluate(
-    data: Path,
-    models: tuple[Path, ...],
-    oracle: bool,
-    split: str | None,
-    fold: str | None,
-    holdout: int | None,
-    whole: bool,
-    every_fold: bool,
-    score: str,
-    batch_size: int,
-    json_path: Path | None,
-    markdown: Path | None,
-    figures: Path | None,
-    figures_count: int,
-    mcap_path: Path | None,
-    max_opening_px: float | None,
-    tta: int | None,
-    tta_pool: bool,
-    device: str,
-    precision: str,
-    force: bool,
-) -> None:
-    """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean; or,
-    when DATA is an output of graspbag run, its hypotheses scored against the labels it carries."""
-    from graspbag.errors import ConfigError
-    from graspbag.review.evaluation import EvalRequest, run_evaluation
-    from graspbag.review.scoring import is_run_output
-
-    if is_run_output(data):
-        _score_output(data, models, oracle, json_path, markdown, force)
-        return
-
-    if oracle and models:
-        raise click.UsageError("--oracle and --model exclude each other")
-    if fold is not None and fold not in ("all", "estimate") and not fold.isdigit():
-        raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...), all or estimate", param_hint="--fold")
-    require_precision(device, precision)
-    try:
-        report, notes = run_evaluation(
-            EvalRequest(
-                data,
-                tuple(models),
-                oracle=oracle,
-                split=split,
-                fold=fold,
-                holdout=holdout,
-                whole=whole,
-                every_fold=every_fold,
-                score=score,
-                batch_size=batch_size,
-                device=device,
-                precision=precision,
-                max_opening_px=max_opening_px,
-                tta=tta,
-                tta_pool=tta_pool,
-                figures=figures,
-                figures_count=figures_count,
-                mcap_path=mcap_path,
-                force=force,
-            ),
-            progress=lambda n: None,
-        )
-    except ConfigError as err:
-        if "--fold" in str(err):
-            raise click.BadParameter(str(err), param_hint="--fold") from err
-        raise
-    for line in notes:
-        click.echo(line)
-    click.echo(report.markdown())
-    if json_path:
-        from graspbag.review.evaluation import write_json
-
-        write_json(report, json_path)
-        click.echo(f"wrote {json_path}")
-    if markdown:
-        write_atomic(markdown, report.markdown() + "\n", "report")
-        click.echo(f"wrote {markdown}")
-
-
-def _score_output(
-    data: Path,
-    models: tuple[Path, ...],
-    oracle: bool,
-    json_path: Path | None,
-    markdown: Path | None,
-    force: bool,
-) -> None:
-    """``evaluate OUT.mcap``: what the run wrote, scored without running again."""
-    import json
-
-    from graspbag.errors import refuse_to_overwrite
-    from graspbag.review.scoring import score_output
-
-    if models or oracle:
-        raise click.UsageError(
-            f"{data} is an output of graspbag run: it is scored as it is (drop --model/--oracle), or "
-            "evaluate the recording it was made from"
-        )
-    for path in (json_path, markdown):
-        refuse_to_overwrite(path, force)
-    scored = score_output(data)
-    if not scored.total.frames:
-        raise click.UsageError(
-            f"{data}: no frame of this output is labelled (label topics: graspbag.GraspLabels or "
-            "graspbag.CornellLabel, copied from its input); run graspbag run on a labelled recording"
-        )
-    click.echo(f"{data}: {scored.total.frames} labelled frames, {scored.unlabelled_frames} unlabelled")
-    for line in scored.problems.lines():
-        click.echo(f"labels: {line}", err=True)
-    click.echo(scored.markdown())
-    if json_path:
-        write_atomic(json_path, json.dumps(scored.as_dict(), indent=2) + "\n", "report")
-        click.echo(f"wrote {json_path}")
-    if markdown:
-        write_atomic(markdown, scored.markdown() + "\n", "report")
-        click.echo(f"wrote {markdown}")
 
 
 @click.command(

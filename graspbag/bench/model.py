@@ -51,6 +51,24 @@ def _fast_and_naive(config: Any) -> tuple[Any, Any]:
     return fast, naive
 
 
+def _onnxruntime(model: Any, input_px: int, threads: int) -> Any:
+    """An onnxruntime session (CPU provider, ``threads`` intra-op threads) of the FCRN exported as
+    ``graspbag export --onnx`` does; None when the onnx extra is not installed."""
+    try:
+        import onnxruntime as ort
+
+        from graspbag.model.onnx_export import onnx_bytes
+    except ImportError:
+        return None
+    try:
+        data = onnx_bytes(model.cpu().eval(), input_px)
+    except ImportError:  # onnx itself missing
+        return None
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+
+
 def bench_model(
     batch_size: int = 4,
     precision: str = "auto",
@@ -92,7 +110,8 @@ def bench_model(
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
     fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
     resnet = torchvision.models.resnet50(weights=None).eval()
-    pristine = copy.deepcopy(fast) if "int8" in measured else None  # the engine folds the modules it packs
+    pristine = copy.deepcopy(fast)  # the engine folds the modules it packs: int8 and onnxruntime start here
+    ort_session = _onnxruntime(pristine, input_px, torch.get_num_threads()) if dev.type == "cpu" else None
     for m in (fast, naive, resnet):
         m.to(dev).to(memory_format=fmt)
     images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
@@ -124,6 +143,9 @@ def bench_model(
             fns[f"fcrn_{p}"] = _forward(int8.quantise(pristine, calibration)[0], images, dev, p)
         else:
             fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
+    if ort_session is not None:  # a peer runtime on the same network, fp32, in the same turns
+        feed = {"pixels": images.cpu().contiguous().numpy().astype("uint8")}
+        fns["fcrn_onnxruntime_fp32"] = lambda: ort_session.run(["maps"], feed)
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
     by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in measured[1:]}}
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
@@ -144,6 +166,12 @@ def bench_model(
         "machine": machine(dev),
         "engine": mode.value,
         "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
+        "onnxruntime_fp32_ms_per_frame": round(ms["fcrn_onnxruntime_fp32"] / batch_size, 3)
+        if "fcrn_onnxruntime_fp32" in ms
+        else None,
+        "onnxruntime_fp32_vs_fcrn": round(ms["fcrn"] / ms["fcrn_onnxruntime_fp32"], 3)
+        if "fcrn_onnxruntime_fp32" in ms
+        else None,
         "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
         "batch_size": batch_size,
         "input_px": input_px,

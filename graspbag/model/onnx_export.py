@@ -74,20 +74,14 @@ def metadata(ckpt: Any) -> dict[str, str]:
     }
 
 
-def export_onnx(src: str | Path, dst: str | Path, batch: int = 2) -> tuple[Path, float]:
-    """Write ``src``'s network as ONNX at ``dst``; returns the path and the largest difference to torch's
-    maps on a random batch (checked with onnxruntime when it is installed; else NaN)."""
+def onnx_bytes(model: Any, input_px: int, batch: int = 2) -> bytes:
+    """An FCRN (eval mode, on the CPU) as an ONNX graph ``pixels`` -> ``maps``, dynamic in the batch."""
     import onnx
 
-    from graspbag.model.checkpoint import load_checkpoint
     from graspbag.model.int8 import int8_form
 
-    ckpt = load_checkpoint(src)
-    net = _Maps(int8_form(ckpt.build().eval())).eval()
-    s = ckpt.config.input_px
-    example = torch.randint(
-        0, 256, (batch, 3, s, s), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
-    )
+    net = _Maps(int8_form(model)).eval()
+    example = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
     with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
         raw = Path(tmp) / "model.onnx"
         torch.onnx.export(
@@ -100,13 +94,25 @@ def export_onnx(src: str | Path, dst: str | Path, batch: int = 2) -> tuple[Path,
             opset_version=OPSET,
             dynamo=False,
         )
-        graph = onnx.load(str(raw))
+        data: bytes = onnx.load(str(raw)).SerializeToString()
+    return data
+
+
+def export_onnx(src: str | Path, dst: str | Path) -> tuple[Path, float]:
+    """Write ``src``'s network as ONNX at ``dst``; returns the path and the largest difference to torch's
+    maps on a random batch (checked with onnxruntime when it is installed; else NaN)."""
+    import onnx
+
+    from graspbag.model.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(src)
+    graph = onnx.load_from_string(onnx_bytes(ckpt.build().eval(), ckpt.config.input_px))
     for key, value in metadata(ckpt).items():
         entry = graph.metadata_props.add()
         entry.key, entry.value = key, value
     graph.doc_string = f"graspbag {__version__}: {ckpt.provenance.get('label', 'a grasp detector')}"
     data = graph.SerializeToString()
-    worst = _check(data, net, s)
+    worst = _check(data, _Maps(ckpt.build().eval()).eval(), ckpt.config.input_px)
     if worst > TOLERANCE:
         raise CheckpointError(
             f"{src}: the ONNX export's maps differ from torch's by {worst:.3g} (more than {TOLERANCE}); "
