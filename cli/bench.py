@@ -151,6 +151,11 @@ def model(
             click.echo(
                 f"  FCRN forward, {p:<7} {ms:9.2f} ms/frame  ({r['speedup_over_first'][p]:.2f}x {precision})"
             )
+    if r.get("onnxruntime_fp32_ms_per_frame") is not None:
+        click.echo(
+            f"  FCRN forward, onnxruntime fp32 {r['onnxruntime_fp32_ms_per_frame']:9.2f} ms/frame  "
+            f"(the fused {precision} engine {r['onnxruntime_fp32_vs_fcrn']:.2f}x its speed)"
+        )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")
     if as_json:

@@ -69,3 +69,14 @@ def test_without_the_extra_it_says_how_to_install_it(
     result = invoke("export", tiny_model, "--onnx", "-o", tmp_path / "m.onnx")
     assert result.exit_code == 2 and "pip install 'graspbag[onnx]'" in result.output
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_bench_model_times_onnxruntime_beside_the_fused_engine() -> None:
+    _onnx()
+    result = invoke(
+        "bench", "model", "--precision", "fp32", "--hypotheses", "2", "--input-px", "64", "--batch-size", "1",
+        "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    assert r["onnxruntime_fp32_ms_per_frame"] > 0 and r["onnxruntime_fp32_vs_fcrn"] > 0
