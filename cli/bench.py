@@ -154,7 +154,7 @@ def model(
     if r.get("onnxruntime_fp32_ms_per_frame") is not None:
         click.echo(
             f"  FCRN forward, onnxruntime fp32 {r['onnxruntime_fp32_ms_per_frame']:9.2f} ms/frame  "
-            f"(the fused {precision} engine {r['onnxruntime_fp32_vs_fcrn']:.2f}x its speed)"
+            f"({r['onnxruntime_speedup_over_fused']:.2f}x the {engine} {precision} FCRN)"
         )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")

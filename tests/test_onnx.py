@@ -79,4 +79,4 @@ def test_bench_model_times_onnxruntime_beside_the_fused_engine() -> None:
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     r = json.loads(result.output.strip().splitlines()[-1])
-    assert r["onnxruntime_fp32_ms_per_frame"] > 0 and r["onnxruntime_fp32_vs_fcrn"] > 0
+    assert r["onnxruntime_fp32_ms_per_frame"] > 0 and r["onnxruntime_speedup_over_fused"] > 0

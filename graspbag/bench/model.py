@@ -169,7 +169,7 @@ def bench_model(
         "onnxruntime_fp32_ms_per_frame": round(ms["fcrn_onnxruntime_fp32"] / batch_size, 3)
         if "fcrn_onnxruntime_fp32" in ms
         else None,
-        "onnxruntime_fp32_vs_fcrn": round(ms["fcrn"] / ms["fcrn_onnxruntime_fp32"], 3)
+        "onnxruntime_speedup_over_fused": round(ms["fcrn"] / ms["fcrn_onnxruntime_fp32"], 3)
         if "fcrn_onnxruntime_fp32" in ms
         else None,
         "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
