@@ -258,12 +258,16 @@ fi
 # top-1 under every ranking score (template, nll, peak, consensus) in each JSON; "circle" turns the
 # training copies over the whole circle and mirrors half of them (the single pass covering orientations
 # itself); "m10" has the paper's ten heads (the five new ones start fresh); "192" a 192 px input (96 px
-# maps) from the same encoder. The demo model (no real image) is measured on all 50 images the same way.
+# maps) from the same encoder; "distill" the ensemble as teacher: the same fine-tune on a copy of the
+# sample whose positives also hold the demo model's top 3 hypotheses pooled over 8 transforms
+# (docs/distill.py; the demo model saw none of the sample). The demo model (no real image) is measured
+# on all 50 images the same way.
 ENSEMBLE=(
   "synthinit|--init demo --lr 3e-4"
   "synthinit-circle|--init demo --lr 3e-4 --rotation 180 --flip"
   "synthinit-m10|--init demo --lr 3e-4 -M 10"
   "synthinit-192|--init demo --lr 3e-4 --input-px 192"
+  "distill|--init demo --lr 3e-4"
 )
 if [ "$STAGE" = ensemble ]; then
   for n in 1 2 4 8; do
@@ -275,9 +279,14 @@ if [ "$STAGE" = ensemble ]; then
       IFS='|' read -r name extra <<<"$r"
       if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
       models=()
+      data="$SAMPLE"
+      if [ "$name" = distill ]; then
+        data="$OUT/distill-data"
+        [ -d "$data" ] || python3 docs/distill.py "$SAMPLE" "$data" --teacher demo --tta 8 --top 3
+      fi
       for fold in 0 1 2; do
         [ -f "$OUT/e$half-$name-f$fold.pt" ] || \
-          graspbag train "$SAMPLE" -o "$OUT/e$half-$name-f$fold.pt" --split object --holdout "$half" --fold "$fold" \
+          graspbag train "$data" -o "$OUT/e$half-$name-f$fold.pt" --split object --holdout "$half" --fold "$fold" \
             -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/e$half-$name-f$fold.log" 2>&1
         models+=(--model "$OUT/e$half-$name-f$fold.pt")
       done

@@ -194,7 +194,7 @@ def ensemble(out: Path) -> None:
     )
     print("|---|---|" + "---|" * (len(SCORES) + 1))
     rows = [_ensemble_row(f"demo (no real image), x{n}", [out / f"e-demo-x{n}.json"]) for n in (1, 2, 4, 8)]
-    for name in ("synthinit", "synthinit-circle", "synthinit-m10", "synthinit-192"):
+    for name in ("synthinit", "synthinit-circle", "synthinit-m10", "synthinit-192", "distill"):
         for n in (1, 4, 8):
             rows.append(
                 _ensemble_row(f"{name}, inner folds, x{n}", [out / f"e{h}-{name}-x{n}.json" for h in (0, 1)])
