@@ -12,6 +12,7 @@
 #   STAGE=estimate bash docs/real-model.sh ...              # the chosen recipe, on the held-out half
 #   STAGE=ship bash docs/real-model.sh ...                  # the shipped model, with the nested estimate
 #   STAGE=ensemble bash docs/real-model.sh ...              # test-time transforms, single-pass levers, scores
+#   STAGE=ensemble-single bash docs/real-model.sh ...       # the single pass chosen per half, held out
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -310,6 +311,23 @@ if [ "$STAGE" = ensemble ]; then
     for n in 1 4 8; do
       [ -f "$OUT/e$half-estimate-x$n.json" ] || graspbag evaluate "$SAMPLE" "${chosen[@]}" --fold estimate \
         --device cpu --tta "$n" --json "$OUT/e$half-estimate-x$n.json" --force > "$OUT/e$half-estimate-x$n.txt"
+    done
+  done
+  python3 docs/real_model_table.py "$OUT" --ensemble
+fi
+
+if [ "$STAGE" = ensemble-single ]; then
+  # The single pass chosen like a recipe: each half's best inner-fold top-1 at x1 among the fine-tunes
+  # of STAGE=ensemble (half 0: synthinit-192, 70.4 %; half 1: synthinit, 62.5 %, tied with m10), trained
+  # on all of the other half and measured once on the held-out half (x1, and x2 / x4 for the record).
+  for half in ${HALVES:-0 1}; do
+    if [ "$half" = 0 ]; then pick="--input-px 192"; else pick=""; fi
+    # shellcheck disable=SC2086
+    [ -f "$OUT/s$half-selected.pt" ] || graspbag train "$SAMPLE" -o "$OUT/s$half-selected.pt" --split object \
+      --holdout "$half" --fold -1 -M 5 "${NET[@]}" "${N_OPT[@]}" --init demo --lr 3e-4 $pick > "$OUT/s$half-selected.log" 2>&1
+    for n in 1 2 4; do
+      [ -f "$OUT/s$half-estimate-x$n.json" ] || graspbag evaluate "$SAMPLE" --model "$OUT/s$half-selected.pt" \
+        --fold estimate --device cpu --tta "$n" --json "$OUT/s$half-estimate-x$n.json" --force > "$OUT/s$half-estimate-x$n.txt"
     done
   done
   python3 docs/real_model_table.py "$OUT" --ensemble

@@ -202,6 +202,9 @@ def ensemble(out: Path) -> None:
     for n in (1, 4, 8):
         files = [out / f"e{h}-estimate-x{n}.json" for h in (0, 1)]
         rows.append(_ensemble_row(f"**nested estimate**, held-out halves, x{n}", files))
+    for n in (1, 2, 4):
+        files = [out / f"s{h}-estimate-x{n}.json" for h in (0, 1)]
+        rows.append(_ensemble_row(f"**nested estimate, single pass chosen per half**, held out, x{n}", files))
     for row in rows:
         if row is not None:
             print(row)
