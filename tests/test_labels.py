@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from graspbag.core.grasp import Grasp
 from graspbag.io.labels import ROS_LABELS, ROS_LABELS_MSG
@@ -245,3 +247,59 @@ def test_copy_and_its_older_spelling_exclude_each_other(tmp_path: Path, tiny_mod
         FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--copy", "all", "--no-copy-input"
     )
     assert result.exit_code == 2 and "--copy" in result.output
+
+
+_json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=12), inner, max_size=5),
+    max_leaves=20,
+)
+_label_like = st.fixed_dictionaries(
+    {},
+    optional={
+        "image_topic": st.one_of(st.just("/cam"), _json_values),
+        "stamp_ns": st.one_of(st.integers(-5, 2**64), _json_values),
+        "positives": st.one_of(
+            st.lists(
+                st.fixed_dictionaries(
+                    {
+                        "corners": st.lists(
+                            st.fixed_dictionaries({"x": _json_values, "y": _json_values}), max_size=5
+                        )
+                    }
+                ),
+                max_size=3,
+            ),
+            _json_values,
+        ),
+        "negatives": _json_values,
+    },
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.one_of(
+        _label_like.map(lambda d: json.dumps(d).encode()),
+        st.binary(max_size=64),
+        st.sampled_from([b"[" * 100_000 + b"]" * 100_000, b'{"positives": [{"corners": [{"x": 1e999}]}]}']),
+        st.just(json.dumps({"positives": [{"corners": [{"x": 10**400, "y": 0}] * 4}]}).encode()),
+    )
+)
+def test_any_label_message_is_a_label_or_a_counted_problem(data: bytes) -> None:
+    """Whatever a label topic holds, reading it never raises: a label, or one counted problem."""
+    from graspbag.io.labels import GRASP_LABELS, LabelProblems, parse_label
+    from graspbag.io.records import Channel, RawMessage
+
+    channel = Channel("/labels", GRASP_LABELS, "json", "jsonschema")
+    problems = LabelProblems()
+    found = parse_label(RawMessage(channel, T0, data), "/cam", problems)
+    if found is None:
+        assert sum(problems.counts.values()) == 1
+    else:
+        assert found.positives.shape[1:] == (4, 2) and np.isfinite(found.positives).all()
+        assert 0 <= found.stamp_ns < 2**63

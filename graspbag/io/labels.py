@@ -65,6 +65,12 @@ class LabelProblems:
         if len(shown) < 3:
             shown.append(where)
 
+    def merge(self, other: LabelProblems) -> None:
+        for kind, n in other.counts.items():
+            self.counts[kind] = self.counts.get(kind, 0) + n
+            shown = self.examples.setdefault(kind, [])
+            shown += other.examples[kind][: max(0, 3 - len(shown))]
+
     def lines(self) -> list[str]:
         return [f"{n} {kind} (first: {'; '.join(self.examples[kind])})" for kind, n in self.counts.items()]
 
@@ -137,11 +143,15 @@ def parse_label(
         stamp = doc.get("stamp_ns", message.log_time_ns)
         if isinstance(stamp, bool) or not isinstance(stamp, int) or not 0 <= stamp < 2**63:
             raise ValueError(f"stamp_ns {short(repr(stamp), 40)} is not a time in ns")
-        positives = _corners(doc["positives"], where, problems)
-        negatives = _corners(doc.get("negatives", []), where, problems)
-    except (GraspbagError, ValueError, KeyError, TypeError, AttributeError) as err:
-        problems.add(UNREADABLE, f"{where}: {short(str(err), 120)}")
+        own = LabelProblems()  #: counted only if the message turns out to be a label
+        positives = _corners(doc["positives"], where, own)
+        negatives = _corners(doc.get("negatives", []), where, own)
+    except (
+        GraspbagError, ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError
+    ) as err:  # fmt: skip
+        problems.add(UNREADABLE, f"{where}: {short(str(err) or type(err).__name__, 120)}")
         return None
+    problems.merge(own)
     return FrameLabels(topic, int(stamp), positives, negatives, where)
 
 
