@@ -65,8 +65,8 @@ def is_run_output(path: Path) -> bool:
 
 
 def score_output(path: Path, metric: MetricConfig = MetricConfig()) -> OutputScore:
-    """Every frame of a run output that its labels cover, scored again; the sizes of the images for the
-    outside-the-image check come from the frames' copied images when the output has them."""
+    """Every frame of a run output that its labels cover, scored again; the image sizes for the
+    outside-the-image check are the ones the run's summary recorded (each topic's first frame)."""
     out = OutputScore(path)
     frames = [(topic, r) for topic, _, r in records(path, HYPOTHESES)]
     sources = sorted({r["source_topic"] for _, r in frames})
