@@ -18,7 +18,8 @@ from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import ConfigError
 from graspbag.io.outputs import hypothesis_record
 from graspbag.model.inference import TTA_TRANSFORMS, Predictor, map_back, prepare, tta_transform
-from graspbag.review.evaluation import ImageResult, summarise
+from graspbag.review.evaluation import summarise
+from graspbag.review.results import ImageResult
 from tests import hostile
 
 

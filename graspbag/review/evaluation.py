@@ -28,7 +28,6 @@ from graspbag.core.beliefmaps import BeliefMapConfig, render_map_grasp
 from graspbag.core.grasp import Grasp
 from graspbag.core.metric import MetricConfig, is_correct
 from graspbag.core.ranking import (
-    Hypothesis,
     NoGrasp,
     RankingConfig,
     RankingResult,
@@ -36,26 +35,15 @@ from graspbag.core.ranking import (
     rank_maps,
     score_values,
 )
-from graspbag.core.transforms import Affine
 from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.splits import SplitKind
-from graspbag.io.files import write_atomic, write_image
-from graspbag.io.outputs import hypothesis_record
+from graspbag.io.files import write_atomic
 from graspbag.model.checkpoint import Checkpoint
 from graspbag.model.config import ALL_TRAIN, ESTIMATE
 from graspbag.model.inference import Predictor, Prepared, prepare
-
-
-@dataclass(frozen=True, slots=True)
-class ImageResult:
-    """One evaluated image: its hypotheses best first (image pixels) and which are correct."""
-
-    sample: GraspSample
-    hypotheses: list[Hypothesis]
-    correct: list[bool]  #: per hypothesis, in ``hypotheses`` order
-    top1_by_score: dict[str, bool]
-    maps: NDArray[np.float32] | None = None  #: (M, m, m), kept for figures
+from graspbag.review.evaloutputs import save_figures, write_eval_mcap
+from graspbag.review.results import ImageResult
 
 
 @dataclass(frozen=True, slots=True)
@@ -272,110 +260,6 @@ def summarise(fold: int, results: Sequence[ImageResult]) -> FoldResult:
 
 def write_json(report: EvalReport, path: str | Path) -> None:
     write_atomic(path, json.dumps(report.as_dict(), indent=2, allow_nan=True) + "\n", "report")
-
-
-def colour_maps(maps: NDArray[np.float32], size: int) -> NDArray[np.uint8]:
-    """Maps ``(M, m, m)`` side by side, each coloured (turbo) and resized to ``size``: BGR uint8."""
-    import cv2
-
-    tiles = []
-    for m in maps:
-        v = np.clip(m / max(float(m.max()), 1e-6), 0, 1)
-        tile = cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-        tiles.append(cv2.resize(tile, (size, size), interpolation=cv2.INTER_NEAREST))
-    return np.hstack(tiles)
-
-
-def save_figures(results: Sequence[ImageResult], out_dir: str | Path, pre: PreprocessConfig) -> list[Path]:
-    """PNG per image: ground truth (green), hypotheses (yellow), top-1 (magenta; red when wrong), maps."""
-    import cv2
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for r in results:
-        if r.maps is None:
-            continue
-        image = r.sample.read_image()[:, :, ::-1].copy()
-        h, w = image.shape[:2]
-        to_view = pre.to_input(w, h)
-        size = pre.input_px * 2
-        view = cv2.warpAffine(
-            image,
-            to_view.matrix * 2 + np.array([[0, 0, 0.5], [0, 0, 0.5]]),  # 2x, pixel centres kept
-            (size, size),
-            flags=cv2.INTER_LINEAR,
-        )
-
-        def draw(
-            corners: NDArray[np.float64],
-            colour: tuple[int, int, int],
-            thickness: int,
-            view: Any = view,
-            to_view: Affine = to_view,
-        ) -> None:
-            pts = (to_view.apply(corners) + 0.5) * 2 - 0.5
-            cv2.polylines(
-                view, [np.round(pts * 4).astype(np.int32)], True, colour, thickness, cv2.LINE_AA, shift=2
-            )
-
-        for c in r.sample.positives:
-            draw(c, (60, 200, 60), 1)
-        for h_ in r.hypotheses[1:]:
-            if h_.grasp is not None:
-                draw(h_.grasp.corners(), (0, 220, 255), 1)
-        top = r.hypotheses[0]
-        if top.grasp is not None:
-            draw(top.grasp.corners(), (255, 0, 255) if r.correct[0] else (0, 0, 255), 2)
-        label = f"{r.sample.name} {r.sample.object_name or ''} top-1 {'ok' if r.correct[0] else 'wrong'}"
-        cv2.putText(view, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        # The view on top, the M maps (best first) in a row under it, as wide as the view.
-        ranked = r.maps[[h.index for h in r.hypotheses]]
-        strip = colour_maps(ranked, size // len(ranked))
-        canvas = np.zeros((size + strip.shape[0], size, 3), np.uint8)
-        canvas[:size] = view
-        canvas[size:, : strip.shape[1]] = strip
-        path = out / f"{r.sample.name}.png"
-        write_image(path, canvas, "figure")
-        written.append(path)
-    return written
-
-
-def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: bool = False) -> int:
-    """Predictions against ground truth for Foxglove: image, annotations and a JSON record per image."""
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-
-    from graspbag.io.annotate import CYAN, GREEN, RED, YELLOW, compressed_image, line_loop, text
-    from graspbag.io.mcapwriter import McapOutput
-
-    with McapOutput(path, force=force) as mcap:
-        img_ch = mcap.protobuf_channel("/evaluate/image", CompressedImage)
-        ann_ch = mcap.protobuf_channel("/evaluate/annotations", ImageAnnotations)
-        res_ch = mcap.json_channel("/evaluate/results", "eval_result")
-        mcap.metadata("graspbag.overlays", {"/evaluate/annotations": "/evaluate/image"})
-        for i, r in enumerate(results):
-            t = 1_300_000_000 * 10**9 + i * 100_000_000
-            mcap.write_proto(img_ch, t, compressed_image(r.sample.read_png(), "png", t, "camera"))
-            points = [line_loop(c, GREEN, t, 1.0) for c in r.sample.positives]
-            for k, h in enumerate(r.hypotheses):
-                if h.grasp is not None:
-                    colour = (CYAN if r.correct[k] else RED) if k == 0 else YELLOW
-                    points.append(line_loop(h.grasp.corners(), colour, t, 3.0 if k == 0 else 1.0))
-            texts = [text(8, 8, f"{r.sample.name} top-1 {'correct' if r.correct[0] else 'wrong'}", t)]
-            mcap.write_proto(ann_ch, t, ImageAnnotations(points=points, texts=texts))
-            mcap.write_json(
-                res_ch,
-                t,
-                {
-                    "image_id": r.sample.image_id,
-                    "top1_correct": r.correct[0],
-                    "hypotheses": [
-                        hypothesis_record(h, c) for h, c in zip(r.hypotheses, r.correct, strict=True)
-                    ],
-                },
-            )
-    return len(results)
 
 
 @dataclass(frozen=True, slots=True)
