@@ -182,7 +182,12 @@ def test_consensus_ranks_through_rank_maps() -> None:
     cfg = BeliefMapConfig(map_px=64, crop_px=64)
     grasps = [Grasp(20, 20, 0.0, 6, 14), Grasp(44, 44, 0.0, 6, 14), Grasp(44.5, 44, 0.0, 6, 14)]
     maps = np.stack([render_map_grasp(g, cfg) for g in grasps])[None].astype(np.float32)
-    maps[0, 0] *= 0.6  # the lone grasp: a weaker map, the same shape (its misfit is no worse)
+    import cv2
+
+    # The lone grasp a little blurred, one of the agreeing pair much more: by misfit alone the sharp one
+    # of the pair wins; with consensus it shares its partner's misfit and the lone grasp wins.
+    maps[0, 0] = cv2.GaussianBlur(maps[0, 0], (3, 3), 0)
+    maps[0, 1] = cv2.GaussianBlur(maps[0, 1], (7, 7), 0)
     plain = rank_maps(maps, RankingConfig())
     agreed = rank_maps(maps, RankingConfig(score=Score.CONSENSUS))
     assert np.all(plain.valid) and plain.iterations > 0
@@ -192,3 +197,4 @@ def test_consensus_ranks_through_rank_maps() -> None:
         Score.CONSENSUS, plain.nll, plain.peak, plain.template, plain.grasp_map, plain.valid, RankingConfig()
     )
     assert agreed.order[0].tolist() == np.argsort(want[0], kind="stable").tolist()
+    assert plain.order[0, 0] == 2 and agreed.order[0, 0] == 0  # the score changed the order

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import importlib.util
 import io
 import json
 import os
@@ -103,6 +104,14 @@ def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
         ("fleet/fleet.md", ["run", *TWO, "-o", "{d}/fleet"]),
         ("fleet/foxglove_json.graspbag.mcap", ["run", *TWO, "-o", "{d}/fleet"]),
         ("m.pt", ["export", str(DEMO), "-o", "{d}/m.pt"]),
+        pytest.param(
+            "m.onnx",
+            ["export", str(DEMO), "--onnx", "-o", "{d}/m.onnx"],
+            marks=pytest.mark.skipif(
+                importlib.util.find_spec("onnx") is None and not os.environ.get("CI"),
+                reason="the onnx extra: pip install -e '.[onnx]'",
+            ),
+        ),
         ("e.json", ["evaluate", "{synth}", "--whole", "--json", "{d}/e.json"]),
         ("e.md", ["evaluate", "{synth}", "--whole", "--markdown", "{d}/e.md"]),
     ],

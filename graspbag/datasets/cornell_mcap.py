@@ -31,6 +31,7 @@ from graspbag.datasets.splits import FOLDS, ImageKey, SplitKind, make_split
 from graspbag.errors import DatasetError, GraspbagError
 from graspbag.io.annotate import GREEN, RED, compressed_image, line_loop, text
 from graspbag.io.mcapwriter import McapOutput
+from graspbag.io.outputs import stamp_record
 
 IMAGE_TOPIC = "/cornell/image"
 ANNOTATION_TOPIC = "/cornell/annotations"
@@ -74,9 +75,10 @@ def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = F
             )
             mcap.write_proto(ann_ch, t, ann)
             # The image topic and stamp it labels: graspbag run scores the frame (graspbag.io.labels).
-            stamp = {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
             mcap.write_json(
-                label_ch, t, {**sample.label(), "image_topic": IMAGE_TOPIC, "stamp_ns": t, "stamp": stamp}
+                label_ch,
+                t,
+                {**sample.label(), "image_topic": IMAGE_TOPIC, "stamp_ns": t, "stamp": stamp_record(t)},
             )
         summary = report.as_dict()
         summary["root"] = Path(report.root).name  # not the absolute path: same input, same bytes

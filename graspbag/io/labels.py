@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graspbag.errors import GraspbagError
+from graspbag.io.outputs import stamp_record
 from graspbag.io.records import RawMessage, short
 
 GRASP_LABELS = "graspbag.GraspLabels"
@@ -240,7 +241,7 @@ def label_record(
     return {
         "image_topic": image_topic,
         "stamp_ns": int(stamp_ns),
-        "stamp": {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000},
+        "stamp": stamp_record(stamp_ns),
         "positives": rects(positives),
         "negatives": rects(negatives),
     }

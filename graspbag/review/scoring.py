@@ -8,6 +8,7 @@ the run's own figures, frame for frame.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,8 +97,6 @@ def _labels(path: Path, image_topics: list[str]) -> LabelIndex:
 
 def _image_sizes(path: Path) -> dict[str, tuple[int, int]]:
     """(width, height) of each source topic's images, as the run's summary recorded them."""
-    import json
-
     meta = run_metadata(path).get("graspbag.summary", {})
     sizes = json.loads(meta.get("image_sizes", "{}")) if meta else {}
     return {t: (int(w), int(h)) for t, (w, h) in sizes.items()}

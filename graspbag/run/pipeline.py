@@ -127,12 +127,16 @@ def run(
         mcap = McapOutput(
             config.output, force=config.force, keep_partial=True, compression=config.compression
         )
-        if config.copy_input:  # the ground truth goes with the images it labels
-            _copy_raw(mcap, label_messages, copy_notes)
-        if config.copy is Copy.ALL:
-            summary.copied_topics = _copy_the_rest(
-                rec, mcap, topics, labels.topics, config, cancel, copy_notes
-            )
+        try:
+            if config.copy_input:  # the ground truth goes with the images it labels
+                _copy_raw(mcap, label_messages, copy_notes)
+            if config.copy is Copy.ALL:
+                summary.copied_topics = _copy_the_rest(
+                    rec, mcap, topics, labels.topics, config, cancel, copy_notes
+                )
+        except BaseException:
+            mcap.close(keep=False)  # a failed copy (disk full, say) leaves no half-written file
+            raise
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)

@@ -177,7 +177,10 @@ class Writer(threading.Thread):
         returns the thread CPU time it took, in ms."""
         c0 = time.thread_time()
         side = maps.shape[-1]
-        pooled = np.stack([pool_views(m, r.views, side) for m, r in zip(maps, results, strict=True)])
+        if maps.shape[1] == 1:  # the single pass: the maps as they came, no copy
+            pooled = maps[:, 0]
+        else:
+            pooled = np.stack([pool_views(m, r.views, side) for m, r in zip(maps, results, strict=True)])
         ranked = self.predictor.rank(pooled)
         to_image = []
         for r in results:
