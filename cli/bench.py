@@ -94,7 +94,11 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--hypotheses", default=10, show_default=True)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
-@engine_option("How every timed module runs (the same for all of them):")
+@engine_option(
+    "How every timed module runs (the same for all of them; with openvino or all, fused, and the FCRN in "
+    "the peer runtimes too):",
+    every=True,
+)
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
 @click.option("--device", default="auto", show_default=True)
@@ -151,11 +155,12 @@ def model(
             click.echo(
                 f"  FCRN forward, {p:<7} {ms:9.2f} ms/frame  ({r['speedup_over_first'][p]:.2f}x {precision})"
             )
-    if r.get("onnxruntime_fp32_ms_per_frame") is not None:
-        click.echo(
-            f"  FCRN forward, onnxruntime fp32 {r['onnxruntime_fp32_ms_per_frame']:9.2f} ms/frame  "
-            f"({r['onnxruntime_speedup_over_fused']:.2f}x the {engine} {precision} FCRN)"
-        )
+    for name, each in r["fcrn_ms_per_frame_by_engine"].items():
+        for p, ms in each.items() if name != "fused" else ():
+            click.echo(
+                f"  FCRN forward, {name} {p:<5} {ms:9.2f} ms/frame  "
+                f"({r['speedup_over_fused_fp32'].get(f'{name} {p}', float('nan')):.2f}x fused fp32)"
+            )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")
     if as_json:
@@ -180,7 +185,7 @@ def model(
     help="Time the paper's ResNet-50 FCRN with M = 10: the model `graspbag bench paper-model` "
     "cached (maps like a trained model's), else random weights (the same forward speed, noise maps).",
 )
-@engine_option("How the forward pass runs, in both measurements:")
+@engine_option("How the forward pass runs, in both measurements:", every=True)
 @click.option(
     "--io-threads",
     "io_threads",
@@ -251,8 +256,8 @@ def pipeline(
     )
     for stage, ms in r["overhead_cpu_ms_by_stage"].items():
         click.echo(f"    {stage:<24} {ms:7.3f} ms")
-    for p, f in r["by_precision"].items():
-        if p != precision:
+    for i, (p, f) in enumerate(r["by_precision"].items()):
+        if i > 0:  # the first is the figures above
             click.echo(
                 f"  {p}: graspbag run {f['pipeline_fps']:8.1f} frames/s, forward only {f['model_fps']:8.1f} "
                 f"({100 * f['ratio']:.0f}%), CPU outside the network {f['overhead_cpu_ms_per_frame']:.2f} ms/frame"
@@ -419,15 +424,30 @@ def paper_model(output: Path | None, steps: int | None, device: str, force: bool
 @click.option(
     "--warm", default=2, show_default=True, help="Warm processes after the cold one (median reported)."
 )
+@engine_option(
+    "The runs' forward pass (openvino: the cold run converts and compiles, warm ones read the cache):"
+)
+@click.option(
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16", "int8"]),
+    default="auto",
+    show_default=True,
+    help="The runs' precision (int8: a model exported with --int8).",
+)
 @json_flag
-def startup(recording: Path | None, models: Path | None, warm: int, as_json: bool) -> None:
+def startup(
+    recording: Path | None, models: Path | None, warm: int, engine: str, precision: str, as_json: bool
+) -> None:
     """Time graspbag's start in fresh processes: graspbag run on a recording, cold (every compile cache
     empty, as on a fresh install) then warm, with the imports, model load, first frame and whole
     recording of each."""
     from graspbag.bench.startup import bench_startup
 
-    r = bench_startup(recording, models, warm)
-    click.echo(f"graspbag startup on {r['machine']['cpu']} ({_capability(r)}), {r['recording']}")
+    r = bench_startup(recording, models, warm, engine, precision)
+    click.echo(
+        f"graspbag startup on {r['machine']['cpu']} ({_capability(r)}), {r['recording']}, {engine} engine, "
+        f"{precision}"
+    )
     for row in r["runs"]:
         click.echo(
             f"  {row['state']:<4}  graspbag run {row['graspbag_run_s']:6.2f} s   | probe: import {row['import_s']:5.2f} s, "

@@ -13,6 +13,7 @@ from graspbag.io.files import write_atomic
 from .model import SPLITS
 from .options import (
     device_option,
+    engine_option,
     force_option,
     json_file_option,
     markdown_option,
@@ -90,6 +91,7 @@ from .options import (
 )
 @device_option
 @precision_option()
+@engine_option()
 @force_option
 def evaluate(
     data: Path,
@@ -112,6 +114,7 @@ def evaluate(
     tta_pool: bool,
     device: str,
     precision: str,
+    engine: str,
     force: bool,
 ) -> None:
     """Top-1, lower- and upper-limit accuracy on DATA (paper Tables 1 and 2), per fold and mean; or,
@@ -128,7 +131,7 @@ def evaluate(
         raise click.UsageError("--oracle and --model exclude each other")
     if fold is not None and fold not in ("all", "estimate") and not fold.isdigit():
         raise click.BadParameter(f"{fold!r}: a fold number (0, 1, ...), all or estimate", param_hint="--fold")
-    require_precision(device, precision)
+    require_precision(device, precision, engine)
     try:
         report, notes = run_evaluation(
             EvalRequest(
@@ -144,6 +147,7 @@ def evaluate(
                 batch_size=batch_size,
                 device=device,
                 precision=precision,
+                engine=engine,
                 max_opening_px=max_opening_px,
                 tta=tta,
                 tta_pool=tta_pool,

@@ -322,7 +322,8 @@ def train(
 @click.option(
     "--int8",
     is_flag=True,
-    help="Also store an int8 network (post-training static quantisation, x86 CPUs) for --precision int8.",
+    help="Also store an int8 network for --precision int8: NNCF's post-training quantisation, run by "
+    "OpenVINO on x86 CPUs (pip install 'graspbag[openvino]').",
 )
 @click.option(
     "--calibrate",
@@ -362,6 +363,7 @@ def export(
         raise click.UsageError("--int8 needs --calibrate DATA (and --calibrate is for --int8)")
     if int8:
         require_precision("cpu", "int8")
+        _require_nncf()
     if calibration_images < 1:
         raise click.UsageError("--calibration-images must be at least 1")
     refuse_to_overwrite(output, force)
@@ -370,6 +372,16 @@ def export(
         calibration_images=calibration_images, tta=tta,
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+def _require_nncf() -> None:
+    from graspbag.errors import ConfigError
+    from graspbag.model import openvino_engine
+
+    try:
+        openvino_engine.require_nncf()
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
 
 
 def _export_onnx(checkpoint: Path, output: Path, force: bool, **others: Any) -> None:

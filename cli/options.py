@@ -60,7 +60,11 @@ def device_option(f: FC) -> FC:
 def precision_option(default: str = "fp32", auto: bool = False, int8: bool = True) -> Callable[[FC], FC]:
     choices = (["auto"] if auto else []) + ["fp32", "bf16", "fp16"] + (["int8"] if int8 else [])
     help_auto = " auto: fp16 on CUDA, bf16 on CPUs with AMX or AVX-512 BF16, else fp32." if auto else ""
-    help_int8 = " int8 on x86 CPUs, with a model exported by graspbag export --int8." if int8 else ""
+    help_int8 = (
+        " int8 on x86 CPUs in OpenVINO (the [openvino] extra), with a model exported by graspbag export --int8."
+        if int8
+        else ""
+    )
     return click.option(
         "--precision",
         type=click.Choice(choices),
@@ -119,17 +123,21 @@ def viewer_option(f: FC) -> FC:
     )(f)
 
 
-def require_precision(device: str, precision: str) -> None:
-    """A precision the chosen device cannot compute is a usage error (exit 2) naming the hardware and
-    the precisions it has, before any model loads; ``auto`` always resolves to one it has."""
-    if precision == "auto":
-        return
+def require_precision(device: str, precision: str, engine: str = "fused") -> None:
+    """A precision the chosen device (and engine) cannot compute, or an engine that is not installed,
+    is a usage error (exit 2) naming the hardware and the precisions it has, before any model loads;
+    ``auto`` always resolves to one it has."""
     from graspbag.errors import ConfigError
+    from graspbag.model import openvino_engine
     from graspbag.model.inference import resolve_device
-    from graspbag.model.precision import check
+    from graspbag.model.precision import check, default_precision
 
     try:
-        check(resolve_device(device), precision)
+        dev = resolve_device(device)
+        if engine == "openvino":
+            openvino_engine.check(default_precision(dev) if precision == "auto" else precision, dev)
+        elif precision != "auto":
+            check(dev, precision)
     except ConfigError as err:
         raise click.UsageError(str(err)) from err
 
@@ -179,17 +187,24 @@ def force_option(f: FC) -> FC:
 
 ENGINE_HELP = (
     "fused (BN folded, weights laid out once, fused post-ops), eager (the training modules under "
-    "autocast) or compiled (torch.compile with weight freezing; compiles first, about a minute)."
+    "autocast), compiled (torch.compile with weight freezing; compiles first, about a minute) or "
+    "openvino (OpenVINO on the CPU, the [openvino] extra; converted once and cached). int8 always runs "
+    "in OpenVINO."
 )
 
 
-def engine_option(help_prefix: str = "Forward pass:") -> Callable[[FC], FC]:
+def engine_option(help_prefix: str = "Forward pass:", every: bool = False) -> Callable[[FC], FC]:
     return click.option(
         "--engine",
-        type=click.Choice(["fused", "eager", "compiled"]),
+        type=click.Choice(["fused", "eager", "compiled", "openvino"] + (["all"] if every else [])),
         default="fused",
         show_default=True,
-        help=f"{help_prefix} {ENGINE_HELP}",
+        help=f"{help_prefix} {ENGINE_HELP}"
+        + (
+            " all: fused, openvino and onnxruntime (those installed), each precision, in one run."
+            if every
+            else ""
+        ),
     )
 
 

@@ -337,7 +337,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
     from graspbag.model.inference import Engine
     from graspbag.run.config import RunConfig
 
-    require_precision(opts["device"], opts["precision"])
+    require_precision(opts["device"], opts["precision"], opts["engine"])
     try:
         return RunConfig(
             input=input_path,

@@ -149,7 +149,7 @@ def checkpoint(data: bytes) -> None:
 
         ckpt = load_checkpoint(_file("model.pt", body))
         if sum(v.numel() for v in ckpt.state_dict.values() if hasattr(v, "numel")) < 50_000_000:
-            ckpt.build_for("int8" if ckpt.int8_state_dict is not None else "fp32")
+            ckpt.build_for("int8" if ckpt.int8_openvino is not None else "fp32")
     elif which == 1:
         from graspbag.review.compare import load_sides
 

@@ -139,3 +139,38 @@ def test_fused_engine_on_cuda_matches_fp32(precision: str) -> None:
     reference = Predictor(model, torch.device("cpu"), "fp32", engine=Engine.EAGER).maps(pixels)
     got = Predictor(model, torch.device("cuda"), precision, engine=Engine.FUSED).maps(pixels).cpu()
     assert float((got - reference).abs().max()) < 0.03 * float(reference.abs().max())
+
+
+@pytest.mark.parametrize("how", ["changed", "missing"])
+def test_a_torch_whose_private_ops_changed_or_went_gets_the_public_path(
+    how: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The torch pin's safety net: the oneDNN ops are probed once per process; made unusable (a call
+    that no longer fits, or the op gone), the fused engine runs F.conv2d and still equals eager."""
+    from graspbag.model import fastpath
+
+    def changed(*args: object, **kwargs: object) -> None:
+        raise TypeError("mkldnn_reorder_conv2d_weight(): incompatible function arguments")
+
+    if how == "changed":
+        monkeypatch.setattr(torch._C._nn, "mkldnn_reorder_conv2d_weight", changed)
+    else:
+        monkeypatch.delattr(torch._C._nn, "mkldnn_reorder_conv2d_weight")
+    fastpath._mkldnn_probe.cache_clear()
+    try:
+        assert not fastpath.mkldnn_available()
+        reason = fastpath._mkldnn_probe()
+        assert reason is not None and ("TypeError" in reason if how == "changed" else "no oneDNN" in reason)
+        torch.manual_seed(0)
+        model = Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=2, input_px=64)).eval()
+        x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8).contiguous(
+            memory_format=torch.channels_last
+        )
+        with torch.no_grad():
+            want = model(x).maps
+            fused = optimise_for_inference(model.to(memory_format=torch.channels_last), torch.float32)
+            assert not any(getattr(m, "use_mkldnn", False) for m in fused.modules())
+            torch.testing.assert_close(fused(x).maps, want, rtol=1e-4, atol=1e-4)
+    finally:
+        monkeypatch.undo()
+        fastpath._mkldnn_probe.cache_clear()

@@ -1,5 +1,6 @@
-"""int8: a checkpoint exported with a network quantised on named images, run with --precision int8 by
-run, evaluate and the benches; its maps near the float network's; refused clearly where it cannot run."""
+"""int8: a checkpoint exported with a network quantised on named images (NNCF, stored as OpenVINO IR), run
+with --precision int8 by run, evaluate and the benches (in OpenVINO); its maps near the float network's;
+refused clearly where it cannot run; an old FX int8 checkpoint refused with the reason."""
 
 from __future__ import annotations
 
@@ -32,16 +33,16 @@ def int8_model(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 
 def test_the_export_stores_the_int8_network_and_its_calibration(int8_model: Path, tiny_model: Path) -> None:
     ckpt = load_checkpoint(int8_model)
-    assert ckpt.int8_state_dict is not None and ckpt.training_state is None
+    assert ckpt.int8_openvino is not None and ckpt.training_state is None
     cal = ckpt.provenance["int8"]
     assert cal["calibration"].endswith("foxglove_protobuf.mcap") and cal["calibration_images"] == 6
-    assert "FX graph mode" in cal["flow"]
+    assert "NNCF" in cal["flow"] and cal["openvino"] and cal["nncf"]
     assert ckpt.provenance["exported_from_sha256"] == load_checkpoint(tiny_model).sha256
     # The loaded int8 network computes the float network's maps to within the quantisation's error.
     torch.manual_seed(0)
     x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
     with torch.no_grad():
-        q = ckpt.build_for(Precision.INT8)(x).maps
+        q = ckpt.build_for(Precision.INT8)(x)
         f = ckpt.build()(x).maps
     assert q.dtype == torch.float32 and q.shape == f.shape
     assert float((q - f).abs().max()) < 0.25 * float(f.abs().max()) + 1e-3
@@ -96,11 +97,29 @@ def test_bench_model_times_every_precision_in_one_run() -> None:
     assert r["speedup_over_first"]["fp32"] == 1.0
 
 
+def test_an_int8_checkpoint_of_the_retired_fx_flow_is_refused_with_the_reason(
+    tiny_model: Path, tmp_path: Path
+) -> None:
+    payload = torch.load(tiny_model, weights_only=True)
+    payload["int8_state_dict"] = {"quantised.weight": torch.zeros(1)}  # what the FX flow stored
+    old = tmp_path / "fx-int8.pt"
+    torch.save(payload, old)
+    ckpt = load_checkpoint(old)
+    assert ckpt.int8_retired and ckpt.int8_openvino is None
+    result, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "o.mcap", old, "--precision", "int8")
+    assert (
+        result.exit_code != 0 and "torch's FX flow" in result.output and "--int8 --calibrate" in result.output
+    )
+    assert not (tmp_path / "o.mcap").exists()
+    fp32, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "f.mcap", old, "--precision", "fp32")
+    assert fp32.exit_code == 0, fp32.output  # its float network still runs
+
+
 def test_the_quantised_form_is_the_same_network_in_fp32() -> None:
     """Each fast up-convolution and its batch norm as one 3x3 convolution and a pixel shuffle: the same
     maps (batch norms with their own statistics, so the folding is exercised)."""
     from graspbag.model.config import ModelConfig
-    from graspbag.model.int8 import ShuffleUpConv, int8_form
+    from graspbag.model.deployform import ShuffleUpConv, deploy_form
     from graspbag.model.network import Fcrn
 
     torch.manual_seed(1)
@@ -112,7 +131,7 @@ def test_the_quantised_form_is_the_same_network_in_fp32() -> None:
             m.running_var.uniform_(0.5, 2.0)
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.uniform_(-0.2, 0.2)
-    shuffled = int8_form(model)
+    shuffled = deploy_form(model)
     assert sum(isinstance(m, ShuffleUpConv) for m in shuffled.modules()) == 2 * len(model.decoder)
     x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
     with torch.no_grad():

@@ -75,8 +75,13 @@ def test_bench_model_times_onnxruntime_beside_the_fused_engine() -> None:
     _onnx()
     result = invoke(
         "bench", "model", "--precision", "fp32", "--hypotheses", "2", "--input-px", "64", "--batch-size", "1",
-        "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json",
+        "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json", "--engine", "all",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     r = json.loads(result.output.strip().splitlines()[-1])
-    assert r["onnxruntime_fp32_ms_per_frame"] > 0 and r["onnxruntime_speedup_over_fused"] > 0
+    assert r["fcrn_ms_per_frame_by_engine"]["onnxruntime"]["fp32"] > 0
+    assert (
+        r["speedup_over_fused_fp32"]["fused fp32"] == 1.0
+        and r["speedup_over_fused_fp32"]["onnxruntime fp32"] > 0
+    )
+    assert "onnxruntime fp32" in result.output

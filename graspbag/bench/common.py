@@ -54,7 +54,7 @@ def int8_checkpoint(ckpt_path: Path, calibrate: Path, out: Path, images: int = 3
     ``images`` of ``calibrate`` (a bench times speed: its own recording calibrates well enough)."""
     from graspbag.model.checkpoint import export_checkpoint, load_checkpoint
 
-    if load_checkpoint(ckpt_path).int8_state_dict is not None:
+    if load_checkpoint(ckpt_path).int8_openvino is not None:
         return ckpt_path
     return export_checkpoint(ckpt_path, out, calibrate=calibrate, calibration_images=images)
 

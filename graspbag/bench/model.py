@@ -69,6 +69,27 @@ def _onnxruntime(model: Any, input_px: int, threads: int) -> Any:
     return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
 
 
+def _openvino(model: Any, input_px: int, precisions: list[str], images: Any) -> dict[str, Any]:
+    """The FCRN in OpenVINO at each of ``precisions`` it runs here (int8: NNCF-quantised on four
+    batches of random pixels: a bench times speed), as ``{precision: network}``; empty without it."""
+    from graspbag.model import openvino_engine as ove
+
+    if not ove.installed():
+        return {}
+    out: dict[str, Any] = {}
+    for p in precisions:
+        if not ove.support(p)[0]:
+            continue
+        if p == "int8":
+            import torch
+
+            calibration = [torch.randint(0, 256, images.shape, dtype=torch.uint8) for _ in range(4)]
+            out[p] = ove.Network(ove.quantise(model, input_px, calibration)[0], p)
+        else:
+            out[p] = ove.Network(ove.convert(model, input_px), p)
+    return out
+
+
 def bench_model(
     batch_size: int = 4,
     precision: str = "auto",
@@ -88,8 +109,11 @@ def bench_model(
     and the fast decoder, so the ratios compare the networks, not the engines. The naive decoder is also
     timed as plain eager modules under autocast (``decoder_naive_eager_ms``): the textbook reference.
     With ``compiled`` the warm-up includes the compilation. A precision the device lacks is
-    :func:`skipped`, not timed."""
+    :func:`skipped`, not timed. With ``openvino`` the modules run fused and the FCRN also in OpenVINO at
+    every precision it has here; with ``all`` in OpenVINO and onnxruntime (those installed) too, all in
+    the same turns: ``fcrn_ms_per_frame_by_engine`` and ``speedup_over_fused_fp32``."""
     import copy
+    import functools
 
     import torch
     import torchvision
@@ -105,13 +129,18 @@ def bench_model(
         [(chosen, why)] = lacking.items()
         return skipped("model", dev, chosen, why)
     precision = measured[0]
-    mode = Engine(engine)
+    peers = {"openvino": ["openvino"], "all": ["openvino", "onnxruntime"]}.get(engine, [])
+    if peers and dev.type != "cpu":
+        peers = []  # OpenVINO and onnxruntime are timed on the CPU only
+    mode = Engine.FUSED if engine in ("openvino", "all") else Engine(engine)
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
     fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
     resnet = torchvision.models.resnet50(weights=None).eval()
-    pristine = copy.deepcopy(fast)  # the engine folds the modules it packs: int8 and onnxruntime start here
-    ort_session = _onnxruntime(pristine, input_px, torch.get_num_threads()) if dev.type == "cpu" else None
+    pristine = copy.deepcopy(fast)  # the engine folds the modules it packs: the peer runtimes start here
+    ort_session = (
+        _onnxruntime(pristine, input_px, torch.get_num_threads()) if "onnxruntime" in peers else None
+    )
     for m in (fast, naive, resnet):
         m.to(dev).to(memory_format=fmt)
     images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
@@ -134,20 +163,27 @@ def bench_model(
     }
     if mode is not Engine.EAGER:
         fns["naive_eager"] = _forward(naive.decoder, feats, dev, precision)
-    for p in measured[1:]:  # the FCRN in every other precision, timed in the same turns
-        if p == "int8":
-            from graspbag.model import int8
-
-            calibration = (torch.randint(0, 256, images.shape, dtype=torch.uint8) for _ in range(4))
-            assert pristine is not None
-            fns[f"fcrn_{p}"] = _forward(int8.quantise(pristine, calibration)[0], images, dev, p)
-        else:
-            fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
+    fused_precisions = [p for p in measured[1:] if p != "int8"]  # int8 runs in OpenVINO
+    for p in fused_precisions:  # the FCRN in every other precision, timed in the same turns
+        fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
+    wanted = measured if "openvino" in peers else (["int8"] if "int8" in measured else [])
+    pixels = images.to("cpu", torch.uint8).contiguous()
+    ov_nets = _openvino(pristine, input_px, wanted, pixels) if dev.type == "cpu" else {}
+    for p, net in ov_nets.items():
+        fns[f"fcrn_openvino_{p}"] = functools.partial(net, pixels)
     if ort_session is not None:  # a peer runtime on the same network, fp32, in the same turns
-        feed = {"pixels": images.cpu().contiguous().numpy().astype("uint8")}
+        feed = {"pixels": pixels.numpy()}
         fns["fcrn_onnxruntime_fp32"] = lambda: ort_session.run(["maps"], feed)
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
-    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in measured[1:]}}
+    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in fused_precisions}}
+    if "fcrn_openvino_int8" in ms:  # int8's one engine
+        by_precision["int8"] = ms["fcrn_openvino_int8"]
+    by_engine: dict[str, dict[str, float]] = {"fused": {p: v for p, v in by_precision.items() if p != "int8"}}
+    for key, v in ms.items():
+        if key.startswith(("fcrn_openvino_", "fcrn_onnxruntime_")):
+            _, name, p = key.split("_")
+            by_engine.setdefault(name, {})[p] = v
+    reference = by_engine["fused"].get("fp32")
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
     with torch.inference_mode():
@@ -166,13 +202,15 @@ def bench_model(
         "machine": machine(dev),
         "engine": mode.value,
         "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
-        "onnxruntime_fp32_ms_per_frame": round(ms["fcrn_onnxruntime_fp32"] / batch_size, 3)
-        if "fcrn_onnxruntime_fp32" in ms
-        else None,
-        "onnxruntime_speedup_over_fused": round(ms["fcrn"] / ms["fcrn_onnxruntime_fp32"], 3)
-        if "fcrn_onnxruntime_fp32" in ms
-        else None,
         "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
+        "fcrn_ms_per_frame_by_engine": {
+            e: {p: round(v / batch_size, 3) for p, v in each.items()} for e, each in by_engine.items()
+        },
+        "speedup_over_fused_fp32": {
+            f"{e} {p}": round(reference / v, 3) for e, each in by_engine.items() for p, v in each.items()
+        }
+        if reference
+        else {},
         "batch_size": batch_size,
         "input_px": input_px,
         "hypotheses": hypotheses,

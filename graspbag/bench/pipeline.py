@@ -33,7 +33,7 @@ class _ForwardClock:
 
         from graspbag.model.inference import Predictor
 
-        self.predictor = Predictor(ckpt.build_for(precision), dev, precision, engine=engine)
+        self.predictor = Predictor(ckpt.build_for(precision, engine), dev, precision, engine=engine)
         s = ckpt.config.input_px
         self.pixels = torch.randint(0, 256, (batch_size * views, 3, s, s), dtype=torch.uint8)
         self.cuda = dev.type == "cuda"
@@ -168,26 +168,29 @@ def bench_pipeline(
         ckpt = load_checkpoint(ckpt_path)
         views = ckpt.trained_with.tta if tta is None else tta
         rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames), Path(tmp) / "out.mcap"
-        paths = {
-            p: int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if p == "int8" else ckpt_path
-            for p in measured
+        variants, more_lacking = _variants(engine, measured)
+        lacking.update(more_lacking)
+        int8 = int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if "int8" in measured else None
+        paths = {k: int8 if p == "int8" and int8 else ckpt_path for k, (_, p) in variants.items()}
+        ckpts = {k: ckpt if paths[k] == ckpt_path else load_checkpoint(paths[k]) for k in variants}
+        clocks = {
+            k: _ForwardClock(ckpts[k], dev, p, e, batch_size, frames, views) for k, (e, p) in variants.items()
         }
-        ckpts = {p: ckpt if paths[p] == ckpt_path else load_checkpoint(paths[p]) for p in measured}
-        clocks = {p: _ForwardClock(ckpts[p], dev, p, engine, batch_size, frames, views) for p in measured}
-        runs = {p: _PipelineRuns(io_threads, forward_fps=[clocks[p].rate()]) for p in measured}
+        runs = {k: _PipelineRuns(io_threads, forward_fps=[clocks[k].rate()]) for k in variants}
         jpegs = _jpeg_fields(rec)
         for _ in range(repeats):
-            for p in measured:  # in turns, so a slow spell of the machine falls on each
-                runs[p].yardstick.append(_jpeg_decode_ms(jpegs))
+            for k, (e, p) in variants.items():  # in turns, so a slow spell of the machine falls on each
+                runs[k].yardstick.append(_jpeg_decode_ms(jpegs))
                 for n in io_threads:
                     config = RunConfig(
-                        rec, out, checkpoint=paths[p], batch_size=batch_size, device=device,
-                        precision=Precision(p), force=True, engine=Engine(engine), io_threads=n,
+                        rec, out, checkpoint=paths[k], batch_size=batch_size, device=device,
+                        precision=Precision(p), force=True, engine=Engine(e), io_threads=n,
                         heatmaps=Heatmaps(heatmaps), compression=Compression(compression), tta=views,
                     )  # fmt: skip
-                    runs[p].add(n, run(config), out, clocks[p].rate())
+                    runs[k].add(n, run(config), out, clocks[k].rate())
     precision = measured[0]
-    figures = {p: r.figures() for p, r in runs.items()}
+    figures = {k: r.figures() for k, r in runs.items()}
+    first = next(iter(figures))
     return {
         "bench": "pipeline",
         "model": str(ckpt_path),
@@ -203,8 +206,8 @@ def bench_pipeline(
         "batch_size": batch_size,
         "frames": frames,
         "tta": views,
-        **figures[precision],
-        "by_precision": figures,
+        **figures[first],
+        "by_precision": figures,  #: keyed by precision, or by "engine precision" with --engine all
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
         "graspbag bench paper-model makes a trained one)"
         if random_weights
@@ -213,6 +216,31 @@ def bench_pipeline(
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
+
+
+def _variants(engine: str, measured: list[str]) -> tuple[dict[str, tuple[str, str]], dict[str, str]]:
+    """What a pipeline bench runs: ``{label: (engine, precision)}`` (the label is the precision, or
+    ``"engine precision"`` for ``all``: fused and openvino at each precision each has; int8 runs in
+    OpenVINO only), and what was skipped, with why."""
+    from graspbag.model import openvino_engine as ove
+
+    engines = ("fused", "openvino") if engine == "all" else (engine,)
+    out: dict[str, tuple[str, str]] = {}
+    lacking: dict[str, str] = {}
+    for e in engines:
+        for p in measured:
+            if p == "int8" and e not in ("openvino", engines[-1]):
+                continue  # int8 has one engine: timed once, as openvino
+            e_run = "openvino" if p == "int8" else e
+            if e_run == "openvino" and not ove.support(p)[0]:
+                lacking[f"openvino {p}"] = ove.support(p)[1]
+                continue
+            out[f"{e_run} {p}" if engine == "all" else p] = (e_run, p)
+    if engine == "all":
+        lacking["onnxruntime"] = (
+            "not an engine of graspbag run: bench model --engine all times its forward pass"
+        )
+    return out, lacking
 
 
 def _jpeg_fields(rec: Path) -> list[Any]:

@@ -26,9 +26,12 @@ from graspbag.run.detector import Detector, DetectorSpec
 from graspbag.run.config import RunConfig
 from graspbag.run.inputs import image_topics
 from graspbag.run.pipeline import run
+from graspbag.model.config import Precision
+from graspbag.model.inference import Engine
 t1 = time.perf_counter()
 recording, out, model = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]) if sys.argv[3] else None
-detector = Detector(DetectorSpec(model, device="cpu"))
+engine, precision = Engine(sys.argv[4]), Precision(sys.argv[5]) if sys.argv[5] != "auto" else None
+detector = Detector(DetectorSpec(model, device="cpu", precision=precision, engine=engine))
 t2 = time.perf_counter()
 with open_recording(recording) as rec:
     m = next(iter(rec.messages(image_topics(rec, ())[:1])))
@@ -36,7 +39,8 @@ with open_recording(recording) as rec:
 prepared = prepare(frame.rgb, detector.pre)
 detector.predictor.predict([prepared])
 t3 = time.perf_counter()
-summary = run(RunConfig(recording, out, checkpoint=model, device="cpu", force=True))
+summary = run(RunConfig(recording, out, checkpoint=model, device="cpu", force=True, engine=engine,
+                        precision=precision))
 t4 = time.perf_counter()
 print(json.dumps({"import_s": t1 - t0, "model_load_s": t2 - t1, "first_frame_s": t3 - t2,
                   "whole_recording_s": t4 - t3, "frames": summary.frames_ok}))
@@ -56,12 +60,16 @@ def _timed_process(args: list[str], env: dict[str, str]) -> tuple[float, str]:
 
 
 def bench_startup(
-    recording: str | Path | None = None, model: str | Path | None = None, warm: int = 2
+    recording: str | Path | None = None,
+    model: str | Path | None = None,
+    warm: int = 2,
+    engine: str = "fused",
+    precision: str = "auto",
 ) -> dict[str, Any]:
     """How long graspbag takes to start, in fresh processes: ``graspbag run`` on a recording (the shipped
     fixture) and a probe of its stages (imports, model load, first frame, the whole recording), first
-    *cold* — every compile cache a run could write (numba's, torch inductor's, ``XDG_CACHE_HOME``) in
-    new empty directories, as on a fresh install or CI runner — then ``warm`` times with those caches
+    *cold* — every cache a run could write (numba's, torch inductor's, graspbag's own with OpenVINO's
+    converted and compiled networks, ``XDG_CACHE_HOME``) in new empty directories, as on a fresh install or CI runner — then ``warm`` times with those caches
     as the cold run left them. The ratio first / second ``graspbag run`` is what a user waits for."""
     import tempfile
 
@@ -76,12 +84,14 @@ def bench_startup(
             "NUMBA_CACHE_DIR": str(caches / "numba"),
             "TORCHINDUCTOR_CACHE_DIR": str(caches / "inductor"),
             "XDG_CACHE_HOME": str(caches / "xdg"),
+            "GRASPBAG_CACHE_DIR": str(caches / "graspbag"),
         }
         out = str(Path(tmp) / "out.mcap")
-        cli = ["-m", "graspbag.cli.main", "run", str(source), "-o", out, "--force", "--device", "cpu"]
+        cli = ["-m", "graspbag.cli.main", "run", str(source), "-o", out, "--force", "--device", "cpu",
+               "--engine", engine, "--precision", precision]  # fmt: skip
         if model:
             cli += ["--model", str(model)]
-        probe = ["-c", _STARTUP_PROBE, str(source), out, str(model or "")]
+        probe = ["-c", _STARTUP_PROBE, str(source), out, str(model or ""), engine, precision]
         rows: list[dict[str, Any]] = []
         for i in range(1 + warm):  # cold first: the caches are empty only then
             run_s, _ = _timed_process(cli, env)
@@ -95,6 +105,8 @@ def bench_startup(
         "bench": "startup",
         "recording": str(source),
         "model": str(model or "demo"),
+        "engine": engine,
+        "precision": precision,
         "machine": machine(),
         "runs": rows,
         "first_run_s": rows[0]["graspbag_run_s"],

@@ -64,7 +64,10 @@ class Checkpoint:
     provenance: dict[str, Any] = field(default_factory=dict)
     training_state: dict[str, Any] | None = None  #: optimizer, epoch, rng: for --resume
     sha256: str = ""
-    int8_state_dict: dict[str, Any] | None = None  #: the quantised network (``graspbag export --int8``)
+    #: the int8 network as OpenVINO IR, ``{"xml": bytes, "bin": bytes}`` (``graspbag export --int8``)
+    int8_openvino: dict[str, bytes] | None = None
+    #: the file holds an int8 network of the torch FX flow graspbag no longer runs
+    int8_retired: bool = False
 
     @property
     def trained_with(self) -> TrainedWith:
@@ -94,22 +97,32 @@ class Checkpoint:
             map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=self.trained_with.sigma_across_px
         )
 
-    def build_for(self, precision: Precision | str) -> torch.nn.Module:
-        """The network to run at ``precision``: the int8 one this checkpoint carries (int8), else the
-        float one (:meth:`build`)."""
+    def build_for(self, precision: Precision | str, engine: str = "fused") -> Any:
+        """The network to run at ``precision`` with ``engine``: the int8 network this checkpoint carries
+        (int8: an OpenVINO network), the float one in OpenVINO (``openvino``: converted once, cached),
+        else the float modules (:meth:`build`) for the torch engines."""
         if Precision(precision) is not Precision.INT8:
-            return self.build()
-        if self.int8_state_dict is None:
+            if engine != "openvino":
+                return self.build()
+            from graspbag.model import openvino_engine
+
+            openvino_engine.check(precision)
+            return openvino_engine.Network(openvino_engine.cached(self), precision)
+        if self.int8_openvino is None:
+            retired = (
+                " (it holds an int8 network of torch's FX flow, which graspbag no longer runs: OpenVINO's "
+                "int8 is faster at the same quality)"
+                if self.int8_retired
+                else ""
+            )
             raise CheckpointError(
-                "this checkpoint has no int8 network: make one with "
+                f"this checkpoint has no int8 network{retired}: make one with "
                 "graspbag export CKPT -o CKPT-int8.pt --int8 --calibrate DATA"
             )
-        from graspbag.model import int8
+        from graspbag.model import openvino_engine
 
-        try:
-            return int8.build(self.config, self.int8_state_dict)
-        except (RuntimeError, KeyError) as err:
-            raise CheckpointError(f"the checkpoint's int8 network does not load: {str(err)[:300]}") from err
+        openvino_engine.check(Precision.INT8)
+        return openvino_engine.Network(openvino_engine.from_bytes(self.int8_openvino), Precision.INT8)
 
     def build(self, device: str | torch.device = "cpu") -> Fcrn:
         """The network with these weights, strictly loaded, in eval mode."""
@@ -145,10 +158,10 @@ def save_checkpoint(
     provenance: dict[str, Any],
     training_state: dict[str, Any] | None = None,
     half: bool = False,
-    int8_state: dict[str, Any] | None = None,
+    int8_openvino: dict[str, bytes] | None = None,
 ) -> Path:
     """Write a checkpoint atomically (temporary file, then rename). ``half`` stores floats as fp16;
-    ``int8_state`` is the quantised network's state (:mod:`graspbag.model.int8`)."""
+    ``int8_openvino`` is the int8 network as OpenVINO IR (:mod:`graspbag.model.openvino_engine`)."""
     p = Path(path)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     if half:
@@ -162,8 +175,8 @@ def save_checkpoint(
         "state_dict": state,
         "training_state": training_state,
     }
-    if int8_state is not None:
-        payload["int8_state_dict"] = int8_state
+    if int8_openvino is not None:
+        payload["int8_openvino"] = dict(int8_openvino)
     buffer = io.BytesIO()  # serialised first: a full disk is then one OSError of one write
     torch.save(payload, buffer)
     return write_atomic(p, buffer.getvalue(), "checkpoint")
@@ -183,7 +196,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not p.is_file():
         raise CheckpointError(f"{p}: no such checkpoint file")
     try:
-        with warnings.catch_warnings():  # torch deprecates the quantised tensors an int8 export holds
+        with warnings.catch_warnings():  # the quantised tensors of an old (FX) int8 export
             for message in (r".*TypedStorage is deprecated.*", r".*quantized tensor creation functions.*"):
                 warnings.filterwarnings("ignore", message=message)
             payload = torch.load(p, map_location="cpu", weights_only=True)
@@ -209,8 +222,19 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         payload.get("provenance") or {},
         payload.get("training_state"),
         file_sha256(p),
-        payload.get("int8_state_dict"),
+        _int8_ir(p, payload.get("int8_openvino")),
+        "int8_state_dict" in payload,
     )
+
+
+def _int8_ir(path: Path, ir: Any) -> dict[str, bytes] | None:
+    if ir is None:
+        return None
+    if not isinstance(ir, dict) or not all(isinstance(ir.get(k), bytes) for k in ("xml", "bin")):
+        raise CheckpointError(
+            f"{path}: the int8 network in the checkpoint is damaged (no OpenVINO xml and bin)"
+        )
+    return {"xml": ir["xml"], "bin": ir["bin"]}
 
 
 def export_checkpoint(
@@ -236,19 +260,23 @@ def export_checkpoint(
         provenance["measured"] = measured
     if tta is not None:  # the inference it was measured with, which run and evaluate use by default
         provenance["inference"] = {"tta": tta, "pooling": "ranked together"}
-    int8_state = ckpt.int8_state_dict
+    int8_ir = ckpt.int8_openvino
     if calibrate is not None:
-        from graspbag.model import int8
+        from graspbag.model import openvino_engine
         from graspbag.model.calibration import calibration_batches
 
-        quantised, images = int8.quantise(
-            model, calibration_batches(calibrate, ckpt.preprocess(), calibration_images)
+        openvino_engine.require("--int8")
+        quantised, images = openvino_engine.quantise(
+            model,
+            model.config.input_px,
+            calibration_batches(calibrate, ckpt.preprocess(), calibration_images),
         )
-        int8_state = quantised.state_dict()
+        int8_ir = openvino_engine.to_bytes(quantised)
         provenance["int8"] = {
             "calibration": str(calibrate),
             "calibration_images": images,
-            "flow": int8.FLOW,
-            "torch": str(torch.__version__),
+            "flow": openvino_engine.FLOW,
+            "openvino": openvino_engine.version(),
+            "nncf": openvino_engine.nncf_version(),
         }
-    return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_state=int8_state)
+    return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_openvino=int8_ir)

@@ -24,7 +24,7 @@ class Precision(StrEnum):
     FP32 = "fp32"
     BF16 = "bf16"
     FP16 = "fp16"
-    INT8 = "int8"  #: a statically quantised model (``graspbag export --int8``), CPU only
+    INT8 = "int8"  #: a statically quantised model (``graspbag export --int8``), CPU only, in OpenVINO
 
     @property
     def dtype(self) -> torch.dtype:
@@ -34,6 +34,10 @@ class Precision(StrEnum):
         return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16, "int8": torch.float32}[
             self.value
         ]
+
+
+class PrecisionUnavailable(ConfigError):
+    """A precision this device (or engine) cannot compute (the CLI's usage error, exit 2)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,8 +14,10 @@ for the benchmark's baseline) into a module that computes the same function fast
 
 The CPU kernels come from ``torch.ops.mkldnn`` — the ops ``torch.compile`` lowers convolutions to when
 it freezes weights (``torch._inductor.fx_passes.mkldnn_fusion``). They are not a public API, so their
-use is feature-detected and everything falls back to ``F.conv2d`` (on CUDA, or on a torch without
-them); both paths are tested equal to the plain model.
+use is probed (:func:`mkldnn_available`: present, callable as this module calls them, and computing
+``F.conv2d``'s result) and everything falls back to ``F.conv2d`` (on CUDA, or on a torch without them
+or with them changed); both paths are tested equal to the plain model, and the fallback is tested by
+making the op fail.
 
 Contract: inference only (no autograd), on the device the module was on when it was converted; the input
 and the activations are channels-last.
@@ -24,6 +26,7 @@ and the activations are channels-last.
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Any, ClassVar
 
 import torch
@@ -36,13 +39,44 @@ _CL = torch.channels_last
 
 
 def mkldnn_available() -> bool:
-    """Whether the oneDNN convolution ops with packed weights and post-ops exist in this torch."""
+    """Whether the oneDNN convolution ops with packed weights and post-ops exist in this torch *and*
+    compute what they computed when this code was written: one trial of each call this module makes
+    (pack, convolution + ReLU, convolution + add + ReLU) on a tiny input against ``F.conv2d``, once per
+    process. A torch that removed or changed them (they are not a public API) gets the public path."""
+    return _mkldnn_probe() is None
+
+
+@functools.cache
+def _mkldnn_probe() -> str | None:
+    """None when the private oneDNN ops work as expected; else what failed (the fallback's reason)."""
     ops = torch.ops.mkldnn
-    return (
-        bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
-        and hasattr(ops, "_convolution_pointwise")
-        and hasattr(torch._C._nn, "mkldnn_reorder_conv2d_weight")
-    )
+    if not torch.backends.mkldnn.is_available():  # type: ignore[no-untyped-call]
+        return "this torch has no oneDNN"
+    if not hasattr(ops, "_convolution_pointwise") or not hasattr(
+        torch._C._nn, "mkldnn_reorder_conv2d_weight"
+    ):
+        return "this torch has no oneDNN convolutions with post-ops"
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 4, 5, 5, generator=gen).contiguous(memory_format=_CL)
+    other = torch.randn(1, 4, 5, 5, generator=gen).contiguous(memory_format=_CL)
+    w = torch.randn(4, 4, 3, 3, generator=gen).contiguous(memory_format=_CL)
+    b = torch.randn(4, generator=gen)
+    want = F.conv2d(x, w, b, padding=1)
+    try:
+        packed = torch._C._nn.mkldnn_reorder_conv2d_weight(  # type: ignore[call-arg]
+            w.contiguous().to_mkldnn(), [1, 1], [1, 1], [1, 1], 1, list(x.shape)
+        )
+        args = ([1, 1], [1, 1], [1, 1], 1)
+        relu = ops._convolution_pointwise(x, packed, b, *args, "relu", [], None)
+        added = ops._convolution_pointwise.binary(x, other, packed, b, *args, "add", 1.0, "relu", [], None)
+    except (RuntimeError, TypeError, AttributeError) as err:
+        return f"the oneDNN ops' calls failed ({type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''})"
+    if not (
+        torch.allclose(relu, want.relu(), atol=1e-4)
+        and torch.allclose(added, (want + other).relu(), atol=1e-4)
+    ):
+        return "the oneDNN ops compute something else in this torch"
+    return None
 
 
 def _fold(

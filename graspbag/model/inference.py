@@ -28,12 +28,15 @@ class Engine(StrEnum):
     - ``fused``: :func:`graspbag.model.fastpath.optimise_for_inference` — batch norm folded, weights cast once
       and (CPU) pre-laid-out for oneDNN with fused ReLU/residual post-ops; no warm-up cost;
     - ``eager``: the training modules as they are, under autocast (the reference);
-    - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first).
+    - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first);
+    - ``openvino``: the network in OpenVINO (:mod:`graspbag.model.openvino_engine`; every int8 network
+      runs there).
     """
 
     FUSED = "fused"
     EAGER = "eager"
     COMPILED = "compiled"
+    OPENVINO = "openvino"
 
 
 def resolve_device(device: str) -> torch.device:
@@ -174,30 +177,42 @@ class Predictor:
 
     def __init__(
         self,
-        model: torch.nn.Module,
+        model: Any,
         device: torch.device,
         precision: Precision | str = Precision.FP32,
         ranking: RankingConfig = RankingConfig(),
         channels_last: bool = True,
         engine: Engine | str = Engine.FUSED,
     ) -> None:
+        """``model``: the network's torch modules, or an OpenVINO network
+        (:class:`graspbag.model.openvino_engine.Network`, what ``Checkpoint.build_for`` gives for the
+        ``openvino`` engine and for int8), which then is the engine."""
+        from graspbag.model import openvino_engine
+
         self.device = device
         self.precision = Precision(precision)
-        autocast(device, self.precision)  # validates the combination early
         self.ranking = ranking
+        self._forward: Any
+        if isinstance(model, openvino_engine.Network):
+            self.engine, self.channels_last = Engine.OPENVINO, False
+            openvino_engine.check(self.precision, device)
+            self.model, self._forward = model, model
+            return
+        if self.precision is Precision.INT8 or Engine(engine) is Engine.OPENVINO:
+            raise ConfigError(
+                f"{self.precision.value} with the {Engine(engine).value} engine runs an OpenVINO network: "
+                "Checkpoint.build_for(precision, engine) makes it"
+            )
+        autocast(device, self.precision)  # validates the combination early
         self.engine = Engine(engine)
         # The fused engine's kernels work on channels-last activations.
         self.channels_last = channels_last or self.engine is Engine.FUSED
         self.model = model.to(device).eval()
         if device.type == "cuda":
             torch.backends.cudnn.benchmark = True  # fixed input sizes: pick the fastest kernels once
-        quantised = self.precision is Precision.INT8  # the int8 network runs its own kernels, as it is
-        if self.channels_last and not quantised:
+        if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
-        self._forward: Any
-        if quantised:
-            self._forward = self.model
-        elif self.engine is Engine.FUSED:
+        if self.engine is Engine.FUSED:
             from graspbag.model.fastpath import optimise_for_inference
 
             self._forward = optimise_for_inference(self.model, self.precision.dtype)
@@ -209,6 +224,9 @@ class Predictor:
     @torch.no_grad()
     def maps(self, pixels: torch.Tensor) -> torch.Tensor:
         """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
+        if self.engine is Engine.OPENVINO:
+            ov_maps: torch.Tensor = self._forward(pixels)
+            return ov_maps
         if self.device.type == "cuda" and pixels.device.type == "cpu":
             pixels = pixels.pin_memory()  # an asynchronous copy to the GPU
         x = pixels.to(self.device, non_blocking=True)

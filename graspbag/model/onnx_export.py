@@ -3,8 +3,8 @@
 The graph takes ``pixels``, uint8 RGB ``(N, 3, S, S)`` — the image's standard crop (or ROI) resized to
 the network input, as graspbag's preprocessing makes it — with the network's own normalisation
 inside, and gives ``maps``, float32 ``(N, M, S/2, S/2)`` belief maps; the batch is dynamic. The
-up-projections are exported in their pixel-shuffle form (:func:`graspbag.model.int8.int8_form`, the
-same map to float rounding): the fast form's strided interleave is exported wrongly by torch's
+up-projections are exported in their pixel-shuffle form (:func:`graspbag.model.deployform.deploy_form`,
+the same map to float rounding): the fast form's strided interleave is exported wrongly by torch's
 TorchScript-based exporter (0.52 off on maps that peak at 0.53, measured on the demo model). The
 model's config, the checkpoint's sha256, the preprocessing and the inference it was measured with
 are in the ONNX metadata; the export is checked against torch's own output before it is written.
@@ -23,6 +23,7 @@ import torch
 from graspbag import __version__
 from graspbag.errors import CheckpointError, ConfigError
 from graspbag.io.files import write_atomic
+from graspbag.model.deployform import MapsOnly, deploy_form
 
 OPSET = 17
 TOLERANCE = 1e-4  #: the largest difference to torch's maps an export may have
@@ -37,18 +38,6 @@ def require_onnx() -> None:
             "--onnx needs the onnx package: pip install 'graspbag[onnx]' (onnx, and onnxruntime to check "
             "the export)"
         ) from err
-
-
-class _Maps(torch.nn.Module):
-    """The network with one named output: the belief maps."""
-
-    def __init__(self, model: torch.nn.Module) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        maps: torch.Tensor = self.model(pixels).maps
-        return maps
 
 
 def metadata(ckpt: Any) -> dict[str, str]:
@@ -78,9 +67,7 @@ def onnx_bytes(model: Any, input_px: int, batch: int = 2) -> bytes:
     """An FCRN (eval mode, on the CPU) as an ONNX graph ``pixels`` -> ``maps``, dynamic in the batch."""
     import onnx
 
-    from graspbag.model.int8 import int8_form
-
-    net = _Maps(int8_form(model)).eval()
+    net = MapsOnly(deploy_form(model)).eval()
     example = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
     with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
         raw = Path(tmp) / "model.onnx"
@@ -112,7 +99,7 @@ def export_onnx(src: str | Path, dst: str | Path) -> tuple[Path, float]:
         entry.key, entry.value = key, value
     graph.doc_string = f"graspbag {__version__}: {ckpt.provenance.get('label', 'a grasp detector')}"
     data = graph.SerializeToString()
-    worst = _check(data, _Maps(ckpt.build().eval()).eval(), ckpt.config.input_px)
+    worst = _check(data, MapsOnly(ckpt.build().eval()).eval(), ckpt.config.input_px)
     if worst > TOLERANCE:
         raise CheckpointError(
             f"{src}: the ONNX export's maps differ from torch's by {worst:.3g} (more than {TOLERANCE}); "

@@ -13,18 +13,15 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import platform
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from graspbag.errors import ConfigError
 from graspbag.model.config import Precision
-
-
-class PrecisionUnavailable(ConfigError):
-    """A precision this device cannot compute (the CLI's usage error, exit 2)."""
+from graspbag.model.config import PrecisionUnavailable as PrecisionUnavailable  # re-exported
+from graspbag.model.hardware import cpu_capability as cpu_capability  # re-exported
+from graspbag.model.hardware import cpu_model as cpu_model  # re-exported
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,26 +30,6 @@ class Support:
 
     ok: bool
     reason: str
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` knows."""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def cpu_capability() -> str:
-    """The vector instruction set torch's kernels dispatch to here (``AVX2``, ``AVX512``, ...)."""
-    try:
-        return str(torch.backends.cpu.get_cpu_capability())
-    except (AttributeError, RuntimeError):  # older torch
-        return "unknown"
 
 
 def _flag(name: str) -> bool:
@@ -77,25 +54,20 @@ def cpu_bf16() -> Support:
         torch._C._nn.mkldnn_reorder_conv2d_weight(  # type: ignore[call-arg]
             weight.to_mkldnn(), [1, 1], [1, 1], [1, 1], 1, [1, 8, 8, 8]
         )
-    except RuntimeError as err:
+    except (RuntimeError, TypeError) as err:  # TypeError: a torch whose private op changed its call
         detail = str(err).split("\n", 1)[0]
         return Support(False, f"{where} has no bf16 convolution kernels ({detail})")
     kind = "native (AMX or AVX-512 BF16)" if native_bf16() else "emulated (AVX-512BW/VL/DQ, slower than fp32)"
     return Support(True, f"{where}: bf16 convolutions {kind}")
 
 
-@functools.cache
 def cpu_int8() -> Support:
-    """Whether this CPU runs torch's x86 int8 kernels (fbgemm and oneDNN: every x86-64 CPU with AVX2;
-    VNNI and AMX make them faster)."""
-    engines = torch.backends.quantized.supported_engines
-    if platform.machine().lower() not in ("x86_64", "amd64") or "x86" not in engines:
-        return Support(
-            False, f"int8 needs torch's x86 quantized engine (this machine has: {', '.join(engines)})"
-        )
-    if cpu_capability() == "DEFAULT":
-        return Support(False, f"{cpu_model()} has no AVX2: torch's x86 int8 kernels need it")
-    return Support(True, f"{cpu_model()} (torch CPU capability {cpu_capability()}) runs the x86 int8 kernels")
+    """Whether this CPU runs int8 networks: OpenVINO's CPU plugin, where it is installed and reports
+    INT8 (every x86-64 CPU with AVX2; VNNI and AMX make it faster)."""
+    from graspbag.model import openvino_engine
+
+    ok, why = openvino_engine.support(Precision.INT8)
+    return Support(ok, why)
 
 
 def support(device: torch.device, precision: Precision | str) -> Support:
@@ -105,7 +77,7 @@ def support(device: torch.device, precision: Precision | str) -> Support:
         return Support(True, "fp32 runs everywhere")
     if device.type == "cuda":
         if precision is Precision.INT8:
-            return Support(False, "int8 runs on the CPU (torch's x86 int8 kernels); on CUDA use fp16")
+            return Support(False, "int8 runs on the CPU (in OpenVINO); on CUDA use fp16")
         return Support(True, f"{precision.value} on CUDA")
     if device.type != "cpu":
         return Support(False, f"{precision.value} is supported on cpu and cuda devices, not {device.type}")
@@ -149,7 +121,7 @@ def autocast(device: torch.device, precision: Precision | str) -> contextlib.Abs
     """Reduced-precision autocast for the forward pass (a no-op for fp32); a precision the device
     lacks is :class:`PrecisionUnavailable`."""
     precision = check(device, precision)
-    if precision in (Precision.FP32, Precision.INT8):  # int8: the quantised model's own kernels
+    if precision in (Precision.FP32, Precision.INT8):  # int8: OpenVINO's network, not autocast
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=precision.dtype)
 
@@ -167,6 +139,17 @@ def machine(device: torch.device | None = None) -> dict[str, Any]:
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
     }
+    from graspbag.model import openvino_engine
+    from graspbag.model.fastpath import _mkldnn_probe
+
+    out["fused_kernels"] = (
+        "oneDNN packed weights, fused post-ops"
+        if _mkldnn_probe() is None
+        else (f"F.conv2d (the public path): {_mkldnn_probe()}")
+    )
+    if openvino_engine.installed():
+        out["openvino"] = openvino_engine.version()
+        out["openvino_cpu_capabilities"] = sorted(openvino_engine.capabilities())
     if device is not None and device.type == "cuda":
         out["gpu"] = torch.cuda.get_device_name(device)
     return out

@@ -279,6 +279,7 @@ class EvalRequest:
     batch_size: int = 8
     device: str = "auto"
     precision: str = "fp32"
+    engine: str = "fused"  #: :class:`~graspbag.model.inference.Engine`
     max_opening_px: float | None = None
     tta: int | None = None  #: test-time transforms (1: the single pass); None: the model's own inference
     tta_pool: bool = True  #: rank the transforms' M x tta hypotheses together (else average the maps)
@@ -448,10 +449,11 @@ def _evaluate_fold(
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     predictor = Predictor(
-        ckpt.build_for(r.precision),
+        ckpt.build_for(r.precision, r.engine),
         resolve_device(r.device),
         r.precision,
         ckpt.ranking(ranking, r.max_opening_px),
+        engine=r.engine,
     )
     return evaluate_model(
         predictor,

@@ -84,7 +84,11 @@ class Detector:
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
         precision = default_precision(self.device) if spec.precision is None else spec.precision
         self.predictor = Predictor(
-            self.ckpt.build_for(precision), self.device, precision, self.ranking, engine=spec.engine
+            self.ckpt.build_for(precision, spec.engine),
+            self.device,
+            precision,
+            self.ranking,
+            engine=spec.engine,
         )
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together

@@ -1,0 +1,241 @@
+"""The forward pass in OpenVINO (``--engine openvino``, and every int8 network): fp32, bf16 where the CPU
+computes it natively, int8 quantised after training by NNCF.
+
+The network goes to OpenVINO in the form the ONNX export uses (:func:`graspbag.model.deployform.deploy_form`:
+each fast up-convolution as one convolution and a pixel shuffle), taking ``pixels``, uint8 ``(N, 3, S, S)``
+with the normalisation inside, giving ``maps``, float32 ``(N, M, S/2, S/2)``; the batch is dynamic.
+
+Nothing is converted or compiled twice: a checkpoint's float network is converted once and kept as
+OpenVINO IR under the cache directory, named by the checkpoint's sha256 and the OpenVINO and graspbag
+versions; an int8 network is stored *in* the checkpoint as IR (``graspbag export --int8``), so a run
+never quantises; and OpenVINO keeps each compiled network (``CACHE_DIR``) so a second run loads it
+instead of compiling. OpenVINO is an optional extra (``pip install 'graspbag[openvino]'``); without it
+``--engine openvino`` and int8 are usage errors that say how to install it, before any model loads.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from graspbag import __version__
+from graspbag.errors import CheckpointError, ConfigError
+from graspbag.model.config import Precision, PrecisionUnavailable
+from graspbag.model.hardware import cpu_model
+from graspbag.model.network import Fcrn
+
+INSTALL = "pip install 'graspbag[openvino]' (openvino, and nncf for int8)"
+#: the heads (the maps the GMM ranking fits) stay in fp32 in an int8 network: small errors there swap
+#: hypotheses that score alike
+KEEP_FLOAT = r".*heads.*"
+FLOW = "NNCF post-training quantisation of the OpenVINO network (the performance preset: symmetric int8; the heads kept fp32)"
+
+
+def installed() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def require(what: str = "--engine openvino") -> None:
+    """A usage error naming the install when OpenVINO is missing."""
+    if not installed():
+        raise ConfigError(f"{what} needs OpenVINO: {INSTALL}")
+
+
+def require_nncf() -> None:
+    try:
+        import nncf  # noqa: F401
+    except ImportError as err:
+        raise ConfigError(f"--int8 needs NNCF: {INSTALL}") from err
+
+
+@functools.cache
+def _core() -> Any:
+    import openvino as ov
+
+    return ov.Core()
+
+
+def version() -> str:
+    import openvino as ov
+
+    return str(ov.get_version()).split("-", 1)[0]
+
+
+def nncf_version() -> str:
+    import nncf
+
+    return str(nncf.__version__)
+
+
+@functools.cache
+def capabilities() -> frozenset[str]:
+    """What OpenVINO's CPU plugin computes here (``FP32``, ``BF16``, ``INT8``, ...); empty without
+    OpenVINO."""
+    if not installed():
+        return frozenset()
+    return frozenset(str(c) for c in _core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+
+
+def support(precision: Precision | str) -> tuple[bool, str]:
+    """Whether OpenVINO runs ``precision`` on this CPU, and why (bf16 only where the CPU computes it
+    natively: OpenVINO reports BF16 for AMX and AVX-512 BF16 parts)."""
+    precision = Precision(precision)
+    if not installed():
+        return False, f"{precision.value} in OpenVINO needs OpenVINO: {INSTALL}"
+    if precision is Precision.FP16:
+        return False, "fp16 is for CUDA; on the CPU use bf16 (where the CPU has it), int8 or fp32"
+    caps = capabilities()
+    name = precision.value.upper()
+    if name in caps:
+        return True, f"OpenVINO {version()} on {cpu_model()} computes {precision.value}"
+    return (
+        False,
+        f"OpenVINO {version()} on {cpu_model()} computes {', '.join(sorted(caps)) or 'nothing'}, not {name}",
+    )
+
+
+def check(precision: Precision | str, device: torch.device | None = None) -> Precision:
+    """``precision`` when OpenVINO runs it here, else a usage error naming what there is."""
+    require()
+    precision = Precision(precision)
+    if device is not None and device.type != "cpu":
+        raise PrecisionUnavailable(f"--engine openvino runs on the CPU, not {device.type}; use --device cpu")
+    ok, why = support(precision)
+    if not ok:
+        there = ", ".join(p.value for p in Precision if support(p)[0])
+        raise PrecisionUnavailable(
+            f"--precision {precision.value} is not available in OpenVINO: {why}; it has: {there}"
+        )
+    return precision
+
+
+def cache_dir() -> Path:
+    """``$GRASPBAG_CACHE_DIR/openvino`` (else ``~/.cache/graspbag/openvino``): converted networks and
+    OpenVINO's compiled ones."""
+    root = os.environ.get("GRASPBAG_CACHE_DIR") or Path.home() / ".cache" / "graspbag"
+    return Path(root) / "openvino"
+
+
+def convert(model: Fcrn, input_px: int) -> Any:
+    """An FCRN (eval mode) as an OpenVINO model ``pixels`` -> ``maps``, dynamic in the batch."""
+    import openvino as ov
+
+    from graspbag.model.deployform import MapsOnly, deploy_form
+
+    net = MapsOnly(deploy_form(model)).eval()
+    example = torch.zeros(1, 3, input_px, input_px, dtype=torch.uint8)
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # tracer warnings about the batch as a Python number
+        converted = ov.convert_model(net, example_input=example, input=[(-1, 3, input_px, input_px)])
+    converted.inputs[0].get_tensor().set_names({"pixels"})
+    converted.outputs[0].get_tensor().set_names({"maps"})
+    return converted
+
+
+def to_bytes(model: Any) -> dict[str, bytes]:
+    """An OpenVINO model as IR bytes (``xml``, ``bin``): what a checkpoint stores."""
+    import openvino as ov
+
+    with tempfile.TemporaryDirectory(prefix="graspbag-ov-") as tmp:
+        xml = Path(tmp) / "model.xml"
+        ov.save_model(model, xml, compress_to_fp16=False)
+        return {"xml": xml.read_bytes(), "bin": xml.with_suffix(".bin").read_bytes()}
+
+
+def from_bytes(ir: Mapping[str, bytes]) -> Any:
+    import openvino as ov
+
+    try:
+        weights = ov.Tensor(np.frombuffer(ir["bin"], dtype=np.uint8).copy())
+        return _core().read_model(model=ir["xml"].decode("utf-8"), weights=weights)
+    except (KeyError, RuntimeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"the checkpoint's OpenVINO network does not load: {str(err)[:300]}") from err
+
+
+def cached(ckpt: Any) -> Any:
+    """The checkpoint's float network in OpenVINO, converted on first use and kept as IR in
+    :func:`cache_dir` (a damaged cache entry is converted again)."""
+    key = f"{ckpt.sha256[:24]}-ov{version()}-graspbag{__version__}"
+    xml = cache_dir() / f"{key}.xml"
+    if xml.exists() and xml.with_suffix(".bin").exists():
+        try:
+            return _core().read_model(str(xml))
+        except RuntimeError:
+            pass
+    model = convert(ckpt.build(), ckpt.config.input_px)
+    try:
+        xml.parent.mkdir(parents=True, exist_ok=True)
+        ir = to_bytes(model)
+        for suffix in (".bin", ".xml"):  # the xml last: it is what marks the entry complete
+            tmp = xml.with_suffix(f"{suffix}.{os.getpid()}.tmp")
+            tmp.write_bytes(ir[suffix[1:]])
+            os.replace(tmp, xml.with_suffix(suffix))
+    except OSError:
+        pass  # an unwritable cache costs the next run a conversion, nothing else
+    return model
+
+
+def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tuple[Any, int]:
+    """The int8 OpenVINO network of ``model`` calibrated on ``batches`` of ``(B, 3, S, S)`` uint8
+    images (NNCF's post-training quantisation; the heads stay fp32), and how many images calibrated it."""
+    require_nncf()
+    import contextlib
+    import logging
+    import sys
+
+    images = [b.numpy() for b in batches]
+    count = sum(len(b) for b in images)
+    if count == 0:
+        raise ConfigError("no calibration images: int8 ranges are measured on the images you name")
+    float_model = convert(model, input_px)
+    import nncf
+
+    logging.getLogger("nncf").setLevel(logging.ERROR)
+    with contextlib.redirect_stdout(sys.stderr):  # NNCF's progress bars: never into a bench's JSON
+        quantised = nncf.quantize(
+            float_model,
+            nncf.Dataset(images),
+            subset_size=len(images),
+            ignored_scope=nncf.IgnoredScope(patterns=[KEEP_FLOAT], validate=False),
+        )
+    return quantised, count
+
+
+class Network:
+    """An OpenVINO network compiled for this CPU at one precision: ``(B, 3, S, S)`` uint8 in, float32
+    maps out (torch tensors). Compiled on first use, with OpenVINO's compiled-model cache."""
+
+    def __init__(self, model: Any, precision: Precision | str, threads: int | None = None) -> None:
+        self.model = model
+        self.precision = Precision(precision)
+        self.threads = threads
+        self._request: Any = None
+
+    def compile(self) -> None:
+        hint = {Precision.BF16: "bf16"}.get(self.precision, "f32")  # int8: the network's own types
+        config = {
+            "INFERENCE_NUM_THREADS": self.threads or torch.get_num_threads(),
+            "INFERENCE_PRECISION_HINT": hint,
+            "PERFORMANCE_HINT": "LATENCY",
+            "CACHE_DIR": str(cache_dir() / "compiled"),
+        }
+        self._request = _core().compile_model(self.model, "CPU", config).create_infer_request()
+
+    def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
+        if self._request is None:
+            self.compile()
+        x = np.ascontiguousarray(pixels.cpu().numpy(), dtype=np.uint8)
+        out = self._request.infer({0: x})
+        return torch.from_numpy(np.array(out[0], dtype=np.float32, copy=True))

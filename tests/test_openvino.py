@@ -1,0 +1,176 @@
+"""The openvino engine: the network converted once (cached as IR, a damaged entry converted again), the
+same maps and outputs as the fused engine, in run, evaluate and the benches; precisions decided from
+what OpenVINO reports for this CPU (both branches: the one this CPU takes runs, the other is refused);
+without the extra, a usage error that says how to install it, before any model loads."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from graspbag.model import openvino_engine as ove
+from graspbag.model.checkpoint import load_checkpoint
+from tests.helpers import FIXTURES, graspbag_run, invoke, viewer
+
+needs_openvino = pytest.mark.skipif(not ove.installed(), reason=f"needs OpenVINO: {ove.INSTALL}")
+
+
+@pytest.fixture
+def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache" / "openvino"
+
+
+@needs_openvino
+def test_the_network_is_converted_once_and_computes_torchs_maps(
+    tiny_model: Path, cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt = load_checkpoint(tiny_model)
+    net = ckpt.build_for("fp32", "openvino")
+    [xml] = cache.glob("*.xml")
+    assert xml.name.startswith(ckpt.sha256[:24]) and xml.with_suffix(".bin").is_file()
+    x = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        want = ckpt.build()(x).maps
+    got = net(x)
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    assert net(x[:1]).shape[0] == 1  # a dynamic batch
+
+    def no_conversion(*args: object) -> None:
+        raise AssertionError("converted again although the cache holds the network")
+
+    monkeypatch.setattr(ove, "convert", no_conversion)
+    torch.testing.assert_close(ckpt.build_for("fp32", "openvino")(x), want, rtol=1e-4, atol=1e-5)
+    xml.write_text("not an OpenVINO model")  # a damaged entry: converted again, and rewritten
+    monkeypatch.undo()
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(cache.parent))
+    torch.testing.assert_close(ckpt.build_for("fp32", "openvino")(x), want, rtol=1e-4, atol=1e-5)
+    assert xml.read_text().startswith("<?xml")
+
+
+@needs_openvino
+def test_run_and_evaluate_with_the_openvino_engine_give_the_fused_engines_results(
+    tiny_model: Path, cache: Path, tmp_path: Path
+) -> None:
+    from graspbag.io.outputs import run_metadata
+
+    fused, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "f.mcap", tiny_model, "--precision", "fp32")
+    assert fused.exit_code == 0, fused.output
+    ov, summary = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--precision", "fp32", "--engine", "openvino"
+    )
+    assert ov.exit_code == 0, ov.output
+    assert summary["frames_ok"] == summary["frames_in"] > 0
+    assert run_metadata(tmp_path / "o.mcap")["graspbag.run"]["engine"] == "openvino"
+    [seen] = viewer(tmp_path / "o.mcap")
+    assert seen["undecodable"] == 0 and seen["unpaired"] == 0, seen
+    compared = invoke("compare", tmp_path / "f.mcap", tmp_path / "o.mcap", "--json", tmp_path / "c.json")
+    assert compared.exit_code == 0, compared.output
+    report = json.loads((tmp_path / "c.json").read_text())
+    assert report["overall"]["top1_agreement"] == 1.0, report["overall"]
+
+    assert invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1").exit_code == 0
+    figures = {}
+    for engine in ("fused", "openvino"):
+        out = tmp_path / f"{engine}.json"
+        ev = invoke(
+            "evaluate", tmp_path / "data", "--model", tiny_model, "--whole", "--engine", engine,
+            "--device", "cpu", "--json", out,
+        )  # fmt: skip
+        assert ev.exit_code == 0, ev.output
+        figures[engine] = json.loads(out.read_text())["folds"][0]
+    assert figures["openvino"]["top1"] == figures["fused"]["top1"]
+
+
+@needs_openvino
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_a_precision_openvino_lacks_here_is_refused_naming_what_it_has(
+    precision: str, tiny_model: Path, cache: Path, tmp_path: Path
+) -> None:
+    ok, _ = ove.support(precision)
+    if ok:  # this CPU computes it (bf16 on AMX or AVX-512 BF16 parts): it runs, near fp32
+        x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+        ckpt = load_checkpoint(tiny_model)
+        with torch.no_grad():
+            want = ckpt.build()(x).maps
+        got = ckpt.build_for(precision, "openvino")(x)
+        assert float((got - want).abs().max()) < 0.05 * float(want.abs().max()) + 1e-3
+        return
+    result, _ = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--precision", precision, "--engine", "openvino",
+        "--device", "cpu",
+    )  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert (
+        f"--precision {precision} is not available in OpenVINO" in result.output and "fp32" in result.output
+    )
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_without_openvino_the_engine_and_int8_are_usage_errors_that_say_how_to_install(
+    tiny_model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from graspbag.model import precision
+
+    monkeypatch.setattr(ove, "installed", lambda: False)
+    monkeypatch.setattr(ove, "capabilities", lambda: frozenset())
+    for extra in (["--engine", "openvino"], ["--precision", "int8"]):
+        result, _ = graspbag_run(
+            FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, *extra, "--device", "cpu"
+        )
+        assert result.exit_code == 2, result.output
+        assert "pip install 'graspbag[openvino]'" in result.output, result.output
+        assert not (tmp_path / "o.mcap").exists()
+    assert not precision.cpu_int8().ok
+    export = invoke(
+        "export", tiny_model, "-o", tmp_path / "x.pt", "--int8", "--calibrate", FIXTURES / "ros1.bag"
+    )
+    assert export.exit_code == 2 and "pip install 'graspbag[openvino]'" in export.output
+    assert not (tmp_path / "x.pt").exists()
+
+
+@needs_openvino
+def test_openvino_is_for_the_cpu(tiny_model: Path, tmp_path: Path) -> None:
+    result, _ = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--engine", "openvino", "--device", "cuda:0"
+    )
+    assert result.exit_code == 2 and ("runs on the CPU" in result.output or "no CUDA" in result.output)
+
+
+@needs_openvino
+def test_bench_model_times_every_engine_and_precision_in_one_run(cache: Path) -> None:
+    result = invoke(
+        "bench", "model", "--precision", "all", "--engine", "all", "--hypotheses", "2", "--input-px", "64",
+        "--batch-size", "1", "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    engines = r["fcrn_ms_per_frame_by_engine"]
+    assert engines["fused"]["fp32"] > 0 and engines["openvino"]["fp32"] > 0
+    assert ("int8" in engines["openvino"]) == ove.support("int8")[0]
+    assert ("bf16" in engines["openvino"]) == ove.support("bf16")[0]
+    assert r["speedup_over_fused_fp32"]["fused fp32"] == 1.0
+    assert "openvino fp32" in result.output
+
+
+@needs_openvino
+def test_bench_pipeline_runs_each_engine_and_the_startup_bench_reads_the_cache(
+    tiny_model: Path, cache: Path
+) -> None:
+    result = invoke(
+        "bench", "pipeline", "--model", tiny_model, "--frames", "8", "--repeats", "1", "--io-threads", "1",
+        "--precision", "fp32", "--engine", "all", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    assert set(r["by_precision"]) == {"fused fp32", "openvino fp32"}
+    assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
+    assert "onnxruntime" in r["skipped"]
+    start = invoke("bench", "startup", "--model", tiny_model, "--warm", "1", "--engine", "openvino", "--json")
+    assert start.exit_code == 0, start.output
+    s = json.loads(start.output.strip().splitlines()[-1])
+    assert s["engine"] == "openvino" and [row["state"] for row in s["runs"]] == ["cold", "warm"]
