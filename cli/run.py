@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -299,6 +301,28 @@ class _Signals:
     type=click.Path(dir_okay=False, path_type=Path),
     help="Also write a layout for the output (Image panels with the overlays, latency plot, hypotheses).",
 )
+@click.option(
+    "--live",
+    metavar="[HOST:]PORT",
+    help="Also serve what is written, as it is written, over the Foxglove WebSocket protocol (open a "
+    "Foxglove WebSocket connection in Foxglove or Lichtblick to ws://HOST:PORT); on 127.0.0.1 unless a host "
+    "is named; 0 picks a free port. Needs pip install 'graspbag[live]'. The output file is unchanged.",
+)
+@click.option(
+    "--live-wait",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    help="With --live: wait up to SECONDS for a first viewer before reading the input, so a short "
+    "recording can be watched from its start [default: do not wait].",
+)
+@click.option(
+    "--live-backlog",
+    type=click.IntRange(min=1),
+    default=64,
+    show_default=True,
+    help="With --live: messages queued per viewer; when a slow viewer's queue is full the oldest is "
+    "dropped (the run never waits for a viewer).",
+)
 @viewer_option
 @force_option
 def run(**opts: Any) -> None:
@@ -323,10 +347,43 @@ def run(**opts: Any) -> None:
         raise click.BadParameter(
             f"{output}: with several recordings -o names a directory", param_hint="-o/--output"
         )
+    if opts["live_wait"] and not opts["live"]:
+        raise click.UsageError("--live-wait is for --live")
+    if opts["live"] and fleet and (opts["workers"] or opts["ray_address"] is not None):
+        raise click.UsageError(
+            "--live serves from this process, and with --workers or --ray the recordings are written in "
+            "other processes: run without them (the recordings then run here in turn, on one server)"
+        )
     cancel = Cancel()
     # The handlers go in before torch is imported: a signal during start-up cancels, never a traceback.
-    with _Signals(cancel):
+    with _Signals(cancel), _live(opts) as live:
+        opts["live_view"] = live
         sys.exit(_run_fleet(opts, cancel) if fleet else _run(opts, cancel))
+
+
+@contextlib.contextmanager
+def _live(opts: dict[str, Any]) -> Iterator[Any]:
+    """``--live``: the server, started before the model loads (a bad address is a usage error, exit 2),
+    stopped when the command ends."""
+    if not opts["live"]:
+        yield None
+        return
+    from graspbag.errors import ConfigError
+    from graspbag.run.live import LiveView, parse_address
+
+    try:
+        live = LiveView(*parse_address(opts["live"]), wait_s=opts["live_wait"], backlog=opts["live_backlog"])
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
+    wait = f"; waiting up to {opts['live_wait']:g} s for a viewer" if opts["live_wait"] else ""
+    click.echo(
+        f"live: {live.address} (Foxglove or Lichtblick: open a Foxglove WebSocket connection){wait}", err=True
+    )
+    try:
+        yield live
+    finally:
+        live.close()
+        click.echo(f"live: served {live.clients} client(s); closed", err=True)
 
 
 def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: bool) -> Any:
@@ -413,7 +470,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
             state["done"] = done
 
     try:
-        summary = run_pipeline(config, progress, cancel)
+        summary = run_pipeline(config, progress, cancel, live=opts.get("live_view"))
     except DamagedInput as err:
         click.echo(f"graspbag: input damaged: {err}", err=True)
         return ExitCode.DAMAGED
@@ -511,7 +568,12 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
             err=True,
         )
 
-    summary = run_fleet(items, template, DetectorSpec.of(template), config, cancel, progress)
+    try:
+        summary = run_fleet(
+            items, template, DetectorSpec.of(template), config, cancel, progress, live=opts.get("live_view")
+        )
+    except ConfigError as err:
+        raise click.UsageError(str(err)) from err
     counts = ", ".join(
         f"{summary.count(s)} {s}"
         for s in (Status.OK, Status.DAMAGED, Status.FAILED, Status.INTERRUPTED, Status.SKIPPED)

@@ -18,13 +18,19 @@ from graspbag.run.cancel import Cancel
 
 
 def local(
-    todo: list[Item], template: Any, spec: Any, cancel: Cancel, finished: Callable[[dict[str, Any]], None]
+    todo: list[Item],
+    template: Any,
+    spec: Any,
+    cancel: Cancel,
+    finished: Callable[[dict[str, Any]], None],
+    live: Any = None,
 ) -> None:
+    """In this process, one recording after another (``live``: one server serves them all in turn)."""
     from graspbag.run.detector import Detector
 
     detector = Detector(spec)
     while todo and not cancel.cancelled:
-        finished(process_one(todo.pop(0), template, detector, cancel))
+        finished(process_one(todo.pop(0), template, detector, cancel, live))
 
 
 def processes(

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from graspbag.errors import ConfigError
 from graspbag.fleet import executors
 from graspbag.fleet.manifest import (
     FleetConfig,
@@ -46,8 +47,15 @@ def run_fleet(
     config: FleetConfig,
     cancel: Cancel | None = None,
     progress: Progress | None = None,
+    live: Any = None,
 ) -> FleetSummary:
-    """Process ``items`` with ``template`` (a RunConfig: its input and output are replaced per item)."""
+    """Process ``items`` with ``template`` (a RunConfig: its input and output are replaced per item);
+    ``live`` (``--live``, the local executor only) publishes every recording's output in turn."""
+    if live is not None and config.executor != "local":
+        raise ConfigError(
+            f"--live serves from this process; with the {config.executor} executor the recordings are "
+            "written in other processes: run without --workers/--ray to watch them live"
+        )
     cancel = cancel or Cancel()
     t0 = time.perf_counter()
     manifest = Manifest.load(config.out_dir)
@@ -113,7 +121,7 @@ def run_fleet(
         manifest.entries[rel] = e
     manifest.write()
     if config.executor == "local":
-        executors.local(todo, template, spec, cancel, finished)
+        executors.local(todo, template, spec, cancel, finished, live)
     elif config.executor == "processes":
         executors.processes(todo, template, spec, config.workers, cancel, finished)
     else:

@@ -46,8 +46,11 @@ def init_worker(spec: Any) -> None:
     DETECTOR = Detector(spec)
 
 
-def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None = None) -> dict[str, Any]:
-    """Run one recording; never raises: the entry says how it ended."""
+def process_one(
+    item: Item, template: Any, detector: Any, cancel: Cancel | None = None, live: Any = None
+) -> dict[str, Any]:
+    """Run one recording; never raises: the entry says how it ended. ``live``: the command's live view
+    (the local executor only: it lives in this process)."""
     from graspbag.run.pipeline import run
 
     t0 = time.perf_counter()
@@ -55,7 +58,10 @@ def process_one(item: Item, template: Any, detector: Any, cancel: Cancel | None 
     try:
         item.output.parent.mkdir(parents=True, exist_ok=True)
         summary = run(
-            replace(template, input=item.input, output=item.output), cancel=cancel, detector=detector
+            replace(template, input=item.input, output=item.output),
+            cancel=cancel,
+            detector=detector,
+            live=live,
         )
     except GraspbagError as err:
         from graspbag.errors import DamagedInput

@@ -43,7 +43,11 @@ class McapOutput:
         keep_partial: bool = False,
         chunk_size: int = 1 << 20,
         compression: str = "zstd",
+        mirror: Any = None,
     ) -> None:
+        """``mirror``: an object with ``channel(topic, encoding, schema_name, schema_encoding, schema)``
+        and ``publish(channel, log_time_ns, data)`` that sees every channel and message as it is written
+        (``graspbag run --live``: :class:`graspbag.run.live.LiveView`)."""
         self.path = Path(path)
         refuse_to_overwrite(self.path, force)
         if self.path.is_dir():
@@ -68,6 +72,8 @@ class McapOutput:
         self._lock = threading.Lock()  # sinks register channels from several threads
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, str, int], int] = {}
+        self._mirror = mirror
+        self._mirrored: dict[int, Any] = {}  #: channel id → the mirror's channel
         with self._writing():
             self._writer.start(profile="", library=f"graspbag {__version__}")
 
@@ -114,6 +120,10 @@ class McapOutput:
         channel = self._channels.get(channel_key)
         if channel is None:
             channel = self._channels[channel_key] = self._writer.register_channel(topic, encoding, schema_id)
+            if self._mirror is not None:
+                self._mirrored[channel] = self._mirror.channel(
+                    topic, encoding, schema_name, schema_encoding, schema_data
+                )
         return channel
 
     def write(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
@@ -121,6 +131,8 @@ class McapOutput:
             self._writer.add_message(
                 channel, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns
             )
+            if self._mirror is not None:  # after the file has it: the viewer sees what the file holds
+                self._mirror.publish(self._mirrored[channel], log_time_ns, data)
 
     def write_proto(self, channel: int, log_time_ns: int, message: Any) -> None:
         self.write(channel, log_time_ns, message.SerializeToString())

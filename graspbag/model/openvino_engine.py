@@ -36,7 +36,10 @@ INSTALL = "pip install 'graspbag[openvino]' (openvino, and nncf for int8)"
 #: the heads (the maps the GMM ranking fits) stay in fp32 in an int8 network: small errors there swap
 #: hypotheses that score alike
 KEEP_FLOAT = r".*heads.*"
-FLOW = "NNCF post-training quantisation of the OpenVINO network (the performance preset: symmetric int8; the heads kept fp32)"
+FLOW = (
+    "NNCF post-training quantisation of the OpenVINO network (the performance preset: symmetric int8; full "
+    "bias correction; the heads kept fp32)"
+)
 
 
 def installed() -> bool:
@@ -208,6 +211,9 @@ def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tup
             float_model,
             nncf.Dataset(images),
             subset_size=len(images),
+            # the full bias correction: top-1 agreement with fp32 on the real sample 0.98 against 0.96
+            # with the fast one (cornell-sample, 50 images), at the same speed
+            fast_bias_correction=False,
             ignored_scope=nncf.IgnoredScope(patterns=[KEEP_FLOAT], validate=False),
         )
     return quantised, count

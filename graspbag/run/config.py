@@ -105,6 +105,9 @@ class RunSummary:
     warnings: list[str] = field(default_factory=list)
     inflight_peak_bytes: int = 0  #: the most frame memory held between the stages at once
     cpu_ms_per_frame: dict[str, float] = field(default_factory=dict)  #: thread CPU time outside the network
+    live: dict[str, Any] = field(
+        default_factory=dict
+    )  #: ``--live``: the address and the clients that watched
 
     @property
     def exit_code(self) -> int:

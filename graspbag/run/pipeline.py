@@ -46,6 +46,7 @@ from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
 from graspbag.run.detector import Detector, DetectorSpec, infer, inference_record
 from graspbag.run.inputs import image_topics, read_labels, roi_warnings
+from graspbag.run.live import LiveView
 from graspbag.run.paths import check_output_path
 from graspbag.run.reader import ByteBudget, Reader
 from graspbag.run.sinks import FrameResult
@@ -94,10 +95,12 @@ def run(
     progress: Callable[[int, int | None], None] | None = None,
     cancel: Cancel | None = None,
     detector: Detector | None = None,
+    live: LiveView | None = None,
 ) -> RunSummary:
     """Process one recording; see the module docstring. Raises only for unusable inputs or outputs,
     before an output exists; how the run ended is :attr:`RunSummary.status`. ``detector``: one built
-    already (a fleet builds it once); else it is built from ``config``."""
+    already (a fleet builds it once); else it is built from ``config``. ``live``: a server that
+    publishes everything written as it is written (``--live``)."""
     from graspbag.io.mcapwriter import McapOutput
     from graspbag.model.shipped import demo_checkpoint
 
@@ -113,6 +116,8 @@ def run(
         summary.status, summary.complete = Status.ABORTED.value, False
         return summary
 
+    if live is not None:
+        live.before_reading(str(config.input))
     with _one_opencv_thread(), open_recording(config.input) as rec:
         topics = image_topics(rec, config.topics)
         total = sum(
@@ -125,7 +130,7 @@ def run(
         sources = Sources(rec.topics(), topics)
         names = OutputNames(sources.names)
         mcap = McapOutput(
-            config.output, force=config.force, keep_partial=True, compression=config.compression
+            config.output, force=config.force, keep_partial=True, compression=config.compression, mirror=live
         )
         try:
             if config.copy_input:  # the ground truth goes with the images it labels
@@ -202,6 +207,8 @@ def run(
         mcap.metadata("graspbag.overlays", names.overlays())
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
+    if live is not None:  # after the file is closed: the output is the same with and without --live
+        summary.live = live.record()
     return summary
 
 

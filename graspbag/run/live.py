@@ -1,0 +1,224 @@
+"""``graspbag run --live``: what a run writes, served as it is written over the Foxglove WebSocket protocol
+(Foxglove's own SDK, ``foxglove-sdk``), so Foxglove or Lichtblick can watch a long run from its start.
+
+Every channel the output MCAP registers is advertised with the same topic, message encoding and schema,
+and every message written to it is published with its log time (the viewer's timeline plays the run).
+The MCAP output is unchanged; metadata and attachments stay in the file only.
+
+Drop policy (a slow or stalled client never slows the run or grows its memory): the SDK keeps a queue of
+at most :data:`BACKLOG` outgoing messages per client and drops the oldest data message when it is full
+(a client whose control queue fills is disconnected); publishing never waits for a client.
+
+A viewer subscribes to a channel only after it is advertised, so the first messages of a new channel
+would reach nobody: when a client is connected, a new channel is held up to :data:`SETTLE_S` for the
+clients to subscribe (once per channel; never when no one watches). Clients are counted when they first
+ask for the server's parameters (Foxglove and Lichtblick do on connecting) or subscribe.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import threading
+import time
+from typing import Any
+
+from graspbag.errors import ConfigError
+
+BACKLOG = 64  #: outgoing messages queued per client before the oldest is dropped
+SETTLE_S = 0.5  #: how long a new channel waits for connected clients to subscribe
+INSTALL = "pip install 'graspbag[live]' (foxglove-sdk)"
+
+
+def parse_address(value: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` (``[::1]:PORT`` for IPv6) → (host, port); the host defaults to 127.0.0.1."""
+    text = value.strip()
+    host, _, port_text = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    host = host or "127.0.0.1"
+    if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise ConfigError(
+            f"--live {value!r}: expected [HOST:]PORT with a port 0..65535 (0: any free port), e.g. 8765 or "
+            "0.0.0.0:8765"
+        )
+    return host, int(port_text)
+
+
+def _local(host: str) -> bool:
+    """Whether ``host`` names an address of this machine (binding elsewhere cannot work)."""
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except socket.gaierror as err:
+        raise ConfigError(f"--live: cannot resolve host {host!r} ({err.strerror})") from err
+    for *_, sockaddr in infos:
+        addr = ipaddress.ip_address(str(sockaddr[0]).split("%", 1)[0])
+        if addr.is_unspecified or addr.is_loopback:
+            return True
+        family = socket.AF_INET6 if addr.version == 6 else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((str(addr), 0))
+            except OSError:
+                continue
+            return True
+    return False
+
+
+class LiveView:
+    """A Foxglove WebSocket server mirroring a run's output; one per command, over every recording
+    of a local fleet. Thread-safe: the writer's threads publish."""
+
+    def __init__(
+        self, host: str, port: int, name: str = "graspbag", backlog: int = BACKLOG, wait_s: float = 0.0
+    ) -> None:
+        try:
+            import foxglove
+        except ImportError as err:
+            raise ConfigError(f"--live needs Foxglove's SDK: {INSTALL}") from err
+        if not _local(host):
+            raise ConfigError(f"--live: {host} is not an address of this machine; serve on one of its own")
+        self._fg = foxglove
+        self._lock = threading.Condition()
+        self._clients: set[int] = set()
+        self._subscribed: dict[int, set[int]] = {}  #: channel id → clients subscribed to it
+        self._channels: dict[tuple[str, str, str, str, bytes], Any] = {}
+        self._params: dict[str, str] = {"graspbag.status": "starting"}
+        self.published = 0
+        self.wait_s = wait_s  #: ``--live-wait``: how long the first recording waits for a first client
+        self._waited = False
+        self.context = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(
+                name=name,
+                host=host,
+                port=port,
+                context=self.context,
+                capabilities=[foxglove.Capability.Parameters],
+                server_listener=_listener(self),
+                message_backlog_size=backlog,
+            )
+        except RuntimeError as err:  # FoxgloveError: bind failures (in use, not an address here)
+            detail = str(err).removeprefix("FoxgloveError: ")
+            raise ConfigError(f"--live {host}:{port}: {detail}") from err
+        self.host, self.port = host, int(self.server.port)
+        self.backlog = backlog
+
+    @property
+    def address(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    @property
+    def clients(self) -> int:
+        """How many clients connected so far."""
+        with self._lock:
+            return len(self._clients)
+
+    def status(self, **values: str) -> None:
+        """Read-only parameters a client sees (the input being run, the model, the state)."""
+        with self._lock:
+            self._params.update({f"graspbag.{k}": v for k, v in values.items()})
+
+    def _seen(self, client: int) -> None:
+        with self._lock:
+            self._clients.add(client)
+            self._lock.notify_all()
+
+    def _subscribe(self, client: int, channel: int, on: bool) -> None:
+        with self._lock:
+            self._clients.add(client)
+            subs = self._subscribed.setdefault(channel, set())
+            (subs.add if on else subs.discard)(client)
+            self._lock.notify_all()
+
+    def wait_for_client(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a first client; whether one came."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while not self._clients:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._lock.wait(left)
+        return True
+
+    def before_reading(self, what: str) -> None:
+        """Called before a recording is read: the first time, wait up to :attr:`wait_s` for a client."""
+        self.status(input=what, state="running")
+        if not self._waited and self.wait_s > 0:
+            self.wait_for_client(self.wait_s)
+        self._waited = True
+
+    def channel(
+        self, topic: str, encoding: str, schema_name: str, schema_encoding: str, schema: bytes
+    ) -> Any:
+        """The live channel of an output channel (one per topic, encoding and schema, over recordings)."""
+        key = (topic, encoding, schema_name, schema_encoding, schema)
+        with self._lock:
+            found = self._channels.get(key)
+            if found is not None:
+                return found
+            ch = self._new_channel(key)
+            watching = set(self._clients)
+            if watching and not self._settle(ch, watching):
+                # foxglove-sdk 0.30 can refuse a subscription that arrives just after the advertisement
+                # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew once
+                ch.close()
+                ch = self._new_channel(key)
+                self._settle(ch, watching)
+            self._channels[key] = ch
+            return ch
+
+    def _new_channel(self, key: tuple[str, str, str, str, bytes]) -> Any:
+        topic, encoding, schema_name, schema_encoding, schema = key
+        return self._fg.Channel(
+            topic,
+            schema=self._fg.Schema(name=schema_name, encoding=schema_encoding, data=schema),
+            message_encoding=encoding,
+            context=self.context,
+        )
+
+    def _settle(self, ch: Any, watching: set[int]) -> bool:
+        """Wait (the lock held) up to :data:`SETTLE_S` for ``watching`` to subscribe to ``ch``."""
+        deadline = time.monotonic() + SETTLE_S
+        while not watching <= self._subscribed.get(ch.id(), set()):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._lock.wait(left)
+        return True
+
+    def publish(self, channel: Any, log_time_ns: int, data: bytes) -> None:
+        channel.log(data, log_time=log_time_ns)
+        self.published += 1
+
+    def record(self) -> dict[str, Any]:
+        """What the run's summary says about the live view."""
+        return {"address": self.address, "clients": self.clients, "backlog": self.backlog}
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+def _listener(live: LiveView) -> Any:
+    """The SDK's server listener: clients counted as they ask for parameters or subscribe."""
+    from foxglove import Parameter
+    from foxglove.websocket import ChannelView, Client, ServerListener
+
+    class Listener(ServerListener):
+        def on_get_parameters(
+            self, client: Client, param_names: list[str], request_id: str | None = None
+        ) -> list[Parameter]:
+            live._seen(client.id)
+            with live._lock:
+                params = dict(live._params)
+            return [Parameter(k, value=v) for k, v in params.items() if not param_names or k in param_names]
+
+        def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+            live._subscribe(client.id, channel.id, True)
+
+        def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
+            live._subscribe(client.id, channel.id, False)
+
+    return Listener()

@@ -1,0 +1,236 @@
+"""``graspbag run --live``: a real viewer client (npm's @foxglove/ws-protocol FoxgloveClient over ws, as
+Lichtblick connects) receives, per topic, what the output MCAP holds, each message decoded with the
+viewer's rules; a viewer that never reads holds nothing back; fleets on the local executor serve every
+recording on one server and the other executors refuse --live; bad addresses are usage errors before the
+model loads."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.helpers import FIXTURES, ROOT, invoke, require_viewer
+
+pytest.importorskip("foxglove", reason="needs foxglove-sdk: pip install 'graspbag[live]'")
+
+CLIENT = ROOT / "tests" / "foxglove" / "live.mjs"
+#: runs graspbag's CLI and prints the process's peak memory (kB) last on stderr
+PEAK = (
+    "import resource, runpy, sys\n"
+    "sys.argv = ['graspbag', *sys.argv[1:]]\n"
+    "try:\n    runpy.run_module('graspbag.cli.main', run_name='__main__')\n"
+    "finally:\n    print('peak_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+)
+
+
+class Live:
+    """``graspbag run ... --live 0`` in a process, and the address it serves on."""
+
+    def __init__(self, *args: str | Path) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", PEAK, "run", *map(str, args), "--live", "0"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        assert self.proc.stderr is not None
+        self.lines: list[str] = []
+        deadline = time.monotonic() + 60
+        self.address = ""
+        while time.monotonic() < deadline:
+            line = self.proc.stderr.readline()
+            if not line:
+                break
+            self.lines.append(line)
+            if line.startswith("live: ws://"):
+                self.address = line.split()[1]
+                break
+        assert self.address, "".join(self.lines)
+
+    def finish(self, timeout: float = 300) -> tuple[int, str, str]:
+        out, err = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, out, "".join(self.lines) + err
+
+
+def client(address: str, *extra: str) -> subprocess.Popen[str]:
+    require_viewer()
+    return subprocess.Popen(
+        ["node", str(CLIENT), address, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def received(proc: subprocess.Popen[str]) -> dict[str, Any]:
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
+def counts(path: Path) -> Counter[str]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    c: Counter[str] = Counter()
+    for cid, n in summary.statistics.channel_message_counts.items():
+        c[summary.channels[cid].topic] += n
+    return c
+
+
+def peak_kb(stderr: str) -> int:
+    return int(next(line.split()[1] for line in reversed(stderr.splitlines()) if line.startswith("peak_kb")))
+
+
+@pytest.mark.parametrize("fixture", ["foxglove_protobuf.mcap", "ros1.bag"])
+def test_a_viewer_receives_per_topic_what_the_output_holds(fixture: str, tmp_path: Path) -> None:
+    out = tmp_path / "live.mcap"
+    live = Live(FIXTURES / fixture, "-o", out, "--live-wait", "60", "--summary-json", tmp_path / "s.json")
+    viewer = client(live.address)
+    code, _, err = live.finish()
+    assert code == 0, err
+    seen = received(viewer)
+    assert seen["protocol"] in ("foxglove.websocket.v1", "foxglove.sdk.v1") and seen["server"] == "graspbag"
+    assert seen["refused"] == [], seen["refused"]
+    assert seen["parameters"] >= 1  # the server answered the player's getParameters
+    got = {t: v["received"] for t, v in seen["topics"].items() if v["received"]}
+    assert got == dict(counts(out)), (got, counts(out))
+    for topic, v in seen["topics"].items():
+        assert v["decoded"] == v["received"], (topic, v["failures"])
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["live"]["clients"] == 1 and summary["live"]["address"] == live.address
+    assert "live: served 1 client(s)" in err
+    # The same output without --live: the same channels and messages per topic.
+    plain = invoke("run", FIXTURES / fixture, "-o", tmp_path / "plain.mcap")
+    assert plain.exit_code == 0, plain.output
+    assert counts(tmp_path / "plain.mcap") == counts(out)
+
+
+def test_a_local_fleet_serves_every_recording_on_one_server(tmp_path: Path) -> None:
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    for name in ("foxglove_protobuf.mcap", "foxglove_json.mcap"):
+        (inputs / name).write_bytes((FIXTURES / name).read_bytes())
+    live = Live(inputs, "-o", tmp_path / "out", "--live-wait", "60")
+    viewer = client(live.address)
+    code, _, err = live.finish()
+    assert code == 0, err
+    seen = received(viewer)
+    want: Counter[str] = Counter()
+    for output in sorted((tmp_path / "out").rglob("*.mcap")):
+        want += counts(output)
+    assert {t: v["received"] for t, v in seen["topics"].items() if v["received"]} == dict(want)
+    assert "live: served 1 client(s)" in err
+
+
+def _raw_recording(path: Path, frames: int, width: int = 1280, height: int = 960) -> int:
+    """Large raw RGB frames (foxglove.RawImage); returns the bytes of image data written."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    from graspbag.io.mcapwriter import McapOutput
+
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    total = 0
+    with McapOutput(path, force=True) as out:
+        ch = out.protobuf_channel("/cam/raw", RawImage)
+        for i in range(frames):
+            t = 1_700_000_000 * 10**9 + i * 50_000_000
+            msg = RawImage(width=width, height=height, encoding="rgb8", step=3 * width, frame_id="cam")
+            msg.timestamp.FromNanoseconds(t)
+            msg.data = np.roll(base, i, axis=1).tobytes()
+            total += len(msg.data)
+            out.write_proto(ch, t, msg)
+    return total
+
+
+def test_a_viewer_that_never_reads_holds_nothing_back(tmp_path: Path) -> None:
+    """The drop policy: a stalled viewer's queue (--live-backlog messages) drops its oldest; the run
+    finishes every frame and its memory does not grow with what the viewer did not take."""
+    rec = tmp_path / "big.mcap"
+    image_bytes = _raw_recording(rec, 40)
+    base = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            PEAK,
+            "run",
+            str(rec),
+            "-o",
+            str(tmp_path / "plain.mcap"),
+            "--heatmaps",
+            "none",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert base.returncode == 0, base.stderr
+    live = Live(
+        rec, "-o", tmp_path / "live.mcap", "--heatmaps", "none", "--live-wait", "60", "--live-backlog", "4"
+    )
+    stalled = client(live.address, "--stall", "/cam/raw")  # subscribed to the large images, then stalls
+    code, out, err = live.finish()
+    stalled.kill()
+    stalled.communicate()
+    assert code == 0, err
+    assert "40 frames ok, 0 failed of 40" in out, out
+    assert "live: served 1 client(s)" in err
+    grown_kb = peak_kb(err) - peak_kb(base.stderr)
+    # everything the viewer did not read, held, would be the 40 frames' images (147 MB)
+    assert grown_kb * 1024 < 0.4 * image_bytes, (grown_kb, image_bytes)
+    assert counts(tmp_path / "live.mcap") == counts(tmp_path / "plain.mcap")
+
+
+@pytest.mark.parametrize(
+    ("address", "says"),
+    [
+        ("abc", "expected [HOST:]PORT"),
+        ("70000", "expected [HOST:]PORT"),
+        ("127.0.0.1:", "expected [HOST:]PORT"),
+        ("192.0.2.1:8765", "is not an address of this machine"),
+        ("nonexistent.invalid:8765", "cannot resolve host"),
+        ("IN_USE", "Address already in use"),
+    ],
+)
+def test_a_bad_address_is_a_usage_error_before_the_model_loads(
+    address: str, says: str, tmp_path: Path
+) -> None:
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")  # loading it would fail: the address is refused first
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        if address == "IN_USE":
+            address = f"127.0.0.1:{busy.getsockname()[1]}"
+        result = invoke(
+            "run", FIXTURES / "ros1.bag", "-o", tmp_path / "o.mcap", "--model", junk, "--live", address
+        )
+    assert result.exit_code == 2, result.output
+    assert says in result.output and "not a graspbag checkpoint" not in result.output
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_live_options_that_cannot_work_are_usage_errors(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    wait = invoke("run", FIXTURES / "ros1.bag", "-o", tmp_path / "o.mcap", "--live-wait", "5")
+    assert wait.exit_code == 2 and "--live-wait is for --live" in wait.output
+    fleet = invoke("run", FIXTURES / "ros1.bag", FIXTURES / "foxglove_json.mcap", "-o", tmp_path / "out",
+                   "--workers", "2", "--live", "0")  # fmt: skip
+    assert fleet.exit_code == 2 and "--live serves from this process" in fleet.output
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # the extra not installed
+    missing = invoke("run", FIXTURES / "ros1.bag", "-o", tmp_path / "o.mcap", "--live", "0")
+    assert missing.exit_code == 2 and "pip install 'graspbag[live]'" in missing.output
+    assert not (tmp_path / "o.mcap").exists()
