@@ -128,7 +128,7 @@ def require_precision(device: str, precision: str, engine: str = "fused") -> Non
     is a usage error (exit 2) naming the hardware and the precisions it has, before any model loads;
     ``auto`` always resolves to one it has."""
     from graspbag.errors import ConfigError
-    from graspbag.model import openvino_engine
+    from graspbag.model import onnxruntime_engine, openvino_engine
     from graspbag.model.inference import resolve_device
     from graspbag.model.precision import check, default_precision
 
@@ -136,6 +136,8 @@ def require_precision(device: str, precision: str, engine: str = "fused") -> Non
         dev = resolve_device(device)
         if engine == "openvino":
             openvino_engine.check(default_precision(dev) if precision == "auto" else precision, dev)
+        elif engine == "onnxruntime":
+            onnxruntime_engine.check("fp32" if precision == "auto" else precision, dev)
         elif precision != "auto":
             check(dev, precision)
     except ConfigError as err:
@@ -188,20 +190,22 @@ def force_option(f: FC) -> FC:
 ENGINE_HELP = (
     "fused (BN folded, weights laid out once, fused post-ops), eager (the training modules under "
     "autocast), compiled (torch.compile with weight freezing; compiles first, about a minute) or "
-    "openvino (OpenVINO on the CPU, the [openvino] extra; converted once and cached). int8 always runs "
-    "in OpenVINO."
+    "openvino (OpenVINO on the CPU, the [openvino] extra; converted once and cached) or onnxruntime (the "
+    "exported ONNX graph, fp32, the [onnx] extra). int8 always runs in OpenVINO."
 )
 
 
 def engine_option(help_prefix: str = "Forward pass:", every: bool = False) -> Callable[[FC], FC]:
     return click.option(
         "--engine",
-        type=click.Choice(["fused", "eager", "compiled", "openvino"] + (["all"] if every else [])),
+        type=click.Choice(
+            ["fused", "eager", "compiled", "openvino", "onnxruntime"] + (["all"] if every else [])
+        ),
         default="fused",
         show_default=True,
         help=f"{help_prefix} {ENGINE_HELP}"
         + (
-            " all: fused, openvino and onnxruntime (those installed), each precision, in one run."
+            " all: fused, openvino and onnxruntime (those installed), each at every precision it has, in one run."
             if every
             else ""
         ),

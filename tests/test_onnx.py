@@ -85,3 +85,49 @@ def test_bench_model_times_onnxruntime_beside_the_fused_engine() -> None:
         and r["speedup_over_fused_fp32"]["onnxruntime fp32"] > 0
     )
     assert "onnxruntime fp32" in result.output
+
+
+def test_the_onnxruntime_engine_runs_the_exported_graph_in_run_and_evaluate(
+    tiny_model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _onnx()
+    from graspbag.io.outputs import run_metadata
+    from tests.helpers import FIXTURES, graspbag_run
+
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
+    fused, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "f.mcap", tiny_model, "--precision", "fp32")
+    assert fused.exit_code == 0, fused.output
+    ort, summary = graspbag_run(
+        FIXTURES / "ros1.bag", tmp_path / "o.mcap", tiny_model, "--engine", "onnxruntime"
+    )
+    assert ort.exit_code == 0, ort.output
+    assert summary["frames_ok"] == summary["frames_in"] > 0 and summary["precision"] == "fp32"
+    assert run_metadata(tmp_path / "o.mcap")["graspbag.run"]["engine"] == "onnxruntime"
+    assert len(list((tmp_path / "cache" / "onnxruntime").glob("*.onnx"))) == 1  # exported once, kept
+    compared = invoke("compare", tmp_path / "f.mcap", tmp_path / "o.mcap", "--json", tmp_path / "c.json")
+    assert compared.exit_code == 0, compared.output
+    assert json.loads((tmp_path / "c.json").read_text())["overall"]["top1_agreement"] == 1.0
+    for precision in ("bf16", "int8"):
+        refused, _ = graspbag_run(
+            FIXTURES / "ros1.bag",
+            tmp_path / "x.mcap",
+            tiny_model,
+            "--engine",
+            "onnxruntime",
+            "--precision",
+            precision,
+        )
+        assert refused.exit_code == 2 and "not available in onnxruntime" in refused.output, refused.output
+    assert invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1").exit_code == 0
+    ev = invoke(
+        "evaluate",
+        tmp_path / "data",
+        "--model",
+        tiny_model,
+        "--whole",
+        "--engine",
+        "onnxruntime",
+        "--device",
+        "cpu",
+    )
+    assert ev.exit_code == 0, ev.output

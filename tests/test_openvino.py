@@ -167,9 +167,13 @@ def test_bench_pipeline_runs_each_engine_and_the_startup_bench_reads_the_cache(
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     r = json.loads(result.output.strip().splitlines()[-1])
-    assert set(r["by_precision"]) == {"fused fp32", "openvino fp32"}
+    from graspbag.model import onnxruntime_engine
+
+    want = {"fused fp32", "openvino fp32"} | (
+        {"onnxruntime fp32"} if onnxruntime_engine.installed() else set()
+    )
+    assert set(r["by_precision"]) == want
     assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
-    assert "onnxruntime" in r["skipped"]
     start = invoke("bench", "startup", "--model", tiny_model, "--warm", "1", "--engine", "openvino", "--json")
     assert start.exit_code == 0, start.output
     s = json.loads(start.output.strip().splitlines()[-1])

@@ -51,22 +51,16 @@ def _fast_and_naive(config: Any) -> tuple[Any, Any]:
     return fast, naive
 
 
-def _onnxruntime(model: Any, input_px: int, threads: int) -> Any:
-    """An onnxruntime session (CPU provider, ``threads`` intra-op threads) of the FCRN exported as
-    ``graspbag export --onnx`` does; None when the onnx extra is not installed."""
-    try:
-        import onnxruntime as ort
+def _onnxruntime(model: Any, input_px: int) -> Any:
+    """The FCRN in onnxruntime as ``--engine onnxruntime`` runs it (the ``export --onnx`` graph, the CPU
+    provider, torch's threads); None when the onnx extra is not installed."""
+    from graspbag.model import onnxruntime_engine
 
-        from graspbag.model.onnx_export import onnx_bytes
-    except ImportError:
+    if not onnxruntime_engine.installed():
         return None
-    try:
-        data = onnx_bytes(model.cpu().eval(), input_px)
-    except ImportError:  # onnx itself missing
-        return None
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    from graspbag.model.onnx_export import onnx_bytes
+
+    return onnxruntime_engine.Network(onnx_bytes(model.cpu().eval(), input_px))
 
 
 def _openvino(model: Any, input_px: int, precisions: list[str], images: Any) -> dict[str, Any]:
@@ -138,9 +132,7 @@ def bench_model(
     fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
     resnet = torchvision.models.resnet50(weights=None).eval()
     pristine = copy.deepcopy(fast)  # the engine folds the modules it packs: the peer runtimes start here
-    ort_session = (
-        _onnxruntime(pristine, input_px, torch.get_num_threads()) if "onnxruntime" in peers else None
-    )
+    ort_net = _onnxruntime(pristine, input_px) if "onnxruntime" in peers else None
     for m in (fast, naive, resnet):
         m.to(dev).to(memory_format=fmt)
     images = (torch.rand(batch_size, 3, input_px, input_px, device=dev) * 255).contiguous(memory_format=fmt)
@@ -171,9 +163,8 @@ def bench_model(
     ov_nets = _openvino(pristine, input_px, wanted, pixels) if dev.type == "cpu" else {}
     for p, net in ov_nets.items():
         fns[f"fcrn_openvino_{p}"] = functools.partial(net, pixels)
-    if ort_session is not None:  # a peer runtime on the same network, fp32, in the same turns
-        feed = {"pixels": pixels.numpy()}
-        fns["fcrn_onnxruntime_fp32"] = lambda: ort_session.run(["maps"], feed)
+    if ort_net is not None:  # a peer runtime on the same network, fp32, in the same turns
+        fns["fcrn_onnxruntime_fp32"] = functools.partial(ort_net, pixels)
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
     by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in fused_precisions}}
     if "fcrn_openvino_int8" in ms:  # int8's one engine

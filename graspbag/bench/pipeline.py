@@ -220,26 +220,28 @@ def bench_pipeline(
 
 def _variants(engine: str, measured: list[str]) -> tuple[dict[str, tuple[str, str]], dict[str, str]]:
     """What a pipeline bench runs: ``{label: (engine, precision)}`` (the label is the precision, or
-    ``"engine precision"`` for ``all``: fused and openvino at each precision each has; int8 runs in
-    OpenVINO only), and what was skipped, with why."""
-    from graspbag.model import openvino_engine as ove
+    ``"engine precision"`` for ``all``: fused, openvino and onnxruntime, each at the precisions it has;
+    int8 runs in OpenVINO only), and what was skipped, with why."""
+    from graspbag.errors import ConfigError
+    from graspbag.model import onnxruntime_engine, openvino_engine
 
-    engines = ("fused", "openvino") if engine == "all" else (engine,)
+    engines = ("fused", "openvino", "onnxruntime") if engine == "all" else (engine,)
     out: dict[str, tuple[str, str]] = {}
     lacking: dict[str, str] = {}
     for e in engines:
         for p in measured:
-            if p == "int8" and e not in ("openvino", engines[-1]):
+            if p == "int8" and engine == "all" and e != "openvino":
                 continue  # int8 has one engine: timed once, as openvino
             e_run = "openvino" if p == "int8" else e
-            if e_run == "openvino" and not ove.support(p)[0]:
-                lacking[f"openvino {p}"] = ove.support(p)[1]
+            try:
+                if e_run == "openvino":
+                    openvino_engine.check(p)
+                elif e_run == "onnxruntime":
+                    onnxruntime_engine.check(p)
+            except ConfigError as err:
+                lacking[f"{e_run} {p}"] = str(err)
                 continue
             out[f"{e_run} {p}" if engine == "all" else p] = (e_run, p)
-    if engine == "all":
-        lacking["onnxruntime"] = (
-            "not an engine of graspbag run: bench model --engine all times its forward pass"
-        )
     return out, lacking
 
 

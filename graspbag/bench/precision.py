@@ -42,6 +42,7 @@ def bench_precision(
     CUDA, bf16 on the CPU; a precision the device lacks is :func:`skipped`, not compared."""
     import tempfile
 
+    from graspbag.core.ranking import RankingConfig
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.fixtures import shipped_fixture
     from graspbag.datasets.synth import SynthConfig, generate
@@ -66,7 +67,8 @@ def bench_precision(
         samples = read_cornell(data).samples
         results = {}
         for prec in ("fp32", precision):
-            predictor = Predictor(ckpt.build_for(prec), dev, prec)
+            # ranked as evaluate and run rank it: with the model's own template sigma and too-wide gate
+            predictor = Predictor(ckpt.build_for(prec), dev, prec, ckpt.ranking(RankingConfig()))
             results[prec] = evaluate_model(predictor, samples, pre, batch_size)
         tops = {k: [r.hypotheses[0].grasp for r in v] for k, v in results.items()}
         acc = {k: summarise(0, v).top1 for k, v in results.items()}

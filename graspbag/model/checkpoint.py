@@ -99,9 +99,15 @@ class Checkpoint:
 
     def build_for(self, precision: Precision | str, engine: str = "fused") -> Any:
         """The network to run at ``precision`` with ``engine``: the int8 network this checkpoint carries
-        (int8: an OpenVINO network), the float one in OpenVINO (``openvino``: converted once, cached),
-        else the float modules (:meth:`build`) for the torch engines."""
+        (int8: an OpenVINO network), the float one in OpenVINO or onnxruntime (``openvino``,
+        ``onnxruntime``: converted once, cached), else the float modules (:meth:`build`) for the torch
+        engines."""
         if Precision(precision) is not Precision.INT8:
+            if engine == "onnxruntime":
+                from graspbag.model import onnxruntime_engine
+
+                onnxruntime_engine.check(precision)
+                return onnxruntime_engine.Network(onnxruntime_engine.cached_graph(self))
             if engine != "openvino":
                 return self.build()
             from graspbag.model import openvino_engine

@@ -30,13 +30,15 @@ class Engine(StrEnum):
     - ``eager``: the training modules as they are, under autocast (the reference);
     - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first);
     - ``openvino``: the network in OpenVINO (:mod:`graspbag.model.openvino_engine`; every int8 network
-      runs there).
+      runs there);
+    - ``onnxruntime``: the exported ONNX graph in onnxruntime, fp32 (:mod:`graspbag.model.onnxruntime_engine`).
     """
 
     FUSED = "fused"
     EAGER = "eager"
     COMPILED = "compiled"
     OPENVINO = "openvino"
+    ONNXRUNTIME = "onnxruntime"
 
 
 def resolve_device(device: str) -> torch.device:
@@ -184,24 +186,26 @@ class Predictor:
         channels_last: bool = True,
         engine: Engine | str = Engine.FUSED,
     ) -> None:
-        """``model``: the network's torch modules, or an OpenVINO network
-        (:class:`graspbag.model.openvino_engine.Network`, what ``Checkpoint.build_for`` gives for the
-        ``openvino`` engine and for int8), which then is the engine."""
-        from graspbag.model import openvino_engine
+        """``model``: the network's torch modules, or a network in another runtime
+        (:class:`graspbag.model.peer.PeerNetwork`: what ``Checkpoint.build_for`` gives for the
+        ``openvino`` and ``onnxruntime`` engines and for int8), which then is the engine."""
+        from graspbag.model import onnxruntime_engine, openvino_engine
+        from graspbag.model.peer import PeerNetwork
 
         self.device = device
         self.precision = Precision(precision)
         self.ranking = ranking
         self._forward: Any
-        if isinstance(model, openvino_engine.Network):
-            self.engine, self.channels_last = Engine.OPENVINO, False
-            openvino_engine.check(self.precision, device)
+        if isinstance(model, PeerNetwork):
+            self.engine, self.channels_last = Engine(model.engine), False
+            checks = {Engine.OPENVINO: openvino_engine.check, Engine.ONNXRUNTIME: onnxruntime_engine.check}
+            checks[self.engine](self.precision, device)
             self.model, self._forward = model, model
             return
-        if self.precision is Precision.INT8 or Engine(engine) is Engine.OPENVINO:
+        if self.precision is Precision.INT8 or Engine(engine) in (Engine.OPENVINO, Engine.ONNXRUNTIME):
             raise ConfigError(
-                f"{self.precision.value} with the {Engine(engine).value} engine runs an OpenVINO network: "
-                "Checkpoint.build_for(precision, engine) makes it"
+                f"{self.precision.value} with the {Engine(engine).value} engine runs a network of another "
+                "runtime: Checkpoint.build_for(precision, engine) makes it"
             )
         autocast(device, self.precision)  # validates the combination early
         self.engine = Engine(engine)
@@ -224,9 +228,9 @@ class Predictor:
     @torch.no_grad()
     def maps(self, pixels: torch.Tensor) -> torch.Tensor:
         """``(B, 3, S, S)`` uint8 (any device) → ``(B, M, S/2, S/2)`` float32 maps on the device."""
-        if self.engine is Engine.OPENVINO:
-            ov_maps: torch.Tensor = self._forward(pixels)
-            return ov_maps
+        if self.engine in (Engine.OPENVINO, Engine.ONNXRUNTIME):
+            peer_maps: torch.Tensor = self._forward(pixels)
+            return peer_maps
         if self.device.type == "cuda" and pixels.device.type == "cpu":
             pixels = pixels.pin_memory()  # an asynchronous copy to the GPU
         x = pixels.to(self.device, non_blocking=True)

@@ -16,7 +16,6 @@ instead of compiling. OpenVINO is an optional extra (``pip install 'graspbag[ope
 from __future__ import annotations
 
 import functools
-import os
 import tempfile
 import warnings
 from collections.abc import Iterable, Mapping
@@ -31,6 +30,7 @@ from graspbag.errors import CheckpointError, ConfigError
 from graspbag.model.config import Precision, PrecisionUnavailable
 from graspbag.model.hardware import cpu_model
 from graspbag.model.network import Fcrn
+from graspbag.model.peer import PeerNetwork, cache_root, write_entry
 
 INSTALL = "pip install 'graspbag[openvino]' (openvino, and nncf for int8)"
 #: the heads (the maps the GMM ranking fits) stay in fp32 in an int8 network: small errors there swap
@@ -127,8 +127,7 @@ def check(precision: Precision | str, device: torch.device | None = None) -> Pre
 def cache_dir() -> Path:
     """``$GRASPBAG_CACHE_DIR/openvino`` (else ``~/.cache/graspbag/openvino``): converted networks and
     OpenVINO's compiled ones."""
-    root = os.environ.get("GRASPBAG_CACHE_DIR") or Path.home() / ".cache" / "graspbag"
-    return Path(root) / "openvino"
+    return cache_root() / "openvino"
 
 
 def convert(model: Fcrn, input_px: int) -> Any:
@@ -178,15 +177,9 @@ def cached(ckpt: Any) -> Any:
         except RuntimeError:
             pass
     model = convert(ckpt.build(), ckpt.config.input_px)
-    try:
-        xml.parent.mkdir(parents=True, exist_ok=True)
-        ir = to_bytes(model)
-        for suffix in (".bin", ".xml"):  # the xml last: it is what marks the entry complete
-            tmp = xml.with_suffix(f"{suffix}.{os.getpid()}.tmp")
-            tmp.write_bytes(ir[suffix[1:]])
-            os.replace(tmp, xml.with_suffix(suffix))
-    except OSError:
-        pass  # an unwritable cache costs the next run a conversion, nothing else
+    ir = to_bytes(model)
+    write_entry(xml.with_suffix(".bin"), ir["bin"])
+    write_entry(xml, ir["xml"])  # the xml last: it is what marks the entry complete
     return model
 
 
@@ -219,13 +212,15 @@ def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tup
     return quantised, count
 
 
-class Network:
+class Network(PeerNetwork):
     """An OpenVINO network compiled for this CPU at one precision: ``(B, 3, S, S)`` uint8 in, float32
     maps out (torch tensors). Compiled on first use, with OpenVINO's compiled-model cache."""
 
+    engine = "openvino"
+
     def __init__(self, model: Any, precision: Precision | str, threads: int | None = None) -> None:
+        super().__init__(precision)
         self.model = model
-        self.precision = Precision(precision)
         self.threads = threads
         self._request: Any = None
 

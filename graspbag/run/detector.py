@@ -82,7 +82,12 @@ class Detector:
         self.device = resolve_device(spec.device)
         self.ckpt = load_checkpoint(self.path)
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
-        precision = default_precision(self.device) if spec.precision is None else spec.precision
+        if spec.precision is not None:
+            precision = spec.precision
+        elif spec.engine is Engine.ONNXRUNTIME:  # the exported graph is fp32
+            precision = Precision.FP32
+        else:
+            precision = default_precision(self.device)
         self.predictor = Predictor(
             self.ckpt.build_for(precision, spec.engine),
             self.device,
