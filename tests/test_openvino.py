@@ -178,3 +178,23 @@ def test_bench_pipeline_runs_each_engine_and_the_startup_bench_reads_the_cache(
     assert start.exit_code == 0, start.output
     s = json.loads(start.output.strip().splitlines()[-1])
     assert s["engine"] == "openvino" and [row["state"] for row in s["runs"]] == ["cold", "warm"]
+
+
+@needs_openvino
+@pytest.mark.parametrize("reported", [{"FP32", "INT8"}, {"FP32", "BF16", "INT8"}])
+def test_bf16_in_openvino_follows_what_openvino_reports_for_the_cpu(
+    reported: set[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both branches on every CPU: OpenVINO's capabilities decide, and the CLI refuses what is missing."""
+    from click import UsageError
+    from graspbag.cli.options import require_precision
+
+    monkeypatch.setattr(ove, "capabilities", lambda: frozenset(reported))
+    ok, why = ove.support("bf16")
+    assert ok == ("BF16" in reported), why
+    if ok:
+        require_precision("cpu", "bf16", "openvino")
+        assert "computes bf16" in why
+    else:
+        with pytest.raises(UsageError, match=r"not available in OpenVINO.*it has: fp32, int8"):
+            require_precision("cpu", "bf16", "openvino")

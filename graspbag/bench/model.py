@@ -58,7 +58,7 @@ def _onnxruntime(model: Any, input_px: int) -> Any:
 
     if not onnxruntime_engine.installed():
         return None
-    from graspbag.model.onnx_export import onnx_bytes
+    from graspbag.model.deployform import onnx_bytes
 
     return onnxruntime_engine.Network(onnx_bytes(model.cpu().eval(), input_px))
 

@@ -1,5 +1,6 @@
 """The network in the form it leaves torch in (ONNX, OpenVINO, int8): each fast up-convolution and its
-batch norm as one convolution and a pixel shuffle, and the belief maps as the one output.
+batch norm as one convolution and a pixel shuffle, the belief maps as the one output, and that network
+as an ONNX graph (:func:`onnx_bytes`: what ``export --onnx`` writes and ``--engine onnxruntime`` runs).
 
 Why this form: torch's TorchScript-based exporters export the fast up-projection's strided interleave
 wrongly (0.52 off on maps that peak at 0.53, measured on the demo model); and in int8 the four
@@ -11,6 +12,9 @@ float rounding (tested), and one large convolution runs faster than four small o
 from __future__ import annotations
 
 import copy
+import tempfile
+from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -71,3 +75,28 @@ class MapsOnly(nn.Module):
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         maps: torch.Tensor = self.model(pixels).maps
         return maps
+
+
+OPSET = 17
+
+
+def onnx_bytes(model: Any, input_px: int, batch: int = 2) -> bytes:
+    """An FCRN (eval mode, on the CPU) as an ONNX graph ``pixels`` -> ``maps``, dynamic in the batch."""
+    import onnx
+
+    net = MapsOnly(deploy_form(model)).eval()
+    example = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
+    with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
+        raw = Path(tmp) / "model.onnx"
+        torch.onnx.export(
+            net,
+            (example,),
+            str(raw),
+            input_names=["pixels"],
+            output_names=["maps"],
+            dynamic_axes={"pixels": {0: "batch"}, "maps": {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+        data: bytes = onnx.load(str(raw)).SerializeToString()
+    return data

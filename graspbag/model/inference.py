@@ -189,7 +189,6 @@ class Predictor:
         """``model``: the network's torch modules, or a network in another runtime
         (:class:`graspbag.model.peer.PeerNetwork`: what ``Checkpoint.build_for`` gives for the
         ``openvino`` and ``onnxruntime`` engines and for int8), which then is the engine."""
-        from graspbag.model import onnxruntime_engine, openvino_engine
         from graspbag.model.peer import PeerNetwork
 
         self.device = device
@@ -198,8 +197,7 @@ class Predictor:
         self._forward: Any
         if isinstance(model, PeerNetwork):
             self.engine, self.channels_last = Engine(model.engine), False
-            checks = {Engine.OPENVINO: openvino_engine.check, Engine.ONNXRUNTIME: onnxruntime_engine.check}
-            checks[self.engine](self.precision, device)
+            model.check(device)
             self.model, self._forward = model, model
             return
         if self.precision is Precision.INT8 or Engine(engine) in (Engine.OPENVINO, Engine.ONNXRUNTIME):

@@ -13,7 +13,6 @@ are in the ONNX metadata; the export is checked against torch's own output befor
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +22,8 @@ import torch
 from graspbag import __version__
 from graspbag.errors import CheckpointError, ConfigError
 from graspbag.io.files import write_atomic
-from graspbag.model.deployform import MapsOnly, deploy_form
+from graspbag.model.deployform import MapsOnly, onnx_bytes
 
-OPSET = 17
 TOLERANCE = 1e-4  #: the largest difference to torch's maps an export may have
 
 
@@ -61,28 +59,6 @@ def metadata(ckpt: Any) -> dict[str, str]:
         "inference": json.dumps({"tta": ckpt.trained_with.tta}),
         "label": str(ckpt.provenance.get("label", "")),
     }
-
-
-def onnx_bytes(model: Any, input_px: int, batch: int = 2) -> bytes:
-    """An FCRN (eval mode, on the CPU) as an ONNX graph ``pixels`` -> ``maps``, dynamic in the batch."""
-    import onnx
-
-    net = MapsOnly(deploy_form(model)).eval()
-    example = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
-    with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
-        raw = Path(tmp) / "model.onnx"
-        torch.onnx.export(
-            net,
-            (example,),
-            str(raw),
-            input_names=["pixels"],
-            output_names=["maps"],
-            dynamic_axes={"pixels": {0: "batch"}, "maps": {0: "batch"}},
-            opset_version=OPSET,
-            dynamo=False,
-        )
-        data: bytes = onnx.load(str(raw)).SerializeToString()
-    return data
 
 
 def export_onnx(src: str | Path, dst: str | Path) -> tuple[Path, float]:

@@ -49,7 +49,7 @@ def cached_graph(ckpt: Any) -> bytes:
     """The checkpoint's ONNX graph, exported on first use and kept in the cache."""
     import onnx
 
-    from graspbag.model.onnx_export import onnx_bytes
+    from graspbag.model.deployform import onnx_bytes
 
     path = (
         cache_root() / "onnxruntime" / f"{ckpt.sha256[:24]}-onnx{onnx.__version__}-graspbag{__version__}.onnx"
@@ -78,6 +78,9 @@ class Network(PeerNetwork):
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         self.session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+
+    def check(self, device: torch.device) -> None:
+        check(self.precision, device)
 
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
         x = np.ascontiguousarray(pixels.cpu().numpy(), dtype=np.uint8)

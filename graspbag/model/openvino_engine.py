@@ -214,7 +214,8 @@ def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tup
 
 class Network(PeerNetwork):
     """An OpenVINO network compiled for this CPU at one precision: ``(B, 3, S, S)`` uint8 in, float32
-    maps out (torch tensors). Compiled on first use, with OpenVINO's compiled-model cache."""
+    maps out (torch tensors). Compiled when made (a network OpenVINO cannot compile fails at the model's
+    load, not at the first frame), with OpenVINO's compiled-model cache."""
 
     engine = "openvino"
 
@@ -223,6 +224,10 @@ class Network(PeerNetwork):
         self.model = model
         self.threads = threads
         self._request: Any = None
+        self.compile()
+
+    def check(self, device: torch.device) -> None:
+        check(self.precision, device)
 
     def compile(self) -> None:
         hint = {Precision.BF16: "bf16"}.get(self.precision, "f32")  # int8: the network's own types
@@ -232,11 +237,12 @@ class Network(PeerNetwork):
             "PERFORMANCE_HINT": "LATENCY",
             "CACHE_DIR": str(cache_dir() / "compiled"),
         }
-        self._request = _core().compile_model(self.model, "CPU", config).create_infer_request()
+        try:
+            self._request = _core().compile_model(self.model, "CPU", config).create_infer_request()
+        except RuntimeError as err:
+            raise CheckpointError(f"OpenVINO cannot compile the network: {str(err)[:300]}") from err
 
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
-        if self._request is None:
-            self.compile()
         x = np.ascontiguousarray(pixels.cpu().numpy(), dtype=np.uint8)
         out = self._request.infer({0: x})
         return torch.from_numpy(np.array(out[0], dtype=np.float32, copy=True))

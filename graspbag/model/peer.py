@@ -20,6 +20,11 @@ class PeerNetwork:
     def __init__(self, precision: Precision | str) -> None:
         self.precision = Precision(precision)
 
+    def check(self, device: torch.device) -> None:
+        """A usage error (:class:`~graspbag.model.config.PrecisionUnavailable`) when this runtime cannot
+        run the network at :attr:`precision` on ``device``."""
+        raise NotImplementedError
+
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 

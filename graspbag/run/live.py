@@ -83,7 +83,7 @@ class LiveView:
         self._clients: set[int] = set()
         self._subscribed: dict[int, set[int]] = {}  #: channel id → clients subscribed to it
         self._channels: dict[tuple[str, str, str, str, bytes], Any] = {}
-        self._params: dict[str, str] = {"graspbag.status": "starting"}
+        self._params: dict[str, str] = {"graspbag.state": "starting"}
         self.published = 0
         self.wait_s = wait_s  #: ``--live-wait``: how long the first recording waits for a first client
         self._waited = False

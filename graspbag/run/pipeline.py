@@ -208,6 +208,7 @@ def run(
         mcap.metadata("graspbag.summary", {k: v for k, v in summary.as_dict().items() if v is not None})
         mcap.close(keep=True)
     if live is not None:  # after the file is closed: the output is the same with and without --live
+        live.status(state=f"finished: {summary.frames_ok} of {summary.frames_in} frames ok")
         summary.live = live.record()
     return summary
 
