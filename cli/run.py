@@ -347,8 +347,8 @@ def run(**opts: Any) -> None:
         raise click.BadParameter(
             f"{output}: with several recordings -o names a directory", param_hint="-o/--output"
         )
-    if opts["live_wait"] and not opts["live"]:
-        raise click.UsageError("--live-wait is for --live")
+    if not opts["live"] and (opts["live_wait"] or opts["live_backlog"] != 64):
+        raise click.UsageError("--live-wait and --live-backlog are for --live")
     if opts["live"] and fleet and (opts["workers"] or opts["ray_address"] is not None):
         raise click.UsageError(
             "--live serves from this process, and with --workers or --ray the recordings are written in "
@@ -568,12 +568,10 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
             err=True,
         )
 
-    try:
-        summary = run_fleet(
-            items, template, DetectorSpec.of(template), config, cancel, progress, live=opts.get("live_view")
-        )
-    except ConfigError as err:
-        raise click.UsageError(str(err)) from err
+    # --live with --workers or --ray was refused above, before the model loaded
+    summary = run_fleet(
+        items, template, DetectorSpec.of(template), config, cancel, progress, live=opts.get("live_view")
+    )
     counts = ", ".join(
         f"{summary.count(s)} {s}"
         for s in (Status.OK, Status.DAMAGED, Status.FAILED, Status.INTERRUPTED, Status.SKIPPED)

@@ -226,7 +226,7 @@ def test_live_options_that_cannot_work_are_usage_errors(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     wait = invoke("run", FIXTURES / "ros1.bag", "-o", tmp_path / "o.mcap", "--live-wait", "5")
-    assert wait.exit_code == 2 and "--live-wait is for --live" in wait.output
+    assert wait.exit_code == 2 and "--live-wait and --live-backlog are for --live" in wait.output
     fleet = invoke("run", FIXTURES / "ros1.bag", FIXTURES / "foxglove_json.mcap", "-o", tmp_path / "out",
                    "--workers", "2", "--live", "0")  # fmt: skip
     assert fleet.exit_code == 2 and "--live serves from this process" in fleet.output
