@@ -11,6 +11,8 @@ echo "ranking-noisy $(graspbag bench ranking --json --repeats 30 --noise 0.03 2>
 echo "model $(graspbag bench model --json --repeats 5 2>/dev/null | last)"
 echo "model-fp32 $(graspbag bench model --json --repeats 3 --precision fp32 2>/dev/null | last)"
 echo "model-bf16 $(graspbag bench model --json --repeats 3 --precision bf16 2>/dev/null | last)"
+# every engine and precision (the [openvino] and [onnx] extras): bash docs/engines.sh has the full set
+echo "model-engines $(graspbag bench model --json --repeats 3 --precision all --engine all 2>/dev/null | last)"
 for i in 1 2 3; do
   echo "pipeline-$i $(graspbag bench pipeline --json --repeats 3 2>/dev/null | last)"
 done
