@@ -15,6 +15,8 @@ from .options import (
     for_the_run_path,
     json_flag,
     model_option,
+    precision_option,
+    require_precision,
     tta_option,
 )
 
@@ -427,13 +429,7 @@ def paper_model(output: Path | None, steps: int | None, device: str, force: bool
 @engine_option(
     "The runs' forward pass (openvino: the cold run converts and compiles, warm ones read the cache):"
 )
-@click.option(
-    "--precision",
-    type=click.Choice(["auto", "fp32", "bf16", "int8"]),
-    default="auto",
-    show_default=True,
-    help="The runs' precision (int8: a model exported with --int8).",
-)
+@precision_option(default="auto", auto=True)
 @json_flag
 def startup(
     recording: Path | None, models: Path | None, warm: int, engine: str, precision: str, as_json: bool
@@ -443,6 +439,7 @@ def startup(
     recording of each."""
     from graspbag.bench.startup import bench_startup
 
+    require_precision("cpu", precision, engine)  # the runs are on the CPU: refused here, not in them
     r = bench_startup(recording, models, warm, engine, precision)
     click.echo(
         f"graspbag startup on {r['machine']['cpu']} ({_capability(r)}), {r['recording']}, {engine} engine, "

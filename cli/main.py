@@ -15,8 +15,9 @@ from .bench import bench
 from .compare import baseline, compare
 from .data import convert, synth
 from .evaluate import evaluate
+from .info import info
 from .model import export, models, train
-from .run import info, run
+from .run import run
 from .view import layout, preview
 
 
