@@ -198,3 +198,23 @@ def test_bf16_in_openvino_follows_what_openvino_reports_for_the_cpu(
     else:
         with pytest.raises(UsageError, match=r"not available in OpenVINO.*it has: fp32, int8"):
             require_precision("cpu", "bf16", "openvino")
+
+
+@needs_openvino
+def test_when_openvino_cannot_write_its_ir_the_export_fails_in_one_line_and_a_run_still_runs(
+    tiny_model: Path, cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import openvino as ov
+
+    def full(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("Exception from src/core/src/pass/serialize.cpp: No space left on device")
+
+    monkeypatch.setattr(ov, "save_model", full)
+    out = tmp_path / "i8.pt"
+    result = invoke("export", tiny_model, "-o", out, "--int8", "--calibrate", FIXTURES / "ros1.bag",
+                    "--calibration-images", "2")  # fmt: skip
+    assert result.exit_code == 1 and "OpenVINO could not write the network there" in result.output
+    assert "Traceback" not in result.output and not out.exists()
+    net = load_checkpoint(tiny_model).build_for("fp32", "openvino")  # the cache is skipped, not fatal
+    assert net(torch.zeros(1, 3, 64, 64, dtype=torch.uint8)).shape[0] == 1
+    assert not list(cache.glob("*.xml"))

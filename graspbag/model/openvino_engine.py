@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from graspbag import __version__
-from graspbag.errors import CheckpointError, ConfigError
+from graspbag.errors import CheckpointError, ConfigError, OutputError
 from graspbag.model.config import Precision, PrecisionUnavailable
 from graspbag.model.hardware import cpu_model
 from graspbag.model.network import Fcrn
@@ -147,13 +147,19 @@ def convert(model: Fcrn, input_px: int) -> Any:
 
 
 def to_bytes(model: Any) -> dict[str, bytes]:
-    """An OpenVINO model as IR bytes (``xml``, ``bin``): what a checkpoint stores."""
+    """An OpenVINO model as IR bytes (``xml``, ``bin``): what a checkpoint stores. OpenVINO writes IR
+    only to files: a temporary directory, removed after; a failure there (a full disk) is one
+    :class:`~graspbag.errors.OutputError` naming it."""
     import openvino as ov
 
     with tempfile.TemporaryDirectory(prefix="graspbag-ov-") as tmp:
         xml = Path(tmp) / "model.xml"
-        ov.save_model(model, xml, compress_to_fp16=False)
-        return {"xml": xml.read_bytes(), "bin": xml.with_suffix(".bin").read_bytes()}
+        try:
+            ov.save_model(model, xml, compress_to_fp16=False)
+            return {"xml": xml.read_bytes(), "bin": xml.with_suffix(".bin").read_bytes()}
+        except (RuntimeError, OSError) as err:
+            detail = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+            raise OutputError(f"{tmp}: OpenVINO could not write the network there ({detail})") from err
 
 
 def from_bytes(ir: Mapping[str, bytes]) -> Any:
@@ -177,7 +183,10 @@ def cached(ckpt: Any) -> Any:
         except RuntimeError:
             pass
     model = convert(ckpt.build(), ckpt.config.input_px)
-    ir = to_bytes(model)
+    try:
+        ir = to_bytes(model)
+    except OutputError:
+        return model  # an unwritable temporary directory costs the next run a conversion, nothing else
     write_entry(xml.with_suffix(".bin"), ir["bin"])
     write_entry(xml, ir["xml"])  # the xml last: it is what marks the entry complete
     return model

@@ -195,7 +195,12 @@ class LiveView:
 
     def record(self) -> dict[str, Any]:
         """What the run's summary says about the live view."""
-        return {"address": self.address, "clients": self.clients, "backlog": self.backlog}
+        return {
+            "address": self.address,
+            "clients": self.clients,
+            "backlog": self.backlog,
+            "published": self.published,  #: messages handed to the server (a slow client may drop some)
+        }
 
     def close(self) -> None:
         self.server.stop()
