@@ -17,8 +17,6 @@ ask for the server's parameters (Foxglove and Lichtblick do on connecting) or su
 
 from __future__ import annotations
 
-import ipaddress
-import socket
 import threading
 import time
 from typing import Any
@@ -45,26 +43,6 @@ def parse_address(value: str) -> tuple[str, int]:
     return host, int(port_text)
 
 
-def _local(host: str) -> bool:
-    """Whether ``host`` names an address of this machine (binding elsewhere cannot work)."""
-    try:
-        infos = socket.getaddrinfo(host, None)
-    except socket.gaierror as err:
-        raise ConfigError(f"--live: cannot resolve host {host!r} ({err.strerror})") from err
-    for *_, sockaddr in infos:
-        addr = ipaddress.ip_address(str(sockaddr[0]).split("%", 1)[0])
-        if addr.is_unspecified or addr.is_loopback:
-            return True
-        family = socket.AF_INET6 if addr.version == 6 else socket.AF_INET
-        with socket.socket(family, socket.SOCK_STREAM) as probe:
-            try:
-                probe.bind((str(addr), 0))
-            except OSError:
-                continue
-            return True
-    return False
-
-
 class LiveView:
     """A Foxglove WebSocket server mirroring a run's output; one per command, over every recording
     of a local fleet. Thread-safe: the writer's threads publish."""
@@ -76,8 +54,6 @@ class LiveView:
             import foxglove
         except ImportError as err:
             raise ConfigError(f"--live needs Foxglove's SDK: {INSTALL}") from err
-        if not _local(host):
-            raise ConfigError(f"--live: {host} is not an address of this machine; serve on one of its own")
         self._fg = foxglove
         self._lock = threading.Condition()
         self._clients: set[int] = set()
@@ -98,8 +74,12 @@ class LiveView:
                 server_listener=_listener(self),
                 message_backlog_size=backlog,
             )
-        except RuntimeError as err:  # FoxgloveError: bind failures (in use, not an address here)
+        except RuntimeError as err:  # FoxgloveError: the bind failed
             detail = str(err).removeprefix("FoxgloveError: ")
+            if "os error 99" in detail:  # EADDRNOTAVAIL
+                detail = f"{host} is not an address of this machine; serve on one of its own ({detail})"
+            elif "lookup address" in detail:
+                detail = f"cannot resolve host {host!r} ({detail})"
             raise ConfigError(f"--live {host}:{port}: {detail}") from err
         self.host, self.port = host, int(self.server.port)
         self.backlog = backlog
