@@ -1,15 +1,22 @@
 """The ``graspbag`` command: a thin click layer over the library.
 
 Exit codes: 0 success; 1 a graspbag error (bad input, bad configuration), its message printed;
-2 a usage error (click).
+2 a usage error (click); 4 interrupted (Ctrl-C or SIGTERM; ``run`` finishes a valid output marked
+incomplete, every other command leaves no output behind).
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from typing import Any
+
 import click
 
 from graspbag import __version__
-from graspbag.errors import GraspbagError
+from graspbag.errors import ExitCode, GraspbagError, Interrupted
 
 from .bench import bench
 from .compare import baseline, compare
@@ -22,19 +29,42 @@ from .view import layout, preview
 
 
 class _Group(click.Group):
-    """Turns graspbag errors into one clear line and exit code 1, never a traceback."""
+    """Turns graspbag errors into one clear line and exit code 1, and Ctrl-C or SIGTERM into one line
+    and exit code 4, never a traceback (``run`` handles its signals itself, to finish its output)."""
 
     def invoke(self, ctx: click.Context) -> object:
         try:
-            return super().invoke(ctx)
+            with _sigterm_interrupts():
+                return super().invoke(ctx)
         except GraspbagError as err:
             click.echo(f"graspbag: error: {err}", err=True)
             ctx.exit(1)
+        except (KeyboardInterrupt, Interrupted) as err:
+            click.echo(f"\ngraspbag: {str(err) or 'interrupted'}: nothing was written", err=True)
+            ctx.exit(ExitCode.INTERRUPTED)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does, so a command's ``finally`` blocks run
+    (a temporary output removed) instead of the process dying where it stands."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signals reach the main thread only (a test runner's worker thread)
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"interrupted by {signal.Signals(signum).name}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @click.group(
     cls=_Group,
-    epilog="Exit codes: 0 success, 1 graspbag error (message on stderr), 2 usage error.",
+    epilog="Exit codes: 0 success, 1 graspbag error (message on stderr), 2 usage error, 4 interrupted.",
 )
 @click.version_option(__version__, prog_name="graspbag")
 def cli() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ class _TrainProgress:
                     length=event.steps,
                     label=f"epoch {event.epoch}",
                     item_show_func=lambda _: self.text,
-                    file=click.get_text_stream("stderr"),
+                    file=sys.stderr,
                 )
                 self.bar.__enter__()
             self.text = f"loss {event.loss:9.3f}  {event.samples_per_s:6.1f} samples/s"

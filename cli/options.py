@@ -223,7 +223,7 @@ def batch_size_by_device_option(f: FC) -> FC:
 
 def on_a_terminal() -> bool:
     """Whether stderr is a terminal (progress bars) or a log file or pipe (progress lines)."""
-    return click.get_text_stream("stderr").isatty()
+    return sys.stderr.isatty()
 
 
 class ProgressLines:

@@ -380,7 +380,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
                 label="frames",
                 show_eta=True,
                 show_pos=True,
-                file=click.get_text_stream("stderr"),
+                file=sys.stderr,
             )
             bar.__enter__()
             state["bar"], state["done"] = bar, 0

@@ -54,5 +54,11 @@ def refuse_to_overwrite(path: Path | None, force: bool, also: str = "") -> None:
         raise OutputError(f"{path}: already exists; pass --force to overwrite it{also}")
 
 
+class Interrupted(BaseException):
+    """A cancel (Ctrl-C, SIGTERM) seen while reading a recording. Not a :class:`GraspbagError`, and like
+    :class:`KeyboardInterrupt` not an :class:`Exception`: no ``except Exception`` on the way (a decoder's,
+    a damaged chunk's) can take it for damage and read on."""
+
+
 class CheckpointError(GraspbagError):
     """A checkpoint cannot be loaded: not a graspbag checkpoint, wrong version, keys or shapes."""

@@ -334,3 +334,63 @@ def ros2_bag_without_definitions(path: Path, n: int) -> Path:
         t["topic_metadata"].pop("type_description_hash", None)
     (path / "metadata.yaml").write_text(yaml.safe_dump(meta))
     return path
+
+
+def _zstd_chunk(records: bytes, start_ns: int, end_ns: int) -> bytes:
+    """A Chunk record holding ``records``, zstd-compressed."""
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk
+
+    b = RecordBuilder()
+    Chunk(
+        compression="zstd",
+        data=zstandard.ZstdCompressor(level=3).compress(records),
+        message_start_time=start_ns,
+        message_end_time=end_ns,
+        uncompressed_crc=0,
+        uncompressed_size=len(records),
+    ).write(b)
+    return bytes(b.end())
+
+
+def frames_around_a_zero_chunk_mcap(path: Path, zeros: int, frames: int = 3) -> Path:
+    """An MCAP without a summary section: a chunk of ``frames`` raw images, then a zstd chunk that
+    inflates to ``zeros`` zero bytes (opcode 0, length 0, over and over), then ``frames`` more images;
+    a few kB on disk. A reader that walks the zeros record by record takes minutes."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Channel, DataEnd, Footer, Header, Message, Schema
+
+    def images(first: int, with_channel: bool) -> bytes:
+        b = RecordBuilder()
+        if with_channel:
+            Schema(id=1, name="foxglove.RawImage", encoding="protobuf", data=protobuf_schema(RawImage)).write(
+                b
+            )
+            Channel(id=1, topic="/cam", message_encoding="protobuf", schema_id=1, metadata={}).write(b)
+        for i in range(first, first + frames):
+            t = T0 + i * PERIOD
+            rgb = picture(i, 16, 12)
+            Message(channel_id=1, sequence=i, log_time=t, publish_time=t, data=raw_image(rgb, t)).write(b)
+        return bytes(b.end())
+
+    b = RecordBuilder()
+    Header(profile="", library="hostile").write(b)
+    head = bytes(b.end())
+    b = RecordBuilder()
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    tail = bytes(b.end())
+    t_bomb = T0 + frames * PERIOD
+    path.write_bytes(
+        b"\x89MCAP0\r\n"
+        + head
+        + _zstd_chunk(images(0, True), T0, t_bomb - PERIOD)
+        + _zstd_chunk(b"\0" * zeros, t_bomb, t_bomb)
+        + _zstd_chunk(images(frames, False), t_bomb, t_bomb + frames * PERIOD)
+        + tail
+        + b"\x89MCAP0\r\n"
+    )
+    return path

@@ -9,6 +9,8 @@ import ast
 import shutil
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 ORDER = ("core", "io", "datasets", "model", "run", "fleet")
 BASE = {"errors", "schemas", "__version__"}  #: importable from every layer
@@ -126,3 +128,56 @@ def test_a_planted_violation_and_a_planted_cycle_are_found(tmp_path: Path) -> No
     found = violations(copy)
     assert "graspbag.core.grasp (core) imports graspbag.run.pipeline (run)" in found
     assert any(v.startswith("import cycle:") and "graspbag.core.metric" in v for v in found), found
+
+
+# --- one reader of untrusted bytes ---------------------------------------------------------------------
+
+#: the container readers: the only modules that hand an input's bytes to the mcap or rosbags readers
+READERS = {"graspbag.io.mcapscan", "graspbag.io.mcapreader", "graspbag.io.bagreader", "graspbag.io.ros1walk"}
+#: the third-party modules that read a container (mcap's records and decoders only parse bytes given)
+READING = ("mcap.reader", "mcap.stream_reader", "rosbags.rosbag1", "rosbags.rosbag2", "rosbags.highlevel")
+
+
+def readers_outside(package: Path, prefix: str) -> list[str]:
+    """``module imports LIBRARY`` for every import of a container-reading library outside READERS."""
+    found = []
+    for path in sorted(package.rglob("*.py")):
+        module = _module(path, package, prefix)
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = (
+                [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+                if isinstance(node, ast.ImportFrom) and node.level == 0
+                else [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else []
+            )
+            for name in names:
+                if module not in READERS and any(name == r or name.startswith(r + ".") for r in READING):
+                    found.append(f"{module} imports {name}")
+    return sorted(set(found))
+
+
+def test_only_the_container_readers_read_an_input() -> None:
+    """Metadata, attachments, labels, an output read back: all through graspbag.io.recordings, whose
+    readers bound inflation, account for damage and see the cancel token."""
+    assert readers_outside(ROOT / "graspbag", "graspbag") == []
+    assert readers_outside(ROOT / "cli", "graspbag.cli") == []
+
+
+@pytest.mark.parametrize(
+    "planted",
+    [
+        "from mcap.reader import make_reader",
+        "import mcap.stream_reader",
+        "from mcap import reader",
+        "from rosbags.highlevel import AnyReader",
+        "from rosbags.rosbag2 import Reader",
+    ],
+)
+def test_a_planted_reader_import_is_found(tmp_path: Path, planted: str) -> None:
+    copy = tmp_path / "graspbag"
+    shutil.copytree(ROOT / "graspbag", copy, ignore=shutil.ignore_patterns("__pycache__", "*.pt"))
+    target = copy / "review" / "preview.py"
+    target.write_text(target.read_text() + f"\n\ndef _planted():\n    {planted}\n")
+    found = readers_outside(copy, "graspbag")
+    assert found and all(f.startswith("graspbag.review.preview imports ") for f in found), found

@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 import torch
@@ -345,7 +346,10 @@ def test_train_options_default_to_the_configurations() -> None:
     from graspbag.datasets.preprocess import AugmentConfig
     from graspbag.model.config import ModelConfig, TrainConfig
 
-    defaults = {p.name: p.default for p in train.params}
+    # get_default: the value an unset option takes (click 8.5 reports an unset flag's .default as a
+    # sentinel, not False)
+    ctx = click.Context(train)
+    defaults = {p.name: p.get_default(ctx) for p in train.params}
     model, training, augment = ModelConfig(), TrainConfig(), AugmentConfig()
     expected = {
         "backbone": model.backbone, "encoder_stages": str(model.encoder_stages),

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from google.protobuf.message import DecodeError
 from numpy.typing import NDArray
 
 from graspbag import __version__
@@ -28,10 +29,11 @@ from graspbag.core.grasp import corners_from_records
 from graspbag.datasets.cornell import CornellDataset, CornellReport, GraspSample, read_cornell
 from graspbag.datasets.shapes import shape_order
 from graspbag.datasets.splits import FOLDS, ImageKey, SplitKind, make_split
-from graspbag.errors import DatasetError, GraspbagError
+from graspbag.errors import DatasetError, GraspbagError, RecordingError
 from graspbag.io.annotate import GREEN, RED, compressed_image, line_loop, text
 from graspbag.io.mcapwriter import McapOutput
 from graspbag.io.outputs import stamp_record
+from graspbag.io.recordings import open_recording
 
 IMAGE_TOPIC = "/cornell/image"
 ANNOTATION_TOPIC = "/cornell/annotations"
@@ -105,24 +107,20 @@ def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = F
 
 def read_cornell_mcap(path: str | Path) -> CornellDataset:
     """Read a file written by :func:`write_cornell_mcap` back into the samples the directory gave."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
     p = Path(path)
     images: dict[int, bytes] = {}
     labels: dict[int, dict[str, Any]] = {}
-    meta: dict[str, dict[str, str]] = {}
     try:
-        with p.open("rb") as f:
-            reader = make_reader(f)
-            for _schema, channel, message in reader.iter_messages(topics=[IMAGE_TOPIC, LABEL_TOPIC]):
-                if channel.topic == LABEL_TOPIC:
-                    labels[message.log_time] = json.loads(message.data)
+        with open_recording(p) as rec:
+            for message in rec.messages([IMAGE_TOPIC, LABEL_TOPIC]):
+                if message.channel.topic == LABEL_TOPIC:
+                    labels[message.log_time_ns] = json.loads(message.data)
                 else:
-                    images[message.log_time] = CompressedImage.FromString(message.data).data
-            for record in reader.iter_metadata():
-                meta[record.name] = dict(record.metadata)
-    except (McapError, OSError, ValueError) as err:
+                    images[message.log_time_ns] = CompressedImage.FromString(message.data).data
+            if rec.damaged:
+                raise DatasetError(f"{p}: a damaged Cornell MCAP: {'; '.join(rec.damage_report()[:3])}")
+            meta = rec.metadata()
+    except (RecordingError, ValueError, DecodeError) as err:  # a damaged image or label message
         raise DatasetError(f"{p}: not a readable Cornell MCAP ({err})") from err
     if "graspbag.dataset" not in meta:
         raise DatasetError(

@@ -16,19 +16,19 @@ from pathlib import Path
 from typing import Any
 
 from graspbag.errors import RecordingError
-from graspbag.io.mcapscan import Loss
+from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss, check
 from graspbag.io.msgdefs import definition_from, ros1_name
-from graspbag.io.records import Channel, Container, RawMessage, TopicStats, short
+from graspbag.io.records import CancelToken, Channel, Container, RawMessage, TopicStats, short
 
 
 class BagReader:
     """A bag opened by rosbags' ``AnyReader`` (its errors on opening are the caller's to translate)."""
 
-    def __init__(self, path: Path, container: Container) -> None:
+    def __init__(self, path: Path, container: Container, cancel: CancelToken | None = None) -> None:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
 
-        self.path, self.container = path, container
+        self.path, self.container, self.cancel = path, container, cancel
         if container is Container.ROS2 and path.suffix == ".bag":
             # AnyReader picks ROS 1 for any path ending in .bag; the content says ROS 2 here.
             path = _NoSuffixPath(path)
@@ -73,6 +73,7 @@ class BagReader:
                     for c, t, raw in self._reader.messages(connections=conns, start=start_ns, stop=end_ns)
                 )
             for conn, t, raw in source:
+                check(self.cancel, self.path)
                 at_last = at_last + 1 if t == last_ns else 1
                 last_ns = t
                 yield RawMessage(self._channel(conn), t, raw)
@@ -99,6 +100,15 @@ class BagReader:
         if self._reader is not None:
             self._reader.close()
         self._reader = None
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        return {}  # a bag's metadata.yaml is not MCAP metadata: graspbag writes none into bags
+
+    def attachments(self) -> list[AttachmentRef]:
+        return []
+
+    def attachment_data(self, ref: AttachmentRef) -> bytes:
+        raise RecordingError(f"{self.path}: a {self.container.value} has no attachments")
 
     def _channel(self, conn: Any) -> Channel:
         """The channel of a rosbags connection, with the full definition of its type (from the bag,
@@ -202,6 +212,7 @@ class BagReader:
             )
             return
         for row_id, t in rows:
+            check(self.cancel, self.path)
             if end_ns is not None and t >= end_ns:
                 break
             if t == from_ns and skip > 0:
@@ -234,10 +245,19 @@ class _ChunkCursor:
         """(connection id, message bytes) of the message data record at ``offset`` in the chunk."""
         from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
 
+        from graspbag.io.ros1walk import inflate_chunk
+
         if self.pos != chunk_pos or self.buf is None:
-            chunk = self.bag.chunks[chunk_pos]
-            self.bag.bio.seek(chunk.datapos)
-            self.buf = io.BytesIO(chunk.decompressor(read_bytes(self.bag.bio, chunk.datasize)))
+            # The chunk's own header, read again for its declared size: inflated within it and the
+            # limit (rosbags' decompressors have no bound).
+            bio = self.bag.bio
+            bio.seek(chunk_pos)
+            header = Header.read(bio, RecordType.CHUNK)
+            compression, size = header.get_string("compression"), header.get_uint32("size")
+            datasize = read_uint32(bio)
+            self.buf = io.BytesIO(
+                inflate_chunk(compression, size, read_bytes(bio, datasize), MAX_CHUNK_BYTES)
+            )
             self.pos = chunk_pos
         buf = self.buf
         assert buf is not None

@@ -15,21 +15,39 @@ from types import SimpleNamespace
 from typing import Any
 
 from graspbag.errors import RecordingError
-from graspbag.io.mcapscan import MAX_CHUNK_BYTES, Loss, McapScan
+from graspbag.io.mcapscan import (
+    MAX_CHUNK_BYTES,
+    AttachmentRef,
+    Loss,
+    McapScan,
+    Summary,
+    check,
+    read_metadata,
+    read_summary,
+)
 from graspbag.io.msgdefs import default_definition
-from graspbag.io.records import Channel, RawMessage, TopicStats
+from graspbag.io.records import CancelToken, Channel, RawMessage, TopicStats
 
 
 class McapReader:
     """Reads ``files`` (one MCAP file, or a ROS 2 bag's storage files) as one recording at ``path``."""
 
     def __init__(
-        self, path: Path, files: tuple[Path, ...], storage: str = "", max_chunk_bytes: int = MAX_CHUNK_BYTES
+        self,
+        path: Path,
+        files: tuple[Path, ...],
+        storage: str = "",
+        max_chunk_bytes: int = MAX_CHUNK_BYTES,
+        cancel: CancelToken | None = None,
     ) -> None:
         self.path, self.files, self.storage, self.max_chunk_bytes = path, files, storage, max_chunk_bytes
+        self.cancel = cancel
         self.losses: list[Loss] = []
         self.stopped: str | None = None
         self._decoders: dict[Channel, Callable[[bytes], Any]] = {}
+        self._summaries: dict[Path, Summary | None] = {}
+        #: what the last pass that read every record found (metadata, attachments), per file
+        self._seen: dict[Path, tuple[dict[str, dict[str, str]], list[AttachmentRef]]] = {}
 
     def topics(self) -> list[TopicStats]:
         summary = self._summary()
@@ -72,6 +90,43 @@ class McapReader:
     def close(self) -> None:
         pass
 
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The Metadata records of every file, by name (a later file's record of the same name wins):
+        through the summary's index where it is intact, else from a pass over the data (the one that
+        counted the topics, when there was one)."""
+        out: dict[str, dict[str, str]] = {}
+        for path in self.files:
+            summary = self._summary_of(path)
+            found = read_metadata(path, summary, self.cancel) if summary is not None else None
+            if found is None:
+                found = self._seen_in(path)[0]
+            out.update(found)
+        return out
+
+    def attachments(self) -> list[AttachmentRef]:
+        """The Attachment records of every file, in file order (their data stays in the file)."""
+        return [a for path in self.files for a in self._seen_in(path)[1]]
+
+    def attachment_data(self, ref: AttachmentRef) -> bytes:
+        """The data of one attachment of :meth:`attachments`."""
+        with ref.path.open("rb") as f:
+            f.seek(ref.data_offset)
+            return f.read(ref.data_bytes)
+
+    def _seen_in(self, path: Path) -> tuple[dict[str, dict[str, str]], list[AttachmentRef]]:
+        """The metadata and attachments of ``path``, from the last full pass or from one made now."""
+        if path not in self._seen:
+            scan = McapScan(path, self.max_chunk_bytes, self.cancel, self._summary_of(path))
+            for _ in scan:
+                pass
+            self._seen[path] = (scan.metadata, scan.attachments)
+        return self._seen[path]
+
+    def _summary_of(self, path: Path) -> Summary | None:
+        if path not in self._summaries:
+            self._summaries[path] = read_summary(path, self.cancel)
+        return self._summaries[path]
+
     def _stream(self) -> Iterator[tuple[Any, Any, Any]]:
         """(schema, channel, message) of every file in order; damage is skipped and recorded (a file
         that ends early is a stop, and the next file is read all the same)."""
@@ -79,27 +134,24 @@ class McapReader:
         stops: list[str] = []
         try:
             for path in self.files:
-                scan = McapScan(path, self.max_chunk_bytes)
+                check(self.cancel, path)
+                scan = McapScan(path, self.max_chunk_bytes, self.cancel, self._summary_of(path))
                 try:
                     yield from scan
                 finally:
                     losses += scan.losses
                     if scan.stopped:
                         stops.append(scan.stopped if len(self.files) == 1 else f"{path.name}: {scan.stopped}")
+                    if scan.finished or scan.stopped:  # every record there was to read was seen
+                        self._seen[path] = (scan.metadata, scan.attachments)
         finally:
             self.losses, self.stopped = losses, "; ".join(stops) or None
 
     def _summary(self) -> list[TopicStats] | None:
         """Topic statistics from the summary section, when the file has an intact one."""
-        from mcap.reader import SeekingReader
-
         if len(self.files) != 1:
             return None
-        try:
-            with self.files[0].open("rb") as f:
-                summary = SeekingReader(f, validate_crcs=True).get_summary()
-        except Exception:  # no or damaged summary: the caller scans the file instead
-            return None
+        summary = self._summary_of(self.files[0])
         if summary is None or summary.statistics is None:
             return None
         stats = summary.statistics

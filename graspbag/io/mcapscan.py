@@ -10,14 +10,24 @@ record bodies are parsed by ``mcap.records``) so that:
 - a record whose opcode or length cannot be right (a bit flip in a record header) is skipped by scanning
   forward for the next record that parses and is followed by another plausible record, as
   ``mcap recover`` does;
-- a truncated file stops where the data ends, with the partial chunk counted as lost.
+- a truncated file stops where the data ends, with the partial chunk counted as lost;
+- a chunk holds Schema, Channel and Message records only (the specification's rule): any other record
+  inside one (a run of zero bytes reads as opcode 0, length 0, over and over) is damage, found from the
+  chunk's first bytes before the rest is inflated.
+
+The summary section is read here too (:func:`read_summary`), and the top-level Metadata and Attachment
+records are collected on the way (:attr:`McapScan.metadata`, :attr:`McapScan.attachments`): the
+``mcap`` library's readers are never handed an input, so every byte of it goes through these bounds.
 
 Decompression is bounded: a chunk never inflates to more than it declares, nor past ``max_chunk_bytes``.
-The file is memory-mapped, so a large recording is not read into memory.
+Every loop checks the cancel token (:class:`~graspbag.io.records.CancelToken`) and raises
+:class:`~graspbag.errors.Interrupted` once it is set. The file is memory-mapped, so a large recording is
+not read into memory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import mmap
 import struct
@@ -25,13 +35,29 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from mcap.opcode import Opcode
+
+from graspbag.errors import Interrupted
 
 MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 256 * 2**20  #: default bound on one chunk's decompressed size
 _KNOWN = {int(op) for op in Opcode}
+_IN_CHUNKS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)  #: the records a chunk may hold
+_INFLATE_STEP = 8 * 2**20  #: bytes inflated between two looks at the cancel token
+_FOOTER_BYTES = 9 + 20 + len(MAGIC)  #: the Footer record and the closing magic
+
+
+class _Token(Protocol):
+    @property
+    def cancelled(self) -> bool: ...
+
+
+def check(cancel: _Token | None, path: Path) -> None:
+    """Raise :class:`Interrupted` when ``cancel`` is set: called in every reading loop."""
+    if cancel is not None and cancel.cancelled:
+        raise Interrupted(f"{path}: interrupted while reading")
 
 
 def _name(opcode: int) -> str:
@@ -69,23 +95,38 @@ class _Damaged(Exception):
     pass
 
 
-def _inflate(compression: str, data: bytes, declared: int, limit: int) -> bytes:
+def _inflate(
+    compression: str,
+    data: bytes,
+    declared: int,
+    limit: int,
+    probe: Callable[[bytes], None] = lambda head: None,
+    cancel: Callable[[], None] = lambda: None,
+) -> bytes:
+    """The chunk's records, inflated within ``declared`` bytes; ``probe`` sees the first bytes before
+    the rest is inflated (it raises :class:`_Damaged` for data that cannot be records), ``cancel`` is
+    called between steps."""
     if declared > limit:
         raise _Damaged(f"chunk declares {declared} bytes uncompressed, over the {limit}-byte limit")
     if compression == "":
+        probe(data[:16])
         out = data
     elif compression == "zstd":
         import zstandard
 
         try:
             reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
-            parts, got = [], 0
+            parts: list[bytes] = []
+            got = 0
             while got <= declared:
-                part = reader.read(declared + 1 - got)
+                part = reader.read(min(declared + 1 - got, 4096 if not parts else _INFLATE_STEP))
                 if not part:
                     break
+                if not parts:
+                    probe(part)
                 parts.append(part)
                 got += len(part)
+                cancel()
             out = b"".join(parts)
         except zstandard.ZstdError as err:
             raise _Damaged(f"zstd chunk does not decompress: {err}") from err
@@ -93,7 +134,16 @@ def _inflate(compression: str, data: bytes, declared: int, limit: int) -> bytes:
         import lz4.frame
 
         try:
-            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=declared + 1)
+            inflater = lz4.frame.LZ4FrameDecompressor()
+            part = inflater.decompress(data, max_length=min(declared + 1, 4096))
+            probe(part)
+            parts, got = [part], len(part)
+            while got <= declared and not inflater.eof and part:
+                cancel()
+                part = inflater.decompress(b"", max_length=min(declared + 1 - got, _INFLATE_STEP))
+                parts.append(part)
+                got += len(part)
+            out = b"".join(parts)
         except RuntimeError as err:
             raise _Damaged(f"lz4 chunk does not decompress: {err}") from err
     else:
@@ -103,6 +153,18 @@ def _inflate(compression: str, data: bytes, declared: int, limit: int) -> bytes:
             f"chunk decompresses to {'more' if len(out) > declared else len(out)} bytes, declared {declared}"
         )
     return out
+
+
+def _probe_records(head: bytes) -> None:
+    """A chunk's data starts with a Schema, Channel or Message record, or is empty."""
+    if head and head[0] not in _IN_CHUNKS:
+        raise _Damaged(
+            f"{_in_chunk(head[0])} inside the chunk (chunks hold Schema, Channel and Message records)"
+        )
+
+
+def _in_chunk(opcode: int) -> str:
+    return f"a {_name(opcode)} record" if opcode in _KNOWN else f"a record of opcode 0x{opcode:02x}"
 
 
 def _chunk_header(body: memoryview) -> tuple[int, int, int, int, str, int, int]:
@@ -118,6 +180,142 @@ def _chunk_header(body: memoryview) -> tuple[int, int, int, int, str, int, int]:
     if offset + dlen > len(body):
         raise _Damaged("chunk data runs past the record")
     return start, end, size, crc, compression, offset, dlen
+
+
+@dataclass(frozen=True, slots=True)
+class AttachmentRef:
+    """A top-level Attachment record: its fields, and where its data lies in the file."""
+
+    path: Path  #: the file it is in (a ROS 2 bag has several)
+    name: str
+    log_time_ns: int
+    media_type: str
+    data_offset: int
+    data_bytes: int
+
+
+@dataclass(slots=True)
+class Summary:
+    """What an intact summary section holds (:func:`read_summary`)."""
+
+    schemas: dict[int, Any] = field(default_factory=dict)
+    channels: dict[int, Any] = field(default_factory=dict)
+    statistics: Any = None
+    metadata_indexes: list[Any] = field(default_factory=list)
+    attachment_indexes: list[Any] = field(default_factory=list)
+
+
+def _records(
+    view: memoryview, start: int, end: int, cancel: Callable[[], None]
+) -> Iterator[tuple[int, int, memoryview]]:
+    """(opcode, offset, body) of the records laid end to end in ``view[start:end]``; :class:`_Damaged`
+    where one runs past ``end``."""
+    pos, n = start, 0
+    while pos < end:
+        if pos + 9 > end:
+            raise _Damaged("a record header runs past the end of its section")
+        opcode = view[pos]
+        (length,) = struct.unpack_from("<Q", view, pos + 1)
+        stop = pos + 9 + length
+        if stop > end:
+            raise _Damaged(f"{_in_chunk(opcode)} at byte {pos} runs past the end of its section")
+        yield opcode, pos, view[pos + 9 : stop]
+        pos = stop
+        n += 1
+        if not n % 4096:
+            cancel()
+
+
+def read_summary(path: Path, cancel: _Token | None = None) -> Summary | None:
+    """The summary section of an MCAP file, read with the same bounds as its data (None when the file
+    has none, or one that is damaged: its CRC, a record running past it, a record that does not
+    parse). Raises :class:`Interrupted` on a cancel."""
+    size = path.stat().st_size
+    if size < len(MAGIC) * 2 + _FOOTER_BYTES:
+        return None
+    try:
+        with path.open("rb") as f:
+            return _summary(f, size, lambda: check(cancel, path))
+    except (_Damaged, OSError):
+        return None
+    except Interrupted:
+        raise
+    except Exception:  # mcap.records choking on a record body: no usable summary
+        return None
+
+
+def _summary(f: Any, size: int, cancel: Callable[[], None]) -> Summary | None:
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import AttachmentIndex, Channel, MetadataIndex, Schema, Statistics
+
+    footer = size - _FOOTER_BYTES
+    f.seek(footer)
+    tail = f.read(_FOOTER_BYTES)
+    if tail[-len(MAGIC) :] != MAGIC or tail[0] != Opcode.FOOTER:
+        return None
+    start, offsets, crc = struct.unpack_from("<QQI", tail, 9)
+    if start == 0:
+        return None
+    end = offsets if offsets else footer
+    if not len(MAGIC) <= start <= end <= footer:
+        return None
+    f.seek(start)
+    section = f.read(footer - start)  # the summary, its offsets and nothing more: at most the file
+    if crc != 0 and zlib.crc32(tail[: 9 + 16], zlib.crc32(section)) != crc:
+        return None
+    summary = Summary()
+    kinds: dict[int, Any] = {
+        Opcode.SCHEMA: Schema,
+        Opcode.CHANNEL: Channel,
+        Opcode.STATISTICS: Statistics,
+        Opcode.METADATA_INDEX: MetadataIndex,
+        Opcode.ATTACHMENT_INDEX: AttachmentIndex,
+    }
+    for opcode, _pos, body in _records(memoryview(section), 0, end - start, cancel):
+        kind = kinds.get(opcode)
+        if kind is None:
+            continue  # chunk indexes, private records: not needed to read the data section
+        record = kind.read(ReadDataStream(io.BytesIO(body)))
+        if isinstance(record, Schema):
+            if record.id != 0:
+                summary.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            summary.channels[record.id] = record
+        elif isinstance(record, Statistics):
+            summary.statistics = record
+        elif isinstance(record, MetadataIndex):
+            summary.metadata_indexes.append(record)
+        else:
+            summary.attachment_indexes.append(record)
+    return summary
+
+
+def read_metadata(
+    path: Path, summary: Summary, cancel: _Token | None = None
+) -> dict[str, dict[str, str]] | None:
+    """The Metadata records the summary's index points at (None when one of them is not where the
+    index says: the caller scans the file instead)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Metadata
+
+    size = path.stat().st_size
+    out: dict[str, dict[str, str]] = {}
+    with path.open("rb") as f:
+        for index in summary.metadata_indexes:
+            check(cancel, path)
+            if index.offset + index.length > size or index.length < 9:
+                return None
+            f.seek(index.offset)
+            raw = f.read(index.length)
+            (length,) = struct.unpack_from("<Q", raw, 1)
+            if raw[0] != Opcode.METADATA or 9 + length != len(raw):
+                return None
+            try:
+                record = Metadata.read(ReadDataStream(io.BytesIO(raw[9:])))
+            except Exception:  # a damaged record where the index points
+                return None
+            out[record.name] = dict(record.metadata)
+    return out
 
 
 @dataclass(slots=True)
@@ -136,13 +334,27 @@ class McapScan:
     reading ended before the footer (None when the data section was read to its end).
     """
 
-    def __init__(self, path: Path, max_chunk_bytes: int = MAX_CHUNK_BYTES) -> None:
+    def __init__(
+        self,
+        path: Path,
+        max_chunk_bytes: int = MAX_CHUNK_BYTES,
+        cancel: _Token | None = None,
+        summary: Summary | None = None,
+    ) -> None:
         self.path = path
         self.max_chunk_bytes = max_chunk_bytes
+        self.cancel = cancel
+        self.summary = summary  #: the file's summary section, read already (else read on iteration)
         self.losses: list[Loss] = []
         self.stopped: str | None = None
         self.schemas: dict[int, Any] = {}
         self.channels: dict[int, Any] = {}
+        self.metadata: dict[str, dict[str, str]] = {}  #: the top-level Metadata records, by name
+        self.attachments: list[AttachmentRef] = []  #: the top-level Attachment records
+        self.finished = False  #: the scan reached the end of the data (every record was seen)
+
+    def _check(self) -> None:
+        check(self.cancel, self.path)
 
     # -- records -----------------------------------------------------------------------------------
 
@@ -165,18 +377,12 @@ class McapScan:
 
     def _chunk_records(self, data: bytes, on_message: Callable[[Any], None]) -> None:
         view = memoryview(data)
-        pos = 0
-        while pos < len(view):
-            if pos + 9 > len(view):
-                raise _Damaged("chunk ends inside a record header")
-            opcode = view[pos]
-            (length,) = struct.unpack_from("<Q", view, pos + 1)
-            end = pos + 9 + length
-            if end > len(view):
-                what = _name(opcode) if opcode in _KNOWN else "record"
-                raise _Damaged(f"a {what} inside the chunk runs past its end")
-            self._record(opcode, view[pos + 9 : end], on_message)
-            pos = end
+        for opcode, _pos, body in _records(view, 0, len(view), self._check):
+            if opcode not in _IN_CHUNKS:
+                raise _Damaged(
+                    f"{_in_chunk(opcode)} inside the chunk (chunks hold Schema, Channel and Message records)"
+                )
+            self._record(opcode, body, on_message)
 
     def _plausible(self, view: memoryview, pos: int) -> bool:
         """Could a record start at ``pos``? Used to find where to resume after damage."""
@@ -193,6 +399,7 @@ class McapScan:
         buffer: Any = view.obj  # the mmap
         pos = start + 1
         while pos + 9 <= len(view):
+            self._check()
             candidates = [
                 buffer.find(bytes([op]), pos)
                 for op in (
@@ -222,7 +429,14 @@ class McapScan:
         """A chunk record's inner records: header read, inflated within bounds, CRC checked; a
         :class:`_Damaged` when any of it fails."""
         _s, _e, size, crc, compression, offset, dlen = _chunk_header(body)
-        data = _inflate(compression, bytes(body[offset : offset + dlen]), size, self.max_chunk_bytes)
+        data = _inflate(
+            compression,
+            bytes(body[offset : offset + dlen]),
+            size,
+            self.max_chunk_bytes,
+            _probe_records,
+            self._check,
+        )
         if crc != 0 and zlib.crc32(data) != crc:
             raise _Damaged("chunk CRC mismatch")
         return data
@@ -237,7 +451,8 @@ class McapScan:
     # -- the scan ----------------------------------------------------------------------------------
 
     def __iter__(self) -> Iterator[tuple[Any, Any, Any]]:
-        self.losses, self.stopped = [], None
+        self.losses, self.stopped, self.finished = [], None, False
+        self.metadata, self.attachments = {}, []
         size = self.path.stat().st_size
         with self.path.open("rb") as f:
             if size < len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
@@ -246,31 +461,27 @@ class McapScan:
             if size == len(MAGIC):
                 self.stopped = f"truncated: the file ends after its magic ({size} bytes)"
                 return
-            self._seed_from_summary(f)
-            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            # Schemas and channels from an intact summary: messages whose Channel record sat in a lost
+            # chunk can still be read.
+            summary = self.summary if self.summary is not None else read_summary(self.path, self.cancel)
+            if summary is not None:
+                self.schemas.update(summary.schemas)
+                self.channels.update(summary.channels)
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            try:
                 yield from self._scan(memoryview(mm), size)
-
-    def _seed_from_summary(self, f: Any) -> None:
-        """Schemas and channels from the summary section, when it is intact: messages whose Channel
-        record sat in a lost chunk can still be read."""
-        from mcap.reader import SeekingReader
-
-        try:
-            f.seek(0)
-            summary = SeekingReader(f, validate_crcs=True).get_summary()
-        except Exception:  # no summary, or a damaged one: the data section's records are all there is
-            summary = None
-        finally:
-            f.seek(len(MAGIC))
-        if summary is not None:
-            self.schemas.update(summary.schemas)
-            self.channels.update(summary.channels)
+            finally:
+                # An exception's traceback (a cancel's) can still hold views of the map: then it is
+                # closed when they are collected.
+                with contextlib.suppress(BufferError):
+                    mm.close()
 
     def _scan(self, view: memoryview, size: int) -> Iterator[tuple[Any, Any, Any]]:
         state = _ScanState()
         pos = len(MAGIC)
         try:
             while pos < size:
+                self._check()
                 end = self._step(view, size, pos, state)
                 for message in state.pending:
                     channel = self.channels.get(message.channel_id)
@@ -280,6 +491,7 @@ class McapScan:
                     yield self.schemas.get(channel.schema_id), channel, message
                 state.pending.clear()
                 if end is None:
+                    self.finished = self.stopped is None
                     return
                 pos = end
             self.stopped = f"truncated: no footer (the data ends at byte {size})"
@@ -314,6 +526,12 @@ class McapScan:
             return None
         if opcode == Opcode.CHUNK:
             state.last_loss = self._on_chunk(body, pos, end, state)
+        elif opcode in (Opcode.METADATA, Opcode.ATTACHMENT):
+            state.last_loss = None
+            try:
+                self._metadata_or_attachment(opcode, body, pos + 9)
+            except Exception as err:  # mcap.records, or the attachment's own fields, on damaged bytes
+                self._lose(pos, end, f"unreadable {_name(opcode)} record: {type(err).__name__}: {err}")
         elif opcode == Opcode.MESSAGE_INDEX and state.last_loss is not None:
             state.last_loss.messages = (state.last_loss.messages or 0) + self._index_count(body)
         else:
@@ -324,6 +542,28 @@ class McapScan:
             except Exception as err:
                 self._lose(pos, end, f"unreadable {_name(opcode)} record: {type(err).__name__}: {err}")
         return end
+
+    def _metadata_or_attachment(self, opcode: int, body: memoryview, at: int) -> None:
+        if opcode == Opcode.METADATA:
+            from mcap.data_stream import ReadDataStream
+            from mcap.records import Metadata
+
+            record = Metadata.read(ReadDataStream(io.BytesIO(body)))
+            self.metadata[record.name] = dict(record.metadata)
+            return
+        # Attachment: log time, create time, name, media type, data (u64-prefixed), crc; the data is
+        # left in the file (it can be large) and read by offset when asked for.
+        log_time, _created = struct.unpack_from("<QQ", body, 0)
+        pos = 16
+        texts = []
+        for _ in range(2):
+            (n,) = struct.unpack_from("<I", body, pos)
+            texts.append(bytes(body[pos + 4 : pos + 4 + n]).decode("utf-8"))
+            pos += 4 + n
+        (nbytes,) = struct.unpack_from("<Q", body, pos)
+        if pos + 8 + nbytes + 4 != len(body):
+            raise _Damaged(f"its data of {nbytes} bytes does not fill the record")
+        self.attachments.append(AttachmentRef(self.path, texts[0], log_time, texts[1], at + pos + 8, nbytes))
 
     def _on_bad_header(
         self, view: memoryview, size: int, pos: int, opcode: int, state: _ScanState

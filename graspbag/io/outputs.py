@@ -28,9 +28,8 @@ from typing import Any
 
 from graspbag.core.grasp import corner_records
 from graspbag.core.ranking import Hypothesis
-from graspbag.errors import RecordingError
 from graspbag.io.images import is_image_type
-from graspbag.io.recordings import Channel, RawMessage, TopicStats, open_recording
+from graspbag.io.recordings import CancelToken, Channel, RawMessage, TopicStats, open_recording
 from graspbag.schemas import json_schema_bytes
 
 #: the per-frame stages of ``/graspbag/latency`` (milliseconds each)
@@ -44,22 +43,20 @@ LATENCY = "graspbag.Latency"
 FRAME_ERROR = "graspbag.FrameError"
 
 
-def run_metadata(path: Path) -> dict[str, dict[str, str]]:
-    """The metadata records of an MCAP (``graspbag.run``, ``graspbag.overlays``, ...) by name."""
-    from mcap.reader import make_reader
-
-    try:
-        with path.open("rb") as f:
-            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    except Exception as err:  # not an MCAP, or one without an intact summary
-        raise RecordingError(f"{path}: cannot read its metadata ({type(err).__name__}: {err})") from err
+def run_metadata(path: Path, cancel: CancelToken | None = None) -> dict[str, dict[str, str]]:
+    """The metadata records of a recording (``graspbag.run``, ``graspbag.overlays``, ...) by name,
+    read like any input (:meth:`Recording.metadata`): none for a bag."""
+    with open_recording(path, cancel) as rec:
+        return rec.metadata()
 
 
-def records(path: Path, schema: str) -> Iterator[tuple[str, int, dict[str, Any]]]:
+def records(
+    path: Path, schema: str, cancel: CancelToken | None = None
+) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """The one reader of graspbag's JSON records in an output: (topic, log time ns, record) of every
     message whose schema is ``schema`` (:data:`HYPOTHESES`, :data:`LATENCY`, :data:`FRAME_ERROR`, or
     ``graspbag.CornellLabel`` / ``graspbag.EvalResult`` of ``convert`` / ``evaluate --mcap``), in file order."""
-    with open_recording(path) as rec:
+    with open_recording(path, cancel) as rec:
         topics = sorted({s.channel.topic for s in rec.topics() if s.channel.msgtype == schema})
         for m in rec.messages(topics):
             if m.channel.msgtype == schema:

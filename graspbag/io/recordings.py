@@ -27,12 +27,22 @@ from typing import Any
 from graspbag.errors import DamagedInput, GraspbagError, RecordingError, UndecodableMessage
 from graspbag.io.bagreader import BagReader
 from graspbag.io.mcapreader import McapReader
-from graspbag.io.mcapscan import Loss
-from graspbag.io.records import Channel, Container, ContainerReader, RawMessage, TopicStats, short
+from graspbag.io.mcapscan import AttachmentRef, Loss
+from graspbag.io.records import (
+    CancelToken,
+    Channel,
+    Container,
+    ContainerReader,
+    RawMessage,
+    TopicStats,
+    short,
+)
 
 __all__ = [
     "MCAP_MAGIC",
     "ROS1_MAGIC",
+    "AttachmentRef",
+    "CancelToken",
     "Channel",
     "Container",
     "RawMessage",
@@ -49,8 +59,11 @@ ROS1_MAGIC = b"#ROSBAG V2.0"
 
 
 class Recording:
-    """An opened recording: its channels, a message iterator and a deserialiser per channel, whatever
-    the container (its reader does the container's work)."""
+    """An opened recording: its channels, a message iterator and a deserialiser per channel, its
+    metadata and attachments, whatever the container (its reader does the container's work). This is
+    the one way graspbag reads an input's bytes: every pass is bounded (inflation, damage accounting)
+    and, when the recording was opened with a cancel token, raises
+    :class:`~graspbag.errors.Interrupted` soon after it is set."""
 
     def __init__(self, path: Path, container: Container, reader: ContainerReader) -> None:
         self.path, self.container, self.reader = path, container, reader
@@ -95,6 +108,19 @@ class Recording:
         """Raw messages of ``topics`` (all when None) in file order, within ``[start_ns, end_ns)``."""
         yield from self.reader.messages(topics, start_ns, end_ns)
 
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The recording's metadata records by name (MCAP ``Metadata``; none for a bag): from the
+        summary's index, or from the pass that counted the topics, or from a pass made now."""
+        return self.reader.metadata()
+
+    def attachments(self) -> list[AttachmentRef]:
+        """The recording's attachments (MCAP ``Attachment`` records; none for a bag), data left in
+        the file: :meth:`attachment_data` reads it."""
+        return self.reader.attachments()
+
+    def attachment_data(self, ref: AttachmentRef) -> bytes:
+        return self.reader.attachment_data(ref)
+
     def deserialise(self, message: RawMessage) -> Any:
         """The decoded message object (attribute access; JSON becomes a namespace too); bytes its
         decoder cannot read are :class:`UndecodableMessage`, naming the topic and time."""
@@ -120,8 +146,9 @@ class Recording:
         self.close()
 
 
-def open_recording(path: str | Path) -> Recording:
-    """Open a recording, detecting its format from the content."""
+def open_recording(path: str | Path, cancel: CancelToken | None = None) -> Recording:
+    """Open a recording, detecting its format from the content; ``cancel``: a token every pass over
+    it looks at (:class:`~graspbag.errors.Interrupted` once it is set)."""
     p = Path(path)
     if not p.exists():
         raise RecordingError(f"{p}: no such file or directory")
@@ -129,7 +156,7 @@ def open_recording(path: str | Path) -> Recording:
         if (p / "metadata.yaml").is_file():
             for part in files_read(p):
                 _require_regular(part)
-            return _open_bag(p, Container.ROS2)
+            return _open_bag(p, Container.ROS2, cancel)
         raise RecordingError(
             f"{p}: a directory without metadata.yaml is not a ROS 2 bag; supported inputs: MCAP files, "
             "ROS 1 .bag files, ROS 2 bag directories (sqlite3 or mcap storage)"
@@ -140,11 +167,11 @@ def open_recording(path: str | Path) -> Recording:
     if not head:
         raise RecordingError(f"{p}: empty file (0 bytes); expected an MCAP file or a ROS 1 bag")
     if head.startswith(MCAP_MAGIC):
-        return Recording(p, Container.MCAP, McapReader(p, (p,)))
+        return Recording(p, Container.MCAP, McapReader(p, (p,), cancel=cancel))
     if head.startswith(ROS1_MAGIC):
-        return _open_bag(p, Container.ROS1)
+        return _open_bag(p, Container.ROS1, cancel)
     if head.startswith(b"SQLite format 3") and (p.parent / "metadata.yaml").is_file():
-        return _open_bag(p.parent, Container.ROS2)
+        return _open_bag(p.parent, Container.ROS2, cancel)
     raise RecordingError(
         f"{p}: not a recording graspbag can read (starts with {head[:8]!r}); supported: MCAP (magic "
         "\\x89MCAP0), ROS 1 bags (#ROSBAG V2.0), ROS 2 bag directories with metadata.yaml"
@@ -186,18 +213,18 @@ def _ros2_mcap_files(path: Path) -> tuple[Path, ...]:
     return tuple(listed) or tuple(files)
 
 
-def _open_bag(path: Path, container: Container) -> Recording:
+def _open_bag(path: Path, container: Container, cancel: CancelToken | None) -> Recording:
     if container is Container.ROS2:
         # mcap storage goes through graspbag's own scanner: a truncated or damaged file is read as far
         # as it is intact, as an MCAP file given directly is.
         files = _ros2_mcap_files(path)
         if files:
-            return Recording(path, container, McapReader(path, files, "mcap storage"))
+            return Recording(path, container, McapReader(path, files, "mcap storage", cancel=cancel))
     try:
-        reader = BagReader(path, container)
+        reader = BagReader(path, container, cancel)
     except Exception as err:  # rosbags raises its own error types per container
         if container is Container.ROS1:
-            walked = _walked_ros1(path, err)
+            walked = _walked_ros1(path, err, cancel)
             if walked is not None:
                 return walked
         kind = DamagedInput if "malformed" in str(err) or "Corrupt" in type(err).__name__ else RecordingError
@@ -205,12 +232,12 @@ def _open_bag(path: Path, container: Container) -> Recording:
     return Recording(path, container, reader)
 
 
-def _walked_ros1(path: Path, err: Exception) -> Recording | None:
+def _walked_ros1(path: Path, err: Exception, cancel: CancelToken | None) -> Recording | None:
     """A ROS 1 bag rosbags refused (a damaged or missing index, a broken chunk), read by walking its
     records; None when the walk finds no connection either."""
     from graspbag.io.ros1walk import Ros1Walk, WalkReader
 
-    walk = Ros1Walk(path)
+    walk = Ros1Walk(path, cancel=cancel)
     if not walk.connections:
         return None
     problem = f"the bag's index could not be used ({type(err).__name__}: {short(str(err))}); its records were walked"

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Protocol
 
-from graspbag.io.mcapscan import Loss
+from graspbag.io.mcapscan import AttachmentRef, Loss
 
 
 class Container(StrEnum):
@@ -49,6 +49,14 @@ class TopicStats:
     last_ns: int | None = None
 
 
+class CancelToken(Protocol):
+    """What a reader asks of a cancel token (``graspbag.run.cancel.Cancel`` is one): every reading
+    loop looks at it and raises :class:`~graspbag.errors.Interrupted` once it is set."""
+
+    @property
+    def cancelled(self) -> bool: ...
+
+
 class ContainerReader(Protocol):
     """One container's reader, behind :class:`~graspbag.io.recordings.Recording` (as mcap's
     ``make_reader`` hides its seeking and streaming readers). After each pass over :meth:`messages`,
@@ -72,6 +80,16 @@ class ContainerReader(Protocol):
     def deserialise(self, message: RawMessage) -> Any:
         """The decoded message object; may raise anything on corrupt bytes (the caller translates)."""
         ...
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The container's metadata records by name (MCAP's; empty for a bag)."""
+        ...
+
+    def attachments(self) -> list[AttachmentRef]:
+        """The container's attachments (MCAP's; none for a bag), their data left in the file."""
+        ...
+
+    def attachment_data(self, ref: AttachmentRef) -> bytes: ...
 
     def close(self) -> None: ...
 

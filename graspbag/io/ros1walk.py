@@ -20,10 +20,11 @@ from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
+from graspbag.errors import RecordingError
 from graspbag.io.mcapreader import decoder_for
-from graspbag.io.mcapscan import MAX_CHUNK_BYTES, Loss
+from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss, check
 from graspbag.io.msgdefs import default_definition, ros2_name
-from graspbag.io.records import Channel, RawMessage, TopicStats
+from graspbag.io.records import CancelToken, Channel, RawMessage, TopicStats
 
 MAGIC = b"#ROSBAG V2.0\n"
 _U32 = struct.Struct("<I")
@@ -116,7 +117,12 @@ def _time_ns(fields: dict[str, bytes]) -> int:
 
 def _inflate(fields: dict[str, bytes], data: memoryview, limit: int) -> bytes:
     compression = fields.get("compression", b"none").decode("ascii", "replace")
-    size = _u32(fields, "size")
+    return inflate_chunk(compression, _u32(fields, "size"), data, limit)
+
+
+def inflate_chunk(compression: str, size: int, data: bytes | memoryview, limit: int) -> bytes:
+    """A ROS 1 chunk's records, inflated to the ``size`` it declares and never past ``limit``
+    (the one inflation of ROS 1 chunks: the walk's and :class:`~graspbag.io.bagreader.BagReader`'s)."""
     if size > limit:
         raise _Broken(f"a chunk declares {size} bytes, over the {limit}-byte limit")
     if compression == "none":
@@ -128,7 +134,7 @@ def _inflate(fields: dict[str, bytes], data: memoryview, limit: int) -> bytes:
 
         out = lz4.frame.LZ4FrameDecompressor().decompress(bytes(data), max_length=size + 1)
     else:
-        raise _Broken(f"unknown chunk compression {compression!r}")
+        raise _Broken(f"unknown chunk compression {compression[:40]!r} (supported: none, bz2, lz4)")
     if len(out) != size:
         raise _Broken(f"the chunk inflates to {len(out)} bytes, not the {size} it declares")
     return out
@@ -146,6 +152,7 @@ class Ros1Walk:
     time_range: tuple[int, int] | None = None
     losses: list[Loss] = field(default_factory=list)
     stopped: str | None = None
+    cancel: CancelToken | None = None
 
     def __post_init__(self) -> None:
         first = last = None
@@ -183,6 +190,7 @@ class Ros1Walk:
         waiting: list[tuple[int, int, bytes]] = []
         pos = len(MAGIC)
         while pos < len(buf):
+            check(self.cancel, self.path)
             try:
                 record = _record(buf, pos)
             except _Truncated as err:
@@ -245,6 +253,8 @@ class Ros1Walk:
         pos, kept, first, last = 0, 0, None, None
         try:
             while pos < len(inner):
+                if not kept % 1024:
+                    check(self.cancel, self.path)
                 record = _record(inner, pos)
                 if record.op == Op.CONNECTION:
                     self._connection(record.fields, record.data)
@@ -331,6 +341,15 @@ class WalkReader:
 
     def close(self) -> None:
         pass
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        return {}
+
+    def attachments(self) -> list[AttachmentRef]:
+        return []
+
+    def attachment_data(self, ref: AttachmentRef) -> bytes:
+        raise RecordingError(f"{self.walk.path}: a ROS 1 bag has no attachments")
 
 
 def _channel(conn: Connection) -> Channel:

@@ -10,7 +10,6 @@ from collections.abc import Generator
 from graspbag.errors import DamagedInput, RecordingError
 from graspbag.io.images import is_image_type, to_frame
 from graspbag.io.labels import LABEL_SCHEMAS, LabelIndex, index_labels
-from graspbag.io.outputs import run_metadata
 from graspbag.io.recordings import Container, RawMessage, Recording, short
 
 
@@ -53,14 +52,15 @@ def _own_heatmaps(rec: Recording) -> set[str]:
         for s in rec.topics()
         if s.channel.topic.startswith("/graspbag/") and s.channel.topic.endswith("/heatmap")
     }
+    meta = rec.metadata()  # the summary's index, or the pass that counted the topics: no other read
+    if "graspbag.run" not in meta:
+        # not a graspbag output, every image topic an input; or one whose metadata was lost: by name
+        return fallback if rec.damaged else set()
     try:
-        meta = run_metadata(rec.path)
-        if "graspbag.run" not in meta:
-            return set()  # not a graspbag output: every image topic is an input
         prefixes = json.loads(meta["graspbag.run"].get("outputs", "{}")).values()
-    except Exception:  # no summary or damaged metadata: go by the names
+        return {f"{p}/heatmap" for p in prefixes}
+    except (ValueError, AttributeError, TypeError):  # damaged metadata: go by the names
         return fallback
-    return {f"{p}/heatmap" for p in prefixes}
 
 
 def roi_warnings(rec: Recording, topics: list[str], roi: tuple[int, int, int]) -> list[str]:

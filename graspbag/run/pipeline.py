@@ -24,11 +24,11 @@ What a run promises:
 from __future__ import annotations
 
 import contextlib
-import itertools
 import os
 import queue
 import time
 from collections.abc import Callable, Generator, Iterable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -36,9 +36,10 @@ import numpy as np
 import torch
 
 from graspbag import __version__
-from graspbag.errors import OutputError
+from graspbag.errors import Interrupted, OutputError
 from graspbag.io.choices import Copy
 from graspbag.io.images import is_image_type
+from graspbag.io.labels import LabelIndex
 from graspbag.io.outputs import OutputNames, Sources, copy_schema, schema_notes
 from graspbag.io.recordings import RawMessage, Recording, files_read, open_recording
 from graspbag.model.inference import Predictor, default_batch_size
@@ -101,7 +102,6 @@ def run(
     before an output exists; how the run ended is :attr:`RunSummary.status`. ``detector``: one built
     already (a fleet builds it once); else it is built from ``config``. ``live``: a server that
     publishes everything written as it is written (``--live``)."""
-    from graspbag.io.mcapwriter import McapOutput
     from graspbag.model.shipped import demo_checkpoint
 
     cancel = cancel or Cancel()
@@ -118,30 +118,16 @@ def run(
 
     if live is not None:
         live.before_reading(str(config.input))
-    with _one_opencv_thread(), open_recording(config.input) as rec:
-        topics = image_topics(rec, config.topics)
-        total = sum(
-            s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
-        )
-        if config.roi is not None:
-            summary.warnings += roi_warnings(rec, topics, config.roi)
-        labels, label_messages = read_labels(rec, topics)
+    with _one_opencv_thread(), contextlib.ExitStack() as opened:
         copy_notes: dict[str, str] = {}  #: copied topics whose schema the viewer would refuse
-        sources = Sources(rec.topics(), topics)
-        names = OutputNames(sources.names)
-        mcap = McapOutput(
-            config.output, force=config.force, keep_partial=True, compression=config.compression, mirror=live
-        )
-        try:
-            if config.copy_input:  # the ground truth goes with the images it labels
-                _copy_raw(mcap, label_messages, copy_notes)
-            if config.copy is Copy.ALL:
-                summary.copied_topics = _copy_the_rest(
-                    rec, mcap, topics, labels.topics, config, cancel, copy_notes
-                )
-        except BaseException:
-            mcap.close(keep=False)  # a failed copy (disk full, say) leaves no half-written file
-            raise
+        try:  # the pre-passes: a cancel here ends the run with no output, as one during start-up does
+            rec = opened.enter_context(open_recording(config.input, cancel))
+            plan = _plan(rec, config, summary)
+            mcap = _open_output(rec, config, plan, cancel, live, summary, copy_notes)
+        except Interrupted:
+            summary.status, summary.complete = Status.ABORTED.value, False
+            return summary
+        topics, sources, names, labels = plan.topics, plan.sources, plan.names, plan.labels
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
@@ -164,7 +150,7 @@ def run(
         reader.start()
         left: list[FrameResult] = []
         try:
-            _batches(reader, writer, detector.predictor, batch_size, cancel, progress, total, left)
+            _batches(reader, writer, detector.predictor, batch_size, cancel, progress, plan.total, left)
         except KeyboardInterrupt:  # a library caller without a cancel token: Ctrl-C cancels
             cancel.cancel()
         except BaseException:
@@ -213,6 +199,60 @@ def run(
     return summary
 
 
+@dataclass(slots=True)
+class _Plan:
+    """What the pre-passes found: the image topics, their frame count, the ground truth, the names."""
+
+    topics: list[str]
+    total: int
+    labels: LabelIndex
+    label_messages: list[RawMessage]
+    sources: Sources
+    names: OutputNames
+
+
+def _plan(rec: Recording, config: RunConfig, summary: RunSummary) -> _Plan:
+    """The pre-passes over the input, before the output exists (each a bounded, cancellable pass)."""
+    topics = image_topics(rec, config.topics)
+    total = sum(
+        s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
+    )
+    if config.roi is not None:
+        summary.warnings += roi_warnings(rec, topics, config.roi)
+    labels, label_messages = read_labels(rec, topics)
+    sources = Sources(rec.topics(), topics)
+    return _Plan(topics, total, labels, label_messages, sources, OutputNames(sources.names))
+
+
+def _open_output(
+    rec: Recording,
+    config: RunConfig,
+    plan: _Plan,
+    cancel: Cancel,
+    live: LiveView | None,
+    summary: RunSummary,
+    copy_notes: dict[str, str],
+) -> Any:
+    """The output, opened under its temporary name, with the copies that go before the frames: the
+    label messages and, with ``--copy all``, every other topic (a failure leaves no file)."""
+    from graspbag.io.mcapwriter import McapOutput
+
+    mcap = McapOutput(
+        config.output, force=config.force, keep_partial=True, compression=config.compression, mirror=live
+    )
+    try:
+        if config.copy_input:  # the ground truth goes with the images it labels
+            _copy_raw(mcap, plan.label_messages, copy_notes)
+        if config.copy is Copy.ALL:
+            summary.copied_topics = _copy_the_rest(
+                rec, mcap, plan.topics, plan.labels.topics, config, cancel, copy_notes
+            )
+    except BaseException:
+        mcap.close(keep=False)  # a failed or interrupted copy (disk full, say) leaves no file
+        raise
+    return mcap
+
+
 def _copy_raw(mcap: Any, messages: Iterable[RawMessage], notes: dict[str, str]) -> None:
     """Input messages byte for byte on channels of their own topic, schema and encoding (a schema the
     viewer refuses replaced where graspbag knows the type's: :func:`copy_schema`, noted in ``notes``)."""
@@ -236,7 +276,7 @@ def _copy_the_rest(
 ) -> list[str]:
     """``--copy all``: every input topic but the images and labels (copied with the frames) and
     graspbag's own namespace (an output run again would collide with the new one), in the run's time
-    range, before the frames; the topics copied."""
+    range, before the frames; the topics copied. A cancel raises :class:`Interrupted` (the scan's)."""
     skip = set(images) | set(labels)
     rest = sorted(
         {
@@ -250,7 +290,7 @@ def _copy_the_rest(
         return rest
     messages = rec.messages(rest, config.start_ns, config.end_ns)
     try:
-        _copy_raw(mcap, itertools.takewhile(lambda _: not cancel.cancelled, messages), notes)
+        _copy_raw(mcap, messages, notes)
     finally:
         if isinstance(messages, Generator):  # now: a late close would overwrite the main pass's loss record
             messages.close()

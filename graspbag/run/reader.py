@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from graspbag.datasets.preprocess import PreprocessConfig
-from graspbag.errors import RecordingError, UndecodableMessage
+from graspbag.errors import Interrupted, RecordingError, UndecodableMessage
 from graspbag.io.images import FrameError, is_image_type, to_frame
 from graspbag.io.labels import LabelIndex, inside
 from graspbag.io.outputs import OutputNames, Sources
@@ -159,6 +159,8 @@ class Reader(threading.Thread):
                 decoding.append((r, pool.submit(_decode, fields, r, self.pre, config.roi, self.tta)))
                 if len(decoding) >= self.io_threads:
                     self._admit_decoded(*decoding.popleft())
+        except Interrupted:
+            pass  # the scan saw the run's cancel: what was read is handed on, as after any cancel
         except BaseException as err:  # never mistaken for the end of the file
             self.failure = f"the reader failed: {type(err).__name__}: {short(str(err))}"
         finally:
