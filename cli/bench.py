@@ -159,10 +159,9 @@ def model(
             )
     for name, each in r["fcrn_ms_per_frame_by_engine"].items():
         for p, ms in each.items() if name != "fused" else ():
-            click.echo(
-                f"  FCRN forward, {name} {p:<5} {ms:9.2f} ms/frame  "
-                f"({r['speedup_over_fused_fp32'].get(f'{name} {p}', float('nan')):.2f}x fused fp32)"
-            )
+            ratio = r["speedup_over_fused_fp32"].get(f"{name} {p}")
+            against = f"{ratio:.2f}x fused fp32" if ratio is not None else "fused fp32 not measured"
+            click.echo(f"  FCRN forward, {name} {p:<5} {ms:9.2f} ms/frame  ({against})")
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")
     if as_json:

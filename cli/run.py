@@ -443,7 +443,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
 
 def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
     """Many recordings; returns the exit code."""
-    from graspbag.errors import ConfigError
+    from graspbag.errors import ConfigError, ExitCode, Interrupted
     from graspbag.fleet.manifest import FleetConfig, discover, plan
     from graspbag.fleet.runner import run_fleet
     from graspbag.run.detector import DetectorSpec
@@ -451,7 +451,11 @@ def _run_fleet(opts: dict[str, Any], cancel: Any) -> int:
 
     resume, workers, ray_address = opts["resume"], opts["workers"] or 1, opts["ray_address"]
     out_dir = opts["output"] or Path("graspbag-out")
-    found = discover(list(opts["inputs"]), opts["list_file"])
+    try:
+        found = discover(list(opts["inputs"]), opts["list_file"], cancel)
+    except Interrupted:
+        click.echo(f"{cancel.reason or 'interrupted'}: no output was written", err=True)
+        return ExitCode.INTERRUPTED
     if not found:
         raise click.UsageError("no recordings found (MCAP files, ROS 1 bags, ROS 2 bag directories)")
     items = plan(found, out_dir)

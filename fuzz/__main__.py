@@ -29,7 +29,9 @@ RSS_LIMIT_MB = 3072  #: libFuzzer's own memory limit per process
 #: ``--ci``: executions per target (about 15 s each on a 2-core AVX2 machine) from the seeds alone with
 #: a fixed seed, so that the step's outcome is the commit's, not the machine's speed or the luck of the
 #: draw; ``--time`` stays a cap.
-CI_RUNS = {"mcap": 8000, "ros1": 3000, "ros2": 5000, "images": 300000, "cornell": 300000, "checkpoint": 15000}
+CI_RUNS = {
+    "mcap": 8000, "ros1": 3000, "ros2": 5000, "images": 300000, "cornell": 300000, "entry": 3000, "checkpoint": 15000,
+}  # fmt: skip
 CI_SEED = 1
 ADDRESS_SPACE = 16 << 30  #: the process's address-space limit (torch maps a lot of virtual memory)
 

@@ -138,6 +138,41 @@ def cornell(data: bytes) -> None:
     parse_background_mapping(text)
 
 
+def entry(data: bytes) -> None:
+    """``graspbag run``'s whole entry on MCAP or ROS 1 bag bytes (the first byte picks): the recording
+    opened, every pre-pass (image topics and graspbag's own heatmaps, metadata, the frame count, the ROI
+    check, the labels) and the first frames deserialised, decoded, cropped and labelled as the reader
+    stage does them. The network is left out: bytes reach it only as pixels."""
+    from graspbag.datasets.preprocess import PreprocessConfig
+    from graspbag.io.labels import inside
+    from graspbag.io.recordings import open_recording
+    from graspbag.run.config import RunConfig, RunSummary
+    from graspbag.run.pipeline import pre_passes
+    from graspbag.run.reader import decode_frame, deserialise_frame
+    from graspbag.run.sinks import FrameResult
+
+    r = Reader(data)
+    kind = r.int(1)
+    body = r.rest()
+    if kind & 1:
+        path = _file("entry.bag", body if body.startswith(b"#ROSBAG") else b"#ROSBAG V2.0\n" + body)
+    else:
+        path = _file("entry.mcap", body if body.startswith(b"\x89MCAP") else b"\x89MCAP0\r\n" + body)
+    roi = (kind >> 1 & 7, kind >> 4 & 3, 2 + (kind >> 6)) if kind & 2 else None
+    config = RunConfig(path, _SCRATCH / "entry-out.mcap", roi=roi)
+    with open_recording(path) as rec:
+        plan = pre_passes(rec, config, RunSummary())
+        for i, message in enumerate(rec.messages(plan.topics)):
+            if i == 4:
+                break
+            frame = FrameResult(plan.sources.route(message))
+            decode_frame(deserialise_frame(rec, frame), frame, PreprocessConfig(), roi, 1 + (kind >> 7))
+            f = frame.frame
+            labels = plan.labels.take(f.topic, f.stamp_ns) if f is not None else None
+            if labels is not None and f is not None:
+                inside(labels, f.width_px, f.height_px, plan.labels.problems)
+
+
 def checkpoint(data: bytes) -> None:
     """A checkpoint (``load_checkpoint`` and building its network, float and int8), and the files people
     pass around besides: a baseline and a compare input read back, a layout's output."""
@@ -175,6 +210,7 @@ TARGETS = {
         Target("ros2", ros2, ("graspbag.io.bagreader", "graspbag.io.mcapreader", "graspbag.io.recordings")),
         Target("images", images, ("graspbag.io.images",)),
         Target("cornell", cornell, ("graspbag.datasets.cornell",)),
+        Target("entry", entry, ("graspbag.run.pipeline", "graspbag.run.inputs", "graspbag.io.labels")),
         Target("checkpoint", checkpoint, ("graspbag.model.checkpoint", "graspbag.review.compare.sides")),
     )
 }
@@ -186,9 +222,9 @@ def replay(target: str, data: bytes) -> None:
         TARGETS[target].run(data)
 
 
-def _tiny_mcap(chunk_size: int, indexed: bool) -> bytes:
+def _tiny_mcap(chunk_size: int, indexed: bool, labels: bool = False) -> bytes:
     """Two 4x3 RGB frames (foxglove.RawImage, protobuf) and a JSON one, chunked or not, with or without
-    the summary: small inputs run thousands of times a second."""
+    the summary (and a label of the second frame): small inputs run thousands of times a second."""
     import io
 
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
@@ -209,6 +245,14 @@ def _tiny_mcap(chunk_size: int, indexed: bool) -> bytes:
     doc = {"timestamp": {"sec": 0, "nsec": 1}, "frame_id": "c", "width": 1, "height": 1, "encoding": "mono8",
            "step": 1, "data": "AA=="}  # fmt: skip
     w.add_message(cam_json, 2, json.dumps(doc).encode(), 2)
+    if labels:
+        from graspbag.schemas import json_schema_bytes
+
+        from graspbag.io.labels import label_record
+
+        schema = w.register_schema("graspbag.GraspLabels", "jsonschema", json_schema_bytes("grasp_labels"))
+        label = label_record("/cam", 1, [[(0, 0), (3, 0), (3, 2), (0, 2)]])
+        w.add_message(w.register_channel("/labels", "json", schema), 3, json.dumps(label).encode(), 3)
     w.finish()  # type: ignore[no-untyped-call]
     return out.getvalue()
 
@@ -268,6 +312,9 @@ def seeds(target: str) -> list[bytes]:
         return [*raw, jpeg, png, js]
     if target == "cornell":
         return [b"253.0 319.7\n309.0 324.0\n307.0 350.0\n251.0 345.0\n", b"1 0 1 bowl\n2 0 1 mug\n"]
+    if target == "entry":
+        return [b"\0" + _tiny_mcap(200, True, labels=True), b"\2" + _tiny_mcap(0, False, labels=True),
+                b"\x83" + _tiny_mcap(1 << 20, True), b"\1" + _tiny_bag("bz2")]  # fmt: skip
     if target == "checkpoint":
         from graspbag.model.shipped import demo_checkpoint
 

@@ -212,7 +212,7 @@ def test_a_chunk_that_inflates_past_what_it_declares_is_refused(tmp_path: Path) 
 
     b = RecordBuilder()
     Header(profile="", library="hostile").write(b)
-    data = zstandard.ZstdCompressor().compress(b"\0" * 10_000_000)
+    data = zstandard.ZstdCompressor().compress(b"\x05" * 10_000_000)  # starts like a Message record
     Chunk(
         compression="zstd",
         data=data,

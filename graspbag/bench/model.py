@@ -84,6 +84,51 @@ def _openvino(model: Any, input_px: int, precisions: list[str], images: Any) -> 
     return out
 
 
+def _peer_forwards(
+    pristine: Any, input_px: int, wanted: list[str], images: Any, ort_net: Any
+) -> dict[str, Callable[[], Any]]:
+    """The FCRN's forward in OpenVINO at each precision of ``wanted`` it has here, and in onnxruntime
+    (fp32) when ``ort_net`` is given, on the same pixels, to be timed in the same turns."""
+    import functools
+
+    import torch
+
+    pixels = images.to("cpu", torch.uint8).contiguous()
+    fns: dict[str, Callable[[], Any]] = {}
+    for p, net in _openvino(pristine, input_px, wanted, pixels).items():
+        fns[f"fcrn_openvino_{p}"] = functools.partial(net, pixels)
+    if ort_net is not None:
+        fns["fcrn_onnxruntime_fp32"] = functools.partial(ort_net, pixels)
+    return fns
+
+
+def _by_engine(
+    ms: dict[str, float], precision: str, fused_precisions: list[str]
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """The FCRN's times by precision (int8's from OpenVINO, its one engine) and by engine."""
+    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in fused_precisions}}
+    if "fcrn_openvino_int8" in ms:
+        by_precision["int8"] = ms["fcrn_openvino_int8"]
+    by_engine: dict[str, dict[str, float]] = {"fused": {p: v for p, v in by_precision.items() if p != "int8"}}
+    for key, v in ms.items():
+        if key.startswith(("fcrn_openvino_", "fcrn_onnxruntime_")):
+            _, name, p = key.split("_")
+            by_engine.setdefault(name, {})[p] = v
+    return by_precision, by_engine
+
+
+def _decoder_outputs(fast: Any, naive: Any, feats: Any, dev: Any, precision: str) -> tuple[Any, Any]:
+    """The fast decoder's maps at ``precision`` and the naive one's in fp32, for their difference."""
+    import torch
+
+    from graspbag.model.precision import autocast
+
+    with torch.inference_mode():
+        with autocast(dev, precision):
+            a = fast(feats).float()
+        return a, naive(feats.float()).float()
+
+
 def bench_model(
     batch_size: int = 4,
     precision: str = "auto",
@@ -107,7 +152,6 @@ def bench_model(
     every precision it has here; with ``all`` in OpenVINO and onnxruntime (those installed) too, all in
     the same turns: ``fcrn_ms_per_frame_by_engine`` and ``speedup_over_fused_fp32``."""
     import copy
-    import functools
 
     import torch
     import torchvision
@@ -115,7 +159,7 @@ def bench_model(
     from graspbag.model.config import ModelConfig, Precision
     from graspbag.model.fastpath import optimise_for_inference
     from graspbag.model.inference import Engine, compile_for_inference, resolve_device
-    from graspbag.model.precision import autocast, cpu_model
+    from graspbag.model.precision import cpu_model
 
     dev = resolve_device(device)
     measured, lacking = bench_precisions(dev, precision)
@@ -159,28 +203,13 @@ def bench_model(
     for p in fused_precisions:  # the FCRN in every other precision, timed in the same turns
         fns[f"fcrn_{p}"] = _forward(optimise_for_inference(fast, Precision(p).dtype), images, dev, p)
     wanted = measured if "openvino" in peers else (["int8"] if "int8" in measured else [])
-    pixels = images.to("cpu", torch.uint8).contiguous()
-    ov_nets = _openvino(pristine, input_px, wanted, pixels) if dev.type == "cpu" else {}
-    for p, net in ov_nets.items():
-        fns[f"fcrn_openvino_{p}"] = functools.partial(net, pixels)
-    if ort_net is not None:  # a peer runtime on the same network, fp32, in the same turns
-        fns["fcrn_onnxruntime_fp32"] = functools.partial(ort_net, pixels)
+    fns |= _peer_forwards(pristine, input_px, wanted, images, ort_net) if dev.type == "cpu" else {}
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
-    by_precision = {precision: ms["fcrn"], **{p: ms[f"fcrn_{p}"] for p in fused_precisions}}
-    if "fcrn_openvino_int8" in ms:  # int8's one engine
-        by_precision["int8"] = ms["fcrn_openvino_int8"]
-    by_engine: dict[str, dict[str, float]] = {"fused": {p: v for p, v in by_precision.items() if p != "int8"}}
-    for key, v in ms.items():
-        if key.startswith(("fcrn_openvino_", "fcrn_onnxruntime_")):
-            _, name, p = key.split("_")
-            by_engine.setdefault(name, {})[p] = v
+    by_precision, by_engine = _by_engine(ms, precision, fused_precisions)
     reference = by_engine["fused"].get("fp32")
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
-    with torch.inference_mode():
-        with autocast(dev, precision):
-            a = fast_decoder(feats).float()
-        b = naive.decoder(feats.float()).float()
+    a, b = _decoder_outputs(fast_decoder, naive.decoder, feats, dev, precision)
     threads = torch.get_num_threads()
     return {
         "bench": "model",

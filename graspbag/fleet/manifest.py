@@ -13,7 +13,7 @@ from typing import Any
 
 from graspbag.errors import ConfigError, ExitCode, OutputError
 from graspbag.io.files import write_atomic
-from graspbag.io.recordings import MCAP_MAGIC, ROS1_MAGIC
+from graspbag.io.recordings import MCAP_MAGIC, ROS1_MAGIC, CancelToken, check
 from graspbag.run.status import Status
 
 FLEET_FORMAT = "graspbag-fleet 1"
@@ -45,10 +45,13 @@ def _is_recording(path: Path) -> bool:
     return head.startswith(MCAP_MAGIC) or head.startswith(ROS1_MAGIC)
 
 
-def discover(inputs: Sequence[Path], list_file: Path | None = None) -> list[tuple[Path, str]]:
+def discover(
+    inputs: Sequence[Path], list_file: Path | None = None, cancel: CancelToken | None = None
+) -> list[tuple[Path, str]]:
     """(recording, relative path) for every recording in ``inputs`` and ``list_file`` (one path per
     line, ``#`` comments): files by content, ROS 2 bag directories as one recording (their files are not
-    listed again), other directories searched recursively. graspbag outputs are left out."""
+    listed again), other directories searched recursively. graspbag outputs are left out. A cancel
+    raises :class:`~graspbag.errors.Interrupted` at the next directory."""
     paths = list(inputs)
     if list_file is not None:
         try:
@@ -70,6 +73,7 @@ def discover(inputs: Sequence[Path], list_file: Path | None = None) -> list[tupl
             continue
         for root, dirs, files in os.walk(p, followlinks=False):
             r = Path(root)
+            check(cancel, r)
             keep = []
             for d in sorted(dirs):
                 if _is_recording(r / d):

@@ -27,7 +27,7 @@ from typing import Any
 from graspbag.errors import DamagedInput, GraspbagError, RecordingError, UndecodableMessage
 from graspbag.io.bagreader import BagReader
 from graspbag.io.mcapreader import McapReader
-from graspbag.io.mcapscan import AttachmentRef, Loss
+from graspbag.io.mcapscan import AttachmentRef, Loss, check
 from graspbag.io.records import (
     CancelToken,
     Channel,
@@ -49,6 +49,7 @@ __all__ = [
     "Recording",
     "TopicStats",
     "b64_or_bytes",
+    "check",
     "files_read",
     "open_recording",
     "short",

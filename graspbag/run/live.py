@@ -11,21 +11,52 @@ at most :data:`BACKLOG` outgoing messages per client and drops the oldest data m
 
 A viewer subscribes to a channel only after it is advertised, so the first messages of a new channel
 would reach nobody: when a client is connected, a new channel is held up to :data:`SETTLE_S` for the
-clients to subscribe (once per channel; never when no one watches). Clients are counted when they first
-ask for the server's parameters (Foxglove and Lichtblick do on connecting) or subscribe.
+clients to subscribe (once per channel; never when no one watches).
+
+Clients are counted when they connect: the SDK tells a server nothing of a connection until the client
+asks for something, so the server's established TCP connections are read from the kernel's table
+(``/proc/net/tcp``, ``tcp6``; Linux); elsewhere a client counts once it asks for the parameters
+(Foxglove and Lichtblick do on connecting) or subscribes. A client counts as having *watched* the run
+once a message was published on a channel it was subscribed to (one that connects and leaves before the
+first message did not).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from graspbag.errors import ConfigError
 
 BACKLOG = 64  #: outgoing messages queued per client before the oldest is dropped
 SETTLE_S = 0.5  #: how long a new channel waits for connected clients to subscribe
+POLL_S = 0.05  #: how often a wait looks at the connections
 INSTALL = "pip install 'graspbag[live]' (foxglove-sdk)"
+_TCP_TABLES = (Path("/proc/net/tcp"), Path("/proc/net/tcp6"))
+_ESTABLISHED = "01"  #: the state column of the kernel's table
+
+
+def established(port: int, tables: tuple[Path, ...] = _TCP_TABLES) -> int | None:
+    """The TCP connections in the ESTABLISHED state whose local port is ``port`` (a server's accepted
+    connections), from the kernel's tables; None where there are none to read (not Linux)."""
+    total, read = 0, False
+    for table in tables:
+        try:
+            lines = table.read_text(encoding="ascii", errors="replace").splitlines()[1:]
+        except OSError:
+            continue
+        read = True
+        for line in lines:
+            fields = line.split()
+            if (
+                len(fields) > 3
+                and fields[3] == _ESTABLISHED
+                and fields[1].rpartition(":")[2] == f"{port:04X}"
+            ):
+                total += 1
+    return total if read else None
 
 
 def parse_address(value: str) -> tuple[str, int]:
@@ -56,13 +87,16 @@ class LiveView:
             raise ConfigError(f"--live needs Foxglove's SDK: {INSTALL}") from err
         self._fg = foxglove
         self._lock = threading.Condition()
-        self._clients: set[int] = set()
+        self._clients: set[int] = set()  #: clients that asked for something (the SDK's ids)
+        self._watched: set[int] = set()  #: clients subscribed to a channel when a message went out
+        self._peak = 0  #: the most connections seen at once
         self._subscribed: dict[int, set[int]] = {}  #: channel id → clients subscribed to it
         self._channels: dict[tuple[str, str, str, str, bytes], Any] = {}
         self._params: dict[str, str] = {"graspbag.state": "starting"}
         self.published = 0
         self.wait_s = wait_s  #: ``--live-wait``: how long the first recording waits for a first client
         self._waited = False
+        self.waited_s: float | None = None  #: how long the first recording waited for a client
         self.context = foxglove.Context()
         try:
             self.server = foxglove.start_server(
@@ -91,9 +125,17 @@ class LiveView:
 
     @property
     def clients(self) -> int:
-        """How many clients connected so far."""
+        """How many clients watched the run so far (had a message on a channel they subscribed to)."""
         with self._lock:
-            return len(self._clients)
+            return len(self._watched)
+
+    def connected(self) -> int:
+        """How many clients are connected now (see the module doc for how they are counted)."""
+        tcp = established(self.port)
+        with self._lock:
+            now = len(self._clients) if tcp is None else tcp
+            self._peak = max(self._peak, now)
+        return now
 
     def status(self, **values: str) -> None:
         """Read-only parameters a client sees (the input being run, the model, the state)."""
@@ -113,21 +155,23 @@ class LiveView:
             self._lock.notify_all()
 
     def wait_for_client(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for a first client; whether one came."""
+        """Wait up to ``timeout_s`` for a first client to connect; whether one did."""
         deadline = time.monotonic() + timeout_s
-        with self._lock:
-            while not self._clients:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._lock.wait(left)
+        while not self.connected():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            with self._lock:  # woken early by a client that asks for something
+                self._lock.wait(min(left, POLL_S))
         return True
 
     def before_reading(self, what: str) -> None:
         """Called before a recording is read: the first time, wait up to :attr:`wait_s` for a client."""
         self.status(input=what, state="running")
         if not self._waited and self.wait_s > 0:
+            t0 = time.monotonic()
             self.wait_for_client(self.wait_s)
+            self.waited_s = round(time.monotonic() - t0, 3)
         self._waited = True
 
     def channel(
@@ -140,13 +184,12 @@ class LiveView:
             if found is not None:
                 return found
             ch = self._new_channel(key)
-            watching = set(self._clients)
-            if watching and not self._settle(ch, watching):
+            if self.connected() and not self._settle(ch):
                 # foxglove-sdk 0.30 can refuse a subscription that arrives just after the advertisement
                 # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew once
                 ch.close()
                 ch = self._new_channel(key)
-                self._settle(ch, watching)
+                self._settle(ch)
             self._channels[key] = ch
             return ch
 
@@ -159,25 +202,32 @@ class LiveView:
             context=self.context,
         )
 
-    def _settle(self, ch: Any, watching: set[int]) -> bool:
-        """Wait (the lock held) up to :data:`SETTLE_S` for ``watching`` to subscribe to ``ch``."""
+    def _settle(self, ch: Any) -> bool:
+        """Wait (the lock held) up to :data:`SETTLE_S` for every connected client to subscribe to ``ch``."""
         deadline = time.monotonic() + SETTLE_S
-        while not watching <= self._subscribed.get(ch.id(), set()):
+        while len(self._subscribed.get(ch.id(), ())) < self.connected():
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
-            self._lock.wait(left)
+            self._lock.wait(min(left, POLL_S))
         return True
 
     def publish(self, channel: Any, log_time_ns: int, data: bytes) -> None:
+        subscribed = self._subscribed.get(channel.id())
+        if subscribed and not subscribed <= self._watched:
+            with self._lock:
+                self._watched |= subscribed
         channel.log(data, log_time=log_time_ns)
         self.published += 1
 
     def record(self) -> dict[str, Any]:
         """What the run's summary says about the live view."""
+        self.connected()  # the peak, with whoever is connected at the end
         return {
             "address": self.address,
-            "clients": self.clients,
+            "clients": self.clients,  #: clients that watched: had messages on channels they subscribed to
+            "connections_peak": self._peak,
+            "waited_s": self.waited_s,  #: the wait for a first client (--live-wait), None without one
             "backlog": self.backlog,
             "published": self.published,  #: messages handed to the server (a slow client may drop some)
         }
@@ -187,7 +237,7 @@ class LiveView:
 
 
 def _listener(live: LiveView) -> Any:
-    """The SDK's server listener: clients counted as they ask for parameters or subscribe."""
+    """The SDK's server listener: clients known by id as they ask for parameters or subscribe."""
     from foxglove import Parameter
     from foxglove.websocket import ChannelView, Client, ServerListener
 

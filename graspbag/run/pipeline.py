@@ -122,7 +122,7 @@ def run(
         copy_notes: dict[str, str] = {}  #: copied topics whose schema the viewer would refuse
         try:  # the pre-passes: a cancel here ends the run with no output, as one during start-up does
             rec = opened.enter_context(open_recording(config.input, cancel))
-            plan = _plan(rec, config, summary)
+            plan = pre_passes(rec, config, summary)
             mcap = _open_output(rec, config, plan, cancel, live, summary, copy_notes)
         except Interrupted:
             summary.status, summary.complete = Status.ABORTED.value, False
@@ -200,7 +200,7 @@ def run(
 
 
 @dataclass(slots=True)
-class _Plan:
+class RunPlan:
     """What the pre-passes found: the image topics, their frame count, the ground truth, the names."""
 
     topics: list[str]
@@ -211,8 +211,9 @@ class _Plan:
     names: OutputNames
 
 
-def _plan(rec: Recording, config: RunConfig, summary: RunSummary) -> _Plan:
-    """The pre-passes over the input, before the output exists (each a bounded, cancellable pass)."""
+def pre_passes(rec: Recording, config: RunConfig, summary: RunSummary) -> RunPlan:
+    """The passes over the input before the output exists (each bounded and cancellable: the reader's):
+    the image topics (graspbag's own heatmaps left out), the frame count, the ROI check, the labels."""
     topics = image_topics(rec, config.topics)
     total = sum(
         s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
@@ -221,13 +222,13 @@ def _plan(rec: Recording, config: RunConfig, summary: RunSummary) -> _Plan:
         summary.warnings += roi_warnings(rec, topics, config.roi)
     labels, label_messages = read_labels(rec, topics)
     sources = Sources(rec.topics(), topics)
-    return _Plan(topics, total, labels, label_messages, sources, OutputNames(sources.names))
+    return RunPlan(topics, total, labels, label_messages, sources, OutputNames(sources.names))
 
 
 def _open_output(
     rec: Recording,
     config: RunConfig,
-    plan: _Plan,
+    plan: RunPlan,
     cancel: Cancel,
     live: LiveView | None,
     summary: RunSummary,

@@ -59,7 +59,7 @@ def _frame_error(message: RawMessage, err: Exception, doing: str) -> str:
     return f"{where}: cannot {doing} {short(message.channel.msgtype, 80)}: {type(err).__name__}: {short(str(err))}"
 
 
-def _deserialise(rec: Recording, r: FrameResult) -> Any:
+def deserialise_frame(rec: Recording, r: FrameResult) -> Any:
     """The message's fields (reader thread: deserialisers keep per-schema state); None on failure."""
     message = r.message
     c0 = time.thread_time()
@@ -73,7 +73,7 @@ def _deserialise(rec: Recording, r: FrameResult) -> Any:
     return None
 
 
-def _decode(
+def decode_frame(
     decoded: Any, r: FrameResult, pre: PreprocessConfig, roi: tuple[int, int, int] | None, tta: int
 ) -> None:
     """Pixels of the deserialised message, and the network input cropped from them (any thread); a
@@ -151,12 +151,12 @@ class Reader(threading.Thread):
                 if not is_image_type(message.channel.msgtype):
                     continue  # another type on an image topic: not a frame
                 r = FrameResult(self._route(message))
-                fields = _deserialise(self.rec, r)
+                fields = deserialise_frame(self.rec, r)
                 if pool is None:
-                    _decode(fields, r, self.pre, config.roi, self.tta)
+                    decode_frame(fields, r, self.pre, config.roi, self.tta)
                     self._admit(r)
                     continue
-                decoding.append((r, pool.submit(_decode, fields, r, self.pre, config.roi, self.tta)))
+                decoding.append((r, pool.submit(decode_frame, fields, r, self.pre, config.roi, self.tta)))
                 if len(decoding) >= self.io_threads:
                     self._admit_decoded(*decoding.popleft())
         except Interrupted:

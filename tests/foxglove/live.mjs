@@ -9,6 +9,9 @@
 //                                                 messages received and decoded, the log times
 //   node live.mjs ws://127.0.0.1:PORT --stall TOPIC -> subscribes to everything until it has subscribed to
 //                                                 TOPIC, then never reads again
+//   node live.mjs ws://127.0.0.1:PORT --no-parameters -> never asks for parameters (a plain client: it
+//                                                 only subscribes, to channels as they are advertised)
+//   node live.mjs ws://127.0.0.1:PORT --leave      -> closes the connection as soon as it is open
 import wsProtocol from "@foxglove/ws-protocol";
 import { WebSocket } from "ws";
 import { parseChannel } from "./viewer.mjs";
@@ -50,7 +53,10 @@ function asViewerChannel(channel) {
 
 client.on("serverInfo", (info) => {
   serverInfo = info;
-  if ((info.capabilities ?? []).includes("parameters")) client.getParameters([], "get-all-params");
+  if (mode === "--leave") return ws.close();
+  if (mode !== "--no-parameters" && (info.capabilities ?? []).includes("parameters")) {
+    client.getParameters([], "get-all-params");
+  }
 });
 client.on("parameterValues", () => {
   parameters += 1;
