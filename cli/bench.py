@@ -72,7 +72,8 @@ def bench() -> None:
 @click.option("--noise", default=0.01, show_default=True, help="Std of the noise added to the test maps.")
 @json_flag
 def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
-    """Time batched GMM ranking per frame for M = 1, 5 and 10 hypotheses at 128x128."""
+    """Time batched GMM ranking per frame for 1, 5, 10, 20 and 40 hypotheses at 128x128, and each
+    ranking score alone (20 and 40: M = 5 at 4 and 8 test-time transforms ranked together)."""
     from graspbag.bench.ranking import bench_ranking
 
     result = bench_ranking(batch_size=batch_size, repeats=repeats, warmup=warmup, device=device, noise=noise)
@@ -82,7 +83,10 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
         f"{result.threads} threads, {result.device} ({r['machine']['cpu']}, {_capability(r)})"  # type: ignore[index]
     )
     for m, ms in result.ms_per_frame.items():
-        click.echo(f"  M = {m:2d}: {ms:7.3f} ms/frame  ({result.iterations[m]} EM iterations)")
+        each = ", ".join(f"{s} {v[m]:.3f}" for s, v in result.score_ms_per_frame.items())
+        click.echo(
+            f"  M = {m:2d}: {ms:7.3f} ms/frame  ({result.iterations[m]} EM iterations; the score alone: {each} ms)"
+        )
     if as_json:
         click.echo(json.dumps(r))
 

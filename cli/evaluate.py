@@ -65,10 +65,11 @@ from .options import (
 )
 @click.option(
     "--score",
-    type=click.Choice(["nll", "peak", "template", "consensus"]),
+    type=click.Choice(["nll", "peak", "template", "consensus", "learned"]),
     default="template",
     show_default=True,
-    help="Ranking score for top-1 (top-1 under every score is reported too).",
+    help="Ranking score for top-1 (top-1 under every score is reported too; learned: for models that "
+    "carry a learned ranking).",
 )
 @click.option("--batch-size", default=8, show_default=True)
 @json_file_option("Write the results as JSON.")

@@ -50,6 +50,8 @@ def info(input_path: Path, as_json: bool) -> None:
             "image_topics": sorted({s.channel.topic for s in stats if is_image_type(s.channel.msgtype)}),
             "stopped": stopped,
             "damage": [loss.as_dict() for loss in rec.losses],
+            "metadata": sorted(rec.metadata()),  #: the names of its metadata records
+            "attachments": len(rec.attachments()),
         }
         label_topics = sorted({s.channel.topic for s in stats if s.channel.msgtype in LABEL_SCHEMAS})
         if label_topics:  # ground truth: which image topic's frames the labels cover
@@ -77,6 +79,9 @@ def info(input_path: Path, as_json: bool) -> None:
         )
     if not report["image_topics"]:
         click.echo("no camera image topics graspbag can read")
+    if report["metadata"] or report["attachments"]:
+        names = ", ".join(short(n, 60) for n in report["metadata"][:8]) or "none"
+        click.echo(f"metadata: {names}; {report['attachments']} attachment(s)")
     labels = report.get("labels")
     if labels:
         covered = (

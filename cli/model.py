@@ -338,6 +338,22 @@ def train(
     show_default=True,
     help="With --int8: at most this many, spread over it.",
 )
+@click.option(
+    "--learn-ranking",
+    "learn_from",
+    multiple=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="Learn the model's learned score (--score learned) on these labelled datasets, each a Cornell "
+    "directory or MCAP (graspbag synth makes them: both scene kinds; never the images it will be measured "
+    "on), with the inference it carries (or --tta). Repeat for several.",
+)
+@click.option(
+    "--learn-images",
+    default=600,
+    show_default=True,
+    type=click.IntRange(10),
+    help="With --learn-ranking: at most this many images, drawn evenly from the datasets.",
+)
 @force_option
 def export(
     checkpoint: Path,
@@ -350,6 +366,8 @@ def export(
     int8: bool,
     calibrate: Path | None,
     calibration_images: int,
+    learn_from: tuple[Path, ...],
+    learn_images: int,
     force: bool,
 ) -> None:
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping; with --int8, with a
@@ -368,11 +386,24 @@ def export(
     if calibration_images < 1:
         raise click.UsageError("--calibration-images must be at least 1")
     refuse_to_overwrite(output, force)
+    learned = _learn_ranking(checkpoint, learn_from, learn_images, tta) if learn_from else None
     path = export_checkpoint(
         checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
-        calibration_images=calibration_images, tta=tta,
+        calibration_images=calibration_images, tta=tta, learned_ranking=learned,
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+def _learn_ranking(checkpoint: Path, data: tuple[Path, ...], images: int, tta: int | None) -> dict[str, Any]:
+    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.review.learnranking import learn_ranking
+
+    got = learn_ranking(load_checkpoint(checkpoint), data, images, tta=tta)
+    click.echo(
+        f"learned ranking: {got.right} right and {got.wrong} wrong hypotheses of {got.images} images",
+        err=True,
+    )
+    return got.ranker.as_dict()
 
 
 def _require_nncf() -> None:
@@ -436,6 +467,7 @@ def models(as_json: bool) -> None:
                 max_opening_px=p.get("max_opening_px"),
                 measured=p.get("measured", ""),
                 inference={"tta": ckpt.trained_with.tta, "pooling": "ranked together"},
+                learned_ranking=p.get("learned_ranking"),
             )
         else:
             row["path"] = None
@@ -464,5 +496,7 @@ def models(as_json: bool) -> None:
             + ("the single pass" if tta == 1 else f"{tta} test-time transforms per frame, ranked together")
             + " (run and evaluate use it; --tta 1 is the single pass)"
         )
+        if row.get("learned_ranking"):
+            click.echo(f"  learned ranking (--score learned): {row['learned_ranking']['trained_on']}")
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")

@@ -182,11 +182,12 @@ class _Signals:
 @click.option("--end", type=float, callback=_parse_time, help="End time, seconds since the epoch (log time).")
 @click.option(
     "--score",
-    type=click.Choice(["template", "nll", "peak", "consensus"]),
+    type=click.Choice(["template", "nll", "peak", "consensus", "learned"]),
     default="template",
     show_default=True,
     help="Ranking score (template: misfit to the re-rendered belief map, measured best; consensus: the "
-    "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement).",
+    "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement; learned: "
+    "the log-odds that it is right, learned on synthetic scenes, for models that carry it).",
 )
 @engine_option()
 @click.option(

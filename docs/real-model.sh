@@ -13,6 +13,7 @@
 #   STAGE=ship bash docs/real-model.sh ...                  # the shipped model, with the nested estimate
 #   STAGE=ensemble bash docs/real-model.sh ...              # test-time transforms, single-pass levers, scores
 #   STAGE=ensemble-single bash docs/real-model.sh ...       # the single pass chosen per half, held out
+#   STAGE=learned bash docs/real-model.sh ...               # the learned score against the others (5 folds)
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -336,4 +337,30 @@ fi
 if [ "$STAGE" = all ] || [ "$STAGE" = baseline ]; then
   # The demo model alone (synthetic data only, never fine-tuned) on every image of the sample.
   graspbag evaluate "$SAMPLE" --model demo --whole --device cpu --json "$OUT/demo-whole.json" --force > "$OUT/demo-whole.txt"
+fi
+
+if [ "$STAGE" = learned ]; then
+  # The learned score (graspbag.core.learned) against template, NLL, peak and consensus on the sample's
+  # five object-wise folds: each fold's model is the shipped recipe (synthinit, 10 epochs) trained
+  # without the fold's objects; its learned ranking is learned on synthetic scenes of both kinds only
+  # (new seeds: neither the demo's training set nor anything of the sample), with the inference it is
+  # measured with (4 or 8 test-time transforms ranked together); evaluate then gives top-1 under every
+  # score on the held-out fold. About 25 minutes on the AMD EPYC's two cores.
+  graspbag synth "$OUT/learn-textured" --scene textured --seed 11 --objects-per-class 6 --views 6 --force > /dev/null
+  graspbag synth "$OUT/learn-cornell" --scene cornell --seed 12 --objects-per-class 4 --views 6 --force > /dev/null
+  for fold in 0 1 2 3 4; do
+    [ -f "$OUT/learned-f$fold.pt" ] || graspbag train "$SAMPLE" -o "$OUT/learned-f$fold.pt" --split object \
+      --fold "$fold" -M 5 "${NET[@]}" --epochs 10 --batch-size 8 --optimizer adam --weight-decay 1e-4 \
+      --precision "${PRECISION:-fp32}" --device cpu --force --init demo --lr 3e-4 > "$OUT/learned-f$fold.log" 2>&1
+  done
+  for n in 4 8; do
+    models=()
+    for fold in 0 1 2 3 4; do
+      graspbag export "$OUT/learned-f$fold.pt" -o "$OUT/learned-f$fold-x$n.pt" --tta "$n" --force \
+        --learn-ranking "$OUT/learn-textured" --learn-ranking "$OUT/learn-cornell" --learn-images 300
+      models+=(--model "$OUT/learned-f$fold-x$n.pt")
+    done
+    graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu \
+      --json "$OUT/learned-x$n.json" --force | tee "$OUT/learned-x$n.txt"
+  done
 fi

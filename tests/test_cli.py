@@ -27,8 +27,10 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert result.exit_code == 0, result.output
     last = json.loads(result.output.strip().splitlines()[-1])
     assert last["bench"] == "ranking"
-    assert set(last["ms_per_frame"]) == {"1", "5", "10"}
+    assert set(last["ms_per_frame"]) == {"1", "5", "10", "20", "40"}
     assert all(v > 0 for v in last["ms_per_frame"].values())
+    assert set(last["score_ms_per_frame"]) == {"template", "nll", "peak", "consensus", "learned"}
+    assert all(set(v) == set(last["ms_per_frame"]) for v in last["score_ms_per_frame"].values())
     assert last["threads"] >= 1
 
 

@@ -193,8 +193,6 @@ def test_consensus_ranks_through_rank_maps() -> None:
     assert np.all(plain.valid) and plain.iterations > 0
     # The fits do not depend on the score; the order is the consensus scores' of those fits.
     np.testing.assert_array_equal(plain.template, agreed.template)
-    want = score_values(
-        Score.CONSENSUS, plain.nll, plain.peak, plain.template, plain.grasp_map, plain.valid, RankingConfig()
-    )
+    want = score_values(Score.CONSENSUS, plain, RankingConfig())
     assert agreed.order[0].tolist() == np.argsort(want[0], kind="stable").tolist()
     assert plain.order[0, 0] == 2 and agreed.order[0, 0] == 0  # the score changed the order

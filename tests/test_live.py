@@ -139,44 +139,32 @@ def test_the_wait_ends_when_a_plain_client_connects(tmp_path: Path) -> None:
     and they are advertised once reading starts) is counted when it connects: the run does not wait out
     --live-wait, and the client gets every message."""
     out = tmp_path / "live.mcap"
-    live = Live(
-        FIXTURES / "foxglove_protobuf.mcap",
-        "-o",
-        out,
-        "--live-wait",
-        "120",
-        "--summary-json",
-        tmp_path / "s.json",
-    )
-    viewer = client(live.address, "--no-parameters")
-    code, _, err = live.finish()
-    assert code == 0, err
-    seen = received(viewer)
+    s, seen, _ = _one_client(out, "120", "--no-parameters")
     assert seen["parameters"] == 0
     assert {t: v["received"] for t, v in seen["topics"].items() if v["received"]} == dict(counts(out))
-    s = json.loads((tmp_path / "s.json").read_text())["live"]
     assert s["waited_s"] < 60 and s["clients"] == 1 and s["connections_peak"] >= 1, s
 
 
 def test_a_client_that_leaves_before_the_first_message_did_not_watch(tmp_path: Path) -> None:
     """Not counted as a client that watched the run (nor, when it was gone before the wait looked, as
     one that ended the wait: the run waits for a viewer)."""
-    live = Live(
-        FIXTURES / "foxglove_protobuf.mcap",
-        "-o",
-        tmp_path / "o.mcap",
-        "--live-wait",
-        "3",
-        "--summary-json",
-        tmp_path / "s.json",
-    )
-    leaver = client(live.address, "--leave")
-    code, _, err = live.finish()
-    assert code == 0, err
-    received(leaver)
-    s = json.loads((tmp_path / "s.json").read_text())["live"]
+    s, _, err = _one_client(tmp_path / "o.mcap", "3", "--leave")
     assert s["waited_s"] <= 4 and s["clients"] == 0, s
     assert "live: served 0 client(s)" in err
+
+
+def _one_client(out: Path, wait_s: str, mode: str) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """A run of the protobuf fixture served live with one client of ``mode``: the summary's live record,
+    what the client saw, the run's stderr."""
+    summary = out.with_suffix(".summary.json")
+    live = Live(
+        FIXTURES / "foxglove_protobuf.mcap", "-o", out, "--live-wait", wait_s, "--summary-json", summary
+    )
+    viewer = client(live.address, mode)
+    code, _, err = live.finish()
+    assert code == 0, err
+    seen = received(viewer)
+    return json.loads(summary.read_text())["live"], seen, err
 
 
 def _raw_recording(path: Path, frames: int, width: int = 1280, height: int = 960) -> int:

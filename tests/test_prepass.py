@@ -18,7 +18,7 @@ import pytest
 from graspbag.errors import Interrupted
 from graspbag.io.recordings import open_recording
 from tests import hostile
-from tests.helpers import FIXTURES, graspbag_run
+from tests.helpers import FIXTURES, graspbag_run, invoke
 
 ZEROS = "a record of opcode 0x00 inside the chunk"
 
@@ -87,6 +87,9 @@ def test_metadata_comes_from_the_summary_index_or_the_scan_alike(tmp_path: Path,
     with open_recording(cut) as rec:
         rec.topics()  # the one scan: the metadata records are picked up on the way
         assert rec.metadata() == indexed
+    for path in (out, cut):  # info lists them, either way
+        report = json.loads(invoke("info", path, "--json").output.splitlines()[0])
+        assert report["metadata"] == sorted(indexed) and report["attachments"] == 0
 
 
 def test_an_output_fed_back_in_keeps_its_heatmaps_out_without_a_summary(

@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from graspbag.io.recordings import open_recording
 from tests import hostile
 from tests.helpers import channels_of, graspbag_run, viewer
 
@@ -161,10 +162,15 @@ CASES: dict[str, Callable[[Path], tuple[Path, bytes]]] = {
 
 
 def _attachments(path: Path) -> dict[str, tuple[int, bytes]]:
+    """The output's attachments as the mcap library reads them, checked against graspbag's reader."""
     from mcap.reader import make_reader
 
     with path.open("rb") as f:
-        return {a.name: (a.log_time, bytes(a.data)) for a in make_reader(f).iter_attachments()}
+        found = {a.name: (a.log_time, bytes(a.data)) for a in make_reader(f).iter_attachments()}
+    with open_recording(path) as rec:
+        ours = {a.name: (a.log_time_ns, rec.attachment_data(a)) for a in rec.attachments()}
+    assert ours == found
+    return found
 
 
 def _errors(path: Path) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -16,6 +17,7 @@ class RankingBench:
 
     ms_per_frame: dict[int, float]
     iterations: dict[int, int]
+    score_ms_per_frame: dict[str, dict[int, float]]  #: each score alone, on the fits already made
     batch_size: int
     map_px: int
     threads: int
@@ -27,6 +29,10 @@ class RankingBench:
             "bench": "ranking",
             "ms_per_frame": {str(m): round(v, 4) for m, v in self.ms_per_frame.items()},
             "em_iterations": {str(m): v for m, v in self.iterations.items()},
+            "score_ms_per_frame": {
+                s: {str(m): round(v, 4) for m, v in each.items()}
+                for s, each in self.score_ms_per_frame.items()
+            },
             "batch_size": self.batch_size,
             "map_px": self.map_px,
             "threads": self.threads,
@@ -62,7 +68,7 @@ def synthetic_predictions(
 
 
 def bench_ranking(
-    hypotheses: Sequence[int] = (1, 5, 10),
+    hypotheses: Sequence[int] = (1, 5, 10, 20, 40),
     batch_size: int = 8,
     map_px: int = 128,
     repeats: int = 20,
@@ -70,14 +76,20 @@ def bench_ranking(
     device: str = "cpu",
     noise: float = 0.01,
 ) -> RankingBench:
-    """Time :func:`graspbag.core.ranking.rank_maps` per frame (median over repeats, warm-up excluded)."""
+    """Time :func:`graspbag.core.ranking.rank_maps` per frame (median over repeats, warm-up excluded),
+    and each ranking score alone on its fits (20 and 40 hypotheses: M = 5 at 4 and 8 test-time
+    transforms ranked together; the learned score with a regression of unit weights: its cost does not
+    depend on their values)."""
     import torch
 
-    from graspbag.core.ranking import RankingConfig, rank_maps
+    from graspbag.core.learned import FEATURES, LearnedRanker
+    from graspbag.core.ranking import RankingConfig, Score, rank_maps, score_values
 
-    config = RankingConfig()
+    n = len(FEATURES)
+    config = RankingConfig(learned=LearnedRanker((0.0,) * n, (1.0,) * n, (1.0,) * n, 0.0))
     per_frame: dict[int, float] = {}
     iterations: dict[int, int] = {}
+    scores: dict[str, dict[int, float]] = {s.value: {} for s in Score}
     for m in hypotheses:
         maps = torch.from_numpy(synthetic_predictions(batch_size, m, map_px, seed=m, noise=noise)).to(device)
 
@@ -88,5 +100,11 @@ def bench_ranking(
             return result
 
         per_frame[m] = median_ms(run, repeats, warmup) / batch_size
-        iterations[m] = rank_maps(maps, config).iterations
-    return RankingBench(per_frame, iterations, batch_size, map_px, torch.get_num_threads(), device, noise)
+        fits = rank_maps(maps, config)
+        iterations[m] = fits.iterations
+        for s in Score:
+            timed = functools.partial(score_values, s, fits, config)
+            scores[s.value][m] = median_ms(timed, repeats, warmup) / batch_size
+    return RankingBench(
+        per_frame, iterations, scores, batch_size, map_px, torch.get_num_threads(), device, noise
+    )

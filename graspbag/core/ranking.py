@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from graspbag.core.beliefmaps import SIGMA_ACROSS_PX
 from graspbag.core.grasp import Grasp
+from graspbag.core.learned import LearnedRanker
 from graspbag.core.transforms import Affine
 from graspbag.errors import ConfigError
 
@@ -46,9 +47,15 @@ class Score(StrEnum):
     #: belief map re-rendered from the decoded grasp (sigma along from h, sigma across as in training)
     CONSENSUS = "consensus"  #: the mean misfit of a hypothesis and those that match it under the
     #: rectangle metric (the test-time transforms' agreement: :mod:`graspbag.core.consensus`)
+    LEARNED = "learned"  #: the log-odds that the hypothesis is right, learned on synthetic scenes from
+    #: its fit's statistics and the others' agreement (:mod:`graspbag.core.learned`; the model carries it)
 
 
 _LOG_2PI = math.log(2 * math.pi)
+NO_LEARNED_RANKING = (
+    "the learned score needs a model that carries a learned ranking (graspbag models says which do; "
+    "graspbag export CKPT -o OUT --learn-ranking SYNTH_DIR adds one)"
+)
 
 
 class HeightFrom(StrEnum):
@@ -126,6 +133,7 @@ class RankingConfig:
     template_sigma_across_px: float = SIGMA_ACROSS_PX
     score: Score = Score.TEMPLATE
     consensus_candidates: int = 10  #: the best by misfit that the consensus score scores
+    learned: LearnedRanker | None = None  #: the learned score's regression (the model's, when it has one)
 
     def __post_init__(self) -> None:
         checks = [
@@ -157,6 +165,9 @@ class RankingConfig:
         d = asdict(self)
         d["score"] = self.score.value
         d["height_from"] = self.height_from.value
+        d.pop("learned")  # asdict's copy of a record with tuples; the record itself when there is one
+        if self.learned is not None:
+            d["learned"] = self.learned.as_dict()
         return d
 
 
@@ -298,23 +309,41 @@ def _decode_params(config: RankingConfig) -> NDArray[np.float64]:
 
 
 def score_values(
-    score: Score,
-    nll: NDArray[np.floating],
-    peak: NDArray[np.floating],
-    template: NDArray[np.floating],
-    grasp_map: NDArray[np.floating],
-    valid: NDArray[np.bool_],
-    config: RankingConfig = RankingConfig(),
+    score: Score, fits: RankingResult, config: RankingConfig = RankingConfig()
 ) -> NDArray[np.float64]:
-    """``(B, M)`` values of a ranking score, lower is better, +inf where a hypothesis is invalid: the one
-    place a score is defined (ranking and evaluation's per-score top-1 both use it)."""
+    """``(B, M)`` values of a ranking score over one batch of fits, lower is better, +inf where a
+    hypothesis is invalid: the one place a score is defined (ranking and evaluation's per-score top-1
+    both use it)."""
+    valid = fits.valid
     if score is Score.CONSENSUS:
         from graspbag.core.consensus import consensus_scores
 
-        return consensus_scores(grasp_map, valid, template, config.consensus_candidates)
-    value = {Score.NLL: nll, Score.PEAK: -np.asarray(peak), Score.TEMPLATE: template}[score]
+        return consensus_scores(fits.grasp_map, valid, fits.template, config.consensus_candidates)
+    value: Any
+    if score is Score.LEARNED:
+        if config.learned is None:
+            raise ConfigError(NO_LEARNED_RANKING)
+        value = -config.learned.logit(learned_features(fits))
+    else:
+        value = {Score.NLL: fits.nll, Score.PEAK: -np.asarray(fits.peak), Score.TEMPLATE: fits.template}
+        value = value[score]
     out: NDArray[np.float64] = np.where(valid & np.isfinite(value), value, math.inf).astype(np.float64)
     return out
+
+
+def learned_features(fits: RankingResult) -> NDArray[np.float64]:
+    """``(B, M, F)`` the learned score's features of a batch of fits (:func:`graspbag.core.learned.features`)."""
+    from graspbag.core.learned import features
+
+    return features(
+        fits.nll,
+        fits.peak,
+        fits.template,
+        fits.grasp_map,
+        fits.background,
+        fits.weights,
+        fits.valid,
+    )
 
 
 def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResult:
@@ -365,42 +394,40 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     D.decode_fits(
         fit, vals32, width, x, y, w, w_top, stats, _decode_params(config), reason, grasp, blobs, template
     )
-    nll, peak = -fit[:, G.LL], stats[:, G.PEAK]
-    valid = reason == NoGrasp.VALID
-
-    score = score_values(
-        config.score,
-        nll.reshape(b, m),
-        peak.reshape(b, m),
-        template.reshape(b, m),
-        grasp.reshape(b, m, 5),
-        valid.reshape(b, m),
-        config,
-    )
-    # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
-    order = np.argsort(score, axis=1, kind="stable")
-    rank = np.empty_like(order)
-    np.put_along_axis(rank, order, np.arange(m)[None, :].repeat(b, 0), 1)
-
-    def out(t: NDArray[np.floating], *shape: int) -> NDArray[np.float32]:
-        return np.asarray(t.reshape(b, m, *shape), dtype=np.float32)
-
     sxx, syy, sxy = blobs[..., 2], blobs[..., 3], blobs[..., 4]
     covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)  # (N, 2, 2, 2)
+    arrays: dict[str, tuple[Any, ...]] = {
+        "nll": (-fit[:, G.LL],),
+        "peak": (stats[:, G.PEAK],),
+        "grasp_map": (grasp, 5),
+        "means": (blobs[..., :2], 2, 2),
+        "covariances": (covs, 2, 2, 2),
+        "weights": (blobs[..., 5], 2),
+        "background": (fit[:, G.BACKGROUND],),
+        "template": (template,),
+    }
+    heads = np.arange(m)[None, :].repeat(b, 0)
+    common: dict[str, Any] = {
+        "reason": reason.reshape(b, m),
+        "iterations": int(fit[:, G.ITERATIONS].max(initial=0)),
+        "converged": (fit[:, G.CONVERGED] > 0).reshape(b, m),
+    }
+    # Scored at the fits' own precision; the result holds float32 arrays.
+    exact = RankingResult(
+        **{k: t.reshape(b, m, *shape) for k, (t, *shape) in arrays.items()}, rank=heads, order=heads, **common
+    )
+    # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
+    order = np.argsort(score_values(config.score, exact, config), axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, heads, 1)
+    single: dict[str, Any] = {
+        k: np.asarray(t.reshape(b, m, *shape), np.float32) for k, (t, *shape) in arrays.items()
+    }
     return RankingResult(
-        nll=out(nll),
-        peak=out(peak),
-        reason=reason.reshape(b, m),
-        grasp_map=out(grasp, 5),
-        means=out(blobs[..., :2], 2, 2),
-        covariances=out(covs, 2, 2, 2),
-        weights=out(blobs[..., 5], 2),
-        background=out(fit[:, G.BACKGROUND]),
-        template=out(template),
+        **single,
         rank=rank,
         order=order,
-        iterations=int(fit[:, G.ITERATIONS].max(initial=0)),
-        converged=(fit[:, G.CONVERGED] > 0).reshape(b, m),
+        **common,
     )
 
 

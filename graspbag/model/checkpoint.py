@@ -18,10 +18,11 @@ import torch
 
 from graspbag import __version__
 from graspbag.core.beliefmaps import SIGMA_ACROSS_PX, BeliefMapConfig
-from graspbag.core.ranking import RankingConfig
+from graspbag.core.learned import LearnedRanker
+from graspbag.core.ranking import NO_LEARNED_RANKING, RankingConfig, Score
 from graspbag.core.transforms import STANDARD_CROP_PX
 from graspbag.datasets.preprocess import PreprocessConfig
-from graspbag.errors import CheckpointError
+from graspbag.errors import CheckpointError, ConfigError
 from graspbag.io.files import write_atomic
 from graspbag.model.config import ModelConfig, Precision
 from graspbag.model.network import Fcrn
@@ -73,15 +74,26 @@ class Checkpoint:
     def trained_with(self) -> TrainedWith:
         return TrainedWith.of(self.provenance)
 
+    @property
+    def learned_ranking(self) -> LearnedRanker | None:
+        """The learned score's regression this model carries (``graspbag export --learn-ranking``)."""
+        record = self.provenance.get("learned_ranking")
+        return None if record is None else LearnedRanker.from_dict(record)
+
     def ranking(self, base: RankingConfig, max_opening_px: float | None = None) -> RankingConfig:
-        """``base`` with what this model was trained with: the template's sigma across and the
-        too-wide gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale)."""
+        """``base`` with what this model was trained with: the template's sigma across, the too-wide
+        gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale) and its learned
+        ranking; a ConfigError when ``base`` asks for the learned score and the model has none."""
         t = self.trained_with
         opening = max_opening_px if max_opening_px is not None else t.max_opening_px
+        learned = self.learned_ranking
+        if base.score is Score.LEARNED and learned is None:
+            raise ConfigError(f"{self.provenance.get('label') or 'this model'}: {NO_LEARNED_RANKING}")
         return replace(
             base,
             template_sigma_across_px=t.sigma_across_px,
             max_opening_px=None if opening is None else opening * self.config.map_px / t.crop_px,
+            learned=learned,
         )
 
     def preprocess(self) -> PreprocessConfig:
@@ -252,6 +264,7 @@ def export_checkpoint(
     calibrate: str | Path | None = None,
     calibration_images: int = 64,
     tta: int | None = None,
+    learned_ranking: dict[str, Any] | None = None,
 ) -> Path:
     """A deployable copy: the weights and provenance without the training state, optionally in fp16,
     and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
@@ -266,6 +279,8 @@ def export_checkpoint(
         provenance["measured"] = measured
     if tta is not None:  # the inference it was measured with, which run and evaluate use by default
         provenance["inference"] = {"tta": tta, "pooling": "ranked together"}
+    if learned_ranking is not None:  # the learned score's regression (graspbag.core.learned)
+        provenance["learned_ranking"] = LearnedRanker.from_dict(learned_ranking).as_dict()
     int8_ir = ckpt.int8_openvino
     if calibrate is not None:
         from graspbag.model import openvino_engine

@@ -32,6 +32,7 @@ from graspbag.core.ranking import (
     RankingConfig,
     RankingResult,
     Score,
+    learned_features,
     rank_maps,
     score_values,
 )
@@ -80,7 +81,9 @@ class EvalReport:
             "lower": avg("lower"),
             "upper": avg("upper"),
             "images": int(sum(f.images for f in self.folds)),
-            "top1_by_score": {s: float(np.mean([f.top1_by_score[s] for f in self.folds])) for s in scores},
+            "top1_by_score": {
+                s: float(np.mean([f.top1_by_score.get(s, math.nan) for f in self.folds])) for s in scores
+            },
             "no_grasp_rate": avg("no_grasp_rate"),
         }
 
@@ -109,7 +112,7 @@ class EvalReport:
         for f in self.folds:
             rows.append(
                 f"| {'estimate' if f.fold == ESTIMATE else f.fold} | {f.images} | {pct(f.top1)} | {pct(f.lower)} | {pct(f.upper)} | "
-                + " | ".join(pct(f.top1_by_score[s]) for s in scores)
+                + " | ".join(pct(f.top1_by_score.get(s, math.nan)) for s in scores)
                 + " |"
             )
         m = self.mean
@@ -125,9 +128,7 @@ def top_by_score(
     result: RankingResult, score: Score, ranking: RankingConfig = RankingConfig()
 ) -> NDArray[np.int64]:
     """(B,) the top hypothesis under a score, from one set of fits (invalid ones never win)."""
-    key = score_values(
-        score, result.nll, result.peak, result.template, result.grasp_map, result.valid, ranking
-    )
+    key = score_values(score, result, ranking)
     top: NDArray[np.int64] = np.argmin(key, axis=1)
     return top
 
@@ -139,18 +140,21 @@ def _image_results(
     result: RankingResult,
     metric: MetricConfig,
     keep_maps: bool,
+    ranking: RankingConfig,
 ) -> list[ImageResult]:
     out = []
-    tops = {s.value: top_by_score(result, s) for s in Score}
+    scores = [s for s in Score if s is not Score.LEARNED or ranking.learned is not None]
+    tops = {s.value: top_by_score(result, s, ranking) for s in scores}
+    feats = learned_features(result)
     for b, (sample, prep) in enumerate(zip(chunk, prepared, strict=True)):
         hyps = result.hypotheses(b, prep.to_map.inverse())
         truths = list(sample.positives)
         correct = [is_correct(h.grasp, truths, metric) for h in hyps]
         by_index = {h.index: c for h, c in zip(hyps, correct, strict=True)}
         top1 = {s: bool(result.valid[b, tops[s][b]]) and by_index[int(tops[s][b])] for s in tops}
-        out.append(
-            ImageResult(sample, hyps, correct, top1, maps[b].float().cpu().numpy() if keep_maps else None)
-        )
+        right = np.array([by_index[i] for i in range(len(hyps))], dtype=bool)
+        kept = maps[b].float().cpu().numpy() if keep_maps else None
+        out.append(ImageResult(sample, hyps, correct, top1, kept, feats[b], result.valid[b], right))
     return out
 
 
@@ -176,7 +180,7 @@ def evaluate_model(
         else:
             prepared = [prepare(s.read_image(), pre) for s in chunk]
             maps, result = predictor.predict(prepared)
-        out += _image_results(chunk, prepared, maps, result, metric, keep_maps > len(out))
+        out += _image_results(chunk, prepared, maps, result, metric, keep_maps > len(out), predictor.ranking)
         if progress:
             progress(len(chunk))
     return out
@@ -205,7 +209,7 @@ def evaluate_oracle(
         tensor = torch.from_numpy(maps)[None]
         result = rank_maps(tensor, ranking)
         prep = Prepared(np.zeros((3, 1, 1), np.uint8), to_map)
-        out += _image_results([sample], [prep], tensor, result, metric, keep_maps > len(out))
+        out += _image_results([sample], [prep], tensor, result, metric, keep_maps > len(out), ranking)
         if progress:
             progress(1)
     return out
@@ -253,7 +257,7 @@ def summarise(fold: int, results: Sequence[ImageResult]) -> FoldResult:
         top1=sum(r.correct[0] and r.hypotheses[0].valid for r in results) / n,
         lower=float(np.mean(all_correct)),
         upper=sum(any(r.correct) for r in results) / n,
-        top1_by_score={s.value: sum(r.top1_by_score[s.value] for r in results) / n for s in Score},
+        top1_by_score={s: sum(r.top1_by_score[s] for r in results) / n for s in results[0].top1_by_score},
         no_grasp_rate=float(np.mean(no_grasp)),
     )
 

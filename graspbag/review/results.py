@@ -20,3 +20,7 @@ class ImageResult:
     correct: list[bool]  #: per hypothesis, in ``hypotheses`` order
     top1_by_score: dict[str, bool]
     maps: NDArray[np.float32] | None = None  #: (M, m, m), kept for figures
+    #: per map (head order): the learned score's features, validity and verdict (for learning it)
+    features: NDArray[np.float64] | None = None
+    valid: NDArray[np.bool_] | None = None
+    right: NDArray[np.bool_] | None = None

@@ -33,6 +33,8 @@ from graspbag.errors import ConfigError
 BACKLOG = 64  #: outgoing messages queued per client before the oldest is dropped
 SETTLE_S = 0.5  #: how long a new channel waits for connected clients to subscribe
 POLL_S = 0.05  #: how often a wait looks at the connections
+#: how long a connection the SDK does not know yet may take to become a client before reading starts
+HANDSHAKE_S = 2.0
 INSTALL = "pip install 'graspbag[live]' (foxglove-sdk)"
 _TCP_TABLES = (Path("/proc/net/tcp"), Path("/proc/net/tcp6"))
 _ESTABLISHED = "01"  #: the state column of the kernel's table
@@ -155,7 +157,9 @@ class LiveView:
             self._lock.notify_all()
 
     def wait_for_client(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for a first client to connect; whether one did."""
+        """Wait up to ``timeout_s`` for a first client to connect; whether one did. A connection the SDK
+        does not know yet (its WebSocket handshake under way, or a client that asks for nothing) gets
+        up to :data:`HANDSHAKE_S` more, so that the first channels are advertised to it."""
         deadline = time.monotonic() + timeout_s
         while not self.connected():
             left = deadline - time.monotonic()
@@ -163,6 +167,10 @@ class LiveView:
                 return False
             with self._lock:  # woken early by a client that asks for something
                 self._lock.wait(min(left, POLL_S))
+        known = time.monotonic() + HANDSHAKE_S
+        with self._lock:
+            while not self._clients and time.monotonic() < known:
+                self._lock.wait(min(known - time.monotonic(), POLL_S))
         return True
 
     def before_reading(self, what: str) -> None:
@@ -184,12 +192,13 @@ class LiveView:
             if found is not None:
                 return found
             ch = self._new_channel(key)
-            if self.connected() and not self._settle(ch):
+            watching = set(self._clients)
+            if (watching or self.connected()) and not self._settle(ch, watching):
                 # foxglove-sdk 0.30 can refuse a subscription that arrives just after the advertisement
                 # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew once
                 ch.close()
                 ch = self._new_channel(key)
-                self._settle(ch)
+                self._settle(ch, watching)
             self._channels[key] = ch
             return ch
 
@@ -202,10 +211,16 @@ class LiveView:
             context=self.context,
         )
 
-    def _settle(self, ch: Any) -> bool:
-        """Wait (the lock held) up to :data:`SETTLE_S` for every connected client to subscribe to ``ch``."""
+    def _settle(self, ch: Any, watching: set[int]) -> bool:
+        """Wait (the lock held) up to :data:`SETTLE_S` for the clients known (``watching``), and as many
+        as are connected, to subscribe to ``ch``."""
         deadline = time.monotonic() + SETTLE_S
-        while len(self._subscribed.get(ch.id(), ())) < self.connected():
+
+        def settled() -> bool:
+            subscribed = self._subscribed.get(ch.id(), set())
+            return watching <= subscribed and len(subscribed) >= self.connected()
+
+        while not settled():
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
