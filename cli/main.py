@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 1 a graspbag error (bad input, bad configuration), its message printed;
 2 a usage error (click); 4 interrupted (Ctrl-C or SIGTERM; ``run`` finishes a valid output marked
-incomplete, every other command leaves no output behind).
+incomplete, every other command stops where it is, its temporary files removed).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class _Group(click.Group):
             click.echo(f"graspbag: error: {err}", err=True)
             ctx.exit(1)
         except (KeyboardInterrupt, Interrupted) as err:
-            click.echo(f"\ngraspbag: {str(err) or 'interrupted'}: nothing was written", err=True)
+            click.echo(f"\ngraspbag: {str(err) or 'interrupted'}: stopped, no file left half-written", err=True)
             ctx.exit(ExitCode.INTERRUPTED)
 
 

@@ -175,8 +175,8 @@ def _unindexed(path: Path, frames: int) -> Path:
     ("command", "code", "said"),
     [
         (["run", "--device", "cpu"], 4, "no output was written"),
-        (["info"], 4, "nothing was written"),
-        (["evaluate"], 4, "nothing was written"),
+        (["info"], 4, "stopped, no file left half-written"),
+        (["evaluate"], 4, "stopped, no file left half-written"),
     ],
     ids=["run", "info", "evaluate-output"],
 )
@@ -203,3 +203,32 @@ def test_a_signal_during_a_prepass_ends_the_command_within_2_s(
     assert took < 2.0, f"{took:.1f} s after the signal"
     assert said in output and "Traceback" not in output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]  # nothing left behind
+
+
+def test_the_summary_reader_agrees_with_the_mcap_library(tmp_path: Path, tiny_model: Path) -> None:
+    """graspbag's own summary reader (the mcap library's readers are never handed an input) reads what
+    the library reads from an intact summary, and nothing from one whose CRC fails."""
+    from mcap.reader import make_reader
+
+    from graspbag.io.mcapscan import read_summary
+
+    out = tmp_path / "out.mcap"
+    assert graspbag_run(FIXTURES / "foxglove_json.mcap", out, tiny_model)[0].exit_code == 0
+    ours = read_summary(out)
+    with out.open("rb") as f:
+        theirs = make_reader(f).get_summary()
+    assert ours is not None and theirs is not None and theirs.statistics is not None
+    assert {c.id: c.topic for c in ours.channels.values()} == {
+        c.id: c.topic for c in theirs.channels.values()
+    }
+    assert ours.statistics.message_count == theirs.statistics.message_count
+    assert ours.statistics.channel_message_counts == theirs.statistics.channel_message_counts
+    assert [m.name for m in ours.metadata_indexes] == [m.name for m in theirs.metadata_indexes]
+    data = bytearray(out.read_bytes())
+    (start,) = struct.unpack_from("<Q", data, len(data) - 8 - 29 + 9)
+    data[start + 20] ^= 0xFF  # inside the summary section: its CRC no longer matches
+    damaged = tmp_path / "damaged-summary.mcap"
+    damaged.write_bytes(bytes(data))
+    assert read_summary(damaged) is None
+    with open_recording(damaged) as rec:  # the data section is read instead: nothing lost
+        assert sum(s.count for s in rec.topics()) == theirs.statistics.message_count
