@@ -40,7 +40,9 @@ class _Group(click.Group):
             click.echo(f"graspbag: error: {err}", err=True)
             ctx.exit(1)
         except (KeyboardInterrupt, Interrupted) as err:
-            click.echo(f"\ngraspbag: {str(err) or 'interrupted'}: stopped, no file left half-written", err=True)
+            click.echo(
+                f"\ngraspbag: {str(err) or 'interrupted'}: stopped, no file left half-written", err=True
+            )
             ctx.exit(ExitCode.INTERRUPTED)
 
 
