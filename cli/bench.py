@@ -33,9 +33,15 @@ _precision = click.option(
 
 
 def _capability(r: dict[str, object]) -> str:
+    """The CPU's generation and vector capability, for a bench's first line (``family 25 model 1, Zen
+    3; CPU capability AVX2``): figures differ between generations that share a model name."""
     machine = r["machine"]
     assert isinstance(machine, dict)
-    return f"CPU capability {machine['cpu_capability']}"
+    family = machine.get("cpu_family")
+    generation = f"family {family} model {machine.get('cpu_model_number')}" if family is not None else ""
+    if machine.get("cpu_generation") and not str(machine["cpu_generation"]).startswith("family"):
+        generation += f", {machine['cpu_generation']}"
+    return (f"{generation}; " if generation else "") + f"CPU capability {machine['cpu_capability']}"
 
 
 def _skipped(r: dict[str, object], as_json: bool) -> bool:

@@ -134,7 +134,7 @@ def require_precision(device: str, precision: str, engine: str = "fused") -> Non
 
     try:
         dev = resolve_device(device)
-        if engine == "openvino":
+        if engine == "openvino" or (engine == "auto" and precision == "int8"):
             openvino_engine.check(default_precision(dev) if precision == "auto" else precision, dev)
         elif engine == "onnxruntime":
             onnxruntime_engine.check("fp32" if precision == "auto" else precision, dev)
@@ -195,11 +195,15 @@ ENGINE_HELP = (
 )
 
 
-def engine_option(help_prefix: str = "Forward pass:", every: bool = False) -> Callable[[FC], FC]:
+def engine_option(
+    help_prefix: str = "Forward pass:", every: bool = False, auto: bool = False
+) -> Callable[[FC], FC]:
     return click.option(
         "--engine",
         type=click.Choice(
-            ["fused", "eager", "compiled", "openvino", "onnxruntime"] + (["all"] if every else [])
+            ["fused", "eager", "compiled", "openvino", "onnxruntime"]
+            + (["all"] if every else [])
+            + (["auto"] if auto else [])
         ),
         default="fused",
         show_default=True,
@@ -207,6 +211,13 @@ def engine_option(help_prefix: str = "Forward pass:", every: bool = False) -> Ca
         + (
             " all: fused, openvino and onnxruntime (those installed), each at every precision it has, in one run."
             if every
+            else ""
+        )
+        + (
+            " auto: the fastest of fused, openvino and onnxruntime at the precisions this CPU and the model "
+            "have (with --precision, at that one), measured on the real network once per machine and model "
+            "and remembered under $GRASPBAG_CACHE_DIR/auto; the choice and its timings go into the output."
+            if auto
             else ""
         ),
     )

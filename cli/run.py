@@ -189,7 +189,7 @@ class _Signals:
     "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement; learned: "
     "the log-odds that it is right, learned on synthetic scenes, for models that carry it).",
 )
-@engine_option()
+@engine_option(auto=True)
 @click.option(
     "--heatmaps",
     type=click.Choice(values(Heatmaps)),
@@ -409,6 +409,10 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision}), "
         f"{_inference(summary.tta)}"
     )
+    if summary.engine_choice is not None:
+        c = summary.engine_choice
+        cached = "; measured on an earlier run" if c["from_cache"] else ""
+        click.echo(f"engine auto: {c['engine']} {c['precision']}: {c['why']}{cached}")
     for line in percentile_table(summary):
         click.echo("  " + line)
     if summary.accuracy:

@@ -32,6 +32,29 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert set(last["score_ms_per_frame"]) == {"template", "nll", "peak", "consensus", "learned"}
     assert all(set(v) == set(last["ms_per_frame"]) for v in last["score_ms_per_frame"].values())
     assert last["threads"] >= 1
+    assert {"cpu_vendor", "cpu_family", "cpu_model_number", "cpu_generation"} <= set(last["machine"])
+
+
+@pytest.mark.parametrize(
+    ("vendor", "family", "model", "generation"),
+    [("AuthenticAMD", 23, 49, "Zen 2"), ("AuthenticAMD", 25, 1, "Zen 3"), ("GenuineIntel", 6, 143,
+     "Sapphire Rapids"), ("GenuineIntel", 6, 999, "family 6 model 999")],
+)  # fmt: skip
+def test_the_cpu_generation_is_read_from_cpuinfo(
+    tmp_path: Path, vendor: str, family: int, model: int, generation: str
+) -> None:
+    """Two machines both called "AMD EPYC" are told apart (their int8 speed-ups were 1.01x and 2.08x)."""
+    from graspbag.model.hardware import cpu_id
+
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        f"processor\t: 0\nvendor_id\t: {vendor}\ncpu family\t: {family}\nmodel\t\t: {model}\n"
+        "model name\t: AMD EPYC\n\nprocessor\t: 1\nvendor_id\t: Other\n"
+    )
+    found = cpu_id(str(info))
+    assert found is not None and (found.vendor, found.family, found.model) == (vendor, family, model)
+    assert found.generation == generation
+    assert cpu_id(str(tmp_path / "absent")) is None
 
 
 def last_json(output: str) -> dict[str, Any]:

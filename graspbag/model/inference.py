@@ -31,7 +31,10 @@ class Engine(StrEnum):
     - ``compiled``: ``torch.compile`` with weight freezing of the eager modules (compiles first);
     - ``openvino``: the network in OpenVINO (:mod:`graspbag.model.openvino_engine`; every int8 network
       runs there);
-    - ``onnxruntime``: the exported ONNX graph in onnxruntime, fp32 (:mod:`graspbag.model.onnxruntime_engine`).
+    - ``onnxruntime``: the exported ONNX graph in onnxruntime, fp32 (:mod:`graspbag.model.onnxruntime_engine`);
+    - ``auto``: the fastest of fused, OpenVINO and onnxruntime at the precisions this CPU and checkpoint
+      have, measured once per machine and checkpoint (:mod:`graspbag.model.autoengine`); a run resolves
+      it to one of the others before anything runs.
     """
 
     FUSED = "fused"
@@ -39,6 +42,7 @@ class Engine(StrEnum):
     COMPILED = "compiled"
     OPENVINO = "openvino"
     ONNXRUNTIME = "onnxruntime"
+    AUTO = "auto"
 
 
 def resolve_device(device: str) -> torch.device:

@@ -21,6 +21,7 @@ import torch
 from graspbag.model.config import Precision
 from graspbag.model.config import PrecisionUnavailable as PrecisionUnavailable  # re-exported
 from graspbag.model.hardware import cpu_capability as cpu_capability  # re-exported
+from graspbag.model.hardware import cpu_id
 from graspbag.model.hardware import cpu_model as cpu_model  # re-exported
 
 
@@ -129,8 +130,13 @@ def autocast(device: torch.device, precision: Precision | str) -> contextlib.Abs
 def machine(device: torch.device | None = None) -> dict[str, Any]:
     """What a figure was measured on: CPU model and capability, bf16 support, threads, the device."""
     bf16 = cpu_bf16()
+    ident = cpu_id()
     out: dict[str, Any] = {
         "cpu": cpu_model(),
+        "cpu_vendor": ident.vendor if ident else None,
+        "cpu_family": ident.family if ident else None,
+        "cpu_model_number": ident.model if ident else None,
+        "cpu_generation": ident.generation if ident else None,
         "cpu_capability": cpu_capability(),
         "cpu_bf16": bf16.ok,
         "cpu_bf16_native": native_bf16(),

@@ -95,6 +95,7 @@ class RunSummary:
     device: str = ""
     precision: str = ""
     tta: int = 1  #: test-time transforms per frame (1: the single pass)
+    engine_choice: dict[str, Any] | None = None  #: ``--engine auto``: the engine it chose, and why
     #: over the frames the recording labels (graspbag.io.labels): counts, and top-1 / lower / upper
     accuracy: dict[str, Any] = field(default_factory=dict)
     accuracy_per_topic: dict[str, dict[str, Any]] = field(default_factory=dict)

@@ -11,8 +11,16 @@ import numpy as np
 import torch
 
 from graspbag.core.ranking import RankingConfig
+from graspbag.model.autoengine import Choice, choose
 from graspbag.model.config import Precision
-from graspbag.model.inference import TTA_TRANSFORMS, Engine, Predictor, check_tta, resolve_device
+from graspbag.model.inference import (
+    TTA_TRANSFORMS,
+    Engine,
+    Predictor,
+    check_tta,
+    default_batch_size,
+    resolve_device,
+)
 from graspbag.model.precision import default_precision
 from graspbag.run.config import RunConfig
 from graspbag.run.sinks import FrameResult
@@ -52,6 +60,7 @@ class DetectorSpec:
     max_opening_px: float | None = None
     threads: int | None = None  #: intra-op threads of the forward pass (None: torch's default)
     tta: int | None = None  #: test-time transforms ranked together (1: the single pass); None: the model's
+    batch_size: int | None = None  #: the batch ``--engine auto`` measures at (None: the device's default)
 
     @staticmethod
     def of(config: RunConfig) -> DetectorSpec:
@@ -63,6 +72,7 @@ class DetectorSpec:
             config.ranking,
             config.max_opening_px,
             tta=config.tta,
+            batch_size=config.batch_size,
         )
 
 
@@ -82,18 +92,22 @@ class Detector:
         self.device = resolve_device(spec.device)
         self.ckpt = load_checkpoint(self.path)
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
-        if spec.precision is not None:
+        engine = spec.engine
+        self.engine_choice: Choice | None = None  #: how ``--engine auto`` chose, when it did
+        if engine is Engine.AUTO:
+            batch = spec.batch_size or default_batch_size(self.device)
+            self.engine_choice = choose(
+                self.ckpt, self.device, spec.precision, batch, self.ckpt.config.input_px
+            )
+            engine, precision = Engine(self.engine_choice.engine), Precision(self.engine_choice.precision)
+        elif spec.precision is not None:
             precision = spec.precision
-        elif spec.engine is Engine.ONNXRUNTIME:  # the exported graph is fp32
+        elif engine is Engine.ONNXRUNTIME:  # the exported graph is fp32
             precision = Precision.FP32
         else:
             precision = default_precision(self.device)
         self.predictor = Predictor(
-            self.ckpt.build_for(precision, spec.engine),
-            self.device,
-            precision,
-            self.ranking,
-            engine=spec.engine,
+            self.ckpt.build_for(precision, engine), self.device, precision, self.ranking, engine=engine
         )
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together

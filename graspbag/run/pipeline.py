@@ -112,6 +112,8 @@ def run(
     summary = RunSummary(
         device=str(detector.device), precision=str(detector.predictor.precision.value), tta=detector.tta
     )
+    if detector.engine_choice is not None:  # --engine auto: what it chose and why
+        summary.engine_choice = detector.engine_choice.as_dict()
     if cancel.cancelled:  # a signal while the model was loading: nothing was written
         summary.status, summary.complete = Status.ABORTED.value, False
         return summary
@@ -348,6 +350,7 @@ def _run_metadata(
         "precision": predictor.precision.value,
         "batch_size": str(batch_size),
         "engine": predictor.engine.value,
+        **({"engine_choice": detector.engine_choice.as_dict()} if detector.engine_choice else {}),
         "inference": inference_record(detector),
     }
 

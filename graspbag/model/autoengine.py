@@ -1,0 +1,194 @@
+"""``--engine auto``: the fastest engine and precision for this machine and this checkpoint.
+
+Which engine is fastest depends on the CPU's generation as much as on its instruction set (on one AVX2
+EPYC OpenVINO's int8 ran the paper's model 2.08x the fused fp32 engine, on another 1.01x), so it is
+measured, not assumed: every candidate this checkpoint and this CPU support runs the real network on
+a batch of the run's size (one warm-up, then the median of a few timed passes), and the fastest wins.
+The choice is remembered under ``$GRASPBAG_CACHE_DIR/auto`` by what it depends on (the CPU's model,
+generation and capability, the checkpoint's sha256, the batch size, the precision asked for, the
+versions of torch, OpenVINO, onnxruntime and graspbag), so later runs pay nothing.
+
+Candidates on the CPU: the fused engine at fp32, and at bf16 where the CPU computes it natively (AMX
+or AVX-512 BF16); OpenVINO at every float precision it reports, and at int8 where the checkpoint
+carries an int8 network whose agreement with fp32 was measured at 0.98 or more; onnxruntime at fp32.
+An engine that is not installed is not a candidate. On CUDA there is nothing to measure: the fused
+engine at the device's default precision (the rule).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+
+from graspbag import __version__
+from graspbag.core.ranking import RankingConfig
+from graspbag.errors import GraspbagError
+from graspbag.model.checkpoint import Checkpoint
+from graspbag.model.config import Precision
+from graspbag.model.inference import Engine, Predictor
+from graspbag.model.peer import cache_root, write_entry
+from graspbag.model.precision import cpu_model, default_precision, machine, native_bf16
+
+MIN_INT8_AGREEMENT = 0.98  #: int8 is a candidate only where its top-1 agreement with fp32 reached this
+TIMED = 3  #: timed passes per candidate (after one warm-up)
+
+
+@dataclass(frozen=True, slots=True)
+class Choice:
+    """The engine and precision chosen, and why."""
+
+    engine: str
+    precision: str
+    why: str
+    ms_per_frame: dict[str, float] = field(default_factory=dict)  #: "engine precision" → measured
+    skipped: dict[str, str] = field(default_factory=dict)  #: candidates left out, and why
+    from_cache: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"{self.engine} {self.precision}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def candidates(
+    ckpt: Checkpoint, device: torch.device, precision: Precision | None
+) -> tuple[list[tuple[Engine, Precision]], dict[str, str]]:
+    """The (engine, precision) pairs that can run here at ``precision`` (None: any), and those left
+    out with why."""
+    from graspbag.model import onnxruntime_engine, openvino_engine
+
+    if device.type != "cpu":
+        return [(Engine.FUSED, precision or default_precision(device))], {}
+    wanted = [precision] if precision is not None else [Precision.FP32, Precision.BF16, Precision.INT8]
+    out: list[tuple[Engine, Precision]] = []
+    skipped: dict[str, str] = {}
+    ov = openvino_engine.installed()
+    for p in wanted:
+        if p is Precision.FP32:
+            out.append((Engine.FUSED, p))
+        elif p is Precision.BF16:
+            if native_bf16():
+                out.append((Engine.FUSED, p))
+            else:
+                skipped[f"fused {p.value}"] = "this CPU has no native bf16 convolutions (AMX or AVX-512 BF16)"
+        if p is Precision.INT8:
+            why = _int8_unusable(ckpt)
+            if why is None and ov and openvino_engine.support(p)[0]:
+                out.append((Engine.OPENVINO, p))
+            else:
+                skipped[f"openvino {p.value}"] = why or "OpenVINO is not installed or has no int8 here"
+            continue
+        if ov and openvino_engine.support(p)[0]:
+            out.append((Engine.OPENVINO, p))
+        if p is Precision.FP32 and onnxruntime_engine.installed():
+            out.append((Engine.ONNXRUNTIME, p))
+    return out, skipped
+
+
+def _int8_unusable(ckpt: Checkpoint) -> str | None:
+    """Why the checkpoint's int8 network is not a candidate (None: it is)."""
+    if ckpt.int8_openvino is None:
+        return "the checkpoint carries no int8 network (graspbag export --int8)"
+    agreement = ckpt.provenance.get("int8", {}).get("agreement")
+    if agreement is None:
+        return "its int8 network's agreement with fp32 was not measured"
+    if float(agreement) < MIN_INT8_AGREEMENT:
+        return (
+            f"its int8 network agrees with fp32 on {float(agreement):.2f} of frames (< {MIN_INT8_AGREEMENT})"
+        )
+    return None
+
+
+def _key(ckpt: Checkpoint, device: torch.device, precision: Precision | None, batch: int) -> str:
+    m = machine(device)
+    parts = {
+        "cpu": [m.get("cpu"), m.get("cpu_vendor"), m.get("cpu_family"), m.get("cpu_model_number")],
+        "capability": m.get("cpu_capability"),
+        "bf16": m.get("cpu_bf16_native"),
+        "threads": m.get("threads"),
+        "checkpoint": ckpt.sha256,
+        "batch": batch,
+        "precision": precision.value if precision else "auto",
+        "torch": torch.__version__,
+        "openvino": m.get("openvino"),
+        "onnxruntime": _onnxruntime_version(),
+        "graspbag": __version__,
+        "device": str(device),
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def _onnxruntime_version() -> str | None:
+    from graspbag.model import onnxruntime_engine
+
+    if not onnxruntime_engine.installed():
+        return None
+    import onnxruntime
+
+    return str(onnxruntime.__version__)
+
+
+def choose(
+    ckpt: Checkpoint, device: torch.device, precision: Precision | None, batch: int, input_px: int
+) -> Choice:
+    """The fastest candidate for ``ckpt`` on ``device`` at ``precision`` (None: any), from the cache
+    or measured now on a batch of ``batch`` frames of ``input_px`` pixels (see the module doc)."""
+    found, skipped = candidates(ckpt, device, precision)
+    if not found:
+        wanted = precision.value if precision else "any precision"
+        raise GraspbagError(f"--engine auto: no engine runs {wanted} here: " + "; ".join(skipped.values()))
+    if len(found) == 1:
+        (engine, p) = found[0]
+        rule = "the only candidate" if device.type == "cpu" else f"the rule on {device.type}"
+        return Choice(engine.value, p.value, f"{rule} ({engine.value} {p.value})", skipped=skipped)
+    path = cache_root() / "auto" / f"{_key(ckpt, device, precision, batch)}.json"
+    try:
+        cached = json.loads(path.read_text())
+        return Choice(**{**cached, "from_cache": True})
+    except (OSError, ValueError, TypeError):
+        pass  # not measured yet on this machine (or a damaged entry): measure
+    measured: dict[str, float] = {}
+    pixels = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
+    for engine, p in found:
+        try:
+            measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels)
+        except GraspbagError as err:  # a runtime that cannot take this network: not a candidate
+            skipped[f"{engine.value} {p.value}"] = str(err)
+    if not measured:
+        raise GraspbagError("--engine auto: no candidate ran: " + "; ".join(skipped.values()))
+    best = min(measured, key=measured.__getitem__)
+    engine_name, precision_name = best.split()
+    others = ", ".join(f"{k} {v:.1f}" for k, v in sorted(measured.items(), key=lambda kv: kv[1]))
+    choice = Choice(
+        engine_name,
+        precision_name,
+        f"the fastest here, ms per frame at batch {batch}: {others} ({cpu_model()})",
+        {k: round(v, 3) for k, v in measured.items()},
+        skipped,
+    )
+    write_entry(path, json.dumps(choice.as_dict(), indent=1).encode())
+    return choice
+
+
+def _time(
+    ckpt: Checkpoint, device: torch.device, engine: Engine, precision: Precision, pixels: torch.Tensor
+) -> float:
+    """Median ms per frame of the network's forward pass with ``engine`` at ``precision``."""
+    predictor = Predictor(
+        ckpt.build_for(precision, engine.value), device, precision, RankingConfig(), engine=engine
+    )
+    predictor.maps(pixels)  # warm-up: first-call allocations, OpenVINO's first inference
+    times = []
+    for _ in range(TIMED):
+        t0 = time.perf_counter()
+        predictor.maps(pixels)
+        times.append((time.perf_counter() - t0) * 1e3 / len(pixels))
+    return statistics.median(times)

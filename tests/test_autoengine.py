@@ -1,0 +1,104 @@
+"""``--engine auto``: the candidates this CPU and checkpoint have (both sides of every hardware branch,
+whatever this machine is), the measurement, the cache, and a run that says what it chose."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from graspbag.model import autoengine
+from graspbag.model.checkpoint import load_checkpoint
+from graspbag.model.config import Precision
+from graspbag.model.inference import Engine
+from tests.helpers import FIXTURES, graspbag_run
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(cache))
+    return cache
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["native-bf16", "no-bf16"])
+def test_the_candidates_follow_the_cpu(
+    tiny_model: Path, monkeypatch: pytest.MonkeyPatch, native: bool
+) -> None:
+    """bf16 on the fused engine only where the CPU computes it natively; int8 only with a measured
+    int8 network; the peer runtimes only where installed."""
+    from graspbag.model import onnxruntime_engine, openvino_engine
+
+    monkeypatch.setattr(autoengine, "native_bf16", lambda: native)
+    found, skipped = autoengine.candidates(load_checkpoint(tiny_model), CPU, None)
+    assert (Engine.FUSED, Precision.FP32) in found
+    assert ((Engine.FUSED, Precision.BF16) in found) is native
+    assert native or "no native bf16" in skipped["fused bf16"]
+    assert "carries no int8 network" in skipped["openvino int8"]
+    assert ((Engine.ONNXRUNTIME, Precision.FP32) in found) is onnxruntime_engine.installed()
+    assert ((Engine.OPENVINO, Precision.FP32) in found) is openvino_engine.installed()
+    only, _ = autoengine.candidates(load_checkpoint(tiny_model), CPU, Precision.FP32)
+    assert {p for _, p in only} == {Precision.FP32}
+
+
+def test_an_int8_network_is_a_candidate_only_with_its_agreement_measured(tiny_model: Path) -> None:
+    from dataclasses import replace
+
+    ckpt = load_checkpoint(tiny_model)
+    carrying = replace(ckpt, int8_openvino={"xml": b"", "bin": b""})
+    assert "agreement with fp32 was not measured" in (autoengine._int8_unusable(carrying) or "")
+    low = replace(carrying, provenance={**ckpt.provenance, "int8": {"agreement": 0.9}})
+    assert "agrees with fp32 on 0.90" in (autoengine._int8_unusable(low) or "")
+    good = replace(carrying, provenance={**ckpt.provenance, "int8": {"agreement": 0.99}})
+    assert autoengine._int8_unusable(good) is None
+
+
+def test_the_fastest_is_chosen_once_and_remembered(
+    tiny_model: Path, _cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt = load_checkpoint(tiny_model)
+    found, _ = autoengine.candidates(ckpt, CPU, Precision.FP32)
+    if len(found) < 2:
+        pytest.skip(
+            "one engine installed: nothing to choose between (install the [onnx] or [openvino] extra)"
+        )
+    first = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px)
+    assert not first.from_cache and set(first.ms_per_frame) == {f"{e.value} {p.value}" for e, p in found}
+    assert first.ms_per_frame[first.name] == min(first.ms_per_frame.values())
+    assert "the fastest here" in first.why
+    timed: list[str] = []
+
+    def counted(*args: object) -> float:
+        timed.append("x")
+        return 1.0
+
+    monkeypatch.setattr(autoengine, "_time", counted)
+    again = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px)
+    assert again.from_cache and again.name == first.name and timed == []
+    other = autoengine.choose(ckpt, CPU, Precision.FP32, 3, ckpt.config.input_px)  # another batch size
+    assert not other.from_cache and timed
+    (entry,) = [
+        p
+        for p in (_cache / "auto").iterdir()
+        if json.loads(p.read_text())["ms_per_frame"] == first.ms_per_frame
+    ]
+    entry.write_text("{damaged")
+    assert not autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px).from_cache
+
+
+def test_a_run_with_engine_auto_says_what_it_chose(tmp_path: Path, tiny_model: Path) -> None:
+    result, summary = graspbag_run(
+        FIXTURES / "foxglove_json.mcap", tmp_path / "o.mcap", tiny_model, "--engine", "auto"
+    )
+    assert result.exit_code == 0, result.output
+    choice = summary["engine_choice"]
+    assert f"engine auto: {choice['engine']} {choice['precision']}" in result.output
+    from graspbag.io.outputs import run_metadata
+
+    run = run_metadata(tmp_path / "o.mcap")["graspbag.run"]
+    assert run["engine"] == choice["engine"] and run["precision"] == choice["precision"]
+    assert json.loads(run["engine_choice"])["why"] == choice["why"]
