@@ -108,8 +108,10 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
 @engine_option(
     "How every timed module runs (the same for all of them; with openvino or all, fused, and the FCRN in "
-    "the peer runtimes too):",
+    "the peer runtimes too; auto: as all, and what run --engine auto chooses for this network here, "
+    "against the best of all in the same run):",
     every=True,
+    auto=True,
 )
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--warmup", default=2, show_default=True)
@@ -172,6 +174,12 @@ def model(
             ratio = r["speedup_over_fused_fp32"].get(f"{name} {p}")
             against = f"{ratio:.2f}x fused fp32" if ratio is not None else "fused fp32 not measured"
             click.echo(f"  FCRN forward, {name} {p:<5} {ms:9.2f} ms/frame  ({against})")
+    if r.get("auto"):
+        a = r["auto"]
+        click.echo(
+            f"  auto chose {a['choice']['engine']} {a['choice']['precision']}: {a['ms_per_frame']:.2f} ms/frame "
+            f"in these turns, {a['of_best']:.2f}x the best ({a['best']})"
+        )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")
     if as_json:

@@ -10,7 +10,7 @@ import torch
 from click.testing import CliRunner
 from graspbag.cli.main import cli
 
-from graspbag.bench.precision import top1_agreement
+from graspbag.core.metric import top1_agreement
 from graspbag.datasets.cornell import read_cornell
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.synth import SynthConfig, generate

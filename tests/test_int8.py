@@ -37,6 +37,13 @@ def test_the_export_stores_the_int8_network_and_its_calibration(int8_model: Path
     cal = ckpt.provenance["int8"]
     assert cal["calibration"].endswith("foxglove_protobuf.mcap") and cal["calibration_images"] == 6
     assert "NNCF" in cal["flow"] and cal["openvino"] and cal["nncf"]
+    # measured at export, against the float network on the calibration images: what --engine auto asks
+    assert 0.0 <= cal["agreement"] <= 1.0 and "6 calibration images" in cal["agreement_on"]
+    from graspbag.model.autoengine import MIN_INT8_AGREEMENT, candidates
+    from graspbag.model.inference import Engine
+
+    found, skipped = candidates(ckpt, torch.device("cpu"), None)
+    assert ((Engine.OPENVINO, Precision.INT8) in found) is (cal["agreement"] >= MIN_INT8_AGREEMENT), skipped
     assert ckpt.provenance["exported_from_sha256"] == load_checkpoint(tiny_model).sha256
     # The loaded int8 network computes the float network's maps to within the quantisation's error.
     torch.manual_seed(0)

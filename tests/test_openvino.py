@@ -158,6 +158,23 @@ def test_bench_model_times_every_engine_and_precision_in_one_run(cache: Path) ->
 
 
 @needs_openvino
+def test_bench_model_sets_auto_s_choice_against_every_engine(cache: Path) -> None:
+    """``--engine auto``: timed as all, and the engine run --engine auto picks for this network, with its
+    time in the same turns against the best there."""
+    result = invoke(
+        "bench", "model", "--precision", "fp32", "--engine", "auto", "--hypotheses", "2", "--input-px", "64",
+        "--batch-size", "2", "--repeats", "1", "--warmup", "0", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    a = r["auto"]
+    timed = {f"{e} {p}" for e, each in r["fcrn_ms_per_frame_by_engine"].items() for p in each}
+    assert a["best"] in timed and f"{a['choice']['engine']} {a['choice']['precision']}" in timed
+    assert 0 < a["of_best"] <= 1.0 and a["choice"]["ms_per_frame"]
+    assert "auto chose" in result.output
+
+
+@needs_openvino
 def test_bench_pipeline_runs_each_engine_and_the_startup_bench_reads_the_cache(
     tiny_model: Path, cache: Path
 ) -> None:

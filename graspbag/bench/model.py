@@ -129,6 +129,41 @@ def _decoder_outputs(fast: Any, naive: Any, feats: Any, dev: Any, precision: str
         return a, naive(feats.float()).float()
 
 
+def _peers(engine: str, dev: Any) -> list[str]:
+    """The runtimes timed beside the fused engine: on the CPU only; ``auto`` is timed as ``all``."""
+    both = ["openvino", "onnxruntime"]
+    return {"openvino": ["openvino"], "all": both, "auto": both}.get(engine, []) if dev.type == "cpu" else []
+
+
+def _auto(
+    model: Any, dev: Any, batch_size: int, by_engine: dict[str, dict[str, float]], precision: str | None
+) -> dict[str, Any]:
+    """What ``--engine auto`` chooses for ``model`` here (its own measurement, at ``precision`` or any),
+    and that choice's time in the bench's interleaved turns against the best of every engine there."""
+    import hashlib
+
+    from graspbag.model.autoengine import choose
+    from graspbag.model.checkpoint import Checkpoint
+
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    digest = hashlib.sha256(b"".join(v.numpy().tobytes()[:4096] for v in state.values())).hexdigest()
+    ckpt = Checkpoint(model.config, state, sha256=f"bench-{digest}")
+    from graspbag.model.config import Precision
+
+    wanted = None if precision is None else Precision(precision)
+    choice = choose(ckpt, dev, wanted, batch_size, model.config.input_px)
+    timed = {f"{e} {p}": v / batch_size for e, each in by_engine.items() for p, v in each.items()}
+    best = min(timed, key=timed.__getitem__)
+    mine = timed.get(choice.name, float("nan"))
+    return {
+        "choice": choice.as_dict(),
+        "ms_per_frame": round(mine, 3),
+        "best": best,
+        "best_ms_per_frame": round(timed[best], 3),
+        "of_best": round(timed[best] / mine, 3),  #: 1.0: auto chose the best of these turns
+    }
+
+
 def bench_model(
     batch_size: int = 4,
     precision: str = "auto",
@@ -167,10 +202,8 @@ def bench_model(
         [(chosen, why)] = lacking.items()
         return skipped("model", dev, chosen, why)
     precision = measured[0]
-    peers = {"openvino": ["openvino"], "all": ["openvino", "onnxruntime"]}.get(engine, [])
-    if peers and dev.type != "cpu":
-        peers = []  # OpenVINO and onnxruntime are timed on the CPU only
-    mode = Engine.FUSED if engine in ("openvino", "all") else Engine(engine)
+    peers = _peers(engine, dev)
+    mode = Engine.FUSED if engine in ("openvino", "all", "auto") else Engine(engine)
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
     fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
@@ -206,6 +239,8 @@ def bench_model(
     fns |= _peer_forwards(pristine, input_px, wanted, images, ort_net) if dev.type == "cpu" else {}
     ms = interleaved_median_ms(fns, repeats, max(warmup, 1 if mode is Engine.COMPILED else 0))
     by_precision, by_engine = _by_engine(ms, precision, fused_precisions)
+    only = None if len(measured) > 1 else measured[0]  # auto chooses among the precisions timed here
+    auto = _auto(pristine, dev, batch_size, by_engine, only) if engine == "auto" else None
     reference = by_engine["fused"].get("fp32")
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
@@ -245,4 +280,5 @@ def bench_model(
         "decoder_speedup_vs_eager_naive": round(dec_naive_eager / dec_fast, 3),
         "decoder_max_abs_diff": float((a - b).abs().max()),
         "decoder_max_abs": float(b.abs().max()),
+        "auto": auto,
     }

@@ -12,19 +12,7 @@ from graspbag.bench.common import (
     skipped,
     synthetic_recording,
 )
-
-
-def top1_agreement(a: list[Any], b: list[Any]) -> float:
-    """Share of frames whose top-1 grasps are the same rectangle by the rectangle metric (or both none)."""
-    from graspbag.core.metric import is_correct
-
-    same = 0
-    for x, y in zip(a, b, strict=True):
-        if x is None or y is None:
-            same += x is None and y is None
-        else:
-            same += is_correct(y, [x.corners()])
-    return same / max(len(a), 1)
+from graspbag.core.metric import top1_agreement
 
 
 def bench_precision(

@@ -265,3 +265,17 @@ class Accuracy:
             int(d.get("correct_hypotheses", 0)),
             int(d.get("hypotheses", 0)),
         )
+
+
+def top1_agreement(
+    a: Sequence[Grasp | None], b: Sequence[Grasp | None], config: MetricConfig = MetricConfig()
+) -> float:
+    """Share of frames whose top-1 grasps are the same rectangle under the rectangle metric (or both
+    "no grasp"): how often two ways of running one model pick the same grasp."""
+    same = 0
+    for x, y in zip(a, b, strict=True):
+        if x is None or y is None:
+            same += x is None and y is None
+        else:
+            same += is_correct(y, [x.corners()], config)
+    return same / max(len(a), 1)

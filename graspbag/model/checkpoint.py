@@ -20,7 +20,7 @@ from graspbag import __version__
 from graspbag.core.beliefmaps import SIGMA_ACROSS_PX, BeliefMapConfig
 from graspbag.core.learned import LearnedRanker
 from graspbag.core.ranking import NO_LEARNED_RANKING, RankingConfig, Score
-from graspbag.core.transforms import STANDARD_CROP_PX
+from graspbag.core.transforms import STANDARD_CROP_PX, Affine
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import CheckpointError, ConfigError
 from graspbag.io.files import write_atomic
@@ -255,6 +255,32 @@ def _int8_ir(path: Path, ir: Any) -> dict[str, bytes] | None:
     return {"xml": ir["xml"], "bin": ir["bin"]}
 
 
+def int8_agreement(
+    ckpt: Checkpoint, model: Fcrn, int8_ir: dict[str, bytes], batches: list[torch.Tensor]
+) -> float:
+    """The share of ``batches``' images on which the int8 network's top-1 grasp is fp32's (the
+    rectangle metric; both "no grasp" counts as agreeing), ranked as runs rank them."""
+    from graspbag.core.metric import top1_agreement
+    from graspbag.model import openvino_engine
+    from graspbag.model.inference import Predictor
+
+    ranking = ckpt.ranking(RankingConfig())
+    cpu = torch.device("cpu")
+    fp32 = Predictor(model, cpu, Precision.FP32, ranking)
+    int8 = Predictor(
+        openvino_engine.Network(openvino_engine.from_bytes(int8_ir), Precision.INT8),
+        cpu,
+        Precision.INT8,
+        ranking,
+    )
+    tops: dict[str, list[Any]] = {"fp32": [], "int8": []}
+    for batch in batches:
+        for name, predictor in (("fp32", fp32), ("int8", int8)):
+            result = predictor.rank(predictor.maps(batch))
+            tops[name] += [h[0].grasp for h in result.all_hypotheses([Affine.identity()] * len(batch))]
+    return top1_agreement(tops["fp32"], tops["int8"])
+
+
 def export_checkpoint(
     src: str | Path,
     dst: str | Path,
@@ -287,11 +313,8 @@ def export_checkpoint(
         from graspbag.model.calibration import calibration_batches
 
         openvino_engine.require("--int8")
-        quantised, images = openvino_engine.quantise(
-            model,
-            model.config.input_px,
-            calibration_batches(calibrate, ckpt.preprocess(), calibration_images),
-        )
+        batches = list(calibration_batches(calibrate, ckpt.preprocess(), calibration_images))
+        quantised, images = openvino_engine.quantise(model, model.config.input_px, batches)
         int8_ir = openvino_engine.to_bytes(quantised)
         provenance["int8"] = {
             "calibration": str(calibrate),
@@ -299,5 +322,8 @@ def export_checkpoint(
             "flow": openvino_engine.FLOW,
             "openvino": openvino_engine.version(),
             "nncf": openvino_engine.nncf_version(),
+            # what --engine auto asks before it considers int8 (>= 0.98)
+            "agreement": round(int8_agreement(ckpt, model, int8_ir, batches), 4),
+            "agreement_on": f"its {images} calibration images: the share whose top-1 grasp int8 and fp32 agree on",
         }
     return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_openvino=int8_ir)
