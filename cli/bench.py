@@ -178,7 +178,8 @@ def model(
         a = r["auto"]
         click.echo(
             f"  auto chose {a['choice']['engine']} {a['choice']['precision']}: {a['ms_per_frame']:.2f} ms/frame "
-            f"in these turns, {a['of_best']:.2f}x the best ({a['best']})"
+            f"in these turns, {a['of_best']:.2f}x the best of its candidates ({a['best']}; of every engine "
+            f"timed: {a['best_of_all']})"
         )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")

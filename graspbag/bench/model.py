@@ -153,14 +153,18 @@ def _auto(
     wanted = None if precision is None else Precision(precision)
     choice = choose(ckpt, dev, wanted, batch_size, model.config.input_px)
     timed = {f"{e} {p}": v / batch_size for e, each in by_engine.items() for p, v in each.items()}
-    best = min(timed, key=timed.__getitem__)
+    # auto's own candidates (the bench's int8 network, quantised on random pixels, is not one: a model
+    # becomes an int8 candidate through export --int8 and its measured agreement)
+    eligible = {k: v for k, v in timed.items() if k in choice.ms_per_frame or k == choice.name}
+    best = min(eligible, key=eligible.__getitem__)
     mine = timed.get(choice.name, float("nan"))
     return {
         "choice": choice.as_dict(),
         "ms_per_frame": round(mine, 3),
         "best": best,
         "best_ms_per_frame": round(timed[best], 3),
-        "of_best": round(timed[best] / mine, 3),  #: 1.0: auto chose the best of these turns
+        "of_best": round(timed[best] / mine, 3),  #: 1.0: auto chose the best of its candidates here
+        "best_of_all": min(timed, key=timed.__getitem__),
     }
 
 

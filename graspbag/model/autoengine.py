@@ -170,12 +170,19 @@ def choose(
     choice = Choice(
         engine_name,
         precision_name,
-        f"the fastest here, ms per frame at batch {batch}: {others} ({cpu_model()})",
+        f"the fastest here, ms per frame at batch {batch}: {others} ({_where()})",
         {k: round(v, 3) for k, v in measured.items()},
         skipped,
     )
     write_entry(path, json.dumps(choice.as_dict(), indent=1).encode())
     return choice
+
+
+def _where() -> str:
+    from graspbag.model.hardware import cpu_id
+
+    ident = cpu_id()
+    return cpu_model() + (f", {ident.generation}" if ident else "")
 
 
 def _time(
