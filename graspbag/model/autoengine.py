@@ -160,8 +160,8 @@ def choose(
     for engine, p in found:
         try:
             measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels)
-        except GraspbagError as err:  # a runtime that cannot take this network: not a candidate
-            skipped[f"{engine.value} {p.value}"] = str(err)
+        except Exception as err:  # a runtime that cannot take this network (its own errors): no candidate
+            skipped[f"{engine.value} {p.value}"] = f"{type(err).__name__}: {err}"[:300]
     if not measured:
         raise GraspbagError("--engine auto: no candidate ran: " + "; ".join(skipped.values()))
     best = min(measured, key=measured.__getitem__)

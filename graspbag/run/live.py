@@ -228,6 +228,8 @@ class LiveView:
         return True
 
     def publish(self, channel: Any, log_time_ns: int, data: bytes) -> None:
+        # Read without the lock (a channel's settle holds it for up to a second): the subset test is one
+        # C call on ints, which no other thread interleaves with; the update takes the lock.
         subscribed = self._subscribed.get(channel.id())
         if subscribed and not subscribed <= self._watched:
             with self._lock:
