@@ -26,11 +26,12 @@ ROOT = HERE.parent
 PER_INPUT_S = 20  #: an input that takes longer is a hang
 MAX_LEN = {"ros2": 262144, "checkpoint": 524288}  #: bytes per input (others: 64 KiB)
 RSS_LIMIT_MB = 3072  #: libFuzzer's own memory limit per process
-#: ``--ci``: executions per target (about 15 s each on a 2-core AVX2 machine) from the seeds alone with
-#: a fixed seed, so that the step's outcome is the commit's, not the machine's speed or the luck of the
-#: draw; ``--time`` stays a cap.
+#: ``--ci``: executions per target (about 15 s each on a 2-core AVX2 machine; checkpoint about 40 s, its
+#: inputs are slow: 15 000 ran into the 60 s cap at 90 a second) from the seeds alone with a fixed seed,
+#: so that the step's outcome is the commit's, not the machine's speed or the luck of the draw; ``--time``
+#: stays a cap.
 CI_RUNS = {
-    "mcap": 8000, "ros1": 3000, "ros2": 5000, "images": 300000, "cornell": 300000, "entry": 3000, "checkpoint": 15000,
+    "mcap": 8000, "ros1": 3000, "ros2": 5000, "images": 300000, "cornell": 300000, "entry": 3000, "checkpoint": 3000,
 }  # fmt: skip
 CI_SEED = 1
 ADDRESS_SPACE = 16 << 30  #: the process's address-space limit (torch maps a lot of virtual memory)
