@@ -205,7 +205,16 @@ class Target:
 TARGETS = {
     t.name: t
     for t in (
-        Target("mcap", mcap, ("graspbag.io.mcapscan", "graspbag.io.mcapreader", "graspbag.io.recordings")),
+        Target(
+            "mcap",
+            mcap,
+            (
+                "graspbag.io.mcapscan",
+                "graspbag.io.mcapsummary",
+                "graspbag.io.mcapreader",
+                "graspbag.io.recordings",
+            ),
+        ),
         Target("ros1", ros1, ("graspbag.io.ros1walk", "graspbag.io.bagreader", "graspbag.io.recordings")),
         Target("ros2", ros2, ("graspbag.io.bagreader", "graspbag.io.mcapreader", "graspbag.io.recordings")),
         Target("images", images, ("graspbag.io.images",)),

@@ -21,6 +21,7 @@ with atheris.instrument_imports(include=["graspbag", *LIBRARIES]):
         "mcap_protobuf.decoder", "rosbags.highlevel", "rosbags.rosbag1", "rosbags.rosbag2",
         "rosbags.serde", "rosbags.typesys",
         "graspbag.io.recordings", "graspbag.io.mcapreader", "graspbag.io.bagreader", "graspbag.io.mcapscan",
+        "graspbag.io.mcaprecords", "graspbag.io.mcapsummary",
         "graspbag.io.ros1walk", "graspbag.io.images",
         "graspbag.datasets.cornell", "graspbag.model.checkpoint", "graspbag.review.compare.sides",
         "graspbag.review.layout",

@@ -210,7 +210,7 @@ def test_the_summary_reader_agrees_with_the_mcap_library(tmp_path: Path, tiny_mo
     the library reads from an intact summary, and nothing from one whose CRC fails."""
     from mcap.reader import make_reader
 
-    from graspbag.io.mcapscan import read_summary
+    from graspbag.io.mcapsummary import read_summary
 
     out = tmp_path / "out.mcap"
     assert graspbag_run(FIXTURES / "foxglove_json.mcap", out, tiny_model)[0].exit_code == 0

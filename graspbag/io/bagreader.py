@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from graspbag.errors import RecordingError
-from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss, check
+from graspbag.io.mcaprecords import check
+from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss
 from graspbag.io.msgdefs import definition_from, ros1_name
 from graspbag.io.records import CancelToken, Channel, Container, RawMessage, TopicStats, short
 

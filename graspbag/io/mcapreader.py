@@ -15,16 +15,9 @@ from types import SimpleNamespace
 from typing import Any
 
 from graspbag.errors import RecordingError
-from graspbag.io.mcapscan import (
-    MAX_CHUNK_BYTES,
-    AttachmentRef,
-    Loss,
-    McapScan,
-    Summary,
-    check,
-    read_metadata,
-    read_summary,
-)
+from graspbag.io.mcaprecords import check
+from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss, McapScan
+from graspbag.io.mcapsummary import Summary, read_metadata, read_summary
 from graspbag.io.msgdefs import default_definition
 from graspbag.io.records import CancelToken, Channel, RawMessage, TopicStats
 

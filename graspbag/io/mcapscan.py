@@ -15,7 +15,7 @@ record bodies are parsed by ``mcap.records``) so that:
   inside one (a run of zero bytes reads as opcode 0, length 0, over and over) is damage, found from the
   chunk's first bytes before the rest is inflated.
 
-The summary section is read here too (:func:`read_summary`), and the top-level Metadata and Attachment
+The summary section is read by :mod:`graspbag.io.mcapsummary`, and the top-level Metadata and Attachment
 records are collected on the way (:attr:`McapScan.metadata`, :attr:`McapScan.attachments`): the
 ``mcap`` library's readers are never handed an input, so every byte of it goes through these bounds.
 
@@ -35,34 +35,25 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from mcap.opcode import Opcode
 
-from graspbag.errors import Interrupted
+from graspbag.io.mcaprecords import (
+    IN_CHUNKS,
+    KNOWN,
+    MAGIC,
+    CancelToken,
+    Damaged,
+    check,
+    in_chunk,
+    record_name,
+    walk_records,
+)
+from graspbag.io.mcapsummary import Summary, read_summary
 
-MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 256 * 2**20  #: default bound on one chunk's decompressed size
-_KNOWN = {int(op) for op in Opcode}
-_IN_CHUNKS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)  #: the records a chunk may hold
 _INFLATE_STEP = 8 * 2**20  #: bytes inflated between two looks at the cancel token
-_FOOTER_BYTES = 9 + 20 + len(MAGIC)  #: the Footer record and the closing magic
-
-
-class _Token(Protocol):
-    @property
-    def cancelled(self) -> bool: ...
-
-
-def check(cancel: _Token | None, path: Path) -> None:
-    """Raise :class:`Interrupted` when ``cancel`` is set: called in every reading loop."""
-    if cancel is not None and cancel.cancelled:
-        raise Interrupted(f"{path}: interrupted while reading")
-
-
-def _name(opcode: int) -> str:
-    """``MessageIndex`` for :attr:`Opcode.MESSAGE_INDEX`: the record names of the MCAP specification."""
-    return "".join(part.title() for part in Opcode(opcode).name.split("_"))
 
 
 @dataclass(slots=True)
@@ -91,10 +82,6 @@ class Loss:
         return f"{where}{when}{count}: {self.reason}"
 
 
-class _Damaged(Exception):
-    pass
-
-
 def _inflate(
     compression: str,
     data: bytes,
@@ -104,10 +91,10 @@ def _inflate(
     cancel: Callable[[], None] = lambda: None,
 ) -> bytes:
     """The chunk's records, inflated within ``declared`` bytes; ``probe`` sees the first bytes before
-    the rest is inflated (it raises :class:`_Damaged` for data that cannot be records), ``cancel`` is
+    the rest is inflated (it raises :class:`Damaged` for data that cannot be records), ``cancel`` is
     called between steps."""
     if declared > limit:
-        raise _Damaged(f"chunk declares {declared} bytes uncompressed, over the {limit}-byte limit")
+        raise Damaged(f"chunk declares {declared} bytes uncompressed, over the {limit}-byte limit")
     if compression == "":
         probe(data[:16])
         out = data
@@ -129,7 +116,7 @@ def _inflate(
                 cancel()
             out = b"".join(parts)
         except zstandard.ZstdError as err:
-            raise _Damaged(f"zstd chunk does not decompress: {err}") from err
+            raise Damaged(f"zstd chunk does not decompress: {err}") from err
     elif compression == "lz4":
         import lz4.frame
 
@@ -145,11 +132,11 @@ def _inflate(
                 got += len(part)
             out = b"".join(parts)
         except RuntimeError as err:
-            raise _Damaged(f"lz4 chunk does not decompress: {err}") from err
+            raise Damaged(f"lz4 chunk does not decompress: {err}") from err
     else:
-        raise _Damaged(f"unsupported chunk compression {compression[:40]!r} (supported: zstd, lz4, none)")
+        raise Damaged(f"unsupported chunk compression {compression[:40]!r} (supported: zstd, lz4, none)")
     if len(out) != declared:
-        raise _Damaged(
+        raise Damaged(
             f"chunk decompresses to {'more' if len(out) > declared else len(out)} bytes, declared {declared}"
         )
     return out
@@ -157,28 +144,24 @@ def _inflate(
 
 def _probe_records(head: bytes) -> None:
     """A chunk's data starts with a Schema, Channel or Message record, or is empty."""
-    if head and head[0] not in _IN_CHUNKS:
-        raise _Damaged(
-            f"{_in_chunk(head[0])} inside the chunk (chunks hold Schema, Channel and Message records)"
+    if head and head[0] not in IN_CHUNKS:
+        raise Damaged(
+            f"{in_chunk(head[0])} inside the chunk (chunks hold Schema, Channel and Message records)"
         )
-
-
-def _in_chunk(opcode: int) -> str:
-    return f"a {_name(opcode)} record" if opcode in _KNOWN else f"a record of opcode 0x{opcode:02x}"
 
 
 def _chunk_header(body: memoryview) -> tuple[int, int, int, int, str, int, int]:
     """start, end, uncompressed size, crc, compression, offset of the compressed data, its length."""
     if len(body) < 40:
-        raise _Damaged("chunk record too short for its header")
+        raise Damaged("chunk record too short for its header")
     start, end, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
     if 32 + clen + 8 > len(body):
-        raise _Damaged("chunk header's compression name runs past the record")
+        raise Damaged("chunk header's compression name runs past the record")
     compression = bytes(body[32 : 32 + clen]).decode("utf-8", errors="replace")
     (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
     offset = 40 + clen
     if offset + dlen > len(body):
-        raise _Damaged("chunk data runs past the record")
+        raise Damaged("chunk data runs past the record")
     return start, end, size, crc, compression, offset, dlen
 
 
@@ -192,130 +175,6 @@ class AttachmentRef:
     media_type: str
     data_offset: int
     data_bytes: int
-
-
-@dataclass(slots=True)
-class Summary:
-    """What an intact summary section holds (:func:`read_summary`)."""
-
-    schemas: dict[int, Any] = field(default_factory=dict)
-    channels: dict[int, Any] = field(default_factory=dict)
-    statistics: Any = None
-    metadata_indexes: list[Any] = field(default_factory=list)
-    attachment_indexes: list[Any] = field(default_factory=list)
-
-
-def _records(
-    view: memoryview, start: int, end: int, cancel: Callable[[], None]
-) -> Iterator[tuple[int, int, memoryview]]:
-    """(opcode, offset, body) of the records laid end to end in ``view[start:end]``; :class:`_Damaged`
-    where one runs past ``end``."""
-    pos, n = start, 0
-    while pos < end:
-        if pos + 9 > end:
-            raise _Damaged("a record header runs past the end of its section")
-        opcode = view[pos]
-        (length,) = struct.unpack_from("<Q", view, pos + 1)
-        stop = pos + 9 + length
-        if stop > end:
-            raise _Damaged(f"{_in_chunk(opcode)} at byte {pos} runs past the end of its section")
-        yield opcode, pos, view[pos + 9 : stop]
-        pos = stop
-        n += 1
-        if not n % 4096:
-            cancel()
-
-
-def read_summary(path: Path, cancel: _Token | None = None) -> Summary | None:
-    """The summary section of an MCAP file, read with the same bounds as its data (None when the file
-    has none, or one that is damaged: its CRC, a record running past it, a record that does not
-    parse). Raises :class:`Interrupted` on a cancel."""
-    size = path.stat().st_size
-    if size < len(MAGIC) * 2 + _FOOTER_BYTES:
-        return None
-    try:
-        with path.open("rb") as f:
-            return _summary(f, size, lambda: check(cancel, path))
-    except (_Damaged, OSError):
-        return None
-    except Interrupted:
-        raise
-    except Exception:  # mcap.records choking on a record body: no usable summary
-        return None
-
-
-def _summary(f: Any, size: int, cancel: Callable[[], None]) -> Summary | None:
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import AttachmentIndex, Channel, MetadataIndex, Schema, Statistics
-
-    footer = size - _FOOTER_BYTES
-    f.seek(footer)
-    tail = f.read(_FOOTER_BYTES)
-    if tail[-len(MAGIC) :] != MAGIC or tail[0] != Opcode.FOOTER:
-        return None
-    start, offsets, crc = struct.unpack_from("<QQI", tail, 9)
-    if start == 0:
-        return None
-    end = offsets if offsets else footer
-    if not len(MAGIC) <= start <= end <= footer:
-        return None
-    f.seek(start)
-    section = f.read(footer - start)  # the summary, its offsets and nothing more: at most the file
-    if crc != 0 and zlib.crc32(tail[: 9 + 16], zlib.crc32(section)) != crc:
-        return None
-    summary = Summary()
-    kinds: dict[int, Any] = {
-        Opcode.SCHEMA: Schema,
-        Opcode.CHANNEL: Channel,
-        Opcode.STATISTICS: Statistics,
-        Opcode.METADATA_INDEX: MetadataIndex,
-        Opcode.ATTACHMENT_INDEX: AttachmentIndex,
-    }
-    for opcode, _pos, body in _records(memoryview(section), 0, end - start, cancel):
-        kind = kinds.get(opcode)
-        if kind is None:
-            continue  # chunk indexes, private records: not needed to read the data section
-        record = kind.read(ReadDataStream(io.BytesIO(body)))
-        if isinstance(record, Schema):
-            if record.id != 0:
-                summary.schemas[record.id] = record
-        elif isinstance(record, Channel):
-            summary.channels[record.id] = record
-        elif isinstance(record, Statistics):
-            summary.statistics = record
-        elif isinstance(record, MetadataIndex):
-            summary.metadata_indexes.append(record)
-        else:
-            summary.attachment_indexes.append(record)
-    return summary
-
-
-def read_metadata(
-    path: Path, summary: Summary, cancel: _Token | None = None
-) -> dict[str, dict[str, str]] | None:
-    """The Metadata records the summary's index points at (None when one of them is not where the
-    index says: the caller scans the file instead)."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Metadata
-
-    size = path.stat().st_size
-    out: dict[str, dict[str, str]] = {}
-    with path.open("rb") as f:
-        for index in summary.metadata_indexes:
-            check(cancel, path)
-            if index.offset + index.length > size or index.length < 9:
-                return None
-            f.seek(index.offset)
-            raw = f.read(index.length)
-            (length,) = struct.unpack_from("<Q", raw, 1)
-            if raw[0] != Opcode.METADATA or 9 + length != len(raw):
-                return None
-            try:
-                record = Metadata.read(ReadDataStream(io.BytesIO(raw[9:])))
-            except Exception:  # a damaged record where the index points
-                return None
-            out[record.name] = dict(record.metadata)
-    return out
 
 
 @dataclass(slots=True)
@@ -338,7 +197,7 @@ class McapScan:
         self,
         path: Path,
         max_chunk_bytes: int = MAX_CHUNK_BYTES,
-        cancel: _Token | None = None,
+        cancel: CancelToken | None = None,
         summary: Summary | None = None,
     ) -> None:
         self.path = path
@@ -372,15 +231,15 @@ class McapScan:
             self.channels[channel.id] = channel
         elif opcode == Opcode.MESSAGE:
             if len(body) < 22:
-                raise _Damaged(f"message record of {len(body)} bytes (at least 22)")
+                raise Damaged(f"message record of {len(body)} bytes (at least 22)")
             on_message(Message.read(stream, len(body)))
 
     def _chunk_records(self, data: bytes, on_message: Callable[[Any], None]) -> None:
         view = memoryview(data)
-        for opcode, _pos, body in _records(view, 0, len(view), self._check):
-            if opcode not in _IN_CHUNKS:
-                raise _Damaged(
-                    f"{_in_chunk(opcode)} inside the chunk (chunks hold Schema, Channel and Message records)"
+        for opcode, _pos, body in walk_records(view, 0, len(view), self._check):
+            if opcode not in IN_CHUNKS:
+                raise Damaged(
+                    f"{in_chunk(opcode)} inside the chunk (chunks hold Schema, Channel and Message records)"
                 )
             self._record(opcode, body, on_message)
 
@@ -388,7 +247,7 @@ class McapScan:
         """Could a record start at ``pos``? Used to find where to resume after damage."""
         if pos == len(view):
             return True
-        if pos + 9 > len(view) or view[pos] not in _KNOWN:
+        if pos + 9 > len(view) or view[pos] not in KNOWN:
             return False
         (length,) = struct.unpack_from("<Q", view, pos + 1)
         return bool(pos + 9 + length <= len(view))
@@ -427,7 +286,7 @@ class McapScan:
 
     def _chunk_data(self, body: memoryview) -> bytes:
         """A chunk record's inner records: header read, inflated within bounds, CRC checked; a
-        :class:`_Damaged` when any of it fails."""
+        :class:`Damaged` when any of it fails."""
         _s, _e, size, crc, compression, offset, dlen = _chunk_header(body)
         data = _inflate(
             compression,
@@ -438,13 +297,13 @@ class McapScan:
             self._check,
         )
         if crc != 0 and zlib.crc32(data) != crc:
-            raise _Damaged("chunk CRC mismatch")
+            raise Damaged("chunk CRC mismatch")
         return data
 
     def _chunk_ok(self, body: memoryview) -> bool:
         try:
             self._chunk_data(body)
-        except _Damaged:
+        except Damaged:
             return False
         return True
 
@@ -517,7 +376,7 @@ class McapScan:
         opcode = view[pos]
         (length,) = struct.unpack_from("<Q", view, pos + 1)
         end = pos + 9 + int(length)
-        if opcode not in _KNOWN:
+        if opcode not in KNOWN:
             return self._on_bad_header(view, size, pos, opcode, state)
         if end > size:
             return self._on_past_the_end(view, size, pos, end, opcode, state)
@@ -531,7 +390,7 @@ class McapScan:
             try:
                 self._metadata_or_attachment(opcode, body, pos + 9)
             except Exception as err:  # mcap.records, or the attachment's own fields, on damaged bytes
-                self._lose(pos, end, f"unreadable {_name(opcode)} record: {type(err).__name__}: {err}")
+                self._lose(pos, end, f"unreadable {record_name(opcode)} record: {type(err).__name__}: {err}")
         elif opcode == Opcode.MESSAGE_INDEX and state.last_loss is not None:
             state.last_loss.messages = (state.last_loss.messages or 0) + self._index_count(body)
         else:
@@ -540,7 +399,7 @@ class McapScan:
             try:
                 self._record(opcode, body, state.pending.append)
             except Exception as err:
-                self._lose(pos, end, f"unreadable {_name(opcode)} record: {type(err).__name__}: {err}")
+                self._lose(pos, end, f"unreadable {record_name(opcode)} record: {type(err).__name__}: {err}")
         return end
 
     def _metadata_or_attachment(self, opcode: int, body: memoryview, at: int) -> None:
@@ -562,7 +421,7 @@ class McapScan:
             pos += 4 + n
         (nbytes,) = struct.unpack_from("<Q", body, pos)
         if pos + 8 + nbytes + 4 != len(body):
-            raise _Damaged(f"its data of {nbytes} bytes does not fill the record")
+            raise Damaged(f"its data of {nbytes} bytes does not fill the record")
         self.attachments.append(AttachmentRef(self.path, texts[0], log_time, texts[1], at + pos + 8, nbytes))
 
     def _on_bad_header(
@@ -583,16 +442,19 @@ class McapScan:
     def _on_past_the_end(
         self, view: memoryview, size: int, pos: int, end: int, opcode: int, state: _ScanState
     ) -> int | None:
-        loss = self._lose(pos, size, f"truncated: the file ends inside a {_name(opcode)} record")
+        loss = self._lose(pos, size, f"truncated: the file ends inside a {record_name(opcode)} record")
         if opcode == Opcode.CHUNK:
             self._chunk_times(view[pos + 9 : size], loss)
         resume = self._resync(view, pos)
         if resume is None or resume <= pos:
             self.stopped = (
-                f"truncated at byte {size}: the {_name(opcode)} record at byte {pos} needs {end} bytes"
+                f"truncated at byte {size}: the {record_name(opcode)} record at byte {pos} needs {end} bytes"
             )
             return None
-        loss.byte_end, loss.reason = resume, f"damaged {_name(opcode)} record (its length runs past the file)"
+        loss.byte_end, loss.reason = (
+            resume,
+            f"damaged {record_name(opcode)} record (its length runs past the file)",
+        )
         state.last_loss = loss
         return resume
 
@@ -600,7 +462,7 @@ class McapScan:
         """The chunk's messages onto ``state.pending``; the chunk's loss when it is damaged."""
         try:
             self._chunk_records(self._chunk_data(body), state.pending.append)
-        except _Damaged as err:
+        except Damaged as err:
             loss = self._lose(pos, end, str(err))
         except Exception as err:  # mcap.records choking on damaged bytes that passed no CRC
             loss = self._lose(pos, end, f"unreadable chunk records: {type(err).__name__}: {err}")

@@ -27,7 +27,8 @@ from typing import Any
 from graspbag.errors import DamagedInput, GraspbagError, RecordingError, UndecodableMessage
 from graspbag.io.bagreader import BagReader
 from graspbag.io.mcapreader import McapReader
-from graspbag.io.mcapscan import AttachmentRef, Loss, check
+from graspbag.io.mcaprecords import MAGIC, check
+from graspbag.io.mcapscan import AttachmentRef, Loss
 from graspbag.io.records import (
     CancelToken,
     Channel,
@@ -55,7 +56,7 @@ __all__ = [
     "short",
 ]
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
+MCAP_MAGIC = MAGIC
 ROS1_MAGIC = b"#ROSBAG V2.0"
 
 

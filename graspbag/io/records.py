@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Protocol
 
+from graspbag.io.mcaprecords import CancelToken as CancelToken  # re-exported: the readers' token
 from graspbag.io.mcapscan import AttachmentRef, Loss
 
 
@@ -47,14 +48,6 @@ class TopicStats:
     count: int = 0
     first_ns: int | None = None
     last_ns: int | None = None
-
-
-class CancelToken(Protocol):
-    """What a reader asks of a cancel token (``graspbag.run.cancel.Cancel`` is one): every reading
-    loop looks at it and raises :class:`~graspbag.errors.Interrupted` once it is set."""
-
-    @property
-    def cancelled(self) -> bool: ...
 
 
 class ContainerReader(Protocol):

@@ -22,7 +22,8 @@ from typing import Any
 
 from graspbag.errors import RecordingError
 from graspbag.io.mcapreader import decoder_for
-from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss, check
+from graspbag.io.mcaprecords import check
+from graspbag.io.mcapscan import MAX_CHUNK_BYTES, AttachmentRef, Loss
 from graspbag.io.msgdefs import default_definition, ros2_name
 from graspbag.io.records import CancelToken, Channel, RawMessage, TopicStats
 

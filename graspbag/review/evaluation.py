@@ -141,11 +141,12 @@ def _image_results(
     metric: MetricConfig,
     keep_maps: bool,
     ranking: RankingConfig,
+    with_features: bool = False,
 ) -> list[ImageResult]:
     out = []
     scores = [s for s in Score if s is not Score.LEARNED or ranking.learned is not None]
     tops = {s.value: top_by_score(result, s, ranking) for s in scores}
-    feats = learned_features(result)
+    feats = learned_features(result) if with_features else None  # for learning the learned score
     for b, (sample, prep) in enumerate(zip(chunk, prepared, strict=True)):
         hyps = result.hypotheses(b, prep.to_map.inverse())
         truths = list(sample.positives)
@@ -154,7 +155,8 @@ def _image_results(
         top1 = {s: bool(result.valid[b, tops[s][b]]) and by_index[int(tops[s][b])] for s in tops}
         right = np.array([by_index[i] for i in range(len(hyps))], dtype=bool)
         kept = maps[b].float().cpu().numpy() if keep_maps else None
-        out.append(ImageResult(sample, hyps, correct, top1, kept, feats[b], result.valid[b], right))
+        f = feats[b] if feats is not None else None
+        out.append(ImageResult(sample, hyps, correct, top1, kept, f, result.valid[b], right))
     return out
 
 
@@ -168,9 +170,11 @@ def evaluate_model(
     progress: Callable[[int], None] | None = None,
     tta: int = 1,
     tta_pool: bool = False,
+    with_features: bool = False,
 ) -> list[ImageResult]:
     """Predict, rank and score every sample (the centre crop; with ``tta`` > 1, the maps averaged over
-    that many test-time transforms, :meth:`Predictor.predict_augmented`)."""
+    that many test-time transforms, :meth:`Predictor.predict_augmented`); ``with_features``: each
+    result also carries the learned score's features (what learning it needs)."""
     out: list[ImageResult] = []
     for i in range(0, len(samples), batch_size):
         chunk = list(samples[i : i + batch_size])
@@ -180,7 +184,8 @@ def evaluate_model(
         else:
             prepared = [prepare(s.read_image(), pre) for s in chunk]
             maps, result = predictor.predict(prepared)
-        out += _image_results(chunk, prepared, maps, result, metric, keep_maps > len(out), predictor.ranking)
+        keep = keep_maps > len(out)
+        out += _image_results(chunk, prepared, maps, result, metric, keep, predictor.ranking, with_features)
         if progress:
             progress(len(chunk))
     return out

@@ -56,7 +56,9 @@ def learn_ranking(
         engine=engine,
     )
     tta = ckpt.trained_with.tta if tta is None else tta
-    results = evaluate_model(predictor, samples, ckpt.preprocess(), progress=progress, tta=tta, tta_pool=True)
+    results = evaluate_model(
+        predictor, samples, ckpt.preprocess(), progress=progress, tta=tta, tta_pool=True, with_features=True
+    )
     feats = [r.features for r in results if r.features is not None]
     valid = [r.valid for r in results if r.valid is not None]
     right = [list(r.right) for r in results if r.right is not None]
