@@ -198,6 +198,15 @@ class _Signals:
     help="Heatmap topic: the valid hypotheses' maps, the top one's, or no heatmap topic.",
 )
 @click.option(
+    "--labels",
+    type=click.IntRange(min=0),
+    default=3,
+    show_default=True,
+    help="Hypotheses labelled on the annotations topic, top-ranked first; the rest are drawn thin and "
+    "unlabelled (at M x N hypotheses every label stacks into unreadable text). Every hypothesis stays on "
+    "the hypotheses topic. 0: none.",
+)
+@click.option(
     "--compression",
     type=click.Choice(values(Compression)),
     default="lz4",
@@ -333,6 +342,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             ranking=RankingConfig(score=Score(opts["score"])),
             max_opening_px=opts["max_opening_px"],
             heatmaps=opts["heatmaps"],
+            labels=opts["labels"],
             compression=opts["compression"],
             io_threads=opts["io_threads"],
             tta=opts["tta"],

@@ -18,6 +18,7 @@ RGBA = tuple[float, float, float, float]
 GREEN: RGBA = (0.1, 0.9, 0.2, 1.0)
 RED: RGBA = (0.95, 0.2, 0.15, 1.0)
 YELLOW: RGBA = (1.0, 0.85, 0.0, 1.0)
+FAINT_YELLOW: RGBA = (1.0, 0.85, 0.0, 0.45)  #: the unlabelled hypotheses below the labelled few
 CYAN: RGBA = (0.0, 0.8, 1.0, 1.0)
 WHITE: RGBA = (1.0, 1.0, 1.0, 1.0)
 # The enum values as plain ints: the generated enum wrapper's attribute lookup runs Python code per call.
@@ -72,6 +73,24 @@ def text(
         text_color=color(rgba),
         background_color=color((0.0, 0.0, 0.0, 0.6)),
     )
+
+
+class LabelLayout:
+    """Text boxes placed so that none covers another: a label that would overlap one placed before moves
+    down below it. Boxes are estimated as the viewer draws them (top-left at the position, about 0.62 of
+    the font size a character wide, the font size plus padding high)."""
+
+    def __init__(self) -> None:
+        self.boxes: list[tuple[float, float, float, float]] = []
+
+    def place(self, x: float, y: float, label: str, size: float) -> tuple[float, float]:
+        w, h = 0.62 * size * len(label), size + 4.0
+        while hits := [
+            b for b in self.boxes if x < b[0] + b[2] and b[0] < x + w and y < b[1] + b[3] and b[1] < y + h
+        ]:
+            y = max(b[1] + b[3] for b in hits) + 1.0
+        self.boxes.append((x, y, w, h))
+        return x, y
 
 
 def compressed_image(data: bytes, fmt: str, stamp_ns: int, frame_id: str) -> CompressedImage:

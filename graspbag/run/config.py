@@ -41,6 +41,9 @@ class RunConfig:
     #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
     max_opening_px: float | None = None
     heatmaps: Heatmaps = Heatmaps.ALL
+    #: hypotheses labelled on the annotations topic, top-ranked first (the rest drawn thin, unlabelled;
+    #: every one stays on the hypotheses topic); 0: no labels
+    labels: int = 3
     compression: Compression = Compression.LZ4  #: the output is mostly JPEG bytes: lz4 is the cheap one
     io_threads: int | None = None  #: threads building the output messages; None: the cores the network leaves
     #: test-time transforms per frame, their M x N hypotheses ranked together (1: the single pass);
@@ -68,6 +71,8 @@ class RunConfig:
         object.__setattr__(self, "compression", choice(Compression, self.compression, "--compression"))
         if self.tta is not None and not 1 <= self.tta <= TTA_COUNT:
             raise ConfigError(f"--tta must be 1..{TTA_COUNT}, got {self.tta}")
+        if self.labels < 0:
+            raise ConfigError(f"--labels must be >= 0, got {self.labels}")
         if self.io_threads is not None and self.io_threads < 1:
             raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
 

@@ -142,33 +142,56 @@ class InputCopySink:
 
 
 class AnnotationsSink:
-    """``foxglove.ImageAnnotations``: top rectangle (thick, cyan), other valid ones (thin, yellow),
-    plate centres, ``#rank h<head> misfit`` labels and a status line, at the image's stamp."""
+    """``foxglove.ImageAnnotations``: top rectangle (thick, cyan), the next valid ones (thin, yellow),
+    plate centres, ``#rank h<head> misfit`` labels on the first ``labels`` valid ones only (at M x N
+    hypotheses every label would stack into unreadable text; the rest are drawn thinner, unlabelled, and
+    every one is on the hypotheses topic) and a status line, at the image's stamp."""
 
-    def __init__(self, out: Output, names: OutputNames) -> None:
+    def __init__(self, out: Output, names: OutputNames, labels: int = 3) -> None:
         from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 
-        self.out, self.names, self.type = out, names, ImageAnnotations
+        self.out, self.names, self.type, self.labels = out, names, ImageAnnotations, labels
 
     def build(self, r: FrameResult) -> Built:
-        from graspbag.io.annotate import CYAN, GREEN, YELLOW, line_loop, points, text
+        from graspbag.io.annotate import (
+            CYAN,
+            FAINT_YELLOW,
+            GREEN,
+            YELLOW,
+            LabelLayout,
+            line_loop,
+            points,
+            text,
+        )
 
         f = r.frame
         assert f is not None
         loops, pts, texts = [], [], []
+        drawn, layout = 0, LabelLayout()
         for k, h in enumerate(r.hypotheses):
             if h.grasp is None:
                 continue
-            top = k == 0
-            colour = CYAN if top else YELLOW
+            top, labelled = k == 0, drawn < self.labels
+            drawn += 1
+            colour = CYAN if top else YELLOW if labelled else FAINT_YELLOW
             corners = h.grasp.corner_list()
-            loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0))
-            pts.append(points(h.grasp.plate_centres().tolist(), colour, f.stamp_ns, 6.0 if top else 3.0))
-            x, y = min(c[0] for c in corners), min(c[1] for c in corners)
-            label = f"#{h.rank} {head_label(r, h)} misfit {h.template:.2f}"
-            texts.append(text(x, y - 14, label, f.stamp_ns, size=11.0 if top else 9.0))
+            loops.append(line_loop(corners, colour, f.stamp_ns, 3.0 if top else 1.0 if labelled else 0.5))
+            pts.append(
+                points(
+                    h.grasp.plate_centres().tolist(),
+                    colour,
+                    f.stamp_ns,
+                    6.0 if top else 3.0 if labelled else 2.0,
+                )
+            )
+            if labelled:
+                x, y = min(c[0] for c in corners), min(c[1] for c in corners)
+                label, size = f"#{h.rank} {head_label(r, h)} misfit {h.template:.2f}", 11.0 if top else 9.0
+                texts.append(text(*layout.place(x, y - 14, label, size), label, f.stamp_ns, size=size))
         n_valid = sum(h.valid for h in r.hypotheses)
         status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
+        if drawn > self.labels:
+            status += f", top {self.labels} captioned"
         if not n_valid and r.hypotheses:
             status += f" (no grasp: {r.hypotheses[0].reason.label})"
         if r.truths is not None:  # the ground truth in its own colour, under the hypotheses

@@ -107,7 +107,10 @@ class Writer(threading.Thread):
         self.done = 0
         self.failure: BaseException | None = None
         self.copy = InputCopySink(mcap, names) if config.copy_input else None
-        self.frame_sinks: list[Sink] = [AnnotationsSink(mcap, names), HypothesesSink(mcap, names)]
+        self.frame_sinks: list[Sink] = [
+            AnnotationsSink(mcap, names, config.labels),
+            HypothesesSink(mcap, names),
+        ]
         self.heatmap = (
             HeatmapSink(mcap, names, config.heatmaps) if config.heatmaps is not Heatmaps.NONE else None
         )
