@@ -50,8 +50,11 @@ def _images(n: int, px: int, seed: int = 1) -> torch.Tensor:
         ModelConfig(
             backbone="resnet34", encoder_stages=3, hypotheses=2, input_px=64, fast_upprojection=False
         ),
+        # MBConv blocks: ReLU6 and the residual add fused, TensorFlow's asymmetric pad kept
+        ModelConfig(backbone="efficientnet_lite0", encoder_stages=3, hypotheses=3, input_px=64),
+        ModelConfig(backbone="efficientnet_lite2", encoder_stages=4, hypotheses=2, input_px=64),
     ],
-    ids=["resnet18-fast", "resnet50-fast", "resnet34-naive"],
+    ids=["resnet18-fast", "resnet50-fast", "resnet34-naive", "lite0-x3", "lite2-x4"],
 )
 def test_fused_fcrn_equals_the_eager_model_in_fp32(config: ModelConfig, use_mkldnn: bool) -> None:
     torch.manual_seed(0)
@@ -157,6 +160,7 @@ def test_a_torch_whose_private_ops_changed_or_went_gets_the_public_path(
     else:
         monkeypatch.delattr(torch._C._nn, "mkldnn_reorder_conv2d_weight")
     fastpath._mkldnn_probe.cache_clear()
+    fastpath._relu6_probe.cache_clear()
     try:
         assert not fastpath.mkldnn_available()
         reason = fastpath._mkldnn_probe()
@@ -174,3 +178,4 @@ def test_a_torch_whose_private_ops_changed_or_went_gets_the_public_path(
     finally:
         monkeypatch.undo()
         fastpath._mkldnn_probe.cache_clear()
+        fastpath._relu6_probe.cache_clear()

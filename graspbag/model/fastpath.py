@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from graspbag.model.efficientnet import MBConv
 from graspbag.model.network import FastUpConv, NaiveUpConv, UpProjection
 
 _CL = torch.channels_last
@@ -79,6 +80,30 @@ def _mkldnn_probe() -> str | None:
     return None
 
 
+def relu6_kernels() -> bool:
+    """Whether the oneDNN convolution computes ReLU6 (``hardtanh`` 0..6) as its post-op, checked like
+    :func:`mkldnn_available`; without it a ReLU6 convolution runs the public path."""
+    return mkldnn_available() and _relu6_probe()
+
+
+@functools.cache
+def _relu6_probe() -> bool:
+    gen = torch.Generator().manual_seed(1)
+    x = (4 * torch.randn(1, 4, 5, 5, generator=gen)).contiguous(memory_format=_CL)
+    w = torch.randn(4, 4, 3, 3, generator=gen).contiguous(memory_format=_CL)
+    b = torch.randn(4, generator=gen)
+    try:
+        packed = torch._C._nn.mkldnn_reorder_conv2d_weight(  # type: ignore[call-arg]
+            w.contiguous().to_mkldnn(), [1, 1], [1, 1], [1, 1], 1, list(x.shape)
+        )
+        got = torch.ops.mkldnn._convolution_pointwise(
+            x, packed, b, [1, 1], [1, 1], [1, 1], 1, "hardtanh", [0.0, 6.0], None
+        )
+    except (RuntimeError, TypeError, AttributeError):
+        return False
+    return bool(torch.allclose(got, F.conv2d(x, w, b, padding=1).clamp(0, 6), atol=1e-4))
+
+
 def _fold(
     conv_weight: torch.Tensor, conv_bias: torch.Tensor | None, bn: nn.BatchNorm2d | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -97,7 +122,8 @@ def _fold(
 
 
 class PackedConv2d(nn.Module):
-    """``relu?(conv(x) + bias [+ other])`` with the weight cast (and, on the CPU, laid out) once."""
+    """``act(conv(x) + bias [+ other])`` with the weight cast (and, on the CPU, laid out) once; ``act``
+    is ReLU (``relu``), ReLU6 (``relu6``, without the residual add) or none."""
 
     def __init__(
         self,
@@ -111,6 +137,7 @@ class PackedConv2d(nn.Module):
         groups: int = 1,
         relu: bool = False,
         use_mkldnn: bool | None = None,
+        relu6: bool = False,
     ) -> None:
         super().__init__()
         self.weight: torch.Tensor
@@ -119,6 +146,9 @@ class PackedConv2d(nn.Module):
         self.register_buffer("bias", bias.to(dtype))
         on_cpu = weight.device.type == "cpu"
         self.use_mkldnn = (mkldnn_available() and on_cpu) if use_mkldnn is None else use_mkldnn
+        if relu6 and self.use_mkldnn and not relu6_kernels():
+            self.use_mkldnn = False
+        self.relu6 = relu6
         self.dtype = dtype
         self.padding = list(padding)
         self.stride = list(stride)
@@ -135,6 +165,7 @@ class PackedConv2d(nn.Module):
         dtype: torch.dtype,
         relu: bool = False,
         use_mkldnn: bool | None = None,
+        relu6: bool = False,
     ) -> PackedConv2d:
         if conv.padding_mode != "zeros" or isinstance(conv.padding, str):
             raise ValueError(f"only explicit zero padding is supported, got {conv}")
@@ -149,6 +180,7 @@ class PackedConv2d(nn.Module):
             groups=conv.groups,
             relu=relu,
             use_mkldnn=use_mkldnn,
+            relu6=relu6,
         )
 
     def _pack(self, x: torch.Tensor) -> Any:
@@ -170,9 +202,10 @@ class PackedConv2d(nn.Module):
             w = self._pack(x)
             args = (self.padding, self.stride, self.dilation, self.groups)
             if other is None:
-                y: torch.Tensor = ops._convolution_pointwise(
-                    x, w, self.bias, *args, "relu" if self.relu else "none", [], None
+                act, scalars = (
+                    ("hardtanh", [0.0, 6.0]) if self.relu6 else ("relu" if self.relu else "none", [])
                 )
+                y: torch.Tensor = ops._convolution_pointwise(x, w, self.bias, *args, act, scalars, None)
                 return y
             other = other.to(self.dtype).contiguous(memory_format=_CL)
             z: torch.Tensor = ops._convolution_pointwise.binary(
@@ -182,6 +215,8 @@ class PackedConv2d(nn.Module):
         y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if other is not None:
             y = y.add_(other)
+        if self.relu6:
+            return y.clamp_(0.0, 6.0)
         return y.relu_() if self.relu else y
 
 
@@ -275,6 +310,24 @@ class PackedResidual(nn.Module):
         return y
 
 
+class PackedMBConv(nn.Module):
+    """An EfficientNet-Lite block: [expand] → depthwise → project, ReLU6s and the residual add fused into
+    the convolutions that produce them (TensorFlow's asymmetric padding stays a zero pad before them)."""
+
+    def __init__(self, block: MBConv, dtype: torch.dtype, use_mkldnn: bool | None = None) -> None:
+        super().__init__()
+        self.expand = None if block.expand is None else _fold_sequential(block.expand, dtype, use_mkldnn)
+        self.depthwise = _fold_sequential(block.depthwise, dtype, use_mkldnn)
+        [project] = _fold_sequential(block.project, dtype, use_mkldnn)
+        self.project: PackedConv2d = project  # type: ignore[assignment]
+        self.residual = block.residual
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = x if self.expand is None else self.expand(x)
+        out: torch.Tensor = self.project(self.depthwise(y), x if self.residual else None)
+        return out
+
+
 def _fold_sequential(seq: nn.Sequential, dtype: torch.dtype, use_mkldnn: bool | None) -> nn.Sequential:
     """Conv2d [+ BatchNorm2d] [+ ReLU] runs become one PackedConv2d; other children are converted."""
     children = list(seq.children())
@@ -287,8 +340,11 @@ def _fold_sequential(seq: nn.Sequential, dtype: torch.dtype, use_mkldnn: bool | 
             bn = bn if isinstance(bn, nn.BatchNorm2d) else None
             j = i + 1 + (bn is not None)
             relu = j < len(children) and isinstance(children[j], nn.ReLU)
-            out.append(PackedConv2d.from_conv(child, bn, dtype, relu=relu, use_mkldnn=use_mkldnn))
-            i = j + relu
+            relu6 = j < len(children) and isinstance(children[j], nn.ReLU6)
+            out.append(
+                PackedConv2d.from_conv(child, bn, dtype, relu=relu, use_mkldnn=use_mkldnn, relu6=relu6)
+            )
+            i = j + (relu or relu6)
         else:
             out.append(_convert(child, dtype, use_mkldnn))
             i += 1
@@ -304,6 +360,8 @@ def _convert(module: nn.Module, dtype: torch.dtype, use_mkldnn: bool | None) -> 
         return PackedNaiveUpProjection(module, dtype, use_mkldnn)
     if isinstance(module, BasicBlock | Bottleneck):
         return PackedResidual(module, dtype, use_mkldnn)
+    if isinstance(module, MBConv):
+        return PackedMBConv(module, dtype, use_mkldnn)
     if isinstance(module, nn.Sequential):
         return _fold_sequential(module, dtype, use_mkldnn)
     if isinstance(module, nn.Conv2d):
