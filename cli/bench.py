@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from graspbag.io.choices import Compression, Heatmaps, values
+from graspbag.model.config import BACKBONES
 
 from .options import (
     batch_size_by_device_option,
@@ -104,6 +105,13 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
 @click.option("--batch-size", default=4, show_default=True)
 @_precision
 @click.option("--hypotheses", default=10, show_default=True)
+@click.option(
+    "--backbone",
+    type=click.Choice(BACKBONES),
+    default="resnet50",
+    show_default=True,
+    help="The FCRN's encoder (resnet50: the paper's; the bare ResNet-50 is timed beside it either way).",
+)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
 @engine_option(
@@ -121,6 +129,7 @@ def model(
     batch_size: int,
     precision: str,
     hypotheses: int,
+    backbone: str,
     input_px: int,
     channels_last: bool,
     engine: str,
@@ -136,6 +145,7 @@ def model(
         batch_size=batch_size,
         precision=precision,
         hypotheses=hypotheses,
+        backbone=backbone,
         input_px=input_px,
         channels_last=channels_last,
         engine=engine,
@@ -152,7 +162,7 @@ def model(
     )
     click.echo(f"  ResNet-50 forward     {r['resnet50_ms_per_frame']:9.2f} ms/frame")
     click.echo(
-        f"  FCRN M={hypotheses:<3d} forward    {r['fcrn_ms_per_frame']:9.2f} ms/frame  "
+        f"  FCRN M={hypotheses:<3d} forward    {r['fcrn_ms_per_frame']:9.2f} ms/frame  ({backbone}) "
         f"({r['ratio']:.2f}x ResNet-50)"
     )
     click.echo(f"  decoder, fast form    {r['decoder_fast_ms']:9.2f} ms/frame")

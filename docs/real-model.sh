@@ -364,3 +364,49 @@ if [ "$STAGE" = learned ]; then
       --json "$OUT/learned-x$n.json" --force | tee "$OUT/learned-x$n.txt"
   done
 fi
+
+if [ "$STAGE" = imagenet ]; then
+  # ImageNet → synthetic → real (docs/real-model.md "ImageNet encoders"): an EfficientNet-Lite0 encoder
+  # with the wheel's ImageNet weights and the demo model's decoder and heads, pretrained on synthetic
+  # scenes of both kinds as the demo model was made (its 240 textured scenes, seed 1, and 240
+  # Cornell-like ones, seed 2, half of every batch each; shape-wise fold 0 held out for validation), then
+  # fine-tuned on the real sample with the shipped recipe (10 epochs); beside it the shipped recipe
+  # itself and the ImageNet encoder fine-tuned with no synthetic step. The sample's five object-wise folds
+  # (as STAGE=learned), every recipe fixed in advance; top-1 under every score at 1, 4 and 8 transforms.
+  # About 45 minutes on the AMD EPYC's two cores (RECIPE_ONLY=name runs one; two at once with
+  # OMP_NUM_THREADS=1 use both cores).
+  LITE=(--backbone efficientnet_lite0 --encoder-stages 3 --input-px 128 --dropout 0.1 --sigma-across 2.0)
+  FT=(--epochs 10 --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force)
+  [ -d "$OUT/syn-textured" ] || graspbag synth "$OUT/syn-textured" --scene textured --objects-per-class 5 --views 6 --seed 1 > /dev/null
+  [ -d "$OUT/syn-cornell" ] || graspbag synth "$OUT/syn-cornell" --scene cornell --objects-per-class 5 --views 6 --seed 2 > /dev/null
+  if [ ! -f "$OUT/lite0-synth.pt" ]; then
+    start=$(date +%s)
+    graspbag train "$OUT/syn-textured" -o "$OUT/lite0-synth.pt" --mix "$OUT/syn-cornell" --mix-share 0.5 -M 5 \
+      --split shape --fold 0 "${LITE[@]}" --epochs 10 --batch-size 8 --optimizer adam --lr 3e-4 \
+      --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force --backbone-weights imagenet --init demo \
+      > "$OUT/lite0-synth.log" 2>&1
+    echo "lite0-synth: $(( $(date +%s) - start )) s of training" | tee "$OUT/lite0-synth.time"
+  fi
+  IMAGENET_RECIPES=(
+    "synthinit|${NET[*]} --init demo --lr 3e-4"
+    "lite0-chain|${LITE[*]} --init $OUT/lite0-synth.pt --lr 3e-4"
+    "lite0-imagenet|${LITE[*]} --backbone-weights imagenet --init demo --lr 3e-4"
+  )
+  for r in "${IMAGENET_RECIPES[@]}"; do
+    IFS='|' read -r name extra <<<"$r"
+    if [ -n "${RECIPE_ONLY:-}" ] && [ "$name" != "$RECIPE_ONLY" ]; then continue; fi
+    start=$(date +%s)
+    models=()
+    for fold in 0 1 2 3 4; do
+      # shellcheck disable=SC2086
+      [ -f "$OUT/in-$name-f$fold.pt" ] || graspbag train "$SAMPLE" -o "$OUT/in-$name-f$fold.pt" --split object \
+        --fold "$fold" -M 5 "${FT[@]}" $extra > "$OUT/in-$name-f$fold.log" 2>&1
+      models+=(--model "$OUT/in-$name-f$fold.pt")
+    done
+    echo "in-$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/in-$name.time"
+    for n in 1 4 8; do
+      graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu --tta "$n" \
+        --json "$OUT/in-$name-x$n.json" --force > "$OUT/in-$name-x$n.txt"
+    done
+  done
+fi

@@ -115,3 +115,24 @@ def test_nested_rectangles_with_nearly_collinear_edges() -> None:
     a = Grasp(40.000003814697266, 40.000003814697266, 2.0077350004754635e-07, 4.274869918823242, 38.0000076)
     b = Grasp(40.0, 40.0, 0.0, 4.0, 38.0)
     assert polygon_iou(a.corners(), b.corners()) == pytest.approx(4.0 / 4.274869918823242, abs=1e-5)
+
+
+def test_the_per_frame_prepared_truths_give_polygon_ious_iou() -> None:
+    """score_frame prepares each ground truth once (hull, area, bounding box) and compares every
+    hypothesis with it: the same IoU as the general polygon_iou, to rounding, on annotated-looking
+    (not exactly rectangular) quadrilaterals, touching, nested and far-apart ones included."""
+    from graspbag.core.metric import _Truth
+
+    rng = np.random.default_rng(0)
+    overlapping = 0
+    for _ in range(3000):
+        g = Grasp(*rng.uniform(0, 100, 2), rng.uniform(-3, 3), rng.uniform(0, 40), rng.uniform(0, 60))
+        truth = Grasp(*rng.uniform(0, 100, 2), rng.uniform(-3, 3), *rng.uniform(1, 50, 2)).corners()
+        truth = truth + rng.normal(0, 1.5, truth.shape)
+        want = polygon_iou(g.corners(), truth)
+        assert _Truth.of(truth).iou(g.corner_list()) == pytest.approx(want, abs=1e-12)
+        overlapping += want > 0
+    assert overlapping > 300
+    inner = Grasp(50, 50, 0.3, 10, 20)
+    outer = Grasp(50, 50, 0.3, 30, 40)
+    assert _Truth.of(outer.corners()).iou(inner.corner_list()) == pytest.approx(200 / 1200)

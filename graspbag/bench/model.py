@@ -273,6 +273,7 @@ def bench_model(
         "batch_size": batch_size,
         "input_px": input_px,
         "hypotheses": hypotheses,
+        "backbone": backbone,
         "channels_last": fmt is torch.channels_last,
         "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
         "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),

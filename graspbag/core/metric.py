@@ -139,6 +139,45 @@ class Match:
     truth_index: int
 
 
+@dataclass(frozen=True, slots=True)
+class _Truth:
+    """A ground-truth rectangle made ready once for every hypothesis it is compared with: its hull
+    about a local origin, area, angle and bounding box."""
+
+    origin: tuple[float, float]
+    hull: list[Point]
+    area: float
+    theta_rad: float
+    box: tuple[float, float, float, float]  #: x0, y0, x1, y1
+
+    @staticmethod
+    def of(corners: ArrayLike) -> _Truth:
+        p = _as_polygon(corners)
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        hull = [(float(x), float(y)) for x, y in convex_hull(p - lo)]
+        area = _area(hull) if len(hull) >= 3 else 0.0
+        box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+        return _Truth((box[0], box[1]), hull, area, Grasp.from_corners(corners).theta_rad, box)
+
+    def iou(self, rect: list[Point]) -> float:
+        """Exact IoU with a predicted rectangle's four corners (convex, in order): what
+        :func:`polygon_iou` computes, without its general-polygon preparation; 0 when their bounding
+        boxes do not overlap."""
+        xs, ys = [q[0] for q in rect], [q[1] for q in rect]
+        x0, y0, x1, y1 = self.box
+        if self.area <= 0.0 or max(xs) <= x0 or min(xs) >= x1 or max(ys) <= y0 or min(ys) >= y1:
+            return 0.0
+        ox, oy = self.origin
+        subject = [(x - ox, y - oy) for x, y in rect]
+        area = _area(subject)
+        if area <= 0.0:
+            return 0.0
+        clipped = _clip(subject, self.hull)
+        inter = min(_area(clipped) if len(clipped) >= 3 else 0.0, area, self.area)
+        union = area + self.area - inter
+        return inter / union if union > 0 else 0.0
+
+
 def match_grasp(
     pred: Grasp,
     truths: Sequence[ArrayLike],
@@ -150,13 +189,16 @@ def match_grasp(
     IoU, so that a wrong prediction still reports how close it came. ``truth_index`` is -1 when there is
     no ground truth at all.
     """
-    pred_poly = pred.corners()
+    return _match(pred, [_Truth.of(c) for c in truths], config)
+
+
+def _match(pred: Grasp, truths: list[_Truth], config: MetricConfig) -> Match:
+    rect = pred.corner_list()
     limit = math.radians(config.angle_threshold_deg)
     best = Match(False, 0.0, 90.0, -1)
-    for i, corners in enumerate(truths):
-        truth = Grasp.from_corners(corners)
+    for i, truth in enumerate(truths):
         d_theta = angle_difference(pred.theta_rad, truth.theta_rad)
-        iou = polygon_iou(pred_poly, corners)
+        iou = truth.iou(rect)
         if iou > config.iou_threshold and d_theta <= limit + 1e-12:
             return Match(True, iou, math.degrees(d_theta), i)
         if best.truth_index < 0 or iou > best.best_iou:
@@ -206,7 +248,8 @@ def score_frame(
 ) -> FrameScore:
     """Every hypothesis of a frame (``None``: no grasp) against its ground truth; the best match is the
     first correct hypothesis, else the one of highest IoU."""
-    matches = [None if g is None else match_grasp(g, truths, config) for g in grasps]
+    prepared = [_Truth.of(c) for c in truths]  # once per frame, not once per hypothesis
+    matches = [None if g is None else _match(g, prepared, config) for g in grasps]
     found = [m for m in matches if m is not None and m.truth_index >= 0]
     best = next((m for m in found if m.correct), max(found, key=lambda m: m.best_iou, default=None))
     return FrameScore(
