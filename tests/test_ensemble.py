@@ -196,3 +196,34 @@ def test_consensus_ranks_through_rank_maps() -> None:
     want = score_values(Score.CONSENSUS, plain, RankingConfig())
     assert agreed.order[0].tolist() == np.argsort(want[0], kind="stable").tolist()
     assert plain.order[0, 0] == 2 and agreed.order[0, 0] == 0  # the score changed the order
+
+
+@pytest.mark.parametrize(
+    ("width", "height", "roi"), [(640, 480, None), (641, 479, None), (640, 480, (10, 20, 301))]
+)
+def test_maps_come_back_through_a_copy_that_equals_the_resampling(
+    width: int, height: int, roi: tuple[int, int, int] | None
+) -> None:
+    """The transforms are the square's symmetries, so a view's maps come back by a transpose and
+    reversals, not bilinear resampling: the same values bit for bit as cv2.warpAffine gives; a transform
+    that is not one (a small turn) is still resampled."""
+    import cv2
+
+    from graspbag.core.transforms import Affine
+    from graspbag.datasets.preprocess import PreprocessConfig
+    from graspbag.model.inference import _square_symmetry, map_back, tta_views
+
+    pre = PreprocessConfig(crop_px=320, input_px=128, map_px=64)
+    maps = np.random.default_rng(0).random((3, 64, 64), dtype=np.float32)
+    views = tta_views(pre, width, height, len(TTA_TRANSFORMS), roi)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for view in views[1:]:
+        into = views[0].to_map.inverse().then(view.to_map)
+        assert _square_symmetry(into, 64) is not None, view.name
+        want = np.stack(
+            [cv2.warpAffine(m, into.matrix, (64, 64), flags=flags, borderValue=0.0) for m in maps]
+        )
+        assert np.array_equal(map_back(maps, views[0].to_map, view.to_map, 64), want), view.name
+    turned = views[0].to_map.then(Affine.similarity(angle_rad=0.1, centre=(31.5, 31.5)))
+    assert _square_symmetry(views[0].to_map.inverse().then(turned), 64) is None
+    assert map_back(maps, views[0].to_map, turned, 64).shape == maps.shape

@@ -157,12 +157,39 @@ def map_back(
     maps: NDArray[np.float32], reference: Affine, transformed: Affine, side: int
 ) -> NDArray[np.float32]:
     """``(M, S, S)`` maps predicted from a transformed input, resampled into the reference input's map
-    frame (``reference``/``transformed``: original image → each map)."""
+    frame (``reference``/``transformed``: original image → each map). The test-time transforms are the
+    square's symmetries, which move map pixels onto map pixels: those are copied, not interpolated (what
+    bilinear resampling gives at whole pixels, exactly; tested equal); any other transform is resampled."""
     into = reference.inverse().then(transformed)  # reference map → transformed map
+    symmetry = _square_symmetry(into, side)
+    if symmetry is not None:
+        swap, rows, cols = symmetry
+        src = maps.transpose(0, 2, 1) if swap else maps
+        return np.ascontiguousarray(src[:, :: -1 if rows else 1, :: -1 if cols else 1])
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     return np.stack(
         [cv2.warpAffine(m, into.matrix, (side, side), flags=flags, borderValue=0.0) for m in maps]
     )
+
+
+def _square_symmetry(into: Affine, side: int) -> tuple[bool, bool, bool] | None:
+    """For a transform that maps every pixel of the ``side`` square onto a pixel of it (one of the
+    square's eight symmetries, to 1e-9): whether the output is the input transposed, then its rows and
+    its columns reversed; else None. (Output ``(y, x)`` reads input ``(c x + d y + ty, a x + b y + tx)``.)"""
+    m = into.matrix
+    values = (float(m[0][0]), float(m[0][1]), float(m[0][2]), float(m[1][0]), float(m[1][1]), float(m[1][2]))
+    a, b, tx, c, d, ty = (round(v) for v in values)
+    if any(abs(v - w) > 1e-9 for v, w in zip(values, (a, b, tx, c, d, ty), strict=True)):
+        return None
+    swap = a == 0 and d == 0
+    if not swap and (b != 0 or c != 0):
+        return None
+    row_sign, row_offset = (b, tx) if swap else (d, ty)  # the output row's source (after the transpose)
+    col_sign, col_offset = (c, ty) if swap else (a, tx)
+    for sign, offset in ((row_sign, row_offset), (col_sign, col_offset)):
+        if (sign, offset) not in ((1, 0), (-1, side - 1)):
+            return None
+    return swap, row_sign < 0, col_sign < 0
 
 
 def pool_views(maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
