@@ -126,8 +126,9 @@ def test_the_per_frame_prepared_truths_give_polygon_ious_iou() -> None:
     rng = np.random.default_rng(0)
     overlapping = 0
     for _ in range(3000):
-        g = Grasp(*rng.uniform(0, 100, 2), rng.uniform(-3, 3), rng.uniform(0, 40), rng.uniform(0, 60))
-        truth = Grasp(*rng.uniform(0, 100, 2), rng.uniform(-3, 3), *rng.uniform(1, 50, 2)).corners()
+        x, y, x2, y2 = rng.uniform(0, 100, 4)
+        g = Grasp(x, y, rng.uniform(-3, 3), rng.uniform(0, 40), rng.uniform(0, 60))
+        truth = Grasp(x2, y2, rng.uniform(-3, 3), rng.uniform(1, 50), rng.uniform(1, 50)).corners()
         truth = truth + rng.normal(0, 1.5, truth.shape)
         want = polygon_iou(g.corners(), truth)
         assert _Truth.of(truth).iou(g.corner_list()) == pytest.approx(want, abs=1e-12)
