@@ -92,7 +92,9 @@ from .options import (
 )
 @device_option
 @precision_option()
-@engine_option()
+@engine_option(
+    "Forward pass (the figures in the docs: fused; auto: as graspbag run's, at --precision):", auto=True
+)
 @force_option
 def evaluate(
     data: Path,

@@ -210,8 +210,10 @@ ENGINE_HELP = (
 
 
 def engine_option(
-    help_prefix: str = "Forward pass:", every: bool = False, auto: bool = False
+    help_prefix: str = "Forward pass:", every: bool = False, auto: bool = False, default: str = "fused"
 ) -> Callable[[FC], FC]:
+    """``--engine``; where ``default`` is ``auto`` the environment variable ``GRASPBAG_ENGINE`` may name
+    another (the test suite pins ``fused``: its frame-exact comparisons need one engine everywhere)."""
     return click.option(
         "--engine",
         type=click.Choice(
@@ -219,8 +221,10 @@ def engine_option(
             + (["all"] if every else [])
             + (["auto"] if auto else [])
         ),
-        default="fused",
+        default=default,
+        envvar="GRASPBAG_ENGINE" if default == "auto" else None,
         show_default=True,
+        show_envvar=default == "auto",
         help=f"{help_prefix} {ENGINE_HELP}"
         + (
             " all: fused, openvino and onnxruntime (those installed), each at every precision it has, in one run."
@@ -230,7 +234,8 @@ def engine_option(
         + (
             " auto: the fastest of fused, openvino and onnxruntime at the precisions this CPU and the model "
             "have (with --precision, at that one), measured on the real network once per machine and model "
-            "and remembered under $GRASPBAG_CACHE_DIR/auto; the choice and its timings go into the output."
+            "(a few seconds) and remembered under $GRASPBAG_CACHE_DIR/auto; the choice and its timings go "
+            "into the output."
             if auto
             else ""
         ),

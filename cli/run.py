@@ -189,7 +189,7 @@ class _Signals:
     "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement; learned: "
     "the log-odds that it is right, learned on synthetic scenes, for models that carry it).",
 )
-@engine_option(auto=True)
+@engine_option(auto=True, default="auto")
 @click.option(
     "--heatmaps",
     type=click.Choice(values(Heatmaps)),

@@ -1,11 +1,17 @@
 """Shared fixtures: the real Cornell sample beside the checkout (skipped when absent), a CPU without bf16
-(forced), a tiny random-weight model. Helper functions live in tests/helpers.py."""
+(forced), a tiny random-weight model; the fused engine pinned (GRASPBAG_ENGINE). Helper functions live in tests/helpers.py."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# graspbag run's default engine is auto (the fastest here, measured): the suite's frame-exact
+# comparisons pin the fused one, in this process and the graspbag processes it starts. The tests of the
+# default itself take the variable away (tests/test_autoengine.py).
+os.environ["GRASPBAG_ENGINE"] = "fused"
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 CORNELL_SAMPLE = SHARED / "data" / "cornell-sample"

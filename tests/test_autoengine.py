@@ -13,7 +13,7 @@ from graspbag.model import autoengine
 from graspbag.model.checkpoint import load_checkpoint
 from graspbag.model.config import Precision
 from graspbag.model.inference import Engine
-from tests.helpers import FIXTURES, graspbag_run
+from tests.helpers import FIXTURES, graspbag_run, invoke
 
 CPU = torch.device("cpu")
 
@@ -102,3 +102,44 @@ def test_a_run_with_engine_auto_says_what_it_chose(tmp_path: Path, tiny_model: P
     run = run_metadata(tmp_path / "o.mcap")["graspbag.run"]
     assert run["engine"] == choice["engine"] and run["precision"] == choice["precision"]
     assert json.loads(run["engine_choice"])["why"] == choice["why"]
+
+
+def test_auto_is_the_default_of_run_and_is_remembered(
+    tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without GRASPBAG_ENGINE (which the suite sets), a plain graspbag run chooses its engine: the
+    choice is in the summary and the metadata; the second run takes it from the cache."""
+    monkeypatch.delenv("GRASPBAG_ENGINE")
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
+    choices = []
+    for k in range(2):
+        result, summary = graspbag_run(FIXTURES / "foxglove_json.mcap", tmp_path / f"o{k}.mcap", tiny_model)
+        assert result.exit_code == 0, result.output
+        choices.append(summary["engine_choice"])
+        assert "engine auto:" in result.output
+    if "the only candidate" not in choices[0]["why"]:  # measured once (with OpenVINO or onnxruntime)
+        assert not choices[0].get("from_cache") and choices[1]["from_cache"]
+    assert (choices[1]["engine"], choices[1]["precision"]) == (choices[0]["engine"], choices[0]["precision"])
+    monkeypatch.setenv("GRASPBAG_ENGINE", "eager")  # the variable names another default
+    result, summary = graspbag_run(FIXTURES / "foxglove_json.mcap", tmp_path / "e.mcap", tiny_model)
+    assert result.exit_code == 0 and not summary.get("engine_choice")
+    from graspbag.io.outputs import run_metadata
+
+    assert run_metadata(tmp_path / "e.mcap")["graspbag.run"]["engine"] == "eager"
+
+
+def test_evaluate_with_engine_auto_gives_the_fused_engines_figures(
+    tmp_path: Path, tiny_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
+    assert invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1").exit_code == 0
+    figures = {}
+    for engine in ("fused", "auto"):
+        out = tmp_path / f"{engine}.json"
+        ev = invoke(
+            "evaluate", tmp_path / "data", "--model", tiny_model, "--whole", "--engine", engine,
+            "--device", "cpu", "--json", out,
+        )  # fmt: skip
+        assert ev.exit_code == 0, ev.output
+        figures[engine] = json.loads(out.read_text())["folds"][0]
+    assert figures["auto"]["top1"] == figures["fused"]["top1"]

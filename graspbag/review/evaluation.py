@@ -41,7 +41,7 @@ from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic
 from graspbag.model.checkpoint import Checkpoint
-from graspbag.model.config import ALL_TRAIN, ESTIMATE
+from graspbag.model.config import ALL_TRAIN, ESTIMATE, Precision
 from graspbag.model.inference import Predictor, Prepared, prepare
 from graspbag.review.evaloutputs import save_figures, write_eval_mcap
 from graspbag.review.results import ImageResult
@@ -457,12 +457,18 @@ def _evaluate_fold(
         return evaluate_oracle(test, pre, maps_config, oracle_ranking, keep_maps=keep, progress=progress)
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
+    device, engine, precision = resolve_device(r.device), r.engine, r.precision
+    if engine == "auto":  # the fastest engine here at this precision (graspbag.model.autoengine)
+        from graspbag.model.autoengine import choose
+
+        choice = choose(ckpt, device, Precision(precision), r.batch_size, ckpt.config.input_px)
+        engine, precision = choice.engine, choice.precision
     predictor = Predictor(
-        ckpt.build_for(r.precision, r.engine),
-        resolve_device(r.device),
-        r.precision,
+        ckpt.build_for(precision, engine),
+        device,
+        precision,
         ckpt.ranking(ranking, r.max_opening_px),
-        engine=r.engine,
+        engine=engine,
     )
     return evaluate_model(
         predictor,
