@@ -14,6 +14,7 @@
 #   STAGE=ensemble bash docs/real-model.sh ...              # test-time transforms, single-pass levers, scores
 #   STAGE=ensemble-single bash docs/real-model.sh ...       # the single pass chosen per half, held out
 #   STAGE=learned bash docs/real-model.sh ...               # the learned score against the others (5 folds)
+#   STAGE=imagenet bash docs/real-model.sh ...              # ImageNet → synthetic → real, EfficientNet-Lite0
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -167,6 +168,8 @@ NESTED=(
   "cotrain|--init demo --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
   "bigsynth|--init $OUT/big.pt --lr 3e-4"
   "bigsynth-cotrain|--init $OUT/big.pt --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
+  # STAGE=imagenet's pretrained EfficientNet-Lite0 (ImageNet, then synthetic), in place of the ResNet-18
+  "lite0-chain|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4"
 )
 N_OPT=(--epochs "$N_EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force)
 if [ "$STAGE" = nested ]; then
@@ -178,8 +181,8 @@ if [ "$STAGE" = nested ]; then
       IFS='|' read -r name extra <<<"$r"
       if [ -n "$ONLY" ] && [[ ",$ONLY," != *",$name,"* ]]; then continue; fi
       if [[ "$extra" == model:* ]]; then  # trained on none of the sample: the same model for every fold
-        for tta in "" "+pool4"; do
-          flags=(); [ -n "$tta" ] && flags=(--tta 4 --tta-pool)
+        for tta in "" "+pool4" "+pool8"; do
+          flags=(); [ -n "$tta" ] && flags=(--tta "${tta#+pool}" --tta-pool)
           graspbag evaluate "$SAMPLE" --model "${extra#model:}" --every-fold --split object --holdout "$half" \
             --fold all --device cpu "${flags[@]}" --json "$OUT/n$half-$name$tta.json" --force > "$OUT/n$half-$name$tta.eval.txt"
         done
@@ -196,22 +199,25 @@ if [ "$STAGE" = nested ]; then
       echo "n$half-$name: $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-$name.time"
       graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
         --json "$OUT/n$half-$name.json" --force > "$OUT/n$half-$name.eval.txt"
-      # The same models with pooled test-time augmentation: an inference option chosen like a recipe.
-      graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
-        --tta 4 --tta-pool --json "$OUT/n$half-$name+pool4.json" --force > "$OUT/n$half-$name+pool4.eval.txt"
+      # The same models with pooled test-time augmentation (4 and 8 transforms): inference options chosen
+      # like a recipe.
+      for n in 4 8; do
+        graspbag evaluate "$SAMPLE" "${models[@]}" --split object --holdout "$half" --fold all --device cpu \
+          --tta "$n" --tta-pool --json "$OUT/n$half-$name+pool$n.json" --force > "$OUT/n$half-$name+pool$n.eval.txt"
+      done
     done
   done
 fi
 if [ "$STAGE" = estimate ]; then
   for half in ${HALVES:-0 1}; do
-    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")  # recipe[+pool4], the best inner mean
+    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")  # recipe[+poolN], the best inner mean
     for r in "${NESTED[@]}"; do
       IFS='|' read -r name extra <<<"$r"
-      [ "$name" = "${chosen%+pool4}" ] || continue
+      [ "$name" = "${chosen%+pool*}" ] || continue
       if [[ "$extra" == model:* ]]; then
         graspbag export "${extra#model:}" -o "$OUT/n$half-selected.pt" --force > /dev/null  # as it is
-        for tta in plain pool4; do
-          flags=(); [ "$tta" = pool4 ] && flags=(--tta 4 --tta-pool)
+        for tta in plain pool4 pool8; do
+          flags=(); [ "$tta" != plain ] && flags=(--tta "${tta#pool}" --tta-pool)
           graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --every-fold --split object --holdout "$half" \
             --fold estimate --device cpu "${flags[@]}" --json "$OUT/n$half-estimate-$tta.json" --force \
             | tee "$OUT/n$half-estimate-$tta.eval.txt"
@@ -227,8 +233,10 @@ if [ "$STAGE" = estimate ]; then
       # and, for the record only, with the other.
       graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu \
         --json "$OUT/n$half-estimate-plain.json" --force | tee "$OUT/n$half-estimate-plain.eval.txt"
-      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu --tta 4 --tta-pool \
-        --json "$OUT/n$half-estimate-pool4.json" --force | tee "$OUT/n$half-estimate-pool4.eval.txt"
+      for n in 4 8; do
+        graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu --tta "$n" --tta-pool \
+          --json "$OUT/n$half-estimate-pool$n.json" --force | tee "$OUT/n$half-estimate-pool$n.eval.txt"
+      done
     done
   done
 fi
@@ -239,7 +247,7 @@ if [ "$STAGE" = ship ]; then
   chosen=$(python3 docs/real_model_table.py "$OUT" --select all)
   for r in "${NESTED[@]}"; do
     IFS='|' read -r name extra <<<"$r"
-    [ "$name" = "${chosen%+pool4}" ] || continue
+    [ "$name" = "${chosen%+pool*}" ] || continue
     if [[ "$extra" == model:* ]]; then graspbag export "${extra#model:}" -o "$OUT/final.pt" --force; continue; fi
     start=$(date +%s)
     # shellcheck disable=SC2086
@@ -247,7 +255,7 @@ if [ "$STAGE" = ship ]; then
       > "$OUT/final.log" 2>&1
     echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
-  inference=(--tta 1); [[ "$chosen" == *+pool4 ]] && inference=(--tta 4)  # the inference it was chosen with
+  inference=(--tta 1); [[ "$chosen" == *+pool* ]] && inference=(--tta "${chosen##*+pool}")  # as it was chosen
   graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force "${inference[@]}" \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "$(python3 docs/real_model_table.py "$OUT" --measured)"

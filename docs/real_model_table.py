@@ -60,8 +60,18 @@ def main(out: Path) -> None:
             )
 
 
-NESTED = ["demo-only", "big-only", "synthinit", "cotrain", "bigsynth", "bigsynth-cotrain"]
-INFERENCE = {"": "plain", "+pool4": "pooled TTA x4"}
+NESTED = ["demo-only", "big-only", "synthinit", "cotrain", "bigsynth", "bigsynth-cotrain", "lite0-chain"]
+INFERENCE = {"": "plain", "+pool4": "pooled TTA x4", "+pool8": "pooled TTA x8"}
+
+
+def _split(chosen: str) -> tuple[str, str]:
+    """recipe+poolN → (recipe, "+poolN"); a plain choice → (recipe, "")."""
+    name, sep, n = chosen.partition("+pool")
+    return name, f"{sep}{n}"
+
+
+def _estimate_file(suffix: str) -> str:
+    return suffix.removeprefix("+") if suffix else "plain"
 
 
 def _report(path: Path) -> dict[str, Any] | None:
@@ -90,8 +100,8 @@ def estimate(out: Path, inference: str = "chosen") -> tuple[int, float, list[flo
     the chosen inference (or "plain": the same models with plain inference)."""
     halves = []
     for half in ("0", "1"):
-        pooled = select(out, half).endswith("+pool4") and inference == "chosen"
-        r = _report(out / f"n{half}-estimate-{'pool4' if pooled else 'plain'}.json")
+        suffix = _split(select(out, half))[1] if inference == "chosen" else ""
+        r = _report(out / f"n{half}-estimate-{_estimate_file(suffix)}.json")
         if r is None:
             return None
         halves.append((r["folds"][0]["images"], r["folds"][0]["top1"]))
@@ -108,12 +118,13 @@ def measured_line(out: Path) -> str:
     plain = estimate(out, "plain")
     assert plain is not None
     chosen = select(out, "all")
-    inference = " (evaluate --tta 4 --tta-pool)" if chosen.endswith("+pool4") else ""
+    suffix = _split(chosen)[1]
+    inference = f" (evaluate --tta {suffix.removeprefix('+pool')} --tta-pool)" if suffix else ""
     return (
         f"nested object-wise CV on the 50-image Cornell sample (recipe and inference chosen on inner folds "
         f"only): {pct(top1)} % top-1 on {images} held-out images of unseen objects (halves "
         f"{' / '.join(pct(t) for t in halves)} %), {pct(plain[1])} % with plain inference (graspbag run); "
-        f"shipped: recipe {chosen.removesuffix('+pool4')}{inference}"
+        f"shipped: recipe {_split(chosen)[0]}{inference}"
     )
 
 
@@ -139,10 +150,10 @@ def nested(out: Path) -> None:
                     f"| {name} | {label} | {folds} | **{pct(r['mean']['top1'])}** | {t if not suffix else ''} |"
                 )
         chosen = select(out, str(half))
-        name, suffix = chosen.removesuffix("+pool4"), "+pool4" if chosen.endswith("+pool4") else ""
+        name, suffix = _split(chosen)
         inner = _report(out / f"n{half}-{chosen}.json")
         assert inner is not None
-        est = _report(out / f"n{half}-estimate-{'pool4' if suffix else 'plain'}.json")
+        est = _report(out / f"n{half}-estimate-{_estimate_file(suffix)}.json")
         other = _report(out / f"n{half}-estimate-{'plain' if suffix else 'pool4'}.json")
         print()
         line = f"Chosen: {name}, {INFERENCE[suffix]}; its inner mean (the old-style figure) {pct(inner['mean']['top1'])} %"
