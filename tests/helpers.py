@@ -38,6 +38,14 @@ def graspbag_run(inp: Path, out: Path, model: Path | str, *extra: str) -> tuple[
     return result, json.loads(summary.read_text()) if summary.exists() else {}
 
 
+def evaluate_fold(data: Path, model: Path, out: Path, *extra: str) -> dict[str, Any]:
+    """``graspbag evaluate DATA --model MODEL --whole`` on the CPU; the one fold of its JSON report."""
+    result = invoke("evaluate", data, "--model", model, "--whole", "--device", "cpu", "--json", out, *extra)
+    assert result.exit_code == 0, result.output
+    fold: dict[str, Any] = json.loads(out.read_text())["folds"][0]
+    return fold
+
+
 def require_viewer() -> None:
     """Skips (fails on CI) when Node or the viewer's packages are missing."""
     if shutil.which("node") is None or not (CHECKER.parent / "node_modules" / "@mcap" / "core").is_dir():

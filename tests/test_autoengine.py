@@ -13,7 +13,7 @@ from graspbag.model import autoengine
 from graspbag.model.checkpoint import load_checkpoint
 from graspbag.model.config import Precision
 from graspbag.model.inference import Engine
-from tests.helpers import FIXTURES, graspbag_run, invoke
+from tests.helpers import FIXTURES, evaluate_fold, graspbag_run, invoke
 
 CPU = torch.device("cpu")
 
@@ -133,13 +133,8 @@ def test_evaluate_with_engine_auto_gives_the_fused_engines_figures(
 ) -> None:
     monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
     assert invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1").exit_code == 0
-    figures = {}
-    for engine in ("fused", "auto"):
-        out = tmp_path / f"{engine}.json"
-        ev = invoke(
-            "evaluate", tmp_path / "data", "--model", tiny_model, "--whole", "--engine", engine,
-            "--device", "cpu", "--json", out,
-        )  # fmt: skip
-        assert ev.exit_code == 0, ev.output
-        figures[engine] = json.loads(out.read_text())["folds"][0]
+    figures = {
+        e: evaluate_fold(tmp_path / "data", tiny_model, tmp_path / f"{e}.json", "--engine", e)
+        for e in ("fused", "auto")
+    }
     assert figures["auto"]["top1"] == figures["fused"]["top1"]

@@ -13,7 +13,7 @@ import torch
 
 from graspbag.model import openvino_engine as ove
 from graspbag.model.checkpoint import load_checkpoint
-from tests.helpers import FIXTURES, graspbag_run, invoke, viewer
+from tests.helpers import FIXTURES, evaluate_fold, graspbag_run, invoke, viewer
 
 needs_openvino = pytest.mark.skipif(not ove.installed(), reason=f"needs OpenVINO: {ove.INSTALL}")
 
@@ -74,15 +74,10 @@ def test_run_and_evaluate_with_the_openvino_engine_give_the_fused_engines_result
     assert report["overall"]["top1_agreement"] == 1.0, report["overall"]
 
     assert invoke("synth", tmp_path / "data", "--objects-per-class", "1", "--views", "1").exit_code == 0
-    figures = {}
-    for engine in ("fused", "openvino"):
-        out = tmp_path / f"{engine}.json"
-        ev = invoke(
-            "evaluate", tmp_path / "data", "--model", tiny_model, "--whole", "--engine", engine,
-            "--device", "cpu", "--json", out,
-        )  # fmt: skip
-        assert ev.exit_code == 0, ev.output
-        figures[engine] = json.loads(out.read_text())["folds"][0]
+    figures = {
+        e: evaluate_fold(tmp_path / "data", tiny_model, tmp_path / f"{e}.json", "--engine", e)
+        for e in ("fused", "openvino")
+    }
     assert figures["openvino"]["top1"] == figures["fused"]["top1"]
 
 
