@@ -83,6 +83,10 @@ class LabelLayout:
     def __init__(self) -> None:
         self.boxes: list[tuple[float, float, float, float]] = []
 
+    def reserve(self, x: float, y: float, label: str, size: float) -> None:
+        """A box nothing else may cover (the status line), placed where it is."""
+        self.boxes.append((x, y, 0.62 * size * len(label), size + 4.0))
+
     def place(self, x: float, y: float, label: str, size: float) -> tuple[float, float]:
         w, h = 0.62 * size * len(label), size + 4.0
         while hits := [

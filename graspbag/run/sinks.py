@@ -168,6 +168,9 @@ class AnnotationsSink:
         assert f is not None
         loops, pts, texts = [], [], []
         drawn, layout = 0, LabelLayout()
+        layout.reserve(
+            4.0, 4.0, "graspbag: 40/40 hypotheses valid, top 3 captioned; labelled: top-1 WRONG", 10.0
+        )
         for k, h in enumerate(r.hypotheses):
             if h.grasp is None:
                 continue
