@@ -211,7 +211,7 @@ class PackedConv2d(nn.Module):
             z: torch.Tensor = ops._convolution_pointwise.binary(
                 x, other, w, self.bias, *args, "add", 1.0, "relu" if self.relu else None, [], None
             )
-            return z
+            return z.clamp_(0.0, 6.0) if self.relu6 else z  # no ReLU6 after an add in the fused op
         y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if other is not None:
             y = y.add_(other)
