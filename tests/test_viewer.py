@@ -281,7 +281,8 @@ def test_the_lichtblick_layout_shows_the_heatmap_in_its_own_panel(tmp_path: Path
     assert "overlayTopics" in (tmp_path / "f.json").read_text() and "overlayTopics" not in layout.read_text()
 
 
-def test_only_the_top_few_hypotheses_are_labelled(tmp_path: Path) -> None:
+@pytest.mark.parametrize("keep", [2, 0])
+def test_only_the_top_few_hypotheses_are_labelled(keep: int, tmp_path: Path) -> None:
     """At M x N hypotheses (the demo model at x4: 20) the annotations label the first ``--labels`` drawn ones and draw the
     rest thinner and unlabelled; the hypotheses topic keeps every one."""
     from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
@@ -289,7 +290,7 @@ def test_only_the_top_few_hypotheses_are_labelled(tmp_path: Path) -> None:
     from graspbag.io.recordings import open_recording
 
     out = tmp_path / "run.mcap"
-    args = ["run", str(FIXTURE), "-o", str(out), "--device", "cpu", "--tta", "4", "--labels", "2"]
+    args = ["run", str(FIXTURE), "-o", str(out), "--device", "cpu", "--tta", "4", "--labels", str(keep)]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     with open_recording(out) as rec:
@@ -305,11 +306,11 @@ def test_only_the_top_few_hypotheses_are_labelled(tmp_path: Path) -> None:
         valid = [h for h in hyp["hypotheses"] if "grasp" in h]  # the ones with a rectangle to draw
         status = ann.texts[-1].text
         labels = [t.text for t in ann.texts[:-1]]
-        assert len(labels) == min(2, len(valid)) and all(t.startswith("#") for t in labels)
+        assert len(labels) == min(keep, len(valid)) and all(t.startswith("#") for t in labels)
         loops = [p for p in ann.points if p.type == p.LINE_LOOP]
         assert len(loops) >= len(valid)  # every valid hypothesis drawn, labelled or not
-        if len(valid) > 2:
+        if len(valid) > max(keep, 1):
             crowded += 1
-            assert "top 2 captioned" in status
-            assert sorted({round(p.thickness, 2) for p in loops}) == [0.5, 1.0, 3.0]
+            assert ("top 2 captioned" if keep else "none captioned") in status
+            assert sorted({round(p.thickness, 2) for p in loops}) == ([0.5, 1.0, 3.0] if keep else [0.5, 3.0])
     assert crowded  # the demo model at x4 gives frames with more valid hypotheses than labels

@@ -194,7 +194,7 @@ class AnnotationsSink:
         n_valid = sum(h.valid for h in r.hypotheses)
         status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
         if drawn > self.labels:
-            status += f", top {self.labels} captioned"
+            status += f", top {self.labels} captioned" if self.labels else ", none captioned"
         if not n_valid and r.hypotheses:
             status += f" (no grasp: {r.hypotheses[0].reason.label})"
         if r.truths is not None:  # the ground truth in its own colour, under the hypotheses
