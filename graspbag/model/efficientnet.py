@@ -140,14 +140,6 @@ class ImagenetWeights:
     version: str
     sha256: str
 
-    def as_dict(self) -> dict[str, str]:
-        return {
-            "path": str(self.path),
-            "package": self.package,
-            "version": self.version,
-            "sha256": self.sha256,
-        }
-
 
 def imagenet_weights(backbone: str) -> ImagenetWeights:
     """The installed wheel's weight file for ``backbone`` (``efficientnet_lite0`` →
