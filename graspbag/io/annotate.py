@@ -84,17 +84,24 @@ class LabelLayout:
         self.boxes: list[tuple[float, float, float, float]] = []
 
     def reserve(self, x: float, y: float, label: str, size: float) -> None:
-        """A box nothing else may cover (the status line), placed where it is."""
-        self.boxes.append((x, y, 0.62 * size * len(label), size + 4.0))
+        """A box nothing placed later may cover (the status line), where it is."""
+        self.boxes.append(_box(x, y, label, size))
 
     def place(self, x: float, y: float, label: str, size: float) -> tuple[float, float]:
-        w, h = 0.62 * size * len(label), size + 4.0
-        while hits := [
-            b for b in self.boxes if x < b[0] + b[2] and b[0] < x + w and y < b[1] + b[3] and b[1] < y + h
-        ]:
-            y = max(b[1] + b[3] for b in hits) + 1.0
-        self.boxes.append((x, y, w, h))
-        return x, y
+        """Where ``label`` goes: at ``(x, y)``, or below the boxes it would cover."""
+        box = _box(x, y, label, size)
+        while hits := [b for b in self.boxes if _overlap(box, b)]:
+            box = _box(x, max(b[1] + b[3] for b in hits) + 1.0, label, size)
+        self.boxes.append(box)
+        return box[0], box[1]
+
+
+def _box(x: float, y: float, label: str, size: float) -> tuple[float, float, float, float]:
+    return x, y, 0.62 * size * len(label), size + 4.0
+
+
+def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
 def compressed_image(data: bytes, fmt: str, stamp_ns: int, frame_id: str) -> CompressedImage:

@@ -53,11 +53,6 @@ def is_lite(backbone: str) -> bool:
     return backbone in SPECS
 
 
-def lite_channels(backbone: str, encoder_stages: int) -> int:
-    """The encoder's output channels at the cut."""
-    return SPECS[backbone][_STAGES_AT_STRIDE[encoder_stages] - 1][3]
-
-
 def conv_bn_act(
     cin: int, cout: int, k: int, stride: int = 1, groups: int = 1, act: bool = True
 ) -> nn.Sequential:

@@ -143,14 +143,26 @@ class InputCopySink:
 
 class AnnotationsSink:
     """``foxglove.ImageAnnotations``: top rectangle (thick, cyan), the next valid ones (thin, yellow),
-    plate centres, ``#rank h<head> misfit`` labels on the first ``labels`` valid ones only (at M x N
-    hypotheses every label would stack into unreadable text; the rest are drawn thinner, unlabelled, and
-    every one is on the hypotheses topic) and a status line, at the image's stamp."""
+    plate centres, ``#rank h<head> misfit`` captions on the first ``labels`` drawn ones only (at M x N
+    hypotheses every caption would stack into unreadable text; the rest are drawn thinner, uncaptioned,
+    and every one is on the hypotheses topic) and a status line, at the image's stamp."""
 
     def __init__(self, out: Output, names: OutputNames, labels: int = 3) -> None:
         from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 
         self.out, self.names, self.type, self.labels = out, names, ImageAnnotations, labels
+
+    def _status(self, r: FrameResult) -> str:
+        n_valid = sum(h.valid for h in r.hypotheses)
+        status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
+        if sum(h.grasp is not None for h in r.hypotheses) > self.labels:
+            status += f", top {self.labels} captioned" if self.labels else ", none captioned"
+        if not n_valid and r.hypotheses:
+            status += f" (no grasp: {r.hypotheses[0].reason.label})"
+        if r.score is not None:
+            status += f"; labelled: top-1 {'right' if r.score.top1 else 'WRONG'}"
+            status += f", {sum(r.score.correct)}/{len(r.score.correct)} hypotheses right"
+        return status
 
     def build(self, r: FrameResult) -> Built:
         from graspbag.io.annotate import (
@@ -166,11 +178,11 @@ class AnnotationsSink:
 
         f = r.frame
         assert f is not None
+        status = self._status(r)
+        layout = LabelLayout()
+        layout.reserve(4.0, 4.0, status, 10.0)  # no caption covers the status line
         loops, pts, texts = [], [], []
-        drawn, layout = 0, LabelLayout()
-        layout.reserve(
-            4.0, 4.0, "graspbag: 40/40 hypotheses valid, top 3 captioned; labelled: top-1 WRONG", 10.0
-        )
+        drawn = 0
         for k, h in enumerate(r.hypotheses):
             if h.grasp is None:
                 continue
@@ -191,17 +203,8 @@ class AnnotationsSink:
                 x, y = min(c[0] for c in corners), min(c[1] for c in corners)
                 label, size = f"#{h.rank} {head_label(r, h)} misfit {h.template:.2f}", 11.0 if top else 9.0
                 texts.append(text(*layout.place(x, y - 14, label, size), label, f.stamp_ns, size=size))
-        n_valid = sum(h.valid for h in r.hypotheses)
-        status = f"graspbag: {n_valid}/{len(r.hypotheses)} hypotheses valid"
-        if drawn > self.labels:
-            status += f", top {self.labels} captioned" if self.labels else ", none captioned"
-        if not n_valid and r.hypotheses:
-            status += f" (no grasp: {r.hypotheses[0].reason.label})"
         if r.truths is not None:  # the ground truth in its own colour, under the hypotheses
             loops = [line_loop(c.tolist(), GREEN, f.stamp_ns, 1.5) for c in r.truths] + loops
-        if r.score is not None:
-            status += f"; labelled: top-1 {'right' if r.score.top1 else 'WRONG'}"
-            status += f", {sum(r.score.correct)}/{len(r.score.correct)} hypotheses right"
         texts.append(text(4.0, 4.0, status, f.stamp_ns, size=10.0))
         msg = self.type(points=loops + pts, texts=texts)
         channel = self.out.protobuf_channel(self.names.topic(f.topic, "annotations"), self.type)
