@@ -112,6 +112,13 @@ def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: floa
     show_default=True,
     help="The FCRN's encoder (resnet50: the paper's; the bare ResNet-50 is timed beside it either way).",
 )
+@click.option(
+    "--encoder-stages",
+    type=click.Choice(["3", "4"]),
+    default="4",
+    show_default=True,
+    help="The encoder cut: 4 at stride 32 (the paper), 3 at stride 16 (the shipped models).",
+)
 @click.option("--input-px", default=256, show_default=True)
 @click.option("--channels-last/--no-channels-last", default=True, show_default=True)
 @engine_option(
@@ -130,6 +137,7 @@ def model(
     precision: str,
     hypotheses: int,
     backbone: str,
+    encoder_stages: str,
     input_px: int,
     channels_last: bool,
     engine: str,
@@ -146,6 +154,7 @@ def model(
         precision=precision,
         hypotheses=hypotheses,
         backbone=backbone,
+        encoder_stages=int(encoder_stages),
         input_px=input_px,
         channels_last=channels_last,
         engine=engine,

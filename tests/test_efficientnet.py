@@ -140,3 +140,15 @@ def test_a_lite_model_quantises_to_int8_and_runs(
     ran, summary = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "q.mcap", out, "--precision", "int8")
     assert ran.exit_code == 0, ran.output
     assert summary["frames_ok"] == summary["frames_in"] > 0
+
+
+def test_bench_model_times_a_lite_fcrn_at_the_shipped_models_cut() -> None:
+    result = invoke(
+        "bench", "model", "--backbone", "efficientnet_lite0", "--encoder-stages", "3", "--input-px", "64",
+        "--hypotheses", "2", "--batch-size", "1", "--repeats", "1", "--warmup", "0", "--engine", "fused",
+        "--precision", "fp32", "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.output.strip().splitlines()[-1])
+    assert (record["backbone"], record["encoder_stages"]) == ("efficientnet_lite0", 3)
+    assert record["fcrn_ms_per_frame"] > 0 and "(efficientnet_lite0)" in result.output

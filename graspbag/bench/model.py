@@ -174,6 +174,7 @@ def bench_model(
     hypotheses: int = 10,
     input_px: int = 256,
     backbone: str = "resnet50",
+    encoder_stages: int = 4,
     channels_last: bool = True,
     repeats: int = 5,
     warmup: int = 2,
@@ -210,7 +211,8 @@ def bench_model(
     mode = Engine.FUSED if engine in ("openvino", "all", "auto") else Engine(engine)
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last or mode is Engine.FUSED else torch.contiguous_format
-    fast, naive = _fast_and_naive(ModelConfig(backbone=backbone, hypotheses=hypotheses, input_px=input_px))
+    config = ModelConfig(backbone, encoder_stages, hypotheses, input_px)
+    fast, naive = _fast_and_naive(config)
     resnet = torchvision.models.resnet50(weights=None).eval()
     pristine = copy.deepcopy(fast)  # the engine folds the modules it packs: the peer runtimes start here
     ort_net = _onnxruntime(pristine, input_px) if "onnxruntime" in peers else None
@@ -274,6 +276,7 @@ def bench_model(
         "input_px": input_px,
         "hypotheses": hypotheses,
         "backbone": backbone,
+        "encoder_stages": encoder_stages,
         "channels_last": fmt is torch.channels_last,
         "fcrn_ms_per_frame": round(fcrn_ms / batch_size, 3),
         "resnet50_ms_per_frame": round(resnet_ms / batch_size, 3),
