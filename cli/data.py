@@ -71,8 +71,15 @@ def convert() -> None:
 @click.option(
     "--seed", default=0, show_default=True, help="Seed of the image- and object-wise fold shuffles."
 )
+@click.option(
+    "--depth/--no-depth",
+    default=True,
+    show_default=True,
+    help="Write each image's depth (pcdNNNNd.tiff, else the point cloud pcdNNNN.txt) on /cornell/depth "
+    "(32FC1 metres), for models that see depth; images without depth go without.",
+)
 @click.option("--force", is_flag=True, help="Overwrite OUT if it exists.")
-def cornell(src: Path, out: Path, seed: int, force: bool) -> None:
+def cornell(src: Path, out: Path, seed: int, depth: bool, force: bool) -> None:
     """Convert a Cornell-format directory SRC (real or synthetic) into one MCAP file."""
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.cornell_mcap import write_cornell_mcap
@@ -82,5 +89,5 @@ def cornell(src: Path, out: Path, seed: int, force: bool) -> None:
     dataset = read_cornell(src)
     for line in dataset.report.lines():
         click.echo(line)
-    n = write_cornell_mcap(dataset, out, force=force, seed=seed)
+    n = write_cornell_mcap(dataset, out, force=force, seed=seed, depth=depth)
     click.echo(f"wrote {out} ({n} images, {out.stat().st_size / 1e6:.1f} MB)")

@@ -15,6 +15,7 @@ from .options import (
     device_option,
     engine_option,
     force_option,
+    hypotheses_option,
     json_file_option,
     markdown_option,
     max_opening_option,
@@ -83,6 +84,7 @@ from .options import (
 @mcap_option("Write predictions against ground truth as MCAP for the viewer.")
 @max_opening_option
 @tta_option
+@hypotheses_option
 @click.option(
     "--tta-pool/--tta-average",
     default=True,
@@ -114,6 +116,7 @@ def evaluate(
     mcap_path: Path | None,
     max_opening_px: float | None,
     tta: int | None,
+    hypotheses: int | None,
     tta_pool: bool,
     device: str,
     precision: str,
@@ -153,6 +156,7 @@ def evaluate(
                 engine=engine,
                 max_opening_px=max_opening_px,
                 tta=tta,
+                hypotheses=hypotheses,
                 tta_pool=tta_pool,
                 figures=figures,
                 figures_count=figures_count,

@@ -21,6 +21,7 @@ from graspbag.errors import ExitCode, GraspbagError, Interrupted
 from .bench import bench
 from .compare import baseline, compare
 from .data import convert, synth
+from .detectors import declare, train_ggcnn
 from .evaluate import evaluate
 from .info import info
 from .model import export, models, train
@@ -77,6 +78,8 @@ cli.add_command(bench)
 cli.add_command(synth)
 cli.add_command(convert)
 cli.add_command(train)
+cli.add_command(train_ggcnn)
+cli.add_command(declare)
 cli.add_command(evaluate)
 cli.add_command(export)
 cli.add_command(models)

@@ -180,8 +180,9 @@ def model_option(multiple: bool = False) -> Callable[[FC], FC]:
         multiple=multiple,
         type=ModelRef(),
         help="demo (the default: synthetic-data demo weights, not for real robots), cornell-sample "
-        "(trained on 50 real Cornell images: for real tabletop images) or a checkpoint from graspbag train."
-        + (" Repeat once per fold." if multiple else ""),
+        "(trained on 50 real Cornell images: for real tabletop images), a checkpoint from graspbag train, "
+        "or an ONNX grasp detector of the GG-CNN / GR-ConvNet convention (MODEL.onnx: quality, cos, sin, "
+        "width maps; see graspbag declare)." + (" Repeat once per fold." if multiple else ""),
     )
 
 
@@ -194,6 +195,16 @@ def tta_option(f: FC) -> FC:
         "turns, diagonal mirrors, through the network in one batch, the maps mapped back and the M x N "
         "hypotheses ranked together (N times the network's work). 1 is the single pass "
         "[default: the inference the model was measured with, shown by graspbag models].",
+    )(f)
+
+
+def hypotheses_option(f: FC) -> FC:
+    return click.option(
+        "--hypotheses",
+        type=click.IntRange(min=1),
+        default=None,
+        help="An ONNX quality-map model's hypotheses per frame: its strongest quality peaks [default: 5]. "
+        "(A graspbag model has one per head, times --tta.)",
     )(f)
 
 

@@ -24,6 +24,7 @@ from .options import (
     engine_option,
     for_the_run_path,
     force_option,
+    hypotheses_option,
     max_opening_option,
     model_option,
     on_a_terminal,
@@ -222,6 +223,20 @@ class _Signals:
 )
 @max_opening_option
 @tta_option
+@hypotheses_option
+@click.option(
+    "--depth-topic",
+    help="Depth image topic (16UC1/mono16 millimetres, 32FC1 metres; ROS Image or foxglove.RawImage) "
+    "paired with each colour frame by the nearest stamp, for ONNX models that see depth or RGB-D; a frame "
+    "with no depth image within --depth-tolerance is an error record, never dropped.",
+)
+@click.option(
+    "--depth-tolerance",
+    type=click.FloatRange(min=0),
+    default=20.0,
+    show_default=True,
+    help="With --depth-topic: the furthest, in milliseconds, a depth stamp may be from its colour frame's.",
+)
 @click.option(
     "--summary-json", type=click.Path(dir_okay=False, path_type=Path), help="Write the run summary as JSON."
 )
@@ -346,6 +361,9 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             compression=opts["compression"],
             io_threads=opts["io_threads"],
             tta=opts["tta"],
+            hypotheses=opts["hypotheses"],
+            depth_topic=opts["depth_topic"],
+            depth_tolerance_ns=round(opts["depth_tolerance"] * 1e6),
         )
     except ConfigError as err:
         raise click.UsageError(str(err)) from err

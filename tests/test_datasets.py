@@ -174,7 +174,8 @@ def test_reader_reports_every_quirk(cornell_sample: Path, tmp_path: Path) -> Non
     assert r.images_without_rectangle_files == [102]
     assert r.images_without_positives == [103]
     assert r.rectangle_files_without_image == [104]
-    assert r.other_files == {".tiff": 1}
+    assert r.other_files == {}  # the depth image is read as one (and would fail only where depth is used)
+    assert r.depth_images == 1
     text = "\n".join(r.lines())
     assert "skipped 1 rectangles with NaN vertices in pcd0101cpos.txt" in text
     assert "images missing from z.txt (no object id): 1: pcd0101" in text
@@ -307,7 +308,10 @@ def test_directory_to_mcap_to_samples_synthetic(synth_dir: Path, tmp_path: Path)
 def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path) -> None:
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
     from mcap.reader import make_reader
+
+    from graspbag.datasets.cornell_mcap import DEPTH_TOPIC
 
     ds = read_cornell(cornell_sample)
     out = tmp_path / "cornell.mcap"
@@ -315,7 +319,7 @@ def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path)
     assert result.exit_code == 0, result.output
     assert "50 images (folders layout), 233 positive and 145 negative rectangles" in result.output
     same_samples(ds.samples, read_cornell_mcap(out).samples)
-    stamps: dict[str, list[int]] = {IMAGE_TOPIC: [], ANNOTATION_TOPIC: [], LABEL_TOPIC: []}
+    stamps: dict[str, list[int]] = {IMAGE_TOPIC: [], ANNOTATION_TOPIC: [], LABEL_TOPIC: [], DEPTH_TOPIC: []}
     with out.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -324,6 +328,7 @@ def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path)
             IMAGE_TOPIC: "protobuf",
             ANNOTATION_TOPIC: "protobuf",
             LABEL_TOPIC: "json",
+            DEPTH_TOPIC: "protobuf",  # the sample's pcdNNNNd.tiff, 32FC1 metres
         }
         assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
         for _s, channel, message in reader.iter_messages():
@@ -331,6 +336,10 @@ def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path)
                 img = CompressedImage.FromString(message.data)
                 assert img.format == "png" and img.data[:8] == b"\x89PNG\r\n\x1a\n"
                 stamps[channel.topic].append(img.timestamp.seconds * 10**9 + img.timestamp.nanos)
+            elif channel.topic == DEPTH_TOPIC:
+                depth = RawImage.FromString(message.data)
+                assert (depth.encoding, depth.width, depth.height, depth.step) == ("32FC1", 640, 480, 2560)
+                stamps[channel.topic].append(depth.timestamp.seconds * 10**9 + depth.timestamp.nanos)
             elif channel.topic == ANNOTATION_TOPIC:
                 ann = ImageAnnotations.FromString(message.data)
                 assert {p.timestamp.ToNanoseconds() for p in ann.points} == {message.log_time}
@@ -338,7 +347,10 @@ def test_directory_to_mcap_to_samples_real(cornell_sample: Path, tmp_path: Path)
             else:
                 stamps[channel.topic].append(message.log_time)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert stamps[IMAGE_TOPIC] == stamps[ANNOTATION_TOPIC] == stamps[LABEL_TOPIC]
+    assert stamps[IMAGE_TOPIC] == stamps[ANNOTATION_TOPIC] == stamps[LABEL_TOPIC] == stamps[DEPTH_TOPIC]
+    back = read_cornell_mcap(out).samples
+    assert np.array_equal(back[0].read_depth(), ds.samples[0].read_depth())
+    assert 0.5 < float(back[0].read_depth()[240, 320]) < 1.5  # metres, not millimetres: about 1.1 m
     assert set(meta) == {"graspbag.dataset", "graspbag.splits", "graspbag.overlays"}
     assert meta["graspbag.overlays"] == {ANNOTATION_TOPIC: IMAGE_TOPIC}
     assert {"image", "object", "shape"} <= set(meta["graspbag.splits"])

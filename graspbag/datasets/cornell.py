@@ -91,6 +91,32 @@ def largest_area_index(corners: FloatArray) -> int:
 # Four digits in Cornell's own files; more in a synthetic set of over 9 900 images (pcd10000...).
 _IMAGE = re.compile(r"^pcd(\d{4,})r\.png$")
 _RECTS = re.compile(r"^pcd(\d{4,})c(pos|neg)\.txt$")
+#: depth: the pcdNNNNd.tiff images many copies carry (metres, float32), else the point clouds pcdNNNN.txt
+_DEPTH = re.compile(r"^pcd(\d{4,})d\.tiff?$")
+_CLOUD = re.compile(r"^pcd(\d{4,})\.txt$")
+
+
+def depth_from_cloud(text: str, shape: tuple[int, int], where: str) -> NDArray[np.float32]:
+    """A Cornell point cloud (PCD ASCII, ``x y z rgb index`` per point, millimetres) as a depth image
+    in metres, as GG-CNN's ``generate_cornell_depth`` makes one: each point's distance from the sensor at
+    pixel ``(index // W, index % W)``; pixels without a point are 0 (holes, filled by the reader)."""
+    depth = np.zeros(shape, np.float32)
+    rows = []
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 5 and parts[0][:1] in "-.0123456789":
+            rows.append(parts)
+    if not rows:
+        raise DatasetError(f"{where}: no points (expected PCD ASCII lines of x y z rgb index)")
+    try:
+        values = np.array(rows, dtype=np.float64)
+    except ValueError as err:
+        raise DatasetError(f"{where}: a point line is not five numbers ({err})") from err
+    index = values[:, 4].astype(np.int64)
+    ok = (index >= 0) & (index < shape[0] * shape[1]) & np.isfinite(values[:, :3]).all(axis=1)
+    distance = np.sqrt((values[ok, :3] ** 2).sum(axis=1)) / 1000.0
+    depth.reshape(-1)[index[ok]] = distance.astype(np.float32)
+    return depth
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -109,6 +135,8 @@ class GraspSample:
     background: str | None = None
     png_path: Path | None = None
     png_data: bytes | None = None
+    depth_path: Path | None = None  #: pcdNNNNd.tiff (metres) or the point cloud pcdNNNN.txt
+    depth_m: NDArray[np.float32] | None = None  #: the depth image itself (from a Cornell MCAP)
 
     @property
     def name(self) -> str:
@@ -132,6 +160,33 @@ class GraspSample:
             where = self.png_path or self.name
             raise DatasetError(f"{where}: not a decodable PNG/JPEG image ({len(data)} bytes)")
         return np.ascontiguousarray(bgr[:, :, ::-1])
+
+    @property
+    def has_depth(self) -> bool:
+        return self.depth_m is not None or self.depth_path is not None
+
+    def read_depth(self) -> NDArray[np.float32]:
+        """The depth image ``(H, W)`` in metres, 0 where there is none (the image's size)."""
+        if self.depth_m is not None:
+            return self.depth_m
+        p = self.depth_path
+        if p is None:
+            raise DatasetError(
+                f"{self.name}: no depth image (a depth model needs pcdNNNNd.tiff or the point cloud pcdNNNN.txt "
+                "beside the image, or a Cornell MCAP converted from such a directory)"
+            )
+        if p.suffix == ".txt":
+            h, w = self.read_image().shape[:2]
+            try:
+                return depth_from_cloud(p.read_text("ascii", errors="replace"), (h, w), str(p))
+            except OSError as err:
+                raise DatasetError(f"{p}: cannot read the point cloud ({err.strerror})") from err
+        depth = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if depth is None or depth.ndim != 2:
+            raise DatasetError(f"{p}: not a one-channel depth TIFF")
+        out = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        out[out < 0] = 0.0
+        return out
 
     def label(self) -> dict[str, object]:
         """Everything but the pixels, as plain JSON values (the Cornell-MCAP label message); what
@@ -219,6 +274,7 @@ class CornellReport:
     objects: int = 0
     object_names: int = 0
     other_files: dict[str, int] = field(default_factory=dict)
+    depth_images: int = 0  #: images with a depth image (pcdNNNNd.tiff) or a point cloud (pcdNNNN.txt)
 
     def lines(self) -> list[str]:
         """A human-readable account, one fact a line."""
@@ -233,6 +289,8 @@ class CornellReport:
             f"objects: {self.objects} ids, {self.object_names} names"
             + ("" if self.has_z else " (no z.txt: object- and shape-wise splits unavailable)"),
         ]
+        if self.depth_images:
+            out.append(f"depth: {self.depth_images} of {self.images} images (pcdNNNNd.tiff or pcdNNNN.txt)")
         if self.nan_groups_skipped:
             out.append(
                 f"skipped {self.nan_groups_skipped} rectangles with NaN vertices in "
@@ -313,6 +371,8 @@ def read_cornell(root: str | Path) -> CornellDataset:
     report = CornellReport(root=str(base))
     images: dict[int, Path] = {}
     rects: dict[tuple[int, str], Path] = {}
+    depths: dict[int, Path] = {}
+    clouds: dict[int, Path] = {}
     folders = sorted(p for p in base.iterdir() if p.is_dir() and p.name.isdigit())
     report.layout = "folders" if folders else "flat"
     for folder in [base, *folders]:
@@ -323,6 +383,10 @@ def read_cornell(root: str | Path) -> CornellDataset:
                 images[int(m.group(1))] = p
             elif m := _RECTS.match(p.name):
                 rects[(int(m.group(1)), m.group(2))] = p
+            elif m := _DEPTH.match(p.name):
+                depths[int(m.group(1))] = p
+            elif m := _CLOUD.match(p.name):
+                clouds[int(m.group(1))] = p
             elif folder is not base or p.name not in ("z.txt", "backgroundMapping.txt"):
                 report.other_files[p.suffix] = report.other_files.get(p.suffix, 0) + 1
 
@@ -366,11 +430,13 @@ def read_cornell(root: str | Path) -> CornellDataset:
                 shape_class=shape_class(info.object_name) if info else None,
                 background=(info.background if info and info.background else backgrounds.get(image_id)),
                 png_path=png,
+                depth_path=depths.get(image_id) or clouds.get(image_id),
             )
         )
     report.images = len(samples)
     report.positives = sum(len(s.positives) for s in samples)
     report.negatives = sum(len(s.negatives) for s in samples)
+    report.depth_images = sum(s.has_depth for s in samples)
     report.objects = len({s.object_id for s in samples if s.object_id is not None})
     report.object_names = len({s.object_name for s in samples if s.object_name is not None})
     if not samples:

@@ -5,6 +5,9 @@ Per image, at one log time (the image's timestamp, 100 ms apart from a fixed epo
 - ``/cornell/image``: ``foxglove.CompressedImage``, the original PNG bytes untouched;
 - ``/cornell/annotations``: ``foxglove.ImageAnnotations``, positives green and negatives red as
   LINE_LOOPs plus the image name, with the image's timestamp so Foxglove overlays them;
+- ``/cornell/depth``: ``foxglove.RawImage``, ``32FC1`` metres, when the directory has depth
+  (``pcdNNNNd.tiff`` or the point clouds ``pcdNNNN.txt``; holes left as 0), for models that see depth
+  (``graspbag run --depth-topic /cornell/depth``);
 - ``/cornell/labels``: ``graspbag.CornellLabel`` JSON (``schemas/cornell_label.json``), naming the image
   topic and stamp it labels, so ``graspbag run`` over the file scores every frame (:mod:`graspbag.io.labels`).
 
@@ -21,6 +24,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 from numpy.typing import NDArray
 
@@ -36,6 +40,7 @@ from graspbag.io.outputs import stamp_record
 from graspbag.io.recordings import open_recording
 
 IMAGE_TOPIC = "/cornell/image"
+DEPTH_TOPIC = "/cornell/depth"
 ANNOTATION_TOPIC = "/cornell/annotations"
 LABEL_TOPIC = "/cornell/labels"
 EPOCH_NS = 1_300_000_000 * 1_000_000_000  # 2011-03-13, around when Cornell was recorded
@@ -60,16 +65,43 @@ def split_assignments(samples: tuple[GraspSample, ...], seed: int = 0) -> dict[s
     return out
 
 
-def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = False, seed: int = 0) -> int:
-    """Write ``dataset`` as MCAP; returns the number of images written."""
+def depth_message(depth_m: NDArray[np.float32], stamp_ns: int, frame_id: str) -> RawImage:
+    """A depth image in metres as ``foxglove.RawImage`` ``32FC1`` (little-endian rows, no padding)."""
+    from graspbag.io.annotate import timestamp
+
+    h, w = depth_m.shape
+    data = np.ascontiguousarray(depth_m, dtype="<f4").tobytes()
+    return RawImage(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        width=w,
+        height=h,
+        encoding="32FC1",
+        step=4 * w,
+        data=data,
+    )
+
+
+def write_cornell_mcap(
+    dataset: CornellDataset, out: str | Path, force: bool = False, seed: int = 0, depth: bool = True
+) -> int:
+    """Write ``dataset`` as MCAP (with each image's depth where the dataset has it and ``depth``);
+    returns the number of images written."""
     report = dataset.report
     with McapOutput(out, force=force) as mcap:
         image_ch = mcap.protobuf_channel(IMAGE_TOPIC, CompressedImage)
+        depth_ch = (
+            mcap.protobuf_channel(DEPTH_TOPIC, RawImage)
+            if depth and any(s.has_depth for s in dataset.samples)
+            else None
+        )
         ann_ch = mcap.protobuf_channel(ANNOTATION_TOPIC, ImageAnnotations)
         label_ch = mcap.json_channel(LABEL_TOPIC, "cornell_label")
         for i, sample in enumerate(dataset.samples):
             t = EPOCH_NS + i * PERIOD_NS
             mcap.write_proto(image_ch, t, compressed_image(sample.read_png(), "png", t, FRAME_ID))
+            if depth_ch is not None and sample.has_depth:
+                mcap.write_proto(depth_ch, t, depth_message(sample.read_depth(), t, FRAME_ID))
             ann = ImageAnnotations(
                 points=[line_loop(c, GREEN, t) for c in sample.positives]
                 + [line_loop(c, RED, t, thickness=1.0) for c in sample.negatives],
@@ -90,7 +122,12 @@ def write_cornell_mcap(dataset: CornellDataset, out: str | Path, force: bool = F
                 "format": "graspbag cornell-mcap 1",
                 "graspbag_version": __version__,
                 "report": summary,
-                "topics": {"image": IMAGE_TOPIC, "annotations": ANNOTATION_TOPIC, "labels": LABEL_TOPIC},
+                "topics": {
+                    "image": IMAGE_TOPIC,
+                    "annotations": ANNOTATION_TOPIC,
+                    "labels": LABEL_TOPIC,
+                    **({"depth": DEPTH_TOPIC} if depth_ch is not None else {}),
+                },
             },
         )
         mcap.metadata("graspbag.overlays", {ANNOTATION_TOPIC: IMAGE_TOPIC})
@@ -109,12 +146,15 @@ def read_cornell_mcap(path: str | Path) -> CornellDataset:
     """Read a file written by :func:`write_cornell_mcap` back into the samples the directory gave."""
     p = Path(path)
     images: dict[int, bytes] = {}
+    depths: dict[int, NDArray[np.float32]] = {}
     labels: dict[int, dict[str, Any]] = {}
     try:
         with open_recording(p) as rec:
-            for message in rec.messages([IMAGE_TOPIC, LABEL_TOPIC]):
+            for message in rec.messages([IMAGE_TOPIC, LABEL_TOPIC, DEPTH_TOPIC]):
                 if message.channel.topic == LABEL_TOPIC:
                     labels[message.log_time_ns] = json.loads(message.data)
+                elif message.channel.topic == DEPTH_TOPIC:
+                    depths[message.log_time_ns] = _depth(RawImage.FromString(message.data))
                 else:
                     images[message.log_time_ns] = CompressedImage.FromString(message.data).data
             if rec.damaged:
@@ -145,11 +185,18 @@ def read_cornell_mcap(path: str | Path) -> CornellDataset:
                 shape_class=lab.get("shape_class"),
                 background=lab.get("background"),
                 png_data=images[t],
+                depth_m=depths.get(t),
             )
         )
     report_values = json.loads(meta["graspbag.dataset"]["report"])
     report = CornellReport(**{k: v for k, v in report_values.items() if k in CornellReport.__slots__})
     return CornellDataset(tuple(samples), report)
+
+
+def _depth(m: RawImage) -> NDArray[np.float32]:
+    if m.encoding != "32FC1" or m.step != 4 * m.width or len(m.data) != m.step * m.height:
+        raise ValueError(f"a depth message is not {m.width}x{m.height} 32FC1 without padding")
+    return np.frombuffer(m.data, dtype="<f4").reshape(m.height, m.width).astype(np.float32)
 
 
 def _rectangles(records: list[dict[str, Any]]) -> NDArray[np.float64]:

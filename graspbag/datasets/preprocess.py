@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -146,3 +147,33 @@ def warp_image(image: NDArray[np.uint8], transform: Affine, out_px: int) -> NDAr
         borderValue=(0, 0, 0),
     )
     return np.ascontiguousarray(out)
+
+
+def fill_depth_holes(depth_m: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``depth_m`` (metres) with its holes (0: no return) filled as GG-CNN fills them (its
+    ``DepthImage.inpaint``: ``cv2.inpaint``, Navier-Stokes, radius 1, on the image scaled into [0, 1]
+    with a one-pixel border); unchanged without holes."""
+    holes = depth_m == 0
+    if not holes.any():
+        return depth_m
+    scale = float(np.abs(depth_m).max())
+    if scale == 0:
+        return depth_m  # no return at all: nothing to fill from
+    padded = cv2.copyMakeBorder(depth_m, 1, 1, 1, 1, cv2.BORDER_DEFAULT)
+    mask = (padded == 0).astype(np.uint8)
+    filled = cv2.inpaint(padded / np.float32(scale), mask, 1, cv2.INPAINT_NS)
+    out: NDArray[np.float32] = (filled[1:-1, 1:-1] * np.float32(scale)).astype(np.float32)
+    return out
+
+
+def warp_depth(depth: NDArray[np.float32], transform: Affine, out_px: int) -> NDArray[np.float32]:
+    """A depth image (metres) through ``transform`` into an ``out_px`` square (bilinear, edges
+    repeated: no false zeros at the border)."""
+    warped: Any = cv2.warpAffine(
+        np.ascontiguousarray(depth, dtype=np.float32),
+        transform.matrix,
+        (out_px, out_px),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return np.asarray(warped, dtype=np.float32)

@@ -241,6 +241,59 @@ def decode_pixels(f: ImageFields) -> NDArray[np.uint8]:
     return fmt.to_rgb(pixels)
 
 
+#: depth encodings: numpy dtype and the factor to metres (REP 118: 16UC1 millimetres, 32FC1 metres)
+DEPTH_FORMATS: dict[str, tuple[str, float]] = {
+    "16UC1": ("u2", 0.001),
+    "mono16": ("u2", 0.001),
+    "32FC1": ("f4", 1.0),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class DepthFrame:
+    """A depth image in metres; 0 where the sensor had no return (NaN, infinities and zeros alike)."""
+
+    depth_m: NDArray[np.float32]  #: (H, W)
+    stamp_ns: int
+    encoding: str
+
+
+def decode_depth(f: ImageFields) -> NDArray[np.float32]:
+    """A raw depth image → metres, ``(H, W)`` float32, with step and endianness; holes are 0."""
+    if f.compressed:
+        raise FrameError(
+            f"a compressed depth image ({short(repr(f.encoding), 60)}) is not supported; supported: raw "
+            f"{', '.join(DEPTH_FORMATS)} (sensor_msgs/Image, foxglove.RawImage)"
+        )
+    if f.encoding not in DEPTH_FORMATS:
+        raise FrameError(
+            f"unsupported depth encoding {short(repr(f.encoding), 60)}; supported: {', '.join(DEPTH_FORMATS)}"
+        )
+    kind, to_m = DEPTH_FORMATS[f.encoding]
+    check_size(f.width, f.height, "depth image")
+    itemsize = np.dtype(kind).itemsize
+    row = f.width * itemsize
+    step = f.step or row
+    if step < row or len(f.data) < step * (f.height - 1) + row:
+        raise FrameError(
+            f"depth data of {len(f.data)} bytes (step {step}) does not hold {f.width}x{f.height} {f.encoding}"
+        )
+    buf = np.frombuffer(f.data, dtype=np.uint8, count=step * (f.height - 1) + row)
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(f.height, row), strides=(step, 1))
+    dtype = np.dtype(kind).newbyteorder(">" if f.big_endian else "<")
+    depth = np.ascontiguousarray(rows).view(dtype).reshape(f.height, f.width).astype(np.float32) * np.float32(
+        to_m
+    )
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def to_depth_frame(message: RawMessage, decoded: Any) -> DepthFrame:
+    f = fields_of(message, decoded)
+    stamp = f.stamp_ns if f.stamp_ns > 0 else message.log_time_ns
+    return DepthFrame(decode_depth(f), stamp, f.encoding)
+
+
 def check_size(width: int, height: int, what: str = "image") -> None:
     """Refuse sizes no camera makes before anything is allocated: the pixel and side limits."""
     if width <= 0 or height <= 0:

@@ -208,6 +208,24 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def load_model(path: str | Path) -> Any:
+    """A graspbag checkpoint, or an ``.onnx`` quality-map model (GG-CNN / GR-ConvNet convention:
+    :class:`graspbag.model.graspmaps.QualityMapModel`); either fails with a :class:`CheckpointError`."""
+    p = Path(path)
+    if p.suffix.lower() == ".onnx":
+        from graspbag.model.graspmaps import load_quality_map_model
+
+        if not p.is_file():
+            raise CheckpointError(f"{p}: no such model file")
+        return load_quality_map_model(p)
+    return load_checkpoint(p)
+
+
+def is_quality_map_model(model: object) -> bool:
+    """Whether :func:`load_model` gave an ONNX quality-map model (not a graspbag checkpoint)."""
+    return not isinstance(model, Checkpoint)
+
+
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Read a checkpoint without executing pickled code; every failure is a :class:`CheckpointError`."""
     p = Path(path)

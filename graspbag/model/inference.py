@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from graspbag.core.ranking import RankingConfig, RankingResult, rank_maps
 from graspbag.core.transforms import Affine
-from graspbag.datasets.preprocess import PreprocessConfig, warp_image
+from graspbag.datasets.preprocess import PreprocessConfig, fill_depth_holes, warp_depth, warp_image
 from graspbag.errors import ConfigError
 from graspbag.model.config import Precision
 from graspbag.model.precision import autocast
@@ -153,6 +153,28 @@ def view_pixels(image: NDArray[np.uint8], views: list[View], input_px: int) -> N
     return np.stack([warp_image(image, v.to_input, input_px).transpose(2, 0, 1) for v in views])
 
 
+def with_depth(
+    depth_m: NDArray[np.float32],
+    size: tuple[int, ...],
+    rgb: NDArray[np.uint8],
+    to_input: list[Affine],
+    side: int,
+) -> NDArray[np.float32]:
+    """``(N, 4, S, S)`` float32 network inputs of a model that sees depth: each view's depth crop in
+    metres (holes filled first) before its RGB channels (``rgb``: the views' ``(N, 3, S, S)``); ``size``
+    is the colour image's ``(H, W)``, which the depth image must have (registered to the colour camera)."""
+    from graspbag.io.images import FrameError
+
+    if depth_m.shape != size:
+        raise FrameError(
+            f"its depth image is {depth_m.shape[1]}x{depth_m.shape[0]}, the colour image {size[1]}x{size[0]}; "
+            "supported: depth registered to the colour camera (the same size, e.g. aligned_depth_to_color)"
+        )
+    filled = fill_depth_holes(depth_m)
+    crops = np.stack([warp_depth(filled, t, side) for t in to_input])
+    return np.concatenate([crops[:, None], rgb.astype(np.float32)], axis=1)
+
+
 def map_back(
     maps: NDArray[np.float32], reference: Affine, transformed: Affine, side: int
 ) -> NDArray[np.float32]:
@@ -226,6 +248,8 @@ class Predictor:
         self.precision = Precision(precision)
         self.ranking = ranking
         self._forward: Any
+        #: the model's own decoding of its outputs (a quality-map model's peaks), instead of the GMM ranking
+        self._decode = getattr(model, "decode", None)
         if isinstance(model, PeerNetwork):
             self.engine, self.channels_last = Engine(model.engine), False
             model.check(device)
@@ -270,7 +294,22 @@ class Predictor:
         maps: torch.Tensor = out.float()
         return maps
 
+    @property
+    def sees_depth(self) -> bool:
+        """The network takes depth (metres) before the RGB channels (a quality-map model's contract)."""
+        contract = getattr(self.model, "contract", None)
+        return bool(contract is not None and contract.channels.needs_depth)
+
+    @property
+    def one_heatmap(self) -> bool:
+        """The model's first output map is its heatmap whatever the hypotheses (a quality map), rather
+        than one map per hypothesis (belief maps)."""
+        return self._decode is not None
+
     def rank(self, maps: torch.Tensor | NDArray[np.float32]) -> RankingResult:
+        if self._decode is not None:
+            decoded: RankingResult = self._decode(maps)
+            return decoded
         return rank_maps(maps, self.ranking)
 
     def predict(self, batch: list[Prepared]) -> tuple[torch.Tensor, RankingResult]:

@@ -73,7 +73,8 @@ def save_figures(results: Sequence[ImageResult], out_dir: str | Path, pre: Prepr
         label = f"{r.sample.name} {r.sample.object_name or ''} top-1 {'ok' if r.correct[0] else 'wrong'}"
         cv2.putText(view, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
         # The view on top, the M maps (best first) in a row under it, as wide as the view.
-        ranked = r.maps[[h.index for h in r.hypotheses]]
+        # (one map: a quality-map model's, under every hypothesis)
+        ranked = r.maps if len(r.maps) == 1 else r.maps[[h.index for h in r.hypotheses]]
         strip = colour_maps(ranked, size // len(ranked))
         canvas = np.zeros((size + strip.shape[0], size, 3), np.uint8)
         canvas[:size] = view

@@ -18,7 +18,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -42,7 +42,7 @@ from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic
 from graspbag.model.checkpoint import Checkpoint
 from graspbag.model.config import ALL_TRAIN, ESTIMATE, Precision
-from graspbag.model.inference import Predictor, Prepared, prepare
+from graspbag.model.inference import Predictor, Prepared, prepare, with_depth
 from graspbag.review.evaloutputs import save_figures, write_eval_mcap
 from graspbag.review.results import ImageResult
 
@@ -142,9 +142,12 @@ def _image_results(
     keep_maps: bool,
     ranking: RankingConfig,
     with_features: bool = False,
+    one_heatmap: bool = False,
 ) -> list[ImageResult]:
     out = []
     scores = [s for s in Score if s is not Score.LEARNED or ranking.learned is not None]
+    if one_heatmap:  # a quality-map model: its peaks' quality is its only score
+        scores = [Score.PEAK]
     tops = {s.value: top_by_score(result, s, ranking) for s in scores}
     feats = learned_features(result) if with_features else None  # for learning the learned score
     for b, (sample, prep) in enumerate(zip(chunk, prepared, strict=True)):
@@ -154,7 +157,7 @@ def _image_results(
         by_index = {h.index: c for h, c in zip(hyps, correct, strict=True)}
         top1 = {s: bool(result.valid[b, tops[s][b]]) and by_index[int(tops[s][b])] for s in tops}
         right = np.array([by_index[i] for i in range(len(hyps))], dtype=bool)
-        kept = maps[b].float().cpu().numpy() if keep_maps else None
+        kept = (maps[b, :1] if one_heatmap else maps[b]).float().cpu().numpy() if keep_maps else None
         f = feats[b] if feats is not None else None
         out.append(ImageResult(sample, hyps, correct, top1, kept, f, result.valid[b], right))
     return out
@@ -182,13 +185,39 @@ def evaluate_model(
             images = [s.read_image() for s in chunk]
             prepared, maps, result = predictor.predict_augmented(images, pre, tta, pool=tta_pool)
         else:
-            prepared = [prepare(s.read_image(), pre) for s in chunk]
+            prepared = [_prepared(s, pre, predictor.sees_depth) for s in chunk]
             maps, result = predictor.predict(prepared)
         keep = keep_maps > len(out)
-        out += _image_results(chunk, prepared, maps, result, metric, keep, predictor.ranking, with_features)
+        out += _image_results(
+            chunk,
+            prepared,
+            maps,
+            result,
+            metric,
+            keep,
+            predictor.ranking,
+            with_features,
+            predictor.one_heatmap,
+        )
         if progress:
             progress(len(chunk))
     return out
+
+
+def _prepared(sample: GraspSample, pre: PreprocessConfig, depth: bool) -> Prepared:
+    """The plain crop of a sample; for a model that sees depth, with its depth first, as a run makes it."""
+    image = sample.read_image()
+    p = prepare(image, pre)
+    if not depth:
+        return p
+    pixels = with_depth(
+        sample.read_depth(),
+        image.shape[:2],
+        p.pixels[None],
+        [pre.to_input(image.shape[1], image.shape[0])],
+        pre.input_px,
+    )
+    return Prepared(pixels[0], p.to_map)
 
 
 def evaluate_oracle(
@@ -292,6 +321,7 @@ class EvalRequest:
     max_opening_px: float | None = None
     tta: int | None = None  #: test-time transforms (1: the single pass); None: the model's own inference
     tta_pool: bool = True  #: rank the transforms' M x tta hypotheses together (else average the maps)
+    hypotheses: int | None = None  #: a quality-map model's peaks per image (None: its own)
     figures: Path | None = None
     figures_count: int = 12
     mcap_path: Path | None = None
@@ -304,7 +334,7 @@ def run_evaluation(
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
     from graspbag.datasets.cornell_mcap import load_dataset
     from graspbag.errors import ConfigError, refuse_to_overwrite
-    from graspbag.model.checkpoint import load_checkpoint
+    from graspbag.model.checkpoint import is_quality_map_model, load_model
     from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
 
     r = request
@@ -317,7 +347,21 @@ def run_evaluation(
         paths = list(r.models) or [demo_checkpoint()]
         if not r.models:
             notes.append(f"model: the shipped demo checkpoint ({DEMO_LABEL})")
-        ckpts = [(p, load_checkpoint(p)) for p in paths]
+        ckpts = [(p, load_model(p)) for p in paths]
+        if r.hypotheses is not None:
+            if not all(is_quality_map_model(c) for _, c in ckpts):
+                raise ConfigError("--hypotheses sets an ONNX quality-map model's peaks per image")
+            ckpts = [(p, cast(Any, c).with_peaks(r.hypotheses)) for p, c in ckpts]
+        foreign = [p.name for p, c in ckpts if is_quality_map_model(c) and "split" not in c.provenance]
+        if foreign and r.split is None and r.fold is None and not r.whole:
+            # a model trained elsewhere: no fold of this data is its test fold; every image is a test image
+            r = replace(r, whole=True)
+            notes.append(
+                f"{', '.join(foreign)}: trained outside graspbag, so every image is a test image (--whole); "
+                "weights trained on a random split of all of Cornell have seen most Cornell images"
+            )
+        if all(is_quality_map_model(c) for _, c in ckpts) and r.score == "template":
+            r = replace(r, score="peak")  # what the default means for them: the peaks' quality
         notes += sorted({_inference_note(r, c) for _, c in ckpts})
     kind, folds, holdout = _folds(r, ckpts)
     dataset = load_dataset(r.data)
@@ -445,6 +489,8 @@ def _evaluate_fold(
     progress: Callable[[int], None] | None,
 ) -> list[ImageResult]:
     """Fold ``k``'s test images through the model (or the oracle), ranked as the model was trained."""
+    from graspbag.errors import ConfigError
+    from graspbag.model.checkpoint import is_quality_map_model
     from graspbag.model.inference import resolve_device
     from graspbag.model.training import split_samples
 
@@ -458,7 +504,16 @@ def _evaluate_fold(
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     device, engine, precision = resolve_device(r.device), r.engine, r.precision
-    if engine == "auto":  # the fastest engine here at this precision (graspbag.model.autoengine)
+    if is_quality_map_model(ckpt):  # an ONNX of the GG-CNN convention: onnxruntime or OpenVINO, fp32
+        from graspbag.model.graspmaps import onnx_engine
+
+        engine, precision = onnx_engine(engine)[0], "fp32"
+        if r.tta not in (None, 1):
+            raise ConfigError(
+                f"--tta {r.tta}: a quality-map model runs the single pass (its angle maps are not mapped "
+                "back under the test-time transforms)"
+            )
+    elif engine == "auto":  # the fastest engine here at this precision (graspbag.model.autoengine)
         from graspbag.model.autoengine import choose
 
         choice = choose(ckpt, device, Precision(precision), r.batch_size, ckpt.config.input_px)

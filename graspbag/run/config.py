@@ -49,6 +49,11 @@ class RunConfig:
     #: test-time transforms per frame, their M x N hypotheses ranked together (1: the single pass);
     #: None: the inference the model carries (``graspbag models``)
     tta: int | None = None
+    #: a quality-map model's hypotheses per frame, its strongest peaks (None: the model's, 5)
+    hypotheses: int | None = None
+    #: the depth image topic paired with the colour frames by stamp, for models that see depth
+    depth_topic: str | None = None
+    depth_tolerance_ns: int = 20_000_000  #: the furthest a depth stamp may be from its colour frame's
 
     def __post_init__(self) -> None:
         if str(self.output) in ("", "."):
@@ -73,6 +78,10 @@ class RunConfig:
             raise ConfigError(f"--tta must be 1..{TTA_COUNT}, got {self.tta}")
         if self.labels < 0:
             raise ConfigError(f"--labels must be >= 0, got {self.labels}")
+        if self.hypotheses is not None and self.hypotheses < 1:
+            raise ConfigError(f"--hypotheses must be >= 1, got {self.hypotheses}")
+        if self.depth_tolerance_ns < 0:
+            raise ConfigError("--depth-tolerance must be >= 0")
         if self.io_threads is not None and self.io_threads < 1:
             raise ConfigError(f"--io-threads must be >= 1, got {self.io_threads}")
 
@@ -114,6 +123,7 @@ class RunSummary:
     live: dict[str, Any] = field(
         default_factory=dict
     )  #: ``--live``: the address and the clients that watched
+    depth: dict[str, Any] = field(default_factory=dict)  #: ``--depth-topic``: messages, frames paired and not
 
     @property
     def exit_code(self) -> int:

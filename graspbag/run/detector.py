@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from graspbag.core.ranking import RankingConfig
+from graspbag.errors import ConfigError
 from graspbag.model.autoengine import Choice, choose
 from graspbag.model.config import Precision
 from graspbag.model.inference import (
@@ -61,6 +62,7 @@ class DetectorSpec:
     threads: int | None = None  #: intra-op threads of the forward pass (None: torch's default)
     tta: int | None = None  #: test-time transforms ranked together (1: the single pass); None: the model's
     batch_size: int | None = None  #: the batch ``--engine auto`` measures at (None: the device's default)
+    hypotheses: int | None = None  #: a quality-map model's peaks per frame (None: its own)
 
     @staticmethod
     def of(config: RunConfig) -> DetectorSpec:
@@ -73,6 +75,7 @@ class DetectorSpec:
             config.max_opening_px,
             tta=config.tta,
             batch_size=config.batch_size,
+            hypotheses=config.hypotheses,
         )
 
 
@@ -82,7 +85,7 @@ class Detector:
     every recording of a run, a worker process or a Ray actor."""
 
     def __init__(self, spec: DetectorSpec) -> None:
-        from graspbag.model.checkpoint import load_checkpoint
+        from graspbag.model.checkpoint import is_quality_map_model, load_model
         from graspbag.model.shipped import demo_checkpoint, label_of
 
         if spec.threads is not None:
@@ -90,11 +93,27 @@ class Detector:
         self.spec = spec
         self.path = spec.checkpoint or demo_checkpoint()
         self.device = resolve_device(spec.device)
-        self.ckpt = load_checkpoint(self.path)
+        self.ckpt = load_model(self.path)
+        #: an ONNX model of the GG-CNN / GR-ConvNet convention (graspbag.model.graspmaps), not ours
+        self.quality_maps = is_quality_map_model(self.ckpt)
+        if self.quality_maps:
+            self.ckpt = self.ckpt.with_peaks(spec.hypotheses)
+            if spec.tta not in (None, 1):
+                raise ConfigError(
+                    f"--tta {spec.tta}: {self.path.name} is a quality-map model, which runs the single pass "
+                    "(its angle maps are not mapped back under the test-time transforms)"
+                )
+        elif spec.hypotheses is not None:
+            raise ConfigError(
+                "--hypotheses sets a quality-map (ONNX) model's peaks per frame; a graspbag model has one "
+                "hypothesis per head (and --tta multiplies them)"
+            )
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
         engine = spec.engine
         self.engine_choice: Choice | None = None  #: how ``--engine auto`` chose, when it did
-        if engine is Engine.AUTO:
+        if self.quality_maps:
+            engine, precision = self._onnx_engine(engine, spec.precision)
+        elif engine is Engine.AUTO:
             batch = spec.batch_size or default_batch_size(self.device)
             self.engine_choice = choose(
                 self.ckpt, self.device, spec.precision, batch, self.ckpt.config.input_px
@@ -113,7 +132,23 @@ class Detector:
         #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
         self.tta = check_tta(self.ckpt.trained_with.tta if spec.tta is None else spec.tta)
         self.label = label_of(self.path, self.ckpt.provenance)
-        self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
+        if not self.quality_maps:
+            self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
+
+    def _onnx_engine(self, engine: Engine, precision: Precision | None) -> tuple[Engine, Precision]:
+        """A quality-map ONNX's engine (:func:`graspbag.model.graspmaps.onnx_engine`), at fp32."""
+        from graspbag.model.graspmaps import onnx_engine
+
+        chosen, why = onnx_engine(engine.value)
+        if chosen != engine.value:
+            self.engine_choice = Choice(chosen, Precision.FP32.value, why)
+        return Engine(chosen), precision or Precision.FP32
+
+    def model_record(self) -> dict[str, object]:
+        """What kind of model the run used, and (a quality-map model) its contract."""
+        if self.quality_maps:
+            return {"family": "quality-maps", "contract": self.ckpt.contract.as_dict()}
+        return {"family": "graspbag"}
 
 
 def inference_record(detector: Detector) -> dict[str, object]:

@@ -6,11 +6,15 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Generator
+from typing import TYPE_CHECKING, Any
 
-from graspbag.errors import DamagedInput, RecordingError
+from graspbag.errors import ConfigError, DamagedInput, RecordingError
 from graspbag.io.images import is_image_type, to_frame
 from graspbag.io.labels import LABEL_SCHEMAS, LabelIndex, index_labels
 from graspbag.io.recordings import Container, RawMessage, Recording, short
+
+if TYPE_CHECKING:
+    from graspbag.run.config import RunConfig
 
 
 def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
@@ -20,7 +24,7 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
     if not wanted:
         # graspbag's own heatmaps are images too, but inputs only when asked for by name; every other
         # image topic is processed, one named like an output too (under a de-collided output name).
-        own = _own_heatmaps(rec)
+        own = _own_heatmaps(rec) | declared_depth(rec)
         inputs = [t for t in images if t not in own]
         if not inputs:
             if rec.damaged:
@@ -40,6 +44,44 @@ def image_topics(rec: Recording, wanted: tuple[str, ...]) -> list[str]:
             f"image topics: {', '.join(images) or 'none'}; all topics: {listing}"
         )
     return list(dict.fromkeys(wanted))
+
+
+def check_depth(config: RunConfig, detector: Any) -> None:
+    """A model that sees depth needs ``--depth-topic``, and only such a model takes one."""
+    sees = getattr(getattr(detector.ckpt, "contract", None), "channels", None)
+    needs = sees is not None and sees.needs_depth
+    if sees is not None and needs and config.depth_topic is None:
+        raise ConfigError(
+            f"{detector.path.name} sees {sees.value}: name the recording's depth image topic with --depth-topic "
+            "(16UC1 millimetres or 32FC1 metres, registered to the colour camera)"
+        )
+    if config.depth_topic is not None and not needs:
+        what = f"sees {sees.value}" if sees is not None else "is a graspbag model, which sees RGB"
+        raise ConfigError(f"--depth-topic: {detector.path.name} {what}; it takes no depth image")
+
+
+def depth_topic_of(rec: Recording, topic: str) -> None:
+    """``--depth-topic`` must be an image topic of the recording."""
+    stats = {s.channel.topic: s.channel.msgtype for s in rec.topics()}
+    if topic not in stats or not is_image_type(stats[topic]):
+        images = sorted(t for t, m in stats.items() if is_image_type(m))
+        raise RecordingError(
+            f"{rec.path}: --depth-topic {short(topic, 200)} is not an image topic of this recording; image "
+            f"topics: {', '.join(images) or 'none'}"
+        )
+
+
+def declared_depth(rec: Recording) -> set[str]:
+    """The depth topic a Cornell MCAP declares (its ``graspbag.dataset`` metadata): depth images, never
+    colour inputs unless named with --topic (``--depth-topic`` pairs them with the colour frames)."""
+    if rec.container is not Container.MCAP:
+        return set()
+    meta = rec.metadata().get("graspbag.dataset", {})
+    try:
+        topic = json.loads(meta.get("topics", "{}")).get("depth")
+    except (ValueError, AttributeError, TypeError):
+        return set()
+    return {topic} if isinstance(topic, str) else set()
 
 
 def _own_heatmaps(rec: Recording) -> set[str]:

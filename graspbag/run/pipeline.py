@@ -45,8 +45,9 @@ from graspbag.io.recordings import RawMessage, Recording, files_read, open_recor
 from graspbag.model.inference import Predictor, default_batch_size
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
+from graspbag.run.depth import DepthPairs
 from graspbag.run.detector import Detector, DetectorSpec, infer, inference_record
-from graspbag.run.inputs import image_topics, read_labels, roi_warnings
+from graspbag.run.inputs import check_depth, depth_topic_of, image_topics, read_labels, roi_warnings
 from graspbag.run.live import LiveView
 from graspbag.run.paths import check_output_path
 from graspbag.run.reader import ByteBudget, Reader
@@ -108,6 +109,7 @@ def run(
     ckpt_path = detector.path if detector is not None else config.checkpoint or demo_checkpoint()
     check_output_path(config.output, config.force, [*files_read(config.input), ckpt_path])
     detector = detector or Detector(DetectorSpec.of(config))
+    check_depth(config, detector)
     batch_size = default_batch_size(detector.device) if config.batch_size is None else config.batch_size
     summary = RunSummary(
         device=str(detector.device), precision=str(detector.predictor.precision.value), tta=detector.tta
@@ -132,6 +134,9 @@ def run(
         topics, sources, names, labels = plan.topics, plan.sources, plan.names, plan.labels
         budget = ByteBudget(config.max_inflight_bytes)
         io_threads = config.io_threads or default_io_threads(detector.device)
+        pairs = (
+            None if config.depth_topic is None else DepthPairs(config.depth_topic, config.depth_tolerance_ns)
+        )
         writer = Writer(mcap, names, config, detector.predictor, budget, cancel, io_threads)
         reader = Reader(
             rec,
@@ -146,6 +151,7 @@ def run(
             4 * batch_size,
             tta=detector.tta,
             labels=labels if len(labels) else None,
+            pairs=pairs,
         )
         writer.start()
         t_start = time.perf_counter()
@@ -182,6 +188,8 @@ def run(
             _account(summary, writer.accounts, time.perf_counter() - t_start)
             return summary
         _conclude(summary, writer, reader, rec, cancel, time.perf_counter() - t_start)
+        if pairs is not None:
+            summary.depth = pairs.record()
         labels.finish()
         if writer.copy is not None:
             copy_notes.update(writer.copy.schema_notes)
@@ -216,7 +224,9 @@ class RunPlan:
 def pre_passes(rec: Recording, config: RunConfig, summary: RunSummary) -> RunPlan:
     """The passes over the input before the output exists (each bounded and cancellable: the reader's):
     the image topics (graspbag's own heatmaps left out), the frame count, the ROI check, the labels."""
-    topics = image_topics(rec, config.topics)
+    topics = [t for t in image_topics(rec, config.topics) if t != config.depth_topic]
+    if config.depth_topic is not None:
+        depth_topic_of(rec, config.depth_topic)
     total = sum(
         s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
     )
@@ -339,6 +349,7 @@ def _run_metadata(
         "checkpoint_sha256": ckpt.sha256,
         "model_config": ckpt.config.as_dict(),
         "model_label": detector.label,
+        "model": detector.model_record(),
         "ranking": detector.ranking.as_dict(),
         "preprocess": {
             "crop_px_at_480_rows": pre.crop_px,
@@ -352,6 +363,11 @@ def _run_metadata(
         "engine": predictor.engine.value,
         **({"engine_choice": detector.engine_choice.as_dict()} if detector.engine_choice else {}),
         "inference": inference_record(detector),
+        **(
+            {"depth": {"topic": config.depth_topic, "tolerance_ms": config.depth_tolerance_ns / 1e6}}
+            if config.depth_topic
+            else {}
+        ),
     }
 
 

@@ -10,16 +10,31 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from numpy.typing import NDArray
+
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import Interrupted, RecordingError, UndecodableMessage
-from graspbag.io.images import FrameError, is_image_type, to_frame
+from graspbag.io.images import FrameError, fields_of, is_image_type, to_depth_frame, to_frame
 from graspbag.io.labels import LabelIndex, inside
 from graspbag.io.outputs import OutputNames, Sources
 from graspbag.io.recordings import RawMessage, Recording, short
-from graspbag.model.inference import tta_views, view_pixels
+from graspbag.model.inference import tta_views, view_pixels, with_depth
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig
+from graspbag.run.depth import DepthPairs
 from graspbag.run.sinks import FrameResult
+
+
+def _stamp(message: RawMessage, fields: Any) -> int:
+    """A frame's stamp for pairing (the header's; the log time when it has none or does not decode)."""
+    if fields is not None:
+        try:
+            stamp = fields_of(message, fields).stamp_ns
+        except FrameError:
+            return message.log_time_ns
+        if stamp > 0:
+            return stamp
+    return message.log_time_ns
 
 
 class ByteBudget:
@@ -95,11 +110,18 @@ def decode_frame(
     try:
         # the preprocessing of training and evaluation, exactly (graspbag.model.inference.prepare)
         views = tta_views(pre, f.width_px, f.height_px, tta, roi)
-        pixels = view_pixels(f.rgb, views, pre.input_px)
+        pixels: NDArray[Any] = view_pixels(f.rgb, views, pre.input_px)
     except Exception as err:  # a frame the crop cannot be made of is an error record, not a lost frame
         r.frame = None
         r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: cannot crop: {type(err).__name__}: {short(str(err))}"
         return
+    if r.depth is not None:  # a model that sees depth: depth (metres) then the RGB, float32
+        try:
+            pixels = with_depth(r.depth, f.rgb.shape[:2], pixels, [v.to_input for v in views], pre.input_px)
+            r.depth = None  # in the network input now
+        except FrameError as err:
+            r.frame, r.error = None, f"{message.channel.topic} @ {message.log_time_ns} ns: {err}"
+            return
     r.pixels, r.views, r.to_map = pixels, views, views[0].to_map
     r.times["preprocess"] = (time.perf_counter() - t1) * 1e3
     r.cpu_ms["preprocess"] = (time.thread_time() - c1) * 1e3
@@ -125,8 +147,10 @@ class Reader(threading.Thread):
         depth: int,
         tta: int = 1,
         labels: LabelIndex | None = None,
+        pairs: DepthPairs | None = None,
     ) -> None:
         super().__init__(daemon=True, name="graspbag-reader")
+        self.pairs = pairs  #: ``--depth-topic``: the depth images paired with the frames
         self.labels = labels  #: the recording's ground truth, handed to the frames it labels
         self.tta = tta  #: views of each frame (the detector's test-time transforms)
         self.rec, self.topics, self.sources, self.names = rec, topics, sources, names
@@ -141,34 +165,63 @@ class Reader(threading.Thread):
         self.failure: str | None = None
 
     def run(self) -> None:
-        decoding: collections.deque[tuple[FrameResult, Any]] = collections.deque()
-        pool = ThreadPoolExecutor(self.io_threads, "graspbag-decode") if self.io_threads > 1 else None
-        config = self.config
+        self._decoding: collections.deque[tuple[FrameResult, Any]] = collections.deque()
+        self._pool = ThreadPoolExecutor(self.io_threads, "graspbag-decode") if self.io_threads > 1 else None
+        config, pairs = self.config, self.pairs
+        topics = self.topics if pairs is None else [*self.topics, pairs.topic]
         try:
-            for message in self.rec.messages(self.topics, config.start_ns, config.end_ns):
+            for message in self.rec.messages(topics, config.start_ns, config.end_ns):
                 if self.cancel.cancelled:
                     break
                 if not is_image_type(message.channel.msgtype):
                     continue  # another type on an image topic: not a frame
+                if pairs is not None and message.channel.topic == pairs.topic:
+                    self._depth_image(pairs, message)
+                    continue
                 r = FrameResult(self._route(message))
                 fields = deserialise_frame(self.rec, r)
-                if pool is None:
-                    decode_frame(fields, r, self.pre, config.roi, self.tta)
-                    self._admit(r)
+                if pairs is None:
+                    self._submit(r, fields)
                     continue
-                decoding.append((r, pool.submit(decode_frame, fields, r, self.pre, config.roi, self.tta)))
-                if len(decoding) >= self.io_threads:
-                    self._admit_decoded(*decoding.popleft())
+                pairs.wait(r, fields, _stamp(message, fields))
+                for ready in pairs.ready():
+                    self._submit(*ready)
         except Interrupted:
             pass  # the scan saw the run's cancel: what was read is handed on, as after any cancel
         except BaseException as err:  # never mistaken for the end of the file
             self.failure = f"the reader failed: {type(err).__name__}: {short(str(err))}"
         finally:
-            while decoding:
-                self._admit_decoded(*decoding.popleft())
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
+            if pairs is not None:  # the frames still waiting: paired with what came, or error records
+                for ready in pairs.ready(finished=True):
+                    self._submit(*ready)
+            while self._decoding:
+                self._admit_decoded(*self._decoding.popleft())
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
             self.ready.put(None)
+
+    def _submit(self, r: FrameResult, fields: Any) -> None:
+        """Decode and crop a frame here or on the pool (``io_threads`` ahead), handed on in order."""
+        args = (fields, r, self.pre, self.config.roi, self.tta)
+        if self._pool is None:
+            decode_frame(*args)
+            self._admit(r)
+            return
+        self._decoding.append((r, self._pool.submit(decode_frame, *args)))
+        if len(self._decoding) >= self.io_threads:
+            self._admit_decoded(*self._decoding.popleft())
+
+    def _depth_image(self, pairs: DepthPairs, message: RawMessage) -> None:
+        """A depth message: decoded and kept for pairing (one that does not decode is counted, and the
+        frames it would have paired with become error records saying how far the nearest was)."""
+        pairs.messages += 1
+        try:
+            pairs.add_depth(to_depth_frame(message, self.rec.deserialise(message)))
+        except Exception as err:  # corrupt bytes or an unsupported encoding
+            pairs.undecodable += 1
+            pairs.first_error = pairs.first_error or _frame_error(message, err, "decode the depth image")
+        for ready in pairs.ready():
+            self._submit(*ready)
 
     def _route(self, message: RawMessage) -> RawMessage:
         """The message under its source name; a source first seen here gets output names."""

@@ -11,6 +11,7 @@ Output names and sources: :mod:`graspbag.io.outputs`.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
@@ -57,7 +58,8 @@ class FrameResult:
 
     message: RawMessage
     frame: Frame | None = None
-    pixels: NDArray[np.uint8] | None = None  #: the network inputs (N, 3, S, S), one per view
+    #: the network inputs, one per view: (N, 3, S, S) uint8 RGB, or (N, 4, S, S) float32 depth then RGB
+    pixels: NDArray[Any] | None = None
     to_map: Affine | None = None  #: image → belief map (the plain crop's)
     #: the test-time views of the frame, the plain crop first (one: the single pass); the maps of the
     #: others are mapped back into the plain crop's map frame and ranked with its own
@@ -75,10 +77,11 @@ class FrameResult:
     labels: FrameLabels | None = None  #: the frame's ground truth, when the recording labels it
     truths: NDArray[np.float64] | None = None  #: its positives that reach into the image, (K, 4, 2)
     score: FrameScore | None = None  #: the hypotheses under the rectangle metric (labelled frames)
+    depth: NDArray[np.float32] | None = None  #: the paired depth image, metres (``--depth-topic``)
 
     def release(self) -> None:
         """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
-        self.frame = self.pixels = self.maps = None
+        self.frame = self.pixels = self.maps = self.depth = None
 
 
 class Output(Protocol):
@@ -110,6 +113,12 @@ def head_label(r: FrameResult, h: Hypothesis) -> str:
         return f"h{h.index}"
     heads = len(r.hypotheses) // len(r.views)
     return f"h{h.index % heads} {r.views[h.index // heads].name}"
+
+
+def score_caption(h: Hypothesis) -> str:
+    """What a caption says of a hypothesis's score: its misfit (belief maps), or, where the model has
+    no misfit (a quality-map model's peak), its quality."""
+    return f"misfit {h.template:.2f}" if math.isfinite(h.template) else f"quality {h.peak:.2f}"
 
 
 # --- the sinks ---------------------------------------------------------------------------------------
@@ -201,7 +210,7 @@ class AnnotationsSink:
             )
             if labelled:
                 x, y = min(c[0] for c in corners), min(c[1] for c in corners)
-                label, size = f"#{h.rank} {head_label(r, h)} misfit {h.template:.2f}", 11.0 if top else 9.0
+                label, size = f"#{h.rank} {head_label(r, h)} {score_caption(h)}", 11.0 if top else 9.0
                 texts.append(text(*layout.place(x, y - 14, label, size), label, f.stamp_ns, size=size))
         if r.truths is not None:  # the ground truth in its own colour, under the hypotheses
             loops = [line_loop(c.tolist(), GREEN, f.stamp_ns, 1.5) for c in r.truths] + loops
@@ -236,6 +245,8 @@ class HeatmapSink:
         t0 = time.thread_time()
         hyps = r.hypotheses[:1] if self.mode == Heatmaps.TOP else r.hypotheses
         chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
+        if len(r.maps) == 1:  # one map (a single head, or a quality map): it is every hypothesis's
+            chosen = [0]
         blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
         t1 = time.thread_time()
         encoded = self.encode(blend, self.quality)

@@ -190,7 +190,8 @@ class Writer(threading.Thread):
             assert r.to_map is not None  # every frame of a batch was cropped
             to_image.append(r.to_map.inverse())
         for b, (r, hypotheses) in enumerate(zip(results, ranked.all_hypotheses(to_image), strict=True)):
-            r.hypotheses, r.maps = hypotheses, pooled[b]
+            # a quality-map model's heatmap is its quality map, one for every hypothesis
+            r.hypotheses, r.maps = hypotheses, pooled[b, :1] if self.predictor.one_heatmap else pooled[b]
             if r.truths is not None:  # a labelled frame: judged as evaluate judges it
                 r.score = score_frame([h.grasp for h in hypotheses], list(r.truths))
         return (time.thread_time() - c0) * 1e3

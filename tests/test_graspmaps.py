@@ -1,0 +1,386 @@
+"""Other people's grasp detectors: ONNX networks of the GG-CNN / GR-ConvNet convention decoded, run,
+evaluated and compared like graspbag's own; depth paired with colour by stamp. The networks here are
+real ones: a small GG-CNN-style network trained on graspbag's synthetic data and exported to ONNX, as a
+third-party model would reach a user."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from graspbag.core.grasp import Grasp, angle_difference
+from graspbag.core.qualitymaps import PeakDecode, decode_quality_maps, local_peaks
+from graspbag.core.ranking import NoGrasp
+from graspbag.datasets.synth import SynthConfig, generate
+from graspbag.errors import CheckpointError
+from graspbag.io.outputs import HYPOTHESES, records
+from graspbag.model.ggcnn import QualityTrainConfig, targets, train_and_export
+from graspbag.model.graspmaps import Channels
+from tests.helpers import graspbag_run, invoke, viewer
+
+pytest.importorskip("onnxruntime")
+
+
+def _bump(side: int, x: float, y: float, height: float, sigma: float = 3.0) -> np.ndarray:
+    yy, xx = np.mgrid[:side, :side]
+    bump: np.ndarray = height * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma**2))
+    return bump
+
+
+def test_peaks_strongest_first_spaced_off_the_border_and_above_the_threshold() -> None:
+    side = 96
+    bumps = [
+        (30, 40, 0.9),
+        (37, 42, 0.8),
+        (70, 60, 0.6),
+        (50, 75, 0.7),
+    ]  # the second: within 10 px of the first
+    bumps += [(50, 20, 0.15), (3, 50, 1.0)]  # below the threshold; at the border
+    q = np.sum([_bump(side, x, y, v, sigma=1.5) for x, y, v in bumps], axis=0).astype(np.float32)
+    config = PeakDecode(peaks=5, min_distance_px=10, quality_sigma_px=0)
+    assert local_peaks(q, config) == [(40, 30), (75, 50), (60, 70)]
+    assert local_peaks(q, PeakDecode(peaks=2, min_distance_px=10, quality_sigma_px=0)) == [(40, 30), (75, 50)]
+    assert local_peaks(q, PeakDecode(peaks=5, min_distance_px=4, quality_sigma_px=0))[:2] == [
+        (40, 30),
+        (42, 37),
+    ]
+
+
+def test_decode_reads_angle_and_opening_in_the_projects_convention() -> None:
+    """θ counter-clockwise with y up (theirs) is theta_rad = -θ (graspbag's, y down); the opening is
+    the width map times the scale, the plate half of it; a frame short of peaks fills with no grasp."""
+    side, theta_theirs, width = 96, math.radians(30), 0.4
+    maps = np.zeros((1, 4, side, side), np.float32)
+    maps[0, 0] = _bump(side, 48, 50, 0.9)
+    maps[0, 1], maps[0, 2], maps[0, 3] = math.cos(2 * theta_theirs), math.sin(2 * theta_theirs), width
+    result = decode_quality_maps(maps, PeakDecode(peaks=3, width_scale_px=150.0))
+    assert result.reason[0].tolist() == [NoGrasp.VALID, NoGrasp.EMPTY, NoGrasp.EMPTY]
+    x, y, theta, h, w = result.grasp_map[0, 0].tolist()
+    assert (x, y) == (48, 50)
+    assert theta == pytest.approx(-theta_theirs, abs=1e-5)
+    assert w == pytest.approx(60.0, rel=1e-4) and h == pytest.approx(30.0, rel=1e-4)
+    assert result.peak[0, 0] == pytest.approx(float(result.peak.max()))
+    assert result.order[0].tolist() == [0, 1, 2] and math.isnan(float(result.template[0, 0]))
+
+
+@pytest.mark.parametrize("theta_deg", [-80.0, -30.0, 0.0, 45.0, 89.0])
+def test_targets_decode_back_to_their_grasp(theta_deg: float) -> None:
+    """decode(encode(x)) ≈ x: the training targets of one grasp decode to that grasp."""
+    g = Grasp(64.0, 60.0, math.radians(theta_deg), 20.0, 40.0)
+    maps = targets([g], 128, 64.0)[None]
+    got = decode_quality_maps(maps, PeakDecode(peaks=1, min_distance_px=9, width_scale_px=64.0)).grasp_map[
+        0, 0
+    ]
+    assert abs(got[0] - g.x_px) <= 3 and abs(got[1] - g.y_px) <= 3
+    assert math.degrees(angle_difference(float(got[2]), g.theta_rad)) < 3
+    assert got[4] == pytest.approx(g.w_px, rel=0.05)
+
+
+# --- real networks ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth_with_depth(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Synthetic Cornell-format scenes with a depth image each (pcdNNNNd.tiff: a table at 0.70 m, the
+    objects 4 cm above it, a few holes), as many Cornell copies carry them."""
+    out = tmp_path_factory.mktemp("qm") / "synth"
+    generate(out, SynthConfig(objects_per_class=1, views=2, seed=11, scene="cornell"))
+    for png in sorted(out.rglob("pcd*r.png")):
+        read = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        assert read is not None
+        grey = read.astype(np.float32)
+        depth = np.where(grey < np.median(grey) - 25, 0.66, 0.70).astype(np.float32)
+        depth[::37, ::41] = 0.0  # holes: no return
+        cv2.imwrite(str(png.with_name(png.name.replace("r.png", "d.tiff"))), depth)
+    return out
+
+
+@pytest.fixture(scope="module")
+def models(synth_with_depth: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """An RGB and an RGB-D GG-CNN-style network trained for a few epochs (seconds), as ONNX; declared
+    with a low peak threshold (metadata ``graspbag.threshold``), as so short a training leaves the
+    quality maps low, so that every frame has hypotheses to score."""
+    from graspbag.datasets.cornell import read_cornell
+
+    samples = read_cornell(synth_with_depth).samples
+    out = tmp_path_factory.mktemp("onnx")
+    paths = {}
+    for channels in ("rgb", "rgbd"):
+        config = QualityTrainConfig(
+            input_px=64, crop_px=300, channels=Channels(channels), epochs=12, width=8, lr=3e-3
+        )
+        paths[channels] = out / f"ggcnn-{channels}.onnx"
+        train_and_export(samples, paths[channels], config, {"threshold": "0.01"})
+    return paths
+
+
+@pytest.fixture(scope="module")
+def converted(synth_with_depth: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("converted") / "synth.mcap"
+    result = invoke("convert", "cornell", synth_with_depth, "-o", out)
+    assert result.exit_code == 0, result.output
+    assert "depth: " in result.output
+    return out
+
+
+def test_the_exported_network_is_recognised_by_its_output_names(models: dict[str, Path]) -> None:
+    result = invoke("declare", models["rgbd"], "--show")
+    assert result.exit_code == 0, result.output
+    assert "recognised from the output names" in result.output
+    assert "rgbd, 64 px, cropped 300 px" in result.output
+
+
+def test_positional_outputs_are_refused_until_declared(models: dict[str, Path], tmp_path: Path) -> None:
+    import onnx
+
+    from graspbag.model.checkpoint import load_model
+
+    model = onnx.load(str(models["rgb"]))
+    for i, out in enumerate(model.graph.output):
+        old, out.name = out.name, f"output_{i}"
+        for node in model.graph.node:
+            node.output[:] = [f"output_{i}" if o == old else o for o in node.output]
+    anonymous = tmp_path / "anonymous.onnx"
+    anonymous.write_bytes(model.SerializeToString())
+    with pytest.raises(
+        CheckpointError, match=r"outputs \['output_0'.*not the GG-CNN / GR-ConvNet convention.*declare"
+    ):
+        load_model(anonymous)
+    declared = tmp_path / "declared.onnx"
+    result = invoke("declare", anonymous, "-o", declared, "--outputs", "ggcnn", "--threshold", "0.3")
+    assert result.exit_code == 0, result.output
+    contract = load_model(declared).contract
+    assert contract.outputs == ("output_0", "output_1", "output_2", "output_3")
+    assert contract.decode.threshold == 0.3 and "declared" in contract.how
+    refused = invoke(
+        "declare", anonymous, "-o", tmp_path / "x.onnx", "--outputs", "quality=nope,cos=a,sin=b,width=c"
+    )
+    assert refused.exit_code == 1 and "with the file's output names" in refused.output
+
+
+def test_a_file_that_is_not_onnx_is_refused_by_name(tmp_path: Path) -> None:
+    from graspbag.model.checkpoint import load_model
+
+    bad = tmp_path / "broken.onnx"
+    bad.write_bytes(b"\x08\x07garbage")
+    with pytest.raises(CheckpointError, match=r"broken\.onnx"):
+        load_model(bad)
+
+
+def test_run_evaluate_and_every_onnx_engine_agree(
+    models: dict[str, Path], converted: Path, tmp_path: Path
+) -> None:
+    """The RGB network over a labelled recording: run scores each frame as evaluate does; OpenVINO gives
+    onnxruntime's grasps; the output decodes in the viewer; compare pairs it with a graspbag run."""
+    runs = {}
+    for engine in ("onnxruntime", "openvino"):
+        if engine == "openvino":
+            pytest.importorskip("openvino")
+        out = tmp_path / f"{engine}.mcap"
+        result, summary = graspbag_run(converted, out, models["rgb"], "--engine", engine, "--hypotheses", "4")
+        assert result.exit_code == 0, result.output
+        assert summary["frames_ok"] == summary["frames_in"] > 0
+        runs[engine] = (out, summary)
+    first, second = ([r["hypotheses"] for _, _, r in records(p, HYPOTHESES)] for p, _ in runs.values())
+    assert all(len(h) == 4 for h in first)
+    assert sum(h["valid"] for frame in first for h in frame) >= len(first)  # grasps to score, not none
+    for a, b in zip(first, second, strict=True):
+        for ha, hb in zip(a, b, strict=True):
+            assert ha["valid"] == hb["valid"]
+            if ha["valid"]:
+                assert abs(ha["grasp"]["x_px"] - hb["grasp"]["x_px"]) < 0.5 and "template" not in ha
+    out, summary = runs["onnxruntime"]
+    meta = json.loads(_metadata(out)["model"])
+    assert meta["family"] == "quality-maps" and meta["contract"]["outputs"]["quality"] == "pos_output"
+    report = tmp_path / "eval.json"
+    evaluated = invoke("evaluate", converted, "--model", models["rgb"], "--hypotheses", "4", "--json", report)
+    assert evaluated.exit_code == 0, evaluated.output
+    assert "every image is a test image" in evaluated.output
+    fold = json.loads(report.read_text())["folds"][0]
+    acc = summary["accuracy"]
+    assert fold["images"] == acc["labelled_frames"]
+    assert (acc["top1"], acc["lower"], acc["upper"]) == (
+        round(fold["top1"], 4),
+        round(fold["lower"], 4),
+        round(fold["upper"], 4),
+    )
+    for r in viewer(out):
+        assert r["undecodable"] == 0 and r["refused"] == {} and r["annotations"] > 0, r
+    ours = tmp_path / "ours.mcap"
+    assert graspbag_run(converted, ours, "demo", "--precision", "fp32")[0].exit_code == 0
+    compared = invoke("compare", ours, out, "--json", tmp_path / "compare.json")
+    assert compared.exit_code == 0, compared.output
+    overall = json.loads((tmp_path / "compare.json").read_text())["overall"]
+    assert overall["frames"]["paired"] == summary["frames_in"] and overall["frames"]["only_in_new"] == 0
+
+
+def _metadata(path: Path) -> dict[str, str]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "graspbag.run":
+                return dict(m.metadata)
+    raise AssertionError("no graspbag.run metadata")
+
+
+def test_an_rgbd_model_pairs_depth_by_stamp_as_evaluate_reads_it(
+    models: dict[str, Path], converted: Path, tmp_path: Path
+) -> None:
+    """The converted set carries /cornell/depth; a run pairs it with every frame and scores the frames
+    as evaluate does from the directory's depth TIFFs (holes filled the same way)."""
+    out = tmp_path / "rgbd.mcap"
+    result, summary = graspbag_run(converted, out, models["rgbd"], "--depth-topic", "/cornell/depth")
+    assert result.exit_code == 0, result.output
+    n = summary["frames_in"]
+    assert summary["depth"]["frames_paired"] == n and summary["depth"]["frames_unpaired"] == 0
+    assert summary["per_topic"]["/cornell/image"]["no_grasp"] < n  # the depth reached the network
+    assert list(summary["per_topic"]) == ["/cornell/image"]  # the depth topic is not a colour input
+    report = tmp_path / "eval.json"
+    assert invoke("evaluate", converted, "--model", models["rgbd"], "--json", report).exit_code == 0
+    fold = json.loads(report.read_text())["folds"][0]
+    assert summary["accuracy"]["upper"] == round(fold["upper"], 4)
+    assert summary["accuracy"]["top1"] == round(fold["top1"], 4)
+    missing = graspbag_run(converted, tmp_path / "x.mcap", models["rgbd"])[0]
+    assert (
+        missing.exit_code == 1
+        and "sees rgbd: name the recording's depth image topic with --depth-topic" in missing.output
+    )
+    wrong = graspbag_run(converted, tmp_path / "y.mcap", models["rgb"], "--depth-topic", "/cornell/depth")[0]
+    assert wrong.exit_code == 1 and "sees rgb; it takes no depth image" in wrong.output
+
+
+def _depth_recording(path: Path, skip_depth_of: int, offset_ns: int) -> int:
+    """Six colour frames (foxglove.RawImage rgb8) and a 16UC1 depth image (millimetres) ``offset_ns``
+    after each but one; the number of colour frames."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    from graspbag.io.annotate import timestamp
+    from graspbag.io.mcapwriter import McapOutput
+
+    t0, period, frames = 1_700_000_000 * 10**9, 100_000_000, 6
+    rng = np.random.default_rng(3)
+    with McapOutput(path) as mcap:
+        colour = mcap.protobuf_channel("/camera/color", RawImage)
+        depth = mcap.protobuf_channel("/camera/depth", RawImage)
+        for i in range(frames):
+            t = t0 + i * period
+            rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+            mcap.write_proto(
+                colour,
+                t,
+                RawImage(
+                    timestamp=timestamp(t),
+                    frame_id="cam",
+                    width=160,
+                    height=120,
+                    encoding="rgb8",
+                    step=480,
+                    data=rgb.tobytes(),
+                ),
+            )
+            if i != skip_depth_of:
+                mm = np.full((120, 160), 700, np.uint16)
+                mm[40:80, 60:100] = 650
+                mm[::9, ::13] = 0
+                td = t + offset_ns
+                mcap.write_proto(
+                    depth,
+                    td,
+                    RawImage(
+                        timestamp=timestamp(td),
+                        frame_id="cam",
+                        width=160,
+                        height=120,
+                        encoding="16UC1",
+                        step=320,
+                        data=mm.tobytes(),
+                    ),
+                )
+    return frames
+
+
+def test_a_frame_without_depth_is_an_error_record_never_dropped(
+    models: dict[str, Path], tmp_path: Path
+) -> None:
+    rec = tmp_path / "rgbd.mcap"
+    frames = _depth_recording(rec, skip_depth_of=2, offset_ns=8_000_000)
+    out = tmp_path / "out.mcap"
+    result, summary = graspbag_run(
+        rec, out, models["rgbd"], "--depth-topic", "/camera/depth", "--depth-tolerance", "10"
+    )
+    assert result.exit_code == 3, result.output  # finished, one frame an error record
+    assert summary["frames_in"] == frames and summary["frames_ok"] == frames - 1
+    assert summary["depth"] == {
+        "topic": "/camera/depth",
+        "tolerance_ms": 10.0,
+        "messages": frames - 1,
+        "frames_paired": frames - 1,
+        "frames_unpaired": 1,
+    }
+    assert any(
+        "no depth image on /camera/depth within 10 ms" in e and "92.0 ms away" in e for e in summary["errors"]
+    )
+    tight = graspbag_run(
+        rec,
+        tmp_path / "tight.mcap",
+        models["rgbd"],
+        "--depth-topic",
+        "/camera/depth",
+        "--depth-tolerance",
+        "5",
+    )[1]
+    assert tight["frames_ok"] == 0 and tight["depth"]["frames_unpaired"] == frames
+
+
+def test_depth_decodes_in_metres_from_every_encoding() -> None:
+    from graspbag.io.images import ImageFields, decode_depth
+
+    mm = np.array([[0, 650], [700, 1000]], np.uint16)
+    got = decode_depth(ImageFields(0, "", False, mm.byteswap().tobytes(), 2, 2, "16UC1", 4, True))
+    assert np.allclose(got, [[0.0, 0.65], [0.7, 1.0]]) and got.dtype == np.float32
+    metres = np.array([[np.nan, 0.5], [-1.0, 2.0]], "<f4")
+    got = decode_depth(ImageFields(0, "", False, metres.tobytes(), 2, 2, "32FC1", 8))
+    assert got.tolist() == [[0.0, 0.5], [0.0, 2.0]]  # no return, whatever the sensor wrote: 0
+    from graspbag.io.images import FrameError
+
+    with pytest.raises(FrameError, match="supported: 16UC1, mono16, 32FC1"):
+        decode_depth(ImageFields(0, "", False, b"\0" * 4, 2, 2, "8UC1", 2))
+
+
+def test_a_point_cloud_becomes_a_depth_image_as_ggcnn_makes_it(tmp_path: Path) -> None:
+    from graspbag.datasets.cornell import depth_from_cloud
+
+    text = "# .PCD v.7\nFIELDS x y z rgb index\nDATA ascii\n3 4 0 4.1e-39 5\n0 0 600 0 0\n1 2 2 0 99\n"
+    depth = depth_from_cloud(text, (2, 4), "cloud")
+    assert depth[1, 1] == pytest.approx(0.005) and depth[0, 0] == pytest.approx(0.6)
+    assert (depth == 0).sum() == 6  # index 99 is outside the image: left out
+
+
+def test_converted_depth_reads_back_as_written(synth_with_depth: Path, converted: Path) -> None:
+    from graspbag.datasets.cornell import read_cornell
+    from graspbag.datasets.cornell_mcap import load_dataset
+
+    direct, back = read_cornell(synth_with_depth).samples, load_dataset(converted).samples
+    assert len(direct) == len(back) > 0
+    for a, b in zip(direct, back, strict=True):
+        assert np.array_equal(a.read_depth(), b.read_depth())
+
+
+def test_a_fleet_runs_the_onnx_model(models: dict[str, Path], converted: Path, tmp_path: Path) -> None:
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    for name in ("a.mcap", "b.mcap"):
+        (inputs / name).write_bytes(converted.read_bytes())
+    result = invoke("run", inputs, "-o", tmp_path / "out", "--model", models["rgb"], "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    fleet: dict[str, Any] = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    assert sorted(r["recording"] for r in fleet["recordings"]) == ["a", "b"]
+    assert all(r["status"] == "ok" and r["frames_ok"] == r["frames_in"] > 0 for r in fleet["recordings"])
+    assert all(r["accuracy"]["hypotheses"] == 5 * r["frames_in"] for r in fleet["recordings"])
