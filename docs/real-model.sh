@@ -15,6 +15,7 @@
 #   STAGE=ensemble-single bash docs/real-model.sh ...       # the single pass chosen per half, held out
 #   STAGE=learned bash docs/real-model.sh ...               # the learned score against the others (5 folds)
 #   STAGE=imagenet bash docs/real-model.sh ...              # ImageNet → synthetic → real, EfficientNet-Lite0
+#   STAGE=anchor bash docs/real-model.sh ...                # a GG-CNN-style single-grasp network, same folds
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -415,6 +416,33 @@ if [ "$STAGE" = imagenet ]; then
     for n in 1 4 8; do
       graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu --tta "$n" \
         --json "$OUT/in-$name-x$n.json" --force > "$OUT/in-$name-x$n.txt"
+    done
+  done
+fi
+
+if [ "$STAGE" = anchor ]; then
+  # The paper's comparison against a single-grasp regressor: a GG-CNN-style network (graspbag train-ggcnn,
+  # a random initialisation, as the FCRN's "scratch" recipe) on the same object-wise folds with the same
+  # epochs, batch size, input and crop as the FCRN recipes, seeing RGB, depth or RGB-D; then the nested
+  # estimate of each (trained on all objects outside a held-out half, measured on that half).
+  for input in ${ANCHOR_INPUTS:-rgb depth rgbd}; do
+    start=$(date +%s)
+    models=()
+    for fold in 0 1 2 3 4; do
+      graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-$input-f$fold.onnx" --input "$input" --split object \
+        --fold "$fold" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 --force \
+        > "$OUT/ggcnn-$input-f$fold.log" 2>&1
+      models+=(--model "$OUT/ggcnn-$input-f$fold.onnx")
+    done
+    echo "ggcnn-$input: $(( $(date +%s) - start )) s of training" | tee "$OUT/ggcnn-$input.time"
+    graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu \
+      --json "$OUT/ggcnn-$input.json" --markdown "$OUT/ggcnn-$input.md" --force > "$OUT/ggcnn-$input.txt"
+    for h in 0 1; do
+      graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-$input-h$h.onnx" --input "$input" --split object --fold -1 \
+        --holdout "$h" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 --force \
+        > "$OUT/ggcnn-$input-h$h.log" 2>&1
+      graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-$input-h$h.onnx" --split object --holdout "$h" \
+        --fold estimate --device cpu --json "$OUT/ggcnn-$input-h$h.json" --force > "$OUT/ggcnn-$input-h$h.txt"
     done
   done
 fi

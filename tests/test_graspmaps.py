@@ -212,12 +212,27 @@ def test_run_evaluate_and_every_onnx_engine_agree(
     )
     for r in viewer(out):
         assert r["undecodable"] == 0 and r["refused"] == {} and r["annotations"] > 0, r
+    assert any(t.startswith("#0 h") and " quality 0." in t for t in _captions(out))  # not "misfit nan"
+    assert invoke("preview", out, "-o", tmp_path / "sheet.png", "--limit", "4").exit_code == 0
     ours = tmp_path / "ours.mcap"
     assert graspbag_run(converted, ours, "demo", "--precision", "fp32")[0].exit_code == 0
     compared = invoke("compare", ours, out, "--json", tmp_path / "compare.json")
     assert compared.exit_code == 0, compared.output
     overall = json.loads((tmp_path / "compare.json").read_text())["overall"]
     assert overall["frames"]["paired"] == summary["frames_in"] and overall["frames"]["only_in_new"] == 0
+
+
+def _captions(path: Path) -> list[str]:
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        return [
+            t.text
+            for _, channel, m in make_reader(f).iter_messages()
+            if channel.topic.endswith("/annotations")
+            for t in ImageAnnotations.FromString(m.data).texts
+        ]
 
 
 def _metadata(path: Path) -> dict[str, str]:
