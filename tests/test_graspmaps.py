@@ -399,3 +399,26 @@ def test_a_fleet_runs_the_onnx_model(models: dict[str, Path], converted: Path, t
     assert sorted(r["recording"] for r in fleet["recordings"]) == ["a", "b"]
     assert all(r["status"] == "ok" and r["frames_ok"] == r["frames_in"] > 0 for r in fleet["recordings"])
     assert all(r["accuracy"]["hypotheses"] == 5 * r["frames_in"] for r in fleet["recordings"])
+
+
+def test_auto_measures_the_onnx_runtimes_once(
+    models: dict[str, Path], converted: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An ONNX model's auto engine is the faster of onnxruntime and OpenVINO here, measured once and
+    remembered; the torch engine the suite pins is not a candidate, and the choice says so."""
+    pytest.importorskip("openvino")
+    monkeypatch.setenv("GRASPBAG_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("GRASPBAG_ENGINE")
+    summaries = [
+        graspbag_run(
+            converted, tmp_path / f"auto{i}.mcap", models["rgbd"], "--depth-topic", "/cornell/depth"
+        )[1]
+        for i in (0, 1)
+    ]
+    first, second = (s["engine_choice"] for s in summaries)
+    assert set(first["ms_per_frame"]) == {"onnxruntime fp32", "openvino fp32"} and not first["from_cache"]
+    assert "torch engines run graspbag's own networks only" in first["skipped"]["fused"]
+    assert second["from_cache"] and second["engine"] == first["engine"]
+    monkeypatch.setenv("GRASPBAG_ENGINE", "fused")  # a torch engine asked: the same choice, and why
+    pinned = graspbag_run(converted, tmp_path / "pinned.mcap", models["rgb"])[1]["engine_choice"]
+    assert pinned["why"].startswith("--engine fused runs graspbag's own networks only; for this ONNX model:")

@@ -64,7 +64,17 @@ def candidates(
     """The (engine, precision) pairs that can run here at ``precision`` (None: any), and those left
     out with why."""
     from graspbag.model import onnxruntime_engine, openvino_engine
+    from graspbag.model.checkpoint import is_quality_map_model
 
+    if is_quality_map_model(ckpt):  # an ONNX detector: the runtimes that read ONNX, fp32
+        runtimes = {
+            Engine.ONNXRUNTIME: onnxruntime_engine.installed(),
+            Engine.OPENVINO: openvino_engine.installed(),
+        }
+        return [(e, Precision.FP32) for e, ok in runtimes.items() if ok], {
+            "fused": "an ONNX model: the torch engines run graspbag's own networks only",
+            **{e.value: "not installed" for e, ok in runtimes.items() if not ok},
+        }
     if device.type != "cpu":
         return [(Engine.FUSED, precision or default_precision(device))], {}
     wanted = [precision] if precision is not None else [Precision.FP32, Precision.BF16, Precision.INT8]
@@ -156,7 +166,7 @@ def choose(
     except (OSError, ValueError, TypeError):
         pass  # not measured yet on this machine (or a damaged entry): measure
     measured: dict[str, float] = {}
-    pixels = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
+    pixels = _example_input(ckpt, batch, input_px)
     for engine, p in found:
         try:
             measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels)
@@ -176,6 +186,17 @@ def choose(
     )
     write_entry(path, json.dumps(choice.as_dict(), indent=1).encode())
     return choice
+
+
+def _example_input(ckpt: Any, batch: int, input_px: int) -> torch.Tensor:
+    """A batch the network takes: uint8 RGB; for an ONNX detector that sees depth, float32 depth in
+    metres (0.5 to 1 m) before RGB (:class:`graspbag.model.graspmaps.QualityMapNetwork`)."""
+    rgb = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
+    contract = getattr(ckpt, "contract", None)
+    if contract is None or not contract.channels.needs_depth:
+        return rgb
+    depth = 0.5 + 0.5 * torch.rand(batch, 1, input_px, input_px)
+    return torch.cat([depth, rgb.float()], dim=1)
 
 
 def _where() -> str:

@@ -34,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -364,21 +364,20 @@ def declare_onnx(src: Path, out: Path, values: dict[str, str]) -> Contract:
     return contract
 
 
-def onnx_engine(asked: str) -> tuple[str, str]:
-    """The engine a quality-map ONNX runs in, and why: ``onnxruntime`` or ``openvino`` as asked; for
-    ``auto`` and the torch engines (which run graspbag's own networks only: the default of a command,
-    or ``GRASPBAG_ENGINE``) onnxruntime, the format's own runtime, where installed, else OpenVINO (a
-    rule, not a measurement)."""
-    from graspbag.model import onnxruntime_engine, openvino_engine
+def choose_engine(model: QualityMapModel, asked: str, device: Any, batch: int) -> Any:
+    """The engine an ONNX detector runs in, as an ``autoengine.Choice``: onnxruntime or OpenVINO as
+    asked; for ``auto``, and for the torch engines (which run graspbag's own networks only: the default
+    of ``evaluate``, or ``GRASPBAG_ENGINE``), the faster of the two installed here, measured once per
+    machine and model like any ``--engine auto`` (:func:`graspbag.model.autoengine.choose`)."""
+    from graspbag.model.autoengine import Choice, choose
 
     if asked in ENGINES:
-        return asked, "as asked"
-    instead = "" if asked == "auto" else f" (--engine {asked} runs graspbag's own networks only)"
-    if onnxruntime_engine.installed():
-        return "onnxruntime", f"an ONNX model: onnxruntime, the format's own runtime{instead}"
-    if openvino_engine.installed():
-        return "openvino", f"an ONNX model: OpenVINO, onnxruntime is not installed{instead}"
-    raise ConfigError(f"an ONNX model runs in onnxruntime or OpenVINO: {onnxruntime_engine.INSTALL}")
+        return Choice(asked, Precision.FP32.value, "as asked")
+    choice = choose(cast(Any, model), device, Precision.FP32, batch, model.contract.input_px)
+    if asked != "auto":
+        why = f"--engine {asked} runs graspbag's own networks only; for this ONNX model: {choice.why}"
+        return replace(choice, why=why)
+    return choice
 
 
 def load_quality_map_model(path: Path) -> QualityMapModel:

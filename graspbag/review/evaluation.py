@@ -505,9 +505,9 @@ def _evaluate_fold(
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     device, engine, precision = resolve_device(r.device), r.engine, r.precision
     if is_quality_map_model(ckpt):  # an ONNX of the GG-CNN convention: onnxruntime or OpenVINO, fp32
-        from graspbag.model.graspmaps import onnx_engine
+        from graspbag.model.graspmaps import choose_engine
 
-        engine, precision = onnx_engine(engine)[0], "fp32"
+        engine, precision = choose_engine(cast(Any, ckpt), engine, device, r.batch_size).engine, "fp32"
         if r.tta not in (None, 1):
             raise ConfigError(
                 f"--tta {r.tta}: a quality-map model runs the single pass (its angle maps are not mapped "
