@@ -301,11 +301,18 @@ def train(
     epilog="Examples:\n\n\b\n  graspbag export m5.pt -o m5-deploy.pt --half\n"
     "  graspbag export m5.pt -o demo.pt --half --label 'synthetic-data demo weights, not for real robots'\n"
     "  graspbag export demo -o demo-int8.pt --int8 --calibrate ~/data/cornell\n"
+    "  graspbag export m5.pt --int8 --beside --calibrate ~/data/cornell     # m5.int8 beside m5.pt\n"
     "  graspbag export cornell-sample --onnx -o cornell-sample.onnx\n"
     "  graspbag run pick.bag --model demo-int8.pt --precision int8",
 )
 @click.argument("checkpoint", type=ModelRef())
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="The copy to write.")
+@click.option(
+    "--beside",
+    is_flag=True,
+    help="With --int8: write only the int8 network, beside CHECKPOINT (m5.pt: m5.int8), the checkpoint "
+    "untouched (its sha256 too); loading CHECKPOINT then finds it (how the shipped models carry theirs).",
+)
 @click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
 @click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
@@ -360,7 +367,8 @@ def train(
 @force_option
 def export(
     checkpoint: Path,
-    output: Path,
+    output: Path | None,
+    beside: bool,
     half: bool,
     label: str | None,
     measured: str | None,
@@ -376,8 +384,23 @@ def export(
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping; with --int8, with a
     quantised network calibrated on the images you name."""
     from graspbag.errors import refuse_to_overwrite
-    from graspbag.model.checkpoint import export_checkpoint
+    from graspbag.model.checkpoint import export_checkpoint, export_int8_beside, int8_beside
 
+    if beside:
+        if not int8 or calibrate is None or output is not None or as_onnx or half or learn_from:
+            raise click.UsageError(
+                "--beside writes only an int8 network: give --int8 --calibrate DATA and no -o"
+            )
+        require_precision("cpu", "int8")
+        _require_nncf()
+        refuse_to_overwrite(int8_beside(checkpoint), force)
+        side = export_int8_beside(checkpoint, calibrate, calibration_images)
+        click.echo(f"wrote {side} ({side.stat().st_size / 1e6:.1f} MB) beside {checkpoint.name}")
+        return
+    if output is None:
+        raise click.UsageError(
+            "name the copy with -o (or --int8 --beside for an int8 network beside CHECKPOINT)"
+        )
     if as_onnx:
         _export_onnx(checkpoint, output, force, half=half, int8=int8, label=label, measured=measured, tta=tta)
         return
@@ -471,6 +494,7 @@ def models(as_json: bool) -> None:
                 measured=p.get("measured", ""),
                 inference={"tta": ckpt.trained_with.tta, "pooling": "ranked together"},
                 learned_ranking=p.get("learned_ranking"),
+                int8=p.get("int8"),
             )
         else:
             row["path"] = None
@@ -501,5 +525,12 @@ def models(as_json: bool) -> None:
         )
         if row.get("learned_ranking"):
             click.echo(f"  learned ranking (--score learned): {row['learned_ranking']['trained_on']}")
+        if row.get("int8"):
+            i8 = row["int8"]
+            click.echo(
+                f"  int8 ({i8.get('file', 'in the checkpoint')}, --precision int8): top-1 agrees with fp32 on "
+                f"{100 * float(i8.get('agreement', 0)):.1f} % of {i8.get('calibration_images', '?')} calibration images"
+                + (f"; {i8['measured']}" if i8.get("measured") else "")
+            )
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")

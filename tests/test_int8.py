@@ -151,3 +151,43 @@ def test_int8_is_not_a_training_precision() -> None:
 
     with pytest.raises(ConfigError, match="int8 is for inference"):
         TrainConfig(precision=Precision.INT8)
+
+
+def test_an_int8_network_beside_the_checkpoint_is_found_and_only_for_it(
+    tiny_model: Path, tmp_path: Path
+) -> None:
+    """export --int8 --beside writes CKPT.int8 and leaves CKPT's bytes alone; loading CKPT finds it and
+    runs it at int8 (the way the shipped models carry theirs); beside another checkpoint it is ignored,
+    and the provenance says why."""
+    import shutil
+
+    from graspbag.model.checkpoint import int8_beside, save_checkpoint
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
+
+    ckpt_path = tmp_path / "m.pt"
+    shutil.copy(tiny_model, ckpt_path)
+    before = load_checkpoint(ckpt_path).sha256
+    result = invoke(
+        "export", ckpt_path, "--int8", "--beside", "--calibrate", FIXTURES / "foxglove_protobuf.mcap",
+        "--calibration-images", "6",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert int8_beside(ckpt_path) == tmp_path / "m.int8" and (tmp_path / "m.int8").is_file()
+    ckpt = load_checkpoint(ckpt_path)
+    assert ckpt.sha256 == before and ckpt.int8_openvino is not None
+    assert ckpt.provenance["int8"]["file"] == "m.int8" and ckpt.provenance["int8"]["calibration_images"] == 6
+    run, summary = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "o.mcap", ckpt_path, "--precision", "int8")
+    assert run.exit_code == 0 and summary["frames_ok"] == summary["frames_in"] > 0, run.output
+    again = invoke("export", ckpt_path, "--int8", "--beside", "--calibrate", FIXTURES / "ros1.bag")
+    assert again.exit_code == 1 and "already exists" in again.output
+    # another checkpoint under the name the int8 file was made beside (retrained, say)
+    save_checkpoint(
+        ckpt_path, Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64)), {}
+    )
+    moved = load_checkpoint(ckpt_path)
+    assert (
+        moved.int8_openvino is None
+        and "made for another checkpoint" in moved.provenance["int8_beside_ignored"]
+    )
+    assert invoke("export", ckpt_path, "-o", tmp_path / "x.pt", "--beside").exit_code == 2

@@ -125,6 +125,8 @@ def _key(ckpt: Checkpoint, device: torch.device, precision: Precision | None, ba
         "bf16": m.get("cpu_bf16_native"),
         "threads": m.get("threads"),
         "checkpoint": ckpt.sha256,
+        # the int8 network may be kept beside the checkpoint: the same checkpoint bytes, another candidate
+        "int8": hashlib.sha256(ckpt.int8_openvino["bin"]).hexdigest()[:16] if ckpt.int8_openvino else None,
         "batch": batch,
         "precision": precision.value if precision else "auto",
         "torch": torch.__version__,

@@ -252,7 +252,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         config = ModelConfig(**payload["config"])
     except (TypeError, ValueError) as err:
         raise CheckpointError(f"{p}: bad model config in the checkpoint: {err}") from err
-    return Checkpoint(
+    ckpt = Checkpoint(
         config,
         payload["state_dict"],
         payload.get("provenance") or {},
@@ -260,6 +260,47 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         file_sha256(p),
         _int8_ir(p, payload.get("int8_openvino")),
         "int8_state_dict" in payload,
+    )
+    return _with_int8_beside(ckpt, p)
+
+
+INT8_FORMAT = "graspbag-int8"
+
+
+def int8_beside(path: Path) -> Path:
+    """Where the int8 network of checkpoint ``path`` may be kept beside it (``m5.pt`` → ``m5.int8``):
+    the shipped models' int8 networks live there, so that each file stays under 10 MB and the fp32
+    checkpoint's bytes (and sha256) do not change."""
+    return path.with_suffix(".int8")
+
+
+def _with_int8_beside(ckpt: Checkpoint, path: Path) -> Checkpoint:
+    """``ckpt`` with the int8 network kept beside it (:func:`int8_beside`), when it has none of its own
+    and that file was made for exactly this checkpoint (its sha256); one made for another is ignored,
+    and the provenance says so (``int8_beside_ignored``)."""
+    side = int8_beside(path)
+    if ckpt.int8_openvino is not None or not side.is_file():
+        return ckpt
+    try:
+        payload = torch.load(side, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds for a file that is not one
+        raise CheckpointError(
+            f"{side}: not a graspbag int8 network ({type(err).__name__}); remove it"
+        ) from err
+    if not isinstance(payload, dict) or payload.get("format") != INT8_FORMAT:
+        raise CheckpointError(f"{side}: not a graspbag int8 network (no '{INT8_FORMAT}' header); remove it")
+    if payload.get("for_sha256") != ckpt.sha256:
+        why = (
+            f"{side.name} was made for another checkpoint (sha256 {str(payload.get('for_sha256'))[:12]}), not this "
+            f"one ({ckpt.sha256[:12]}): make it again with graspbag export {path.name} --int8 --beside --calibrate DATA"
+        )
+        return replace(ckpt, provenance={**ckpt.provenance, "int8_beside_ignored": why})
+    record = dict(payload.get("int8") or {})
+    record["file"] = side.name
+    return replace(
+        ckpt,
+        int8_openvino=_int8_ir(side, payload.get("int8_openvino")),
+        provenance={**ckpt.provenance, "int8": record},
     )
 
 
@@ -299,6 +340,43 @@ def int8_agreement(
     return top1_agreement(tops["fp32"], tops["int8"])
 
 
+def _quantised(
+    ckpt: Checkpoint, model: Fcrn, calibrate: str | Path, calibration_images: int
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The int8 network of ``model`` calibrated on up to ``calibration_images`` images of ``calibrate``,
+    and its provenance (with its top-1 agreement with fp32 on those images)."""
+    from graspbag.model import openvino_engine
+    from graspbag.model.calibration import calibration_batches
+
+    openvino_engine.require("--int8")
+    batches = list(calibration_batches(calibrate, ckpt.preprocess(), calibration_images))
+    quantised, images = openvino_engine.quantise(model, model.config.input_px, batches)
+    int8_ir = openvino_engine.to_bytes(quantised)
+    return int8_ir, {
+        "calibration": str(calibrate),
+        "calibration_images": images,
+        "flow": openvino_engine.FLOW,
+        "openvino": openvino_engine.version(),
+        "nncf": openvino_engine.nncf_version(),
+        # what --engine auto asks before it considers int8 (>= 0.98)
+        "agreement": round(int8_agreement(ckpt, model, int8_ir, batches), 4),
+        "agreement_on": f"its {images} calibration images: the share whose top-1 grasp int8 and fp32 agree on",
+    }
+
+
+def export_int8_beside(src: str | Path, calibrate: str | Path, calibration_images: int = 64) -> Path:
+    """The int8 network of checkpoint ``src`` written beside it (:func:`int8_beside`), the checkpoint
+    itself untouched; loading ``src`` then finds it."""
+    path = Path(src)
+    ckpt = load_checkpoint(path)
+    int8_ir, record = _quantised(ckpt, ckpt.build(), calibrate, calibration_images)
+    buffer = io.BytesIO()
+    torch.save(
+        {"format": INT8_FORMAT, "for_sha256": ckpt.sha256, "int8_openvino": int8_ir, "int8": record}, buffer
+    )
+    return write_atomic(int8_beside(path), buffer.getvalue(), "int8 network")
+
+
 def export_checkpoint(
     src: str | Path,
     dst: str | Path,
@@ -327,21 +405,5 @@ def export_checkpoint(
         provenance["learned_ranking"] = LearnedRanker.from_dict(learned_ranking).as_dict()
     int8_ir = ckpt.int8_openvino
     if calibrate is not None:
-        from graspbag.model import openvino_engine
-        from graspbag.model.calibration import calibration_batches
-
-        openvino_engine.require("--int8")
-        batches = list(calibration_batches(calibrate, ckpt.preprocess(), calibration_images))
-        quantised, images = openvino_engine.quantise(model, model.config.input_px, batches)
-        int8_ir = openvino_engine.to_bytes(quantised)
-        provenance["int8"] = {
-            "calibration": str(calibrate),
-            "calibration_images": images,
-            "flow": openvino_engine.FLOW,
-            "openvino": openvino_engine.version(),
-            "nncf": openvino_engine.nncf_version(),
-            # what --engine auto asks before it considers int8 (>= 0.98)
-            "agreement": round(int8_agreement(ckpt, model, int8_ir, batches), 4),
-            "agreement_on": f"its {images} calibration images: the share whose top-1 grasp int8 and fp32 agree on",
-        }
+        int8_ir, provenance["int8"] = _quantised(ckpt, model, calibrate, calibration_images)
     return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_openvino=int8_ir)
