@@ -136,6 +136,11 @@ def _echo_contract(path: Path, contract: object) -> None:
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--width", default=16, show_default=True, help="Channels of the first layer.")
 @click.option("--seed", default=0, show_default=True)
+@click.option(
+    "--init",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Start from the weights of a train-ggcnn ONNX (pretrained on synthetic data, say) [default: random].",
+)
 @force_option
 def train_ggcnn(
     data: Path,
@@ -151,6 +156,7 @@ def train_ggcnn(
     lr: float,
     width: int,
     seed: int,
+    init: Path | None,
     force: bool,
 ) -> None:
     """Train a GG-CNN-style single-grasp network (written here) on DATA and export it as an ONNX of
@@ -174,6 +180,7 @@ def train_ggcnn(
         "fold": fold,
         "data": data.name,
         **({"holdout": holdout} if holdout is not None else {}),
+        **({"init": init.name} if init is not None else {}),
     }
     seconds = train_and_export(
         train,
@@ -181,5 +188,6 @@ def train_ggcnn(
         config,
         provenance,
         lambda e, loss: click.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"),
+        init,
     )
     click.echo(f"wrote {output}: {len(train)} training images, {seconds:.0f} s")

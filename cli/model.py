@@ -530,7 +530,16 @@ def models(as_json: bool) -> None:
             click.echo(
                 f"  int8 ({i8.get('file', 'in the checkpoint')}, --precision int8): top-1 agrees with fp32 on "
                 f"{100 * float(i8.get('agreement', 0)):.1f} % of {i8.get('calibration_images', '?')} calibration images"
-                + (f"; {i8['measured']}" if i8.get("measured") else "")
+                + (
+                    f"; top-1 on them {100 * t['int8']:.1f} % against {100 * t['fp32']:.1f} % at fp32"
+                    if (t := i8.get("top1_on_calibration"))
+                    else ""
+                )
+                + (
+                    ""
+                    if float(i8.get("agreement", 0)) >= 0.98
+                    else " (under 0.98: --engine auto leaves it out)"
+                )
             )
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")

@@ -422,3 +422,23 @@ def test_auto_measures_the_onnx_runtimes_once(
     monkeypatch.setenv("GRASPBAG_ENGINE", "fused")  # a torch engine asked: the same choice, and why
     pinned = graspbag_run(converted, tmp_path / "pinned.mcap", models["rgb"])[1]["engine_choice"]
     assert pinned["why"].startswith("--engine fused runs graspbag's own networks only; for this ONNX model:")
+
+
+def test_a_trained_network_is_read_back_for_fine_tuning(models: dict[str, Path]) -> None:
+    """train-ggcnn --init: the ONNX's weights back in torch compute what onnxruntime computes; another
+    shape is refused by name."""
+    import onnxruntime as ort
+    import torch
+
+    from graspbag.model.ggcnn import load_onnx_weights
+
+    config = QualityTrainConfig(input_px=64, channels=Channels.RGB, width=8)
+    net = load_onnx_weights(models["rgb"], config).eval()
+    x = np.random.default_rng(0).normal(size=(2, 3, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        ours = [o.numpy() for o in net(torch.from_numpy(x))]
+    theirs = ort.InferenceSession(str(models["rgb"]), providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    for a, b in zip(ours, theirs, strict=True):
+        assert np.allclose(a, b, atol=1e-5)
+    with pytest.raises(CheckpointError, match=r"not a train-ggcnn network of this shape \(rgb, --width 16\)"):
+        load_onnx_weights(models["rgb"], QualityTrainConfig(input_px=64, channels=Channels.RGB, width=16))

@@ -15,6 +15,7 @@ def test_math_and_readers_do_not_import_torch() -> None:
     code = (
         "import sys\n"
         "import graspbag.core.grasp, graspbag.core.metric, graspbag.core.transforms, graspbag.core.beliefmaps, graspbag.core.ranking\n"
+        "import graspbag.core.qualitymaps\n"
         "import graspbag.datasets.cornell, graspbag.cli.main\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
         "assert 'graspbag.core.native' not in sys.modules, 'the kernels loaded before they are used'\n"

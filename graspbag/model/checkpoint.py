@@ -361,7 +361,42 @@ def _quantised(
         # what --engine auto asks before it considers int8 (>= 0.98)
         "agreement": round(int8_agreement(ckpt, model, int8_ir, batches), 4),
         "agreement_on": f"its {images} calibration images: the share whose top-1 grasp int8 and fp32 agree on",
+        **_top1_on(ckpt, model, int8_ir, calibrate, images),
     }
+
+
+def _top1_on(
+    ckpt: Checkpoint, model: Fcrn, int8_ir: dict[str, bytes], data: str | Path, images: int
+) -> dict[str, Any]:
+    """Where the calibration images are a labelled dataset (a Cornell directory or MCAP): top-1 there
+    at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows); else nothing."""
+    from graspbag.datasets.cornell_mcap import load_dataset
+    from graspbag.errors import GraspbagError
+    from graspbag.model import openvino_engine
+    from graspbag.model.inference import Predictor
+    from graspbag.review.evaluation import evaluate_model, summarise
+
+    try:
+        samples = load_dataset(data).samples[:images]
+    except (GraspbagError, OSError):
+        return {}  # a recording, not a labelled dataset
+    ranking, cpu, tta = ckpt.ranking(RankingConfig()), torch.device("cpu"), ckpt.trained_with.tta
+    nets = {
+        "fp32": Predictor(model, cpu, Precision.FP32, ranking),
+        "int8": Predictor(
+            openvino_engine.Network(openvino_engine.from_bytes(int8_ir), Precision.INT8),
+            cpu,
+            Precision.INT8,
+            ranking,
+        ),
+    }
+    top1 = {
+        name: round(
+            summarise(0, evaluate_model(p, samples, ckpt.preprocess(), tta=tta, tta_pool=True)).top1, 4
+        )
+        for name, p in nets.items()
+    }
+    return {"top1_on_calibration": {**top1, "images": len(samples), "tta": tta}}
 
 
 def export_int8_beside(src: str | Path, calibrate: str | Path, calibration_images: int = 64) -> Path:

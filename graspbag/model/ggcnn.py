@@ -139,18 +139,42 @@ def _normalised(x: NDArray[np.float32], channels: Channels) -> NDArray[np.float3
     return contract.normalised(rgb, depth)
 
 
+def load_onnx_weights(path: Path, config: QualityTrainConfig) -> QualityNet:
+    """A :class:`QualityNet` with the weights of an ONNX that :func:`export_onnx` wrote (its initialisers
+    by parameter name), for fine-tuning (``train-ggcnn --init``); refused when the shapes differ."""
+    from onnx import numpy_helper
+
+    from graspbag.errors import CheckpointError
+    from graspbag.model.graspmaps import load_onnx
+
+    net = QualityNet(config.channels.planes, config.width)
+    found = {i.name: numpy_helper.to_array(i) for i in load_onnx(path).graph.initializer}
+    state = net.state_dict()
+    wrong = [k for k, v in state.items() if k not in found or tuple(found[k].shape) != tuple(v.shape)]
+    if wrong:
+        raise CheckpointError(
+            f"{path}: not a train-ggcnn network of this shape ({config.channels.value}, --width {config.width}); "
+            f"missing or of another shape: {', '.join(wrong[:4])}"
+        )
+    net.load_state_dict({k: torch.from_numpy(np.array(found[k])) for k in state})
+    return net
+
+
 def train_quality_net(
     samples: Sequence[GraspSample],
     config: QualityTrainConfig = QualityTrainConfig(),
     progress: Callable[[int, float], None] | None = None,
+    init: QualityNet | None = None,
 ) -> QualityNet:
-    """Train a :class:`QualityNet` on ``samples`` (augmented as graspbag's FCRN is: rotation, scale,
-    shift, flips); ``progress(epoch, mean loss)`` after each epoch."""
+    """Train a :class:`QualityNet` (``init``'s weights, else a random initialisation) on ``samples``
+    (augmented as graspbag's FCRN is: rotation, scale, shift, flips); ``progress(epoch, mean loss)``
+    after each epoch."""
     if not samples:
         raise ConfigError("no training images")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    net = QualityNet(config.channels.planes, config.width)
+    net = init if init is not None else QualityNet(config.channels.planes, config.width)
+    net.train()
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     aug = AugmentConfig()
     images = [s.read_image().shape[:2] for s in samples]
@@ -222,9 +246,12 @@ def train_and_export(
     config: QualityTrainConfig,
     provenance: dict[str, Any] | None = None,
     progress: Callable[[int, float], None] | None = None,
+    init: Path | None = None,
 ) -> float:
-    """Train and write ``out``; the seconds training took."""
+    """Train (from the ONNX ``init``'s weights, else from scratch) and write ``out``; the seconds
+    training took."""
     t0 = time.perf_counter()
-    net = train_quality_net(samples, config, progress)
+    start = load_onnx_weights(init, config) if init is not None else None
+    net = train_quality_net(samples, config, progress, start)
     export_onnx(net, out, config, provenance)
     return time.perf_counter() - t0
