@@ -16,6 +16,7 @@
 #   STAGE=learned bash docs/real-model.sh ...               # the learned score against the others (5 folds)
 #   STAGE=imagenet bash docs/real-model.sh ...              # ImageNet → synthetic → real, EfficientNet-Lite0
 #   STAGE=anchor bash docs/real-model.sh ...                # a GG-CNN-style single-grasp network, same folds
+#   STAGE=anchor-synthinit bash docs/real-model.sh ...      # the same, pretrained on synthetic scenes (RGB)
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -417,6 +418,32 @@ if [ "$STAGE" = imagenet ]; then
       graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu --tta "$n" \
         --json "$OUT/in-$name-x$n.json" --force > "$OUT/in-$name-x$n.txt"
     done
+  done
+fi
+
+if [ "$STAGE" = anchor ] || [ "$STAGE" = anchor-synthinit ]; then
+  # The anchor with the FCRN's synthinit recipe: pretrained on graspbag's synthetic Cornell-like scenes
+  # (RGB: the synthetic scenes have no depth), 10 epochs, then fine-tuned per fold at 3e-4.
+  [ -d "$OUT/syn-cornell" ] || graspbag synth "$OUT/syn-cornell" --scene cornell --objects-per-class 5 --views 6 --seed 2 > /dev/null
+  [ -f "$OUT/ggcnn-synth.onnx" ] || graspbag train-ggcnn "$OUT/syn-cornell" -o "$OUT/ggcnn-synth.onnx" --split image \
+    --fold -1 --epochs 10 --batch-size 8 --input-px 128 --crop-px 350 --force > "$OUT/ggcnn-synth.log" 2>&1
+  models=()
+  for fold in 0 1 2 3 4; do
+    graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-synthinit-f$fold.onnx" --init "$OUT/ggcnn-synth.onnx" --lr 3e-4 \
+      --split object --fold "$fold" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 --force \
+      > "$OUT/ggcnn-synthinit-f$fold.log" 2>&1
+    models+=(--model "$OUT/ggcnn-synthinit-f$fold.onnx")
+  done
+  graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu \
+    --json "$OUT/ggcnn-synthinit.json" --markdown "$OUT/ggcnn-synthinit.md" --force > "$OUT/ggcnn-synthinit.txt"
+  graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synth.onnx" --split object --fold 0 --whole --device cpu \
+    --json "$OUT/ggcnn-synth-only.json" --force > "$OUT/ggcnn-synth-only.txt"
+  for h in 0 1; do
+    graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-synthinit-h$h.onnx" --init "$OUT/ggcnn-synth.onnx" --lr 3e-4 \
+      --split object --fold -1 --holdout "$h" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 \
+      --force > "$OUT/ggcnn-synthinit-h$h.log" 2>&1
+    graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synthinit-h$h.onnx" --split object --holdout "$h" \
+      --fold estimate --device cpu --json "$OUT/ggcnn-synthinit-h$h.json" --force > "$OUT/ggcnn-synthinit-h$h.txt"
   done
 fi
 
