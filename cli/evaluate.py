@@ -35,7 +35,7 @@ from .options import (
     "Each model is used for the fold it was trained for (its checkpoint says which).",
 )
 @click.argument("data", type=click.Path(exists=True, path_type=Path))
-@model_option(multiple=True)
+@model_option(multiple=True, onnx=True)
 @click.option(
     "--oracle", is_flag=True, help="Evaluate decode(encode(ground truth)): the representation's ceiling."
 )

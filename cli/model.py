@@ -528,10 +528,12 @@ def models(as_json: bool) -> None:
         if row.get("int8"):
             i8 = row["int8"]
             click.echo(
-                f"  int8 ({i8.get('file', 'in the checkpoint')}, --precision int8): top-1 agrees with fp32 on "
-                f"{100 * float(i8.get('agreement', 0)):.1f} % of {i8.get('calibration_images', '?')} calibration images"
+                f"  int8 ({i8.get('file', 'in the checkpoint')}, --precision int8): its top-1 grasp is fp32's on "
+                f"{100 * float(i8.get('agreement', 0)):.1f} % of its {i8.get('calibration_images', '?')} calibration "
+                "images (single pass)"
                 + (
-                    f"; top-1 on them {100 * t['int8']:.1f} % against {100 * t['fp32']:.1f} % at fp32"
+                    f"; top-1 there with its inference (x{t['tta']}): int8 {100 * t['int8']:.1f} %, fp32 "
+                    f"{100 * t['fp32']:.1f} %"
                     if (t := i8.get("top1_on_calibration"))
                     else ""
                 )

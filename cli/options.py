@@ -173,16 +173,22 @@ class BackboneWeights(click.ParamType):  # type: ignore[type-arg]
         return path
 
 
-def model_option(multiple: bool = False) -> Callable[[FC], FC]:
+def model_option(multiple: bool = False, onnx: bool = False) -> Callable[[FC], FC]:
+    """``--model``; ``onnx``: the command also runs ONNX detectors of the GG-CNN convention."""
     return click.option(
         "--model",
         "models",
         multiple=multiple,
         type=ModelRef(),
         help="demo (the default: synthetic-data demo weights, not for real robots), cornell-sample "
-        "(trained on 50 real Cornell images: for real tabletop images), a checkpoint from graspbag train, "
-        "or an ONNX grasp detector of the GG-CNN / GR-ConvNet convention (MODEL.onnx: quality, cos, sin, "
-        "width maps; see graspbag declare)." + (" Repeat once per fold." if multiple else ""),
+        "(trained on 50 real Cornell images: for real tabletop images)"
+        + (
+            ", a checkpoint from graspbag train, or an ONNX grasp detector of the GG-CNN / GR-ConvNet "
+            "convention (MODEL.onnx: quality, cos, sin, width maps; see graspbag declare)."
+            if onnx
+            else " or a checkpoint from graspbag train."
+        )
+        + (" Repeat once per fold." if multiple else ""),
     )
 
 

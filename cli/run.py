@@ -150,7 +150,7 @@ class _Signals:
     is_flag=True,
     help="A fleet: skip recordings whose fingerprint and finished output match fleet.json.",
 )
-@model_option()
+@model_option(onnx=True)
 @click.option(
     "--topic",
     "topics",
