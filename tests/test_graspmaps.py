@@ -281,43 +281,30 @@ def _depth_recording(path: Path, skip_depth_of: int, offset_ns: int) -> int:
 
     t0, period, frames = 1_700_000_000 * 10**9, 100_000_000, 6
     rng = np.random.default_rng(3)
+
+    def raw(stamp: int, encoding: str, step: int, data: bytes) -> RawImage:
+        return RawImage(
+            timestamp=timestamp(stamp),
+            frame_id="cam",
+            width=160,
+            height=120,
+            encoding=encoding,
+            step=step,
+            data=data,
+        )
+
     with McapOutput(path) as mcap:
         colour = mcap.protobuf_channel("/camera/color", RawImage)
         depth = mcap.protobuf_channel("/camera/depth", RawImage)
         for i in range(frames):
             t = t0 + i * period
             rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
-            mcap.write_proto(
-                colour,
-                t,
-                RawImage(
-                    timestamp=timestamp(t),
-                    frame_id="cam",
-                    width=160,
-                    height=120,
-                    encoding="rgb8",
-                    step=480,
-                    data=rgb.tobytes(),
-                ),
-            )
+            mcap.write_proto(colour, t, raw(t, "rgb8", 480, rgb.tobytes()))
             if i != skip_depth_of:
                 mm = np.full((120, 160), 700, np.uint16)
                 mm[40:80, 60:100] = 650
                 mm[::9, ::13] = 0
-                td = t + offset_ns
-                mcap.write_proto(
-                    depth,
-                    td,
-                    RawImage(
-                        timestamp=timestamp(td),
-                        frame_id="cam",
-                        width=160,
-                        height=120,
-                        encoding="16UC1",
-                        step=320,
-                        data=mm.tobytes(),
-                    ),
-                )
+                mcap.write_proto(depth, t + offset_ns, raw(t + offset_ns, "16UC1", 320, mm.tobytes()))
     return frames
 
 

@@ -505,6 +505,7 @@ def _evaluate_fold(
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     device, engine, precision = resolve_device(r.device), r.engine, r.precision
     if is_quality_map_model(ckpt):  # an ONNX of the GG-CNN convention: onnxruntime or OpenVINO, fp32
+        device = torch.device("cpu") if r.device == "auto" else device
         from graspbag.model.graspmaps import choose_engine
 
         engine, precision = choose_engine(cast(Any, ckpt), engine, device, r.batch_size).engine, "fp32"

@@ -96,6 +96,8 @@ class Detector:
         self.ckpt = load_model(self.path)
         #: an ONNX model of the GG-CNN / GR-ConvNet convention (graspbag.model.graspmaps), not ours
         self.quality_maps = is_quality_map_model(self.ckpt)
+        if self.quality_maps and spec.device == "auto":
+            self.device = torch.device("cpu")  # onnxruntime and OpenVINO run it on the CPU here
         if self.quality_maps:
             self.ckpt = self.ckpt.with_peaks(spec.hypotheses)
             if spec.tta not in (None, 1):
