@@ -429,3 +429,44 @@ def test_a_trained_network_is_read_back_for_fine_tuning(models: dict[str, Path])
         assert np.allclose(a, b, atol=1e-5)
     with pytest.raises(CheckpointError, match=r"not a train-ggcnn network of this shape \(rgb, --width 16\)"):
         load_onnx_weights(models["rgb"], QualityTrainConfig(input_px=64, channels=Channels.RGB, width=16))
+
+
+def test_an_int8_onnx_its_authors_quantised_runs_as_int8(
+    models: dict[str, Path], converted: Path, tmp_path: Path
+) -> None:
+    """An ONNX quantised by its own tools (onnxruntime's static QDQ quantiser, calibrated on the data's
+    crops) is recognised as int8 and runs in both runtimes; asking it for fp32 is refused with why, and
+    graspbag does not pretend to quantise an fp32 one."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    from graspbag.datasets.cornell_mcap import load_dataset
+    from graspbag.model.checkpoint import load_model
+    from graspbag.model.ggcnn import _normalised, sample_input
+
+    config = QualityTrainConfig(input_px=64, crop_px=300, channels=Channels.RGB, width=8)
+    crops = [
+        _normalised(sample_input(s, config, None)[0][None], Channels.RGB)
+        for s in load_dataset(converted).samples[:8]
+    ]
+
+    class Crops(CalibrationDataReader):  # type: ignore[misc]
+        def __init__(self) -> None:
+            self.left = list(crops)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return {"x": self.left.pop()} if self.left else None
+
+    int8 = tmp_path / "ggcnn-int8.onnx"
+    quantize_static(str(models["rgb"]), str(int8), Crops(), quant_format=QuantFormat.QDQ,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)  # fmt: skip
+    assert load_model(int8).contract.quantised and not load_model(models["rgb"]).contract.quantised
+    for engine in ("onnxruntime", "openvino"):
+        if engine == "openvino":
+            pytest.importorskip("openvino")
+        result, summary = graspbag_run(converted, tmp_path / f"{engine}.mcap", int8, "--engine", engine)
+        assert result.exit_code == 0 and summary["precision"] == "int8", result.output
+        assert summary["frames_ok"] == summary["frames_in"] > 0
+    refused = graspbag_run(converted, tmp_path / "fp32.mcap", int8, "--precision", "fp32")[0]
+    assert refused.exit_code == 1 and "runs at int8: it is a quantised (int8) graph" in refused.output
+    pretend = graspbag_run(converted, tmp_path / "x.mcap", models["rgb"], "--precision", "int8")[0]
+    assert pretend.exit_code != 0 and "graspbag does not quantise ONNX models" in pretend.output

@@ -22,7 +22,7 @@ import json
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -71,7 +71,8 @@ def candidates(
             Engine.ONNXRUNTIME: onnxruntime_engine.installed(),
             Engine.OPENVINO: openvino_engine.installed(),
         }
-        return [(e, Precision.FP32) for e, ok in runtimes.items() if ok], {
+        own = cast(Any, ckpt).contract.precision  # its graph's: int8 when quantised, else fp32
+        return [(e, own) for e, ok in runtimes.items() if ok], {
             "fused": "an ONNX model: the torch engines run graspbag's own networks only",
             **{e.value: "not installed" for e, ok in runtimes.items() if not ok},
         }

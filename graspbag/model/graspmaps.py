@@ -89,6 +89,13 @@ class Contract:
     normalise: Normalise = Normalise.GGCNN
     decode: PeakDecode = field(default_factory=PeakDecode)
     how: str = ""  #: recognised or declared, in words
+    #: the graph is quantised already (QuantizeLinear/DequantizeLinear or QLinear* nodes: an int8 ONNX
+    #: its authors calibrated, e.g. with onnxruntime's quantiser); the runtimes run it as it is
+    quantised: bool = False
+
+    @property
+    def precision(self) -> Precision:
+        return Precision.INT8 if self.quantised else Precision.FP32
 
     def as_dict(self) -> dict[str, Any]:
         record = asdict(self)
@@ -238,9 +245,24 @@ def read_contract(model: Any, where: str) -> Contract:
             f"{where}: metadata {PREFIX}normalise={meta['normalise']!r}; supported: ggcnn, none"
         ) from err
     crop = _int(meta, "crop_px", where) or input_px
+    quantised = any(n.op_type in _QUANTISED_OPS or n.op_type.startswith("QLinear") for n in graph.node)
     return Contract(
-        inputs[0].name, outputs, channels, input_px, side, crop, normalise, _decode_config(meta, where), how
+        inputs[0].name,
+        outputs,
+        channels,
+        input_px,
+        side,
+        crop,
+        normalise,
+        _decode_config(meta, where),
+        how,
+        quantised,
     )
+
+
+_QUANTISED_OPS = frozenset(
+    {"QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear", "MatMulInteger", "ConvInteger"}
+)
 
 
 def _channels(dim: int | str, declared: str | None, where: str) -> Channels:
@@ -340,12 +362,24 @@ class QualityMapModel:
                 f"--engine {engine}: {self.path.name} is an ONNX model; it runs in onnxruntime or openvino "
                 "(or auto)"
             )
-        if Precision(precision) is not Precision.FP32:
-            raise PrecisionUnavailable(
-                f"--precision {Precision(precision).value}: {self.path.name} runs at fp32 (int8 for ONNX models "
-                "is not calibrated by graspbag yet)"
-            )
+        self.check_precision(Precision(precision))
         return QualityMapNetwork(self.data, self.contract, engine)
+
+    def check_precision(self, asked: Precision | None) -> Precision:
+        """The precision it runs at: its graph's own (int8 when it is quantised, else fp32); another one
+        asked for is a usage error that says so."""
+        own = self.contract.precision
+        if asked not in (None, own):
+            how = (
+                "it is a quantised (int8) graph"
+                if own is Precision.INT8
+                else "graspbag does not quantise ONNX models: quantise it with its own tools (onnxruntime's "
+                "quantize_static makes an int8 ONNX that graspbag runs as it is)"
+            )
+            raise PrecisionUnavailable(
+                f"--precision {asked.value}: {self.path.name} runs at {own.value}: {how}"
+            )
+        return own
 
 
 def declare_onnx(src: Path, out: Path, values: dict[str, str]) -> Contract:
@@ -371,9 +405,10 @@ def choose_engine(model: QualityMapModel, asked: str, device: Any, batch: int) -
     machine and model like any ``--engine auto`` (:func:`graspbag.model.autoengine.choose`)."""
     from graspbag.model.autoengine import Choice, choose
 
+    own = model.contract.precision
     if asked in ENGINES:
-        return Choice(asked, Precision.FP32.value, "as asked")
-    choice = choose(cast(Any, model), device, Precision.FP32, batch, model.contract.input_px)
+        return Choice(asked, own.value, "as asked")
+    choice = choose(cast(Any, model), device, own, batch, model.contract.input_px)
     if asked != "auto":
         why = f"--engine {asked} runs graspbag's own networks only; for this ONNX model: {choice.why}"
         return replace(choice, why=why)
@@ -398,7 +433,7 @@ class QualityMapNetwork(PeerNetwork):
     contract says, the four outputs stacked ``(B, 4, S', S')``; :meth:`decode` gives the hypotheses."""
 
     def __init__(self, data: bytes, contract: Contract, engine: str, threads: int | None = None) -> None:
-        super().__init__(Precision.FP32)
+        super().__init__(contract.precision)
         self.engine, self.contract = engine, contract
         n = threads or torch.get_num_threads()
         self._run: Callable[[NDArray[np.float32]], list[Any]]

@@ -508,7 +508,9 @@ def _evaluate_fold(
         device = torch.device("cpu") if r.device == "auto" else device
         from graspbag.model.graspmaps import choose_engine
 
-        engine, precision = choose_engine(cast(Any, ckpt), engine, device, r.batch_size).engine, "fp32"
+        model = cast(Any, ckpt)
+        own = model.check_precision(None if precision in ("fp32", "auto") else Precision(precision))
+        engine, precision = choose_engine(model, engine, device, r.batch_size).engine, own.value
         if r.tta not in (None, 1):
             raise ConfigError(
                 f"--tta {r.tta}: a quality-map model runs the single pass (its angle maps are not mapped "

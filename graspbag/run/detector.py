@@ -13,7 +13,7 @@ import torch
 from graspbag.core.ranking import RankingConfig
 from graspbag.errors import ConfigError
 from graspbag.model.autoengine import Choice, choose
-from graspbag.model.config import Precision, PrecisionUnavailable
+from graspbag.model.config import Precision
 from graspbag.model.inference import (
     TTA_TRANSFORMS,
     Engine,
@@ -138,19 +138,15 @@ class Detector:
             self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
 
     def _onnx_engine(self, engine: Engine, precision: Precision | None) -> tuple[Engine, Precision]:
-        """A quality-map ONNX's engine (:func:`graspbag.model.graspmaps.choose_engine`), at fp32."""
+        """A quality-map ONNX's engine (:func:`graspbag.model.graspmaps.choose_engine`) and precision."""
         from graspbag.model.graspmaps import choose_engine
 
-        if precision not in (None, Precision.FP32):
-            raise PrecisionUnavailable(
-                f"--precision {precision.value}: {self.path.name} is an ONNX model, run at fp32 (int8 for ONNX "
-                "models is not calibrated by graspbag yet)"
-            )
+        own = self.ckpt.check_precision(precision)  # the graph's own: int8 when it is quantised
         batch = self.spec.batch_size or default_batch_size(self.device)
         choice = choose_engine(self.ckpt, engine.value, self.device, batch)
         if engine.value not in ("onnxruntime", "openvino"):
             self.engine_choice = choice
-        return Engine(choice.engine), Precision.FP32
+        return Engine(choice.engine), own
 
     def model_record(self) -> dict[str, object]:
         """What kind of model the run used, and (a quality-map model) its contract."""
