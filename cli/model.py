@@ -394,7 +394,9 @@ def export(
         require_precision("cpu", "int8")
         _require_nncf()
         refuse_to_overwrite(int8_beside(checkpoint), force)
-        side = export_int8_beside(checkpoint, calibrate, calibration_images)
+        side = export_int8_beside(
+            checkpoint, calibrate, calibration_images, _measure(calibrate, calibration_images)
+        )
         click.echo(f"wrote {side} ({side.stat().st_size / 1e6:.1f} MB) beside {checkpoint.name}")
         return
     if output is None:
@@ -416,8 +418,19 @@ def export(
     path = export_checkpoint(
         checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
         calibration_images=calibration_images, tta=tta, learned_ranking=learned,
+        measure=None if calibrate is None else _measure(calibrate, calibration_images),
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+def _measure(calibrate: Path, images: int) -> Any:
+    """What export measures of a fresh int8 network besides its agreement: top-1 at both precisions on
+    the calibration images, when they are a labelled dataset."""
+    import functools
+
+    from graspbag.review.evaluation import int8_top1_on
+
+    return functools.partial(int8_top1_on, data=calibrate, images=images)
 
 
 def _learn_ranking(checkpoint: Path, data: tuple[Path, ...], images: int, tta: int | None) -> dict[str, Any]:

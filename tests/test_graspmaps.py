@@ -212,7 +212,9 @@ def test_run_evaluate_and_every_onnx_engine_agree(
     )
     for r in viewer(out):
         assert r["undecodable"] == 0 and r["refused"] == {} and r["annotations"] > 0, r
-    assert any(t.startswith("#0 h") and " quality 0." in t for t in _captions(out))  # not "misfit nan"
+    assert any(
+        t.startswith("#0 p0 quality 0.") for t in _captions(out)
+    )  # a peak's quality, not "h0 misfit nan"
     assert invoke("preview", out, "-o", tmp_path / "sheet.png", "--limit", "4").exit_code == 0
     ours = tmp_path / "ours.mcap"
     assert graspbag_run(converted, ours, "demo", "--precision", "fp32")[0].exit_code == 0

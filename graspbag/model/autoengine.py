@@ -21,7 +21,7 @@ import hashlib
 import json
 import statistics
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, cast
 
 import torch
@@ -223,3 +223,20 @@ def _time(
         predictor.maps(pixels)
         times.append((time.perf_counter() - t0) * 1e3 / len(pixels))
     return statistics.median(times)
+
+
+def choose_engine(model: Any, asked: str, device: torch.device, batch: int) -> Choice:
+    """The engine an ONNX detector (:class:`graspbag.model.graspmaps.QualityMapModel`) runs in: onnxruntime or OpenVINO as
+    asked; for ``auto``, and for the torch engines (which run graspbag's own networks only: the default
+    of ``evaluate``, or ``GRASPBAG_ENGINE``), the faster of the two installed here, measured once per
+    machine and model like any ``--engine auto`` (:func:`choose`)."""
+    from graspbag.model.graspmaps import ENGINES
+
+    own = model.contract.precision
+    if asked in ENGINES:
+        return Choice(asked, own.value, "as asked")
+    choice = choose(model, device, own, batch, model.contract.input_px)
+    if asked != "auto":
+        why = f"--engine {asked} runs graspbag's own networks only; for this ONNX model: {choice.why}"
+        return replace(choice, why=why)
+    return choice

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -340,11 +341,19 @@ def int8_agreement(
     return top1_agreement(tops["fp32"], tops["int8"])
 
 
+#: what else is measured of a fresh int8 network, into its provenance: (checkpoint, float model, int8 IR)
+Measure = Callable[[Checkpoint, Fcrn, dict[str, bytes]], dict[str, Any]]
+
+
 def _quantised(
-    ckpt: Checkpoint, model: Fcrn, calibrate: str | Path, calibration_images: int
+    ckpt: Checkpoint,
+    model: Fcrn,
+    calibrate: str | Path,
+    calibration_images: int,
+    measure: Measure | None = None,
 ) -> tuple[dict[str, bytes], dict[str, Any]]:
     """The int8 network of ``model`` calibrated on up to ``calibration_images`` images of ``calibrate``,
-    and its provenance (with its top-1 agreement with fp32 on those images)."""
+    and its provenance (with its top-1 agreement with fp32 on those images, and ``measure``'s record)."""
     from graspbag.model import openvino_engine
     from graspbag.model.calibration import calibration_batches
 
@@ -361,50 +370,18 @@ def _quantised(
         # what --engine auto asks before it considers int8 (>= 0.98)
         "agreement": round(int8_agreement(ckpt, model, int8_ir, batches), 4),
         "agreement_on": f"its {images} calibration images: the share whose top-1 grasp int8 and fp32 agree on",
-        **_top1_on(ckpt, model, int8_ir, calibrate, images),
+        **(measure(ckpt, model, int8_ir) if measure is not None else {}),
     }
 
 
-def _top1_on(
-    ckpt: Checkpoint, model: Fcrn, int8_ir: dict[str, bytes], data: str | Path, images: int
-) -> dict[str, Any]:
-    """Where the calibration images are a labelled dataset (a Cornell directory or MCAP): top-1 there
-    at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows); else nothing."""
-    from graspbag.datasets.cornell_mcap import load_dataset
-    from graspbag.errors import GraspbagError
-    from graspbag.model import openvino_engine
-    from graspbag.model.inference import Predictor
-    from graspbag.review.evaluation import evaluate_model, summarise
-
-    try:
-        samples = load_dataset(data).samples[:images]
-    except (GraspbagError, OSError):
-        return {}  # a recording, not a labelled dataset
-    ranking, cpu, tta = ckpt.ranking(RankingConfig()), torch.device("cpu"), ckpt.trained_with.tta
-    nets = {
-        "fp32": Predictor(model, cpu, Precision.FP32, ranking),
-        "int8": Predictor(
-            openvino_engine.Network(openvino_engine.from_bytes(int8_ir), Precision.INT8),
-            cpu,
-            Precision.INT8,
-            ranking,
-        ),
-    }
-    top1 = {
-        name: round(
-            summarise(0, evaluate_model(p, samples, ckpt.preprocess(), tta=tta, tta_pool=True)).top1, 4
-        )
-        for name, p in nets.items()
-    }
-    return {"top1_on_calibration": {**top1, "images": len(samples), "tta": tta}}
-
-
-def export_int8_beside(src: str | Path, calibrate: str | Path, calibration_images: int = 64) -> Path:
+def export_int8_beside(
+    src: str | Path, calibrate: str | Path, calibration_images: int = 64, measure: Measure | None = None
+) -> Path:
     """The int8 network of checkpoint ``src`` written beside it (:func:`int8_beside`), the checkpoint
     itself untouched; loading ``src`` then finds it."""
     path = Path(src)
     ckpt = load_checkpoint(path)
-    int8_ir, record = _quantised(ckpt, ckpt.build(), calibrate, calibration_images)
+    int8_ir, record = _quantised(ckpt, ckpt.build(), calibrate, calibration_images, measure)
     buffer = io.BytesIO()
     torch.save(
         {"format": INT8_FORMAT, "for_sha256": ckpt.sha256, "int8_openvino": int8_ir, "int8": record}, buffer
@@ -422,6 +399,7 @@ def export_checkpoint(
     calibration_images: int = 64,
     tta: int | None = None,
     learned_ranking: dict[str, Any] | None = None,
+    measure: Measure | None = None,
 ) -> Path:
     """A deployable copy: the weights and provenance without the training state, optionally in fp16,
     and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
@@ -440,5 +418,5 @@ def export_checkpoint(
         provenance["learned_ranking"] = LearnedRanker.from_dict(learned_ranking).as_dict()
     int8_ir = ckpt.int8_openvino
     if calibrate is not None:
-        int8_ir, provenance["int8"] = _quantised(ckpt, model, calibrate, calibration_images)
+        int8_ir, provenance["int8"] = _quantised(ckpt, model, calibrate, calibration_images, measure)
     return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_openvino=int8_ir)

@@ -34,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -396,23 +396,6 @@ def declare_onnx(src: Path, out: Path, values: dict[str, str]) -> Contract:
     contract = read_contract(model, f"{src} as declared")
     write_atomic(out, model.SerializeToString(), "model")
     return contract
-
-
-def choose_engine(model: QualityMapModel, asked: str, device: Any, batch: int) -> Any:
-    """The engine an ONNX detector runs in, as an ``autoengine.Choice``: onnxruntime or OpenVINO as
-    asked; for ``auto``, and for the torch engines (which run graspbag's own networks only: the default
-    of ``evaluate``, or ``GRASPBAG_ENGINE``), the faster of the two installed here, measured once per
-    machine and model like any ``--engine auto`` (:func:`graspbag.model.autoengine.choose`)."""
-    from graspbag.model.autoengine import Choice, choose
-
-    own = model.contract.precision
-    if asked in ENGINES:
-        return Choice(asked, own.value, "as asked")
-    choice = choose(cast(Any, model), device, own, batch, model.contract.input_px)
-    if asked != "auto":
-        why = f"--engine {asked} runs graspbag's own networks only; for this ONNX model: {choice.why}"
-        return replace(choice, why=why)
-    return choice
 
 
 def load_quality_map_model(path: Path) -> QualityMapModel:

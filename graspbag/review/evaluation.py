@@ -506,7 +506,7 @@ def _evaluate_fold(
     device, engine, precision = resolve_device(r.device), r.engine, r.precision
     if is_quality_map_model(ckpt):  # an ONNX of the GG-CNN convention: onnxruntime or OpenVINO, fp32
         device = torch.device("cpu") if r.device == "auto" else device
-        from graspbag.model.graspmaps import choose_engine
+        from graspbag.model.autoengine import choose_engine
 
         model = cast(Any, ckpt)
         own = model.check_precision(None if precision in ("fp32", "auto") else Precision(precision))
@@ -558,3 +558,37 @@ def _roundtrip_note(roundtrip: dict[str, float]) -> str:
         f"{roundtrip['iou_min']:.3f}; worst angle error {roundtrip['angle_error_max_deg']:.2f} deg; "
         f"{100 * roundtrip['share_iou_0.8_angle_5deg']:.1f} % with IoU >= 0.8 and angle <= 5 deg"
     )
+
+
+def int8_top1_on(
+    ckpt: Checkpoint, model: Any, int8_ir: dict[str, bytes], data: str | Path, images: int
+) -> dict[str, Any]:
+    """Where the calibration images ``data`` are a labelled dataset (a Cornell directory or MCAP): top-1
+    there at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows); else
+    nothing. ``export --int8`` measures it (``functools.partial(int8_top1_on, data=..., images=...)``)."""
+    from graspbag.datasets.cornell_mcap import load_dataset
+    from graspbag.errors import GraspbagError
+    from graspbag.model import openvino_engine
+    from graspbag.model.inference import Predictor
+
+    try:
+        samples = load_dataset(data).samples[:images]
+    except (GraspbagError, OSError):
+        return {}  # a recording, not a labelled dataset
+    ranking, cpu, tta = ckpt.ranking(RankingConfig()), torch.device("cpu"), ckpt.trained_with.tta
+    nets = {
+        "fp32": Predictor(model, cpu, Precision.FP32, ranking),
+        "int8": Predictor(
+            openvino_engine.Network(openvino_engine.from_bytes(int8_ir), Precision.INT8),
+            cpu,
+            Precision.INT8,
+            ranking,
+        ),
+    }
+    top1 = {
+        name: round(
+            summarise(0, evaluate_model(p, samples, ckpt.preprocess(), tta=tta, tta_pool=True)).top1, 4
+        )
+        for name, p in nets.items()
+    }
+    return {"top1_on_calibration": {**top1, "images": len(samples), "tta": tta}}

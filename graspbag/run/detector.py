@@ -139,7 +139,7 @@ class Detector:
 
     def _onnx_engine(self, engine: Engine, precision: Precision | None) -> tuple[Engine, Precision]:
         """A quality-map ONNX's engine (:func:`graspbag.model.graspmaps.choose_engine`) and precision."""
-        from graspbag.model.graspmaps import choose_engine
+        from graspbag.model.autoengine import choose_engine
 
         own = self.ckpt.check_precision(precision)  # the graph's own: int8 when it is quantised
         batch = self.spec.batch_size or default_batch_size(self.device)

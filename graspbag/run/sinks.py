@@ -108,7 +108,10 @@ def _json(value: Any) -> bytes:
 
 
 def head_label(r: FrameResult, h: Hypothesis) -> str:
-    """``h<head>``, and with test-time transforms the transform it came from (``h3 mirror``)."""
+    """``h<head>``, and with test-time transforms the transform it came from (``h3 mirror``); a
+    quality-map model's peak (no misfit: :func:`score_caption`) is ``p<peak>``."""
+    if not math.isfinite(h.template):
+        return f"p{h.index}"
     if len(r.views) <= 1:
         return f"h{h.index}"
     heads = len(r.hypotheses) // len(r.views)
