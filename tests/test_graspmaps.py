@@ -331,6 +331,19 @@ def test_a_frame_without_depth_is_an_error_record_never_dropped(
     assert any(
         "no depth image on /camera/depth within 10 ms" in e and "92.0 ms away" in e for e in summary["errors"]
     )
+    alone = graspbag_run(
+        rec,
+        tmp_path / "alone.mcap",
+        models["rgbd"],
+        "--topic",
+        "/camera/depth",
+        "--depth-topic",
+        "/camera/depth",
+    )[0]
+    assert (
+        alone.exit_code == 1
+        and "is the only image topic chosen: name the colour camera's topic" in alone.output
+    )
     tight = graspbag_run(
         rec,
         tmp_path / "tight.mcap",

@@ -138,7 +138,7 @@ class Detector:
             self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
 
     def _onnx_engine(self, engine: Engine, precision: Precision | None) -> tuple[Engine, Precision]:
-        """A quality-map ONNX's engine (:func:`graspbag.model.graspmaps.choose_engine`) and precision."""
+        """A quality-map ONNX's engine (:func:`graspbag.model.autoengine.choose_engine`) and precision."""
         from graspbag.model.autoengine import choose_engine
 
         own = self.ckpt.check_precision(precision)  # the graph's own: int8 when it is quantised

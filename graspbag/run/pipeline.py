@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from graspbag import __version__
-from graspbag.errors import Interrupted, OutputError
+from graspbag.errors import ConfigError, Interrupted, OutputError
 from graspbag.io.choices import Copy
 from graspbag.io.images import is_image_type
 from graspbag.io.labels import LabelIndex
@@ -227,6 +227,11 @@ def pre_passes(rec: Recording, config: RunConfig, summary: RunSummary) -> RunPla
     topics = [t for t in image_topics(rec, config.topics) if t != config.depth_topic]
     if config.depth_topic is not None:
         depth_topic_of(rec, config.depth_topic)
+        if not topics:
+            raise ConfigError(
+                f"--depth-topic {config.depth_topic} is the only image topic chosen: name the colour camera's "
+                "topic with --topic (the depth images are paired with its frames)"
+            )
     total = sum(
         s.count for s in rec.topics() if s.channel.topic in topics and is_image_type(s.channel.msgtype)
     )
