@@ -71,10 +71,9 @@ def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: 
     assert real >= 0.5 and real > demo
 
 
-@pytest.mark.parametrize("name", ["cornell-sample", "demo"])
-def test_the_shipped_models_carry_an_int8_network_beside_them(name: str, tmp_path: Path) -> None:
-    """Each shipped model has its int8 network in a file of its own (each file under 10 MB), calibrated on
-    its own training data, with its agreement with fp32: --engine auto takes it where that is >= 0.98."""
+def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
+    """cornell-sample's int8 network is in a file of its own (3.2 MB), calibrated on its own training
+    data, with its agreement with fp32 (0.98), which makes it an --engine auto candidate."""
     import torch
 
     from graspbag.model import precision
@@ -83,19 +82,19 @@ def test_the_shipped_models_carry_an_int8_network_beside_them(name: str, tmp_pat
     from graspbag.model.config import Precision
     from graspbag.model.inference import Engine
 
-    path = resolve_model(name)
+    path = resolve_model("cornell-sample")
     side = int8_beside(path)
-    assert side.is_file() and side.stat().st_size <= 10_000_000
+    assert side.is_file() and side.stat().st_size <= 4_000_000
     ckpt = load_checkpoint(path)
     record = ckpt.provenance["int8"]
     assert ckpt.int8_openvino is not None and record["file"] == side.name
     assert record["calibration_images"] >= 50 and record["top1_on_calibration"]["images"] >= 50
+    assert record["calibration"] == "cornell-sample"  # a name: no path of the machine that made it
     if not precision.cpu_int8().ok:
         pytest.skip(f"needs int8: {precision.cpu_int8().reason}")
     found, skipped = candidates(ckpt, torch.device("cpu"), Precision.INT8)
     usable = record["agreement"] >= MIN_INT8_AGREEMENT
-    assert ((Engine.OPENVINO, Precision.INT8) in found) is usable, skipped
-    assert usable is (name == "cornell-sample")  # demo's int8 agrees on 0.94 of its images: left out
+    assert usable and (Engine.OPENVINO, Precision.INT8) in found, skipped
     x = torch.randint(0, 256, (2, 3, 128, 128), dtype=torch.uint8)
     with torch.no_grad():  # it runs (its quality against fp32 is the agreement measured at export)
         q, f = ckpt.build_for(Precision.INT8)(x), ckpt.build()(x).maps

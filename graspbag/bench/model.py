@@ -168,6 +168,26 @@ def _auto(
     }
 
 
+def _engine_tables(
+    by_precision: dict[str, float], by_engine: dict[str, dict[str, float]], first: str, batch_size: int
+) -> dict[str, Any]:
+    """The FCRN's ms per frame by precision and by engine, and the speed-ups over the first precision
+    and over fused fp32 (none without it), from one run's medians per batch."""
+    reference = by_engine["fused"].get("fp32")
+    return {
+        "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
+        "speedup_over_first": {p: round(by_precision[first] / v, 3) for p, v in by_precision.items()},
+        "fcrn_ms_per_frame_by_engine": {
+            e: {p: round(v / batch_size, 3) for p, v in each.items()} for e, each in by_engine.items()
+        },
+        "speedup_over_fused_fp32": {
+            f"{e} {p}": round(reference / v, 3) for e, each in by_engine.items() for p, v in each.items()
+        }
+        if reference
+        else {},
+    }
+
+
 def bench_model(
     batch_size: int = 4,
     precision: str = "auto",
@@ -247,7 +267,6 @@ def bench_model(
     by_precision, by_engine = _by_engine(ms, precision, fused_precisions)
     only = None if len(measured) > 1 else measured[0]  # auto chooses among the precisions timed here
     auto = _auto(pristine, dev, batch_size, by_engine, only) if engine == "auto" else None
-    reference = by_engine["fused"].get("fp32")
     resnet_ms, fcrn_ms, dec_fast, dec_naive = ms["resnet"], ms["fcrn"], ms["fast"], ms["naive"]
     dec_naive_eager = ms.get("naive_eager", dec_naive)
     a, b = _decoder_outputs(fast_decoder, naive.decoder, feats, dev, precision)
@@ -262,16 +281,7 @@ def bench_model(
         "skipped": lacking,
         "machine": machine(dev),
         "engine": mode.value,
-        "fcrn_ms_per_frame_by_precision": {p: round(v / batch_size, 3) for p, v in by_precision.items()},
-        "speedup_over_first": {p: round(by_precision[precision] / v, 3) for p, v in by_precision.items()},
-        "fcrn_ms_per_frame_by_engine": {
-            e: {p: round(v / batch_size, 3) for p, v in each.items()} for e, each in by_engine.items()
-        },
-        "speedup_over_fused_fp32": {
-            f"{e} {p}": round(reference / v, 3) for e, each in by_engine.items() for p, v in each.items()
-        }
-        if reference
-        else {},
+        **_engine_tables(by_precision, by_engine, precision, batch_size),
         "batch_size": batch_size,
         "input_px": input_px,
         "hypotheses": hypotheses,

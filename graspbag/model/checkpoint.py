@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -298,11 +299,20 @@ def _with_int8_beside(ckpt: Checkpoint, path: Path) -> Checkpoint:
         return replace(ckpt, provenance={**ckpt.provenance, "int8_beside_ignored": why})
     record = dict(payload.get("int8") or {})
     record["file"] = side.name
-    return replace(
-        ckpt,
-        int8_openvino=_int8_ir(side, payload.get("int8_openvino")),
-        provenance={**ckpt.provenance, "int8": record},
-    )
+    try:
+        ir = {k: zlib.decompress(v.numpy().tobytes()) for k, v in payload["int8_openvino_zlib"].items()}
+    except (KeyError, AttributeError, TypeError, zlib.error) as err:
+        raise CheckpointError(
+            f"{side}: its int8 network is damaged ({type(err).__name__}); remove it"
+        ) from err
+    return replace(ckpt, int8_openvino=_int8_ir(side, ir), provenance={**ckpt.provenance, "int8": record})
+
+
+def _pack(data: bytes) -> torch.Tensor:
+    """Bytes as a zlib-compressed uint8 tensor: what ``torch.save`` stores at its size (a pickled
+    ``bytes`` grows by half: protocol 2 writes it as latin-1 text), and the IR's weights compress by a
+    tenth."""
+    return torch.frombuffer(bytearray(zlib.compress(data, 9)), dtype=torch.uint8)
 
 
 def _int8_ir(path: Path, ir: Any) -> dict[str, bytes] | None:
@@ -362,7 +372,9 @@ def _quantised(
     quantised, images = openvino_engine.quantise(model, model.config.input_px, batches)
     int8_ir = openvino_engine.to_bytes(quantised)
     return int8_ir, {
-        "calibration": str(calibrate),
+        "calibration": Path(
+            calibrate
+        ).name,  # its name: a path of the machine that made it means nothing elsewhere
         "calibration_images": images,
         "flow": openvino_engine.FLOW,
         "openvino": openvino_engine.version(),
@@ -383,8 +395,10 @@ def export_int8_beside(
     ckpt = load_checkpoint(path)
     int8_ir, record = _quantised(ckpt, ckpt.build(), calibrate, calibration_images, measure)
     buffer = io.BytesIO()
+    packed = {k: _pack(v) for k, v in int8_ir.items()}
     torch.save(
-        {"format": INT8_FORMAT, "for_sha256": ckpt.sha256, "int8_openvino": int8_ir, "int8": record}, buffer
+        {"format": INT8_FORMAT, "for_sha256": ckpt.sha256, "int8_openvino_zlib": packed, "int8": record},
+        buffer,
     )
     return write_atomic(int8_beside(path), buffer.getvalue(), "int8 network")
 

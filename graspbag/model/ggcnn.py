@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from graspbag.core.grasp import Grasp
-from graspbag.datasets.cornell import GraspSample
+from graspbag.datasets.cornell import GraspSample, ImageStore
 from graspbag.datasets.preprocess import (
     AugmentConfig,
     PreprocessConfig,
@@ -112,18 +112,23 @@ def targets(grasps: Sequence[Grasp], side: int, scale_px: float) -> NDArray[np.f
 
 
 def sample_input(
-    sample: GraspSample, config: QualityTrainConfig, augment: Any | None
+    sample: GraspSample,
+    config: QualityTrainConfig,
+    augment: Any | None,
+    rgb: NDArray[np.uint8] | None = None,
+    depth: NDArray[np.float32] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """One training pair: the network input as :class:`QualityMapNetwork` takes it (RGB 0..255, or depth
-    in metres then RGB) and the targets, through the (optionally augmented) crop."""
-    rgb = sample.read_image()
+    in metres then RGB) and the targets, through the (optionally augmented) crop; ``rgb`` and ``depth``
+    (holes filled): the sample's, decoded already (else read here)."""
+    rgb = sample.read_image() if rgb is None else rgb
     h, w = rgb.shape[:2]
     pre = config.preprocess
     to_input = pre.to_input(w, h, augment)
     parts: list[NDArray[np.float32]] = []
     if config.channels.needs_depth:
-        depth = sample.read_depth()
-        parts.append(warp_depth(fill_depth_holes(depth), to_input, config.input_px)[None])
+        filled = fill_depth_holes(sample.read_depth()) if depth is None else depth
+        parts.append(warp_depth(filled, to_input, config.input_px)[None])
     parts.append(warp_image(rgb, to_input, config.input_px).transpose(2, 0, 1).astype(np.float32))
     to_map = pre.to_map(w, h, augment)
     grasps = [to_map.apply_grasp(Grasp.from_corners(c)) for c in sample.positives]
@@ -131,12 +136,10 @@ def sample_input(
 
 
 def _normalised(x: NDArray[np.float32], channels: Channels) -> NDArray[np.float32]:
-    from graspbag.model.graspmaps import Contract
+    """Training batches normalised exactly as the exported network's runtime normalises its input."""
+    from graspbag.model.graspmaps import Normalise, network_input
 
-    contract = Contract("x", OUTPUT_NAMES, channels, x.shape[-1], x.shape[-1], x.shape[-1])
-    depth = x[:, :1] if channels.needs_depth else None
-    rgb = x[:, 1:] if channels is Channels.RGBD else (None if channels is Channels.DEPTH else x)
-    return contract.normalised(rgb, depth)
+    return network_input(x, channels, Normalise.GGCNN)
 
 
 def load_onnx_weights(path: Path, config: QualityTrainConfig) -> QualityNet:
@@ -177,16 +180,21 @@ def train_quality_net(
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     aug = AugmentConfig()
-    images = [s.read_image().shape[:2] for s in samples]
+    images = ImageStore(samples)  # decoded once, not on every step
+    depths: dict[int, NDArray[np.float32]] = {}  # holes filled once per image (depth models)
     for epoch in range(config.epochs):
         order = rng.permutation(len(samples))
         losses = []
         for i in range(0, len(order), config.batch_size):
             xs, ys = [], []
             for j in order[i : i + config.batch_size]:
-                h, w = images[j]
+                sample = samples[j]
+                rgb = images[sample.image_id]
+                if config.channels.needs_depth and sample.image_id not in depths:
+                    depths[sample.image_id] = fill_depth_holes(sample.read_depth())
+                h, w = rgb.shape[:2]
                 a = random_augmentation(rng, aug, w, h) if config.augment else None
-                x, y = sample_input(samples[j], config, a)
+                x, y = sample_input(sample, config, a, rgb, depths.get(sample.image_id))
                 xs.append(x)
                 ys.append(y)
             x_t = torch.from_numpy(_normalised(np.stack(xs), config.channels))

@@ -103,25 +103,26 @@ class Contract:
         record["channels"], record["normalise"] = self.channels.value, self.normalise.value
         return record
 
-    def normalised(self, rgb: NDArray[Any] | None, depth: NDArray[Any] | None) -> NDArray[np.float32]:
-        """The network's ``(B, C, S, S)`` float32 input from ``(B, 3, S, S)`` RGB and ``(B, 1, S, S)``
-        depth in metres (holes already filled), per image as the projects normalise."""
-        parts = []
-        if self.channels.needs_depth:
-            if depth is None:
-                raise ConfigError(f"this model sees {self.channels.value}: it needs a depth image")
-            d = depth.astype(np.float32)
-            if self.normalise is Normalise.GGCNN:
-                d = np.clip(d - d.mean(axis=(1, 2, 3), keepdims=True), -1.0, 1.0)
-            parts.append(d)
-        if self.channels is not Channels.DEPTH:
-            assert rgb is not None
-            x = rgb.astype(np.float32)
-            if self.normalise is Normalise.GGCNN:
-                x /= np.float32(255.0)
-                x -= x.mean(axis=(1, 2, 3), keepdims=True)
-            parts.append(x)
-        return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
+
+def network_input(packed: NDArray[Any], channels: Channels, normalise: Normalise) -> NDArray[np.float32]:
+    """The network's ``(B, C, S, S)`` float32 input from the reader's packing: ``(B, 3, S, S)`` RGB
+    0..255, or for a model that sees depth ``(B, 4, S, S)`` depth in metres (holes filled) then RGB;
+    per image as the projects normalise (``ggcnn``), or as they are (``none``)."""
+    parts = []
+    if channels.needs_depth:
+        if packed.shape[1] != 4:
+            raise ConfigError(f"this model sees {channels.value}: it needs a depth image before the RGB")
+        d = packed[:, :1].astype(np.float32)
+        if normalise is Normalise.GGCNN:
+            d = np.clip(d - d.mean(axis=(1, 2, 3), keepdims=True), -1.0, 1.0)
+        parts.append(d)
+    if channels is not Channels.DEPTH:
+        x = packed[:, -3:].astype(np.float32)
+        if normalise is Normalise.GGCNN:
+            x /= np.float32(255.0)
+            x -= x.mean(axis=(1, 2, 3), keepdims=True)
+        parts.append(x)
+    return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
 
 
 def _role(name: str) -> str | None:
@@ -454,12 +455,8 @@ class QualityMapNetwork(PeerNetwork):
             raise PrecisionUnavailable(f"an ONNX model runs on the CPU, not {device.type}; use --device cpu")
 
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
-        x = pixels.cpu().numpy()
-        if self.contract.channels.needs_depth:
-            rgb = x[:, 1:] if self.contract.channels is Channels.RGBD else None
-            x = self.contract.normalised(rgb, x[:, :1])
-        else:
-            x = self.contract.normalised(x, None)
+        c = self.contract
+        x = network_input(pixels.cpu().numpy(), c.channels, c.normalise)
         outs = self._run(x)
         side = self.contract.map_px
         maps = [np.asarray(o, dtype=np.float32).reshape(len(x), side, side) for o in outs]
