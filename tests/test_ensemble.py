@@ -227,3 +227,33 @@ def test_maps_come_back_through_a_copy_that_equals_the_resampling(
     turned = views[0].to_map.then(Affine.similarity(angle_rad=0.1, centre=(31.5, 31.5)))
     assert _square_symmetry(views[0].to_map.inverse().then(turned), 64) is None
     assert map_back(maps, views[0].to_map, turned, 64).shape == maps.shape
+
+
+@pytest.mark.parametrize(
+    ("width", "height", "crop", "roi"),
+    [(640, 480, 350, None), (641, 479, 300, None), (320, 240, 351, None), (640, 480, 300, (10, 20, 301))],
+)
+def test_a_views_pixels_are_the_plain_crops_moved(
+    width: int, height: int, crop: int, roi: tuple[int, int, int] | None
+) -> None:
+    """Each view's network input is the plain crop's pixels moved by the view's symmetry, not a second
+    resampling of the image: what cv2.warpAffine of the view's own transform gives, bit for bit for the
+    mirrors and the half turn (the x4 ensemble), within one grey level on under 1 % of pixels for the
+    quarter turns; a transform that is not a symmetry of the crop is resampled from the image."""
+    from graspbag.core.transforms import Affine
+    from graspbag.datasets.preprocess import PreprocessConfig, warp_image
+    from graspbag.model.inference import View, tta_views, view_pixels
+
+    pre = PreprocessConfig(crop_px=crop, input_px=128, map_px=64)
+    image = np.random.default_rng(1).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    views = tta_views(pre, width, height, len(TTA_TRANSFORMS), roi)
+    turn = Affine.similarity(angle_rad=0.3, centre=(width / 2, height / 2))
+    views.append(View("turn", turn.then(views[0].to_input), views[0].to_map))
+    got = view_pixels(image, views, 128)
+    for view, pixels in zip(views, got, strict=True):
+        want = warp_image(image, view.to_input, 128).transpose(2, 0, 1)
+        if view.name in ("identity", "mirror", "half-turn", "flip", "turn"):
+            assert np.array_equal(pixels, want), view.name
+        else:
+            diff = np.abs(pixels.astype(np.int16) - want)
+            assert diff.max() <= 1 and (diff > 0).mean() < 0.01, view.name

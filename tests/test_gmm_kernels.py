@@ -45,16 +45,22 @@ def test_selection_is_the_k_strongest_with_ties_in_pixel_order(k: int) -> None:
         assert stats[i, gmmfit.ENERGY] == pytest.approx(energy, rel=1e-12)
 
 
-def test_exp_and_log_match_libm() -> None:
+def test_the_e_steps_exp_and_log_match_libm_to_float32_precision() -> None:
     rng = np.random.default_rng(0)
-    x = np.concatenate([np.linspace(-708, 709, 100_001), rng.uniform(-40, 15, 10_000)])
+    x = np.concatenate([np.linspace(-87, 88, 100_001), rng.uniform(-40, 15, 10_000)]).astype(np.float32)
     e = x.copy()
-    gmmfit._exp_inplace(e, np.empty(len(e), dtype=np.int64))
-    assert np.max(np.abs(e / np.exp(x) - 1)) < 1e-15
-    v = np.concatenate([np.exp(rng.uniform(-700, 700, 10_000)), [1.0, 2.0, math.sqrt(2), 0.5, 1e-300]])
+    gmmfit._exp_inplace(e)
+    assert np.max(np.abs(e / np.exp(x.astype(np.float64)) - 1)) < 4e-7
+    clamped = np.array([-1e6, -100.0, 100.0, 1e6], dtype=np.float32)
+    gmmfit._exp_inplace(clamped)
+    assert np.allclose(clamped, np.exp([-87.0, -87.0, 88.0, 88.0]), rtol=1e-6)
+    v = np.concatenate(
+        [np.exp(rng.uniform(-80, 80, 10_000)), [1.0, 2.0, math.sqrt(2), 0.5, 1e-37, 3e38]]
+    ).astype(np.float32)
     lg = v.copy()
-    gmmfit._log_inplace(lg, np.empty(len(lg), dtype=np.int64), np.empty(len(lg)))
-    assert np.max(np.abs(lg - np.log(v))) < 1e-15 * np.max(np.abs(np.log(v))) + 1e-15
+    gmmfit._log_inplace(lg)
+    want = np.log(v.astype(np.float64))
+    assert np.max(np.abs(lg - want)) < 2e-7 * np.max(np.abs(want)) + 2e-7
 
 
 def test_the_kernels_refuse_what_they_cannot_read_safely() -> None:

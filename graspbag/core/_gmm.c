@@ -18,13 +18,6 @@
 
 #define EPS 1e-12
 #define LOG_2PI 1.8378770664093453
-#define LOG2E 1.4426950408889634
-#define LN2_HI 6.93147180369123816490e-01
-#define LN2_LO 1.90821492927058770002e-10
-#define MANTISSA 0x000FFFFFFFFFFFFFLL
-#define ONE_BITS 0x3FF0000000000000LL
-#define HALF_BITS 0x3FE0000000000000LL
-#define SQRT2_MANTISSA 0x6A09E667F3BCDLL
 
 /* columns of a fit's row */
 enum { MX0, MX1, MY0, MY1, SXX0, SXX1, SYY0, SYY1, SXY0, SXY1, NK0, NK1, LL, BACKGROUND, CONVERGED,
@@ -43,194 +36,168 @@ static inline double py_max(double a, double b) { return b > a ? b : a; }
 static inline double py_min(double a, double b) { return b < a ? b : a; }
 static inline double np_max(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a > b ? a : b); }
 static inline double np_min(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b); }
-static inline double bits_to_double(int64_t b) { double d; memcpy(&d, &b, sizeof d); return d; }
-static inline int64_t double_to_bits(double d) { int64_t b; memcpy(&b, &d, sizeof b); return b; }
 
-/* 1/13!, ..., 1/1!, 1/0! and 1/23, 1/21, ..., 1/3, 1: the series of exp and of atanh (Horner's rule) */
-static const double EXP_SERIES[14] = {
-    1.0 / 6227020800.0, 1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0,
-    1.0 / 40320.0, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 1.0 / 2.0, 1.0, 1.0};
-static const double ATANH_SERIES[12] = {1.0 / 23, 1.0 / 21, 1.0 / 19, 1.0 / 17, 1.0 / 15, 1.0 / 13,
-                                        1.0 / 11, 1.0 / 9,  1.0 / 7,  1.0 / 5,  1.0 / 3,  1.0};
+/* --- float32 exp and log, for the E step ------------------------------------------------------ */
 
-/* v = exp(v) for v in [-708, 709] (clamped there): 2**n e**r, |r| <= ln 2 / 2, e**r by its Taylor
- * series to the 13th power. */
-HOT void exp_inplace(double *restrict v, int64_t *restrict scale_bits, int64_t n) {
-    #pragma omp simd
-    for (int64_t j = 0; j < n; j++) {
-        double t = py_min(py_max(v[j], -708.0), 709.0);
-        double k = floor(t * LOG2E + 0.5);
-        double r = (t - k * LN2_HI) - k * LN2_LO;
-        double p = 0.0;
-        for (int c = 0; c < 14; c++) p = p * r + EXP_SERIES[c];
-        v[j] = p;
-        /* 2**k's bits: k + 1023 (1 .. 2046) is the low mantissa of k + 1023 + 1.5 * 2**52, shifted into
-         * the exponent (no double-to-integer conversion, which AVX2 lacks for vectors) */
-        scale_bits[j] = (int64_t)((uint64_t)double_to_bits(k + (1023.0 + 6755399441055744.0)) << 52);
-    }
-    #pragma omp simd
-    for (int64_t j = 0; j < n; j++) v[j] *= bits_to_double(scale_bits[j]);
+/* The maps are float32 (a network's output, often from bf16 or int8 arithmetic), and the E step's
+ * responsibilities need no more than float32: it runs in float32 lanes (eight to an AVX2 register), the
+ * moments of each block of points summed on into float64. exp and log are evaluated in plain arithmetic
+ * so that the compiler vectorises them: exp(t) = 2**n e**r, |r| <= ln 2 / 2, e**r by its Taylor series
+ * to the 7th power (relative error under 1.5e-7 with float32 rounding); log m = 2 atanh(s) for the
+ * mantissa m in [sqrt(2)/2, sqrt(2)], s = (m - 1) / (m + 1), by its series to s**9. */
+
+#define LOG2EF 1.44269504f
+#define LN2F_HI 0.693359375f
+#define LN2F_LO -2.12194440e-4f
+#define MANTISSAF 0x007FFFFF
+#define ONEF_BITS 0x3F800000
+#define HALFF_BITS 0x3F000000
+#define SQRT2F_MANTISSA 0x3504F3
+
+static inline float f_max(float a, float b) { return b > a ? b : a; }
+static inline float f_min(float a, float b) { return b < a ? b : a; }
+static inline float bits_to_float(int32_t b) { float f; memcpy(&f, &b, sizeof f); return f; }
+static inline int32_t float_to_bits(float f) { int32_t b; memcpy(&b, &f, sizeof b); return b; }
+
+/* e**t for t in [-87, 88] (clamped there) */
+HOT float expf_poly(float t) {
+    t = f_min(f_max(t, -87.0f), 88.0f);
+    float k = floorf(t * LOG2EF + 0.5f);
+    float r = (t - k * LN2F_HI) - k * LN2F_LO;
+    float p = 1.0f / 5040.0f;
+    p = p * r + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    return p * bits_to_float(((int32_t)k + 127) << 23);
 }
 
-/* v = log(v) for positive normal v: e ln 2 + log m, m in [sqrt(2)/2, sqrt(2)], log m = 2 atanh(s),
- * s = (m - 1) / (m + 1), by its series to s**23. */
-HOT void log_inplace(double *restrict v, int64_t *restrict bits, double *restrict exponents,
-                               int64_t n) {
-    #pragma omp simd
-    for (int64_t j = 0; j < n; j++) {
-        int64_t raw = double_to_bits(v[j]);
-        int64_t m_bits = raw & MANTISSA;
-        int big = m_bits > SQRT2_MANTISSA;
-        bits[j] = m_bits | (big ? HALF_BITS : ONE_BITS);
-        exponents[j] = (double)(int32_t)((raw >> 52) - 1023 + big);
-    }
-    #pragma omp simd
-    for (int64_t j = 0; j < n; j++) {
-        double e = exponents[j], m = bits_to_double(bits[j]);
-        double s = (m - 1.0) / (m + 1.0), s2 = s * s, p = 0.0;
-        for (int c = 0; c < 12; c++) p = p * s2 + ATANH_SERIES[c];
-        v[j] = e * LN2_HI + (2.0 * s * p + e * LN2_LO);
-    }
+/* log v for positive normal v */
+HOT float logf_poly(float v) {
+    int32_t raw = float_to_bits(v);
+    int32_t m_bits = raw & MANTISSAF;
+    int32_t big = m_bits > SQRT2F_MANTISSA;
+    float m = bits_to_float(m_bits | (big ? HALFF_BITS : ONEF_BITS));
+    float e = (float)((raw >> 23) - 127 + big);
+    float s = (m - 1.0f) / (m + 1.0f), s2 = s * s;
+    float p = 1.0f / 9;
+    p = p * s2 + 1.0f / 7;
+    p = p * s2 + 1.0f / 5;
+    p = p * s2 + 1.0f / 3;
+    p = p * s2 + 1.0f;
+    return e * LN2F_HI + (2.0f * s * p + e * LN2F_LO);
 }
 
-EXPORT CLONED void graspbag_exp_inplace(double *v, int64_t *scale_bits, int64_t n) {
-    exp_inplace(v, scale_bits, n);
+EXPORT CLONED void graspbag_expf_inplace(float *v, int64_t n) {
+    #pragma omp simd
+    for (int64_t j = 0; j < n; j++) v[j] = expf_poly(v[j]);
 }
 
-EXPORT CLONED void graspbag_log_inplace(double *v, int64_t *bits, double *exponents, int64_t n) {
-    log_inplace(v, bits, exponents, n);
+EXPORT CLONED void graspbag_logf_inplace(float *v, int64_t n) {
+    #pragma omp simd
+    for (int64_t j = 0; j < n; j++) v[j] = logf_poly(v[j]);
 }
 
 /* --- the fit ------------------------------------------------------------------------------------ */
 
-typedef struct { double c[6]; } Quadratic;
-
-/* log_norm - (a u^2 + 2 b u v + d v^2) / 2, u = dx - mx, v = dy - my, as coefficients of
- * 1, dx, dy, dx^2, dxdy, dy^2 */
-HOT Quadratic quadratic(double a, double b, double d, double mx, double my, double log_norm) {
-    Quadratic q = {{log_norm - 0.5 * (a * mx * mx + 2 * b * mx * my + d * my * my), a * mx + b * my,
-                    b * mx + d * my, -0.5 * a, -b, -0.5 * d}};
-    return q;
-}
-
+/* One component of the mixture in an E step: its log density at (u, v) = (dx - cx, dy - cy) about its
+ * centre (cx, cy) is log_norm - (ha u^2 + b u v + hd v^2); and the sums the E step accumulates (the
+ * responsibility-weighted count and moments about the centre: n, u, v, uu, uv, vv). */
 typedef struct {
-    double *dxs, *dys, *dxx, *dxy, *dyy, *es, *tops, *norms, *exponents;
-    int64_t *bits;
-} Scratch;
+    double cx, cy, log_norm, ha, b, hd;
+    double n, su, sv, suu, suv, svv;
+} Component;
 
-static int scratch_alloc(Scratch *s, int64_t k) {
-    /* one block: nine arrays of k doubles, es twice as long, and 2k bit patterns */
-    double *block = malloc(sizeof(double) * (size_t)(11 * k) + sizeof(int64_t) * (size_t)(2 * k));
-    if (block == NULL) return -1;
-    s->dxs = block;
-    s->dys = s->dxs + k;
-    s->dxx = s->dys + k;
-    s->dxy = s->dxx + k;
-    s->dyy = s->dxy + k;
-    s->es = s->dyy + k; /* 2k */
-    s->tops = s->es + 2 * k;
-    s->norms = s->tops + k;
-    s->exponents = s->norms + k;
-    s->bits = (int64_t *)(s->exponents + k);
-    return 0;
+#define BLOCK 128 /* points per float32 block of sums */
+
+/* The M step of one component from its sums: mean, covariance (with the floor), the inverse and the
+ * log density's normaliser; then the sums are reset about the new mean. Returns the mixture weight. */
+HOT void m_step(Component *c, double total, double floor_, double *mean_x, double *mean_y, double *cxx,
+                double *cyy, double *cxy, double *nk) {
+    double n = py_max(c->n, EPS), ux = c->su / n, uy = c->sv / n;
+    double mx = c->cx + ux, my = c->cy + uy;
+    double sxx = c->suu / n - ux * ux + floor_, syy = c->svv / n - uy * uy + floor_, sxy = c->suv / n - ux * uy;
+    double det = py_max(sxx * syy - sxy * sxy, EPS);
+    c->cx = mx; c->cy = my;
+    c->ha = 0.5 * syy / det; c->b = -sxy / det; c->hd = 0.5 * sxx / det;
+    c->log_norm = log(n / total) - 0.5 * log(det) - LOG_2PI;
+    c->n = c->su = c->sv = c->suu = c->suv = c->svv = 0.0;
+    *mean_x = mx; *mean_y = my; *cxx = sxx; *cyy = syy; *cxy = sxy; *nk = n;
 }
 
+/* One E step over points [j0, j1) in float32; adds the block's sums to c0, c1, and returns the block's
+ * sum of w / norm (through q_out) and of w * log density of the mixture (the return value). */
+HOT double e_block(const float *restrict dxs, const float *restrict dys, const float *restrict ws, int64_t j0,
+                   int64_t j1, Component *c0, Component *c1, float e_bg, int background, double *q_out) {
+    const float cx0 = (float)c0->cx, cy0 = (float)c0->cy, k0 = (float)c0->log_norm, ha0 = (float)c0->ha,
+                b0 = (float)c0->b, hd0 = (float)c0->hd;
+    const float cx1 = (float)c1->cx, cy1 = (float)c1->cy, k1 = (float)c1->log_norm, ha1 = (float)c1->ha,
+                b1 = (float)c1->b, hd1 = (float)c1->hd;
+    float n0 = 0, su0 = 0, sv0 = 0, suu0 = 0, suv0 = 0, svv0 = 0;
+    float n1 = 0, su1 = 0, sv1 = 0, suu1 = 0, suv1 = 0, svv1 = 0, q_sum = 0, ll = 0;
+    const float keep_top = background ? 0.0f : 1.0f; /* without a background: densities less their maximum */
+#pragma omp simd reduction(+ : n0, su0, sv0, suu0, suv0, svv0, n1, su1, sv1, suu1, suv1, svv1, q_sum, ll)
+    for (int64_t j = j0; j < j1; j++) {
+        float u0 = dxs[j] - cx0, v0 = dys[j] - cy0, u1 = dxs[j] - cx1, v1 = dys[j] - cy1;
+        float l0 = k0 - (ha0 * u0 * u0 + b0 * u0 * v0 + hd0 * v0 * v0);
+        float l1 = k1 - (ha1 * u1 * u1 + b1 * u1 * v1 + hd1 * v1 * v1);
+        float top = keep_top * (l1 > l0 ? l1 : l0);
+        float e0 = expf_poly(l0 - top), e1 = expf_poly(l1 - top);
+        float norm = e0 + e1 + e_bg;
+        float q = ws[j] / norm;
+        q_sum += q;
+        float r0 = e0 * q, r1 = e1 * q;
+        n0 += r0; su0 += r0 * u0; sv0 += r0 * v0;
+        suu0 += r0 * u0 * u0; suv0 += r0 * u0 * v0; svv0 += r0 * v0 * v0;
+        n1 += r1; su1 += r1 * u1; sv1 += r1 * v1;
+        suu1 += r1 * u1 * u1; suv1 += r1 * u1 * v1; svv1 += r1 * v1 * v1;
+        ll += ws[j] * (top + logf_poly(norm));
+    }
+    c0->n += n0; c0->su += su0; c0->sv += sv0; c0->suu += suu0; c0->suv += suv0; c0->svv += svv0;
+    c1->n += n1; c1->su += su1; c1->sv += sv1; c1->suu += suu1; c1->suv += suv1; c1->svv += svv1;
+    *q_out += q_sum;
+    return ll;
+}
+
+/* Weighted EM of two Gaussians (and a uniform background) over k points, from the hard split near2;
+ * coordinates relative to the first point in float32, the parameters in float64. */
 HOT void fit_one(const double *restrict x, const double *restrict y, const double *restrict w,
                            const uint8_t *restrict near2, int64_t k, double total, double log_area,
                            double floor_, double tolerance, int64_t max_iterations, int background,
-                           Scratch *s, double *restrict row) {
+                           float *restrict scratch, double *restrict row) {
     double x0 = x[0], y0 = y[0];
-    double *restrict dxs = s->dxs, *restrict dys = s->dys, *restrict dxx = s->dxx, *restrict dxy = s->dxy,
-           *restrict dyy = s->dyy, *restrict tops = s->tops, *restrict norms = s->norms;
-    double *restrict e0s = s->es, *restrict e1s = s->es + k;
+    float *restrict dxs = scratch, *restrict dys = scratch + k, *restrict ws = scratch + 2 * k;
     for (int64_t j = 0; j < k; j++) {
-        dxs[j] = x[j] - x0;
-        dys[j] = y[j] - y0;
-        dxx[j] = dxs[j] * dxs[j];
-        dxy[j] = dxs[j] * dys[j];
-        dyy[j] = dys[j] * dys[j];
-        tops[j] = 0.0;
+        dxs[j] = (float)(x[j] - x0);
+        dys[j] = (float)(y[j] - y0);
+        ws[j] = (float)w[j];
     }
-    double start_bg = background ? 0.1 : 0.0;
-    double n0 = 0, sx0 = 0, sy0 = 0, sxx0 = 0, sxy0 = 0, syy0 = 0;
-    double n1 = 0, sx1 = 0, sy1 = 0, sxx1 = 0, sxy1 = 0, syy1 = 0, nb = 0;
+    double start_bg = background ? 0.1 : 0.0, nb = 0.0;
+    Component comp[2];
+    memset(comp, 0, sizeof comp); /* the hard split's sums, about the first point */
     for (int64_t j = 0; j < k; j++) {
-        double dx = dxs[j], dy = dys[j], a = w[j] * (1 - start_bg);
-        if (near2[j]) {
-            n1 += a; sx1 += a * dx; sy1 += a * dy;
-            sxx1 += a * dx * dx; sxy1 += a * dx * dy; syy1 += a * dy * dy;
-        } else {
-            n0 += a; sx0 += a * dx; sy0 += a * dy;
-            sxx0 += a * dx * dx; sxy0 += a * dx * dy; syy0 += a * dy * dy;
-        }
+        double dx = x[j] - x0, dy = y[j] - y0, a = w[j] * (1 - start_bg);
+        Component *c = &comp[near2[j] ? 1 : 0];
+        c->n += a; c->su += a * dx; c->sv += a * dy;
+        c->suu += a * dx * dx; c->suv += a * dx * dy; c->svv += a * dy * dy;
         nb += w[j] * start_bg;
     }
     double ll_prev = -INFINITY, ll = 0.0, bg_share = 0.0;
-    double mx0 = 0, my0 = 0, mx1 = 0, my1 = 0, c_xx0 = 0, c_yy0 = 0, c_xy0 = 0, c_xx1 = 0, c_yy1 = 0,
-           c_xy1 = 0, nk0 = 0, nk1 = 0;
+    double mx[2] = {0, 0}, my[2] = {0, 0}, cxx[2] = {0, 0}, cyy[2] = {0, 0}, cxy[2] = {0, 0}, nk[2] = {0, 0};
     int converged = 0;
     int64_t iterations = 0;
     while (iterations < max_iterations) {
         iterations++;
-        nk0 = py_max(n0, EPS);
-        nk1 = py_max(n1, EPS);
-        mx0 = sx0 / nk0; my0 = sy0 / nk0; mx1 = sx1 / nk1; my1 = sy1 / nk1;
-        c_xx0 = sxx0 / nk0 - mx0 * mx0 + floor_;
-        c_yy0 = syy0 / nk0 - my0 * my0 + floor_;
-        c_xy0 = sxy0 / nk0 - mx0 * my0;
-        c_xx1 = sxx1 / nk1 - mx1 * mx1 + floor_;
-        c_yy1 = syy1 / nk1 - my1 * my1 + floor_;
-        c_xy1 = sxy1 / nk1 - mx1 * my1;
-        double det0 = py_max(c_xx0 * c_yy0 - c_xy0 * c_xy0, EPS);
-        double det1 = py_max(c_xx1 * c_yy1 - c_xy1 * c_xy1, EPS);
-        double a0 = c_yy0 / det0, b0 = -c_xy0 / det0, d0 = c_xx0 / det0;
-        double a1 = c_yy1 / det1, b1 = -c_xy1 / det1, d1 = c_xx1 / det1;
-        double log0 = log(nk0 / total) - 0.5 * log(det0) - LOG_2PI;
-        double log1 = log(nk1 / total) - 0.5 * log(det1) - LOG_2PI;
+        for (int c = 0; c < 2; c++) m_step(&comp[c], total, floor_, &mx[c], &my[c], &cxx[c], &cyy[c], &cxy[c], &nk[c]);
         double e_bg = background ? exp(log(py_max(nb, EPS) / total) - log_area) : 0.0;
-        Quadratic q0 = quadratic(a0, b0, d0, mx0, my0, log0);
-        Quadratic q1 = quadratic(a1, b1, d1, mx1, my1, log1);
-        /* the log densities less their maximum without a background (a loop each way: no branch in it) */
-        const double a00 = q0.c[0], a01 = q0.c[1], a02 = q0.c[2], a03 = q0.c[3], a04 = q0.c[4], a05 = q0.c[5];
-        const double a10 = q1.c[0], a11 = q1.c[1], a12 = q1.c[2], a13 = q1.c[3], a14 = q1.c[4], a15 = q1.c[5];
-        if (background) {
-            #pragma omp simd
-            for (int64_t j = 0; j < k; j++) {
-                e0s[j] = a00 + a01 * dxs[j] + a02 * dys[j] + a03 * dxx[j] + a04 * dxy[j] + a05 * dyy[j];
-                e1s[j] = a10 + a11 * dxs[j] + a12 * dys[j] + a13 * dxx[j] + a14 * dxy[j] + a15 * dyy[j];
-            }
-        } else {
-            #pragma omp simd
-            for (int64_t j = 0; j < k; j++) {
-                double l0 = a00 + a01 * dxs[j] + a02 * dys[j] + a03 * dxx[j] + a04 * dxy[j] + a05 * dyy[j];
-                double l1 = a10 + a11 * dxs[j] + a12 * dys[j] + a13 * dxx[j] + a14 * dxy[j] + a15 * dyy[j];
-                double top = l1 > l0 ? l1 : l0;
-                e0s[j] = l0 - top;
-                e1s[j] = l1 - top;
-                tops[j] = top;
-            }
-        }
-        exp_inplace(s->es, s->bits, 2 * k);
         double q_sum = 0.0;
-        n0 = sx0 = sy0 = sxx0 = sxy0 = syy0 = 0.0;
-        n1 = sx1 = sy1 = sxx1 = sxy1 = syy1 = 0.0;
-#pragma omp simd reduction(+ : q_sum, n0, sx0, sy0, sxx0, sxy0, syy0, n1, sx1, sy1, sxx1, sxy1, syy1)
-        for (int64_t j = 0; j < k; j++) {
-            double dx = dxs[j], dy = dys[j];
-            double norm = e0s[j] + e1s[j] + e_bg;
-            norms[j] = norm;
-            double q = w[j] / norm;
-            q_sum += q;
-            double r0 = e0s[j] * q, r1 = e1s[j] * q;
-            n0 += r0; sx0 += r0 * dx; sy0 += r0 * dy;
-            sxx0 += r0 * dxx[j]; sxy0 += r0 * dxy[j]; syy0 += r0 * dyy[j];
-            n1 += r1; sx1 += r1 * dx; sy1 += r1 * dy;
-            sxx1 += r1 * dxx[j]; sxy1 += r1 * dxy[j]; syy1 += r1 * dyy[j];
-        }
-        log_inplace(norms, s->bits, s->exponents, k);
         ll = 0.0;
-#pragma omp simd reduction(+ : ll)
-        for (int64_t j = 0; j < k; j++) ll += w[j] * (tops[j] + norms[j]);
+        for (int64_t j0 = 0; j0 < k; j0 += BLOCK)
+            ll += e_block(dxs, dys, ws, j0, j0 + BLOCK < k ? j0 + BLOCK : k, &comp[0], &comp[1], (float)e_bg,
+                          background, &q_sum);
         nb = e_bg * q_sum;
         ll /= total;
         bg_share = nb / total;
@@ -238,9 +205,9 @@ HOT void fit_one(const double *restrict x, const double *restrict y, const doubl
         ll_prev = ll;
         if (converged) break;
     }
-    row[MX0] = mx0 + x0; row[MX1] = mx1 + x0; row[MY0] = my0 + y0; row[MY1] = my1 + y0;
-    row[SXX0] = c_xx0; row[SXX1] = c_xx1; row[SYY0] = c_yy0; row[SYY1] = c_yy1;
-    row[SXY0] = c_xy0; row[SXY1] = c_xy1; row[NK0] = nk0; row[NK1] = nk1;
+    row[MX0] = mx[0] + x0; row[MX1] = mx[1] + x0; row[MY0] = my[0] + y0; row[MY1] = my[1] + y0;
+    row[SXX0] = cxx[0]; row[SXX1] = cxx[1]; row[SYY0] = cyy[0]; row[SYY1] = cyy[1];
+    row[SXY0] = cxy[0]; row[SXY1] = cxy[1]; row[NK0] = nk[0]; row[NK1] = nk[1];
     row[LL] = ll; row[BACKGROUND] = bg_share;
     row[CONVERGED] = converged ? 1.0 : 0.0;
     row[ITERATIONS] = (double)iterations;
@@ -252,16 +219,16 @@ EXPORT CLONED int graspbag_fit_maps(const double *x, const double *y, const doub
                                     const uint8_t *near2, const double *total, int64_t n, int64_t kmax,
                                     double log_area, double floor_, double tolerance, int64_t max_iterations,
                                     int background, double *out) {
-    Scratch s;
     if (n == 0) return 0;
-    if (scratch_alloc(&s, kmax < 1 ? 1 : kmax) != 0) return -1;
+    float *scratch = malloc(sizeof(float) * (size_t)(3 * (kmax < 1 ? 1 : kmax)));
+    if (scratch == NULL) return -1;
     for (int64_t i = 0; i < n; i++) {
         int64_t k = counts[i] < 1 ? 1 : (counts[i] > kmax ? kmax : counts[i]);
         const int64_t o = i * kmax;
         fit_one(x + o, y + o, w + o, near2 + o, k, total[i], log_area, floor_, tolerance, max_iterations,
-                background, &s, out + i * COLUMNS);
+                background, scratch, out + i * COLUMNS);
     }
-    free(s.dxs);
+    free(scratch);
     return 0;
 }
 
@@ -300,13 +267,14 @@ static int64_t select_rth(int64_t *keys, int64_t m, int64_t r) {
     return keys[r];
 }
 
+#define BINS 512 /* histogram bins: the top 11 bits of the float patterns, the lowest BINS below the peak's */
+
 /* One map's k strongest pixels into chosen, in row-major order (ties: the first pixels); returns the
  * strongest (the first of equal maxima) and writes the map's energy. */
-HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, int64_t *restrict hist,
+HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, int32_t *restrict hist,
                                 int64_t *restrict scratch, int64_t *restrict keys, int64_t *restrict chosen,
                                 double *energy_out) {
     const int32_t *bits = (const int32_t *)row;
-    memset(hist, 0, 4 * 2048 * sizeof(int64_t));
     /* the maximum and the energy in vector passes, then the first pixel at the maximum and the
      * histogram (a scatter: scalar) */
     int32_t best = -1;
@@ -318,20 +286,25 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
     }
     int64_t strongest = 0;
     while (strongest < hw - 1 && bits[strongest] != best) strongest++;
-    /* four histograms in turn: neighbouring pixels often fall in one bin, and one histogram would
-     * make each count wait for the last */
+    /* bins of the top 11 bits (pixels more than BINS bins below the peak's bin share the lowest: 64
+     * binades down, the k-th strongest is almost never there, and where it is the keys still order
+     * it exactly); four histograms in turn: neighbouring pixels often fall in one bin, and one
+     * histogram would make each count wait for the last */
+    const int32_t base = (best >> 20) - (BINS - 1);
+#define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
+    memset(hist, 0, 4 * BINS * sizeof(int32_t));
     int64_t j = 0;
     for (; j + 4 <= hw; j += 4) {
-        hist[bits[j] >> 20] += 1;
-        hist[2048 + (bits[j + 1] >> 20)] += 1;
-        hist[4096 + (bits[j + 2] >> 20)] += 1;
-        hist[6144 + (bits[j + 3] >> 20)] += 1;
+        hist[BIN(bits[j])] += 1;
+        hist[BINS + BIN(bits[j + 1])] += 1;
+        hist[2 * BINS + BIN(bits[j + 2])] += 1;
+        hist[3 * BINS + BIN(bits[j + 3])] += 1;
     }
-    for (; j < hw; j++) hist[bits[j] >> 20] += 1;
-    for (int b = 0; b < 2048; b++) hist[b] += hist[2048 + b] + hist[4096 + b] + hist[6144 + b];
-    int64_t above = 0, low = 2047;
-    while (above + hist[low] < k) { above += hist[low]; low -= 1; }
-    int32_t floor_bits = (int32_t)(low << 20);
+    for (; j < hw; j++) hist[BIN(bits[j])] += 1;
+    for (int b = 0; b < BINS; b++) hist[b] += hist[BINS + b] + hist[2 * BINS + b] + hist[3 * BINS + b];
+    int64_t above = 0, low = BINS - 1;
+    while (low > 0 && above + hist[low] < k) { above += hist[low]; low -= 1; }
+    int32_t floor_bits = low == 0 ? 0 : (int32_t)((low + base) << 20);
     int64_t c = 0;
     for (int64_t j = 0; j < hw; j++) { /* without a branch: most pixels are not candidates */
         scratch[c] = j;
@@ -340,8 +313,9 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
     int64_t m = 0;
     for (int64_t t = 0; t < c; t++) {
         int64_t j = scratch[t];
-        if (bits[j] >> 20 == low) keys[m++] = ((int64_t)bits[j] << 32) | (0xFFFFFFFFLL - j);
+        if (BIN(bits[j]) == low) keys[m++] = ((int64_t)bits[j] << 32) | (0xFFFFFFFFLL - j);
     }
+#undef BIN
     int64_t r = k - above;
     int64_t threshold = select_rth(keys, m, m - r);
     int64_t t_bits = threshold >> 32, t_pixel = 0xFFFFFFFFLL - (threshold & 0xFFFFFFFFLL);
@@ -360,10 +334,12 @@ EXPORT CLONED int graspbag_select_points(const float *vals, int64_t n, int64_t h
                                          double fit_rel, double seed_power, double *x, double *y, double *w,
                                          double *w_top, uint8_t *near2, int64_t *counts, double *stats) {
     if (n == 0) return 0;
-    int64_t *block = malloc(sizeof(int64_t) * (size_t)(4 * 2048 + 2 * hw + k + 1));
+    int64_t *block = malloc(sizeof(int64_t) * (size_t)(2 * BINS + 2 * hw + k + 1));
     if (block == NULL) return -1;
-    int64_t *hist = block, *scratch = block + 4 * 2048, *keys = scratch + hw + 1, *chosen = keys + hw;
+    int32_t *hist = (int32_t *)block;
+    int64_t *scratch = block + 2 * BINS, *keys = scratch + hw + 1, *chosen = keys + hw;
     int whole_power = seed_power == floor(seed_power) && seed_power <= 16;
+    const double inv_width = 1.0 / (double)width; /* (px + 0.5) / width is 0.5 / width from a whole number */
     for (int64_t i = 0; i < n; i++) {
         const float *row = vals + i * hw;
         double *xi = x + i * k, *yi = y + i * k, *wi = w + i * k, *ti = w_top + i * k;
@@ -373,22 +349,27 @@ EXPORT CLONED int graspbag_select_points(const float *vals, int64_t n, int64_t h
         xi[0] = (double)(strongest % width);
         yi[0] = (double)(strongest / width);
         wi[0] = ti[0] = peak;
-        int64_t c = 1;
+        /* the fitted points after the strongest, then the others, each in row-major order */
+        int64_t fitted = 1;
+        for (int64_t t = 0; t < k; t++) {
+            int64_t px = chosen[t];
+            fitted += px != strongest && (double)row[px] >= level;
+        }
+        counts[i] = fitted;
+        int64_t c_fit = 1, c_rest = fitted;
         double total = peak;
-        for (int fitted = 1; fitted >= 0; fitted--) {
-            if (!fitted) counts[i] = c;
-            for (int64_t t = 0; t < k; t++) {
-                int64_t px = chosen[t];
-                double v = (double)row[px];
-                if (px != strongest && (v >= level) == fitted) {
-                    xi[c] = (double)(px % width);
-                    yi[c] = (double)(px / width);
-                    ti[c] = v;
-                    wi[c] = fitted ? v : 0.0;
-                    total += wi[c];
-                    c++;
-                }
-            }
+        for (int64_t t = 0; t < k; t++) {
+            int64_t px = chosen[t];
+            if (px == strongest) continue;
+            double v = (double)row[px];
+            int is_fitted = v >= level;
+            int64_t c = is_fitted ? c_fit++ : c_rest++;
+            double py = floor(((double)px + 0.5) * inv_width);
+            yi[c] = py;
+            xi[c] = (double)px - py * (double)width;
+            ti[c] = v;
+            wi[c] = is_fitted ? v : 0.0;
+            total += wi[c];
         }
         double x1 = xi[0], y1 = yi[0], best = -1.0;
         int64_t j2 = 0;
@@ -464,10 +445,12 @@ HOT double template_misfit(const double *x, const double *y, const double *value
     for (int sgn = 0; sgn < 2; sgn++) {
         double sign = sgn == 0 ? 1.0 : -1.0;
         double px = cx + sign * ux * w / 2, py = cy + sign * uy * w / 2;
-        for (int64_t j = 0; j < k; j++) {
+        double inv_along = 1.0 / s_along, inv_across = 1.0 / s_across;
+#pragma omp simd reduction(+ : dot)
+        for (int64_t j = 0; j < k; j++) { /* the template's values in float32, as the maps are */
             double dx = x[j] - px, dy = y[j] - py;
-            double along = (-dx * uy + dy * ux) / s_along, across = (dx * ux + dy * uy) / s_across;
-            dot += values[j] * exp(-0.5 * (along * along + across * across));
+            double along = (-dx * uy + dy * ux) * inv_along, across = (dx * ux + dy * uy) * inv_across;
+            dot += values[j] * (double)expf_poly((float)(-0.5 * (along * along + across * across)));
         }
     }
     double t_energy = 2 * M_PI * s_along * s_across * (1 + exp(-(w * w) / (4 * s_across * s_across)));

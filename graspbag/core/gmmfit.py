@@ -4,11 +4,14 @@ fit, one map at a time, each fit to its own convergence.
 A batched array version pays for every iteration of the slowest fit in the batch, in many small array
 operations; here a fit costs its own iterations only, one pass over its points each, and the kernels
 release the GIL, so threads fit different maps at once. The arithmetic is that of the reference
-two-pass EM (means, then covariances about them) rewritten as one pass of raw moments about the first
-seed, in float64: the E step of one iteration accumulates the moments of the next M step. exp and log
-are evaluated in plain arithmetic over arrays (``2**n e**r`` by the Taylor series of ``e**r`` to the 13th
-power; ``log m = 2 atanh(s)`` by its series to ``s**23``, both accurate to a few units in the last place
-over the ranges a fit gives them), so that the compiler vectorises them.
+two-pass EM (means, then covariances about them) rewritten as one pass of moments about each component's
+current mean: the E step of one iteration accumulates the moments of the next M step. The maps are
+float32 (a network's output, often of bf16 or int8 arithmetic), and so is the E step: responsibilities,
+log densities and the sums of each block of 128 points in float32 lanes (eight to an AVX2 register),
+the blocks' sums and every parameter in float64. exp and log are evaluated in plain arithmetic over
+arrays (``2**n e**r`` by the Taylor series of ``e**r`` to the 7th power; ``log m = 2 atanh(s)`` by its
+series to ``s**9``, both within a few float32 units in the last place), so that the compiler vectorises
+them.
 """
 
 from __future__ import annotations
@@ -27,9 +30,9 @@ COLUMNS = 16
 #: columns of the per-map statistics :func:`select_points` writes
 PEAK, TOTAL, ENERGY = range(3)
 
-_F64_1, _F64_2 = array(np.float64, 1, True), array(np.float64, 2, True)
-_c_exp = bind(_GMM, "graspbag_exp_inplace", None, _F64_1, array(np.int64, 1, True), I64)
-_c_log = bind(_GMM, "graspbag_log_inplace", None, _F64_1, array(np.int64, 1, True), _F64_1, I64)
+_F32_1, _F64_2 = array(np.float32, 1, True), array(np.float64, 2, True)
+_c_exp = bind(_GMM, "graspbag_expf_inplace", None, _F32_1, I64)
+_c_log = bind(_GMM, "graspbag_logf_inplace", None, _F32_1, I64)
 _c_fit = bind(
     _GMM, "graspbag_fit_maps", INT,
     array(np.float64, 2), array(np.float64, 2), array(np.float64, 2), array(np.int64, 1),
@@ -47,17 +50,14 @@ def _shape(name: str, a: NDArray[np.generic], shape: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must be shaped {shape}, got {a.shape}")
 
 
-def _exp_inplace(v: NDArray[np.float64], scale_bits: NDArray[np.int64]) -> None:
-    """``v = exp(v)`` for ``v`` in ``[-708, 709]`` (clamped there); ``scale_bits`` is scratch (as long)."""
-    _shape("scale_bits", scale_bits, v.shape)
-    _c_exp(v, scale_bits, len(v))
+def _exp_inplace(v: NDArray[np.float32]) -> None:
+    """``v = exp(v)`` for ``v`` in ``[-87, 88]`` (clamped there): the E step's exp."""
+    _c_exp(v, len(v))
 
 
-def _log_inplace(v: NDArray[np.float64], bits: NDArray[np.int64], exponents: NDArray[np.float64]) -> None:
-    """``v = log(v)`` for positive normal ``v``; ``bits`` and ``exponents`` are scratch (as long)."""
-    _shape("bits", bits, v.shape)
-    _shape("exponents", exponents, v.shape)
-    _c_log(v, bits, exponents, len(v))
+def _log_inplace(v: NDArray[np.float32]) -> None:
+    """``v = log(v)`` for positive normal ``v``: the E step's log."""
+    _c_log(v, len(v))
 
 
 def fit_maps(

@@ -5,6 +5,7 @@ The same code serves training's validation, ``graspbag evaluate`` and ``graspbag
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -134,9 +135,17 @@ def tta_views(
     roi: tuple[int, int, int] | None = None,
 ) -> list[View]:
     """The first ``transforms`` of :data:`TTA_TRANSFORMS` for an image, the plain crop first: the one
-    definition of the ensemble that ``evaluate`` and ``run`` share."""
+    definition of the ensemble that ``evaluate`` and ``run`` share (made once per image size: a
+    recording's frames share theirs)."""
+    return list(_views(pre, width_px, height_px, check_tta(transforms), roi))
+
+
+@functools.lru_cache(maxsize=64)
+def _views(
+    pre: PreprocessConfig, width_px: int, height_px: int, transforms: int, roi: tuple[int, int, int] | None
+) -> tuple[View, ...]:
     views = []
-    for name in TTA_TRANSFORMS[: check_tta(transforms)]:
+    for name in TTA_TRANSFORMS[:transforms]:
         augment = None if name == "identity" else tta_transform(name, width_px, height_px, roi)
         views.append(
             View(
@@ -145,12 +154,28 @@ def tta_views(
                 pre.to_map(width_px, height_px, augment, roi=roi),
             )
         )
-    return views
+    return tuple(views)
 
 
 def view_pixels(image: NDArray[np.uint8], views: list[View], input_px: int) -> NDArray[np.uint8]:
-    """``(N, 3, S, S)`` network inputs of an RGB ``(H, W, 3)`` image, one per view."""
-    return np.stack([warp_image(image, v.to_input, input_px).transpose(2, 0, 1) for v in views])
+    """``(N, 3, S, S)`` network inputs of an RGB ``(H, W, 3)`` image, one per view: the plain crop
+    resampled once, and a view that is one of the square's symmetries of it (every test-time transform)
+    its pixels moved: the same samples at the same points. OpenCV's resampling of the view's own
+    transform gives the mirrors and the half turn bit for bit, and the quarter turns within one grey
+    level on under 1 % of pixels (its fixed-point coordinates round x and y apart; tested); any other
+    view is resampled from the image."""
+    plain = warp_image(image, views[0].to_input, input_px).transpose(2, 0, 1)
+    out = np.empty((len(views), *plain.shape), dtype=np.uint8)
+    out[0] = plain
+    for i, view in enumerate(views[1:], start=1):
+        symmetry = _symmetry_between(view.to_input, views[0].to_input, input_px)
+        if symmetry is None:
+            out[i] = warp_image(image, view.to_input, input_px).transpose(2, 0, 1)
+            continue
+        swap, rows, cols = symmetry
+        src = plain.transpose(0, 2, 1) if swap else plain
+        out[i] = src[:, :: -1 if rows else 1, :: -1 if cols else 1]
+    return out
 
 
 def with_depth(
@@ -182,16 +207,23 @@ def map_back(
     frame (``reference``/``transformed``: original image → each map). The test-time transforms are the
     square's symmetries, which move map pixels onto map pixels: those are copied, not interpolated (what
     bilinear resampling gives at whole pixels, exactly; tested equal); any other transform is resampled."""
-    into = reference.inverse().then(transformed)  # reference map → transformed map
-    symmetry = _square_symmetry(into, side)
+    symmetry = _symmetry_between(reference, transformed, side)
     if symmetry is not None:
         swap, rows, cols = symmetry
         src = maps.transpose(0, 2, 1) if swap else maps
         return np.ascontiguousarray(src[:, :: -1 if rows else 1, :: -1 if cols else 1])
+    into = reference.inverse().then(transformed)  # reference map → transformed map
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     return np.stack(
         [cv2.warpAffine(m, into.matrix, (side, side), flags=flags, borderValue=0.0) for m in maps]
     )
+
+
+@functools.lru_cache(maxsize=256)
+def _symmetry_between(first: Affine, second: Affine, side: int) -> tuple[bool, bool, bool] | None:
+    """:func:`_square_symmetry` of ``first`` undone then ``second`` (once per pair: a recording's
+    frames share their views)."""
+    return _square_symmetry(first.inverse().then(second), side)
 
 
 def _square_symmetry(into: Affine, side: int) -> tuple[bool, bool, bool] | None:
