@@ -65,7 +65,8 @@ def bench() -> None:
 
 @bench.command(
     "ranking",
-    epilog="Examples:\n\n\b\n  graspbag bench ranking\n  graspbag bench ranking --json --repeats 50",
+    epilog="Examples:\n\n\b\n  graspbag bench ranking\n  graspbag bench ranking --map-px 64\n"
+    "  graspbag bench ranking --json --repeats 50",
 )
 @click.option("--batch-size", default=8, show_default=True, help="Frames ranked together.")
 @click.option("--repeats", default=20, show_default=True, help="Timed repeats (median reported).")
@@ -77,13 +78,24 @@ def bench() -> None:
     help="Where the maps start (ranking runs on the CPU; a CUDA device adds the copy back).",
 )
 @click.option("--noise", default=0.01, show_default=True, help="Std of the noise added to the test maps.")
+@click.option(
+    "--map-px",
+    default=128,
+    show_default=True,
+    type=click.IntRange(16, 512),
+    help="Side of the maps: 128 is the paper model's (256 px input), 64 the shipped models' (128 px).",
+)
 @json_flag
-def ranking(batch_size: int, repeats: int, warmup: int, device: str, noise: float, as_json: bool) -> None:
-    """Time batched GMM ranking per frame for 1, 5, 10, 20 and 40 hypotheses at 128x128, and each
-    ranking score alone (20 and 40: M = 5 at 4 and 8 test-time transforms ranked together)."""
+def ranking(
+    batch_size: int, repeats: int, warmup: int, device: str, noise: float, map_px: int, as_json: bool
+) -> None:
+    """Time batched GMM ranking per frame for 1, 5, 10, 20 and 40 hypotheses, and each ranking score
+    alone (20 and 40: M = 5 at 4 and 8 test-time transforms ranked together)."""
     from graspbag.bench.ranking import bench_ranking
 
-    result = bench_ranking(batch_size=batch_size, repeats=repeats, warmup=warmup, device=device, noise=noise)
+    result = bench_ranking(
+        batch_size=batch_size, map_px=map_px, repeats=repeats, warmup=warmup, device=device, noise=noise
+    )
     r = result.as_dict()
     click.echo(
         f"GMM ranking, {result.map_px}x{result.map_px} maps, batch {result.batch_size}, "

@@ -106,3 +106,13 @@ def test_the_kernels_come_from_the_installed_library() -> None:
             assert path.stat().st_mtime >= c.stat().st_mtime, (
                 f"{c} changed since {path.name}: pip install -e ."
             )
+
+
+def test_cleaning_leaves_only_positive_finite_mass() -> None:
+    """What the ranking fits: every value that is not positive and finite becomes +0.0 (never -0.0,
+    which the selection's bit patterns would order below every pixel)."""
+    raw = np.array([[0.5, -0.0, -1.0, np.nan, np.inf, -np.inf, 1e-40, 3.0e38]], dtype=np.float32)
+    clean = gmmfit.clean_maps(raw)
+    assert clean.shape == raw.shape and clean.dtype == np.float32
+    assert clean.tolist() == [[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, raw[0, 6], raw[0, 7]]]
+    assert not np.signbit(clean).any()

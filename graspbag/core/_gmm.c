@@ -101,6 +101,13 @@ EXPORT CLONED void graspbag_logf_inplace(float *v, int64_t n) {
     for (int64_t j = 0; j < n; j++) v[j] = logf_poly(v[j]);
 }
 
+/* out = v where v is a positive finite float, else +0 (negative, -0, NaN and infinite values: none of a
+ * map's mass), one vector pass */
+EXPORT CLONED void graspbag_clean_maps(const float *restrict v, float *restrict out, int64_t n) {
+    #pragma omp simd
+    for (int64_t j = 0; j < n; j++) out[j] = (v[j] > 0.0f && v[j] < __builtin_inff()) ? v[j] : 0.0f;
+}
+
 /* --- the fit ------------------------------------------------------------------------------------ */
 
 /* One component of the mixture in an E step: its log density at (u, v) = (dx - cx, dy - cy) about its

@@ -38,6 +38,7 @@ _c_fit = bind(
     array(np.float64, 2), array(np.float64, 2), array(np.float64, 2), array(np.int64, 1),
     array(np.bool_, 2), array(np.float64, 1), I64, I64, F64, F64, F64, I64, INT, _F64_2,
 )  # fmt: skip
+_c_clean = bind(_GMM, "graspbag_clean_maps", None, array(np.float32, 1), _F32_1, I64)
 _c_select = bind(
     _GMM, "graspbag_select_points", INT,
     array(np.float32, 2), I64, I64, I64, I64, F64, F64, _F64_2, _F64_2, _F64_2, _F64_2,
@@ -58,6 +59,15 @@ def _exp_inplace(v: NDArray[np.float32]) -> None:
 def _log_inplace(v: NDArray[np.float32]) -> None:
     """``v = log(v)`` for positive normal ``v``: the E step's log."""
     _c_log(v, len(v))
+
+
+def clean_maps(maps: NDArray[np.float32]) -> NDArray[np.float32]:
+    """A float32 copy of ``maps`` (any shape) in which every value that is not positive and finite
+    (negative, -0.0, NaN, infinite) is +0.0: what :func:`select_points` takes, in one vector pass."""
+    src = np.ascontiguousarray(maps, dtype=np.float32).reshape(-1)
+    out = np.empty_like(src)
+    _c_clean(src, out, len(src))
+    return out.reshape(np.shape(maps))
 
 
 def fit_maps(
@@ -101,8 +111,10 @@ def select_points(
     near2: NDArray[np.bool_],
     counts: NDArray[np.int64],
     stats: NDArray[np.float64],
+    cleaned: bool = False,
 ) -> None:
-    """The data points of every map's fit, from ``vals`` ``(N, H*W)`` (finite, non-negative).
+    """The data points of every map's fit, from ``vals`` ``(N, H*W)`` (finite, non-negative; checked
+    unless ``cleaned`` says they come from :func:`clean_maps`).
 
     Per map, the ``k`` strongest pixels (ties: the first in row-major order): the strongest first, then
     the fitted ones (values at or above ``fit_rel`` of the peak), then the others, each in row-major
@@ -118,7 +130,7 @@ def select_points(
     n, hw = vals.shape
     if width < 1 or hw % width or not 1 <= k <= hw:
         raise ValueError(f"need width dividing {hw} and 1 <= k <= {hw}, got width {width}, k {k}")
-    if vals.size and (np.signbit(vals).any() or not np.isfinite(vals).all()):
+    if not cleaned and vals.size and (np.signbit(vals).any() or not np.isfinite(vals).all()):
         raise ValueError("vals must be finite and non-negative (no -0.0)")
     for name, a in (("x", x), ("y", y), ("w", w), ("w_top", w_top), ("near2", near2)):
         _shape(name, a, (n, k))

@@ -364,16 +364,14 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     from graspbag.core import gmmfit as G
 
     n = b * m
-    vals32 = np.fmax(arr.reshape(n, height * width), 0.0)  # NaN and negative values: 0
-    if not np.isfinite(vals32.max(initial=0.0)):
-        vals32[~np.isfinite(vals32)] = 0.0
-    vals32 = np.ascontiguousarray(vals32)
+    vals32 = G.clean_maps(arr.reshape(n, height * width))  # NaN, negative and infinite values: 0
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
     x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
     near2 = np.empty((n, k), dtype=np.bool_)
     counts = np.empty(n, dtype=np.int64)
     stats = np.empty((n, 3))
-    G.select_points(vals32, width, k, config.fit_rel, config.seed_power, x, y, w, w_top, near2, counts, stats)
+    points = (x, y, w, w_top, near2, counts, stats)
+    G.select_points(vals32, width, k, config.fit_rel, config.seed_power, *points, cleaned=True)
     fit = np.empty((n, G.COLUMNS))
     G.fit_maps(
         x,
