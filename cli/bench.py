@@ -246,6 +246,9 @@ def model(
 )
 @click.option("--heatmaps", type=click.Choice(values(Heatmaps)), default="all", show_default=True)
 @click.option("--compression", type=click.Choice(values(Compression)), default="lz4", show_default=True)
+@click.option(
+    "--full-decode", is_flag=True, help="Decode the JPEG frames at full size (graspbag run --full-decode)."
+)
 @tta_option
 @json_flag
 def pipeline(
@@ -260,6 +263,7 @@ def pipeline(
     io_threads: str,
     heatmaps: str,
     compression: str,
+    full_decode: bool,
     tta: int | None,
     as_json: bool,
 ) -> None:
@@ -279,6 +283,7 @@ def pipeline(
         io_threads=tuple(int(n) for n in io_threads.split(",")),
         heatmaps=heatmaps,
         compression=compression,
+        full_decode=full_decode,
         tta=tta,
     )
     if _skipped(r, as_json):

@@ -57,7 +57,8 @@ def convert() -> None:
 @convert.command(
     "cornell",
     epilog="Examples:\n\n\b\n  graspbag convert cornell ~/data/cornell -o cornell.mcap\n"
-    "  graspbag convert cornell data/synth -o synth.mcap --force",
+    "  graspbag convert cornell data/synth -o synth.mcap --force\n"
+    "  graspbag convert cornell ~/data/cornell -o cornell-jpeg.mcap --jpeg 90",
 )
 @click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option(
@@ -78,8 +79,16 @@ def convert() -> None:
     help="Write each image's depth (pcdNNNNd.tiff, else the point cloud pcdNNNN.txt) on /cornell/depth "
     "(32FC1 metres), for models that see depth; images without depth go without.",
 )
+@click.option(
+    "--jpeg",
+    "jpeg_quality",
+    type=click.IntRange(1, 100),
+    default=None,
+    help="Write the images as JPEG of this quality (4:2:0, as camera drivers record) instead of the "
+    "dataset's PNG: a recording like a robot's, for measuring what JPEG frames change.",
+)
 @click.option("--force", is_flag=True, help="Overwrite OUT if it exists.")
-def cornell(src: Path, out: Path, seed: int, depth: bool, force: bool) -> None:
+def cornell(src: Path, out: Path, seed: int, depth: bool, jpeg_quality: int | None, force: bool) -> None:
     """Convert a Cornell-format directory SRC (real or synthetic) into one MCAP file."""
     from graspbag.datasets.cornell import read_cornell
     from graspbag.datasets.cornell_mcap import write_cornell_mcap
@@ -89,5 +98,5 @@ def cornell(src: Path, out: Path, seed: int, depth: bool, force: bool) -> None:
     dataset = read_cornell(src)
     for line in dataset.report.lines():
         click.echo(line)
-    n = write_cornell_mcap(dataset, out, force=force, seed=seed, depth=depth)
+    n = write_cornell_mcap(dataset, out, force=force, seed=seed, depth=depth, jpeg_quality=jpeg_quality)
     click.echo(f"wrote {out} ({n} images, {out.stat().st_size / 1e6:.1f} MB)")

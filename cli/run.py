@@ -199,6 +199,13 @@ class _Signals:
     help="Heatmap topic: the valid hypotheses' maps, the top one's, or no heatmap topic.",
 )
 @click.option(
+    "--full-decode",
+    is_flag=True,
+    help="Decode JPEG frames at their full size. By default a JPEG whose network crop needs fewer pixels "
+    "is decoded at 1/2, 1/4 or 1/8 of its size (libjpeg-turbo's DCT scaling; the crop keeps at least the "
+    "network's input size), and its heatmap is blended at that scale; the copied image is untouched.",
+)
+@click.option(
     "--labels",
     type=click.IntRange(min=0),
     default=3,
@@ -357,6 +364,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             ranking=RankingConfig(score=Score(opts["score"])),
             max_opening_px=opts["max_opening_px"],
             heatmaps=opts["heatmaps"],
+            full_decode=opts["full_decode"],
             labels=opts["labels"],
             compression=opts["compression"],
             io_threads=opts["io_threads"],

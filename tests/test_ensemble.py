@@ -60,8 +60,9 @@ def test_the_single_pass_writes_no_transform(tmp_path: Path, tiny_model: Path) -
 
 
 def test_run_gives_what_evaluate_ranks(tmp_path: Path, tiny_model: Path) -> None:
-    """One frame a batch: the network sees exactly the views evaluate's ensemble makes of that image,
-    and the ranked hypotheses are the same, in image pixels."""
+    """One frame a batch: the network sees exactly the views evaluate's ensemble makes of that image
+    (decoded at full size, as evaluate decodes it), and the ranked hypotheses are the same, in image
+    pixels."""
     import torch
 
     from graspbag.io.images import to_frame
@@ -71,7 +72,7 @@ def test_run_gives_what_evaluate_ranks(tmp_path: Path, tiny_model: Path) -> None
 
     out = tmp_path / "tta.mcap"
     result, _ = graspbag_run(
-        FIXTURE, out, tiny_model, "--tta", "3", "--batch-size", "1", "--precision", "fp32"
+        FIXTURE, out, tiny_model, "--tta", "3", "--batch-size", "1", "--precision", "fp32", "--full-decode"
     )
     assert result.exit_code == 0, result.output
     with open_recording(FIXTURE) as rec:

@@ -26,17 +26,20 @@ def _frames(path: Path) -> dict[int, dict[str, Any]]:
     return {int(r["stamp_ns"]): r for _, _, r in records(path, HYPOTHESES)}
 
 
-@pytest.mark.parametrize("tta", ["1", "2"])
+@pytest.mark.parametrize(("tta", "jpeg"), [("1", False), ("2", False), ("1", True)])
 def test_run_scores_a_converted_cornell_set_as_evaluate_does(
-    cornell_sample: Path, tmp_path: Path, tta: str
+    cornell_sample: Path, tmp_path: Path, tta: str, jpeg: bool
 ) -> None:
     """The real sample through convert → run → evaluate OUT.mcap: frame for frame the verdicts of
-    evaluate on the converted set, with the same model and inference."""
+    evaluate on the converted set, with the same model and inference; converted to JPEG, with
+    ``--full-decode`` (evaluate decodes images at full size)."""
     converted = tmp_path / "cornell.mcap"
-    assert invoke("convert", "cornell", cornell_sample, "-o", converted).exit_code == 0
+    as_jpeg = ("--jpeg", "90") if jpeg else ()
+    assert invoke("convert", "cornell", cornell_sample, "-o", converted, *as_jpeg).exit_code == 0
     out = tmp_path / "run.mcap"
+    full = ("--full-decode",) if jpeg else ()
     result, summary = graspbag_run(
-        converted, out, "demo", "--precision", "fp32", "--tta", tta, "--batch-size", "8"
+        converted, out, "demo", "--precision", "fp32", "--tta", tta, "--batch-size", "8", *full
     )
     assert result.exit_code == 0, result.output
     assert summary["label_topics"] == ["/cornell/labels"] and summary["label_problems"] == {}
@@ -51,6 +54,7 @@ def test_run_scores_a_converted_cornell_set_as_evaluate_does(
     ckpt = load_checkpoint(resolve_model("demo"))
     predictor = Predictor(ckpt.build_for("fp32"), torch.device("cpu"), "fp32", ckpt.ranking(_ranking()))
     samples = load_dataset(converted).samples
+    assert samples[0].read_png()[:2] == (b"\xff\xd8" if jpeg else b"\x89P")  # what convert wrote
     want = evaluate_model(predictor, samples, ckpt.preprocess(), 8, tta=int(tta), tta_pool=True)
     got = [r["labels"] for _, r in sorted(_frames(out).items())]
     assert len(got) == len(want) == 50

@@ -23,8 +23,9 @@ REFERENCE = ROOT / "tests" / "data" / "writer_reference.json"
 BASELINES = ROOT / "fixtures" / "baselines"
 FIXTURES = ("ros1.bag", "ros2_sqlite3", "ros2_mcap", "foxglove_protobuf.mcap", "foxglove_json.mcap")
 SYNTHETIC = "bench-synthetic-24"  #: also the first 24 frames of ``graspbag bench pipeline``'s recording
-#: demo model, fp32 on the CPU (every CPU computes it the same way), defaults otherwise
-RUN_ARGS = ("--model", "demo", "--precision", "fp32", "--device", "cpu", "--force")
+#: demo model, fp32 on the CPU (every CPU computes it the same way), JPEG decoded at full size (the
+#: oracle predates the reduced decode, which the 640x480 bench frames would get), defaults otherwise
+RUN_ARGS = ("--model", "demo", "--precision", "fp32", "--device", "cpu", "--force", "--full-decode")
 
 
 def hypotheses_of(output: Path) -> dict[str, list[list[Any]]]:

@@ -134,6 +134,7 @@ def bench_pipeline(
     heatmaps: str = "all",
     compression: str = "lz4",
     tta: int | None = None,
+    full_decode: bool = False,
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
     with each number of output-stage threads, and the CPU time per frame of everything but the forward
@@ -143,7 +144,7 @@ def bench_pipeline(
     of :func:`make_paper_model` when there is one (maps like a trained model's), else random weights
     (the same forward speed, but noise maps whose EM fits no trained model needs). A precision the
     device lacks is :func:`skipped`, not timed. ``tta``: the test-time transforms per frame in both
-    measurements (None: the model's own inference).
+    measurements (None: the model's own inference); ``full_decode``: ``run --full-decode``.
     """
     import tempfile
 
@@ -186,6 +187,7 @@ def bench_pipeline(
                         rec, out, checkpoint=paths[k], batch_size=batch_size, device=device,
                         precision=Precision(p), force=True, engine=Engine(e), io_threads=n,
                         heatmaps=Heatmaps(heatmaps), compression=Compression(compression), tta=views,
+                        full_decode=full_decode,
                     )  # fmt: skip
                     runs[k].add(n, run(config), out, clocks[k].rate())
     precision = measured[0]
@@ -213,6 +215,7 @@ def bench_pipeline(
         if random_weights
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
+        "full_decode": full_decode,
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }

@@ -22,6 +22,12 @@ REFERENCE_HEIGHT_PX = 480  #: crops are given for 480-row images (Cornell) and s
 STANDARD_CROP_PX = 350
 
 
+def crop_side_px(width_px: int, height_px: int, crop_px: int) -> int:
+    """The standard crop's side in an image's pixels: ``crop_px`` at 480 rows, scaled with the image's
+    height and kept inside it."""
+    return max(1, min(round(crop_px * height_px / REFERENCE_HEIGHT_PX), width_px, height_px))
+
+
 @dataclass(frozen=True, slots=True)
 class Affine:
     """``p' = A p + t`` with ``A`` 2x2 and ``t`` 2-vector, stored row-major as the 2x3 ``[A | t]``."""
@@ -90,7 +96,7 @@ class Affine:
         if roi is not None:
             x0, y0, side = roi
             return cls.crop_resize(x0, y0, side, out_px)
-        scaled = max(1, min(round(crop_px * height_px / REFERENCE_HEIGHT_PX), width_px, height_px))
+        scaled = crop_side_px(width_px, height_px, crop_px)
         return cls.crop_resize((width_px - scaled) / 2, (height_px - scaled) / 2, scaled, out_px)
 
     @property

@@ -82,11 +82,29 @@ def depth_message(depth_m: NDArray[np.float32], stamp_ns: int, frame_id: str) ->
     )
 
 
+def _jpeg(png: bytes, quality: int, name: str) -> bytes:
+    """A PNG's pixels as JPEG of ``quality`` (4:2:0, libjpeg-turbo through simplejpeg)."""
+    import cv2
+    import simplejpeg
+
+    from graspbag.errors import DatasetError
+
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DatasetError(f"{name}: its image does not decode as PNG, so it cannot be written as JPEG")
+    return bytes(simplejpeg.encode_jpeg(np.ascontiguousarray(bgr[:, :, ::-1]), quality, "RGB", "420"))
+
+
 def write_cornell_mcap(
-    dataset: CornellDataset, out: str | Path, force: bool = False, seed: int = 0, depth: bool = True
+    dataset: CornellDataset,
+    out: str | Path,
+    force: bool = False,
+    seed: int = 0,
+    depth: bool = True,
+    jpeg_quality: int | None = None,
 ) -> int:
-    """Write ``dataset`` as MCAP (with each image's depth where the dataset has it and ``depth``);
-    returns the number of images written."""
+    """Write ``dataset`` as MCAP (with each image's depth where the dataset has it and ``depth``; the
+    images as JPEG of ``jpeg_quality``, else the dataset's PNG); returns the number of images written."""
     report = dataset.report
     with McapOutput(out, force=force) as mcap:
         image_ch = mcap.protobuf_channel(IMAGE_TOPIC, CompressedImage)
@@ -99,7 +117,9 @@ def write_cornell_mcap(
         label_ch = mcap.json_channel(LABEL_TOPIC, "cornell_label")
         for i, sample in enumerate(dataset.samples):
             t = EPOCH_NS + i * PERIOD_NS
-            mcap.write_proto(image_ch, t, compressed_image(sample.read_png(), "png", t, FRAME_ID))
+            png = sample.read_png()
+            image = (png, "png") if jpeg_quality is None else (_jpeg(png, jpeg_quality, sample.name), "jpeg")
+            mcap.write_proto(image_ch, t, compressed_image(*image, t, FRAME_ID))
             if depth_ch is not None and sample.has_depth:
                 mcap.write_proto(depth_ch, t, depth_message(sample.read_depth(), t, FRAME_ID))
             ann = ImageAnnotations(

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from graspbag.core.transforms import STANDARD_CROP_PX, Affine
+from graspbag.core.transforms import STANDARD_CROP_PX, Affine, crop_side_px
 from graspbag.errors import ConfigError
 
 Roi = tuple[int, int, int]  #: a square crop (x0, y0, side) in image pixels
@@ -43,6 +43,16 @@ class PreprocessConfig:
         """Original image → network input (the standard crop, or ``roi`` (x0, y0, side) in pixels)."""
         crop = Affine.centre_crop(width_px, height_px, self.crop_px, self.input_px, roi)
         return crop if augment is None else augment.then(crop)
+
+    def decode_scale(self, width_px: int, height_px: int, roi: Roi | None = None) -> int:
+        """How far a JPEG of this size may be reduced as it is decoded: the largest of 8, 4 and 2 that
+        divides both sides and leaves the crop (the standard one, or ``roi``) at least ``input_px``
+        pixels on a side, so the network input is still made by shrinking; else 1."""
+        side = roi[2] if roi is not None else crop_side_px(width_px, height_px, self.crop_px)
+        for scale in (8, 4, 2):
+            if width_px % scale == 0 and height_px % scale == 0 and side >= scale * self.input_px:
+                return scale
+        return 1
 
     def to_map(
         self, width_px: int, height_px: int, augment: Affine | None = None, roi: Roi | None = None

@@ -8,6 +8,11 @@ before anything is allocated. Compressed images trust their magic bytes over the
 
 Timestamps: the header stamp (normalised: ``nanosec >= 1e9`` is carried into the seconds), falling
 back to the log time when the stamp is zero.
+
+A JPEG whose network crop needs fewer pixels than it has is decoded at 1/2, 1/4 or 1/8 of its size
+(libjpeg-turbo's DCT scaling: the smaller inverse transform, not a resize afterwards), when the caller
+says how far it may be reduced (:func:`to_frame`'s ``scale_for``); the frame then knows the image's
+own size and how its pixels map onto it (:attr:`Frame.to_image`).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from graspbag.core.transforms import Affine
 from graspbag.errors import GraspbagError
 from graspbag.io.recordings import RawMessage, b64_or_bytes, short
 
@@ -46,14 +52,23 @@ class Frame:
     encoding: str
     #: what the JPEG decoder recovered from (data damaged but decodable: the frame is processed anyway)
     warning: str | None = None
+    scale: int = 1  #: ``rgb`` is the image at 1/scale of its size in each direction (a scaled JPEG decode)
 
     @property
     def width_px(self) -> int:
-        return int(self.rgb.shape[1])
+        """The image's own width (``rgb``'s times :attr:`scale`)."""
+        return int(self.rgb.shape[1]) * self.scale
 
     @property
     def height_px(self) -> int:
-        return int(self.rgb.shape[0])
+        return int(self.rgb.shape[0]) * self.scale
+
+    @property
+    def to_image(self) -> Affine:
+        """``rgb``'s pixels → the image's: pixel ``i`` of a 1/s decode is the mean of pixels ``s i`` to
+        ``s i + s - 1``, centred at ``s i + (s - 1) / 2``."""
+        s = float(self.scale)
+        return Affine(s, 0.0, (s - 1) / 2, 0.0, s, (s - 1) / 2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,9 +382,27 @@ def png_size(data: bytes) -> tuple[int, int]:
         pos += 12 + length
 
 
+#: how far a frame of a given (width, height) may be reduced when it is decoded (1, 2, 4 or 8)
+ScaleFor = Callable[[int, int], int]
+
+
 def decode_compressed(f: ImageFields) -> NDArray[np.uint8]:
     """JPEG or PNG → RGB (see :func:`decode_compressed_checked`)."""
     return decode_compressed_checked(f)[0]
+
+
+def _decode_jpeg_scaled(data: bytes, width: int, height: int, scale: int) -> NDArray[np.uint8] | None:
+    """A strict 1/``scale`` decode (libjpeg-turbo's DCT scaling), or None: damage (the full decode then
+    says what it recovered from) or a size that is not the image's divided by ``scale``."""
+    import simplejpeg
+
+    try:
+        rgb = simplejpeg.decode_jpeg(
+            data, colorspace="RGB", min_width=width // scale, min_height=height // scale, min_factor=scale
+        )
+    except ValueError:
+        return None
+    return rgb if rgb.shape[:2] == (height // scale, width // scale) else None
 
 
 def _decode_jpeg(data: bytes) -> tuple[NDArray[np.uint8] | None, str | None]:
@@ -399,10 +432,13 @@ def _opencv_rgb(data: bytes) -> NDArray[np.uint8] | None:
     return np.ascontiguousarray(decoded, dtype=np.uint8)
 
 
-def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | None]:
-    """JPEG or PNG → RGB, and what the JPEG decoder recovered from (None: nothing); the declared size is
-    checked against the limits before decoding, and a decoded size that differs from the declared one
-    is corrupt data."""
+def decode_compressed_checked(
+    f: ImageFields, scale_for: ScaleFor | None = None
+) -> tuple[NDArray[np.uint8], str | None, int]:
+    """JPEG or PNG → RGB, what the JPEG decoder recovered from (None: nothing) and the scale it was
+    decoded at (a JPEG at the 1/s that ``scale_for`` allows for its size, when it decodes cleanly; else
+    1); the declared size is checked against the limits before decoding, and a decoded size that differs
+    from the declared one is corrupt data."""
     head = f.data[:8]
     if head.startswith(b"\xff\xd8\xff"):
         kind, (width, height) = "JPEG", _jpeg_size(f.data)
@@ -413,6 +449,11 @@ def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | 
             f"compressed image is neither JPEG nor PNG (format {short(repr(f.encoding), 60)}, starts with {head!r})"
         )
     check_size(width, height, f"declared {kind}")
+    scale = scale_for(width, height) if scale_for is not None and kind == "JPEG" else 1
+    if scale > 1:
+        reduced = _decode_jpeg_scaled(f.data, width, height, scale)
+        if reduced is not None:
+            return reduced, None, scale
     rgb, warning = _decode_jpeg(f.data) if kind == "JPEG" else (_opencv_rgb(f.data), None)
     if rgb is None:
         raise FrameError(f"corrupt {kind} data ({len(f.data)} bytes)")
@@ -420,7 +461,7 @@ def decode_compressed_checked(f: ImageFields) -> tuple[NDArray[np.uint8], str | 
         raise FrameError(
             f"corrupt {kind}: declares {width}x{height}, decodes to {rgb.shape[1]}x{rgb.shape[0]}"
         )
-    return rgb, warning
+    return rgb, warning, 1
 
 
 def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
@@ -437,9 +478,15 @@ def fields_of(message: RawMessage, decoded: Any) -> ImageFields:
         ) from err
 
 
-def to_frame(message: RawMessage, decoded: Any) -> Frame:
-    """A decoded image message → a :class:`Frame` (RGB, stamp, frame id)."""
+def to_frame(message: RawMessage, decoded: Any, scale_for: ScaleFor | None = None) -> Frame:
+    """A decoded image message → a :class:`Frame` (RGB, stamp, frame id); a JPEG at the reduced scale
+    ``scale_for`` allows for its size (None: the full size)."""
     f = fields_of(message, decoded)
-    rgb, warning = decode_compressed_checked(f) if f.compressed else (decode_pixels(f), None)
+    if f.compressed:
+        rgb, warning, scale = decode_compressed_checked(f, scale_for)
+    else:
+        rgb, warning, scale = decode_pixels(f), None, 1
     stamp = f.stamp_ns if f.stamp_ns > 0 else message.log_time_ns
-    return Frame(rgb, stamp, f.frame_id, message.channel.topic, message.log_time_ns, f.encoding, warning)
+    return Frame(
+        rgb, stamp, f.frame_id, message.channel.topic, message.log_time_ns, f.encoding, warning, scale
+    )

@@ -157,20 +157,28 @@ def _views(
     return tuple(views)
 
 
-def view_pixels(image: NDArray[np.uint8], views: list[View], input_px: int) -> NDArray[np.uint8]:
-    """``(N, 3, S, S)`` network inputs of an RGB ``(H, W, 3)`` image, one per view: the plain crop
+def view_pixels(
+    image: NDArray[np.uint8], views: list[View], input_px: int, to_image: Affine | None = None
+) -> NDArray[np.uint8]:
+    """``(N, 3, S, S)`` network inputs of an RGB ``(H, W, 3)`` image, one per view (``to_image``: the
+    array's pixels → the image's, for an image decoded at a reduced scale): the plain crop
     resampled once, and a view that is one of the square's symmetries of it (every test-time transform)
     its pixels moved: the same samples at the same points. OpenCV's resampling of the view's own
     transform gives the mirrors and the half turn bit for bit, and the quarter turns within one grey
     level on under 1 % of pixels (its fixed-point coordinates round x and y apart; tested); any other
     view is resampled from the image."""
-    plain = warp_image(image, views[0].to_input, input_px).transpose(2, 0, 1)
+
+    def warp(view: View) -> NDArray[np.uint8]:
+        to_input = view.to_input if to_image is None else to_image.then(view.to_input)
+        return warp_image(image, to_input, input_px).transpose(2, 0, 1)
+
+    plain = warp(views[0])
     out = np.empty((len(views), *plain.shape), dtype=np.uint8)
     out[0] = plain
     for i, view in enumerate(views[1:], start=1):
         symmetry = _symmetry_between(view.to_input, views[0].to_input, input_px)
         if symmetry is None:
-            out[i] = warp_image(image, view.to_input, input_px).transpose(2, 0, 1)
+            out[i] = warp(view)
             continue
         swap, rows, cols = symmetry
         src = plain.transpose(0, 2, 1) if swap else plain

@@ -100,7 +100,9 @@ def write_eval_mcap(results: Sequence[ImageResult], path: str | Path, force: boo
         mcap.metadata("graspbag.overlays", {"/evaluate/annotations": "/evaluate/image"})
         for i, r in enumerate(results):
             t = 1_300_000_000 * 10**9 + i * 100_000_000
-            mcap.write_proto(img_ch, t, compressed_image(r.sample.read_png(), "png", t, "camera"))
+            image = r.sample.read_png()  # a Cornell MCAP's bytes may be JPEG (convert cornell --jpeg)
+            kind = "jpeg" if image.startswith(b"\xff\xd8") else "png"
+            mcap.write_proto(img_ch, t, compressed_image(image, kind, t, "camera"))
             points = [line_loop(c, GREEN, t, 1.0) for c in r.sample.positives]
             for k, h in enumerate(r.hypotheses):
                 if h.grasp is not None:

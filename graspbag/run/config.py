@@ -41,6 +41,9 @@ class RunConfig:
     #: the too-wide gate (pixels at the training crop's scale); None: the checkpoint's
     max_opening_px: float | None = None
     heatmaps: Heatmaps = Heatmaps.ALL
+    #: JPEG frames decoded at their full size even where the network's crop needs fewer pixels (the
+    #: default decodes those at 1/2, 1/4 or 1/8: :meth:`PreprocessConfig.decode_scale`)
+    full_decode: bool = False
     #: hypotheses labelled on the annotations topic, top-ranked first (the rest drawn thin, unlabelled;
     #: every one stays on the hypotheses topic); 0: no labels
     labels: int = 3

@@ -361,6 +361,9 @@ def _run_metadata(
             "input_px": pre.input_px,
             "map_px": ckpt.config.map_px,
             "roi": list(config.roi) if config.roi else None,
+            # a JPEG frame is decoded at the largest of 1/8, 1/4, 1/2 that divides its sides and keeps the
+            # crop at least input_px on a side (libjpeg-turbo's DCT scaling), unless --full-decode
+            "jpeg_decode": "full" if config.full_decode else "reduced where the crop allows",
         },
         "device": str(detector.device),
         "precision": predictor.precision.value,

@@ -4,6 +4,7 @@ order within the in-flight byte budget (:class:`ByteBudget`)."""
 from __future__ import annotations
 
 import collections
+import functools
 import queue
 import threading
 import time
@@ -89,15 +90,23 @@ def deserialise_frame(rec: Recording, r: FrameResult) -> Any:
 
 
 def decode_frame(
-    decoded: Any, r: FrameResult, pre: PreprocessConfig, roi: tuple[int, int, int] | None, tta: int
+    decoded: Any,
+    r: FrameResult,
+    pre: PreprocessConfig,
+    roi: tuple[int, int, int] | None,
+    tta: int,
+    reduce: bool = True,
 ) -> None:
     """Pixels of the deserialised message, and the network input cropped from them (any thread); a
-    failure is recorded on the result, never raised."""
+    JPEG decoded at the reduced scale its crop allows (``reduce``; :meth:`PreprocessConfig.decode_scale`);
+    a failure is recorded on the result, never raised."""
     message = r.message
     t0, c0 = time.perf_counter(), time.thread_time()
     if r.error is None:
         try:
-            r.frame = to_frame(message, decoded)
+            r.frame = to_frame(
+                message, decoded, functools.partial(pre.decode_scale, roi=roi) if reduce else None
+            )
         except Exception as err:  # ours, or a decoder library choking on corrupt bytes
             r.error = _frame_error(message, err, "decode")
             r.undecodable = True
@@ -110,14 +119,15 @@ def decode_frame(
     try:
         # the preprocessing of training and evaluation, exactly (graspbag.model.inference.prepare)
         views = tta_views(pre, f.width_px, f.height_px, tta, roi)
-        pixels: NDArray[Any] = view_pixels(f.rgb, views, pre.input_px)
+        pixels: NDArray[Any] = view_pixels(f.rgb, views, pre.input_px, f.to_image if f.scale > 1 else None)
     except Exception as err:  # a frame the crop cannot be made of is an error record, not a lost frame
         r.frame = None
         r.error = f"{message.channel.topic} @ {message.log_time_ns} ns: cannot crop: {type(err).__name__}: {short(str(err))}"
         return
     if r.depth is not None:  # a model that sees depth: depth (metres) then the RGB, float32
         try:
-            pixels = with_depth(r.depth, f.rgb.shape[:2], pixels, [v.to_input for v in views], pre.input_px)
+            size = (f.height_px, f.width_px)
+            pixels = with_depth(r.depth, size, pixels, [v.to_input for v in views], pre.input_px)
             r.depth = None  # in the network input now
         except FrameError as err:
             r.frame, r.error = None, f"{message.channel.topic} @ {message.log_time_ns} ns: {err}"
@@ -202,7 +212,7 @@ class Reader(threading.Thread):
 
     def _submit(self, r: FrameResult, fields: Any) -> None:
         """Decode and crop a frame here or on the pool (``io_threads`` ahead), handed on in order."""
-        args = (fields, r, self.pre, self.config.roi, self.tta)
+        args = (fields, r, self.pre, self.config.roi, self.tta, not self.config.full_decode)
         if self._pool is None:
             decode_frame(*args)
             self._admit(r)

@@ -225,7 +225,8 @@ class AnnotationsSink:
 
 class HeatmapSink:
     """``foxglove.CompressedImage`` (JPEG): the valid hypotheses' maps (``all``) or the top one's
-    (``top``) coloured and blended over the image, at the image's size, same stamp and frame id."""
+    (``top``) coloured and blended over the image, at the image's size, same stamp and frame id (a frame
+    decoded at a reduced scale is blended at that scale and resized: a softer image under the same maps)."""
 
     def __init__(
         self, out: Output, names: OutputNames, mode: Heatmaps = Heatmaps.ALL, quality: int = 85
@@ -250,7 +251,14 @@ class HeatmapSink:
         chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
         if len(r.maps) == 1:  # one map (a single head, or a quality map): it is every hypothesis's
             chosen = [0]
-        blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
+        if f.scale == 1:
+            blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
+        else:  # blended at the scale the frame was decoded at, then brought to the image's size
+            import cv2
+
+            small = self.blend(f.rgb, r.maps, chosen, f.to_image.then(r.to_map))
+            size = (f.width_px, f.height_px)
+            blend = np.asarray(cv2.resize(small, size, interpolation=cv2.INTER_LINEAR), dtype=np.uint8)
         t1 = time.thread_time()
         encoded = self.encode(blend, self.quality)
         r.cpu_ms["heatmap_render"] = (t1 - t0) * 1e3
