@@ -249,6 +249,14 @@ def model(
 @click.option(
     "--full-decode", is_flag=True, help="Decode the JPEG frames at full size (graspbag run --full-decode)."
 )
+@click.option(
+    "--scene",
+    type=click.Choice(["textured", "cornell"]),
+    default="textured",
+    show_default=True,
+    help="The generated frames: synthetic objects on the demo model's textured backgrounds, or on the "
+    "Cornell-like table of graspbag synth --scene cornell (the images cornell-sample is for).",
+)
 @tta_option
 @json_flag
 def pipeline(
@@ -264,6 +272,7 @@ def pipeline(
     heatmaps: str,
     compression: str,
     full_decode: bool,
+    scene: str,
     tta: int | None,
     as_json: bool,
 ) -> None:
@@ -284,6 +293,7 @@ def pipeline(
         heatmaps=heatmaps,
         compression=compression,
         full_decode=full_decode,
+        scene=scene,
         tta=tta,
     )
     if _skipped(r, as_json):
@@ -292,7 +302,7 @@ def pipeline(
     click.echo(
         f"{r['device_name']} ({r['device']}, {r['threads']} threads, {_capability(r)}), {precision}, "
         f"batch {r['batch_size']}, {r['tta']} test-time transform(s) per frame, "
-        f"{frames} frames 640x480 JPEG, {engine} engine; maps from a {r['maps_from']}"
+        f"{frames} frames 640x480 JPEG ({scene} scenes), {engine} engine; maps from a {r['maps_from']}"
     )
     click.echo(f"  model forward only  {r['model_fps']:8.1f} frames/s")
     click.echo(

@@ -93,8 +93,12 @@ def interleaved_median_ms(
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
-    """An MCAP of ``frames`` 640x480 JPEG camera frames (foxglove.CompressedImage) of synthetic objects."""
+def synthetic_recording(path: str | Path, frames: int, seed: int = 0, scene: str = "textured") -> Path:
+    """An MCAP of ``frames`` 640x480 JPEG camera frames (foxglove.CompressedImage) of synthetic objects:
+    on the demo model's textured backgrounds, or (``scene="cornell"``) on the Cornell-like table of
+    ``graspbag synth --scene cornell``, the images the real-image model is for."""
+    if scene == "cornell":
+        return _cornell_recording(Path(path), frames, seed)
 
     import cv2
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -121,3 +125,30 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0) -> Path:
             t = 1_700_000_000 * 10**9 + i * 33_000_000
             out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
     return Path(path)
+
+
+def _cornell_recording(path: Path, frames: int, seed: int) -> Path:
+    """``frames`` Cornell-like scenes (:mod:`graspbag.datasets.scenes`) as a 640x480 JPEG recording."""
+    import tempfile
+
+    import cv2
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from graspbag.datasets.synth import SynthConfig, generate
+    from graspbag.io.annotate import compressed_image
+    from graspbag.io.mcapwriter import McapOutput
+
+    with tempfile.TemporaryDirectory(prefix="graspbag-scenes-") as tmp:
+        views = -(-frames // len(SynthConfig(scene="cornell").classes))  # one view per frame at least
+        config = SynthConfig(scene="cornell", objects_per_class=1, views=views, seed=seed)
+        generate(Path(tmp) / "scenes", config)
+        pngs = sorted((Path(tmp) / "scenes").rglob("pcd*r.png"))[:frames]
+        with McapOutput(path, force=True) as out:
+            ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
+            for i, png in enumerate(pngs):
+                bgr = cv2.imread(str(png), cv2.IMREAD_COLOR)
+                assert bgr is not None  # written just now by generate
+                _ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
+                t = 1_700_000_000 * 10**9 + i * 33_000_000
+                out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
+    return path

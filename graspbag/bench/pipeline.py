@@ -135,6 +135,7 @@ def bench_pipeline(
     compression: str = "lz4",
     tta: int | None = None,
     full_decode: bool = False,
+    scene: str = "textured",
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
     with each number of output-stage threads, and the CPU time per frame of everything but the forward
@@ -144,7 +145,8 @@ def bench_pipeline(
     of :func:`make_paper_model` when there is one (maps like a trained model's), else random weights
     (the same forward speed, but noise maps whose EM fits no trained model needs). A precision the
     device lacks is :func:`skipped`, not timed. ``tta``: the test-time transforms per frame in both
-    measurements (None: the model's own inference); ``full_decode``: ``run --full-decode``.
+    measurements (None: the model's own inference); ``full_decode``: ``run --full-decode``; ``scene``: the
+    frames' scenes (:func:`synthetic_recording`: ``cornell`` for the real-image model).
     """
     import tempfile
 
@@ -168,7 +170,7 @@ def bench_pipeline(
         ckpt_path, random_weights = _pipeline_model(model, paper_model, Path(tmp))
         ckpt = load_checkpoint(ckpt_path)
         views = ckpt.trained_with.tta if tta is None else tta
-        rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames), Path(tmp) / "out.mcap"
+        rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames, scene=scene), Path(tmp) / "out.mcap"
         variants, more_lacking = _variants(engine, measured)
         lacking.update(more_lacking)
         int8 = int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if "int8" in measured else None
@@ -216,6 +218,7 @@ def bench_pipeline(
         else f"trained model {ckpt_path.name}",
         "heatmaps": heatmaps,
         "full_decode": full_decode,
+        "scene": scene,
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
