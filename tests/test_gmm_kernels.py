@@ -41,7 +41,7 @@ def test_selection_is_the_k_strongest_with_ties_in_pixel_order(k: int) -> None:
         assert np.array_equal(w[i], np.where(fitted, w_top[i], 0.0))
         assert stats[i, gmmfit.PEAK] == peak
         assert stats[i, gmmfit.TOTAL] == pytest.approx(max(w[i].sum(), 1e-12), rel=1e-12)
-        energy = float(np.square(vals[i]).sum(dtype=np.float64))
+        energy = float(np.square(vals[i].astype(np.float64)).sum())  # squared in float64
         assert stats[i, gmmfit.ENERGY] == pytest.approx(energy, rel=1e-12)
 
 

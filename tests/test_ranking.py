@@ -205,3 +205,23 @@ def test_the_too_wide_gate() -> None:
     )
     with pytest.raises(ConfigError, match="max_opening_px must be > 0"):
         RankingConfig(max_opening_px=0.0)
+
+
+@pytest.mark.parametrize("gain", [2.0**20, 1e30, 3e37])
+def test_a_map_of_any_magnitude_ranks_as_its_shape_does(gain: float) -> None:
+    """The fit sees relative weights: a map scaled by a large factor (no network's output, but any
+    float32 is a map) gives the same reasons, order and grasps, not an overflow of float32 sums."""
+    rng = np.random.default_rng(5)
+    maps = np.stack(
+        [
+            grasp_map(Grasp(rng.uniform(40, 90), rng.uniform(40, 90), rng.uniform(-1.5, 1.5), 10, 30))
+            + rng.normal(0, 0.02, (128, 128))
+            for _ in range(6)
+        ]
+    ).astype(np.float32)[None]
+    plain, scaled = rank_maps(maps), rank_maps(maps * np.float32(gain))
+    assert np.array_equal(plain.reason, scaled.reason) and np.array_equal(plain.order, scaled.order)
+    valid = plain.valid
+    assert valid.any()
+    assert np.allclose(plain.grasp_map[valid], scaled.grasp_map[valid], atol=1e-4)
+    assert np.allclose(plain.template[valid], scaled.template[valid], atol=1e-5)

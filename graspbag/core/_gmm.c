@@ -176,21 +176,30 @@ HOT void fit_one(const double *restrict x, const double *restrict y, const doubl
                            double floor_, double tolerance, int64_t max_iterations, int background,
                            float *restrict scratch, double *restrict row) {
     double x0 = x[0], y0 = y[0];
+    /* weights of 2**16 and more (no network's map, but a map is any float32) are brought below 1 by a
+     * power of two: exact, and every sum scales with it, so the fit is the same; float32 sums of them
+     * would overflow */
+    double w_max = 0.0;
+    for (int64_t j = 0; j < k; j++) w_max = py_max(w_max, w[j]);
+    int exponent = 0;
+    frexp(w_max, &exponent);
+    const double scale = exponent > 16 ? ldexp(1.0, -exponent) : 1.0;
+    total *= scale;
     float *restrict dxs = scratch, *restrict dys = scratch + k, *restrict ws = scratch + 2 * k;
     for (int64_t j = 0; j < k; j++) {
         dxs[j] = (float)(x[j] - x0);
         dys[j] = (float)(y[j] - y0);
-        ws[j] = (float)w[j];
+        ws[j] = (float)(w[j] * scale);
     }
     double start_bg = background ? 0.1 : 0.0, nb = 0.0;
     Component comp[2];
     memset(comp, 0, sizeof comp); /* the hard split's sums, about the first point */
     for (int64_t j = 0; j < k; j++) {
-        double dx = x[j] - x0, dy = y[j] - y0, a = w[j] * (1 - start_bg);
+        double dx = x[j] - x0, dy = y[j] - y0, a = w[j] * scale * (1 - start_bg);
         Component *c = &comp[near2[j] ? 1 : 0];
         c->n += a; c->su += a * dx; c->sv += a * dy;
         c->suu += a * dx * dx; c->suv += a * dx * dy; c->svv += a * dy * dy;
-        nb += w[j] * start_bg;
+        nb += w[j] * scale * start_bg;
     }
     double ll_prev = -INFINITY, ll = 0.0, bg_share = 0.0;
     double mx[2] = {0, 0}, my[2] = {0, 0}, cxx[2] = {0, 0}, cyy[2] = {0, 0}, cxy[2] = {0, 0}, nk[2] = {0, 0};
@@ -214,7 +223,7 @@ HOT void fit_one(const double *restrict x, const double *restrict y, const doubl
     }
     row[MX0] = mx[0] + x0; row[MX1] = mx[1] + x0; row[MY0] = my[0] + y0; row[MY1] = my[1] + y0;
     row[SXX0] = cxx[0]; row[SXX1] = cxx[1]; row[SYY0] = cyy[0]; row[SYY1] = cyy[1];
-    row[SXY0] = cxy[0]; row[SXY1] = cxy[1]; row[NK0] = nk[0]; row[NK1] = nk[1];
+    row[SXY0] = cxy[0]; row[SXY1] = cxy[1]; row[NK0] = nk[0] / scale; row[NK1] = nk[1] / scale;
     row[LL] = ll; row[BACKGROUND] = bg_share;
     row[CONVERGED] = converged ? 1.0 : 0.0;
     row[ITERATIONS] = (double)iterations;
@@ -289,7 +298,7 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
 #pragma omp simd reduction(max : best) reduction(+ : energy)
     for (int64_t j = 0; j < hw; j++) {
         best = bits[j] > best ? bits[j] : best;
-        energy += (double)(row[j] * row[j]);
+        energy += (double)row[j] * (double)row[j]; /* in float64: a float32 square overflows from 1.8e19 */
     }
     int64_t strongest = 0;
     while (strongest < hw - 1 && bits[strongest] != best) strongest++;
