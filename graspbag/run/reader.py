@@ -117,7 +117,8 @@ def decode_frame(
         return
     f = r.frame
     try:
-        # the preprocessing of training and evaluation, exactly (graspbag.model.inference.prepare)
+        # the preprocessing of training and evaluation (graspbag.model.inference.prepare), exactly for a
+        # frame decoded at full size; a reduced JPEG decode is warped through its pixels' place in the image
         views = tta_views(pre, f.width_px, f.height_px, tta, roi)
         pixels: NDArray[Any] = view_pixels(f.rgb, views, pre.input_px, f.to_image if f.scale > 1 else None)
     except Exception as err:  # a frame the crop cannot be made of is an error record, not a lost frame
