@@ -300,8 +300,19 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
         best = bits[j] > best ? bits[j] : best;
         energy += (double)row[j] * (double)row[j]; /* in float64: a float32 square overflows from 1.8e19 */
     }
+    /* the first pixel at the maximum: blocks tested in vector passes, the one that holds it scanned */
     int64_t strongest = 0;
-    while (strongest < hw - 1 && bits[strongest] != best) strongest++;
+    for (int64_t b0 = 0; b0 < hw; b0 += 64) {
+        const int64_t b1 = b0 + 64 < hw ? b0 + 64 : hw;
+        int found = 0;
+#pragma omp simd reduction(| : found)
+        for (int64_t j = b0; j < b1; j++) found |= bits[j] == best;
+        if (found) {
+            strongest = b0;
+            while (bits[strongest] != best) strongest++;
+            break;
+        }
+    }
     /* bins of the top 11 bits (pixels more than BINS bins below the peak's bin share the lowest: 64
      * binades down, the k-th strongest is almost never there, and where it is the keys still order
      * it exactly); four histograms in turn: neighbouring pixels often fall in one bin, and one
@@ -309,14 +320,17 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
     const int32_t base = (best >> 20) - (BINS - 1);
 #define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
     memset(hist, 0, 4 * BINS * sizeof(int32_t));
+    int16_t *restrict bins = (int16_t *)keys; /* the bins in a vector pass (keys is free until below) */
+#pragma omp simd
+    for (int64_t j = 0; j < hw; j++) bins[j] = (int16_t)BIN(bits[j]);
     int64_t j = 0;
     for (; j + 4 <= hw; j += 4) {
-        hist[BIN(bits[j])] += 1;
-        hist[BINS + BIN(bits[j + 1])] += 1;
-        hist[2 * BINS + BIN(bits[j + 2])] += 1;
-        hist[3 * BINS + BIN(bits[j + 3])] += 1;
+        hist[bins[j]] += 1;
+        hist[BINS + bins[j + 1]] += 1;
+        hist[2 * BINS + bins[j + 2]] += 1;
+        hist[3 * BINS + bins[j + 3]] += 1;
     }
-    for (; j < hw; j++) hist[BIN(bits[j])] += 1;
+    for (; j < hw; j++) hist[bins[j]] += 1;
     for (int b = 0; b < BINS; b++) hist[b] += hist[BINS + b] + hist[2 * BINS + b] + hist[3 * BINS + b];
     int64_t above = 0, low = BINS - 1;
     while (low > 0 && above + hist[low] < k) { above += hist[low]; low -= 1; }
