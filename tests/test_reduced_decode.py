@@ -97,20 +97,17 @@ def test_the_reduced_network_input_lines_up_with_the_full_one() -> None:
         got = view_pixels(half, views, PRE.input_px, Affine(2.0, 0.0, offset, 0.0, 2.0, offset))
         return float(np.abs(got - want).mean())
 
+    assert Affine.reduced(2) == Affine(2.0, 0.0, 0.5, 0.0, 2.0, 0.5)  # the mapping frames and heatmaps use
     aligned = difference(0.5)
     assert aligned < 1.5 and aligned < difference(0.0) and aligned < difference(1.0)
 
 
 def _top1(output: Path) -> list[tuple[int, bool]]:
-    from graspbag.io.recordings import open_recording
+    from graspbag.io.outputs import HYPOTHESES, records
 
-    with open_recording(output) as rec:
-        return [
-            (h["index"], h["valid"])
-            for m in rec.messages()
-            if m.channel.topic.endswith("/hypotheses")
-            for h in json.loads(m.data)["hypotheses"][:1]
-        ]
+    return [
+        (r["hypotheses"][0]["index"], r["hypotheses"][0]["valid"]) for _, _, r in records(output, HYPOTHESES)
+    ]
 
 
 def test_a_run_decodes_reduced_and_still_writes_heatmaps_at_the_images_size(tmp_path: Path) -> None:

@@ -74,6 +74,14 @@ class Affine:
         )
 
     @classmethod
+    def reduced(cls, scale: int) -> Affine:
+        """Pixels of an image at 1/``scale`` of its size → the image's: pixel ``i`` is the mean of pixels
+        ``s i`` to ``s i + s - 1``, centred at ``s i + (s - 1) / 2`` (libjpeg's scaled decode, and what
+        ``cv2.resize`` assumes back)."""
+        s = float(scale)
+        return cls(s, 0.0, (s - 1) / 2, 0.0, s, (s - 1) / 2)
+
+    @classmethod
     def crop_resize(cls, x0_px: float, y0_px: float, crop_px: float, out_px: int) -> Affine:
         """A square crop of ``crop_px`` at top-left ``(x0, y0)`` resized to ``out_px`` square pixels."""
         if crop_px <= 0 or out_px <= 0:

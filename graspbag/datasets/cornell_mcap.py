@@ -82,17 +82,11 @@ def depth_message(depth_m: NDArray[np.float32], stamp_ns: int, frame_id: str) ->
     )
 
 
-def _jpeg(png: bytes, quality: int, name: str) -> bytes:
-    """A PNG's pixels as JPEG of ``quality`` (4:2:0, libjpeg-turbo through simplejpeg)."""
-    import cv2
+def _jpeg(sample: GraspSample, quality: int) -> bytes:
+    """A sample's image as JPEG of ``quality`` (4:2:0, libjpeg-turbo through simplejpeg)."""
     import simplejpeg
 
-    from graspbag.errors import DatasetError
-
-    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DatasetError(f"{name}: its image does not decode as PNG, so it cannot be written as JPEG")
-    return bytes(simplejpeg.encode_jpeg(np.ascontiguousarray(bgr[:, :, ::-1]), quality, "RGB", "420"))
+    return bytes(simplejpeg.encode_jpeg(sample.read_image(), quality, "RGB", "420"))
 
 
 def write_cornell_mcap(
@@ -117,8 +111,9 @@ def write_cornell_mcap(
         label_ch = mcap.json_channel(LABEL_TOPIC, "cornell_label")
         for i, sample in enumerate(dataset.samples):
             t = EPOCH_NS + i * PERIOD_NS
-            png = sample.read_png()
-            image = (png, "png") if jpeg_quality is None else (_jpeg(png, jpeg_quality, sample.name), "jpeg")
+            image = (
+                (sample.read_png(), "png") if jpeg_quality is None else (_jpeg(sample, jpeg_quality), "jpeg")
+            )
             mcap.write_proto(image_ch, t, compressed_image(*image, t, FRAME_ID))
             if depth_ch is not None and sample.has_depth:
                 mcap.write_proto(depth_ch, t, depth_message(sample.read_depth(), t, FRAME_ID))

@@ -65,10 +65,8 @@ class Frame:
 
     @property
     def to_image(self) -> Affine:
-        """``rgb``'s pixels → the image's: pixel ``i`` of a 1/s decode is the mean of pixels ``s i`` to
-        ``s i + s - 1``, centred at ``s i + (s - 1) / 2``."""
-        s = float(self.scale)
-        return Affine(s, 0.0, (s - 1) / 2, 0.0, s, (s - 1) / 2)
+        """``rgb``'s pixels → the image's (:meth:`Affine.reduced`)."""
+        return Affine.reduced(self.scale)
 
 
 @dataclass(frozen=True, slots=True)

@@ -101,10 +101,16 @@ def _compose(
 
 
 def heatmap_blend(
-    rgb: NDArray[np.uint8], maps: NDArray[np.float32], chosen: list[int], to_map: Affine
+    rgb: NDArray[np.uint8], maps: NDArray[np.float32], chosen: list[int], to_map: Affine, scale: int = 1
 ) -> NDArray[np.uint8]:
     """The ``chosen`` maps (``(M, h, w)``, indices into it) over the image ``rgb`` (``to_map``: image →
-    map pixels), RGB at the image's size."""
+    map pixels), RGB at the image's size; ``rgb`` decoded at 1/``scale`` of the image (``to_map`` still
+    from the image's pixels) is blended at that size and resized to the image's: a softer image under
+    the same maps."""
+    if scale > 1:
+        small = heatmap_blend(rgb, maps, chosen, Affine.reduced(scale).then(to_map))
+        size = (rgb.shape[1] * scale, rgb.shape[0] * scale)
+        return np.asarray(cv2.resize(small, size, interpolation=cv2.INTER_LINEAR), dtype=np.uint8)
     side_y, side_x = maps.shape[-2:]
     tint = np.empty((side_y, side_x, 3), dtype=np.uint8)
     keep = np.empty((side_y, side_x), dtype=np.uint8)

@@ -251,14 +251,7 @@ class HeatmapSink:
         chosen = [h.index for h in hyps if h.valid] or [h.index for h in hyps]  # no valid one: all of them
         if len(r.maps) == 1:  # one map (a single head, or a quality map): it is every hypothesis's
             chosen = [0]
-        if f.scale == 1:
-            blend = self.blend(f.rgb, r.maps, chosen, r.to_map)
-        else:  # blended at the scale the frame was decoded at, then brought to the image's size
-            import cv2
-
-            small = self.blend(f.rgb, r.maps, chosen, f.to_image.then(r.to_map))
-            size = (f.width_px, f.height_px)
-            blend = np.asarray(cv2.resize(small, size, interpolation=cv2.INTER_LINEAR), dtype=np.uint8)
+        blend = self.blend(f.rgb, r.maps, chosen, r.to_map, f.scale)
         t1 = time.thread_time()
         encoded = self.encode(blend, self.quality)
         r.cpu_ms["heatmap_render"] = (t1 - t0) * 1e3
