@@ -443,7 +443,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     click.echo(
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision}), "
-        f"{_inference(summary.tta)}"
+        f"{_inference(summary.tta, summary.tta_pooling)}"
     )
     if summary.engine_choice is not None:
         c = summary.engine_choice
@@ -559,5 +559,5 @@ def _copy(opts: dict[str, Any]) -> str:
     return "none" if opts["copy_input"] is False else "images"
 
 
-def _inference(tta: int) -> str:
-    return "single pass" if tta == 1 else f"{tta} test-time transforms per frame, ranked together"
+def _inference(tta: int, pooling: str) -> str:
+    return "single pass" if tta == 1 else f"{tta} test-time transforms per frame, {pooling}"

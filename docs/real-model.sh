@@ -17,6 +17,7 @@
 #   STAGE=imagenet bash docs/real-model.sh ...              # ImageNet → synthetic → real, EfficientNet-Lite0
 #   STAGE=anchor bash docs/real-model.sh ...                # a GG-CNN-style single-grasp network, same folds
 #   STAGE=anchor-synthinit bash docs/real-model.sh ...      # the same, pretrained on synthetic scenes (RGB)
+#   STAGE=anchor-tta bash docs/real-model.sh ...            # its nested models with test-time transforms
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -444,6 +445,18 @@ if [ "$STAGE" = anchor ] || [ "$STAGE" = anchor-synthinit ]; then
       --force > "$OUT/ggcnn-synthinit-h$h.log" 2>&1
     graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synthinit-h$h.onnx" --split object --holdout "$h" \
       --fold estimate --device cpu --json "$OUT/ggcnn-synthinit-h$h.json" --force > "$OUT/ggcnn-synthinit-h$h.txt"
+  done
+fi
+
+if [ "$STAGE" = anchor-tta ]; then
+  # The pretrained anchor's nested models (STAGE=anchor-synthinit first) with test-time transforms: each
+  # image's views' four maps mapped back, the angle pairs turned with them, averaged, then the peaks.
+  for h in 0 1; do
+    for n in 2 4 8; do
+      graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synthinit-h$h.onnx" --split object --holdout "$h" \
+        --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-synthinit-h$h-x$n.json" --force \
+        > "$OUT/ggcnn-synthinit-h$h-x$n.txt"
+    done
   done
 fi
 

@@ -82,6 +82,36 @@ def test_targets_decode_back_to_their_grasp(theta_deg: float) -> None:
     assert got[4] == pytest.approx(g.w_px, rel=0.05)
 
 
+@pytest.mark.parametrize("theta_deg", [-70.0, 0.0, 25.0, 90.0])
+def test_test_time_views_average_into_the_plain_crops_maps(theta_deg: float) -> None:
+    """One grasp seen through each of the eight test-time views (its targets drawn in each view's map,
+    as an equivariant network would output them) pools back into the plain crop: the same centre, angle
+    and opening; the angle pairs' signs follow each symmetry."""
+    from graspbag.datasets.preprocess import PreprocessConfig
+    from graspbag.model.graspmaps import doubled_angle_map, pool_quality_views
+    from graspbag.model.inference import tta_views
+
+    views = tta_views(PreprocessConfig(crop_px=350, input_px=128, map_px=128), 640, 480, 8)
+    plain = views[0].to_map
+    g = Grasp(70.0, 52.0, math.radians(theta_deg), 20.0, 40.0)
+    seen = np.stack([targets([plain.inverse().then(v.to_map).apply_grasp(g)], 128, 64.0) for v in views])
+    pooled = pool_quality_views(seen, views, 128)
+    config = PeakDecode(peaks=1, min_distance_px=9, width_scale_px=64.0)
+    want = decode_quality_maps(targets([g], 128, 64.0)[None], config).grasp_map[0, 0]
+    got = decode_quality_maps(pooled[None], config).grasp_map[0, 0]
+    assert got[:2].tolist() == want[:2].tolist()
+    assert math.degrees(angle_difference(float(got[2]), g.theta_rad)) < 3
+    assert got[4] == pytest.approx(float(want[4]), rel=1e-5)
+    signs = {
+        v.name: np.diag(doubled_angle_map(plain.inverse().then(v.to_map))).round(9).tolist() for v in views
+    }
+    assert signs == {
+        "identity": [1, 1], "mirror": [1, -1], "half-turn": [1, 1], "flip": [1, -1],
+        "quarter-turn": [-1, -1], "three-quarter-turn": [-1, -1], "transpose": [-1, 1], "anti-transpose": [-1, 1],
+    }  # fmt: skip
+    assert np.array_equal(pool_quality_views(seen[:1], views[:1], 128), seen[0])
+
+
 # --- real networks ---------------------------------------------------------------------------------
 
 
@@ -271,6 +301,30 @@ def test_an_rgbd_model_pairs_depth_by_stamp_as_evaluate_reads_it(
     )
     wrong = graspbag_run(converted, tmp_path / "y.mcap", models["rgb"], "--depth-topic", "/cornell/depth")[0]
     assert wrong.exit_code == 1 and "sees rgb; it takes no depth image" in wrong.output
+
+
+@pytest.mark.parametrize(("kind", "tta"), [("rgb", 4), ("rgbd", 2)])
+def test_test_time_views_run_as_evaluate_scores_them(
+    models: dict[str, Path], converted: Path, tmp_path: Path, kind: str, tta: int
+) -> None:
+    """``--tta N`` for a quality-map model (the views' maps averaged): a run scores each labelled frame
+    as evaluate does (depth through every view for RGB-D), records the inference, and its grasps are
+    not the single pass's."""
+    depth = ["--depth-topic", "/cornell/depth"] if kind == "rgbd" else []
+    out = tmp_path / "tta.mcap"
+    result, summary = graspbag_run(converted, out, models[kind], "--tta", str(tta), *depth)
+    assert result.exit_code == 0, result.output
+    assert summary["tta"] == tta and summary["frames_ok"] == summary["frames_in"] > 0
+    report = tmp_path / "eval.json"
+    evaluated = invoke("evaluate", converted, "--model", models[kind], "--tta", str(tta), "--json", report)
+    assert evaluated.exit_code == 0, evaluated.output
+    assert f"{tta} test-time transforms" in evaluated.output
+    fold, acc = json.loads(report.read_text())["folds"][0], summary["accuracy"]
+    assert (acc["top1"], acc["upper"]) == (round(fold["top1"], 4), round(fold["upper"], 4))
+    plain = tmp_path / "plain.mcap"
+    assert graspbag_run(converted, plain, models[kind], *depth)[0].exit_code == 0
+    pooled, single = ([r["hypotheses"] for _, _, r in records(p, HYPOTHESES)] for p in (out, plain))
+    assert len(pooled) == len(single) and pooled != single
 
 
 def _depth_recording(path: Path, skip_depth_of: int, offset_ns: int) -> int:

@@ -42,9 +42,11 @@ from numpy.typing import NDArray
 
 from graspbag.core.qualitymaps import ROLES, PeakDecode, decode_quality_maps
 from graspbag.core.ranking import RankingConfig, RankingResult, Score
+from graspbag.core.transforms import Affine
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.errors import CheckpointError, ConfigError
 from graspbag.model.config import Precision, PrecisionUnavailable
+from graspbag.model.inference import View, map_back
 from graspbag.model.peer import PeerNetwork
 
 PREFIX = "graspbag."  #: the metadata keys graspbag reads and ``graspbag declare`` writes
@@ -316,7 +318,53 @@ class QualityMapConfig:
 
 @dataclass(frozen=True)
 class TrainedWithOnnx:
-    tta: int = 1  #: the single pass: the angle maps do not map back under the test-time transforms
+    tta: int = (
+        1  #: the single pass, unless ``--tta`` asks for the views' maps averaged (:func:`pool_quality_views`)
+    )
+
+
+def doubled_angle_map(into: Affine) -> NDArray[np.float64]:
+    """The 2x2 matrix that takes a ``(cos 2θ, sin 2θ)`` pair predicted in a transformed map to the
+    reference map (``into``: reference map → transformed map, a similarity), in the projects' angle
+    convention (θ counter-clockwise, y up). A direction ``u`` of the transformed map is ``L⁻¹ u`` in the
+    reference (``L`` the linear part, normalised); ``2θ`` maps linearly, so the matrix's columns are the
+    images of ``2θ = 0`` and ``2θ = 90°``. The test-time transforms are the square's symmetries, whose
+    matrices have entries 0 and ±1: the pairs' signs flip or swap, exactly."""
+    linear = np.asarray(into.matrix, dtype=np.float64)[:, :2]
+    inverse = np.linalg.inv(linear / np.sqrt(abs(np.linalg.det(linear))))
+    flip = np.diag([1.0, -1.0])  # theirs (y up) ↔ graspbag's (y down): θ = -φ
+
+    def doubled(direction: NDArray[np.float64]) -> NDArray[np.float64]:
+        x, y = inverse @ direction
+        return np.array([x * x - y * y, 2 * x * y])
+
+    # φ = 0 and φ = 45° (graspbag's angle) are 2φ = 0 and 90°; in theirs 2θ = 0 and -90°
+    ours = np.column_stack([doubled(np.array([1.0, 0.0])), doubled(np.array([1.0, 1.0]) / np.sqrt(2))])
+    out: NDArray[np.float64] = flip @ ours @ flip
+    return out
+
+
+def pool_quality_views(maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
+    """``(N, 4, S, S)`` outputs of one image's test-time views → ``(4, S, S)`` in the plain crop's map
+    frame: each view's maps mapped back (pixels moved, :func:`graspbag.model.inference.map_back`), its
+    ``cos 2θ``/``sin 2θ`` pair turned into the plain crop's angles (:func:`doubled_angle_map`), and the
+    four maps averaged over the views (quality, angle vector and opening: GR-ConvNet's ensemble of maps;
+    the opening is a length, which the symmetries keep). Non-finite values count as 0, as the decode
+    takes them."""
+    clean = np.nan_to_num(np.asarray(maps, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if len(views) == 1:
+        only: NDArray[np.float32] = clean[0]
+        return only
+    plain = views[0].to_map
+    total = clean[0].astype(np.float64)
+    for m, view in zip(clean[1:], views[1:], strict=True):
+        back = map_back(m, plain, view.to_map, side).astype(np.float64)
+        d = doubled_angle_map(plain.inverse().then(view.to_map))
+        cos, sin = back[1].copy(), back[2].copy()
+        back[1], back[2] = d[0, 0] * cos + d[0, 1] * sin, d[1, 0] * cos + d[1, 1] * sin
+        total += back
+    pooled: NDArray[np.float32] = (total / len(views)).astype(np.float32)
+    return pooled
 
 
 @dataclass(frozen=True)
@@ -464,3 +512,7 @@ class QualityMapNetwork(PeerNetwork):
 
     def decode(self, maps: Any) -> RankingResult:
         return decode_quality_maps(maps, self.contract.decode)
+
+    def pool(self, maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
+        """One image's views' outputs averaged into the plain crop's four maps (:func:`pool_quality_views`)."""
+        return pool_quality_views(maps, views, side)

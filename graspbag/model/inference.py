@@ -290,6 +290,8 @@ class Predictor:
         self._forward: Any
         #: the model's own decoding of its outputs (a quality-map model's peaks), instead of the GMM ranking
         self._decode = getattr(model, "decode", None)
+        #: the model's own pooling of an image's views (a quality-map model averages its four maps)
+        self._pool = getattr(model, "pool", None)
         if isinstance(model, PeerNetwork):
             self.engine, self.channels_last = Engine(model.engine), False
             model.check(device)
@@ -346,6 +348,21 @@ class Predictor:
         than one map per hypothesis (belief maps)."""
         return self._decode is not None
 
+    @property
+    def averages_views(self) -> bool:
+        """The model pools an image's views into one set of maps (:meth:`pool`), rather than ranking
+        every view's hypotheses side by side."""
+        return self._pool is not None
+
+    def pool(self, maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
+        """``(N, M, S, S)`` maps of one image's views → the maps its ranking takes, in the plain crop's
+        map frame: every view's hypotheses side by side (:func:`pool_views`), or the model's own pooling
+        (a quality-map model's views averaged into its four maps)."""
+        if self._pool is not None:
+            pooled: NDArray[np.float32] = self._pool(maps, views, side)
+            return pooled
+        return pool_views(maps, views, side)
+
     def rank(self, maps: torch.Tensor | NDArray[np.float32]) -> RankingResult:
         if self._decode is not None:
             decoded: RankingResult = self._decode(maps)
@@ -358,7 +375,12 @@ class Predictor:
         return maps, self.rank(maps)
 
     def predict_augmented(
-        self, images: list[NDArray[np.uint8]], pre: PreprocessConfig, transforms: int, pool: bool = False
+        self,
+        images: list[NDArray[np.uint8]],
+        pre: PreprocessConfig,
+        transforms: int,
+        pool: bool = False,
+        depths: list[NDArray[np.float32]] | None = None,
     ) -> tuple[list[Prepared], torch.Tensor, RankingResult]:
         """Test-time augmentation: the first ``transforms`` of :data:`TTA_TRANSFORMS` of each image
         through the network in one batch, each transform's maps mapped back into the plain crop's map
@@ -366,15 +388,25 @@ class Predictor:
         (M x transforms hypotheses, transform-major: :func:`pool_views`), and ranked, for the plain
         crop (what is returned to map back). Averaging assumes head k of a turned image is head k
         turned, which a winner-takes-most head need not be; pooling assumes nothing and lets the
-        ranking choose."""
+        ranking choose. A model with its own pooling (:meth:`pool`) pools its way either way;
+        ``depths``: each image's depth (metres) for a model that sees depth."""
         views = [tta_views(pre, im.shape[1], im.shape[0], transforms) for im in images]
-        pixels = np.concatenate(
-            [view_pixels(im, v, pre.input_px) for im, v in zip(images, views, strict=True)]
-        )
+        inputs: list[NDArray[Any]] = [
+            view_pixels(im, v, pre.input_px) for im, v in zip(images, views, strict=True)
+        ]
+        if self.sees_depth:
+            if depths is None:
+                raise ValueError("the model sees depth: predict_augmented needs each image's depth")
+            inputs = [
+                with_depth(d, im.shape[:2], x, [v.to_input for v in vs], pre.input_px)
+                for d, im, x, vs in zip(depths, images, inputs, views, strict=True)
+            ]
+        pixels = np.concatenate(inputs)
         maps = self.maps(torch.from_numpy(pixels)).cpu().numpy()
         maps = maps.reshape(len(images), transforms, *maps.shape[1:])
-        each = np.stack([pool_views(m, v, pre.map_px) for m, v in zip(maps, views, strict=True)])
-        if not pool:
+        side = maps.shape[-1]
+        each = np.stack([self.pool(m, v, side) for m, v in zip(maps, views, strict=True)])
+        if not pool and self._pool is None:
             each = each.reshape(maps.shape).sum(axis=1, dtype=np.float32) / np.float32(transforms)
         plain = [Prepared(pixels[i * transforms], v[0].to_map) for i, v in enumerate(views)]
         return plain, torch.from_numpy(np.ascontiguousarray(each)), self.rank(each)

@@ -40,7 +40,7 @@ from graspbag.datasets.cornell import GraspSample
 from graspbag.datasets.preprocess import PreprocessConfig
 from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic
-from graspbag.model.checkpoint import Checkpoint
+from graspbag.model.checkpoint import Checkpoint, is_quality_map_model
 from graspbag.model.config import ALL_TRAIN, ESTIMATE, Precision
 from graspbag.model.inference import Predictor, Prepared, prepare, with_depth
 from graspbag.review.evaloutputs import save_figures, write_eval_mcap
@@ -183,7 +183,8 @@ def evaluate_model(
         chunk = list(samples[i : i + batch_size])
         if tta > 1:
             images = [s.read_image() for s in chunk]
-            prepared, maps, result = predictor.predict_augmented(images, pre, tta, pool=tta_pool)
+            depths = [s.read_depth() for s in chunk] if predictor.sees_depth else None
+            prepared, maps, result = predictor.predict_augmented(images, pre, tta, tta_pool, depths)
         else:
             prepared = [_prepared(s, pre, predictor.sees_depth) for s in chunk]
             maps, result = predictor.predict(prepared)
@@ -334,7 +335,7 @@ def run_evaluation(
     """The whole ``graspbag evaluate``: which folds, which model for each, then the report."""
     from graspbag.datasets.cornell_mcap import load_dataset
     from graspbag.errors import ConfigError, refuse_to_overwrite
-    from graspbag.model.checkpoint import is_quality_map_model, load_model
+    from graspbag.model.checkpoint import load_model
     from graspbag.model.shipped import DEMO_LABEL, demo_checkpoint
 
     r = request
@@ -489,8 +490,6 @@ def _evaluate_fold(
     progress: Callable[[int], None] | None,
 ) -> list[ImageResult]:
     """Fold ``k``'s test images through the model (or the oracle), ranked as the model was trained."""
-    from graspbag.errors import ConfigError
-    from graspbag.model.checkpoint import is_quality_map_model
     from graspbag.model.inference import resolve_device
     from graspbag.model.training import split_samples
 
@@ -511,11 +510,6 @@ def _evaluate_fold(
         model = cast(Any, ckpt)
         own = model.check_precision(None if precision in ("fp32", "auto") else Precision(precision))
         engine, precision = choose_engine(model, engine, device, r.batch_size).engine, own.value
-        if r.tta not in (None, 1):
-            raise ConfigError(
-                f"--tta {r.tta}: a quality-map model runs the single pass (its angle maps are not mapped "
-                "back under the test-time transforms)"
-            )
     elif engine == "auto":  # the fastest engine here at this precision (graspbag.model.autoengine)
         from graspbag.model.autoengine import choose
 
@@ -542,12 +536,10 @@ def _evaluate_fold(
 
 def _inference_note(r: EvalRequest, ckpt: Checkpoint) -> str:
     n = ckpt.trained_with.tta if r.tta is None else r.tta
-    how = (
-        "the single pass"
-        if n == 1
-        else f"{n} test-time transforms, "
-        + ("M x N hypotheses ranked together" if r.tta_pool else "each head's maps averaged")
-    )
+    pooled = "M x N hypotheses ranked together" if r.tta_pool else "each head's maps averaged"
+    if is_quality_map_model(ckpt):
+        pooled = "the four maps averaged, then the peaks"
+    how = "the single pass" if n == 1 else f"{n} test-time transforms, {pooled}"
     return f"inference: {how} ({'the model' if r.tta is None else '--tta'})"
 
 

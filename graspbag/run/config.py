@@ -112,6 +112,9 @@ class RunSummary:
     device: str = ""
     precision: str = ""
     tta: int = 1  #: test-time transforms per frame (1: the single pass)
+    #: how the views are pooled: "ranked together" (every view's hypotheses), "maps averaged" (a
+    #: quality-map model's views averaged, then its peaks); empty for the single pass
+    tta_pooling: str = ""
     engine_choice: dict[str, Any] | None = None  #: ``--engine auto``: the engine it chose, and why
     #: over the frames the recording labels (graspbag.io.labels): counts, and top-1 / lower / upper
     accuracy: dict[str, Any] = field(default_factory=dict)

@@ -100,11 +100,6 @@ class Detector:
             self.device = torch.device("cpu")  # onnxruntime and OpenVINO run it on the CPU here
         if self.quality_maps:
             self.ckpt = self.ckpt.with_peaks(spec.hypotheses)
-            if spec.tta not in (None, 1):
-                raise ConfigError(
-                    f"--tta {spec.tta}: {self.path.name} is a quality-map model, which runs the single pass "
-                    "(its angle maps are not mapped back under the test-time transforms)"
-                )
         elif spec.hypotheses is not None:
             raise ConfigError(
                 "--hypotheses sets a quality-map (ONNX) model's peaks per frame; a graspbag model has one "
@@ -148,6 +143,13 @@ class Detector:
             self.engine_choice = choice
         return Engine(choice.engine), own
 
+    @property
+    def pooling(self) -> str:
+        """How the test-time views are pooled (:attr:`RunSummary.tta_pooling`)."""
+        if self.tta == 1:
+            return ""
+        return "maps averaged" if self.predictor.averages_views else "ranked together"
+
     def model_record(self) -> dict[str, object]:
         """What kind of model the run used, and (a quality-map model) its contract."""
         if self.quality_maps:
@@ -158,9 +160,14 @@ class Detector:
 def inference_record(detector: Detector) -> dict[str, object]:
     """How a run infers, for its metadata and summary: the transforms, and how they are pooled."""
     n = detector.tta
+    pooling = {
+        "": "none: the single pass",
+        "ranked together": "the M x N mapped-back hypotheses ranked together",
+        "maps averaged": "the views' maps mapped back and averaged (angles turned with them), then its peaks",
+    }[detector.pooling]
     return {
         "tta": n,
         "transforms": list(TTA_TRANSFORMS[:n]),
-        "pooling": "none: the single pass" if n == 1 else "the M x N mapped-back hypotheses ranked together",
+        "pooling": pooling,
         "from": "the command line" if detector.spec.tta is not None else "the model",
     }

@@ -112,7 +112,10 @@ def run(
     check_depth(config, detector)
     batch_size = default_batch_size(detector.device) if config.batch_size is None else config.batch_size
     summary = RunSummary(
-        device=str(detector.device), precision=str(detector.predictor.precision.value), tta=detector.tta
+        device=str(detector.device),
+        precision=str(detector.predictor.precision.value),
+        tta=detector.tta,
+        tta_pooling=detector.pooling,
     )
     if detector.engine_choice is not None:  # --engine auto: what it chose and why
         summary.engine_choice = detector.engine_choice.as_dict()

@@ -64,6 +64,9 @@ class FrameResult:
     #: the test-time views of the frame, the plain crop first (one: the single pass); the maps of the
     #: others are mapped back into the plain crop's map frame and ranked with its own
     views: list[View] = field(default_factory=list)
+    #: the hypotheses are the views' side by side (view-major), not of the views' maps averaged (a
+    #: quality-map model's peaks)
+    per_view: bool = True
     error: str | None = None
     times: dict[str, float] = field(default_factory=dict)
     hypotheses: list[Hypothesis] = field(default_factory=list)
@@ -78,6 +81,14 @@ class FrameResult:
     truths: NDArray[np.float64] | None = None  #: its positives that reach into the image, (K, 4, 2)
     score: FrameScore | None = None  #: the hypotheses under the rectangle metric (labelled frames)
     depth: NDArray[np.float32] | None = None  #: the paired depth image, metres (``--depth-topic``)
+
+    def view_of(self, h: Hypothesis) -> tuple[str, int] | None:
+        """The test-time transform and head a hypothesis came from; None for the single pass or a
+        model whose views are averaged before its hypotheses are found."""
+        if len(self.views) <= 1 or not self.per_view:
+            return None
+        heads = len(self.hypotheses) // len(self.views)
+        return self.views[h.index // heads].name, h.index % heads
 
     def release(self) -> None:
         """Drop the pixel buffers once written: a run keeps no frames, only their accounting."""
@@ -112,10 +123,8 @@ def head_label(r: FrameResult, h: Hypothesis) -> str:
     quality-map model's peak (no misfit: :func:`score_caption`) is ``p<peak>``."""
     if not math.isfinite(h.template):
         return f"p{h.index}"
-    if len(r.views) <= 1:
-        return f"h{h.index}"
-    heads = len(r.hypotheses) // len(r.views)
-    return f"h{h.index % heads} {r.views[h.index // heads].name}"
+    view = r.view_of(h)
+    return f"h{h.index}" if view is None else f"h{view[1]} {view[0]}"
 
 
 def score_caption(h: Hypothesis) -> str:
@@ -277,10 +286,10 @@ class HypothesesSink:
             "frame_id": f.frame_id,
             "hypotheses": [hypothesis_record(h) for h in r.hypotheses],
         }
-        if len(r.views) > 1:  # the ensemble: which transform and head each hypothesis came from
-            heads = len(r.hypotheses) // len(r.views)
-            for rec, h in zip(record["hypotheses"], r.hypotheses, strict=True):
-                rec["transform"], rec["head"] = r.views[h.index // heads].name, h.index % heads
+        for rec, h in zip(record["hypotheses"], r.hypotheses, strict=True):
+            view = r.view_of(h)  # the ensemble: which transform and head each hypothesis came from
+            if view is not None:
+                rec["transform"], rec["head"] = view
         if r.hypotheses and r.hypotheses[0].valid:
             record["top"] = r.hypotheses[0].index
         if r.score is not None:  # a labelled frame: each hypothesis judged, and the frame's score

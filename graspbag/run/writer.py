@@ -17,7 +17,7 @@ from graspbag.core.metric import Accuracy, score_frame
 from graspbag.io.choices import Heatmaps
 from graspbag.io.outputs import STAGES, OutputNames
 from graspbag.io.recordings import short
-from graspbag.model.inference import Predictor, pool_views
+from graspbag.model.inference import Predictor
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig
 from graspbag.run.detector import Batch
@@ -183,7 +183,9 @@ class Writer(threading.Thread):
         if maps.shape[1] == 1:  # the single pass: the maps as they came, no copy
             pooled = maps[:, 0]
         else:
-            pooled = np.stack([pool_views(m, r.views, side) for m, r in zip(maps, results, strict=True)])
+            pooled = np.stack(
+                [self.predictor.pool(m, r.views, side) for m, r in zip(maps, results, strict=True)]
+            )
         ranked = self.predictor.rank(pooled)
         to_image = []
         for r in results:
@@ -192,6 +194,7 @@ class Writer(threading.Thread):
         for b, (r, hypotheses) in enumerate(zip(results, ranked.all_hypotheses(to_image), strict=True)):
             # a quality-map model's heatmap is its quality map, one for every hypothesis
             r.hypotheses, r.maps = hypotheses, pooled[b, :1] if self.predictor.one_heatmap else pooled[b]
+            r.per_view = not self.predictor.averages_views
             if r.truths is not None:  # a labelled frame: judged as evaluate judges it
                 r.score = score_frame([h.grasp for h in hypotheses], list(r.truths))
         return (time.thread_time() - c0) * 1e3
