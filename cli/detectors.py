@@ -137,6 +137,13 @@ def _echo_contract(path: Path, contract: object) -> None:
 @click.option("--width", default=16, show_default=True, help="Channels of the first layer.")
 @click.option("--seed", default=0, show_default=True)
 @click.option(
+    "--rotation",
+    default=60.0,
+    show_default=True,
+    help="Largest augmentation rotation, degrees (180: every turn).",
+)
+@click.option("--flip", is_flag=True, help="Mirror half of the augmented copies left-right.")
+@click.option(
     "--init",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="Start from the weights of a train-ggcnn ONNX (pretrained on synthetic data, say) [default: random].",
@@ -156,6 +163,8 @@ def train_ggcnn(
     lr: float,
     width: int,
     seed: int,
+    rotation: float,
+    flip: bool,
     init: Path | None,
     force: bool,
 ) -> None:
@@ -171,7 +180,7 @@ def train_ggcnn(
     refuse_to_overwrite(output, force)
     config = QualityTrainConfig(
         input_px=input_px, crop_px=crop_px, channels=Channels(channels), epochs=epochs, batch_size=batch_size,
-        lr=lr, width=width, seed=seed,
+        lr=lr, width=width, seed=seed, rotation_deg=rotation, flip=flip,
     )  # fmt: skip
     samples = load_dataset(data).samples
     train = split_samples(samples, SplitKind(split), fold, 0, holdout).train

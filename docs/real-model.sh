@@ -18,6 +18,7 @@
 #   STAGE=anchor bash docs/real-model.sh ...                # a GG-CNN-style single-grasp network, same folds
 #   STAGE=anchor-synthinit bash docs/real-model.sh ...      # the same, pretrained on synthetic scenes (RGB)
 #   STAGE=anchor-tta bash docs/real-model.sh ...            # its nested models with test-time transforms
+#   STAGE=anchor-turns bash docs/real-model.sh ...          # the same trained with every turn and the mirror
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -456,6 +457,26 @@ if [ "$STAGE" = anchor-tta ]; then
       graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synthinit-h$h.onnx" --split object --holdout "$h" \
         --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-synthinit-h$h-x$n.json" --force \
         > "$OUT/ggcnn-synthinit-h$h-x$n.txt"
+    done
+  done
+fi
+
+if [ "$STAGE" = anchor-turns ]; then
+  # The pretrained anchor again, every stage augmented with every turn and the mirror (--rotation 180
+  # --flip: each test-time view is a crop it has seen), then its nested estimate at 1, 2, 4 and 8 views.
+  TURNS=(--rotation 180 --flip)
+  [ -d "$OUT/syn-cornell" ] || graspbag synth "$OUT/syn-cornell" --scene cornell --objects-per-class 5 --views 6 --seed 2 > /dev/null
+  [ -f "$OUT/ggcnn-turns-synth.onnx" ] || graspbag train-ggcnn "$OUT/syn-cornell" -o "$OUT/ggcnn-turns-synth.onnx" \
+    --split image --fold -1 --epochs 10 --batch-size 8 --input-px 128 --crop-px 350 "${TURNS[@]}" --force \
+    > "$OUT/ggcnn-turns-synth.log" 2>&1
+  for h in 0 1; do
+    graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-turns-h$h.onnx" --init "$OUT/ggcnn-turns-synth.onnx" --lr 3e-4 \
+      --split object --fold -1 --holdout "$h" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 \
+      "${TURNS[@]}" --force > "$OUT/ggcnn-turns-h$h.log" 2>&1
+    for n in 1 2 4 8; do
+      graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-turns-h$h.onnx" --split object --holdout "$h" \
+        --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-turns-h$h-x$n.json" --force \
+        > "$OUT/ggcnn-turns-h$h-x$n.txt"
     done
   done
 fi

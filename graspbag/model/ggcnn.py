@@ -80,6 +80,8 @@ class QualityTrainConfig:
     width_scale_px: float | None = None  #: None: 150 at GG-CNN's 300 px, scaled to input_px
     seed: int = 0
     augment: bool = True
+    rotation_deg: float = 60.0  #: the augmentation's largest rotation (180: every turn)
+    flip: bool = False  #: mirror half of the augmented copies (every test-time view is then seen)
 
     def __post_init__(self) -> None:
         if self.input_px % 8 or self.input_px < 32:
@@ -179,7 +181,7 @@ def train_quality_net(
     net = init if init is not None else QualityNet(config.channels.planes, config.width)
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-    aug = AugmentConfig()
+    aug = AugmentConfig(max_rotation_deg=config.rotation_deg, flip=config.flip)
     images = ImageStore(samples)  # decoded once, not on every step
     depths: dict[int, NDArray[np.float32]] = {}  # holes filled once per image (depth models)
     for epoch in range(config.epochs):
