@@ -14,6 +14,7 @@ from .options import (
     batch_size_by_device_option,
     engine_option,
     for_the_run_path,
+    in_flight_option,
     json_flag,
     model_option,
     precision_option,
@@ -258,6 +259,7 @@ def model(
     "Cornell-like table of graspbag synth --scene cornell (the images cornell-sample is for).",
 )
 @tta_option
+@in_flight_option
 @json_flag
 def pipeline(
     models: Path | None,
@@ -274,6 +276,7 @@ def pipeline(
     full_decode: bool,
     scene: str,
     tta: int | None,
+    in_flight: int | None,
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
@@ -295,6 +298,7 @@ def pipeline(
         full_decode=full_decode,
         scene=scene,
         tta=tta,
+        in_flight=in_flight,
     )
     if _skipped(r, as_json):
         return

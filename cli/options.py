@@ -199,8 +199,21 @@ def tta_option(f: FC) -> FC:
         default=None,
         help="Test-time transforms per frame: the first N of identity, mirror, half turn, flip, quarter "
         "turns, diagonal mirrors, through the network in one batch, the maps mapped back and the M x N "
-        "hypotheses ranked together (N times the network's work). 1 is the single pass "
+        "hypotheses ranked together (N times the network's work; a quality-map model's views' maps are "
+        "averaged). 1 is the single pass "
         "[default: the inference the model was measured with, shown by graspbag models].",
+    )(f)
+
+
+def in_flight_option(f: FC) -> FC:
+    return click.option(
+        "--in-flight",
+        "in_flight",
+        type=click.IntRange(1, 4),
+        default=None,
+        help="Batches through the network at once, each on its own OpenVINO stream (the threads shared "
+        "out): the CPU stages then slow one stream instead of holding up every thread at each layer "
+        "[default: 2 for OpenVINO on two or more threads, else 1; the other engines run one].",
     )(f)
 
 

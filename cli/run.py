@@ -25,6 +25,7 @@ from .options import (
     for_the_run_path,
     force_option,
     hypotheses_option,
+    in_flight_option,
     max_opening_option,
     model_option,
     on_a_terminal,
@@ -230,6 +231,7 @@ class _Signals:
 )
 @max_opening_option
 @tta_option
+@in_flight_option
 @hypotheses_option
 @click.option(
     "--depth-topic",
@@ -370,6 +372,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             io_threads=opts["io_threads"],
             tta=opts["tta"],
             hypotheses=opts["hypotheses"],
+            in_flight=opts["in_flight"],
             depth_topic=opts["depth_topic"],
             depth_tolerance_ns=round(opts["depth_tolerance"] * 1e6),
         )
@@ -444,6 +447,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision}), "
         f"{_inference(summary.tta, summary.tta_pooling)}"
+        + (f", {summary.in_flight} batches in flight" if summary.in_flight > 1 else "")
     )
     if summary.engine_choice is not None:
         c = summary.engine_choice

@@ -230,3 +230,62 @@ def test_when_openvino_cannot_write_its_ir_the_export_fails_in_one_line_and_a_ru
     net = load_checkpoint(tiny_model).build_for("fp32", "openvino")  # the cache is skipped, not fatal
     assert net(torch.zeros(1, 3, 64, 64, dtype=torch.uint8)).shape[0] == 1
     assert not list(cache.glob("*.xml"))
+
+
+@needs_openvino
+def test_batches_in_flight_give_the_one_at_a_time_output_and_account_for_every_frame(
+    tiny_model: Path, cache: Path, tmp_path: Path
+) -> None:
+    """Two batches through OpenVINO's two streams at once: the same hypotheses in the same order as one
+    batch at a time (to float rounding), the choice in the metadata and the summary; a cancel mid-run still accounts for
+    every frame read; the network gives the same maps from several threads at once; and more than one
+    in flight for an engine that runs one is refused."""
+    import concurrent.futures
+
+    from graspbag.io.outputs import HYPOTHESES, records, run_metadata
+    from graspbag.model.inference import Engine
+    from graspbag.run.cancel import Cancel
+    from graspbag.run.config import RunConfig
+    from graspbag.run.pipeline import run
+
+    outs = {}
+    for n in (1, 2):
+        out = tmp_path / f"in-flight-{n}.mcap"
+        result, summary = graspbag_run(
+            FIXTURES / "ros1.bag", out, tiny_model, "--engine", "openvino", "--precision", "fp32",
+            "--batch-size", "2", "--in-flight", str(n),
+        )  # fmt: skip
+        assert result.exit_code == 0, result.output
+        assert summary["in_flight"] == n and summary["frames_ok"] == summary["frames_in"] > 4
+        assert json.loads(run_metadata(out)["graspbag.run"]["batches_in_flight"])["n"] == n
+        outs[n] = [(t, r["hypotheses"]) for t, _, r in records(out, HYPOTHESES)]
+    # the same hypotheses; fp32 sums in another order on one thread a stream (float rounding, ~1e-7)
+    assert [(t, [(h["index"], h["valid"], h["reason"]) for h in hs]) for t, hs in outs[1]] == [
+        (t, [(h["index"], h["valid"], h["reason"]) for h in hs]) for t, hs in outs[2]
+    ]
+    for (_, one), (_, two) in zip(outs[1], outs[2], strict=True):
+        for a, b in zip(one, two, strict=True):
+            assert a["peak"] == pytest.approx(b["peak"], rel=1e-4)
+            assert a["nll"] == pytest.approx(b["nll"], rel=1e-4)
+            if a["valid"]:
+                assert a["grasp"] == pytest.approx(b["grasp"], abs=1e-3)
+    assert "2 batches in flight" in result.output
+
+    cancel = Cancel()
+    config = RunConfig(
+        FIXTURES / "ros1.bag", tmp_path / "c.mcap", checkpoint=tiny_model, batch_size=1, device="cpu",
+        engine=Engine.OPENVINO, in_flight=2,
+    )  # fmt: skip
+    summary = run(config, lambda done, total: cancel.cancel() if done >= 1 else None, cancel)
+    assert summary.status == "interrupted" and summary.frames_in == summary.frames_ok + summary.frames_failed
+
+    net = load_checkpoint(tiny_model).build_for("fp32", "openvino", streams=2)
+    x = torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+    want = net(x)
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        for got in pool.map(lambda _: net(x), range(8)):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+    refused, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "f.mcap", tiny_model, "--engine", "fused",
+                              "--in-flight", "2")  # fmt: skip
+    assert refused.exit_code == 1 and "the fused engine runs one batch at a time" in refused.output

@@ -24,22 +24,42 @@ from graspbag.bench.papermodel import paper_model_path
 
 class _ForwardClock:
     """The model's forward-only rate on one batch of random pixels (``views`` inputs per frame, as the
-    test-time transforms give), timed again between runs."""
+    test-time transforms give), timed again between runs; with ``streams`` > 1 (the run's batches in
+    flight), also that many batches at once from as many threads, and the faster of the two counts: the
+    network alone at its best, whichever way it runs."""
 
     def __init__(
-        self, ckpt: Any, dev: Any, precision: str, engine: str, batch_size: int, frames: int, views: int = 1
+        self,
+        ckpt: Any,
+        dev: Any,
+        precision: str,
+        engine: str,
+        batch_size: int,
+        frames: int,
+        views: int = 1,
+        streams: int = 1,
     ) -> None:
+        import concurrent.futures
+
         import torch
 
         from graspbag.model.inference import Predictor
 
         self.predictor = Predictor(ckpt.build_for(precision, engine), dev, precision, engine=engine)
+        self.streamed = (
+            Predictor(ckpt.build_for(precision, engine, streams=streams), dev, precision, engine=engine)
+            if streams > 1
+            else None
+        )
+        self.pool = concurrent.futures.ThreadPoolExecutor(streams) if streams > 1 else None
         s = ckpt.config.input_px
         self.pixels = torch.randint(0, 256, (batch_size * views, 3, s, s), dtype=torch.uint8)
         self.cuda = dev.type == "cuda"
-        self.batch_size, self.repeats = batch_size, max(3, frames // batch_size // 2)
+        self.batch_size, self.streams = batch_size, streams
+        self.repeats = max(3, frames // batch_size // 2)
         for _ in range(2):  # warm-up: weight layouts, allocator
             self.forward()
+            self.forward_streamed()
 
     def forward(self) -> None:
         import torch
@@ -48,9 +68,18 @@ class _ForwardClock:
         if self.cuda:
             torch.cuda.synchronize()
 
+    def forward_streamed(self) -> None:
+        if self.streamed is not None and self.pool is not None:
+            maps = self.streamed.maps
+            list(self.pool.map(lambda _: maps(self.pixels), range(self.streams)))
+
     def rate(self) -> float:
-        """Frames per second, the median of a few batches."""
-        return self.batch_size / (median_ms(self.forward, repeats=self.repeats, warmup=0) / 1e3)
+        """Frames per second, the median of a few batches (the faster way when there are two)."""
+        one = self.batch_size / (median_ms(self.forward, repeats=self.repeats, warmup=0) / 1e3)
+        if self.streamed is None:
+            return one
+        ms = median_ms(self.forward_streamed, repeats=max(2, self.repeats // self.streams), warmup=0)
+        return max(one, self.streams * self.batch_size / (ms / 1e3))
 
 
 @dataclass
@@ -136,6 +165,7 @@ def bench_pipeline(
     tta: int | None = None,
     full_decode: bool = False,
     scene: str = "textured",
+    in_flight: int | None = None,
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
     with each number of output-stage threads, and the CPU time per frame of everything but the forward
@@ -146,7 +176,9 @@ def bench_pipeline(
     (the same forward speed, but noise maps whose EM fits no trained model needs). A precision the
     device lacks is :func:`skipped`, not timed. ``tta``: the test-time transforms per frame in both
     measurements (None: the model's own inference); ``full_decode``: ``run --full-decode``; ``scene``: the
-    frames' scenes (:func:`synthetic_recording`: ``cornell`` for the real-image model).
+    frames' scenes (:func:`synthetic_recording`: ``cornell`` for the real-image model); ``in_flight``:
+    ``run --in-flight`` (None: the run's default), the forward-only rate then the faster of one batch
+    at a time and that many at once.
     """
     import tempfile
 
@@ -176,8 +208,10 @@ def bench_pipeline(
         int8 = int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if "int8" in measured else None
         paths = {k: int8 if p == "int8" and int8 else ckpt_path for k, (_, p) in variants.items()}
         ckpts = {k: ckpt if paths[k] == ckpt_path else load_checkpoint(paths[k]) for k in variants}
+        streams = {k: _streams(e, dev, in_flight) for k, (e, _) in variants.items()}
         clocks = {
-            k: _ForwardClock(ckpts[k], dev, p, e, batch_size, frames, views) for k, (e, p) in variants.items()
+            k: _ForwardClock(ckpts[k], dev, p, e, batch_size, frames, views, streams[k])
+            for k, (e, p) in variants.items()
         }
         runs = {k: _PipelineRuns(io_threads, forward_fps=[clocks[k].rate()]) for k in variants}
         jpegs = _jpeg_fields(rec)
@@ -189,7 +223,7 @@ def bench_pipeline(
                         rec, out, checkpoint=paths[k], batch_size=batch_size, device=device,
                         precision=Precision(p), force=True, engine=Engine(e), io_threads=n,
                         heatmaps=Heatmaps(heatmaps), compression=Compression(compression), tta=views,
-                        full_decode=full_decode,
+                        full_decode=full_decode, in_flight=in_flight if e == "openvino" else None,
                     )  # fmt: skip
                     runs[k].add(n, run(config), out, clocks[k].rate())
     precision = measured[0]
@@ -210,6 +244,7 @@ def bench_pipeline(
         "batch_size": batch_size,
         "frames": frames,
         "tta": views,
+        "in_flight": streams,  #: batches through the network at once, per variant (run --in-flight)
         **figures[first],
         "by_precision": figures,  #: keyed by precision, or by "engine precision" with --engine all
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
@@ -222,6 +257,17 @@ def bench_pipeline(
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
+
+
+def _streams(engine: str, dev: Any, in_flight: int | None) -> int:
+    """The batches a run of this engine has in flight (:func:`graspbag.run.detector.batches_in_flight`)."""
+    import torch
+
+    from graspbag.model.inference import Engine
+    from graspbag.run.detector import batches_in_flight
+
+    usable = engine == "openvino" and dev.type == "cpu"
+    return batches_in_flight(Engine(engine), usable, in_flight, torch.get_num_threads(), explicit=False)[0]
 
 
 def _variants(engine: str, measured: list[str]) -> tuple[dict[str, tuple[str, str]], dict[str, str]]:

@@ -111,11 +111,11 @@ class Checkpoint:
             map_px=pre.map_px, crop_px=pre.crop_px, sigma_across_px=self.trained_with.sigma_across_px
         )
 
-    def build_for(self, precision: Precision | str, engine: str = "fused") -> Any:
+    def build_for(self, precision: Precision | str, engine: str = "fused", streams: int = 1) -> Any:
         """The network to run at ``precision`` with ``engine``: the int8 network this checkpoint carries
         (int8: an OpenVINO network), the float one in OpenVINO or onnxruntime (``openvino``,
         ``onnxruntime``: converted once, cached), else the float modules (:meth:`build`) for the torch
-        engines."""
+        engines. ``streams``: an OpenVINO network's batches at once (its throughput mode)."""
         if Precision(precision) is not Precision.INT8:
             if engine == "onnxruntime":
                 from graspbag.model import onnxruntime_engine
@@ -127,7 +127,7 @@ class Checkpoint:
             from graspbag.model import openvino_engine
 
             openvino_engine.check(precision)
-            return openvino_engine.Network(openvino_engine.cached(self), precision)
+            return openvino_engine.Network(openvino_engine.cached(self), precision, streams=streams)
         if self.int8_openvino is None:
             retired = (
                 " (it holds an int8 network of torch's FX flow, which graspbag no longer runs: OpenVINO's "
@@ -142,7 +142,9 @@ class Checkpoint:
         from graspbag.model import openvino_engine
 
         openvino_engine.check(Precision.INT8)
-        return openvino_engine.Network(openvino_engine.from_bytes(self.int8_openvino), Precision.INT8)
+        return openvino_engine.Network(
+            openvino_engine.from_bytes(self.int8_openvino), Precision.INT8, streams=streams
+        )
 
     def build(self, device: str | torch.device = "cpu") -> Fcrn:
         """The network with these weights, strictly loaded, in eval mode."""

@@ -349,6 +349,11 @@ class Predictor:
         return self._decode is not None
 
     @property
+    def in_flight(self) -> int:
+        """Batches the network runs at once, from as many threads (an OpenVINO network's streams)."""
+        return int(getattr(self.model, "in_flight", 1))
+
+    @property
     def averages_views(self) -> bool:
         """The model pools an image's views into one set of maps (:meth:`pool`), rather than ranking
         every view's hypotheses side by side."""

@@ -16,6 +16,7 @@ instead of compiling. OpenVINO is an optional extra (``pip install 'graspbag[ope
 from __future__ import annotations
 
 import functools
+import queue
 import tempfile
 import warnings
 from collections.abc import Iterable, Mapping
@@ -228,11 +229,16 @@ class Network(PeerNetwork):
 
     engine = "openvino"
 
-    def __init__(self, model: Any, precision: Precision | str, threads: int | None = None) -> None:
+    def __init__(
+        self, model: Any, precision: Precision | str, threads: int | None = None, streams: int = 1
+    ) -> None:
         super().__init__(precision)
         self.model = model
         self.threads = threads
-        self._request: Any = None
+        #: batches it runs at once, each on its own stream and request (OpenVINO's throughput mode, the
+        #: threads shared out among the streams); 1: one batch on every thread (the latency mode)
+        self.in_flight = streams
+        self._requests: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.compile()
 
     def check(self, device: torch.device) -> None:
@@ -240,18 +246,33 @@ class Network(PeerNetwork):
 
     def compile(self) -> None:
         hint = {Precision.BF16: "bf16"}.get(self.precision, "f32")  # int8: the network's own types
-        config = {
+        config: dict[str, Any] = {
             "INFERENCE_NUM_THREADS": self.threads or torch.get_num_threads(),
             "INFERENCE_PRECISION_HINT": hint,
             "PERFORMANCE_HINT": "LATENCY",
             "CACHE_DIR": str(cache_dir() / "compiled"),
         }
+        if self.in_flight > 1:
+            config.update(PERFORMANCE_HINT="THROUGHPUT", NUM_STREAMS=self.in_flight)
         try:
-            self._request = _core().compile_model(self.model, "CPU", config).create_infer_request()
+            compiled = _core().compile_model(self.model, "CPU", config)
+            for _ in range(self.in_flight):
+                self._requests.put(compiled.create_infer_request())
         except RuntimeError as err:
             raise CheckpointError(f"OpenVINO cannot compile the network: {str(err)[:300]}") from err
 
+    def with_streams(self, streams: int) -> Network:
+        """The same network compiled to run ``streams`` batches at once (from as many threads)."""
+        return (
+            self if streams == self.in_flight else Network(self.model, self.precision, self.threads, streams)
+        )
+
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The maps of one batch; safe from :attr:`in_flight` threads at once (each takes a free request)."""
         x = np.ascontiguousarray(pixels.cpu().numpy(), dtype=np.uint8)
-        out = self._request.infer({0: x})
-        return torch.from_numpy(np.array(out[0], dtype=np.float32, copy=True))
+        request = self._requests.get()
+        try:
+            out = request.infer({0: x})
+            return torch.from_numpy(np.array(out[0], dtype=np.float32, copy=True))
+        finally:
+            self._requests.put(request)

@@ -54,6 +54,8 @@ class RunConfig:
     tta: int | None = None
     #: a quality-map model's hypotheses per frame, its strongest peaks (None: the model's, 5)
     hypotheses: int | None = None
+    #: batches through the network at once (OpenVINO's streams; None: 2 for OpenVINO on 2+ threads)
+    in_flight: int | None = None
     #: the depth image topic paired with the colour frames by stamp, for models that see depth
     depth_topic: str | None = None
     depth_tolerance_ns: int = 20_000_000  #: the furthest a depth stamp may be from its colour frame's
@@ -115,6 +117,7 @@ class RunSummary:
     #: how the views are pooled: "ranked together" (every view's hypotheses), "maps averaged" (a
     #: quality-map model's views averaged, then its peaks); empty for the single pass
     tta_pooling: str = ""
+    in_flight: int = 1  #: batches through the network at once (OpenVINO's streams)
     engine_choice: dict[str, Any] | None = None  #: ``--engine auto``: the engine it chose, and why
     #: over the frames the recording labels (graspbag.io.labels): counts, and top-1 / lower / upper
     accuracy: dict[str, Any] = field(default_factory=dict)

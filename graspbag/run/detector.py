@@ -63,6 +63,8 @@ class DetectorSpec:
     tta: int | None = None  #: test-time transforms ranked together (1: the single pass); None: the model's
     batch_size: int | None = None  #: the batch ``--engine auto`` measures at (None: the device's default)
     hypotheses: int | None = None  #: a quality-map model's peaks per frame (None: its own)
+    #: batches through the network at once (OpenVINO's streams); None: 2 for OpenVINO on 2+ threads
+    in_flight: int | None = None
 
     @staticmethod
     def of(config: RunConfig) -> DetectorSpec:
@@ -76,6 +78,7 @@ class DetectorSpec:
             tta=config.tta,
             batch_size=config.batch_size,
             hypotheses=config.hypotheses,
+            in_flight=config.in_flight,
         )
 
 
@@ -122,15 +125,25 @@ class Detector:
             precision = Precision.FP32
         else:
             precision = default_precision(self.device)
-        self.predictor = Predictor(
-            self.ckpt.build_for(precision, engine), self.device, precision, self.ranking, engine=engine
+        self.in_flight, self.in_flight_why = self._in_flight(Engine(engine))
+        network = (
+            self.ckpt.build_for(precision, engine, streams=self.in_flight)
+            if self.in_flight > 1
+            else self.ckpt.build_for(precision, engine)
         )
+        self.predictor = Predictor(network, self.device, precision, self.ranking, engine=engine)
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
         self.tta = check_tta(self.ckpt.trained_with.tta if spec.tta is None else spec.tta)
         self.label = label_of(self.path, self.ckpt.provenance)
         if not self.quality_maps:
             self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
+
+    def _in_flight(self, engine: Engine) -> tuple[int, str]:
+        threads = self.spec.threads or torch.get_num_threads()
+        explicit = self.spec.engine is not Engine.AUTO
+        usable = engine is Engine.OPENVINO and not self.quality_maps and self.device.type == "cpu"
+        return batches_in_flight(engine, usable, self.spec.in_flight, threads, explicit)
 
     def _onnx_engine(self, engine: Engine, precision: Precision | None) -> tuple[Engine, Precision]:
         """A quality-map ONNX's engine (:func:`graspbag.model.autoengine.choose_engine`) and precision."""
@@ -155,6 +168,30 @@ class Detector:
         if self.quality_maps:
             return {"family": "quality-maps", "contract": self.ckpt.contract.as_dict()}
         return {"family": "graspbag"}
+
+
+def batches_in_flight(
+    engine: Engine, usable: bool, asked: int | None, threads: int, explicit: bool = True
+) -> tuple[int, str]:
+    """How many batches go through the network at once, and why. OpenVINO (``usable``: graspbag's
+    network on the CPU) runs two on two or more threads by default, each on its own stream with the
+    threads shared out: a CPU stage then takes time from one stream's thread, where one batch on every
+    thread waits at each layer for the thread the stage slowed. The other engines run one at a time;
+    more asked of one named explicitly is a usage error (``auto``'s choice falls back to one)."""
+    if asked is not None and asked < 1:
+        raise ConfigError(f"--in-flight must be at least 1, got {asked}")
+    if not usable:
+        if asked not in (None, 1) and explicit:
+            raise ConfigError(
+                f"--in-flight {asked}: the {engine.value} engine runs one batch at a time; batches in "
+                "flight are OpenVINO's streams, for graspbag's own networks (--engine openvino)"
+            )
+        return 1, f"the {engine.value} engine runs one batch at a time"
+    if asked is not None:
+        return asked, "--in-flight"
+    if threads < 2:
+        return 1, "OpenVINO on one thread: one stream"
+    return 2, f"OpenVINO on {threads} threads: two streams, so the CPU stages slow one, not both"
 
 
 def inference_record(detector: Detector) -> dict[str, object]:

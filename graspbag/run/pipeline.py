@@ -23,6 +23,8 @@ What a run promises:
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import contextlib
 import os
 import queue
@@ -46,7 +48,7 @@ from graspbag.model.inference import Predictor, default_batch_size
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
 from graspbag.run.depth import DepthPairs
-from graspbag.run.detector import Detector, DetectorSpec, infer, inference_record
+from graspbag.run.detector import Batch, Detector, DetectorSpec, infer, inference_record
 from graspbag.run.inputs import check_depth, depth_topic_of, image_topics, read_labels, roi_warnings
 from graspbag.run.live import LiveView
 from graspbag.run.paths import check_output_path
@@ -54,6 +56,46 @@ from graspbag.run.reader import ByteBudget, Reader
 from graspbag.run.sinks import FrameResult
 from graspbag.run.status import Status
 from graspbag.run.writer import Accounts, Writer, fail
+
+
+class _InFlight:
+    """Batches through the network, up to ``predictor.in_flight`` at once (each from its own thread,
+    an OpenVINO stream each), handed to the writer in the order they were sent; one at a time, the
+    network runs on the calling thread."""
+
+    def __init__(self, predictor: Predictor, writer: Writer) -> None:
+        self.predictor, self.writer = predictor, writer
+        self.limit = predictor.in_flight
+        self.pool = (
+            concurrent.futures.ThreadPoolExecutor(self.limit, thread_name_prefix="graspbag-network")
+            if self.limit > 1
+            else None
+        )
+        self.running: collections.deque[concurrent.futures.Future[Batch]] = collections.deque()
+
+    def send(self, batch: list[FrameResult]) -> None:
+        if self.pool is None:
+            self.writer.send(infer(self.predictor, batch))
+            return
+        while len(self.running) >= self.limit:
+            self.writer.send(self.running.popleft().result())
+        self.running.append(self.pool.submit(infer, self.predictor, batch))
+
+    def collect(self, wait: bool = False) -> None:
+        """Hand on the batches that are done (all of them, once finished, with ``wait``), in order."""
+        while self.running and (wait or self.running[0].done()):
+            self.writer.send(self.running.popleft().result())
+
+    def close(self) -> None:
+        """Wait for the batches still in the network (an interrupt or a failure left them) and hand on
+        those that came through: every frame read reaches the writer, to be written or accounted for."""
+        if self.pool is None:
+            return
+        self.pool.shutdown(wait=True)
+        for done in self.running:
+            if done.exception() is None:
+                self.writer.send(done.result())
+        self.running.clear()
 
 
 def _batches(
@@ -68,28 +110,36 @@ def _batches(
 ) -> None:
     """Frames from the reader into batches through the network and on to the writer, until the reader
     ends or the run is cancelled; ``batch`` holds the frames of the batch being filled (the caller
-    accounts for them after a cancel or an interrupt)."""
+    accounts for them after a cancel or an interrupt; batches already in the network reach the writer)."""
+    network = _InFlight(predictor, writer)
     finished = False
-    while not finished and not cancel.cancelled:
-        try:
-            item = reader.ready.get(timeout=0.05)
-        except queue.Empty:
-            # A partial batch goes now when the reader waits for memory the batch holds.
-            if batch and reader.budget.waiting:
-                writer.send(infer(predictor, list(batch)))
+    try:
+        while not finished and not cancel.cancelled:
+            network.collect()
+            try:
+                item = reader.ready.get(timeout=0.05)
+            except queue.Empty:
+                # A partial batch goes now when the reader waits for memory the batches hold.
+                if reader.budget.waiting:
+                    network.collect(wait=True)
+                    if batch:
+                        network.send(list(batch))
+                        batch.clear()
+                continue
+            if item is None:
+                finished = True
+            elif item.frame is None:
+                writer.send(item)
+            else:
+                batch.append(item)
+            if batch and (len(batch) >= batch_size or finished):
+                network.send(list(batch))
                 batch.clear()
-            continue
-        if item is None:
-            finished = True
-        elif item.frame is None:
-            writer.send(item)
-        else:
-            batch.append(item)
-        if batch and (len(batch) >= batch_size or finished):
-            writer.send(infer(predictor, list(batch)))
-            batch.clear()
-        if progress:
-            progress(writer.done, total)
+            if progress:
+                progress(writer.done, total)
+        network.collect(wait=True)
+    finally:
+        network.close()
 
 
 def run(
@@ -116,6 +166,7 @@ def run(
         precision=str(detector.predictor.precision.value),
         tta=detector.tta,
         tta_pooling=detector.pooling,
+        in_flight=detector.in_flight,
     )
     if detector.engine_choice is not None:  # --engine auto: what it chose and why
         summary.engine_choice = detector.engine_choice.as_dict()
@@ -374,6 +425,7 @@ def _run_metadata(
         "engine": predictor.engine.value,
         **({"engine_choice": detector.engine_choice.as_dict()} if detector.engine_choice else {}),
         "inference": inference_record(detector),
+        "batches_in_flight": {"n": detector.in_flight, "why": detector.in_flight_why},
         **(
             {"depth": {"topic": config.depth_topic, "tolerance_ms": config.depth_tolerance_ns / 1e6}}
             if config.depth_topic
