@@ -14,7 +14,6 @@ from .options import (
     batch_size_by_device_option,
     engine_option,
     for_the_run_path,
-    in_flight_option,
     json_flag,
     model_option,
     precision_option,
@@ -259,7 +258,13 @@ def model(
     "Cornell-like table of graspbag synth --scene cornell (the images cornell-sample is for).",
 )
 @tta_option
-@in_flight_option
+@click.option(
+    "--in-flight",
+    "in_flight",
+    default=None,
+    help="run --in-flight for the OpenVINO runs: batches through the network at once; several, "
+    "comma-separated, each timed in the same turns (an A/B) [default: the run's own].",
+)
 @json_flag
 def pipeline(
     models: Path | None,
@@ -276,7 +281,7 @@ def pipeline(
     full_decode: bool,
     scene: str,
     tta: int | None,
-    in_flight: int | None,
+    in_flight: str | None,
     as_json: bool,
 ) -> None:
     """graspbag run's frames/s on a generated recording against the model's forward-only frames/s."""
@@ -298,7 +303,7 @@ def pipeline(
         full_decode=full_decode,
         scene=scene,
         tta=tta,
-        in_flight=in_flight,
+        in_flight=_in_flight_list(in_flight),
     )
     if _skipped(r, as_json):
         return
@@ -522,3 +527,18 @@ def startup(
     click.echo(f"  first run / second run: {r['first_over_second']}")
     if as_json:
         click.echo(json.dumps(r))
+
+
+def _in_flight_list(text: str | None) -> tuple[int, ...]:
+    """``--in-flight 1,2`` → (1, 2); a value that is not a count of at least 1 is a usage error."""
+    if text is None:
+        return ()
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or min(values) < 1:
+        raise click.BadParameter(
+            f"{text!r}: batches in flight, at least 1 each, comma-separated", param_hint="--in-flight"
+        )
+    return values

@@ -276,8 +276,9 @@ def test_batches_in_flight_give_the_one_at_a_time_output_and_account_for_every_f
         FIXTURES / "ros1.bag", tmp_path / "c.mcap", checkpoint=tiny_model, batch_size=1, device="cpu",
         engine=Engine.OPENVINO, in_flight=2,
     )  # fmt: skip
-    summary = run(config, lambda done, total: cancel.cancel() if done >= 1 else None, cancel)
-    assert summary.status == "interrupted" and summary.frames_in == summary.frames_ok + summary.frames_failed
+    cancelled = run(config, lambda done, total: cancel.cancel() if done >= 1 else None, cancel)
+    assert cancelled.status == "interrupted"
+    assert cancelled.frames_in == cancelled.frames_ok + cancelled.frames_failed
 
     net = load_checkpoint(tiny_model).build_for("fp32", "openvino", streams=2)
     x = torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
@@ -289,3 +290,20 @@ def test_batches_in_flight_give_the_one_at_a_time_output_and_account_for_every_f
     refused, _ = graspbag_run(FIXTURES / "ros1.bag", tmp_path / "f.mcap", tiny_model, "--engine", "fused",
                               "--in-flight", "2")  # fmt: skip
     assert refused.exit_code == 1 and "the fused engine runs one batch at a time" in refused.output
+
+
+@needs_openvino
+def test_bench_pipeline_times_batches_in_flight_against_one_at_a_time_in_the_same_turns(
+    tiny_model: Path, cache: Path
+) -> None:
+    result = invoke(
+        "bench", "pipeline", "--model", tiny_model, "--frames", "8", "--repeats", "1", "--io-threads", "1",
+        "--precision", "fp32", "--engine", "openvino", "--device", "cpu", "--in-flight", "1,2", "--json",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    assert set(r["by_precision"]) == {"fp32 in flight 1", "fp32 in flight 2"}
+    assert r["in_flight"] == {"fp32 in flight 1": 1, "fp32 in flight 2": 2}
+    assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
+    bad = invoke("bench", "pipeline", "--model", tiny_model, "--in-flight", "0,2")
+    assert bad.exit_code == 2 and "at least 1 each" in bad.output

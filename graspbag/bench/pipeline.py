@@ -165,7 +165,7 @@ def bench_pipeline(
     tta: int | None = None,
     full_decode: bool = False,
     scene: str = "textured",
-    in_flight: int | None = None,
+    in_flight: tuple[int, ...] = (),
 ) -> dict[str, Any]:
     """``graspbag run`` frames/s over a recording against the model's forward-only frames/s, one run;
     with each number of output-stage threads, and the CPU time per frame of everything but the forward
@@ -177,8 +177,9 @@ def bench_pipeline(
     device lacks is :func:`skipped`, not timed. ``tta``: the test-time transforms per frame in both
     measurements (None: the model's own inference); ``full_decode``: ``run --full-decode``; ``scene``: the
     frames' scenes (:func:`synthetic_recording`: ``cornell`` for the real-image model); ``in_flight``:
-    ``run --in-flight`` (None: the run's default), the forward-only rate then the faster of one batch
-    at a time and that many at once.
+    ``run --in-flight`` for the OpenVINO runs (empty: the run's default), several values each a run of
+    its own in the same turns (labelled ``in flight N``), the forward-only rate of each the faster of one
+    batch at a time and that many at once.
     """
     import tempfile
 
@@ -203,27 +204,27 @@ def bench_pipeline(
         ckpt = load_checkpoint(ckpt_path)
         views = ckpt.trained_with.tta if tta is None else tta
         rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames, scene=scene), Path(tmp) / "out.mcap"
-        variants, more_lacking = _variants(engine, measured)
+        variants, more_lacking = _variants(engine, measured, in_flight)
         lacking.update(more_lacking)
         int8 = int8_checkpoint(ckpt_path, rec, Path(tmp) / "int8.pt") if "int8" in measured else None
-        paths = {k: int8 if p == "int8" and int8 else ckpt_path for k, (_, p) in variants.items()}
+        paths = {k: int8 if p == "int8" and int8 else ckpt_path for k, (_, p, _) in variants.items()}
         ckpts = {k: ckpt if paths[k] == ckpt_path else load_checkpoint(paths[k]) for k in variants}
-        streams = {k: _streams(e, dev, in_flight) for k, (e, _) in variants.items()}
+        streams = {k: _streams(e, dev, f) for k, (e, _, f) in variants.items()}
         clocks = {
             k: _ForwardClock(ckpts[k], dev, p, e, batch_size, frames, views, streams[k])
-            for k, (e, p) in variants.items()
+            for k, (e, p, _) in variants.items()
         }
         runs = {k: _PipelineRuns(io_threads, forward_fps=[clocks[k].rate()]) for k in variants}
         jpegs = _jpeg_fields(rec)
         for _ in range(repeats):
-            for k, (e, p) in variants.items():  # in turns, so a slow spell of the machine falls on each
+            for k, (e, p, f) in variants.items():  # in turns, so a slow spell of the machine falls on each
                 runs[k].yardstick.append(_jpeg_decode_ms(jpegs))
                 for n in io_threads:
                     config = RunConfig(
                         rec, out, checkpoint=paths[k], batch_size=batch_size, device=device,
                         precision=Precision(p), force=True, engine=Engine(e), io_threads=n,
                         heatmaps=Heatmaps(heatmaps), compression=Compression(compression), tta=views,
-                        full_decode=full_decode, in_flight=in_flight if e == "openvino" else None,
+                        full_decode=full_decode, in_flight=f,
                     )  # fmt: skip
                     runs[k].add(n, run(config), out, clocks[k].rate())
     precision = measured[0]
@@ -270,15 +271,18 @@ def _streams(engine: str, dev: Any, in_flight: int | None) -> int:
     return batches_in_flight(Engine(engine), usable, in_flight, torch.get_num_threads(), explicit=False)[0]
 
 
-def _variants(engine: str, measured: list[str]) -> tuple[dict[str, tuple[str, str]], dict[str, str]]:
-    """What a pipeline bench runs: ``{label: (engine, precision)}`` (the label is the precision, or
-    ``"engine precision"`` for ``all``: fused, openvino and onnxruntime, each at the precisions it has;
-    int8 runs in OpenVINO only), and what was skipped, with why."""
+def _variants(
+    engine: str, measured: list[str], in_flight: tuple[int, ...] = ()
+) -> tuple[dict[str, tuple[str, str, int | None]], dict[str, str]]:
+    """What a pipeline bench runs: ``{label: (engine, precision, batches in flight)}`` (the label is the
+    precision, or ``"engine precision"`` for ``all``: fused, openvino and onnxruntime, each at the
+    precisions it has; int8 runs in OpenVINO only; an OpenVINO one once per ``in_flight`` value, labelled
+    ``in flight N`` when there are several), and what was skipped, with why."""
     from graspbag.errors import ConfigError
     from graspbag.model import onnxruntime_engine, openvino_engine
 
     engines = ("fused", "openvino", "onnxruntime") if engine == "all" else (engine,)
-    out: dict[str, tuple[str, str]] = {}
+    out: dict[str, tuple[str, str, int | None]] = {}
     lacking: dict[str, str] = {}
     for e in engines:
         for p in measured:
@@ -293,7 +297,12 @@ def _variants(engine: str, measured: list[str]) -> tuple[dict[str, tuple[str, st
             except ConfigError as err:
                 lacking[f"{e_run} {p}"] = str(err)
                 continue
-            out[f"{e_run} {p}" if engine == "all" else p] = (e_run, p)
+            label = f"{e_run} {p}" if engine == "all" else p
+            if e_run != "openvino" or not in_flight:
+                out[label] = (e_run, p, None)
+                continue
+            for n in in_flight:
+                out[f"{label} in flight {n}" if len(in_flight) > 1 else label] = (e_run, p, n)
     return out, lacking
 
 
