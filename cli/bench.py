@@ -337,6 +337,11 @@ def pipeline(
                 f"  {p}: graspbag run {f['pipeline_fps']:8.1f} frames/s, forward only {f['model_fps']:8.1f} "
                 f"({100 * f['ratio']:.0f}%), CPU outside the network {f['overhead_cpu_ms_per_frame']:.2f} ms/frame"
             )
+    for p, ab in r["in_flight_paired"].items():
+        click.echo(
+            f"  {p} against the first, turn by turn: {ab['geomean']:.3f}x frames/s (geometric mean), "
+            f"faster in {ab['turns_won']} of {len(ab['per_turn'])} turns"
+        )
     for p, why in r["skipped"].items():
         click.echo(f"  skipped {p}: {why}")
     if as_json:

@@ -304,6 +304,9 @@ def test_bench_pipeline_times_batches_in_flight_against_one_at_a_time_in_the_sam
     r = json.loads(result.output.strip().splitlines()[-1])
     assert set(r["by_precision"]) == {"fp32 in flight 1", "fp32 in flight 2"}
     assert r["in_flight"] == {"fp32 in flight 1": 1, "fp32 in flight 2": 2}
+    [(label, paired)] = r["in_flight_paired"].items()
+    assert label == "fp32 in flight 2" and len(paired["per_turn"]) == 1 and paired["geomean"] > 0
+    assert "against the first, turn by turn" in result.output
     assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
     bad = invoke("bench", "pipeline", "--model", tiny_model, "--in-flight", "0,2")
     assert bad.exit_code == 2 and "at least 1 each" in bad.output

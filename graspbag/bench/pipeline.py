@@ -246,6 +246,7 @@ def bench_pipeline(
         "frames": frames,
         "tta": views,
         "in_flight": streams,  #: batches through the network at once, per variant (run --in-flight)
+        "in_flight_paired": _paired(runs, variants, io_threads[0]),
         **figures[first],
         "by_precision": figures,  #: keyed by precision, or by "engine precision" with --engine all
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
@@ -258,6 +259,30 @@ def bench_pipeline(
         "compression": compression,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(not set: spinning)"),
     }
+
+
+def _paired(
+    runs: dict[str, _PipelineRuns], variants: dict[str, tuple[str, str, int | None]], io_threads: int
+) -> dict[str, Any]:
+    """With several ``--in-flight`` values: each against the first, turn by turn (the runs of one turn
+    follow each other within seconds, so the machine's drift cancels): the ratios of their frames/s,
+    their geometric mean and how many turns it won."""
+    out: dict[str, Any] = {}
+    base: dict[tuple[str, str], list[float]] = {}
+    for k, (e, p, n) in variants.items():
+        if n is None:
+            continue
+        fps = [r.fps for r in runs[k].summaries[io_threads]]
+        if (e, p) not in base:
+            base[(e, p)] = fps
+            continue
+        ratios = [b / a for a, b in zip(base[(e, p)], fps, strict=True)]
+        out[k] = {
+            "per_turn": [round(r, 3) for r in ratios],
+            "geomean": round(float(np.exp(np.mean(np.log(ratios)))), 3),
+            "turns_won": sum(r > 1 for r in ratios),
+        }
+    return out
 
 
 def _streams(engine: str, dev: Any, in_flight: int | None) -> int:
