@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -310,3 +311,45 @@ def test_bench_pipeline_times_batches_in_flight_against_one_at_a_time_in_the_sam
     assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
     bad = invoke("bench", "pipeline", "--model", tiny_model, "--in-flight", "0,2")
     assert bad.exit_code == 2 and "at least 1 each" in bad.output
+
+
+@needs_openvino
+def test_frames_that_fail_before_the_network_keep_their_place_among_batches_in_flight(
+    tiny_model: Path, cache: Path, tmp_path: Path
+) -> None:
+    """Undecodable frames among good ones, batches of two, two in flight: the output holds every
+    frame's record in the order one batch at a time writes them."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from graspbag.schemas import protobuf_schema
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(5)
+    p = tmp_path / "mixed.mcap"
+    with p.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("foxglove.RawImage", "protobuf", protobuf_schema(RawImage))
+        ch = w.register_channel("/cam", "protobuf", schema)
+        for i in range(14):
+            data = rng.integers(0, 255, 96 * 128 * 3, dtype=np.uint8).tobytes()
+            bad = i in (3, 4, 9)
+            m = RawImage(width=128, height=96, encoding="rgb8", step=384, data=data[:100] if bad else data)
+            w.add_message(ch, 100 + i, m.SerializeToString(), 100 + i)
+        w.finish()
+    order = {}
+    for n in (1, 2):
+        out = tmp_path / f"o{n}.mcap"
+        result, summary = graspbag_run(
+            p, out, tiny_model, "--engine", "openvino", "--precision", "fp32", "--batch-size", "2",
+            "--in-flight", str(n),
+        )  # fmt: skip
+        assert result.exit_code == 3, result.output
+        assert (summary["frames_in"], summary["frames_ok"], summary["frames_failed"]) == (14, 11, 3)
+        with out.open("rb") as f:
+            order[n] = [
+                (c.topic, m.log_time)
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+                if c.topic.endswith(("/hypotheses", "/errors"))
+            ]
+    assert order[1] == order[2] and len(order[1]) == 14

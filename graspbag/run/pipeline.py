@@ -60,8 +60,8 @@ from graspbag.run.writer import Accounts, Writer, fail
 
 class _InFlight:
     """Batches through the network, up to ``predictor.in_flight`` at once (each from its own thread,
-    an OpenVINO stream each), handed to the writer in the order they were sent; one at a time, the
-    network runs on the calling thread."""
+    an OpenVINO stream each), handed to the writer in the order they were read, frames that failed
+    before the network among them; one at a time, the network runs on the calling thread."""
 
     def __init__(self, predictor: Predictor, writer: Writer) -> None:
         self.predictor, self.writer = predictor, writer
@@ -71,20 +71,34 @@ class _InFlight:
             if self.limit > 1
             else None
         )
-        self.running: collections.deque[concurrent.futures.Future[Batch]] = collections.deque()
+        self.queued: collections.deque[concurrent.futures.Future[FrameResult | Batch]] = collections.deque()
 
     def send(self, batch: list[FrameResult]) -> None:
         if self.pool is None:
             self.writer.send(infer(self.predictor, batch))
             return
-        while len(self.running) >= self.limit:
-            self.writer.send(self.running.popleft().result())
-        self.running.append(self.pool.submit(infer, self.predictor, batch))
+        while sum(not f.done() for f in self.queued) >= self.limit:
+            self._hand_on_first()
+        self.queued.append(self.pool.submit(infer, self.predictor, batch))
+
+    def send_failed(self, item: FrameResult) -> None:
+        """A frame that failed before the network: after the batches read before it."""
+        if not self.queued:
+            self.writer.send(item)
+            return
+        done: concurrent.futures.Future[FrameResult | Batch] = concurrent.futures.Future()
+        done.set_result(item)
+        self.queued.append(done)
 
     def collect(self, wait: bool = False) -> None:
-        """Hand on the batches that are done (all of them, once finished, with ``wait``), in order."""
-        while self.running and (wait or self.running[0].done()):
-            self.writer.send(self.running.popleft().result())
+        """Hand on what is done, in order (everything, waiting for the network, with ``wait``)."""
+        while self.queued and (wait or self.queued[0].done()):
+            self._hand_on_first()
+
+    def _hand_on_first(self) -> None:
+        item = self.queued[0].result()  # taken off only once it has come through (an interrupt keeps it)
+        self.queued.popleft()
+        self.writer.send(item)
 
     def close(self) -> None:
         """Wait for the batches still in the network (an interrupt or a failure left them) and hand on
@@ -92,10 +106,10 @@ class _InFlight:
         if self.pool is None:
             return
         self.pool.shutdown(wait=True)
-        for done in self.running:
+        for done in self.queued:
             if done.exception() is None:
                 self.writer.send(done.result())
-        self.running.clear()
+        self.queued.clear()
 
 
 def _batches(
@@ -129,7 +143,7 @@ def _batches(
             if item is None:
                 finished = True
             elif item.frame is None:
-                writer.send(item)
+                network.send_failed(item)
             else:
                 batch.append(item)
             if batch and (len(batch) >= batch_size or finished):
