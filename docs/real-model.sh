@@ -19,6 +19,7 @@
 #   STAGE=anchor-synthinit bash docs/real-model.sh ...      # the same, pretrained on synthetic scenes (RGB)
 #   STAGE=anchor-tta bash docs/real-model.sh ...            # its nested models with test-time transforms
 #   STAGE=anchor-turns bash docs/real-model.sh ...          # the same trained with every turn and the mirror
+#   STAGE=anchor-rerank bash docs/real-model.sh ...         # the FCRN's hypotheses re-ranked by its quality
 # (HALVES="0" or ONLY=name run a part; two at once with OMP_NUM_THREADS=1 use both cores.)
 #
 # Every recipe uses the demo model's CPU-sized network (ResNet-18 cut after 3 stages, 128 px input,
@@ -478,6 +479,22 @@ if [ "$STAGE" = anchor-turns ]; then
         --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-turns-h$h-x$n.json" --force \
         > "$OUT/ggcnn-turns-h$h-x$n.txt"
     done
+  done
+fi
+
+if [ "$STAGE" = anchor-rerank ]; then
+  # The FCRN's pooled hypotheses re-ranked by the anchor's quality, nested (docs/anchor_rerank.py): needs
+  # STAGE=nested's inner-fold and selected models (n$h-synthinit-f$k.pt, n$h-selected.pt) and
+  # STAGE=anchor-synthinit's; trains the anchor on each inner fold as that stage trains it on a half.
+  for h in 0 1; do
+    for k in 0 1 2; do
+      [ -f "$OUT/anchor-h$h-f$k.onnx" ] || graspbag train-ggcnn "$SAMPLE" -o "$OUT/anchor-h$h-f$k.onnx" \
+        --init "$OUT/ggcnn-synth.onnx" --lr 3e-4 --split object --fold "$k" --holdout "$h" --epochs "$EPOCHS" \
+        --batch-size 8 --input-px 128 --crop-px 350 --force > "$OUT/anchor-h$h-f$k.log" 2>&1
+    done
+  done
+  for n in 4 8; do
+    python3 docs/anchor_rerank.py "$SAMPLE" "$OUT" "$n" | tee "$OUT/anchor-rerank-x$n.txt"
   done
 fi
 
