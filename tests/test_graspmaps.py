@@ -325,6 +325,7 @@ def test_test_time_views_run_as_evaluate_scores_them(
     assert graspbag_run(converted, plain, models[kind], *depth)[0].exit_code == 0
     pooled, single = ([r["hypotheses"] for _, _, r in records(p, HYPOTHESES)] for p in (out, plain))
     assert len(pooled) == len(single) and pooled != single
+    assert not any("transform" in h for frame in pooled for h in frame)  # one averaged map's peaks
 
 
 def _depth_recording(path: Path, skip_depth_of: int, offset_ns: int) -> int:

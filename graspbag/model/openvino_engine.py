@@ -261,12 +261,6 @@ class Network(PeerNetwork):
         except RuntimeError as err:
             raise CheckpointError(f"OpenVINO cannot compile the network: {str(err)[:300]}") from err
 
-    def with_streams(self, streams: int) -> Network:
-        """The same network compiled to run ``streams`` batches at once (from as many threads)."""
-        return (
-            self if streams == self.in_flight else Network(self.model, self.precision, self.threads, streams)
-        )
-
     def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
         """The maps of one batch; safe from :attr:`in_flight` threads at once (each takes a free request)."""
         x = np.ascontiguousarray(pixels.cpu().numpy(), dtype=np.uint8)
