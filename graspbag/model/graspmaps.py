@@ -318,9 +318,8 @@ class QualityMapConfig:
 
 @dataclass(frozen=True)
 class TrainedWithOnnx:
-    tta: int = (
-        1  #: the single pass, unless ``--tta`` asks for the views' maps averaged (:func:`pool_quality_views`)
-    )
+    #: the single pass, unless ``--tta`` asks for the views' maps averaged (:func:`pool_quality_views`)
+    tta: int = 1
 
 
 def doubled_angle_map(into: Affine) -> NDArray[np.float64]:
