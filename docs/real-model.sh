@@ -450,16 +450,24 @@ if [ "$STAGE" = anchor ] || [ "$STAGE" = anchor-synthinit ]; then
   done
 fi
 
-if [ "$STAGE" = anchor-tta ]; then
-  # The pretrained anchor's nested models (STAGE=anchor-synthinit first) with test-time transforms: each
-  # image's views' four maps mapped back, the angle pairs turned with them, averaged, then the peaks.
+anchor_views() {
+  # The nested estimate of the anchors $OUT/$1-h0.onnx and -h1.onnx at each number of test-time views
+  # given after it: each image's views' four maps mapped back, the angle pairs turned with them,
+  # averaged, then the peaks.
+  local prefix=$1
+  shift
   for h in 0 1; do
-    for n in 2 4 8; do
-      graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-synthinit-h$h.onnx" --split object --holdout "$h" \
-        --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-synthinit-h$h-x$n.json" --force \
-        > "$OUT/ggcnn-synthinit-h$h-x$n.txt"
+    for n in "$@"; do
+      graspbag evaluate "$SAMPLE" --model "$OUT/$prefix-h$h.onnx" --split object --holdout "$h" \
+        --fold estimate --device cpu --tta "$n" --json "$OUT/$prefix-h$h-x$n.json" --force \
+        > "$OUT/$prefix-h$h-x$n.txt"
     done
   done
+}
+
+if [ "$STAGE" = anchor-tta ]; then
+  # The pretrained anchor's nested models (STAGE=anchor-synthinit first) with test-time transforms.
+  anchor_views ggcnn-synthinit 2 4 8
 fi
 
 if [ "$STAGE" = anchor-turns ]; then
@@ -474,12 +482,8 @@ if [ "$STAGE" = anchor-turns ]; then
     graspbag train-ggcnn "$SAMPLE" -o "$OUT/ggcnn-turns-h$h.onnx" --init "$OUT/ggcnn-turns-synth.onnx" --lr 3e-4 \
       --split object --fold -1 --holdout "$h" --epochs "$EPOCHS" --batch-size 8 --input-px 128 --crop-px 350 \
       "${TURNS[@]}" --force > "$OUT/ggcnn-turns-h$h.log" 2>&1
-    for n in 1 2 4 8; do
-      graspbag evaluate "$SAMPLE" --model "$OUT/ggcnn-turns-h$h.onnx" --split object --holdout "$h" \
-        --fold estimate --device cpu --tta "$n" --json "$OUT/ggcnn-turns-h$h-x$n.json" --force \
-        > "$OUT/ggcnn-turns-h$h-x$n.txt"
-    done
   done
+  anchor_views ggcnn-turns 1 2 4 8
 fi
 
 if [ "$STAGE" = anchor-rerank ]; then
