@@ -297,13 +297,13 @@ def pipeline(
         repeats=repeats,
         paper_model=paper_model,
         engine=engine,
-        io_threads=tuple(int(n) for n in io_threads.split(",")),
+        io_threads=_counts(io_threads, "--io-threads", "output-stage threads"),
         heatmaps=heatmaps,
         compression=compression,
         full_decode=full_decode,
         scene=scene,
         tta=tta,
-        in_flight=_in_flight_list(in_flight),
+        in_flight=() if in_flight is None else _counts(in_flight, "--in-flight", "batches in flight"),
     )
     if _skipped(r, as_json):
         return
@@ -534,16 +534,13 @@ def startup(
         click.echo(json.dumps(r))
 
 
-def _in_flight_list(text: str | None) -> tuple[int, ...]:
-    """``--in-flight 1,2`` → (1, 2); a value that is not a count of at least 1 is a usage error."""
-    if text is None:
-        return ()
+def _counts(text: str, option: str, what: str) -> tuple[int, ...]:
+    """``1,2`` → (1, 2): the comma-separated counts an option times in turns; anything else, or a count
+    under 1, is a usage error."""
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError:
         values = ()
     if not values or min(values) < 1:
-        raise click.BadParameter(
-            f"{text!r}: batches in flight, at least 1 each, comma-separated", param_hint="--in-flight"
-        )
+        raise click.BadParameter(f"{text!r}: {what}, at least 1 each, comma-separated", param_hint=option)
     return values

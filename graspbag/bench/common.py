@@ -6,11 +6,12 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 def machine(device: Any = None) -> dict[str, Any]:
@@ -97,58 +98,55 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0, scene: str
     """An MCAP of ``frames`` 640x480 JPEG camera frames (foxglove.CompressedImage) of synthetic objects:
     on the demo model's textured backgrounds, or (``scene="cornell"``) on the Cornell-like table of
     ``graspbag synth --scene cornell``, the images the real-image model is for."""
-    if scene == "cornell":
-        return _cornell_recording(Path(path), frames, seed)
-
     import cv2
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-    from graspbag.core.transforms import Affine
-    from graspbag.datasets.synth import SHAPES, SynthConfig, background_texture, render_view
     from graspbag.io.annotate import compressed_image
     from graspbag.io.mcapwriter import McapOutput
 
-    classes = sorted(SHAPES)
-    backgrounds = [background_texture((seed, 99, b)) for b in range(2)]
+    images = _cornell_frames(frames, seed) if scene == "cornell" else _textured_frames(frames, seed)
     with McapOutput(path, force=True) as out:
         ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
-        for i in range(frames):
-            rng = np.random.default_rng([seed, i])
-            shape = SHAPES[classes[i % len(classes)]](rng, SynthConfig())
-            pose = Affine.similarity(
-                angle_rad=rng.uniform(-math.pi, math.pi),
-                centre=(0.0, 0.0),
-                shift=(320 + rng.uniform(-40, 40), 240 + rng.uniform(-40, 40)),
-            )
-            rgb = render_view(shape, pose, backgrounds[i % 2], rng.uniform(40, 220, 3), rng)
-            _ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
+        for i, bgr in enumerate(images):
+            _ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
             t = 1_700_000_000 * 10**9 + i * 33_000_000
             out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
     return Path(path)
 
 
-def _cornell_recording(path: Path, frames: int, seed: int) -> Path:
-    """``frames`` Cornell-like scenes (:mod:`graspbag.datasets.scenes`) as a 640x480 JPEG recording."""
+def _textured_frames(frames: int, seed: int) -> Iterator[NDArray[np.uint8]]:
+    """``frames`` BGR 640x480 views of the synthetic shapes on the demo model's textured backgrounds."""
+    from graspbag.core.transforms import Affine
+    from graspbag.datasets.synth import SHAPES, SynthConfig, background_texture, render_view
+
+    classes = sorted(SHAPES)
+    backgrounds = [background_texture((seed, 99, b)) for b in range(2)]
+    for i in range(frames):
+        rng = np.random.default_rng([seed, i])
+        shape = SHAPES[classes[i % len(classes)]](rng, SynthConfig())
+        pose = Affine.similarity(
+            angle_rad=rng.uniform(-math.pi, math.pi),
+            centre=(0.0, 0.0),
+            shift=(320 + rng.uniform(-40, 40), 240 + rng.uniform(-40, 40)),
+        )
+        rgb = render_view(shape, pose, backgrounds[i % 2], rng.uniform(40, 220, 3), rng)
+        yield np.ascontiguousarray(rgb[:, :, ::-1])
+
+
+def _cornell_frames(frames: int, seed: int) -> Iterator[NDArray[np.uint8]]:
+    """``frames`` BGR Cornell-like scenes (:mod:`graspbag.datasets.scenes`), rendered by ``synth``."""
     import tempfile
 
     import cv2
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
     from graspbag.datasets.synth import SynthConfig, generate
-    from graspbag.io.annotate import compressed_image
-    from graspbag.io.mcapwriter import McapOutput
 
     with tempfile.TemporaryDirectory(prefix="graspbag-scenes-") as tmp:
         views = -(-frames // len(SynthConfig(scene="cornell").classes))  # one view per frame at least
-        config = SynthConfig(scene="cornell", objects_per_class=1, views=views, seed=seed)
-        generate(Path(tmp) / "scenes", config)
-        pngs = sorted((Path(tmp) / "scenes").rglob("pcd*r.png"))[:frames]
-        with McapOutput(path, force=True) as out:
-            ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
-            for i, png in enumerate(pngs):
-                bgr = cv2.imread(str(png), cv2.IMREAD_COLOR)
-                assert bgr is not None  # written just now by generate
-                _ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
-                t = 1_700_000_000 * 10**9 + i * 33_000_000
-                out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
-    return path
+        generate(
+            Path(tmp) / "scenes", SynthConfig(scene="cornell", objects_per_class=1, views=views, seed=seed)
+        )
+        for png in sorted((Path(tmp) / "scenes").rglob("pcd*r.png"))[:frames]:
+            bgr = cv2.imread(str(png), cv2.IMREAD_COLOR)
+            assert bgr is not None  # written just now by generate
+            yield np.asarray(bgr, dtype=np.uint8)
