@@ -90,6 +90,35 @@ def test_the_fastest_is_chosen_once_and_remembered(
     assert not autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px).from_cache
 
 
+def test_openvino_is_timed_with_the_runs_batches_in_flight(
+    tiny_model: Path, _cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run puts two batches through OpenVINO's streams at once: auto times it so (and only it), and
+    remembers that apart from the one-at-a-time measurement; a streamed timing is a real one."""
+    from graspbag.model import openvino_engine
+
+    if not openvino_engine.installed():
+        pytest.skip("needs OpenVINO (the [openvino] extra)")
+    ckpt = load_checkpoint(tiny_model)
+    pixels = torch.randint(0, 256, (2, 3, ckpt.config.input_px, ckpt.config.input_px), dtype=torch.uint8)
+    streamed = autoengine._time(ckpt, CPU, Engine.OPENVINO, Precision.FP32, pixels, streams=2)
+    assert 0 < streamed < float("inf")
+    seen: list[tuple[str, int]] = []
+
+    def timed(ckpt: object, device: object, engine: Engine, p: object, px: object, streams: int = 1) -> float:
+        seen.append((engine.value, streams))
+        return 1.0 if engine is Engine.OPENVINO else 2.0
+
+    monkeypatch.setattr(autoengine, "_time", timed)
+    two = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px, in_flight=2)
+    assert ("openvino", 2) in seen and all(s == 1 for e, s in seen if e != "openvino")
+    assert two.name == "openvino fp32" and "OpenVINO with 2 batches in flight" in two.why
+    seen.clear()
+    one = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px, in_flight=1)
+    assert not one.from_cache and ("openvino", 1) in seen and "in flight" not in one.why
+    assert autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px, in_flight=2).from_cache
+
+
 def test_a_run_with_engine_auto_says_what_it_chose(tmp_path: Path, tiny_model: Path) -> None:
     result, summary = graspbag_run(
         FIXTURES / "foxglove_json.mcap", tmp_path / "o.mcap", tiny_model, "--engine", "auto"

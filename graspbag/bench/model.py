@@ -151,7 +151,9 @@ def _auto(
     from graspbag.model.config import Precision
 
     wanted = None if precision is None else Precision(precision)
-    choice = choose(ckpt, dev, wanted, batch_size, model.config.input_px)
+    # one batch at a time, as this bench times every engine (a run times OpenVINO with its batches in
+    # flight, so where OpenVINO and another engine are close a run may choose otherwise)
+    choice = choose(ckpt, dev, wanted, batch_size, model.config.input_px, in_flight=1)
     timed = {f"{e} {p}": v / batch_size for e, each in by_engine.items() for p, v in each.items()}
     # auto's own candidates (the bench's int8 network, quantised on random pixels, is not one: a model
     # becomes an int8 candidate through export --int8 and its measured agreement)

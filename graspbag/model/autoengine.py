@@ -4,9 +4,13 @@ Which engine is fastest depends on the CPU's generation as much as on its instru
 EPYC OpenVINO's int8 ran the paper's model 2.08x the fused fp32 engine, on another 1.01x), so it is
 measured, not assumed: every candidate this checkpoint and this CPU support runs the real network on
 a batch of the run's size (one warm-up, then the median of a few timed passes), and the fastest wins.
+OpenVINO is timed as the run will use it: with the run's batches in flight (two on two or more
+threads, each on a stream of its own: ``graspbag.run.detector.batches_in_flight``), its frames per
+second over the batches that went through together; timed one batch at a time it would lose to an
+engine that the run, with its streams, is slower than.
 The choice is remembered under ``$GRASPBAG_CACHE_DIR/auto`` by what it depends on (the CPU's model,
-generation and capability, the checkpoint's sha256, the batch size, the precision asked for, the
-versions of torch, OpenVINO, onnxruntime and graspbag), so later runs pay nothing.
+generation and capability, the checkpoint's sha256, the batch size, the precision asked for,
+OpenVINO's batches in flight, the versions of torch, OpenVINO, onnxruntime and graspbag), so later runs pay nothing.
 
 Candidates on the CPU: the fused engine at fp32, and at bf16 where the CPU computes it natively (AMX
 or AVX-512 BF16); OpenVINO at every float precision it reports, and at int8 where the checkpoint
@@ -21,6 +25,7 @@ import hashlib
 import json
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, cast
 
@@ -118,7 +123,9 @@ def _int8_unusable(ckpt: Checkpoint) -> str | None:
     return None
 
 
-def _key(ckpt: Checkpoint, device: torch.device, precision: Precision | None, batch: int) -> str:
+def _key(
+    ckpt: Checkpoint, device: torch.device, precision: Precision | None, batch: int, in_flight: int
+) -> str:
     m = machine(device)
     parts = {
         "cpu": [m.get("cpu"), m.get("cpu_vendor"), m.get("cpu_family"), m.get("cpu_model_number")],
@@ -130,6 +137,7 @@ def _key(ckpt: Checkpoint, device: torch.device, precision: Precision | None, ba
         "int8": hashlib.sha256(ckpt.int8_openvino["bin"]).hexdigest()[:16] if ckpt.int8_openvino else None,
         "batch": batch,
         "precision": precision.value if precision else "auto",
+        "openvino_in_flight": in_flight,
         "torch": torch.__version__,
         "openvino": m.get("openvino"),
         "onnxruntime": _onnxruntime_version(),
@@ -150,10 +158,16 @@ def _onnxruntime_version() -> str | None:
 
 
 def choose(
-    ckpt: Checkpoint, device: torch.device, precision: Precision | None, batch: int, input_px: int
+    ckpt: Checkpoint,
+    device: torch.device,
+    precision: Precision | None,
+    batch: int,
+    input_px: int,
+    in_flight: int = 1,
 ) -> Choice:
     """The fastest candidate for ``ckpt`` on ``device`` at ``precision`` (None: any), from the cache
-    or measured now on a batch of ``batch`` frames of ``input_px`` pixels (see the module doc)."""
+    or measured now on a batch of ``batch`` frames of ``input_px`` pixels, OpenVINO with ``in_flight``
+    batches at once on as many streams (see the module doc)."""
     found, skipped = candidates(ckpt, device, precision)
     if not found:
         wanted = precision.value if precision else "any precision"
@@ -162,7 +176,7 @@ def choose(
         (engine, p) = found[0]
         rule = "the only candidate" if device.type == "cpu" else f"the rule on {device.type}"
         return Choice(engine.value, p.value, f"{rule} ({engine.value} {p.value})", skipped=skipped)
-    path = cache_root() / "auto" / f"{_key(ckpt, device, precision, batch)}.json"
+    path = cache_root() / "auto" / f"{_key(ckpt, device, precision, batch, in_flight)}.json"
     try:
         cached = json.loads(path.read_text())
         return Choice(**{**cached, "from_cache": True})
@@ -172,7 +186,8 @@ def choose(
     pixels = _example_input(ckpt, batch, input_px)
     for engine, p in found:
         try:
-            measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels)
+            streams = in_flight if engine is Engine.OPENVINO else 1
+            measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels, streams)
         except Exception as err:  # a runtime that cannot take this network (its own errors): no candidate
             skipped[f"{engine.value} {p.value}"] = f"{type(err).__name__}: {err}"[:300]
     if not measured:
@@ -180,10 +195,12 @@ def choose(
     best = min(measured, key=measured.__getitem__)
     engine_name, precision_name = best.split()
     others = ", ".join(f"{k} {v:.1f}" for k, v in sorted(measured.items(), key=lambda kv: kv[1]))
+    streamed = any(e is Engine.OPENVINO for e, _ in found) and in_flight > 1
+    how = f", OpenVINO with {in_flight} batches in flight" if streamed else ""
     choice = Choice(
         engine_name,
         precision_name,
-        f"the fastest here, ms per frame at batch {batch}: {others} ({_where()})",
+        f"the fastest here, ms per frame at batch {batch}{how}: {others} ({_where()})",
         {k: round(v, 3) for k, v in measured.items()},
         skipped,
     )
@@ -210,18 +227,36 @@ def _where() -> str:
 
 
 def _time(
-    ckpt: Checkpoint, device: torch.device, engine: Engine, precision: Precision, pixels: torch.Tensor
+    ckpt: Checkpoint,
+    device: torch.device,
+    engine: Engine,
+    precision: Precision,
+    pixels: torch.Tensor,
+    streams: int = 1,
 ) -> float:
-    """Median ms per frame of the network's forward pass with ``engine`` at ``precision``."""
-    predictor = Predictor(
-        ckpt.build_for(precision, engine.value), device, precision, RankingConfig(), engine=engine
+    """Median ms per frame of the network's forward pass with ``engine`` at ``precision``; with
+    ``streams`` > 1 (OpenVINO), that many batches at once from as many threads, ms per frame of all."""
+    network = (
+        ckpt.build_for(precision, engine.value, streams=streams)
+        if streams > 1
+        else ckpt.build_for(precision, engine.value)
     )
-    predictor.maps(pixels)  # warm-up: first-call allocations, OpenVINO's first inference
-    times = []
-    for _ in range(TIMED):
-        t0 = time.perf_counter()
-        predictor.maps(pixels)
-        times.append((time.perf_counter() - t0) * 1e3 / len(pixels))
+    predictor = Predictor(network, device, precision, RankingConfig(), engine=engine)
+    with ThreadPoolExecutor(streams) as pool:
+
+        def together() -> None:  # one batch on this thread, or every stream busy with one of its own
+            if streams == 1:
+                predictor.maps(pixels)
+                return
+            for f in [pool.submit(predictor.maps, pixels) for _ in range(streams)]:
+                f.result()
+
+        together()  # warm-up: first-call allocations, OpenVINO's first inference on every stream
+        times = []
+        for _ in range(TIMED):
+            t0 = time.perf_counter()
+            together()
+            times.append((time.perf_counter() - t0) * 1e3 / (streams * len(pixels)))
     return statistics.median(times)
 
 

@@ -115,8 +115,9 @@ class Detector:
             engine, precision = self._onnx_engine(engine, spec.precision)
         elif engine is Engine.AUTO:
             batch = spec.batch_size or default_batch_size(self.device)
+            streams, _ = self._in_flight(Engine.OPENVINO)  # OpenVINO timed as this run would use it
             self.engine_choice = choose(
-                self.ckpt, self.device, spec.precision, batch, self.ckpt.config.input_px
+                self.ckpt, self.device, spec.precision, batch, self.ckpt.config.input_px, streams
             )
             engine, precision = Engine(self.engine_choice.engine), Precision(self.engine_choice.precision)
         elif spec.precision is not None:
