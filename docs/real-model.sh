@@ -175,6 +175,11 @@ NESTED=(
   "bigsynth-cotrain|--init $OUT/big.pt --lr 3e-4 --mix $BIG/synth-cornell --mix-share 0.5"
   # STAGE=imagenet's pretrained EfficientNet-Lite0 (ImageNet, then synthetic), in place of the ResNet-18
   "lite0-chain|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4"
+  # the same at a 192 and a 256 px input (96 and 128 px maps), added after the shipped model was chosen:
+  # not among the selection's candidates (docs/real_model_table.py), measured beside it (STAGE=nested
+  # ONLY=lite0-chain-192, then STAGE=estimate RECIPE=lite0-chain-192; the same for 256)
+  "lite0-chain-192|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 192"
+  "lite0-chain-256|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256"
 )
 N_OPT=(--epochs "$N_EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force)
 if [ "$STAGE" = nested ]; then
@@ -214,33 +219,37 @@ if [ "$STAGE" = nested ]; then
   done
 fi
 if [ "$STAGE" = estimate ]; then
+  # RECIPE=name: that recipe measured on the held-out halves beside the selection (its own files,
+  # n$half-selected-name.pt, n$half-estimate-name-*.json), for a recipe added after the shipped model
+  # was chosen; without it, the recipe the inner folds chose (docs/real_model_table.py --select).
+  tag=${RECIPE:+-$RECIPE}
   for half in ${HALVES:-0 1}; do
-    chosen=$(python3 docs/real_model_table.py "$OUT" --select "$half")  # recipe[+poolN], the best inner mean
+    chosen=${RECIPE:-$(python3 docs/real_model_table.py "$OUT" --select "$half")}  # recipe[+poolN]
     for r in "${NESTED[@]}"; do
       IFS='|' read -r name extra <<<"$r"
       [ "$name" = "${chosen%+pool*}" ] || continue
       if [[ "$extra" == model:* ]]; then
-        graspbag export "${extra#model:}" -o "$OUT/n$half-selected.pt" --force > /dev/null  # as it is
+        graspbag export "${extra#model:}" -o "$OUT/n$half-selected$tag.pt" --force > /dev/null  # as it is
         for tta in plain pool4 pool8; do
           flags=(); [ "$tta" != plain ] && flags=(--tta "${tta#pool}" --tta-pool)
-          graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --every-fold --split object --holdout "$half" \
-            --fold estimate --device cpu "${flags[@]}" --json "$OUT/n$half-estimate-$tta.json" --force \
-            | tee "$OUT/n$half-estimate-$tta.eval.txt"
+          graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --every-fold --split object --holdout "$half" \
+            --fold estimate --device cpu "${flags[@]}" --json "$OUT/n$half-estimate$tag-$tta.json" --force \
+            | tee "$OUT/n$half-estimate$tag-$tta.eval.txt"
         done
         continue
       fi
       start=$(date +%s)
       # shellcheck disable=SC2086
-      graspbag train "$SAMPLE" -o "$OUT/n$half-selected.pt" --split object --holdout "$half" --fold -1 \
-        -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/n$half-selected.log" 2>&1
-      echo "n$half-selected ($chosen): $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-selected.time"
+      graspbag train "$SAMPLE" -o "$OUT/n$half-selected$tag.pt" --split object --holdout "$half" --fold -1 \
+        -M 5 "${NET[@]}" "${N_OPT[@]}" $extra > "$OUT/n$half-selected$tag.log" 2>&1
+      echo "n$half-selected ($chosen): $(( $(date +%s) - start )) s of training" | tee "$OUT/n$half-selected$tag.time"
       # Its own fold is the held-out half: measured once with the chosen inference (the estimate),
       # and, for the record only, with the other.
-      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu \
-        --json "$OUT/n$half-estimate-plain.json" --force | tee "$OUT/n$half-estimate-plain.eval.txt"
+      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu \
+        --json "$OUT/n$half-estimate$tag-plain.json" --force | tee "$OUT/n$half-estimate$tag-plain.eval.txt"
       for n in 4 8; do
-        graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected.pt" --device cpu --tta "$n" --tta-pool \
-          --json "$OUT/n$half-estimate-pool$n.json" --force | tee "$OUT/n$half-estimate-pool$n.eval.txt"
+        graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu --tta "$n" --tta-pool \
+          --json "$OUT/n$half-estimate$tag-pool$n.json" --force | tee "$OUT/n$half-estimate$tag-pool$n.eval.txt"
       done
     done
   done

@@ -3,6 +3,7 @@
 python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold object-wise recipes
 python3 docs/real_model_table.py OUT --nested                   # nested cross-validation
 python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
+python3 docs/real_model_table.py OUT --beside RECIPE            # a recipe measured beside the selection
 python3 docs/real_model_table.py OUT --ensemble                 # test-time transforms and ranking scores
 """
 
@@ -60,6 +61,8 @@ def main(out: Path) -> None:
             )
 
 
+#: the selection's candidates, fixed when the shipped model was chosen (lite0-chain-192, added later, is
+#: measured beside them: docs/real-model.sh, STAGE=estimate RECIPE=lite0-chain-192)
 NESTED = ["demo-only", "big-only", "synthinit", "cotrain", "bigsynth", "bigsynth-cotrain", "lite0-chain"]
 INFERENCE = {"": "plain", "+pool4": "pooled TTA x4", "+pool8": "pooled TTA x8"}
 
@@ -126,6 +129,31 @@ def measured_line(out: Path) -> str:
         f"{' / '.join(pct(t) for t in halves)} %), {pct(plain[1])} % with plain inference (graspbag run); "
         f"shipped: recipe {_split(chosen)[0]}{inference}"
     )
+
+
+def beside(out: Path, recipe: str) -> None:
+    """A recipe measured beside the selection (STAGE=estimate RECIPE=...): per inference, its inner-fold
+    mean top-1 per half, and on the held-out halves its top-1 and upper limit per half and over both,
+    with the selection's choice's held-out figures at the same inference."""
+    print(f"{recipe} | inner half 0 / 1 | held out half 0 / 1 | held out (both) | upper (both) | selection's")
+    for suffix, name in INFERENCE.items():
+        inner = [_report(out / f"n{h}-{recipe}{suffix}.json") for h in (0, 1)]
+        held = [_report(out / f"n{h}-estimate-{recipe}-{_estimate_file(suffix)}.json") for h in (0, 1)]
+        theirs = [_report(out / f"n{h}-estimate-{_estimate_file(suffix)}.json") for h in (0, 1)]
+        if any(r is None for r in [*inner, *held]):
+            continue
+        folds = [r["folds"][0] for r in held if r is not None]
+
+        def both(key: str, reports: list[dict[str, Any] | None]) -> str:
+            fs = [r["folds"][0] for r in reports if r is not None]
+            n = sum(f["images"] for f in fs)
+            return pct(sum(f["images"] * f[key] for f in fs) / n) if len(fs) == 2 else "-"
+
+        print(
+            f"{name} | {' / '.join(pct(r['mean']['top1']) for r in inner if r is not None)} | "
+            f"{' / '.join(pct(f['top1']) for f in folds)} | {both('top1', held)} | {both('upper', held)} | "
+            f"{both('top1', theirs)}"
+        )
 
 
 def nested(out: Path) -> None:
@@ -231,6 +259,8 @@ if __name__ == "__main__":
         print(select(Path(sys.argv[1]), sys.argv[3]))
     elif len(sys.argv) > 2 and sys.argv[2] == "--measured":
         print(measured_line(Path(sys.argv[1])))
+    elif len(sys.argv) > 3 and sys.argv[2] == "--beside":
+        beside(Path(sys.argv[1]), sys.argv[3])
     elif len(sys.argv) > 2 and sys.argv[2] == "--nested":
         nested(Path(sys.argv[1]))
     else:
