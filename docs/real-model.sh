@@ -258,7 +258,10 @@ fi
 if [ "$STAGE" = ship ]; then
   # The shipped cornell-sample (replacing STAGE=final's): the recipe and inference with the best mean
   # over both halves' inner folds, trained on all 50 images; graspbag models carries the nested estimate.
-  chosen=$(python3 docs/real_model_table.py "$OUT" --select all)
+  # RECIPE=name TTA=N: a recipe measured beside the selection (STAGE=estimate RECIPE=name), shipped with
+  # N transforms and its held-out figures (how today's cornell-sample was made: RECIPE=lite0-chain-256 TTA=1).
+  chosen=${RECIPE:+$RECIPE+pool${TTA:-1}}
+  chosen=${chosen:-$(python3 docs/real_model_table.py "$OUT" --select all)}
   for r in "${NESTED[@]}"; do
     IFS='|' read -r name extra <<<"$r"
     [ "$name" = "${chosen%+pool*}" ] || continue
@@ -270,9 +273,16 @@ if [ "$STAGE" = ship ]; then
     echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
   done
   inference=(--tta 1); [[ "$chosen" == *+pool* ]] && inference=(--tta "${chosen##*+pool}")  # as it was chosen
+  if [ -n "${RECIPE:-}" ]; then
+    measured=$(python3 docs/real_model_table.py "$OUT" --measured-beside "$RECIPE" "${TTA:-1}")
+  else
+    measured=$(python3 docs/real_model_table.py "$OUT" --measured)
+  fi
   graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force "${inference[@]}" \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
-    --measured "$(python3 docs/real_model_table.py "$OUT" --measured)"
+    --measured "$measured"
+  # its int8 network beside it, calibrated on its own training images (docs/int8.md)
+  graspbag export cornell-sample --int8 --beside --calibrate "$SAMPLE" --calibration-images 50 --force
   graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --force | tee "$OUT/final-whole.txt"
   graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --tta 1 --force | grep '^| mean'
 fi
@@ -413,6 +423,8 @@ if [ "$STAGE" = imagenet ]; then
     "synthinit|${NET[*]} --init demo --lr 3e-4"
     "lite0-chain|${LITE[*]} --init $OUT/lite0-synth.pt --lr 3e-4"
     "lite0-imagenet|${LITE[*]} --backbone-weights imagenet --init demo --lr 3e-4"
+    # added after the nested halves measured it (STAGE=estimate RECIPE=lite0-chain-256): the chain at 256 px
+    "lite0-chain-256|${LITE[*]} --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256"
   )
   for r in "${IMAGENET_RECIPES[@]}"; do
     IFS='|' read -r name extra <<<"$r"

@@ -4,6 +4,7 @@ python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold obj
 python3 docs/real_model_table.py OUT --nested                   # nested cross-validation
 python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
 python3 docs/real_model_table.py OUT --beside RECIPE            # a recipe measured beside the selection
+python3 docs/real_model_table.py OUT --measured-beside RECIPE N # graspbag models' line for it, N transforms
 python3 docs/real_model_table.py OUT --ensemble                 # test-time transforms and ranking scores
 """
 
@@ -156,6 +157,38 @@ def beside(out: Path, recipe: str) -> None:
         )
 
 
+def measured_beside(out: Path, recipe: str, tta: int) -> str:
+    """What ``graspbag models`` says of a shipped model of a recipe measured beside the selection
+    (``beside``), run with ``tta`` transforms by default (1, 4 or 8)."""
+    figures = {}
+    for n in (1, 4, 8):
+        reports = [
+            _report(out / f"n{h}-estimate-{recipe}-{'plain' if n == 1 else f'pool{n}'}.json") for h in (0, 1)
+        ]
+        if any(r is None for r in reports):
+            raise SystemExit(f"{out}: no held-out figures of {recipe} (STAGE=estimate RECIPE={recipe})")
+        folds = [r["folds"][0] for r in reports if r is not None]
+        images = sum(f["images"] for f in folds)
+        figures[n] = (
+            images,
+            sum(f["images"] * f["top1"] for f in folds) / images,
+            [f["top1"] for f in folds],
+        )
+
+    def how(n: int) -> str:
+        return "the single pass" if n == 1 else f"{n} test-time transforms ranked together (--tta {n})"
+
+    images, top1, halves = figures[tta]
+    others = "; ".join(f"{pct(figures[n][1])} % with {how(n)}" for n in (1, 4, 8) if n != tta)
+    return (
+        f"nested object-wise CV on the 50-image Cornell sample (the recipe fixed, trained on each half and "
+        f"measured once on the other; measured beside the inner-fold selection, docs/real-model.md): "
+        f"{pct(top1)} % top-1 on {images} held-out images of unseen objects (halves "
+        f"{' / '.join(pct(t) for t in halves)} %) with {how(tta)}, its default; {others}; "
+        f"shipped: recipe {recipe}"
+    )
+
+
 def nested(out: Path) -> None:
     for half in (0, 1):
         print(f"Held-out half {half}: inner folds (top-1 per fold, percent)")
@@ -259,6 +292,8 @@ if __name__ == "__main__":
         print(select(Path(sys.argv[1]), sys.argv[3]))
     elif len(sys.argv) > 2 and sys.argv[2] == "--measured":
         print(measured_line(Path(sys.argv[1])))
+    elif len(sys.argv) > 4 and sys.argv[2] == "--measured-beside":
+        print(measured_beside(Path(sys.argv[1]), sys.argv[3], int(sys.argv[4])))
     elif len(sys.argv) > 3 and sys.argv[2] == "--beside":
         beside(Path(sys.argv[1]), sys.argv[3])
     elif len(sys.argv) > 2 and sys.argv[2] == "--nested":

@@ -26,8 +26,11 @@ def test_it_ships_with_its_label_and_gate() -> None:
     assert {v.dtype for v in ckpt.state_dict.values() if v.is_floating_point()} == {torch.float16}
     # What held-out objects measure of it: the nested estimate, with the inference it holds for.
     assert "nested object-wise CV" in ckpt.provenance["measured"]
-    assert "with the single pass" in ckpt.provenance["measured"]
-    assert ckpt.trained_with.tta == 4 and "4 test-time transforms" in ckpt.provenance["measured"]
+    assert "with the single pass, its default" in ckpt.provenance["measured"]
+    assert "with 4 test-time transforms" in ckpt.provenance["measured"]  # the user's levers, measured
+    # the EfficientNet-Lite0 chain at 256 px (docs/real-model.md: "The chain at larger inputs")
+    assert ckpt.trained_with.tta == 1 and ckpt.config.backbone == "efficientnet_lite0"
+    assert ckpt.config.input_px == 256
 
 
 def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path) -> None:
@@ -72,8 +75,9 @@ def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: 
 
 
 def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
-    """cornell-sample's int8 network is in a file of its own (3.2 MB), calibrated on its own training
-    data, with its agreement with fp32 (0.98), which makes it an --engine auto candidate."""
+    """cornell-sample's int8 network is in a file of its own (1.4 MB), calibrated on its own training
+    data, with its agreement with fp32 (0.80: its top-1 differs from fp32's on a fifth of the images),
+    which keeps it out of --engine auto's candidates, with the reason; --precision int8 runs it."""
     import torch
 
     from graspbag.model import precision
@@ -94,8 +98,11 @@ def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
         pytest.skip(f"needs int8: {precision.cpu_int8().reason}")
     found, skipped = candidates(ckpt, torch.device("cpu"), Precision.INT8)
     usable = record["agreement"] >= MIN_INT8_AGREEMENT
-    assert usable and (Engine.OPENVINO, Precision.INT8) in found, skipped
-    x = torch.randint(0, 256, (2, 3, 128, 128), dtype=torch.uint8)
+    assert usable == ((Engine.OPENVINO, Precision.INT8) in found), skipped
+    if not usable:
+        assert f"agrees with fp32 on {record['agreement']:.2f}" in skipped["openvino int8"]
+    px = ckpt.config.input_px
+    x = torch.randint(0, 256, (2, 3, px, px), dtype=torch.uint8)
     with torch.no_grad():  # it runs (its quality against fp32 is the agreement measured at export)
         q, f = ckpt.build_for(Precision.INT8)(x), ckpt.build()(x).maps
     assert q.shape == f.shape and bool(torch.isfinite(q).all())

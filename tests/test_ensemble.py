@@ -114,7 +114,8 @@ def test_a_model_carries_the_inference_it_was_measured_with(tmp_path: Path, tiny
 def test_the_shipped_real_image_model_lists_its_inference() -> None:
     result = invoke("models", "--json")
     rows = {r["name"]: r for r in json.loads(result.output)["models"]}
-    assert rows["cornell-sample"]["inference"]["tta"] > 1  # measured with the ensemble: run uses it
+    # measured with the single pass (at 256 px it is as right as its ensemble at 128 px was): run uses it
+    assert rows["cornell-sample"]["inference"]["tta"] == 1
     assert rows["demo"]["inference"]["tta"] == 1  # the synthetic fixtures' baselines are the single pass
     assert "inference:" in invoke("models").output
 
