@@ -10,7 +10,8 @@ second over the batches that went through together; timed one batch at a time it
 engine that the run, with its streams, is slower than.
 The choice is remembered under ``$GRASPBAG_CACHE_DIR/auto`` by what it depends on (the CPU's model,
 generation and capability, the checkpoint's sha256, the batch size, the precision asked for,
-OpenVINO's batches in flight, the versions of torch, OpenVINO, onnxruntime and graspbag), so later runs pay nothing.
+OpenVINO's batches in flight, the versions of torch, OpenVINO, onnxruntime and graspbag), so later
+runs pay nothing.
 
 Candidates on the CPU: the fused engine at fp32, and at bf16 where the CPU computes it natively (AMX
 or AVX-512 BF16); OpenVINO at every float precision it reports, and at int8 where the checkpoint
