@@ -99,18 +99,31 @@ def select(out: Path, half: str) -> str:
     return key
 
 
+def _pooled(reports: list[dict[str, Any] | None], key: str = "top1") -> tuple[int, float, list[float]] | None:
+    """(images, ``key`` over both held-out halves weighted by their images, per half) of the halves'
+    held-out reports; None when one is missing."""
+    if any(r is None for r in reports):
+        return None
+    folds = [r["folds"][0] for r in reports if r is not None]
+    images = sum(f["images"] for f in folds)
+    return images, sum(f["images"] * f[key] for f in folds) / images, [f[key] for f in folds]
+
+
+def _held_out(out: Path, suffix: str, recipe: str = "", halves: tuple[str, ...] = ("0", "1")) -> list[Any]:
+    """The held-out halves' reports at an inference (``suffix``), of the selection's choice or, with
+    ``recipe``, of that recipe measured beside it."""
+    tag = f"-{recipe}" if recipe else ""
+    return [_report(out / f"n{h}-estimate{tag}-{_estimate_file(suffix)}.json") for h in halves]
+
+
 def estimate(out: Path, inference: str = "chosen") -> tuple[int, float, list[float]] | None:
     """(images, top-1, per half) of the recipes chosen without their held-out half, measured on it with
     the chosen inference (or "plain": the same models with plain inference)."""
-    halves = []
+    reports = []
     for half in ("0", "1"):
         suffix = _split(select(out, half))[1] if inference == "chosen" else ""
-        r = _report(out / f"n{half}-estimate-{_estimate_file(suffix)}.json")
-        if r is None:
-            return None
-        halves.append((r["folds"][0]["images"], r["folds"][0]["top1"]))
-    images = sum(n for n, _ in halves)
-    return images, sum(n * t for n, t in halves) / images, [t for _, t in halves]
+        reports += _held_out(out, suffix, halves=(half,))
+    return _pooled(reports)
 
 
 def measured_line(out: Path) -> str:
@@ -139,21 +152,17 @@ def beside(out: Path, recipe: str) -> None:
     print(f"{recipe} | inner half 0 / 1 | held out half 0 / 1 | held out (both) | upper (both) | selection's")
     for suffix, name in INFERENCE.items():
         inner = [_report(out / f"n{h}-{recipe}{suffix}.json") for h in (0, 1)]
-        held = [_report(out / f"n{h}-estimate-{recipe}-{_estimate_file(suffix)}.json") for h in (0, 1)]
-        theirs = [_report(out / f"n{h}-estimate-{_estimate_file(suffix)}.json") for h in (0, 1)]
-        if any(r is None for r in [*inner, *held]):
+        held, upper = (
+            _pooled(_held_out(out, suffix, recipe)),
+            _pooled(_held_out(out, suffix, recipe), "upper"),
+        )
+        if held is None or upper is None or any(r is None for r in inner):
             continue
-        folds = [r["folds"][0] for r in held if r is not None]
-
-        def both(key: str, reports: list[dict[str, Any] | None]) -> str:
-            fs = [r["folds"][0] for r in reports if r is not None]
-            n = sum(f["images"] for f in fs)
-            return pct(sum(f["images"] * f[key] for f in fs) / n) if len(fs) == 2 else "-"
-
+        theirs = _pooled(_held_out(out, suffix))
         print(
             f"{name} | {' / '.join(pct(r['mean']['top1']) for r in inner if r is not None)} | "
-            f"{' / '.join(pct(f['top1']) for f in folds)} | {both('top1', held)} | {both('upper', held)} | "
-            f"{both('top1', theirs)}"
+            f"{' / '.join(pct(t) for t in held[2])} | {pct(held[1])} | {pct(upper[1])} | "
+            f"{pct(theirs[1]) if theirs else '-'}"
         )
 
 
@@ -161,25 +170,17 @@ def measured_beside(out: Path, recipe: str, tta: int) -> str:
     """What ``graspbag models`` says of a shipped model of a recipe measured beside the selection
     (``beside``), run with ``tta`` transforms by default (1, 4 or 8)."""
     figures = {}
-    for n in (1, 4, 8):
-        reports = [
-            _report(out / f"n{h}-estimate-{recipe}-{'plain' if n == 1 else f'pool{n}'}.json") for h in (0, 1)
-        ]
-        if any(r is None for r in reports):
+    for suffix in INFERENCE:
+        found = _pooled(_held_out(out, suffix, recipe))
+        if found is None:
             raise SystemExit(f"{out}: no held-out figures of {recipe} (STAGE=estimate RECIPE={recipe})")
-        folds = [r["folds"][0] for r in reports if r is not None]
-        images = sum(f["images"] for f in folds)
-        figures[n] = (
-            images,
-            sum(f["images"] * f["top1"] for f in folds) / images,
-            [f["top1"] for f in folds],
-        )
+        figures[int(suffix.removeprefix("+pool") or 1)] = found
 
     def how(n: int) -> str:
         return "the single pass" if n == 1 else f"{n} test-time transforms ranked together (--tta {n})"
 
     images, top1, halves = figures[tta]
-    others = "; ".join(f"{pct(figures[n][1])} % with {how(n)}" for n in (1, 4, 8) if n != tta)
+    others = "; ".join(f"{pct(v[1])} % with {how(n)}" for n, v in figures.items() if n != tta)
     return (
         f"nested object-wise CV on the 50-image Cornell sample (the recipe fixed, trained on each half and "
         f"measured once on the other; measured beside the inner-fold selection, docs/real-model.md): "

@@ -196,7 +196,7 @@ def choose(
     best = min(measured, key=measured.__getitem__)
     engine_name, precision_name = best.split()
     others = ", ".join(f"{k} {v:.1f}" for k, v in sorted(measured.items(), key=lambda kv: kv[1]))
-    streamed = any(e is Engine.OPENVINO for e, _ in found) and in_flight > 1
+    streamed = in_flight > 1 and any(k.startswith(f"{Engine.OPENVINO.value} ") for k in measured)
     how = f", OpenVINO with {in_flight} batches in flight" if streamed else ""
     choice = Choice(
         engine_name,
@@ -237,11 +237,7 @@ def _time(
 ) -> float:
     """Median ms per frame of the network's forward pass with ``engine`` at ``precision``; with
     ``streams`` > 1 (OpenVINO), that many batches at once from as many threads, ms per frame of all."""
-    network = (
-        ckpt.build_for(precision, engine.value, streams=streams)
-        if streams > 1
-        else ckpt.build_for(precision, engine.value)
-    )
+    network = ckpt.build_for(precision, engine.value, streams=streams)
     predictor = Predictor(network, device, precision, RankingConfig(), engine=engine)
     with ThreadPoolExecutor(streams) as pool:
 

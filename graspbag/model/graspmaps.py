@@ -404,7 +404,15 @@ class QualityMapModel:
             )
         return replace(base, score=Score.PEAK)
 
-    def build_for(self, precision: Precision | str, engine: str = "onnxruntime") -> QualityMapNetwork:
+    def build_for(
+        self, precision: Precision | str, engine: str = "onnxruntime", streams: int = 1
+    ) -> QualityMapNetwork:
+        """The network in ``engine``; ``streams`` as :meth:`graspbag.model.checkpoint.Checkpoint.build_for`
+        takes it, but an ONNX detector runs one batch at a time (``batches_in_flight`` gives it 1)."""
+        if streams != 1:
+            raise ConfigError(
+                f"{self.path.name} is an ONNX model: it runs one batch at a time, not {streams}"
+            )
         if engine not in ENGINES:
             raise ConfigError(
                 f"--engine {engine}: {self.path.name} is an ONNX model; it runs in onnxruntime or openvino "

@@ -127,11 +127,7 @@ class Detector:
         else:
             precision = default_precision(self.device)
         self.in_flight, self.in_flight_why = self._in_flight(Engine(engine))
-        network = (
-            self.ckpt.build_for(precision, engine, streams=self.in_flight)
-            if self.in_flight > 1
-            else self.ckpt.build_for(precision, engine)
-        )
+        network = self.ckpt.build_for(precision, engine, streams=self.in_flight)  # streams: OpenVINO's
         self.predictor = Predictor(network, self.device, precision, self.ranking, engine=engine)
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
         #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
