@@ -191,3 +191,42 @@ def test_an_int8_network_beside_the_checkpoint_is_found_and_only_for_it(
         and "made for another checkpoint" in moved.provenance["int8_beside_ignored"]
     )
     assert invoke("export", ckpt_path, "-o", tmp_path / "x.pt", "--beside").exit_code == 2
+
+
+@pytest.mark.parametrize("backbone, stem", [("resnet18", 1), ("efficientnet_lite0", 4)])
+def test_the_stem_and_the_heads_stay_fp32_and_every_image_calibrates(
+    backbone: str, stem: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The int8 network quantises every convolution's input but the stem's (the encoder's convolutions
+    at half the input's size: a ResNet's 7x7, a Lite's stem and first block) and the heads'; NNCF is
+    asked for enough items that its full bias correction (a fifth of them) sees every batch."""
+    nncf = pytest.importorskip("nncf")
+    from graspbag.model import openvino_engine
+    from graspbag.model.config import ModelConfig
+    from graspbag.model.network import Fcrn
+
+    torch.manual_seed(0)
+    model = Fcrn(ModelConfig(backbone=backbone, encoder_stages=3, hypotheses=3, input_px=64)).eval()
+    batches = [torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8) for _ in range(3)]
+    asked: dict[str, int] = {}
+    quantize = nncf.quantize
+
+    def recording(*args: object, **kwargs: object) -> object:
+        asked["subset_size"] = int(kwargs["subset_size"])  # type: ignore[call-overload]
+        return quantize(*args, **kwargs)
+
+    monkeypatch.setattr(nncf, "quantize", recording)
+    quantised, images = openvino_engine.quantise(model, 64, batches)
+    assert images == 6 and asked["subset_size"] // 5 >= len(batches)
+    convs = [op for op in quantised.get_ordered_ops() if op.get_type_name().endswith("Convolution")]
+
+    def quantised_input(op: object) -> bool:
+        node = op.input_value(0).get_node()  # type: ignore[attr-defined]
+        while node.get_type_name() == "MaxPool":  # NNCF quantises before it (a ResNet's stem pool)
+            node = node.input_value(0).get_node()
+        return bool(node.get_type_name() == "FakeQuantize")
+
+    from_fq = [quantised_input(op) for op in convs]
+    heads = ["heads" in op.get_friendly_name() for op in convs]
+    assert heads[-1] and not from_fq[-1]
+    assert from_fq[:stem] == [False] * stem and all(from_fq[stem:-1]), from_fq

@@ -37,9 +37,11 @@ INSTALL = "pip install 'graspbag[openvino]' (openvino, and nncf for int8)"
 #: the heads (the maps the GMM ranking fits) stay in fp32 in an int8 network: small errors there swap
 #: hypotheses that score alike
 KEEP_FLOAT = r".*heads.*"
+BIAS_CORRECTION_SHARE = 5  #: NNCF's full bias correction uses 1/5 of ``subset_size`` items
 FLOW = (
     "NNCF post-training quantisation of the OpenVINO network (the performance preset: symmetric int8; full "
-    "bias correction; the heads kept fp32)"
+    "bias correction on every calibration image; the heads and the stem (the encoder's convolutions at "
+    "half the input's size) kept fp32)"
 )
 
 
@@ -213,13 +215,34 @@ def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tup
         quantised = nncf.quantize(
             float_model,
             nncf.Dataset(images),
-            subset_size=len(images),
+            # NNCF counts the dataset's items (our batches), and its full bias correction takes a fifth
+            # of subset_size: five times the batches, so that it, like the ranges, sees every image (with
+            # len(images) it saw one batch of 8)
+            subset_size=BIAS_CORRECTION_SHARE * len(images),
             # the full bias correction: top-1 agreement with fp32 on the real sample 0.98 against 0.96
-            # with the fast one (cornell-sample, 50 images), at the same speed
+            # with the fast one (the ResNet-18 cornell-sample, 50 images), at the same speed
             fast_bias_correction=False,
-            ignored_scope=nncf.IgnoredScope(patterns=[KEEP_FLOAT], validate=False),
+            ignored_scope=nncf.IgnoredScope(
+                names=stem_convolutions(float_model, input_px), patterns=[KEEP_FLOAT], validate=False
+            ),
         )
     return quantised, count
+
+
+def stem_convolutions(float_model: Any, input_px: int) -> list[str]:
+    """The names of the network's first convolutions, up to the first whose output is smaller than half
+    the input: the stem (a ResNet's 7x7 convolution; an EfficientNet-Lite's stem and first block), kept
+    fp32 in an int8 network. On cornell-sample (EfficientNet-Lite0, 256 px) the quantised stem was half
+    of the int8 maps' error (max |int8 - fp32| 0.21 of the peak, 0.11 with it kept fp32), for about a
+    tenth more int8 forward time (``docs/int8.md``)."""
+    names = []
+    for op in float_model.get_ordered_ops():
+        if op.get_type_name() in ("Convolution", "GroupConvolution"):
+            rows = op.get_output_partial_shape(0)[2]
+            if rows.is_static and rows.get_length() < input_px // 2:
+                break
+            names.append(op.get_friendly_name())
+    return names
 
 
 class Network(PeerNetwork):
