@@ -55,6 +55,35 @@ def test_an_int8_network_is_a_candidate_only_with_its_agreement_measured(tiny_mo
     assert "agrees with fp32 on 0.90" in (autoengine._int8_unusable(low) or "")
     good = replace(carrying, provenance={**ckpt.provenance, "int8": {"agreement": 0.99}})
     assert autoengine._int8_unusable(good) is None
+    # the gate is auto's own choice of precision: --precision int8 asked for it, whatever it agreed on
+    assert autoengine._int8_unusable(low, gated=False) is None
+    assert "carries no int8 network" in (autoengine._int8_unusable(ckpt, gated=False) or "")
+
+
+def test_precision_int8_runs_an_int8_network_auto_would_not_choose(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """cornell-sample's int8 network agrees with fp32 under the 0.98 auto asks: a plain run leaves it
+    out, --precision int8 with the default --engine auto runs it (in OpenVINO, the only engine)."""
+    from graspbag.model import openvino_engine
+    from graspbag.model.shipped import resolve_model
+
+    if not openvino_engine.installed() or not openvino_engine.support(Precision.INT8)[0]:
+        pytest.skip("needs OpenVINO with int8 on this CPU")
+    ckpt = load_checkpoint(resolve_model("cornell-sample"))
+    agreement = ckpt.provenance["int8"]["agreement"]
+    assert agreement < autoengine.MIN_INT8_AGREEMENT  # what this test is about; re-export: revisit
+    found, skipped = autoengine.candidates(ckpt, CPU, None)
+    assert (Engine.OPENVINO, Precision.INT8) not in found and "agrees with fp32" in skipped["openvino int8"]
+    assert autoengine.candidates(ckpt, CPU, Precision.INT8)[0] == [(Engine.OPENVINO, Precision.INT8)]
+    monkeypatch.delenv("GRASPBAG_ENGINE")
+    result, summary = graspbag_run(
+        FIXTURES / "foxglove_json.mcap", tmp_path / "o.mcap", "cornell-sample", "--precision", "int8"
+    )
+    assert result.exit_code == 0, result.output
+    choice = summary["engine_choice"]
+    assert (choice["engine"], choice["precision"]) == ("openvino", "int8")
+    assert summary["frames_ok"] == summary["frames_in"] > 0
 
 
 def test_the_fastest_is_chosen_once_and_remembered(

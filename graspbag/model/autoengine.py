@@ -97,7 +97,8 @@ def candidates(
             else:
                 skipped[f"fused {p.value}"] = "this CPU has no native bf16 convolutions (AMX or AVX-512 BF16)"
         if p is Precision.INT8:
-            why = _int8_unusable(ckpt)
+            # the agreement gate is for auto's own choice of precision; --precision int8 asked for it
+            why = _int8_unusable(ckpt, gated=precision is None)
             if why is None and ov and openvino_engine.support(p)[0]:
                 out.append((Engine.OPENVINO, p))
             else:
@@ -110,10 +111,13 @@ def candidates(
     return out, skipped
 
 
-def _int8_unusable(ckpt: Checkpoint) -> str | None:
-    """Why the checkpoint's int8 network is not a candidate (None: it is)."""
+def _int8_unusable(ckpt: Checkpoint, gated: bool = True) -> str | None:
+    """Why the checkpoint's int8 network is not a candidate (None: it is); ``gated``: only if its
+    agreement with fp32 was measured at :data:`MIN_INT8_AGREEMENT` or more."""
     if ckpt.int8_openvino is None:
         return "the checkpoint carries no int8 network (graspbag export --int8)"
+    if not gated:
+        return None
     agreement = ckpt.provenance.get("int8", {}).get("agreement")
     if agreement is None:
         return "its int8 network's agreement with fp32 was not measured"
