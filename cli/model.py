@@ -481,6 +481,7 @@ def models(as_json: bool) -> None:
     """The shipped models (choose one with --model NAME): label, training data, config, measured accuracy."""
     import json
 
+    from graspbag.model.autoengine import MIN_INT8_AGREEMENT
     from graspbag.model.checkpoint import load_checkpoint
     from graspbag.model.shipped import DEFAULT_MODEL, SHIPPED, shipped_path
 
@@ -552,8 +553,8 @@ def models(as_json: bool) -> None:
                 )
                 + (
                     ""
-                    if float(i8.get("agreement", 0)) >= 0.98
-                    else " (under 0.98: --engine auto leaves it out)"
+                    if float(i8.get("agreement", 0)) >= MIN_INT8_AGREEMENT
+                    else f" (under {MIN_INT8_AGREEMENT}: --precision auto leaves it out, --precision int8 runs it)"
                 )
             )
         if row["measured"]:
