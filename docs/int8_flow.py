@@ -1,6 +1,6 @@
 """The int8 flow's two choices measured on a model and the real sample (docs/int8.md's table).
 
-python3 docs/int8_flow.py SAMPLE_DIR [--model cornell-sample]
+python3 docs/int8_flow.py SAMPLE_DIR [--model cornell-sample] [--noise]
 
 For each variant (the stem quantised or kept fp32; NNCF's full bias correction on one batch, what
 ``subset_size`` = the number of batches gave, or on every calibration image): the int8 network
@@ -9,6 +9,10 @@ calibrated on the sample's images, its top-1 agreement with fp32 (the rectangle 
 test-time views (inputs it was not calibrated on), the maps' error (max |int8 - fp32| over the
 frame's peak, mean over the images), then each network's int8 throughput with two batches in
 flight, timed in alternating turns in one process (the machine's speed drifts).
+
+``--noise``: instead, how far the ranking itself tolerates small errors: the fp32 maps of the images
+and their views with independent noise of a share of each frame's peak added to every pixel, top-1
+agreement with the clean maps.
 """
 
 from __future__ import annotations
@@ -97,15 +101,40 @@ def throughput(networks: dict[str, Any], batch: torch.Tensor, turns: int = 8) ->
     return {k: float(np.median(v)) for k, v in rates.items()}
 
 
+def noise_tolerance(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
+    from graspbag.core.metric import top1_agreement
+    from graspbag.core.ranking import RankingConfig, rank_maps
+    from graspbag.core.transforms import Affine
+
+    ranking = ckpt.ranking(RankingConfig())
+    with torch.no_grad():
+        maps = torch.cat([model(b).maps for b in inputs]).numpy()
+
+    def tops(m: np.ndarray) -> list[Any]:
+        ranked = rank_maps(m, ranking).all_hypotheses([Affine.identity()] * len(m))
+        return [h[0].grasp for h in ranked]
+
+    clean, rng = tops(maps), np.random.default_rng(0)
+    peak = np.abs(maps).max(axis=(1, 2, 3), keepdims=True)
+    for share in (0.002, 0.005, 0.01, 0.02):
+        noisy = maps + rng.normal(0.0, share, maps.shape).astype(np.float32) * peak
+        agreement = top1_agreement(clean, tops(noisy))
+        print(f"noise {100 * share:.1f} % of the peak: top-1 agreement {agreement:.3f} ({len(maps)} maps)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sample", type=Path)
     parser.add_argument("--model", default="cornell-sample")
+    parser.add_argument("--noise", action="store_true", help="the ranking's tolerance of noise instead")
     args = parser.parse_args()
     ckpt = load_model(resolve_model(args.model))
     model, pre = ckpt.build().eval(), ckpt.preprocess()
     batches = list(calibration_batches(args.sample, pre, 64))
     views = other_views(args.sample, pre)
+    if args.noise:
+        noise_tolerance(ckpt, model, batches + views)
+        return
     networks = {}
     print(f"{args.model}: {sum(map(len, batches))} calibration images, {sum(map(len, views))} other views")
     print("| variant | agreement, its images | agreement, other views | map error | int8 frames/s |")
