@@ -233,8 +233,8 @@ def stem_convolutions(float_model: Any, input_px: int) -> list[str]:
     """The names of the network's first convolutions, up to the first whose output is smaller than half
     the input: the stem (a ResNet's 7x7 convolution; an EfficientNet-Lite's stem and first block), kept
     fp32 in an int8 network. On cornell-sample (EfficientNet-Lite0, 256 px) the quantised stem was half
-    of the int8 maps' error (max |int8 - fp32| 0.21 of the peak, 0.11 with it kept fp32), for about a
-    tenth more int8 forward time (``docs/int8.md``)."""
+    of the int8 maps' error (max |int8 - fp32| 0.21 of the peak, 0.11 with it kept fp32), for 5-10 %
+    fewer int8 frames/s (``docs/int8.md``)."""
     names = []
     for op in float_model.get_ordered_ops():
         if op.get_type_name() in ("Convolution", "GroupConvolution"):
