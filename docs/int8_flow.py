@@ -12,7 +12,8 @@ flight, timed in alternating turns in one process (the machine's speed drifts).
 
 ``--noise``: instead, how far the ranking itself tolerates small errors: the fp32 maps of the images
 and their views with independent noise of a share of each frame's peak added to every pixel, top-1
-agreement with the clean maps.
+agreement with the clean maps; and the model's own int8 network's error in the same terms (RMS over
+the pixels, median over the first images).
 """
 
 from __future__ import annotations
@@ -114,6 +115,14 @@ def noise_tolerance(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
         ranked = rank_maps(m, ranking).all_hypotheses([Affine.identity()] * len(m))
         return [h[0].grasp for h in ranked]
 
+    if ckpt.int8_openvino is not None:  # the shipped int8 network's own error, for comparison
+        int8 = ckpt.build_for(Precision.INT8)
+        rms = []
+        for b in inputs[: len(inputs) // 8]:
+            with torch.no_grad():
+                f, q = model(b).maps, int8(b)
+            rms += ((q - f).pow(2).mean(dim=(1, 2, 3)).sqrt() / f.abs().amax(dim=(1, 2, 3))).tolist()
+        print(f"its int8 network's error: {100 * float(np.median(rms)):.2f} % of the peak (RMS, median)")
     clean, rng = tops(maps), np.random.default_rng(0)
     peak = np.abs(maps).max(axis=(1, 2, 3), keepdims=True)
     for share in (0.002, 0.005, 0.01, 0.02):
