@@ -168,6 +168,8 @@ def evaluate(
     except ConfigError as err:
         if "--fold" in str(err):
             raise click.BadParameter(str(err), param_hint="--fold") from err
+        if "--whole" in str(err):  # a final model without --whole: the options, not the data
+            raise click.UsageError(str(err)) from err
         raise
     for line in notes:
         click.echo(line)

@@ -240,3 +240,21 @@ def test_progress_in_a_log_is_a_line_every_few_seconds(capsys: pytest.CaptureFix
         lines(done, 200, "epoch 1")
     err = capsys.readouterr().err.splitlines()
     assert err == ["frames 50/200 (10.0/s, ETA 15 s); epoch 1", "frames 100/200 (10.0/s, ETA 10 s); epoch 1"]
+
+
+def test_evaluating_a_model_trained_on_every_image_says_to_use_whole(tmp_path, tiny_model) -> None:
+    """A final model (fold -1, like cornell-sample) has no test fold of its own: evaluate without
+    --fold says so and names --whole, rather than refusing fold -1 as a bad value."""
+    from graspbag.model.checkpoint import load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(tiny_model)
+    final = save_checkpoint(tmp_path / "final.pt", ckpt.build(), {"split": "object", "fold": -1})
+    data = tmp_path / "data"
+    made = CliRunner().invoke(cli, ["synth", str(data), "--objects-per-class", "1", "--views", "1"])
+    assert made.exit_code == 0, made.output
+    result = CliRunner().invoke(cli, ["evaluate", str(data), "--model", str(final), "--device", "cpu"])
+    assert result.exit_code == 2 and "trained on every image" in result.output and "--whole" in result.output
+    whole = CliRunner().invoke(
+        cli, ["evaluate", str(data), "--model", str(final), "--device", "cpu", "--whole"]
+    )
+    assert whole.exit_code == 0, whole.output

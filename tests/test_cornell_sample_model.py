@@ -96,11 +96,13 @@ def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
     assert record["calibration"] == "cornell-sample"  # a name: no path of the machine that made it
     if not precision.cpu_int8().ok:
         pytest.skip(f"needs int8: {precision.cpu_int8().reason}")
-    found, skipped = candidates(ckpt, torch.device("cpu"), Precision.INT8)
+    found, skipped = candidates(ckpt, torch.device("cpu"), None)  # auto's own choice of precision
     usable = record["agreement"] >= MIN_INT8_AGREEMENT
     assert usable == ((Engine.OPENVINO, Precision.INT8) in found), skipped
     if not usable:
         assert f"agrees with fp32 on {record['agreement']:.2f}" in skipped["openvino int8"]
+    # named, it runs whatever it agreed on
+    assert (Engine.OPENVINO, Precision.INT8) in candidates(ckpt, torch.device("cpu"), Precision.INT8)[0]
     px = ckpt.config.input_px
     x = torch.randint(0, 256, (2, 3, px, px), dtype=torch.uint8)
     with torch.no_grad():  # it runs (its quality against fp32 is the agreement measured at export)

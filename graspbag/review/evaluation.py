@@ -414,6 +414,12 @@ def _folds(r: EvalRequest, ckpts: list[tuple[Path, Checkpoint]]) -> tuple[SplitK
         fold = "estimate"
     if r.whole:  # every image is a test image: the model's own fold (-1 for a final model) does not matter
         return kind, [0], None
+    if r.fold is None and holdout is None and str(fold) == str(ALL_TRAIN):
+        raise ConfigError(
+            "the model was trained on every image of its data (fold -1), so none of it is held out: "
+            "--whole measures it on every image here (on its own training images that is a check, not an "
+            "estimate; a shipped model's held-out figures are in graspbag models)"
+        )
     if holdout is None:
         if str(fold) == "estimate":
             raise ConfigError(
