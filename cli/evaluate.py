@@ -66,7 +66,7 @@ from .options import (
 )
 @click.option(
     "--score",
-    type=click.Choice(["nll", "peak", "template", "consensus", "learned"]),
+    type=click.Choice(["nll", "peak", "template", "consensus", "learned", "local"]),
     default="template",
     show_default=True,
     help="Ranking score for top-1 (top-1 under every score is reported too; learned: for models that "

@@ -184,12 +184,13 @@ class _Signals:
 @click.option("--end", type=float, callback=_parse_time, help="End time, seconds since the epoch (log time).")
 @click.option(
     "--score",
-    type=click.Choice(["template", "nll", "peak", "consensus", "learned"]),
+    type=click.Choice(["template", "nll", "peak", "consensus", "learned", "local"]),
     default="template",
     show_default=True,
     help="Ranking score (template: misfit to the re-rendered belief map, measured best; consensus: the "
     "mean misfit of a hypothesis and those that match it, the test-time transforms' agreement; learned: "
-    "the log-odds that it is right, learned on synthetic scenes, for models that carry it).",
+    "the log-odds that it is right, learned on synthetic scenes, for models that carry it; local: the "
+    "template misfit over the fitted pixels only, faint mass elsewhere not counted).",
 )
 @engine_option(auto=True, default="auto")
 @click.option(

@@ -12,8 +12,8 @@ flight, timed in alternating turns in one process (the machine's speed drifts).
 
 ``--noise``: instead, how far the ranking itself tolerates small errors: the fp32 maps of the images
 and their views with independent noise of a share of each frame's peak added to every pixel, top-1
-agreement with the clean maps; and the model's own int8 network's error in the same terms (RMS over
-the pixels, median over the first images).
+agreement with the clean maps, with the template score and with ``--score local``; and the model's
+own int8 network's error in the same terms (RMS over the pixels, median) and agreement.
 """
 
 from __future__ import annotations
@@ -104,31 +104,34 @@ def throughput(networks: dict[str, Any], batch: torch.Tensor, turns: int = 8) ->
 
 def noise_tolerance(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
     from graspbag.core.metric import top1_agreement
-    from graspbag.core.ranking import RankingConfig, rank_maps
+    from graspbag.core.ranking import RankingConfig, Score, rank_maps
     from graspbag.core.transforms import Affine
 
-    ranking = ckpt.ranking(RankingConfig())
     with torch.no_grad():
         maps = torch.cat([model(b).maps for b in inputs]).numpy()
+        int8 = ckpt.build_for(Precision.INT8) if ckpt.int8_openvino is not None else None
+        quantised = torch.cat([int8(b) for b in inputs]).numpy() if int8 is not None else None
 
-    def tops(m: np.ndarray) -> list[Any]:
-        ranked = rank_maps(m, ranking).all_hypotheses([Affine.identity()] * len(m))
-        return [h[0].grasp for h in ranked]
+    def tops(m: np.ndarray, score: Score) -> list[Any]:
+        ranked = rank_maps(m, ckpt.ranking(RankingConfig(score=score)))
+        return [h[0].grasp for h in ranked.all_hypotheses([Affine.identity()] * len(m))]
 
-    if ckpt.int8_openvino is not None:  # the shipped int8 network's own error, for comparison
-        int8 = ckpt.build_for(Precision.INT8)
-        rms = []
-        for b in inputs[: len(inputs) // 8]:
-            with torch.no_grad():
-                f, q = model(b).maps, int8(b)
-            rms += ((q - f).pow(2).mean(dim=(1, 2, 3)).sqrt() / f.abs().amax(dim=(1, 2, 3))).tolist()
-        print(f"its int8 network's error: {100 * float(np.median(rms)):.2f} % of the peak (RMS, median)")
-    clean, rng = tops(maps), np.random.default_rng(0)
     peak = np.abs(maps).max(axis=(1, 2, 3), keepdims=True)
-    for share in (0.002, 0.005, 0.01, 0.02):
-        noisy = maps + rng.normal(0.0, share, maps.shape).astype(np.float32) * peak
-        agreement = top1_agreement(clean, tops(noisy))
-        print(f"noise {100 * share:.1f} % of the peak: top-1 agreement {agreement:.3f} ({len(maps)} maps)")
+    if quantised is not None:  # the model's own int8 network, in the same terms
+        rms = np.sqrt(((quantised - maps) ** 2).mean(axis=(1, 2, 3))) / peak[:, 0, 0, 0]
+        print(f"its int8 network's error: {100 * float(np.median(rms)):.2f} % of the peak (RMS, median)")
+    for score in (Score.TEMPLATE, Score.LOCAL):
+        clean, rng = tops(maps, score), np.random.default_rng(0)
+        if quantised is not None:
+            agreement = top1_agreement(clean, tops(quantised, score))
+            print(f"--score {score.value}: its int8 network's top-1 agreement {agreement:.3f}")
+        for share in (0.002, 0.005, 0.01, 0.02):
+            noisy = maps + rng.normal(0.0, share, maps.shape).astype(np.float32) * peak
+            agreement = top1_agreement(clean, tops(noisy, score))
+            print(
+                f"--score {score.value}, noise {100 * share:.1f} % of the peak: top-1 agreement "
+                f"{agreement:.3f} ({len(maps)} maps)"
+            )
 
 
 def main() -> None:

@@ -29,7 +29,7 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert last["bench"] == "ranking"
     assert set(last["ms_per_frame"]) == {"1", "5", "10", "20", "40"}
     assert all(v > 0 for v in last["ms_per_frame"].values())
-    assert set(last["score_ms_per_frame"]) == {"template", "nll", "peak", "consensus", "learned"}
+    assert set(last["score_ms_per_frame"]) == {"template", "nll", "peak", "consensus", "learned", "local"}
     assert all(set(v) == set(last["ms_per_frame"]) for v in last["score_ms_per_frame"].values())
     assert last["threads"] >= 1
     assert {"cpu_vendor", "cpu_family", "cpu_model_number", "cpu_generation"} <= set(last["machine"])

@@ -225,3 +225,26 @@ def test_a_map_of_any_magnitude_ranks_as_its_shape_does(gain: float) -> None:
     assert valid.any()
     assert np.allclose(plain.grasp_map[valid], scaled.grasp_map[valid], atol=1e-4)
     assert np.allclose(plain.template[valid], scaled.template[valid], atol=1e-5)
+
+
+def test_the_local_score_does_not_hold_faint_mass_elsewhere_against_a_hypothesis() -> None:
+    """Score.LOCAL: the template misfit with the map's energy over the fitted pixels only. A clean belief
+    map scores alike both ways; faint noise over the whole map raises the template misfit of a grasp
+    whose shape is right, not its local one; and the local score ranks by it."""
+    g = Grasp(64.0, 64.0, 0.3, 12.0, 20.0)
+    clean = grasp_map(g)
+    faint = clean + np.random.default_rng(0).uniform(0.0, 0.02, clean.shape).astype(np.float32)
+    r = rank_maps(batch(clean, faint), RankingConfig(score=Score.LOCAL))
+    assert r.valid.all() and r.template_local is not None
+    assert r.template_local[0, 0] == pytest.approx(
+        r.template[0, 0], abs=1e-3
+    )  # its energy is in the top pixels
+    assert r.template[0, 1] > r.template[0, 0] + 0.02  # the faint mass counts against it
+    assert r.template_local[0, 1] == pytest.approx(r.template_local[0, 0], abs=5e-3)  # not here
+    # the right shape under faint mass against a clean map of too thin plates: the scores disagree
+    from graspbag.core.beliefmaps import BeliefMapConfig
+
+    thin = render_map_grasp(g, BeliefMapConfig(sigma_across_px=1.2))
+    maps = batch(faint, thin)
+    assert rank_maps(maps, RankingConfig(score=Score.TEMPLATE)).order[0].tolist() == [1, 0]
+    assert rank_maps(maps, RankingConfig(score=Score.LOCAL)).order[0].tolist() == [0, 1]

@@ -49,6 +49,8 @@ class Score(StrEnum):
     #: rectangle metric (the test-time transforms' agreement: :mod:`graspbag.core.consensus`)
     LEARNED = "learned"  #: the log-odds that the hypothesis is right, learned on synthetic scenes from
     #: its fit's statistics and the others' agreement (:mod:`graspbag.core.learned`; the model carries it)
+    LOCAL = "local"  #: the template misfit with the map's energy counted over the pixels the fit uses
+    #: (its ``top_k`` strongest) rather than the whole map: faint mass elsewhere is not held against it
 
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -205,6 +207,9 @@ class RankingResult:
     order: NDArray[np.int64]  #: (B, M) hypothesis indices, best first
     iterations: int  #: EM iterations run for the batch
     converged: NDArray[np.bool_]  #: (B, M) whether each fit met the tolerance
+    #: (B, M) the template misfit over the fitted pixels only (:attr:`Score.LOCAL`); None where the
+    #: maps were not fitted (a quality-map model's own decoding)
+    template_local: NDArray[np.float32] | None = None
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -320,7 +325,11 @@ def score_values(
 
         return consensus_scores(fits.grasp_map, valid, fits.template, config.consensus_candidates)
     value: Any
-    if score is Score.LEARNED:
+    if score is Score.LOCAL:
+        if fits.template_local is None:
+            raise ConfigError("the local score needs belief maps fitted by the GMM ranking")
+        value = fits.template_local
+    elif score is Score.LEARNED:
         if config.learned is None:
             raise ConfigError(NO_LEARNED_RANKING)
         value = -config.learned.logit(learned_features(fits))
@@ -392,6 +401,10 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     D.decode_fits(
         fit, vals32, width, x, y, w, w_top, stats, _decode_params(config), reason, grasp, blobs, template
     )
+    # the misfit is 1 - dot² / (energy · template energy): over the fitted pixels' energy instead
+    fitted = np.einsum("nk,nk->n", w_top, w_top)
+    local = 1 - (1 - template) * stats[:, G.ENERGY] / np.maximum(fitted, 1e-300)
+    local = np.where(np.isfinite(template), np.maximum(local, 0.0), math.inf)
     sxx, syy, sxy = blobs[..., 2], blobs[..., 3], blobs[..., 4]
     covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)  # (N, 2, 2, 2)
     arrays: dict[str, tuple[Any, ...]] = {
@@ -403,6 +416,7 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
         "weights": (blobs[..., 5], 2),
         "background": (fit[:, G.BACKGROUND],),
         "template": (template,),
+        "template_local": (local,),
     }
     heads = np.arange(m)[None, :].repeat(b, 0)
     common: dict[str, Any] = {
