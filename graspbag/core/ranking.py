@@ -403,8 +403,10 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     )
     # the misfit is 1 - dot² / (energy · template energy): over the fitted pixels' energy instead
     fitted = np.einsum("nk,nk->n", w_top, w_top)
-    local = 1 - (1 - template) * stats[:, G.ENERGY] / np.maximum(fitted, 1e-300)
-    local = np.where(np.isfinite(template), np.maximum(local, 0.0), math.inf)
+    local, scored = np.full(n, math.inf), np.isfinite(template)  # an invalid hypothesis's stays inf
+    local[scored] = np.maximum(
+        1 - (1 - template[scored]) * stats[scored, G.ENERGY] / np.maximum(fitted[scored], 1e-300), 0.0
+    )
     sxx, syy, sxy = blobs[..., 2], blobs[..., 3], blobs[..., 4]
     covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)  # (N, 2, 2, 2)
     arrays: dict[str, tuple[Any, ...]] = {
