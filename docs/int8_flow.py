@@ -19,9 +19,6 @@ own int8 network's error in the same terms (RMS over the pixels, median) and agr
 from __future__ import annotations
 
 import argparse
-import contextlib
-import logging
-import sys
 import threading
 import time
 from pathlib import Path
@@ -44,25 +41,6 @@ VARIANTS = {  # name: (stem kept fp32, bias correction on every image)
     "stem int8, bias correction on every image": (False, True),
     "stem fp32, bias correction on every image (the flow)": (True, True),
 }
-
-
-def quantised(model: Any, px: int, batches: list[torch.Tensor], stem: bool, every: bool) -> Any:
-    import nncf
-
-    logging.getLogger("nncf").setLevel(logging.ERROR)  # after its import, which sets its own
-    float_model = openvino_engine.convert(model, px)
-    names = openvino_engine.stem_convolutions(float_model, px) if stem else []
-    share = openvino_engine.BIAS_CORRECTION_SHARE if every else 1
-    with contextlib.redirect_stdout(sys.stderr):
-        return nncf.quantize(
-            float_model,
-            nncf.Dataset([b.numpy() for b in batches]),
-            subset_size=share * len(batches),
-            fast_bias_correction=False,
-            ignored_scope=nncf.IgnoredScope(
-                names=names, patterns=[openvino_engine.KEEP_FLOAT], validate=False
-            ),
-        )
 
 
 def other_views(sample: Path, pre: Any) -> list[torch.Tensor]:
@@ -153,7 +131,7 @@ def main() -> None:
     print("|---|---|---|---|---|")
     rows = []
     for name, (stem, every) in VARIANTS.items():
-        q = quantised(model, ckpt.config.input_px, batches, stem, every)
+        q, _ = openvino_engine.quantise(model, ckpt.config.input_px, batches, stem, every)
         ir = openvino_engine.to_bytes(q)
         mine = int8_agreement(ckpt, model, ir, batches)
         other = int8_agreement(ckpt, model, ir, views)

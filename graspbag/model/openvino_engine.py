@@ -195,9 +195,17 @@ def cached(ckpt: Any) -> Any:
     return model
 
 
-def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tuple[Any, int]:
+def quantise(
+    model: Fcrn,
+    input_px: int,
+    batches: Iterable[torch.Tensor],
+    keep_stem: bool = True,
+    every_image: bool = True,
+) -> tuple[Any, int]:
     """The int8 OpenVINO network of ``model`` calibrated on ``batches`` of ``(B, 3, S, S)`` uint8
-    images (NNCF's post-training quantisation; the heads stay fp32), and how many images calibrated it."""
+    images (NNCF's post-training quantisation; the heads stay fp32), and how many images calibrated it.
+    ``keep_stem`` and ``every_image`` are the flow's two measured choices (the stem in fp32, the bias
+    correction on every image), switchable only to measure them again (``docs/int8_flow.py``)."""
     require_nncf()
     import contextlib
     import logging
@@ -218,12 +226,14 @@ def quantise(model: Fcrn, input_px: int, batches: Iterable[torch.Tensor]) -> tup
             # NNCF counts the dataset's items (our batches), and its full bias correction takes a fifth
             # of subset_size: five times the batches, so that it, like the ranges, sees every image (with
             # len(images) it saw one batch of 8)
-            subset_size=BIAS_CORRECTION_SHARE * len(images),
+            subset_size=(BIAS_CORRECTION_SHARE if every_image else 1) * len(images),
             # the full bias correction: top-1 agreement with fp32 on the real sample 0.98 against 0.96
             # with the fast one (the ResNet-18 cornell-sample, 50 images), at the same speed
             fast_bias_correction=False,
             ignored_scope=nncf.IgnoredScope(
-                names=stem_convolutions(float_model, input_px), patterns=[KEEP_FLOAT], validate=False
+                names=stem_convolutions(float_model, input_px) if keep_stem else [],
+                patterns=[KEEP_FLOAT],
+                validate=False,
             ),
         )
     return quantised, count
