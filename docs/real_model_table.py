@@ -152,10 +152,8 @@ def beside(out: Path, recipe: str) -> None:
     print(f"{recipe} | inner half 0 / 1 | held out half 0 / 1 | held out (both) | upper (both) | selection's")
     for suffix, name in INFERENCE.items():
         inner = [_report(out / f"n{h}-{recipe}{suffix}.json") for h in (0, 1)]
-        held, upper = (
-            _pooled(_held_out(out, suffix, recipe)),
-            _pooled(_held_out(out, suffix, recipe), "upper"),
-        )
+        reports = _held_out(out, suffix, recipe)
+        held, upper = _pooled(reports), _pooled(reports, "upper")
         if held is None or upper is None or any(r is None for r in inner):
             continue
         theirs = _pooled(_held_out(out, suffix))
