@@ -14,6 +14,12 @@ flight, timed in alternating turns in one process (the machine's speed drifts).
 and their views with independent noise of a share of each frame's peak added to every pixel, top-1
 agreement with the clean maps, with the template score and with ``--score local``; and the model's
 own int8 network's error in the same terms (RMS over the pixels, median) and agreement.
+
+``--restore``: two ways past the near-ties, measured: NNCF's accuracy control (layers reverted to fp32,
+greedily, until the agreement on half of the other views is within 0.01 of fp32's), its agreement on
+the views it tuned on, the other half and the 50 images, and its frames/s beside the flow's; and a
+cascade that reruns in fp32 the frames whose int8 margin (the best rival grasp's template misfit minus
+the top's) is under a threshold: the share rerun and the agreement it would reach.
 """
 
 from __future__ import annotations
@@ -112,11 +118,93 @@ def noise_tolerance(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
             )
 
 
+def accuracy_control(ckpt: Any, model: Any, batches: list[torch.Tensor], views: list[torch.Tensor]) -> None:
+    import nncf
+
+    from graspbag.core.metric import top1_agreement
+
+    tune, check = views[0::2], views[1::2]
+    with torch.no_grad():
+        reference = [_tops(ckpt, model(b).maps.numpy()) for b in tune]
+
+    def validate(compiled: Any, items: Any) -> tuple[float, list[float]]:
+        per = [top1_agreement(reference[k], _tops(ckpt, np.asarray(compiled(x)[0]))) for k, x in items]
+        return float(np.mean(per)), per
+
+    float_model = openvino_engine.convert(model, ckpt.config.input_px)
+    restored = nncf.quantize_with_accuracy_control(
+        float_model,
+        nncf.Dataset([b.numpy() for b in batches]),
+        nncf.Dataset(list(enumerate(b.numpy() for b in tune)), lambda item: item[1]),
+        validate,
+        max_drop=0.01,
+        subset_size=openvino_engine.BIAS_CORRECTION_SHARE * len(batches),
+        fast_bias_correction=False,
+        ignored_scope=nncf.IgnoredScope(
+            names=openvino_engine.stem_convolutions(float_model, ckpt.config.input_px),
+            patterns=[openvino_engine.KEEP_FLOAT],
+            validate=False,
+        ),
+        advanced_accuracy_restorer_parameters=nncf.AdvancedAccuracyRestorerParameters(
+            max_num_iterations=16, ranking_subset_size=12
+        ),
+    )
+    networks, irs = (
+        {},
+        {"the flow": ckpt.int8_openvino, "accuracy control": openvino_engine.to_bytes(restored)},
+    )
+    for name, ir in irs.items():
+        agreements = [int8_agreement(ckpt, model, ir, s) for s in (tune, check, batches)]
+        print(
+            f"{name}: agreement on the views tuned on / the other views / its images: "
+            + " / ".join(f"{a:.3f}" for a in agreements)
+        )
+        networks[name] = openvino_engine.Network(openvino_engine.from_bytes(ir), Precision.INT8, streams=2)
+    print("int8 frames/s:", {k: round(v, 1) for k, v in throughput(networks, batches[0]).items()})
+
+
+def _tops(ckpt: Any, maps: np.ndarray, with_margin: bool = False) -> list[Any]:
+    """Each frame's top-1 grasp; with ``with_margin``, with the best rival grasp's misfit minus its own."""
+    from graspbag.core.metric import is_correct
+    from graspbag.core.ranking import RankingConfig, rank_maps
+    from graspbag.core.transforms import Affine
+
+    ranked = rank_maps(maps, ckpt.ranking(RankingConfig())).all_hypotheses([Affine.identity()] * len(maps))
+    if not with_margin:
+        return [h[0].grasp for h in ranked]
+    out = []
+    for hs in ranked:
+        top = hs[0].grasp
+        rivals = [h.template for h in hs[1:] if h.grasp and top and not is_correct(h.grasp, [top.corners()])]
+        out.append((top, min(rivals) - hs[0].template if rivals else np.inf))
+    return out
+
+
+def cascade(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
+    from graspbag.core.metric import top1_agreement
+
+    fp32, int8, margins = [], [], []
+    network = ckpt.build_for(Precision.INT8)
+    with torch.no_grad():
+        for b in inputs:
+            fp32 += _tops(ckpt, model(b).maps.numpy())
+            tops, m = zip(*_tops(ckpt, network(b).numpy(), with_margin=True), strict=True)
+            int8 += tops
+            margins += m
+    same = np.array([top1_agreement([f], [q]) for f, q in zip(fp32, int8, strict=True)], dtype=bool)
+    for threshold in (0.005, 0.01, 0.02, 0.05, 0.08):
+        rerun = np.array(margins) < threshold
+        print(
+            f"cascade, margin under {threshold}: {rerun.mean():.3f} of {len(same)} frames rerun in fp32, agreement {np.mean(same | rerun):.3f} (int8 alone {same.mean():.3f})"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sample", type=Path)
     parser.add_argument("--model", default="cornell-sample")
     parser.add_argument("--noise", action="store_true", help="the ranking's tolerance of noise instead")
+    parser.add_argument("--restore", action="store_true", help="accuracy control and a cascade instead")
     args = parser.parse_args()
     ckpt = load_model(resolve_model(args.model))
     model, pre = ckpt.build().eval(), ckpt.preprocess()
@@ -124,6 +212,10 @@ def main() -> None:
     views = other_views(args.sample, pre)
     if args.noise:
         noise_tolerance(ckpt, model, batches + views)
+        return
+    if args.restore:
+        cascade(ckpt, model, batches + views)
+        accuracy_control(ckpt, model, batches, views)
         return
     networks = {}
     print(f"{args.model}: {sum(map(len, batches))} calibration images, {sum(map(len, views))} other views")

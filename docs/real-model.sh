@@ -180,6 +180,9 @@ NESTED=(
   # ONLY=lite0-chain-192, then STAGE=estimate RECIPE=lite0-chain-192; the same for 256)
   "lite0-chain-192|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 192"
   "lite0-chain-256|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256"
+  # the shipped recipe with its copies turned over the whole circle and mirrored, so that every
+  # test-time view is a pose it was trained on (STAGE=estimate RECIPE=lite0-chain-256-circle)
+  "lite0-chain-256-circle|--backbone efficientnet_lite0 --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256 --rotation 180 --flip"
 )
 N_OPT=(--epochs "$N_EPOCHS" --batch-size 8 --optimizer adam --weight-decay 1e-4 --precision "$PRECISION" --device cpu --force)
 if [ "$STAGE" = nested ]; then
@@ -425,6 +428,8 @@ if [ "$STAGE" = imagenet ]; then
     "lite0-imagenet|${LITE[*]} --backbone-weights imagenet --init demo --lr 3e-4"
     # added after the nested halves measured it (STAGE=estimate RECIPE=lite0-chain-256): the chain at 256 px
     "lite0-chain-256|${LITE[*]} --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256"
+    # and with every turn and the mirror in its training copies (STAGE=estimate RECIPE=lite0-chain-256-circle)
+    "lite0-chain-256-circle|${LITE[*]} --init $OUT/lite0-synth.pt --lr 3e-4 --input-px 256 --rotation 180 --flip"
   )
   for r in "${IMAGENET_RECIPES[@]}"; do
     IFS='|' read -r name extra <<<"$r"
