@@ -505,6 +505,7 @@ def models(as_json: bool) -> None:
                 trained_on=f"{p.get('data_images', '?')} images ({Path(str(p.get('data', '?'))).name}), "
                 f"{p.get('split', '?')}-wise split fold {p.get('fold', '?')}, {p.get('epochs', '?')} epochs",
                 max_opening_px=p.get("max_opening_px"),
+                poses=_poses(p),
                 measured=p.get("measured", ""),
                 inference={"tta": ckpt.trained_with.tta, "pooling": "ranked together"},
                 learned_ranking=p.get("learned_ranking"),
@@ -531,6 +532,17 @@ def models(as_json: bool) -> None:
         click.echo(f"  trained on: {row['trained_on']}")
         if row["max_opening_px"] is not None:
             click.echo(f"  too-wide gate: {row['max_opening_px']} px (the widest training positive x 1.25)")
+        if row["poses"] is not None:
+            poses = row["poses"]
+            click.echo(
+                f"  poses: its training copies turned by up to {poses['max_rotation_deg']:g} degrees, "
+                + ("half of them mirrored" if poses["flip"] else "never mirrored")
+                + (
+                    f"; --tta views it never trained on: {', '.join(poses['untrained_views'])}"
+                    if poses["untrained_views"]
+                    else "; every --tta view is a pose it trained on"
+                )
+            )
         tta = row["inference"]["tta"]
         click.echo(
             "  inference: "
@@ -559,3 +571,14 @@ def models(as_json: bool) -> None:
             )
         if row["measured"]:
             click.echo(f"  measured: {row['measured']}")
+
+
+def _poses(provenance: dict[str, Any]) -> dict[str, Any] | None:
+    """The training copies' poses (rotation range, mirroring) and the test-time views outside them."""
+    from graspbag.model.inference import untrained_views
+
+    augment = provenance.get("train_config", {}).get("augment")
+    if not isinstance(augment, dict) or "max_rotation_deg" not in augment:
+        return None
+    rotation, flip = float(augment["max_rotation_deg"]), bool(augment.get("flip", False))
+    return {"max_rotation_deg": rotation, "flip": flip, "untrained_views": untrained_views(rotation, flip)}

@@ -120,6 +120,19 @@ def test_the_shipped_real_image_model_lists_its_inference() -> None:
     assert "inference:" in invoke("models").output
 
 
+def test_the_views_outside_a_models_training_poses_are_named() -> None:
+    from graspbag.model.inference import untrained_views
+
+    assert untrained_views(180, True) == []  # every turn and the mirror: every view is a trained pose
+    assert untrained_views(90, True) == ["half-turn", "flip"]  # a quarter either way, mirrored or not
+    assert untrained_views(90, False) == ["mirror", "half-turn", "flip", "transpose", "anti-transpose"]
+    assert untrained_views(60, False) == list(TTA_TRANSFORMS[1:])  # the default recipe: the plain crop only
+    rows = {r["name"]: r for r in json.loads(invoke("models", "--json").output)["models"]}
+    poses = rows["cornell-sample"]["poses"]
+    assert poses["untrained_views"] == untrained_views(poses["max_rotation_deg"], poses["flip"])
+    assert "--tta views it never trained on: mirror, half-turn" in invoke("models").output
+
+
 def test_an_ensemble_output_compares_with_a_single_pass(tmp_path: Path, tiny_model: Path) -> None:
     plain, tta = tmp_path / "plain.mcap", tmp_path / "tta.mcap"
     assert graspbag_run(FIXTURE, plain, tiny_model, "--tta", "1")[0].exit_code == 0

@@ -6,6 +6,7 @@ The same code serves training's validation, ``graspbag evaluate`` and ``graspbag
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -99,15 +100,34 @@ def tta_transform(
     else:
         x0, y0, side = roi
         cx, cy = x0 + (side - 1) / 2, y0 + (side - 1) / 2
-    linear = {
-        "identity": (1, 0, 0, 1), "mirror": (-1, 0, 0, 1), "half-turn": (-1, 0, 0, -1),
-        "flip": (1, 0, 0, -1), "quarter-turn": (0, 1, -1, 0), "three-quarter-turn": (0, -1, 1, 0),
-        "transpose": (0, 1, 1, 0), "anti-transpose": (0, -1, -1, 0),
-    }  # fmt: skip
-    if name not in linear:
+    if name not in _LINEAR:
         raise ConfigError(f"unknown test-time transform {name!r}; supported: {', '.join(TTA_TRANSFORMS)}")
-    a, b, c, d = linear[name]
+    a, b, c, d = _LINEAR[name]
     return Affine(a, b, cx - a * cx - b * cy, c, d, cy - c * cx - d * cy)
+
+
+_LINEAR = {
+    "identity": (1, 0, 0, 1), "mirror": (-1, 0, 0, 1), "half-turn": (-1, 0, 0, -1),
+    "flip": (1, 0, 0, -1), "quarter-turn": (0, 1, -1, 0), "three-quarter-turn": (0, -1, 1, 0),
+    "transpose": (0, 1, 1, 0), "anti-transpose": (0, -1, -1, 0),
+}  # fmt: skip
+
+
+def untrained_views(max_rotation_deg: float, flip: bool) -> list[str]:
+    """The test-time transforms no training copy looked like: a mirrored view where no copy was
+    mirrored, a view turned further than the largest training rotation (a model trained with
+    ``--rotation 60`` and no ``--flip`` never saw a half turn; on unseen objects such views were right
+    on 28-42 % against the plain crop's 68 %, docs/real-model.md)."""
+    out = []
+    for name in TTA_TRANSFORMS:
+        a, b, c, d = _LINEAR[name]
+        mirrored = a * d - b * c < 0
+        if mirrored:  # the view is a left-right mirror, then a turn: take the mirror off
+            a, c = -a, -c
+        turn = abs(math.degrees(math.atan2(c, a)))
+        if (mirrored and not flip) or turn > max_rotation_deg + 1e-6:
+            out.append(name)
+    return out
 
 
 def check_tta(transforms: int) -> int:
