@@ -22,6 +22,7 @@ from .options import (
     mcap_option,
     model_option,
     precision_option,
+    refit_option,
     require_precision,
     tta_option,
 )
@@ -72,6 +73,7 @@ from .options import (
     help="Ranking score for top-1 (top-1 under every score is reported too; learned: for models that "
     "carry a learned ranking).",
 )
+@refit_option
 @click.option("--batch-size", default=8, show_default=True)
 @json_file_option("Write the results as JSON.")
 @markdown_option("Write the table as Markdown.")
@@ -108,6 +110,7 @@ def evaluate(
     whole: bool,
     every_fold: bool,
     score: str,
+    refit_no_grasp: bool | None,
     batch_size: int,
     json_path: Path | None,
     markdown: Path | None,
@@ -150,6 +153,7 @@ def evaluate(
                 whole=whole,
                 every_fold=every_fold,
                 score=score,
+                refit_no_grasp=refit_no_grasp,
                 batch_size=batch_size,
                 device=device,
                 precision=precision,

@@ -21,6 +21,7 @@ from .options import (
     json_flag,
     on_a_terminal,
     precision_option,
+    refit_option,
     require_precision,
 )
 
@@ -330,6 +331,7 @@ def train(
     help="The inference it was measured with, which run and evaluate then use by default: N test-time "
     "transforms ranked together (1: the single pass) [default: what the checkpoint carries].",
 )
+@refit_option
 @click.option(
     "--int8",
     is_flag=True,
@@ -374,6 +376,7 @@ def export(
     measured: str | None,
     as_onnx: bool,
     tta: int | None,
+    refit_no_grasp: bool | None,
     int8: bool,
     calibrate: Path | None,
     calibration_images: int,
@@ -419,6 +422,7 @@ def export(
         checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
         calibration_images=calibration_images, tta=tta, learned_ranking=learned,
         measure=None if calibrate is None else _measure(calibrate, calibration_images),
+        refit_no_grasp=refit_no_grasp,
     )  # fmt: skip
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
 
@@ -507,7 +511,11 @@ def models(as_json: bool) -> None:
                 max_opening_px=p.get("max_opening_px"),
                 poses=_poses(p),
                 measured=p.get("measured", ""),
-                inference={"tta": ckpt.trained_with.tta, "pooling": "ranked together"},
+                inference={
+                    "tta": ckpt.trained_with.tta,
+                    "pooling": "ranked together",
+                    "refit_no_grasp": ckpt.trained_with.refit_no_grasp,
+                },
                 learned_ranking=p.get("learned_ranking"),
                 int8=p.get("int8"),
             )
@@ -547,6 +555,11 @@ def models(as_json: bool) -> None:
         click.echo(
             "  inference: "
             + ("the single pass" if tta == 1 else f"{tta} test-time transforms per frame, ranked together")
+            + (
+                ", a frame with no grasp fitted again about each map's peak (--refit-no-grasp)"
+                if row["inference"]["refit_no_grasp"]
+                else ""
+            )
             + " (run and evaluate use it; --tta 1 is the single pass)"
         )
         if row.get("learned_ranking"):

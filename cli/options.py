@@ -111,6 +111,19 @@ def max_opening_option(f: FC) -> FC:
     )(f)
 
 
+def refit_option(f: FC) -> FC:
+    """``--refit-no-grasp``: frames with no valid hypothesis fitted again about each map's peak."""
+    return click.option(
+        "--refit-no-grasp/--no-refit-no-grasp",
+        default=None,
+        help="A frame whose every hypothesis decoded to no grasp: each map fitted again inside a disc "
+        "about its peak (radius: the too-wide gate's opening), so that a map holding several grasps gives "
+        "its strongest one instead of a fit spread over all of them (cornell-sample's recipe held out: "
+        "single pass 68 -> 72 %, docs/real-model.md). Default: the model's own inference "
+        "(graspbag models).",
+    )(f)
+
+
 def viewer_option(f: FC) -> FC:
     """``--viewer``: which viewer a layout is written for (their Image panels read different keys)."""
     return click.option(

@@ -30,6 +30,7 @@ from .options import (
     model_option,
     on_a_terminal,
     precision_option,
+    refit_option,
     require_precision,
     tta_option,
     viewer_option,
@@ -231,6 +232,7 @@ class _Signals:
     help="Threads building the output messages [default: 1 on the CPU, where the network uses every core; the cores left over on CUDA, up to 8].",
 )
 @max_opening_option
+@refit_option
 @tta_option
 @in_flight_option
 @hypotheses_option
@@ -364,7 +366,7 @@ def _run_config(opts: dict[str, Any], input_path: Path, output: Path, force: boo
             end_ns=opts["end"],
             force=force,
             engine=Engine(opts["engine"]),
-            ranking=RankingConfig(score=Score(opts["score"])),
+            ranking=RankingConfig(score=Score(opts["score"]), refit_no_grasp=opts["refit_no_grasp"]),
             max_opening_px=opts["max_opening_px"],
             heatmaps=opts["heatmaps"],
             full_decode=opts["full_decode"],

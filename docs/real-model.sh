@@ -250,6 +250,10 @@ if [ "$STAGE" = estimate ]; then
       # and, for the record only, with the other.
       graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu \
         --json "$OUT/n$half-estimate$tag-plain.json" --force | tee "$OUT/n$half-estimate$tag-plain.eval.txt"
+      # and a frame with no grasp fitted again about each map's peak (cornell-sample's default since
+      # 2026-12-24; it changes nothing where some hypothesis is valid, as at x4 and x8 here)
+      graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu --refit-no-grasp \
+        --json "$OUT/n$half-estimate$tag-plain-refit.json" --force | tee "$OUT/n$half-estimate$tag-plain-refit.eval.txt"
       for n in 4 8; do
         graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu --tta "$n" --tta-pool \
           --json "$OUT/n$half-estimate$tag-pool$n.json" --force | tee "$OUT/n$half-estimate$tag-pool$n.eval.txt"
@@ -281,6 +285,9 @@ if [ "$STAGE" = ship ]; then
   else
     measured=$(python3 docs/real_model_table.py "$OUT" --measured)
   fi
+  # REFIT=1: the inference refits a frame with no grasp about each map's peak (how today's cornell-sample
+  # was re-exported, 2026-12-24, its measured line written from the -plain-refit figures of STAGE=estimate)
+  if [ -n "${REFIT:-}" ]; then inference+=(--refit-no-grasp); fi
   graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force "${inference[@]}" \
     --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
     --measured "$measured"
@@ -446,6 +453,8 @@ if [ "$STAGE" = imagenet ]; then
     for n in 1 4 8; do
       graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu --tta "$n" \
         --json "$OUT/in-$name-x$n.json" --force > "$OUT/in-$name-x$n.txt"
+      graspbag evaluate "$SAMPLE" "${models[@]}" --split object --fold all --device cpu --tta "$n" \
+        --refit-no-grasp --json "$OUT/in-$name-x$n-refit.json" --force > "$OUT/in-$name-x$n-refit.txt"
     done
   done
 fi

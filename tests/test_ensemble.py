@@ -49,6 +49,17 @@ def test_run_ranks_every_views_hypotheses_together(tmp_path: Path, tiny_model: P
     viewer(out)  # every channel decodes as the viewer decodes it, the new fields included
 
 
+def test_a_run_refits_frames_with_no_grasp_when_asked(tmp_path: Path, tiny_model: Path) -> None:
+    plain, refit = tmp_path / "plain.mcap", tmp_path / "refit.mcap"
+    graspbag_run(FIXTURE, plain, tiny_model)
+    result, summary = graspbag_run(FIXTURE, refit, tiny_model, "--refit-no-grasp")
+    assert result.exit_code == 0 and summary["frames_ok"] == 12, result.output
+    assert json.loads(run_metadata(refit)["graspbag.run"]["ranking"])["refit_no_grasp"] is True
+    assert json.loads(run_metadata(plain)["graspbag.run"]["ranking"])["refit_no_grasp"] is False
+
+    assert len(_frames(refit)) == 12  # every frame accounted for (test_ranking: what a refit changes)
+
+
 def test_the_single_pass_writes_no_transform(tmp_path: Path, tiny_model: Path) -> None:
     out = tmp_path / "plain.mcap"
     result, summary = graspbag_run(FIXTURE, out, tiny_model, "--tta", "1")
@@ -130,7 +141,11 @@ def test_the_views_outside_a_models_training_poses_are_named() -> None:
     rows = {r["name"]: r for r in json.loads(invoke("models", "--json").output)["models"]}
     poses = rows["cornell-sample"]["poses"]
     assert poses["untrained_views"] == untrained_views(poses["max_rotation_deg"], poses["flip"])
-    assert "--tta views it never trained on: mirror, half-turn" in invoke("models").output
+    untrained = poses["untrained_views"]
+    said = (
+        f"--tta views it never trained on: {', '.join(untrained)}" if untrained else "every --tta view is a"
+    )
+    assert said in invoke("models").output
 
 
 def test_an_ensemble_output_compares_with_a_single_pass(tmp_path: Path, tiny_model: Path) -> None:

@@ -248,3 +248,29 @@ def test_the_local_score_does_not_hold_faint_mass_elsewhere_against_a_hypothesis
     maps = batch(faint, thin)
     assert rank_maps(maps, RankingConfig(score=Score.TEMPLATE)).order[0].tolist() == [1, 0]
     assert rank_maps(maps, RankingConfig(score=Score.LOCAL)).order[0].tolist() == [0, 1]
+
+
+def test_a_frame_with_no_grasp_is_fitted_again_about_each_maps_peak() -> None:
+    # a head that holds two grasps: one two-blob fit spread over four plates decodes to no grasp
+    weak, strong = Grasp(30, 40, 0.3, 8, 14), Grasp(90, 85, -0.9, 8, 14)
+    two = np.maximum(0.7 * grasp_map(weak), grasp_map(strong))
+    plain = rank_maps(batch(two), RankingConfig(max_opening_px=30))
+    assert plain.reason[0, 0] == NoGrasp.DEGENERATE
+    refit = rank_maps(batch(two), RankingConfig(max_opening_px=30, refit_no_grasp=True))
+    assert refit.reason[0, 0] == NoGrasp.VALID  # the strongest grasp, the other outside the disc
+    assert np.allclose(refit.grasp_map[0, 0, [0, 1, 2, 4]], (90, 85, -0.9, 14), atol=0.05)
+    no_gate = rank_maps(batch(two), RankingConfig(refit_no_grasp=True))  # the disc: half the map
+    assert no_gate.reason[0, 0] == NoGrasp.VALID
+    # a frame with one valid hypothesis keeps every fit as it was, the two-grasp head's included
+    mixed = batch(two, grasp_map(weak))
+    a, b = (
+        rank_maps(mixed, RankingConfig(max_opening_px=30)),
+        rank_maps(mixed, RankingConfig(max_opening_px=30, refit_no_grasp=True)),
+    )
+    assert a.reason.tolist() == b.reason.tolist() == [[NoGrasp.DEGENERATE, NoGrasp.VALID]]
+    assert np.array_equal(a.template, b.template) and np.array_equal(a.order, b.order)
+    # a frame the refit finds nothing in keeps its own fits and reasons: a too-wide grasp stays too wide
+    wide = batch(grasp_map(Grasp(64, 64, 0.2, 8, 50)))
+    kept = rank_maps(wide, RankingConfig(max_opening_px=30, refit_no_grasp=True))
+    assert kept.reason[0, 0] == NoGrasp.TOO_WIDE
+    assert RankingConfig(refit_no_grasp=True).as_dict()["refit_no_grasp"] is True  # into run metadata

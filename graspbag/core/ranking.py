@@ -136,6 +136,11 @@ class RankingConfig:
     score: Score = Score.TEMPLATE
     consensus_candidates: int = 10  #: the best by misfit that the consensus score scores
     learned: LearnedRanker | None = None  #: the learned score's regression (the model's, when it has one)
+    #: a frame whose every hypothesis decoded to "no grasp": each map fitted again inside a disc about
+    #: its peak, of the widest opening's radius (``max_opening_px``; half the map without a gate), so
+    #: that a map holding more than one grasp is not one two-blob fit spread over all of them; None:
+    #: the model's own choice (:meth:`Checkpoint.ranking`), off where there is no model
+    refit_no_grasp: bool | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -369,11 +374,54 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     b, m, height, width = arr.shape
     if height < 2 or width < 2:
         raise ValueError(f"maps must be at least 2x2 pixels, got {height}x{width}")
-    from graspbag.core import gmmdecode as D
     from graspbag.core import gmmfit as G
 
     n = b * m
     vals32 = G.clean_maps(arr.reshape(n, height * width))  # NaN, negative and infinite values: 0
+    arrays = _fit_and_decode(vals32, height, width, config)
+    if config.refit_no_grasp:
+        empty = (arrays["reason"].reshape(b, m) != NoGrasp.VALID).all(axis=1)
+        if empty.any():
+            rows = np.flatnonzero(np.repeat(empty, m))
+            radius = config.max_opening_px or min(height, width) / 2
+            again = _fit_and_decode(_about_peak(vals32[rows], height, width, radius), height, width, config)
+            # a frame the refit gives a grasp takes all its refitted hypotheses; one it does not keeps
+            # its own fits, and with them its reasons (a too-wide grasp stays "too wide")
+            found = np.repeat((again["reason"].reshape(-1, m) == NoGrasp.VALID).any(axis=1), m)
+            for key, values in again.items():
+                arrays[key][rows[found]] = values[found]
+    shapes = {"grasp_map": (5,), "means": (2, 2), "covariances": (2, 2, 2), "weights": (2,)}
+    common: dict[str, Any] = {
+        "reason": arrays.pop("reason").reshape(b, m),
+        "iterations": int(arrays.pop("iterations").max(initial=0)),
+        "converged": arrays.pop("converged").reshape(b, m),
+    }
+    shaped: dict[str, Any] = {k: v.reshape(b, m, *shapes.get(k, ())) for k, v in arrays.items()}
+    heads = np.arange(m)[None, :].repeat(b, 0)
+    # Scored at the fits' own precision; the result holds float32 arrays.
+    exact = RankingResult(**shaped, rank=heads, order=heads, **common)
+    # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
+    order = np.argsort(score_values(config.score, exact, config), axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, heads, 1)
+    single: dict[str, Any] = {k: np.asarray(t, np.float32) for k, t in shaped.items()}
+    return RankingResult(
+        **single,
+        rank=rank,
+        order=order,
+        **common,
+    )
+
+
+def _fit_and_decode(
+    vals32: NDArray[np.float32], height: int, width: int, config: RankingConfig
+) -> dict[str, NDArray[Any]]:
+    """The fits and decodings of ``(N, H * W)`` cleaned maps, one row per map: what :func:`rank_maps`
+    ranks (``reason``, ``converged`` and ``iterations`` besides the result's arrays)."""
+    from graspbag.core import gmmdecode as D
+    from graspbag.core import gmmfit as G
+
+    n = len(vals32)
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
     x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
     near2 = np.empty((n, k), dtype=np.bool_)
@@ -408,41 +456,30 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
         1 - (1 - template[scored]) * stats[scored, G.ENERGY] / np.maximum(fitted[scored], 1e-300), 0.0
     )
     sxx, syy, sxy = blobs[..., 2], blobs[..., 3], blobs[..., 4]
-    covs = np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3)  # (N, 2, 2, 2)
-    arrays: dict[str, tuple[Any, ...]] = {
-        "nll": (-fit[:, G.LL],),
-        "peak": (stats[:, G.PEAK],),
-        "grasp_map": (grasp, 5),
-        "means": (blobs[..., :2], 2, 2),
-        "covariances": (covs, 2, 2, 2),
-        "weights": (blobs[..., 5], 2),
-        "background": (fit[:, G.BACKGROUND],),
-        "template": (template,),
-        "template_local": (local,),
+    return {
+        "nll": -fit[:, G.LL],
+        "peak": stats[:, G.PEAK],
+        "grasp_map": grasp,
+        "means": blobs[..., :2],
+        "covariances": np.stack([np.stack([sxx, sxy], 2), np.stack([sxy, syy], 2)], 3),  # (N, 2, 2, 2)
+        "weights": blobs[..., 5],
+        "background": fit[:, G.BACKGROUND],
+        "template": template,
+        "template_local": local,
+        "reason": reason,
+        "converged": fit[:, G.CONVERGED] > 0,
+        "iterations": fit[:, G.ITERATIONS],
     }
-    heads = np.arange(m)[None, :].repeat(b, 0)
-    common: dict[str, Any] = {
-        "reason": reason.reshape(b, m),
-        "iterations": int(fit[:, G.ITERATIONS].max(initial=0)),
-        "converged": (fit[:, G.CONVERGED] > 0).reshape(b, m),
-    }
-    # Scored at the fits' own precision; the result holds float32 arrays.
-    exact = RankingResult(
-        **{k: t.reshape(b, m, *shape) for k, (t, *shape) in arrays.items()}, rank=heads, order=heads, **common
-    )
-    # Stable sort on a score with invalid hypotheses at +inf: ties keep the head order.
-    order = np.argsort(score_values(config.score, exact, config), axis=1, kind="stable")
-    rank = np.empty_like(order)
-    np.put_along_axis(rank, order, heads, 1)
-    single: dict[str, Any] = {
-        k: np.asarray(t.reshape(b, m, *shape), np.float32) for k, (t, *shape) in arrays.items()
-    }
-    return RankingResult(
-        **single,
-        rank=rank,
-        order=order,
-        **common,
-    )
+
+
+def _about_peak(vals32: NDArray[np.float32], height: int, width: int, radius: float) -> NDArray[np.float32]:
+    """``(N, H * W)`` maps with every pixel further than ``radius`` from the map's peak set to 0."""
+    peaks = np.argmax(vals32, axis=1)
+    py, px = np.divmod(peaks, width)
+    yy, xx = np.divmod(np.arange(height * width), width)
+    far = (yy[None] - py[:, None]) ** 2 + (xx[None] - px[:, None]) ** 2 > radius * radius
+    out: NDArray[np.float32] = np.where(far, np.float32(0), vals32).astype(np.float32)
+    return out
 
 
 def decode_map(

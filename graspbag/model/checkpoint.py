@@ -45,6 +45,8 @@ class TrainedWith:
     #: the inference the model was measured with: test-time transforms whose M x N hypotheses are
     #: ranked together (``graspbag export --tta``; 1: the single pass)
     tta: int = 1
+    #: its inference refits a frame with no grasp about each map's peak (RankingConfig.refit_no_grasp)
+    refit_no_grasp: bool = False
 
     @staticmethod
     def of(provenance: dict[str, Any]) -> TrainedWith:
@@ -57,6 +59,7 @@ class TrainedWith:
             max_opening_px=None if opening is None else float(opening),
             widest_positive_px=None if widest is None else float(widest),
             tta=int(provenance.get("inference", {}).get("tta", 1)),
+            refit_no_grasp=bool(provenance.get("inference", {}).get("refit_no_grasp", False)),
         )
 
 
@@ -84,8 +87,9 @@ class Checkpoint:
 
     def ranking(self, base: RankingConfig, max_opening_px: float | None = None) -> RankingConfig:
         """``base`` with what this model was trained with: the template's sigma across, the too-wide
-        gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale) and its learned
-        ranking; a ConfigError when ``base`` asks for the learned score and the model has none."""
+        gate (``max_opening_px`` overrides the stored one; pixels at the crop's scale), its learned
+        ranking and, where ``base`` leaves it open, its refit of frames with no grasp; a ConfigError
+        when ``base`` asks for the learned score and the model has none."""
         t = self.trained_with
         opening = max_opening_px if max_opening_px is not None else t.max_opening_px
         learned = self.learned_ranking
@@ -96,6 +100,7 @@ class Checkpoint:
             template_sigma_across_px=t.sigma_across_px,
             max_opening_px=None if opening is None else opening * self.config.map_px / t.crop_px,
             learned=learned,
+            refit_no_grasp=t.refit_no_grasp if base.refit_no_grasp is None else base.refit_no_grasp,
         )
 
     def preprocess(self) -> PreprocessConfig:
@@ -416,6 +421,7 @@ def export_checkpoint(
     tta: int | None = None,
     learned_ranking: dict[str, Any] | None = None,
     measure: Measure | None = None,
+    refit_no_grasp: bool | None = None,
 ) -> Path:
     """A deployable copy: the weights and provenance without the training state, optionally in fp16,
     and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
@@ -430,6 +436,9 @@ def export_checkpoint(
         provenance["measured"] = measured
     if tta is not None:  # the inference it was measured with, which run and evaluate use by default
         provenance["inference"] = {"tta": tta, "pooling": "ranked together"}
+    if refit_no_grasp is not None:  # part of that inference too
+        inference = dict(provenance.get("inference", {"tta": 1, "pooling": "ranked together"}))
+        provenance["inference"] = {**inference, "refit_no_grasp": refit_no_grasp}
     if learned_ranking is not None:  # the learned score's regression (graspbag.core.learned)
         provenance["learned_ranking"] = LearnedRanker.from_dict(learned_ranking).as_dict()
     int8_ir = ckpt.int8_openvino

@@ -315,6 +315,7 @@ class EvalRequest:
     whole: bool = False  #: every image is a test image (data the model never saw)
     every_fold: bool = False  #: the one model for every fold's test images (it was trained on none of them)
     score: str = "template"
+    refit_no_grasp: bool | None = None  #: :attr:`RankingConfig.refit_no_grasp` (None: the model's)
     batch_size: int = 8
     device: str = "auto"
     precision: str = "fp32"
@@ -499,7 +500,7 @@ def _evaluate_fold(
     from graspbag.model.inference import resolve_device
     from graspbag.model.training import split_samples
 
-    ranking = RankingConfig(score=Score(r.score))
+    ranking = RankingConfig(score=Score(r.score), refit_no_grasp=r.refit_no_grasp)
     keep = r.figures_count if (r.figures or r.mcap_path) else 0
     if ckpt is None:
         pre, maps_config = PreprocessConfig(), BeliefMapConfig()
