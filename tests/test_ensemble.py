@@ -56,6 +56,17 @@ def test_a_run_refits_frames_with_no_grasp_when_asked(tmp_path: Path, tiny_model
     assert result.exit_code == 0 and summary["frames_ok"] == 12, result.output
     assert json.loads(run_metadata(refit)["graspbag.run"]["ranking"])["refit_no_grasp"] is True
     assert json.loads(run_metadata(plain)["graspbag.run"]["ranking"])["refit_no_grasp"] is False
+    # a model that carries the refit runs with it unless told otherwise; a later export keeps it
+    carries, again = tmp_path / "refit.pt", tmp_path / "again.pt"
+    assert invoke("export", tiny_model, "-o", carries, "--refit-no-grasp").exit_code == 0
+    assert invoke("export", carries, "-o", again, "--tta", "2").exit_code == 0
+    rows = {"refit": carries, "again": again}
+    for name, model in rows.items():
+        own, off = tmp_path / f"{name}-own.mcap", tmp_path / f"{name}-off.mcap"
+        graspbag_run(FIXTURE, own, model, "--tta", "1")
+        graspbag_run(FIXTURE, off, model, "--tta", "1", "--no-refit-no-grasp")
+        assert json.loads(run_metadata(own)["graspbag.run"]["ranking"])["refit_no_grasp"] is True, name
+        assert json.loads(run_metadata(off)["graspbag.run"]["ranking"])["refit_no_grasp"] is False, name
 
     assert len(_frames(refit)) == 12  # every frame accounted for (test_ranking: what a refit changes)
 

@@ -434,11 +434,13 @@ def export_checkpoint(
         provenance["label"] = label
     if measured:
         provenance["measured"] = measured
+    inference = dict(provenance.get("inference", {"tta": 1, "pooling": "ranked together"}))
     if tta is not None:  # the inference it was measured with, which run and evaluate use by default
-        provenance["inference"] = {"tta": tta, "pooling": "ranked together"}
-    if refit_no_grasp is not None:  # part of that inference too
-        inference = dict(provenance.get("inference", {"tta": 1, "pooling": "ranked together"}))
-        provenance["inference"] = {**inference, "refit_no_grasp": refit_no_grasp}
+        inference.update(tta=tta, pooling="ranked together")
+    if refit_no_grasp is not None:  # part of that inference too (what is not named stays as it was)
+        inference["refit_no_grasp"] = refit_no_grasp
+    if tta is not None or refit_no_grasp is not None:
+        provenance["inference"] = inference
     if learned_ranking is not None:  # the learned score's regression (graspbag.core.learned)
         provenance["learned_ranking"] = LearnedRanker.from_dict(learned_ranking).as_dict()
     int8_ir = ckpt.int8_openvino
