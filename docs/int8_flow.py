@@ -88,30 +88,25 @@ def throughput(networks: dict[str, Any], batch: torch.Tensor, turns: int = 8) ->
 
 def noise_tolerance(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
     from graspbag.core.metric import top1_agreement
-    from graspbag.core.ranking import RankingConfig, Score, rank_maps
-    from graspbag.core.transforms import Affine
+    from graspbag.core.ranking import Score
 
     with torch.no_grad():
         maps = torch.cat([model(b).maps for b in inputs]).numpy()
         int8 = ckpt.build_for(Precision.INT8) if ckpt.int8_openvino is not None else None
         quantised = torch.cat([int8(b) for b in inputs]).numpy() if int8 is not None else None
 
-    def tops(m: np.ndarray, score: Score) -> list[Any]:
-        ranked = rank_maps(m, ckpt.ranking(RankingConfig(score=score)))
-        return [h[0].grasp for h in ranked.all_hypotheses([Affine.identity()] * len(m))]
-
     peak = np.abs(maps).max(axis=(1, 2, 3), keepdims=True)
     if quantised is not None:  # the model's own int8 network, in the same terms
         rms = np.sqrt(((quantised - maps) ** 2).mean(axis=(1, 2, 3))) / peak[:, 0, 0, 0]
         print(f"its int8 network's error: {100 * float(np.median(rms)):.2f} % of the peak (RMS, median)")
     for score in (Score.TEMPLATE, Score.LOCAL):
-        clean, rng = tops(maps, score), np.random.default_rng(0)
+        clean, rng = _tops(ckpt, maps, score=score), np.random.default_rng(0)
         if quantised is not None:
-            agreement = top1_agreement(clean, tops(quantised, score))
+            agreement = top1_agreement(clean, _tops(ckpt, quantised, score=score))
             print(f"--score {score.value}: its int8 network's top-1 agreement {agreement:.3f}")
         for share in (0.002, 0.005, 0.01, 0.02):
             noisy = maps + rng.normal(0.0, share, maps.shape).astype(np.float32) * peak
-            agreement = top1_agreement(clean, tops(noisy, score))
+            agreement = top1_agreement(clean, _tops(ckpt, noisy, score=score))
             print(
                 f"--score {score.value}, noise {100 * share:.1f} % of the peak: top-1 agreement "
                 f"{agreement:.3f} ({len(maps)} maps)"
@@ -163,13 +158,15 @@ def accuracy_control(ckpt: Any, model: Any, batches: list[torch.Tensor], views: 
     print("int8 frames/s:", {k: round(v, 1) for k, v in throughput(networks, batches[0]).items()})
 
 
-def _tops(ckpt: Any, maps: np.ndarray, with_margin: bool = False) -> list[Any]:
-    """Each frame's top-1 grasp; with ``with_margin``, with the best rival grasp's misfit minus its own."""
+def _tops(ckpt: Any, maps: np.ndarray, with_margin: bool = False, score: Any = None) -> list[Any]:
+    """Each frame's top-1 grasp under ``score`` (the template's by default); with ``with_margin``, with
+    the best rival grasp's misfit minus its own."""
     from graspbag.core.metric import is_correct
-    from graspbag.core.ranking import RankingConfig, rank_maps
+    from graspbag.core.ranking import RankingConfig, Score, rank_maps
     from graspbag.core.transforms import Affine
 
-    ranked = rank_maps(maps, ckpt.ranking(RankingConfig())).all_hypotheses([Affine.identity()] * len(maps))
+    config = ckpt.ranking(RankingConfig(score=score or Score.TEMPLATE))
+    ranked = rank_maps(maps, config).all_hypotheses([Affine.identity()] * len(maps))
     if not with_margin:
         return [h[0].grasp for h in ranked]
     out = []

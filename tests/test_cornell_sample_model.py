@@ -27,9 +27,8 @@ def test_it_ships_with_its_label_and_gate() -> None:
     # What held-out objects measure of it: the nested estimate, with the inference it holds for.
     assert "nested object-wise CV" in ckpt.provenance["measured"]
     assert "with the single pass and a frame with no grasp fitted again" in ckpt.provenance["measured"]
-    assert (
-        ckpt.trained_with.refit_no_grasp
-    )  # its default decoding (docs/real-model.md: "Frames with no grasp")
+    # its default decoding (docs/real-model.md: "Frames with no grasp")
+    assert ckpt.trained_with.refit_no_grasp
     assert "with 4 test-time transforms" in ckpt.provenance["measured"]  # the user's levers, measured
     # the EfficientNet-Lite0 chain at 256 px (docs/real-model.md: "The chain at larger inputs")
     assert ckpt.trained_with.tta == 1 and ckpt.config.backbone == "efficientnet_lite0"

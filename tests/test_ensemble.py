@@ -67,7 +67,6 @@ def test_a_run_refits_frames_with_no_grasp_when_asked(tmp_path: Path, tiny_model
         graspbag_run(FIXTURE, off, model, "--tta", "1", "--no-refit-no-grasp")
         assert json.loads(run_metadata(own)["graspbag.run"]["ranking"])["refit_no_grasp"] is True, name
         assert json.loads(run_metadata(off)["graspbag.run"]["ranking"])["refit_no_grasp"] is False, name
-
     assert len(_frames(refit)) == 12  # every frame accounted for (test_ranking: what a refit changes)
 
 

@@ -236,9 +236,8 @@ def test_the_local_score_does_not_hold_faint_mass_elsewhere_against_a_hypothesis
     faint = clean + np.random.default_rng(0).uniform(0.0, 0.02, clean.shape).astype(np.float32)
     r = rank_maps(batch(clean, faint), RankingConfig(score=Score.LOCAL))
     assert r.valid.all() and r.template_local is not None
-    assert r.template_local[0, 0] == pytest.approx(
-        r.template[0, 0], abs=1e-3
-    )  # its energy is in the top pixels
+    # a clean map's energy is in its top pixels
+    assert r.template_local[0, 0] == pytest.approx(r.template[0, 0], abs=1e-3)
     assert r.template[0, 1] > r.template[0, 0] + 0.02  # the faint mass counts against it
     assert r.template_local[0, 1] == pytest.approx(r.template_local[0, 0], abs=5e-3)  # not here
     # the right shape under faint mass against a clean map of too thin plates: the scores disagree
@@ -273,4 +272,7 @@ def test_a_frame_with_no_grasp_is_fitted_again_about_each_maps_peak() -> None:
     wide = batch(grasp_map(Grasp(64, 64, 0.2, 8, 50)))
     kept = rank_maps(wide, RankingConfig(max_opening_px=30, refit_no_grasp=True))
     assert kept.reason[0, 0] == NoGrasp.TOO_WIDE
+    # an empty frame is not fitted again: nothing a disc keeps can reach the peak an empty map lacks
+    blank = rank_maps(batch(np.zeros((128, 128))), RankingConfig(refit_no_grasp=True))
+    assert blank.reason[0, 0] == NoGrasp.EMPTY
     assert RankingConfig(refit_no_grasp=True).as_dict()["refit_no_grasp"] is True  # into run metadata

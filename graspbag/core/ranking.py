@@ -380,7 +380,9 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     vals32 = G.clean_maps(arr.reshape(n, height * width))  # NaN, negative and infinite values: 0
     arrays = _fit_and_decode(vals32, height, width, config)
     if config.refit_no_grasp:
-        empty = (arrays["reason"].reshape(b, m) != NoGrasp.VALID).all(axis=1)
+        reasons = arrays["reason"].reshape(b, m)
+        # no valid hypothesis, and some map not empty (a disc cannot raise a map's peak above min_peak)
+        empty = (reasons != NoGrasp.VALID).all(axis=1) & (reasons != NoGrasp.EMPTY).any(axis=1)
         if empty.any():
             rows = np.flatnonzero(np.repeat(empty, m))
             radius = config.max_opening_px or min(height, width) / 2
