@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -54,6 +55,17 @@ def _limit() -> None:
     resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
 
 
+def _worker(args: list[str], **kwargs: Any) -> subprocess.CompletedProcess[Any]:
+    """A fuzzing process, its temporary files in a directory of its own, removed when it ends: libFuzzer
+    ends a process without Python's exit handlers, so what the process's libraries would remove at exit
+    (mcap_ros1's generated message modules, one directory per ROS 1 schema decoded; the targets' scratch)
+    would otherwise stay in the system's temporary directory, a few hundred per run."""
+    with tempfile.TemporaryDirectory(prefix="graspbag-fuzz-worker-") as scratch:
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": scratch}
+        env["PYTHONHASHSEED"] = "0"  # the same paths through the code for a libFuzzer seed
+        return subprocess.run(args, cwd=ROOT, env=env, capture_output=True, check=False, **kwargs)
+
+
 def run(
     target: str, seconds: int, jobs: int, runs: int = 0, seed: int = 0, corpus: Path | None = None
 ) -> dict[str, object]:
@@ -79,10 +91,7 @@ def run(
         args += [f"-jobs={jobs}", f"-workers={jobs}"]
     before = {p.name for p in findings.iterdir()}
     t0, cpu0 = time.monotonic(), _children_cpu()
-    done = subprocess.run(
-        args, cwd=ROOT, capture_output=True, text=True, errors="replace", preexec_fn=_limit, check=False,
-        env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "0"},  # the same paths for a seed
-    )  # fmt: skip
+    done = _worker(args, text=True, errors="replace", preexec_fn=_limit)
     wall, cpu = time.monotonic() - t0, _children_cpu() - cpu0
     log = done.stdout + done.stderr
     new = sorted(p for p in findings.iterdir() if p.name not in before)
@@ -153,10 +162,9 @@ def main() -> int:
     a = parser.parse_args()
     if a.minimise:
         out = a.minimise.with_name(a.minimise.name + ".min")
-        subprocess.run(
+        _worker(
             [sys.executable, "-m", "fuzz.worker", a.target, "-minimize_crash=1", f"-max_total_time={a.time}",
              f"-exact_artifact_path={out}", f"-timeout={PER_INPUT_S}", str(a.minimise)],
-            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, check=False,
         )  # fmt: skip
         print(f"{out} ({out.stat().st_size if out.exists() else 0} bytes)")
         return 0
