@@ -314,7 +314,12 @@ def train(
     help="With --int8: write only the int8 network, beside CHECKPOINT (m5.pt: m5.int8), the checkpoint "
     "untouched (its sha256 too); loading CHECKPOINT then finds it (how the shipped models carry theirs).",
 )
-@click.option("--half", is_flag=True, help="Store the weights in fp16 (half the size; loaded back as fp32).")
+@click.option(
+    "--half",
+    is_flag=True,
+    help="Store the weights in fp16 (half the size; loaded back as fp32). A checkpoint stored in fp16 "
+    "is copied in fp16 either way.",
+)
 @click.option("--label", help="A label stored in the provenance (shown by commands that use the model).")
 @click.option("--measured", help="What was measured of it, one line (shown by graspbag models).")
 @click.option(
@@ -387,7 +392,13 @@ def export(
     """Copy a checkpoint without its training state (optimizer, epoch), for shipping; with --int8, with a
     quantised network calibrated on the images you name."""
     from graspbag.errors import refuse_to_overwrite
-    from graspbag.model.checkpoint import export_checkpoint, export_int8_beside, int8_beside
+    from graspbag.model.checkpoint import (
+        export_checkpoint,
+        export_int8_beside,
+        int8_beside,
+        int8_kept_beside,
+        load_checkpoint,
+    )
 
     if beside:
         if not int8 or calibrate is None or output is not None or as_onnx or half or learn_from:
@@ -417,6 +428,9 @@ def export(
     if calibration_images < 1:
         raise click.UsageError("--calibration-images must be at least 1")
     refuse_to_overwrite(output, force)
+    beside_too = calibrate is None and int8_kept_beside(load_checkpoint(checkpoint))
+    if beside_too:  # the copy's int8 network goes beside it, as the source's is
+        refuse_to_overwrite(int8_beside(output), force)
     learned = _learn_ranking(checkpoint, learn_from, learn_images, tta) if learn_from else None
     path = export_checkpoint(
         checkpoint, output, half=half, label=label, measured=measured, calibrate=calibrate,
@@ -424,7 +438,13 @@ def export(
         measure=None if calibrate is None else _measure(calibrate, calibration_images),
         refit_no_grasp=refit_no_grasp,
     )  # fmt: skip
-    click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    side = int8_beside(path)
+    kept = (
+        f", its int8 network beside it: {side.name} ({side.stat().st_size / 1e6:.1f} MB)"
+        if beside_too
+        else ""
+    )
+    click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB{kept})")
 
 
 def _measure(calibrate: Path, images: int) -> Any:

@@ -181,6 +181,24 @@ def test_an_int8_network_beside_the_checkpoint_is_found_and_only_for_it(
     assert run.exit_code == 0 and summary["frames_ok"] == summary["frames_in"] > 0, run.output
     again = invoke("export", ckpt_path, "--int8", "--beside", "--calibrate", FIXTURES / "ros1.bag")
     assert again.exit_code == 1 and "already exists" in again.output
+    # a copy (new inference, say) keeps the network beside it, bound to the copy, not inside it
+    copied = invoke("export", ckpt_path, "-o", tmp_path / "c.pt", "--tta", "2")
+    assert copied.exit_code == 0 and "c.int8" in copied.output, copied.output
+    copy = load_checkpoint(tmp_path / "c.pt")
+    assert "int8_openvino" not in torch.load(tmp_path / "c.pt", weights_only=True)
+    assert copy.int8_openvino == ckpt.int8_openvino and copy.provenance["int8"]["file"] == "c.int8"
+    assert (
+        copy.trained_with.tta == 2
+        and copy.provenance["int8"]["agreement"] == ckpt.provenance["int8"]["agreement"]
+    )
+    # a copy of weights stored in fp16 stays fp16 (fp32 would double it and add nothing)
+    assert invoke("export", ckpt_path, "-o", tmp_path / "h.pt", "--half").exit_code == 0
+    assert invoke("export", tmp_path / "h.pt", "-o", tmp_path / "h2.pt", "--tta", "2").exit_code == 0
+    stored = torch.load(tmp_path / "h2.pt", weights_only=True)["state_dict"]
+    assert {v.dtype for v in stored.values() if v.is_floating_point()} == {torch.float16}
+    (tmp_path / "d.int8").write_bytes(b"")  # a file the copy's network would overwrite
+    refused = invoke("export", ckpt_path, "-o", tmp_path / "d.pt")
+    assert refused.exit_code == 1 and "d.int8" in refused.output and not (tmp_path / "d.pt").exists()
     # another checkpoint under the name the int8 file was made beside (retrained, say)
     save_checkpoint(
         ckpt_path, Fcrn(ModelConfig(backbone="resnet18", encoder_stages=3, hypotheses=3, input_px=64)), {}

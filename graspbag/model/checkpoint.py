@@ -401,13 +401,25 @@ def export_int8_beside(
     path = Path(src)
     ckpt = load_checkpoint(path)
     int8_ir, record = _quantised(ckpt, ckpt.build(), calibrate, calibration_images, measure)
-    buffer = io.BytesIO()
+    return _write_int8_beside(path, ckpt.sha256, int8_ir, record)
+
+
+def _write_int8_beside(path: Path, sha256: str, int8_ir: dict[str, bytes], record: dict[str, Any]) -> Path:
+    """The int8 network ``int8_ir`` (its provenance ``record``) written beside checkpoint ``path``, bound
+    to that checkpoint's ``sha256``."""
     packed = {k: _pack(v) for k, v in int8_ir.items()}
+    record = {k: v for k, v in record.items() if k != "file"}  # where it lies is read at load time
+    buffer = io.BytesIO()
     torch.save(
-        {"format": INT8_FORMAT, "for_sha256": ckpt.sha256, "int8_openvino_zlib": packed, "int8": record},
-        buffer,
+        {"format": INT8_FORMAT, "for_sha256": sha256, "int8_openvino_zlib": packed, "int8": record}, buffer
     )
     return write_atomic(int8_beside(path), buffer.getvalue(), "int8 network")
+
+
+def int8_kept_beside(ckpt: Checkpoint) -> bool:
+    """Whether ``ckpt``'s int8 network was read from a file beside it (:func:`int8_beside`), not from
+    the checkpoint itself."""
+    return ckpt.int8_openvino is not None and "file" in ckpt.provenance.get("int8", {})
 
 
 def export_checkpoint(
@@ -423,11 +435,15 @@ def export_checkpoint(
     measure: Measure | None = None,
     refit_no_grasp: bool | None = None,
 ) -> Path:
-    """A deployable copy: the weights and provenance without the training state, optionally in fp16,
+    """A deployable copy: the weights and provenance without the training state, in fp16 with ``half``
+    or where ``src`` stores them so,
     and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
-    up to ``calibration_images`` of its images, the calibration's provenance under ``int8``."""
+    up to ``calibration_images`` of its images, the calibration's provenance under ``int8``. An int8
+    network kept beside ``src`` (and no new one) is kept beside ``dst``, bound to the copy."""
     ckpt = load_checkpoint(src)
     model = ckpt.build()
+    # weights stored in fp16 stay so: fp32 would double the file and add nothing
+    half = half or any(v.dtype == torch.float16 for v in ckpt.state_dict.values())
     provenance = dict(ckpt.provenance)
     provenance["exported_from_sha256"] = ckpt.sha256
     if label:
@@ -446,4 +462,10 @@ def export_checkpoint(
     int8_ir = ckpt.int8_openvino
     if calibrate is not None:
         int8_ir, provenance["int8"] = _quantised(ckpt, model, calibrate, calibration_images, measure)
+    elif int8_kept_beside(ckpt):  # a sibling stays a sibling: the copy keeps its size
+        assert int8_ir is not None
+        record = provenance.pop("int8")
+        path = save_checkpoint(dst, model, provenance, training_state=None, half=half)
+        _write_int8_beside(path, file_sha256(path), int8_ir, record)
+        return path
     return save_checkpoint(dst, model, provenance, training_state=None, half=half, int8_openvino=int8_ir)
