@@ -449,7 +449,7 @@ def _run(opts: dict[str, Any], cancel: Any) -> int:
     click.echo(
         f"wrote {summary.output}: {summary.frames_ok} frames ok, {summary.frames_failed} failed "
         f"of {summary.frames_in}, {summary.fps:.1f} frames/s on {summary.device} ({summary.precision}), "
-        f"{_inference(summary.tta, summary.tta_pooling)}"
+        f"{_inference(summary.tta, summary.tta_pooling, summary.refit_no_grasp)}"
         + (f", {summary.in_flight} batches in flight" if summary.in_flight > 1 else "")
     )
     if summary.engine_choice is not None:
@@ -566,5 +566,6 @@ def _copy(opts: dict[str, Any]) -> str:
     return "none" if opts["copy_input"] is False else "images"
 
 
-def _inference(tta: int, pooling: str) -> str:
-    return "single pass" if tta == 1 else f"{tta} test-time transforms per frame, {pooling}"
+def _inference(tta: int, pooling: str, refit: bool) -> str:
+    views = "single pass" if tta == 1 else f"{tta} test-time transforms per frame, {pooling}"
+    return views + (", a frame with no grasp refitted about its peaks" if refit else "")

@@ -54,6 +54,7 @@ def test_a_run_refits_frames_with_no_grasp_when_asked(tmp_path: Path, tiny_model
     graspbag_run(FIXTURE, plain, tiny_model)
     result, summary = graspbag_run(FIXTURE, refit, tiny_model, "--refit-no-grasp")
     assert result.exit_code == 0 and summary["frames_ok"] == 12, result.output
+    assert summary["refit_no_grasp"] is True and "no grasp refitted" in result.output
     assert json.loads(run_metadata(refit)["graspbag.run"]["ranking"])["refit_no_grasp"] is True
     assert json.loads(run_metadata(plain)["graspbag.run"]["ranking"])["refit_no_grasp"] is False
     # a model that carries the refit runs with it unless told otherwise; a later export keeps it

@@ -117,6 +117,7 @@ class RunSummary:
     #: how the views are pooled: "ranked together" (every view's hypotheses), "maps averaged" (a
     #: quality-map model's views averaged, then its peaks); empty for the single pass
     tta_pooling: str = ""
+    refit_no_grasp: bool = False  #: frames whose every hypothesis decoded to no grasp fitted again locally
     in_flight: int = 1  #: batches through the network at once (OpenVINO's streams)
     engine_choice: dict[str, Any] | None = None  #: ``--engine auto``: the engine it chose, and why
     #: over the frames the recording labels (graspbag.io.labels): counts, and top-1 / lower / upper

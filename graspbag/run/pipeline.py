@@ -180,6 +180,7 @@ def run(
         precision=str(detector.predictor.precision.value),
         tta=detector.tta,
         tta_pooling=detector.pooling,
+        refit_no_grasp=bool(detector.ranking.refit_no_grasp),
         in_flight=detector.in_flight,
     )
     if detector.engine_choice is not None:  # --engine auto: what it chose and why
