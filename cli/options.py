@@ -194,7 +194,8 @@ def model_option(multiple: bool = False, onnx: bool = False) -> Callable[[FC], F
         multiple=multiple,
         type=ModelRef(),
         help="demo (the default: synthetic-data demo weights, not for real robots), cornell-sample "
-        "(trained on 50 real Cornell images: for real tabletop images)"
+        "(trained on 50 real Cornell images: for real tabletop images), cornell-sample-x4 (the same "
+        "trained in every pose, run with 4 views a frame: right more often, 4x the work)"
         + (
             ", a checkpoint from graspbag train, or an ONNX grasp detector of the GG-CNN / GR-ConvNet "
             "convention (MODEL.onnx: quality, cos, sin, width maps; see graspbag declare)."

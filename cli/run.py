@@ -568,4 +568,4 @@ def _copy(opts: dict[str, Any]) -> str:
 
 def _inference(tta: int, pooling: str, refit: bool) -> str:
     views = "single pass" if tta == 1 else f"{tta} test-time transforms per frame, {pooling}"
-    return views + (", a frame with no grasp refitted about its peaks" if refit else "")
+    return views + (", a frame with no grasp refitted about each map's peak" if refit else "")

@@ -257,6 +257,9 @@ if [ "$STAGE" = estimate ]; then
       for n in 4 8; do
         graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu --tta "$n" --tta-pool \
           --json "$OUT/n$half-estimate$tag-pool$n.json" --force | tee "$OUT/n$half-estimate$tag-pool$n.eval.txt"
+        graspbag evaluate "$SAMPLE" --model "$OUT/n$half-selected$tag.pt" --device cpu --tta "$n" --tta-pool \
+          --refit-no-grasp --json "$OUT/n$half-estimate$tag-pool$n-refit.json" --force \
+          | tee "$OUT/n$half-estimate$tag-pool$n-refit.eval.txt"
       done
     done
   done
@@ -267,34 +270,39 @@ if [ "$STAGE" = ship ]; then
   # over both halves' inner folds, trained on all 50 images; graspbag models carries the nested estimate.
   # RECIPE=name TTA=N: a recipe measured beside the selection (STAGE=estimate RECIPE=name), shipped with
   # N transforms and its held-out figures (how today's cornell-sample was made: RECIPE=lite0-chain-256 TTA=1).
+  # NAME=cornell-sample-x4: ship it under another name, beside cornell-sample (how cornell-sample-x4 was
+  # made, 2026-12-24: NAME=cornell-sample-x4 RECIPE=lite0-chain-256-circle TTA=4 REFIT=1)
   chosen=${RECIPE:+$RECIPE+pool${TTA:-1}}
   chosen=${chosen:-$(python3 docs/real_model_table.py "$OUT" --select all)}
+  final="$OUT/final${RECIPE:+-$RECIPE}.pt"  # a recipe's model on all 50 images is trained once
   for r in "${NESTED[@]}"; do
     IFS='|' read -r name extra <<<"$r"
     [ "$name" = "${chosen%+pool*}" ] || continue
-    if [[ "$extra" == model:* ]]; then graspbag export "${extra#model:}" -o "$OUT/final.pt" --force; continue; fi
+    if [[ "$extra" == model:* ]]; then graspbag export "${extra#model:}" -o "$final" --force; continue; fi
+    [ -n "${RECIPE:-}" ] && [ -f "$final" ] && continue
     start=$(date +%s)
     # shellcheck disable=SC2086
-    graspbag train "$SAMPLE" -o "$OUT/final.pt" --split object --fold -1 -M 5 "${NET[@]}" "${N_OPT[@]}" $extra \
-      > "$OUT/final.log" 2>&1
-    echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "$OUT/final.time"
+    graspbag train "$SAMPLE" -o "$final" --split object --fold -1 -M 5 "${NET[@]}" "${N_OPT[@]}" $extra \
+      > "${final%.pt}.log" 2>&1
+    echo "final ($chosen, all 50 images): $(( $(date +%s) - start )) s of training" | tee "${final%.pt}.time"
   done
   inference=(--tta 1); [[ "$chosen" == *+pool* ]] && inference=(--tta "${chosen##*+pool}")  # as it was chosen
   if [ -n "${RECIPE:-}" ]; then
-    measured=$(python3 docs/real_model_table.py "$OUT" --measured-beside "$RECIPE" "${TTA:-1}")
+    measured=$(python3 docs/real_model_table.py "$OUT" --measured-beside "$RECIPE" "${TTA:-1}" ${REFIT:+--refit})
   else
     measured=$(python3 docs/real_model_table.py "$OUT" --measured)
   fi
   # REFIT=1: the inference refits a frame with no grasp about each map's peak (how today's cornell-sample
   # was re-exported, 2026-12-24, its measured line written from the -plain-refit figures of STAGE=estimate)
   if [ -n "${REFIT:-}" ]; then inference+=(--refit-no-grasp); fi
-  graspbag export "$OUT/final.pt" -o graspbag/model/shipped/cornell-sample.pt --half --force "${inference[@]}" \
-    --label "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot" \
-    --measured "$measured"
+  ship=${NAME:-cornell-sample}
+  label=$(python3 -c "from graspbag.model.shipped import SHIPPED; print(SHIPPED['$ship'].label)")
+  graspbag export "$final" -o "graspbag/model/shipped/$ship.pt" --half --force "${inference[@]}" \
+    --label "$label" --measured "$measured"
   # its int8 network beside it, calibrated on its own training images (docs/int8.md)
-  graspbag export cornell-sample --int8 --beside --calibrate "$SAMPLE" --calibration-images 50 --force
-  graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --force | tee "$OUT/final-whole.txt"
-  graspbag evaluate "$SAMPLE" --model cornell-sample --whole --device cpu --tta 1 --force | grep '^| mean'
+  graspbag export "$ship" --int8 --beside --calibrate "$SAMPLE" --calibration-images 50 --force
+  graspbag evaluate "$SAMPLE" --model "$ship" --whole --device cpu --force | tee "$OUT/final-$ship-whole.txt"
+  graspbag evaluate "$SAMPLE" --model "$ship" --whole --device cpu --tta 1 --force | grep '^| mean'
 fi
 
 # The ensemble in the run path and its levers: each recipe fine-tuned on the three inner folds of each half

@@ -4,7 +4,7 @@ python3 docs/real_model_table.py /tmp/graspbag-real             # the 5-fold obj
 python3 docs/real_model_table.py OUT --nested                   # nested cross-validation
 python3 docs/real_model_table.py OUT --select HALF              # the recipe chosen on HALF's inner folds
 python3 docs/real_model_table.py OUT --beside RECIPE            # a recipe measured beside the selection
-python3 docs/real_model_table.py OUT --measured-beside RECIPE N # graspbag models' line for it, N transforms
+python3 docs/real_model_table.py OUT --measured-beside RECIPE N [--refit]  # graspbag models' line for it
 python3 docs/real_model_table.py OUT --ensemble                 # test-time transforms and ranking scores
 """
 
@@ -109,11 +109,14 @@ def _pooled(reports: list[dict[str, Any] | None], key: str = "top1") -> tuple[in
     return images, sum(f["images"] * f[key] for f in folds) / images, [f[key] for f in folds]
 
 
-def _held_out(out: Path, suffix: str, recipe: str = "", halves: tuple[str, ...] = ("0", "1")) -> list[Any]:
+def _held_out(
+    out: Path, suffix: str, recipe: str = "", halves: tuple[str, ...] = ("0", "1"), refit: bool = False
+) -> list[Any]:
     """The held-out halves' reports at an inference (``suffix``), of the selection's choice or, with
-    ``recipe``, of that recipe measured beside it."""
+    ``recipe``, of that recipe measured beside it; ``refit``: decoded with ``--refit-no-grasp``."""
     tag = f"-{recipe}" if recipe else ""
-    return [_report(out / f"n{h}-estimate{tag}-{_estimate_file(suffix)}.json") for h in halves]
+    end = "-refit" if refit else ""
+    return [_report(out / f"n{h}-estimate{tag}-{_estimate_file(suffix)}{end}.json") for h in halves]
 
 
 def estimate(out: Path, inference: str = "chosen") -> tuple[int, float, list[float]] | None:
@@ -164,12 +167,14 @@ def beside(out: Path, recipe: str) -> None:
         )
 
 
-def measured_beside(out: Path, recipe: str, tta: int) -> str:
+def measured_beside(out: Path, recipe: str, tta: int, refit: bool = False) -> str:
     """What ``graspbag models`` says of a shipped model of a recipe measured beside the selection
-    (``beside``), run with ``tta`` transforms by default (1, 4 or 8)."""
+    (``beside``), run with ``tta`` transforms by default (1, 4 or 8); ``refit``: its inference refits a
+    frame with no grasp (the held-out figures with ``-refit``, and the five object-wise folds' of
+    STAGE=imagenet where they were measured)."""
     figures = {}
     for suffix in INFERENCE:
-        found = _pooled(_held_out(out, suffix, recipe))
+        found = _pooled(_held_out(out, suffix, recipe, refit=refit))
         if found is None:
             raise SystemExit(f"{out}: no held-out figures of {recipe} (STAGE=estimate RECIPE={recipe})")
         figures[int(suffix.removeprefix("+pool") or 1)] = found
@@ -179,11 +184,14 @@ def measured_beside(out: Path, recipe: str, tta: int) -> str:
 
     images, top1, halves = figures[tta]
     others = "; ".join(f"{pct(v[1])} % with {how(n)}" for n, v in figures.items() if n != tta)
+    decoding = " and a frame with no grasp fitted again about each map's peak" if refit else ""
+    folds = _report(out / f"in-{recipe}-x{tta}{'-refit' if refit else ''}.json")
+    five = f"; five object-wise folds: {pct(folds['mean']['top1'])} %" if folds else ""
     return (
         f"nested object-wise CV on the 50-image Cornell sample (the recipe fixed, trained on each half and "
         f"measured once on the other; measured beside the inner-fold selection, docs/real-model.md): "
         f"{pct(top1)} % top-1 on {images} held-out images of unseen objects (halves "
-        f"{' / '.join(pct(t) for t in halves)} %) with {how(tta)}, its default; {others}; "
+        f"{' / '.join(pct(t) for t in halves)} %) with {how(tta)}{decoding}, its default{five}; {others}; "
         f"shipped: recipe {recipe}"
     )
 
@@ -292,7 +300,7 @@ if __name__ == "__main__":
     elif len(sys.argv) > 2 and sys.argv[2] == "--measured":
         print(measured_line(Path(sys.argv[1])))
     elif len(sys.argv) > 4 and sys.argv[2] == "--measured-beside":
-        print(measured_beside(Path(sys.argv[1]), sys.argv[3], int(sys.argv[4])))
+        print(measured_beside(Path(sys.argv[1]), sys.argv[3], int(sys.argv[4]), "--refit" in sys.argv[5:]))
     elif len(sys.argv) > 3 and sys.argv[2] == "--beside":
         beside(Path(sys.argv[1]), sys.argv[3])
     elif len(sys.argv) > 2 and sys.argv[2] == "--nested":

@@ -147,11 +147,14 @@ def test_models_are_chosen_by_name_and_listed() -> None:
     result = CliRunner().invoke(cli, ["models", "--json"])
     assert result.exit_code == 0, result.output
     rows = {r["name"]: r for r in json.loads(result.output)["models"]}
-    assert set(rows) == {"demo", "cornell-sample"} and rows["demo"]["default"] is True
+    assert set(rows) == {"demo", "cornell-sample", "cornell-sample-x4"} and rows["demo"]["default"] is True
     assert rows["demo"]["label"] == "synthetic-data demo weights, not for real robots"
-    assert "not for driving a robot" in rows["cornell-sample"]["label"]
+    assert all("not for driving a robot" in rows[m]["label"] for m in ("cornell-sample", "cornell-sample-x4"))
     bad = CliRunner().invoke(cli, ["run", "--model", "no-such-model"])
-    assert bad.exit_code == 2 and "shipped models, by name: demo, cornell-sample" in bad.output
+    assert (
+        bad.exit_code == 2
+        and "shipped models, by name: demo, cornell-sample, cornell-sample-x4" in bad.output
+    )
 
 
 def test_a_bad_fold_is_a_usage_error(tmp_path) -> None:

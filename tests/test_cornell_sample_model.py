@@ -11,7 +11,9 @@ from click.testing import CliRunner
 from graspbag.cli.main import cli
 
 from graspbag.model.checkpoint import load_checkpoint
-from graspbag.model.shipped import CORNELL_SAMPLE_LABEL, resolve_model
+from graspbag.model.shipped import CORNELL_SAMPLE_LABEL, CORNELL_SAMPLE_X4_LABEL, resolve_model
+
+REAL = ("cornell-sample", "cornell-sample-x4")  #: the shipped models trained on the real sample
 
 
 def test_it_ships_with_its_label_and_gate() -> None:
@@ -35,7 +37,27 @@ def test_it_ships_with_its_label_and_gate() -> None:
     assert ckpt.config.input_px == 256
 
 
-def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path) -> None:
+def test_the_x4_model_ships_with_every_view_a_trained_pose() -> None:
+    """cornell-sample-x4: the same recipe trained with every turn and the mirror (so that each test-time
+    view is a pose it knows), four views ranked together with the refit, the figures it holds for."""
+    import torch
+
+    path = resolve_model("cornell-sample-x4")
+    assert path.stat().st_size <= 10_000_000
+    ckpt, plain = load_checkpoint(path), load_checkpoint(resolve_model("cornell-sample"))
+    assert ckpt.provenance["label"] == CORNELL_SAMPLE_X4_LABEL and ckpt.training_state is None
+    assert {v.dtype for v in ckpt.state_dict.values() if v.is_floating_point()} == {torch.float16}
+    assert ckpt.trained_with.tta == 4 and ckpt.trained_with.refit_no_grasp
+    assert ckpt.config == plain.config and ckpt.provenance["data_images"] == 50
+    augment = ckpt.provenance["train_config"]["augment"]
+    assert augment["max_rotation_deg"] == 180 and augment["flip"], augment
+    measured = ckpt.provenance["measured"]
+    assert "with 4 test-time transforms ranked together (--tta 4) and a frame with no grasp" in measured
+    assert "five object-wise folds" in measured and "recipe lite0-chain-256-circle" in measured
+
+
+@pytest.mark.parametrize("name", REAL)
+def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sample: Path, name: str) -> None:
     """The stored widest positive is the widest of the sample's own rectangles; a belief map of a grasp
     that wide decodes, one half as wide again is refused as too wide, with the model's own ranking."""
     from graspbag.core.beliefmaps import render_map_grasp
@@ -44,7 +66,7 @@ def test_its_gate_lets_every_real_positive_through_and_refuses_wider(cornell_sam
     from graspbag.core.transforms import Affine
     from graspbag.datasets.cornell import read_cornell
 
-    ckpt = load_checkpoint(resolve_model("cornell-sample"))
+    ckpt = load_checkpoint(resolve_model(name))
     widest = max(
         Grasp.from_corners(c).w_px for s in read_cornell(cornell_sample).samples for c in s.positives
     )
@@ -69,14 +91,16 @@ def _top1(sample: Path, model: str, tmp_path: Path) -> float:
     return float(json.loads(out.read_text())["mean"]["top1"])
 
 
-def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", REAL)
+def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: Path, name: str) -> None:
     # These are its training images: a check that the shipped file works end to end, not a measure of
     # generalisation (docs/real-model.md has the nested cross-validation).
-    real, demo = _top1(cornell_sample, "cornell-sample", tmp_path), _top1(cornell_sample, "demo", tmp_path)
+    real, demo = _top1(cornell_sample, name, tmp_path), _top1(cornell_sample, "demo", tmp_path)
     assert real >= 0.5 and real > demo
 
 
-def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", REAL)
+def test_it_carries_an_int8_network_beside_it(tmp_path: Path, name: str) -> None:
     """cornell-sample's int8 network is in a file of its own (1.4 MB), calibrated on its own training
     data, with its agreement with fp32 (0.80: its top-1 differs from fp32's on a fifth of the images),
     which keeps it out of --engine auto's candidates, with the reason; --precision int8 runs it."""
@@ -88,7 +112,7 @@ def test_it_carries_an_int8_network_beside_it(tmp_path: Path) -> None:
     from graspbag.model.config import Precision
     from graspbag.model.inference import Engine
 
-    path = resolve_model("cornell-sample")
+    path = resolve_model(name)
     side = int8_beside(path)
     assert side.is_file() and side.stat().st_size <= 4_000_000
     ckpt = load_checkpoint(path)

@@ -139,6 +139,8 @@ def test_the_shipped_real_image_model_lists_its_inference() -> None:
     # measured with the single pass (at 256 px it is as right as its ensemble at 128 px was): run uses it
     assert rows["cornell-sample"]["inference"]["tta"] == 1
     assert rows["demo"]["inference"]["tta"] == 1  # the synthetic fixtures' baselines are the single pass
+    # trained in every pose, measured with four views ranked together (docs/real-model.md)
+    assert rows["cornell-sample-x4"]["inference"]["tta"] == 4
     assert "inference:" in invoke("models").output
 
 
@@ -150,6 +152,7 @@ def test_the_views_outside_a_models_training_poses_are_named() -> None:
     assert untrained_views(90, False) == ["mirror", "half-turn", "flip", "transpose", "anti-transpose"]
     assert untrained_views(60, False) == list(TTA_TRANSFORMS[1:])  # the default recipe: the plain crop only
     rows = {r["name"]: r for r in json.loads(invoke("models", "--json").output)["models"]}
+    assert rows["cornell-sample-x4"]["poses"]["untrained_views"] == []  # its four views are trained poses
     poses = rows["cornell-sample"]["poses"]
     assert poses["untrained_views"] == untrained_views(poses["max_rotation_deg"], poses["flip"])
     untrained = poses["untrained_views"]

@@ -1,12 +1,15 @@
-"""Checkpoints shipped in the package, chosen by name (``--model demo|cornell-sample|PATH``).
+"""Checkpoints shipped in the package, chosen by name (``--model demo|cornell-sample|cornell-sample-x4|PATH``).
 
 - ``demo``: SYNTHETIC-DATA DEMO WEIGHTS, NOT FOR REAL ROBOTS — trained by ``graspbag train`` on
   graspbag's own synthetic Cornell-format data (``docs/demo-model.md``). The default: it matches the
   shipped synthetic fixture recordings.
 - ``cornell-sample``: trained on the 50 real Cornell images of the sample, for real tabletop images
-  (``docs/real-model.md``); not for driving a robot.
+  (``docs/real-model.md``); not for driving a robot. One pass a frame.
+- ``cornell-sample-x4``: the same recipe with its training copies turned over the whole circle and
+  mirrored, run with four test-time views a frame (``--tta 4``, every one a pose it trained on): right
+  more often on unseen objects for four times the network's work.
 
-Neither has been trained on enough data to drive a robot.
+None has been trained on enough data to drive a robot.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ from graspbag.errors import CheckpointError
 DEMO_LABEL = "synthetic-data demo weights, not for real robots"
 CORNELL_SAMPLE_LABEL = (
     "trained on 50 real Cornell images; tabletop objects on a plain background; not for driving a robot"
+)
+CORNELL_SAMPLE_X4_LABEL = (
+    "trained on 50 real Cornell images in every pose, run with 4 views a frame; tabletop objects on a "
+    "plain background; not for driving a robot"
 )
 
 
@@ -36,6 +43,12 @@ SHIPPED = {
     for m in (
         Shipped("demo", "demo.pt", DEMO_LABEL, "the shipped synthetic fixtures; a first look at the tool"),
         Shipped("cornell-sample", "cornell-sample.pt", CORNELL_SAMPLE_LABEL, "real tabletop camera images"),
+        Shipped(
+            "cornell-sample-x4",
+            "cornell-sample-x4.pt",
+            CORNELL_SAMPLE_X4_LABEL,
+            "real tabletop camera images, where four network passes a frame fit the time (right more often)",
+        ),
     )
 }
 DEFAULT_MODEL = "demo"
