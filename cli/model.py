@@ -593,6 +593,7 @@ def models(as_json: bool) -> None:
                 + (
                     f"; top-1 there with its inference (x{t['tta']}): int8 {100 * t['int8']:.1f} %, fp32 "
                     f"{100 * t['fp32']:.1f} %"
+                    + (f", the same grasp on {100 * t['agreement']:.1f} %" if "agreement" in t else "")
                     if (t := i8.get("top1_on_calibration"))
                     else ""
                 )

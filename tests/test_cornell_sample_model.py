@@ -119,6 +119,9 @@ def test_it_carries_an_int8_network_beside_it(tmp_path: Path, name: str) -> None
     record = ckpt.provenance["int8"]
     assert ckpt.int8_openvino is not None and record["file"] == side.name
     assert record["calibration_images"] >= 50 and record["top1_on_calibration"]["images"] >= 50
+    # with test-time views, how often the run's answer is fp32's is measured with them too
+    measured = record["top1_on_calibration"]
+    assert ("agreement" in measured) == (measured["tta"] == ckpt.trained_with.tta > 1), measured
     assert record["calibration"] == "cornell-sample"  # a name: no path of the machine that made it
     if not precision.cpu_int8().ok:
         pytest.skip(f"needs int8: {precision.cpu_int8().reason}")

@@ -563,8 +563,9 @@ def int8_top1_on(
     ckpt: Checkpoint, model: Any, int8_ir: dict[str, bytes], data: str | Path, images: int
 ) -> dict[str, Any]:
     """Where the calibration images ``data`` are a labelled dataset (a Cornell directory or MCAP): top-1
-    there at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows); else
-    nothing. ``export --int8`` measures it (``functools.partial(int8_top1_on, data=..., images=...)``)."""
+    there at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows), and with
+    test-time views the two top-1 grasps' agreement too; else nothing. ``export --int8`` measures it (``functools.partial(int8_top1_on, data=..., images=...)``)."""
+    from graspbag.core.metric import top1_agreement
     from graspbag.datasets.cornell_mcap import load_dataset
     from graspbag.errors import GraspbagError
     from graspbag.model import openvino_engine
@@ -584,10 +585,12 @@ def int8_top1_on(
             ranking,
         ),
     }
-    top1 = {
-        name: round(
-            summarise(0, evaluate_model(p, samples, ckpt.preprocess(), tta=tta, tta_pool=True)).top1, 4
-        )
+    results = {
+        name: evaluate_model(p, samples, ckpt.preprocess(), tta=tta, tta_pool=True)
         for name, p in nets.items()
     }
-    return {"top1_on_calibration": {**top1, "images": len(samples), "tta": tta}}
+    record: dict[str, Any] = {name: round(summarise(0, r).top1, 4) for name, r in results.items()}
+    if tta > 1:  # how often a run with its inference gives fp32's answer (the agreement is single pass)
+        tops = {n: [i.hypotheses[0].grasp if i.hypotheses else None for i in r] for n, r in results.items()}
+        record["agreement"] = round(top1_agreement(tops["fp32"], tops["int8"]), 4)
+    return {"top1_on_calibration": {**record, "images": len(samples), "tta": tta}}
