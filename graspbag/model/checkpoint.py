@@ -436,10 +436,10 @@ def export_checkpoint(
     refit_no_grasp: bool | None = None,
 ) -> Path:
     """A deployable copy: the weights and provenance without the training state, in fp16 with ``half``
-    or where ``src`` stores them so,
-    and with ``calibrate`` (a Cornell directory or MCAP, or a recording) an int8 network calibrated on
-    up to ``calibration_images`` of its images, the calibration's provenance under ``int8``. An int8
-    network kept beside ``src`` (and no new one) is kept beside ``dst``, bound to the copy."""
+    or where ``src`` stores them so, and with ``calibrate`` (a Cornell directory or MCAP, or a recording)
+    an int8 network calibrated on up to ``calibration_images`` of its images, the calibration's
+    provenance under ``int8``. An int8 network kept beside ``src`` (and no new one) is kept beside
+    ``dst``, bound to the copy."""
     ckpt = load_checkpoint(src)
     model = ckpt.build()
     # weights stored in fp16 stay so: fp32 would double the file and add nothing

@@ -564,7 +564,8 @@ def int8_top1_on(
 ) -> dict[str, Any]:
     """Where the calibration images ``data`` are a labelled dataset (a Cornell directory or MCAP): top-1
     there at fp32 and at int8, with the model's own inference (what ``graspbag models`` shows), and with
-    test-time views the two top-1 grasps' agreement too; else nothing. ``export --int8`` measures it (``functools.partial(int8_top1_on, data=..., images=...)``)."""
+    test-time views the two top-1 grasps' agreement too; else nothing. ``export --int8`` measures it
+    (``functools.partial(int8_top1_on, data=..., images=...)``)."""
     from graspbag.core.metric import top1_agreement
     from graspbag.datasets.cornell_mcap import load_dataset
     from graspbag.errors import GraspbagError

@@ -1,4 +1,4 @@
-"""Checkpoints shipped in the package, chosen by name (``--model demo|cornell-sample|cornell-sample-x4|PATH``).
+"""Checkpoints shipped in the package, chosen by name (``--model NAME``, or a checkpoint's path).
 
 - ``demo``: SYNTHETIC-DATA DEMO WEIGHTS, NOT FOR REAL ROBOTS — trained by ``graspbag train`` on
   graspbag's own synthetic Cornell-format data (``docs/demo-model.md``). The default: it matches the
