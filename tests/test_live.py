@@ -134,6 +134,55 @@ def test_a_local_fleet_serves_every_recording_on_one_server(tmp_path: Path) -> N
     assert "live: served 1 client(s)" in err
 
 
+def test_a_new_channel_waits_for_the_clients_that_surely_want_it() -> None:
+    """A later recording's channel of a topic already served (another encoding), or any new channel
+    where a client has subscribed to every one so far, is held until those clients subscribe to it,
+    however slow they are within TOPIC_SETTLE_S (their subscriptions made as a slow viewer's would
+    arrive); a client that wants only some topics, or that left, costs a new channel the short wait."""
+    import threading
+
+    from graspbag.run.live import SETTLE_S, TOPIC_SETTLE_S, LiveView
+
+    live = LiveView("127.0.0.1", 0)
+
+    def slowly(client: int, topic: str, *key: Any) -> tuple[Any, float]:
+        """A new channel, ``client`` asking for it 1.5 s after its advertisement (the SDK's ids count
+        up; it may have been advertised again by then); the channel, and how long it was held."""
+        at = max(c.id() for c in live._channels.values()) + 1
+
+        def ask() -> None:
+            for advertised in (at, at + 1):
+                live._subscribe(client, advertised, True)
+
+        late = threading.Timer(1.5, ask)
+        late.start()
+        t0 = time.monotonic()
+        got = live.channel(topic, *key)
+        late.join()
+        return got, time.monotonic() - t0
+
+    try:
+        schema = b'{"type": "object", "properties": {}}'
+        first = live.channel("/cam", "json", "Image", "jsonschema", schema)
+        live._subscribe(7, first.id(), True)  # a viewer showing /cam
+        second, took = slowly(7, "/cam", "protobuf", "foxglove.CompressedImage", "protobuf", b"")
+        assert 7 in live._subscribed[second.id()] and 1.4 < took < TOPIC_SETTLE_S, took
+        # 7 has every channel so far: a new topic waits for it too
+        third, took = slowly(7, "/labels", "json", "Labels", "jsonschema", schema)
+        assert 7 in live._subscribed[third.id()] and 1.4 < took < TOPIC_SETTLE_S, took
+        live._subscribe(7, third.id(), False)  # now 7 wants /cam only: other topics are not held for it
+        t0 = time.monotonic()
+        live.channel("/latency", "json", "Latency", "jsonschema", schema)
+        assert time.monotonic() - t0 < 2 * SETTLE_S + 0.5
+        for ch in (first, second):  # the viewer left (the SDK unsubscribes it)
+            live._subscribe(7, ch.id(), False)
+        t0 = time.monotonic()
+        live.channel("/cam", "cdr", "sensor_msgs/msg/CompressedImage", "ros2msg", b"")
+        assert time.monotonic() - t0 < 2 * SETTLE_S + 0.5  # the short wait for a known client only
+    finally:
+        live.close()
+
+
 def test_the_wait_ends_when_a_plain_client_connects(tmp_path: Path) -> None:
     """A client that never asks for parameters (it only subscribes, to channels as they are advertised,
     and they are advertised once reading starts) is counted when it connects: the run does not wait out

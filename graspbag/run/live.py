@@ -11,7 +11,12 @@ at most :data:`BACKLOG` outgoing messages per client and drops the oldest data m
 
 A viewer subscribes to a channel only after it is advertised, so the first messages of a new channel
 would reach nobody: when a client is connected, a new channel is held up to :data:`SETTLE_S` for the
-clients to subscribe (once per channel; never when no one watches).
+clients to subscribe (once per channel; never when no one watches; advertised again once after it),
+then up to :data:`TOPIC_SETTLE_S` more for the clients that surely want it: those subscribed to another
+channel of its topic (a later recording of a fleet, in another encoding), those subscribed to every
+channel so far, and for the first channel every client known. A viewer under load can take longer than
+:data:`SETTLE_S` to ask; a client that leaves is unsubscribed by the SDK, so it holds nothing up, and
+one that does not want a channel costs it the short wait only.
 
 Clients are counted when they connect: the SDK tells a server nothing of a connection until the client
 asks for something, so the server's established TCP connections are read from the kernel's table
@@ -32,6 +37,7 @@ from graspbag.errors import ConfigError
 
 BACKLOG = 64  #: outgoing messages queued per client before the oldest is dropped
 SETTLE_S = 0.5  #: how long a new channel waits for connected clients to subscribe
+TOPIC_SETTLE_S = 5.0  #: how long a new channel waits for the clients that surely want it
 POLL_S = 0.05  #: how often a wait looks at the connections
 #: how long a connection the SDK does not know yet may take to become a client before reading starts
 HANDSHAKE_S = 2.0
@@ -193,14 +199,24 @@ class LiveView:
                 return found
             ch = self._new_channel(key)
             watching = set(self._clients)
-            if (watching or self.connected()) and not self._settle(ch, watching):
+            if (watching or self.connected()) and not self._settle(ch, watching, topic, SETTLE_S):
                 # foxglove-sdk 0.30 can refuse a subscription that arrives just after the advertisement
-                # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew once
+                # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew
+                # once, then the clients that surely want it get the longer wait
                 ch.close()
                 ch = self._new_channel(key)
-                self._settle(ch, watching)
+                self._settle(ch, watching, topic, TOPIC_SETTLE_S)
             self._channels[key] = ch
             return ch
+
+    def _wanting(self, topic: str) -> set[int]:
+        """The clients that surely want a new channel of ``topic`` (the lock held): those subscribed now
+        to another channel of it or to every channel so far; before any channel, every client known."""
+        if not self._channels:  # every client known, unless one of them has left (more known than connected)
+            return set(self._clients) if len(self._clients) <= self.connected() else set()
+        subscribed = [(t, self._subscribed.get(ch.id(), set())) for (t, *_), ch in self._channels.items()]
+        every = set.intersection(*(s for _, s in subscribed))
+        return every.union(*(s for t, s in subscribed if t == topic))
 
     def _new_channel(self, key: tuple[str, str, str, str, bytes]) -> Any:
         topic, encoding, schema_name, schema_encoding, schema = key
@@ -211,24 +227,23 @@ class LiveView:
             context=self.context,
         )
 
-    def _settle(self, ch: Any, watching: set[int]) -> bool:
+    def _settle(self, ch: Any, watching: set[int], topic: str, wanted_s: float) -> bool:
         """Wait (the lock held) up to :data:`SETTLE_S` for the clients known (``watching``), and as many
-        as are connected, to subscribe to ``ch``."""
-        deadline = time.monotonic() + SETTLE_S
-
-        def settled() -> bool:
+        as are connected, to subscribe to ``ch``, and up to ``wanted_s`` for those that surely want it
+        (:meth:`_wanting`); whether they all did."""
+        start = time.monotonic()
+        while True:
             subscribed = self._subscribed.get(ch.id(), set())
-            return watching <= subscribed and len(subscribed) >= self.connected()
-
-        while not settled():
-            left = deadline - time.monotonic()
+            wanted = self._wanting(topic) <= subscribed  # read again: one that left counts no more
+            if wanted and watching <= subscribed and len(subscribed) >= self.connected():
+                return True
+            left = start + (SETTLE_S if wanted else wanted_s) - time.monotonic()
             if left <= 0:
                 return False
             self._lock.wait(min(left, POLL_S))
-        return True
 
     def publish(self, channel: Any, log_time_ns: int, data: bytes) -> None:
-        # Read without the lock (a channel's settle holds it for up to a second): the subset test is one
+        # Read without the lock (a channel's settle holds it for seconds): the subset test is one
         # C call on ints, which no other thread interleaves with; the update takes the lock.
         subscribed = self._subscribed.get(channel.id())
         if subscribed and not subscribed <= self._watched:
