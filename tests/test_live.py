@@ -141,7 +141,7 @@ def test_a_new_channel_waits_for_the_clients_that_surely_want_it() -> None:
     arrive); a client that wants only some topics, or that left, costs a new channel the short wait."""
     import threading
 
-    from graspbag.run.live import SETTLE_S, TOPIC_SETTLE_S, LiveView
+    from graspbag.run.live import TOPIC_SETTLE_S, LiveView
 
     live = LiveView("127.0.0.1", 0)
 
@@ -173,12 +173,12 @@ def test_a_new_channel_waits_for_the_clients_that_surely_want_it() -> None:
         live._subscribe(7, third.id(), False)  # now 7 wants /cam only: other topics are not held for it
         t0 = time.monotonic()
         live.channel("/latency", "json", "Latency", "jsonschema", schema)
-        assert time.monotonic() - t0 < 2 * SETTLE_S + 0.5
+        assert time.monotonic() - t0 < TOPIC_SETTLE_S  # the long wait would be SETTLE_S + TOPIC_SETTLE_S
         for ch in (first, second):  # the viewer left (the SDK unsubscribes it)
             live._subscribe(7, ch.id(), False)
         t0 = time.monotonic()
         live.channel("/cam", "cdr", "sensor_msgs/msg/CompressedImage", "ros2msg", b"")
-        assert time.monotonic() - t0 < 2 * SETTLE_S + 0.5  # the short wait for a known client only
+        assert time.monotonic() - t0 < TOPIC_SETTLE_S  # the short wait for a known client only
     finally:
         live.close()
 
