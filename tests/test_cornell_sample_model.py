@@ -101,9 +101,9 @@ def test_it_beats_the_demo_model_on_real_images(cornell_sample: Path, tmp_path: 
 
 @pytest.mark.parametrize("name", REAL)
 def test_it_carries_an_int8_network_beside_it(tmp_path: Path, name: str) -> None:
-    """cornell-sample's int8 network is in a file of its own (1.4 MB), calibrated on its own training
-    data, with its agreement with fp32 (0.80: its top-1 differs from fp32's on a fifth of the images),
-    which keeps it out of --engine auto's candidates, with the reason; --precision int8 runs it."""
+    """Each real-image model's int8 network is in a file of its own (1.4 MB), calibrated on its own
+    training data, with its agreement with fp32 (0.94 and 0.82 single pass: under the 0.98 that lets
+    --engine auto consider it, and the reason says so); --precision int8 runs it."""
     import torch
 
     from graspbag.model import precision
