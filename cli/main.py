@@ -24,7 +24,8 @@ from .data import convert, synth
 from .detectors import declare, train_ggcnn
 from .evaluate import evaluate
 from .info import info
-from .model import export, models, train
+from .model import export, train
+from .models import models
 from .run import run
 from .view import layout, preview
 
