@@ -54,6 +54,8 @@ def test_the_x4_model_ships_with_every_view_a_trained_pose() -> None:
     measured = ckpt.provenance["measured"]
     assert "with 4 test-time transforms ranked together (--tta 4) and a frame with no grasp" in measured
     assert "five object-wise folds" in measured and "recipe lite0-chain-256-circle" in measured
+    # no path of the machine that trained it: what it was trained on, by name
+    assert ckpt.provenance["data"] == "cornell-sample" and "/" not in ckpt.provenance["init"]
 
 
 @pytest.mark.parametrize("name", REAL)

@@ -91,6 +91,23 @@ def test_config_validation() -> None:
         ModelConfig(hypotheses=0)
 
 
+def test_an_exported_copy_keeps_no_path_of_the_machine_that_trained_it(tmp_path: Path) -> None:
+    """Data, mixed data and initialisation are named by their file names in a copy for shipping (the
+    initialisation's sha256 stays); the source keeps its paths."""
+    from graspbag.model.checkpoint import export_checkpoint
+
+    provenance = {
+        "data": "../shared/data/cornell-sample",
+        "mix": "/tmp/synth/",
+        "init": "/tmp/gb-in/lite0-synth.pt (sha256 21c9efc14a27): 278 of 278 tensors",
+    }
+    src = save_checkpoint(tmp_path / "m.pt", Fcrn(TINY), provenance)
+    copy = load_checkpoint(export_checkpoint(src, tmp_path / "copy.pt")).provenance
+    assert (copy["data"], copy["mix"]) == ("cornell-sample", "synth")
+    assert copy["init"] == "lite0-synth.pt (sha256 21c9efc14a27): 278 of 278 tensors"
+    assert load_checkpoint(src).provenance["data"] == provenance["data"]
+
+
 def test_checkpoint_round_trip_and_strictness(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = Fcrn(TINY)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import re
 import warnings
 import zlib
 from collections.abc import Callable
@@ -422,6 +423,19 @@ def int8_kept_beside(ckpt: Checkpoint) -> bool:
     return ckpt.int8_openvino is not None and "file" in ckpt.provenance.get("int8", {})
 
 
+def _without_paths(provenance: dict[str, Any]) -> dict[str, Any]:
+    """``provenance`` with the paths of the machine that trained it (its data, mixed data and
+    initialisation) cut to their file names: elsewhere a path means nothing (the sha256 the
+    initialisation note carries says which file it was)."""
+    out = dict(provenance)
+    for key in ("data", "mix"):
+        if out.get(key):
+            out[key] = Path(str(out[key])).name
+    if isinstance(out.get("init"), str):
+        out["init"] = re.sub(r"\S*/(?=[^/\s]+)", "", out["init"])
+    return out
+
+
 def export_checkpoint(
     src: str | Path,
     dst: str | Path,
@@ -444,7 +458,7 @@ def export_checkpoint(
     model = ckpt.build()
     # weights stored in fp16 stay so: fp32 would double the file and add nothing
     half = half or any(v.dtype == torch.float16 for v in ckpt.state_dict.values())
-    provenance = dict(ckpt.provenance)
+    provenance = _without_paths(ckpt.provenance)
     provenance["exported_from_sha256"] = ckpt.sha256
     if label:
         provenance["label"] = label
