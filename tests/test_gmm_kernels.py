@@ -45,6 +45,58 @@ def test_selection_is_the_k_strongest_with_ties_in_pixel_order(k: int) -> None:
         assert stats[i, gmmfit.ENERGY] == pytest.approx(energy, rel=1e-12)
 
 
+def _blob_maps(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """Maps as networks make them: two blobs over a faint background, at scales from 1e-30 to 1e30, one
+    spanning more binades than the selection's bins, one with every kind of value that is no mass."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
+    maps = []
+    for scale in (1.0, 1e-30, 1e30, 3e-3):
+        m = np.zeros((height, width))
+        for _ in range(2):
+            cx, cy, s = rng.uniform(0, width), rng.uniform(0, height), rng.uniform(1.5, 6)
+            m += rng.uniform(0.3, 1) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+        m += rng.uniform(0, 1e-3, m.shape)
+        maps.append(m * scale)
+    wide = np.exp(rng.uniform(-100, 0, (height, width)))  # 144 binades: many pixels in the lowest bin
+    maps.append(wide)
+    bad = maps[0].copy()
+    flat = bad.reshape(-1)
+    flat[rng.choice(flat.size, 40, replace=False)] = [np.nan, -np.inf, np.inf, -0.0, -1.0] * 8
+    flat[int(np.argmax(flat))] = np.nan  # the peak is no mass: the next strongest is
+    maps.append(bad)
+    return np.stack(maps).reshape(len(maps), -1).astype(np.float32)
+
+
+@pytest.mark.parametrize(("height", "width"), [(128, 128), (37, 50), (9, 7)])
+@pytest.mark.parametrize("k", [16, 512])
+def test_selection_of_network_like_maps_is_the_k_strongest_read_as_mass(
+    height: int, width: int, k: int
+) -> None:
+    """Blocks searched from a level, blocks that do not divide the map, values that are no mass (read as
+    +0, with no copy): the same points as the k strongest of the cleaned maps."""
+    rng = np.random.default_rng(height * k)
+    vals = _blob_maps(rng, height, width)
+    n, hw, k = len(vals), height * width, min(k, height * width)
+    clean = gmmfit.clean_maps(vals)
+    outs = []
+    for maps in (vals, clean):
+        x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
+        near2, counts, stats = np.empty((n, k), dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, 3))
+        gmmfit.select_points(maps, width, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+        outs.append((x, y, w, w_top, near2, counts, stats))
+    for a, b in zip(*outs, strict=True):
+        assert np.array_equal(a, b)  # read as mass: the cleaned maps' points, bit for bit
+    x, y, _, w_top, _, _, stats = outs[0]
+    for i in range(n):
+        order = np.lexsort((np.arange(hw), -clean[i].astype(np.float64)))
+        got = (y[i] * width + x[i]).astype(int)
+        assert set(got.tolist()) == set(order[:k].tolist()) and got[0] == order[0]
+        assert np.array_equal(w_top[i], clean[i][got].astype(np.float64))
+        assert stats[i, gmmfit.PEAK] == clean[i].max()
+        energy = float(np.square(clean[i].astype(np.float64)).sum())
+        assert stats[i, gmmfit.ENERGY] == pytest.approx(energy, rel=1e-12)
+
+
 def test_the_e_steps_exp_and_log_match_libm_to_float32_precision() -> None:
     rng = np.random.default_rng(0)
     x = np.concatenate([np.linspace(-87, 88, 100_001), rng.uniform(-40, 15, 10_000)]).astype(np.float32)
@@ -69,12 +121,6 @@ def test_the_kernels_refuse_what_they_cannot_read_safely() -> None:
     x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
     near2, counts, stats = np.empty((n, k), dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, 3))
     good = np.ones((n, 64), dtype=np.float32)
-    for vals, message in (
-        (np.full((n, 64), -0.0, dtype=np.float32), "finite and non-negative"),
-        (np.full((n, 64), np.nan, dtype=np.float32), "finite and non-negative"),
-    ):
-        with pytest.raises(ValueError, match=message):
-            gmmfit.select_points(vals, 8, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
     with pytest.raises(ValueError, match="width dividing"):
         gmmfit.select_points(good, 7, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
     with pytest.raises(ValueError, match="k <= 64"):

@@ -101,6 +101,15 @@ EXPORT CLONED void graspbag_logf_inplace(float *v, int64_t n) {
     for (int64_t j = 0; j < n; j++) v[j] = logf_poly(v[j]);
 }
 
+#define VALID_BITS(b) ((b) > 0 && (b) < 0x7f800000 ? (b) : 0) /* a float's bits; +0 for the others */
+
+/* a map's value at pixel j as its mass: v where v is a positive finite float, else +0 */
+HOT float mass_at(const float *row, int64_t j) {
+    int32_t b;
+    memcpy(&b, row + j, sizeof b);
+    return bits_to_float(VALID_BITS(b));
+}
+
 /* out = v where v is a positive finite float, else +0 (negative, -0, NaN and infinite values: none of a
  * map's mass), one vector pass */
 EXPORT CLONED void graspbag_clean_maps(const float *restrict v, float *restrict out, int64_t n) {
@@ -284,98 +293,148 @@ static int64_t select_rth(int64_t *keys, int64_t m, int64_t r) {
 }
 
 #define BINS 512 /* histogram bins: the top 11 bits of the float patterns, the lowest BINS below the peak's */
+#define SPAN 32   /* pixels per block of the candidates' search */
+#define LANES 8   /* float32 lanes of an AVX2 register: the block pass's inner width */
 
 /* One map's k strongest pixels into chosen, in row-major order (ties: the first pixels); returns the
- * strongest (the first of equal maxima) and writes the map's energy. */
+ * strongest (the first of equal maxima) and writes the map's energy. A value that is not positive and
+ * finite counts as +0 (none of the map's mass), read so wherever the map is read. */
 HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, int32_t *restrict hist,
                                 int64_t *restrict scratch, int64_t *restrict keys, int64_t *restrict chosen,
-                                double *energy_out) {
-    const int32_t *bits = (const int32_t *)row;
-    /* the maximum and the energy in vector passes, then the first pixel at the maximum and the
-     * histogram (a scatter: scalar) */
-    int32_t best = -1;
-    double energy = 0.0;
-#pragma omp simd reduction(max : best) reduction(+ : energy)
-    for (int64_t j = 0; j < hw; j++) {
-        best = bits[j] > best ? bits[j] : best;
-        energy += (double)row[j] * (double)row[j]; /* in float64: a float32 square overflows from 1.8e19 */
-    }
-    /* the first pixel at the maximum: blocks tested in vector passes, the one that holds it scanned */
-    int64_t strongest = 0;
-    for (int64_t b0 = 0; b0 < hw; b0 += 64) {
-        const int64_t b1 = b0 + 64 < hw ? b0 + 64 : hw;
-        int found = 0;
-#pragma omp simd reduction(| : found)
-        for (int64_t j = b0; j < b1; j++) found |= bits[j] == best;
-        if (found) {
-            strongest = b0;
-            while (bits[strongest] != best) strongest++;
-            break;
+                                int32_t *restrict block_max, double *energy_out) {
+    const int32_t *raw = (const int32_t *)row;
+    /* each block's maximum and the energy in vector passes (a block's sum its own chain, so blocks
+     * overlap); the maximum the blocks' */
+    const int64_t blocks = (hw + SPAN - 1) / SPAN, whole = hw / SPAN;
+    int32_t best = 0;
+    double sums[SPAN / LANES][LANES] = {{0}}; /* the energy's partial sums: SPAN / LANES chains a lane */
+    for (int64_t blk = 0; blk < whole; blk++) {
+        const int32_t *p = raw + blk * SPAN;
+        int32_t lane_max[LANES] = {0};
+        for (int g = 0; g < SPAN / LANES; g++) {
+            for (int l = 0; l < LANES; l++) {
+                int32_t b = VALID_BITS(p[g * LANES + l]);
+                double v = (double)bits_to_float(b);
+                lane_max[l] = b > lane_max[l] ? b : lane_max[l];
+                sums[g][l] += v * v; /* in float64: a float32 square overflows from 1.8e19 */
+            }
         }
+        int32_t m = 0;
+        for (int l = 0; l < LANES; l++) m = lane_max[l] > m ? lane_max[l] : m;
+        block_max[blk] = m;
+        best = m > best ? m : best;
     }
+    double energy = 0.0;
+    for (int g = 0; g < SPAN / LANES; g++)
+        for (int l = 0; l < LANES; l++) energy += sums[g][l];
+    if (whole < blocks) { /* the last block, short */
+        int32_t m = 0;
+        for (int64_t j = whole * SPAN; j < hw; j++) {
+            int32_t b = VALID_BITS(raw[j]);
+            double v = (double)bits_to_float(b);
+            m = b > m ? b : m;
+            energy += v * v;
+        }
+        block_max[whole] = m;
+        best = m > best ? m : best;
+    }
+    /* the first pixel at the maximum, in the first block that reaches it */
+    int64_t strongest = 0;
+    while (block_max[strongest / SPAN] != best) strongest += SPAN;
+    while (VALID_BITS(raw[strongest]) != best) strongest++;
     /* bins of the top 11 bits (pixels more than BINS bins below the peak's bin share the lowest: 64
-     * binades down, the k-th strongest is almost never there, and where it is the keys still order
-     * it exactly); four histograms in turn: neighbouring pixels often fall in one bin, and one
-     * histogram would make each count wait for the last */
+     * binades down, the k-th strongest is almost never there, and where it is the keys still order it
+     * exactly) */
     const int32_t base = (best >> 20) - (BINS - 1);
 #define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
-    memset(hist, 0, 4 * BINS * sizeof(int32_t));
-    int16_t *restrict bins = (int16_t *)keys; /* the bins in a vector pass (keys is free until below) */
-#pragma omp simd
-    for (int64_t j = 0; j < hw; j++) bins[j] = (int16_t)BIN(bits[j]);
-    int64_t j = 0;
-    for (; j + 4 <= hw; j += 4) {
-        hist[bins[j]] += 1;
-        hist[BINS + bins[j + 1]] += 1;
-        hist[2 * BINS + bins[j + 2]] += 1;
-        hist[3 * BINS + bins[j + 3]] += 1;
+    /* the candidates: the pixels at or above the highest level with at least k of them, the levels
+     * whole binades below the peak's bin down to 8, then 16, then every pixel; counted in the blocks
+     * that reach a level (and a level that too few blocks reach passed over uncounted). A level's bin
+     * is above the lowest, so the bin search below stops at or above it, and the chosen set is the same
+     * whichever level gave the candidates */
+    int32_t level = 0;
+    for (int32_t drop = 8; drop < BINS - 1 && (best >> 20) - drop > 0; drop += drop < 64 ? 8 : 64) {
+        const int32_t at = ((best >> 20) - drop) << 20;
+        int64_t reach = 0;
+        for (int64_t blk = 0; blk < blocks; blk++) reach += block_max[blk] >= at;
+        if (reach * SPAN < k) continue;
+        int64_t count = 0;
+        for (int64_t blk = 0; blk < blocks && count < k; blk++) {
+            if (block_max[blk] < at) continue;
+            const int64_t j0 = blk * SPAN, j1 = j0 + SPAN < hw ? j0 + SPAN : hw;
+            int64_t in = 0;
+#pragma omp simd reduction(+ : in)
+            for (int64_t j = j0; j < j1; j++) in += VALID_BITS(raw[j]) >= at;
+            count += in;
+        }
+        if (count >= k) { level = at; break; }
     }
-    for (; j < hw; j++) hist[bins[j]] += 1;
+    int64_t c = 0;
+    for (int64_t blk = 0; blk < blocks; blk++) {
+        if (block_max[blk] < level) continue;
+        const int64_t j1 = (blk + 1) * SPAN < hw ? (blk + 1) * SPAN : hw;
+        for (int64_t j = blk * SPAN; j < j1; j++) { /* without a branch: few pixels of a block pass */
+            scratch[c] = j;
+            c += VALID_BITS(raw[j]) >= level;
+        }
+    }
+    /* four histograms in turn: neighbouring pixels often fall in one bin, and one histogram would make
+     * each count wait for the last */
+    memset(hist, 0, 4 * BINS * sizeof(int32_t));
+    int64_t t = 0;
+    for (; t + 4 <= c; t += 4) {
+        hist[BIN(VALID_BITS(raw[scratch[t]]))] += 1;
+        hist[BINS + BIN(VALID_BITS(raw[scratch[t + 1]]))] += 1;
+        hist[2 * BINS + BIN(VALID_BITS(raw[scratch[t + 2]]))] += 1;
+        hist[3 * BINS + BIN(VALID_BITS(raw[scratch[t + 3]]))] += 1;
+    }
+    for (; t < c; t++) hist[BIN(VALID_BITS(raw[scratch[t]]))] += 1;
     for (int b = 0; b < BINS; b++) hist[b] += hist[BINS + b] + hist[2 * BINS + b] + hist[3 * BINS + b];
     int64_t above = 0, low = BINS - 1;
     while (low > 0 && above + hist[low] < k) { above += hist[low]; low -= 1; }
-    int32_t floor_bits = low == 0 ? 0 : (int32_t)((low + base) << 20);
-    int64_t c = 0;
-    for (int64_t j = 0; j < hw; j++) { /* without a branch: most pixels are not candidates */
-        scratch[c] = j;
-        c += bits[j] >= floor_bits;
-    }
-    int64_t m = 0;
+    /* the candidates in the lowest bin that is needed or above it (in place), that bin's keyed */
+    int64_t kept = 0, m = 0;
     for (int64_t t = 0; t < c; t++) {
         int64_t j = scratch[t];
-        if (BIN(bits[j]) == low) keys[m++] = ((int64_t)bits[j] << 32) | (0xFFFFFFFFLL - j);
+        int32_t b = VALID_BITS(raw[j]), bin = BIN(b);
+        scratch[kept] = j;
+        kept += bin >= low;
+        if (bin == low) keys[m++] = ((int64_t)b << 32) | (0xFFFFFFFFLL - j);
     }
 #undef BIN
     int64_t r = k - above;
     int64_t threshold = select_rth(keys, m, m - r);
     int64_t t_bits = threshold >> 32, t_pixel = 0xFFFFFFFFLL - (threshold & 0xFFFFFFFFLL);
     int64_t n = 0;
-    for (int64_t t = 0; t < c; t++) {
+    for (int64_t t = 0; t < kept; t++) {
         int64_t j = scratch[t];
-        if (bits[j] > t_bits || (bits[j] == t_bits && j <= t_pixel)) chosen[n++] = j;
+        int32_t b = VALID_BITS(raw[j]);
+        if (b > t_bits || (b == t_bits && j <= t_pixel)) chosen[n++] = j;
     }
     *energy_out = energy;
     return strongest;
 }
 
-/* The data points of every map's fit from vals (n, hw), finite and non-negative: see
+/* The data points of every map's fit from vals (n, hw), any float32 (see mass_at): see
  * graspbag.core.gmmfit.select_points. Returns 0, or -1 when scratch memory cannot be had. */
 EXPORT CLONED int graspbag_select_points(const float *vals, int64_t n, int64_t hw, int64_t width, int64_t k,
                                          double fit_rel, double seed_power, double *x, double *y, double *w,
                                          double *w_top, uint8_t *near2, int64_t *counts, double *stats) {
     if (n == 0) return 0;
-    int64_t *block = malloc(sizeof(int64_t) * (size_t)(2 * BINS + 2 * hw + k + 1));
+    const int64_t blocks = (hw + SPAN - 1) / SPAN;
+    int64_t *block = malloc(sizeof(int64_t) * (size_t)(2 * BINS + 2 * hw + k + 1 + (blocks + 1) / 2));
     if (block == NULL) return -1;
     int32_t *hist = (int32_t *)block;
     int64_t *scratch = block + 2 * BINS, *keys = scratch + hw + 1, *chosen = keys + hw;
+    int32_t *block_max = (int32_t *)(chosen + k);
     int whole_power = seed_power == floor(seed_power) && seed_power <= 16;
     const double inv_width = 1.0 / (double)width; /* (px + 0.5) / width is 0.5 / width from a whole number */
     for (int64_t i = 0; i < n; i++) {
         const float *row = vals + i * hw;
         double *xi = x + i * k, *yi = y + i * k, *wi = w + i * k, *ti = w_top + i * k;
         double energy;
-        int64_t strongest = strongest_pixels(row, hw, k, hist, scratch, keys, chosen, &energy);
-        double peak = (double)row[strongest], level = fit_rel * peak;
+        int64_t strongest = strongest_pixels(row, hw, k, hist, scratch, keys, chosen, block_max, &energy);
+        double peak = (double)mass_at(row, strongest), level = fit_rel * peak;
         xi[0] = (double)(strongest % width);
         yi[0] = (double)(strongest / width);
         wi[0] = ti[0] = peak;
@@ -383,7 +442,7 @@ EXPORT CLONED int graspbag_select_points(const float *vals, int64_t n, int64_t h
         int64_t fitted = 1;
         for (int64_t t = 0; t < k; t++) {
             int64_t px = chosen[t];
-            fitted += px != strongest && (double)row[px] >= level;
+            fitted += px != strongest && (double)mass_at(row, px) >= level;
         }
         counts[i] = fitted;
         int64_t c_fit = 1, c_rest = fitted;
@@ -391,7 +450,7 @@ EXPORT CLONED int graspbag_select_points(const float *vals, int64_t n, int64_t h
         for (int64_t t = 0; t < k; t++) {
             int64_t px = chosen[t];
             if (px == strongest) continue;
-            double v = (double)row[px];
+            double v = (double)mass_at(row, px);
             int is_fitted = v >= level;
             int64_t c = is_fitted ? c_fit++ : c_rest++;
             double py = floor(((double)px + 0.5) * inv_width);
@@ -438,8 +497,9 @@ HOT double bilinear(const float *vals, int64_t hw, int64_t width, double px, dou
     int64_t x0 = (int64_t)py_min(floor(xc), width - 2.0);
     int64_t y0 = (int64_t)py_min(floor(yc), height - 2.0);
     double fx = xc - x0, fy = yc - y0;
-    double top = (double)vals[y0 * width + x0] * (1 - fx) + (double)vals[y0 * width + x0 + 1] * fx;
-    double bottom = (double)vals[(y0 + 1) * width + x0] * (1 - fx) + (double)vals[(y0 + 1) * width + x0 + 1] * fx;
+    const float *r0 = vals + y0 * width + x0, *r1 = r0 + width;
+    double top = (double)mass_at(r0, 0) * (1 - fx) + (double)mass_at(r0, 1) * fx;
+    double bottom = (double)mass_at(r1, 0) * (1 - fx) + (double)mass_at(r1, 1) * fx;
     return top * (1 - fy) + bottom * fy;
 }
 

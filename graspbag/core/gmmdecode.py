@@ -81,7 +81,8 @@ def decode_fits(
     plate is the binarised mask's (``HEIGHT_FROM_MASK``) or the fitted blob's, binarised analytically (a
     Gaussian of amplitude A crosses the level at ``sqrt(2 ln(A / level))`` sigmas). The checks run in
     the order of ``ranking._reasons``: a later failure wins. A map point that is not finite reads the
-    map's corner pixel (its checks then fail)."""
+    map's corner pixel (its checks then fail); the maps are read as :func:`gmmfit.select_points` reads
+    them (a value that is not positive and finite as +0)."""
     n, hw = vals.shape
     k = w.shape[1] if w.ndim == 2 else -1
     if width < 1 or hw % width or hw // width < 2 or width < 2:

@@ -63,7 +63,7 @@ def _log_inplace(v: NDArray[np.float32]) -> None:
 
 def clean_maps(maps: NDArray[np.float32]) -> NDArray[np.float32]:
     """A float32 copy of ``maps`` (any shape) in which every value that is not positive and finite
-    (negative, -0.0, NaN, infinite) is +0.0: what :func:`select_points` takes, in one vector pass."""
+    (negative, -0.0, NaN, infinite) is +0.0, in one vector pass: the maps as the kernels read them."""
     src = np.ascontiguousarray(maps, dtype=np.float32).reshape(-1)
     out = np.empty_like(src)
     _c_clean(src, out, len(src))
@@ -111,10 +111,10 @@ def select_points(
     near2: NDArray[np.bool_],
     counts: NDArray[np.int64],
     stats: NDArray[np.float64],
-    cleaned: bool = False,
 ) -> None:
-    """The data points of every map's fit, from ``vals`` ``(N, H*W)`` (finite, non-negative; checked
-    unless ``cleaned`` says they come from :func:`clean_maps`).
+    """The data points of every map's fit, from ``vals`` ``(N, H*W)``, any float32: a value that is not
+    positive and finite (negative, -0.0, NaN, infinite) is read as +0.0, as :func:`clean_maps` writes
+    it, without the copy.
 
     Per map, the ``k`` strongest pixels (ties: the first in row-major order): the strongest first, then
     the fitted ones (values at or above ``fit_rel`` of the peak), then the others, each in row-major
@@ -123,15 +123,15 @@ def select_points(
     that maximises ``(w / peak) ** seed_power * distance²`` from it, the first of ties); ``stats`` the
     peak, the fitted mass and the map's energy (the sum of its squares).
 
-    The selection counts pixels per bin of the top 11 bits of their float32 patterns (such floats order
-    like their bits), finds the bin the ``k``-th strongest is in, and keys only that bin's pixels (the
-    value's bits above the inverted pixel index: unique keys, so the chosen set does not depend on the
-    selection algorithm)."""
+    The selection takes each block of 32 pixels' maximum and the energy in one vector pass; finds the
+    highest level (whole binades below the peak) that at least ``k`` pixels reach, counting in the blocks
+    that reach it only (a network's map is bright in a tenth of its blocks); counts those candidates per
+    bin of the top 11 bits of their float32 patterns (such floats order like their bits), finds the bin
+    the ``k``-th strongest is in, and keys only that bin's pixels (the value's bits above the inverted
+    pixel index: unique keys, so the chosen set depends on neither the level nor the algorithm)."""
     n, hw = vals.shape
     if width < 1 or hw % width or not 1 <= k <= hw:
         raise ValueError(f"need width dividing {hw} and 1 <= k <= {hw}, got width {width}, k {k}")
-    if not cleaned and vals.size and (np.signbit(vals).any() or not np.isfinite(vals).all()):
-        raise ValueError("vals must be finite and non-negative (no -0.0)")
     for name, a in (("x", x), ("y", y), ("w", w), ("w_top", w_top), ("near2", near2)):
         _shape(name, a, (n, k))
     _shape("counts", counts, (n,))

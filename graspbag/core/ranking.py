@@ -24,6 +24,7 @@ pixel then starts in its nearest seed's component.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import asdict, dataclass, fields, replace
 from enum import IntEnum, StrEnum
 from typing import Any
@@ -377,7 +378,8 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     from graspbag.core import gmmfit as G
 
     n = b * m
-    vals32 = G.clean_maps(arr.reshape(n, height * width))  # NaN, negative and infinite values: 0
+    # the kernels read NaN, negative and infinite values as 0 (no cleaned copy)
+    vals32 = np.ascontiguousarray(arr).reshape(n, height * width)
     arrays = _fit_and_decode(vals32, height, width, config)
     if config.refit_no_grasp:
         reasons = arrays["reason"].reshape(b, m)
@@ -386,7 +388,9 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
         if empty.any():
             rows = np.flatnonzero(np.repeat(empty, m))
             radius = config.max_opening_px or min(height, width) / 2
-            again = _fit_and_decode(_about_peak(vals32[rows], height, width, radius), height, width, config)
+            again = _fit_and_decode(
+                _about_peak(G.clean_maps(vals32[rows]), height, width, radius), height, width, config
+            )
             # a frame the refit gives a grasp takes all its refitted hypotheses; one it does not keeps
             # its own fits, and with them its reasons (a too-wide grasp stays "too wide")
             found = np.repeat((again["reason"].reshape(-1, m) == NoGrasp.VALID).any(axis=1), m)
@@ -415,22 +419,39 @@ def rank_maps(maps: Any, config: RankingConfig = RankingConfig()) -> RankingResu
     )
 
 
+_SCRATCH = threading.local()
+#: points up to which a thread keeps its selection's arrays for its next call (4 float64 arrays: 32 MB)
+_SCRATCH_POINTS = 1 << 20
+
+
+def _points_scratch(n: int, k: int) -> tuple[NDArray[Any], ...]:
+    """``x, y, w, w_top`` (float64) and ``near2`` (bool), ``(n, k)``: the selection's arrays, which no
+    result keeps, reused by this thread's next ranking of as many points (fresh megabytes each call
+    cost their page faults: a tenth of the ranking at x8)."""
+    held = getattr(_SCRATCH, "points", None)
+    if held is not None and held[0].shape[1] == k and len(held[0]) >= n:
+        return tuple(a[:n] for a in held)
+    arrays = (*(np.empty((n, k)) for _ in range(4)), np.empty((n, k), dtype=np.bool_))
+    if n * k <= _SCRATCH_POINTS:
+        _SCRATCH.points = arrays
+    return arrays
+
+
 def _fit_and_decode(
     vals32: NDArray[np.float32], height: int, width: int, config: RankingConfig
 ) -> dict[str, NDArray[Any]]:
-    """The fits and decodings of ``(N, H * W)`` cleaned maps, one row per map: what :func:`rank_maps`
+    """The fits and decodings of ``(N, H * W)`` maps (C-ordered float32), one row per map: what :func:`rank_maps`
     ranks (``reason``, ``converged`` and ``iterations`` besides the result's arrays)."""
     from graspbag.core import gmmdecode as D
     from graspbag.core import gmmfit as G
 
     n = len(vals32)
     k = height * width if config.top_k == 0 else min(config.top_k, height * width)
-    x, y, w, w_top = (np.empty((n, k)) for _ in range(4))
-    near2 = np.empty((n, k), dtype=np.bool_)
+    x, y, w, w_top, near2 = _points_scratch(n, k)
     counts = np.empty(n, dtype=np.int64)
     stats = np.empty((n, 3))
     points = (x, y, w, w_top, near2, counts, stats)
-    G.select_points(vals32, width, k, config.fit_rel, config.seed_power, *points, cleaned=True)
+    G.select_points(vals32, width, k, config.fit_rel, config.seed_power, *points)
     fit = np.empty((n, G.COLUMNS))
     G.fit_maps(
         x,

@@ -229,22 +229,39 @@ def with_depth(
 
 
 def map_back(
-    maps: NDArray[np.float32], reference: Affine, transformed: Affine, side: int
+    maps: NDArray[np.float32],
+    reference: Affine,
+    transformed: Affine,
+    side: int,
+    out: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float32]:
     """``(M, S, S)`` maps predicted from a transformed input, resampled into the reference input's map
-    frame (``reference``/``transformed``: original image → each map). The test-time transforms are the
-    square's symmetries, which move map pixels onto map pixels: those are copied, not interpolated (what
-    bilinear resampling gives at whole pixels, exactly; tested equal); any other transform is resampled."""
+    frame (``reference``/``transformed``: original image → each map), into ``out`` when given (C-ordered
+    float32 of that shape). The test-time transforms are the square's symmetries, which move map pixels
+    onto map pixels: those are copied, not interpolated (what bilinear resampling gives at whole pixels,
+    exactly; tested equal), by OpenCV's transpose and flip (a third of numpy's strided copy's time for a
+    transpose); any other transform is resampled."""
+    if out is None:
+        out = np.empty(maps.shape, dtype=np.float32)
     symmetry = _symmetry_between(reference, transformed, side)
     if symmetry is not None:
         swap, rows, cols = symmetry
-        src = maps.transpose(0, 2, 1) if swap else maps
-        return np.ascontiguousarray(src[:, :: -1 if rows else 1, :: -1 if cols else 1])
+        code = (-1 if cols else 0) if rows else (1 if cols else None)  # OpenCV's flip codes
+        for src, dst in zip(maps, out, strict=True):
+            if swap:
+                cv2.transpose(src, dst=dst)
+                if code is not None:
+                    cv2.flip(dst, code, dst=dst)
+            elif code is not None:
+                cv2.flip(src, code, dst=dst)
+            else:
+                dst[...] = src
+        return out
     into = reference.inverse().then(transformed)  # reference map → transformed map
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    return np.stack(
-        [cv2.warpAffine(m, into.matrix, (side, side), flags=flags, borderValue=0.0) for m in maps]
-    )
+    for src, dst in zip(maps, out, strict=True):
+        dst[...] = cv2.warpAffine(src, into.matrix, (side, side), flags=flags, borderValue=0.0)
+    return out
 
 
 @functools.lru_cache(maxsize=256)
@@ -274,17 +291,24 @@ def _square_symmetry(into: Affine, side: int) -> tuple[bool, bool, bool] | None:
     return swap, row_sign < 0, col_sign < 0
 
 
-def pool_views(maps: NDArray[np.float32], views: list[View], side: int) -> NDArray[np.float32]:
+def pool_views(
+    maps: NDArray[np.float32], views: list[View], side: int, out: NDArray[np.float32] | None = None
+) -> NDArray[np.float32]:
     """``(N, M, S, S)`` maps of one image's views → ``(N x M, S, S)`` in the plain crop's map frame,
-    transform-major (hypothesis ``k`` is head ``k % M`` of view ``k // M``); the plain view's maps are
-    taken as they are."""
-    if len(views) == 1:
+    transform-major (hypothesis ``k`` is head ``k % M`` of view ``k // M``), into ``out`` when given;
+    the plain view's maps are taken as they are (without ``out``, one view's maps are returned, not
+    copied)."""
+    if len(views) == 1 and out is None:
         only: NDArray[np.float32] = maps[0]
         return only
+    n, m = maps.shape[:2]
+    if out is None:
+        out = np.empty((n * m, *maps.shape[2:]), dtype=np.float32)
+    out[:m] = maps[0]
     plain = views[0].to_map
-    return np.concatenate(
-        [maps[0], *(map_back(m, plain, v.to_map, side) for m, v in zip(maps[1:], views[1:], strict=True))]
-    )
+    for i in range(1, n):
+        map_back(maps[i], plain, views[i].to_map, side, out=out[i * m : (i + 1) * m])
+    return out
 
 
 class Predictor:
@@ -388,6 +412,21 @@ class Predictor:
             return pooled
         return pool_views(maps, views, side)
 
+    def pool_batch(
+        self, maps: NDArray[np.float32], views: list[list[View]], side: int
+    ) -> NDArray[np.float32]:
+        """``(B, N, M, S, S)`` maps of B images' views → ``(B, ...)``: each image's :meth:`pool`, side
+        by side views written once into the batch's array (a single view: the maps as they came)."""
+        b, n, m = maps.shape[:3]
+        if n == 1:
+            return maps[:, 0]
+        if self._pool is not None:
+            return np.stack([self.pool(each, v, side) for each, v in zip(maps, views, strict=True)])
+        out = np.empty((b, n * m, *maps.shape[3:]), dtype=np.float32)
+        for i in range(b):
+            pool_views(maps[i], views[i], side, out=out[i])
+        return out
+
     def rank(self, maps: torch.Tensor | NDArray[np.float32]) -> RankingResult:
         if self._decode is not None:
             decoded: RankingResult = self._decode(maps)
@@ -430,7 +469,7 @@ class Predictor:
         maps = self.maps(torch.from_numpy(pixels)).cpu().numpy()
         maps = maps.reshape(len(images), transforms, *maps.shape[1:])
         side = maps.shape[-1]
-        each = np.stack([self.pool(m, v, side) for m, v in zip(maps, views, strict=True)])
+        each = self.pool_batch(maps, views, side)
         if not pool and self._pool is None:
             each = each.reshape(maps.shape).sum(axis=1, dtype=np.float32) / np.float32(transforms)
         plain = [Prepared(pixels[i * transforms], v[0].to_map) for i, v in enumerate(views)]

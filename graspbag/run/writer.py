@@ -179,13 +179,7 @@ class Writer(threading.Thread):
         """Rank some frames of a batch (any thread), each frame's views mapped back and pooled first;
         returns the thread CPU time it took, in ms."""
         c0 = time.thread_time()
-        side = maps.shape[-1]
-        if maps.shape[1] == 1:  # the single pass: the maps as they came, no copy
-            pooled = maps[:, 0]
-        else:
-            pooled = np.stack(
-                [self.predictor.pool(m, r.views, side) for m, r in zip(maps, results, strict=True)]
-            )
+        pooled = self.predictor.pool_batch(maps, [r.views for r in results], maps.shape[-1])
         ranked = self.predictor.rank(pooled)
         to_image = []
         for r in results:
