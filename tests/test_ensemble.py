@@ -270,7 +270,31 @@ def test_maps_come_back_through_a_copy_that_equals_the_resampling(
         assert np.array_equal(map_back(maps, views[0].to_map, view.to_map, 64), want), view.name
     turned = views[0].to_map.then(Affine.similarity(angle_rad=0.1, centre=(31.5, 31.5)))
     assert _square_symmetry(views[0].to_map.inverse().then(turned), 64) is None
-    assert map_back(maps, views[0].to_map, turned, 64).shape == maps.shape
+    into = views[0].to_map.inverse().then(turned)
+    want = np.stack([cv2.warpAffine(m, into.matrix, (64, 64), flags=flags, borderValue=0.0) for m in maps])
+    assert np.array_equal(map_back(maps, views[0].to_map, turned, 64), want)
+
+
+def test_a_batchs_views_pool_into_one_array_as_each_image_pools_alone() -> None:
+    """The writer's and evaluate's pooling of a batch (:meth:`Predictor.pool_batch`: every view
+    written once into the batch's array) is each image's :func:`pool_views`, transform-major; a single
+    view is the maps as they came."""
+    import torch
+
+    from graspbag.datasets.preprocess import PreprocessConfig
+    from graspbag.model.inference import Predictor, pool_views, tta_views
+
+    pre = PreprocessConfig(crop_px=320, input_px=128, map_px=64)
+    rng = np.random.default_rng(1)
+    predictor = Predictor(torch.nn.Identity(), torch.device("cpu"))
+    for n in (1, 2, len(TTA_TRANSFORMS)):
+        maps = rng.random((3, n, 5, 64, 64), dtype=np.float32)
+        views = [tta_views(pre, 640 + i, 480, n) for i in range(3)]
+        pooled = predictor.pool_batch(maps, views, 64)
+        assert pooled.shape == (3, 5 * n, 64, 64)
+        for i in range(3):
+            assert np.array_equal(pooled[i], pool_views(maps[i], views[i], 64))
+            assert np.array_equal(pooled[i, :5], maps[i, 0])  # the plain view first, as it came
 
 
 @pytest.mark.parametrize(
