@@ -52,7 +52,7 @@ class Choice:
     engine: str
     precision: str
     why: str
-    ms_per_frame: dict[str, float] = field(default_factory=dict)  #: "engine precision" → measured
+    ms_per_frame: dict[str, float] = field(default_factory=dict)  #: "engine precision" → ms per input
     skipped: dict[str, str] = field(default_factory=dict)  #: candidates left out, and why
     from_cache: bool = False
 
@@ -205,7 +205,8 @@ def choose(
     choice = Choice(
         engine_name,
         precision_name,
-        f"the fastest here, ms per frame at batch {batch}{how}: {others} ({_where()})",
+        f"the fastest here, ms per network input (a frame or one of its views) at batch {batch}{how}: "
+        f"{others} ({_where()})",
         {k: round(v, 3) for k, v in measured.items()},
         skipped,
     )
@@ -239,8 +240,8 @@ def _time(
     pixels: torch.Tensor,
     streams: int = 1,
 ) -> float:
-    """Median ms per frame of the network's forward pass with ``engine`` at ``precision``; with
-    ``streams`` > 1 (OpenVINO), that many batches at once from as many threads, ms per frame of all."""
+    """Median ms per input image of the network's forward pass with ``engine`` at ``precision``; with
+    ``streams`` > 1 (OpenVINO), that many batches at once from as many threads, ms per image of all."""
     network = ckpt.build_for(precision, engine.value, streams=streams)
     predictor = Predictor(network, device, precision, RankingConfig(), engine=engine)
     with ThreadPoolExecutor(streams) as pool:
