@@ -11,6 +11,7 @@ from graspbag.io.choices import Compression, Heatmaps, values
 from graspbag.model.config import BACKBONES
 
 from .options import (
+    ModelRef,
     batch_size_by_device_option,
     engine_option,
     for_the_run_path,
@@ -66,7 +67,24 @@ def bench() -> None:
 @bench.command(
     "ranking",
     epilog="Examples:\n\n\b\n  graspbag bench ranking\n  graspbag bench ranking --map-px 64\n"
-    "  graspbag bench ranking --json --repeats 50",
+    "  graspbag bench ranking --json --repeats 50\n"
+    "  graspbag bench ranking --model cornell-sample-x4 --scene cornell",
+)
+@click.option(
+    "--model",
+    "model",
+    type=ModelRef(),
+    default=None,
+    help="Rank this model's own maps of generated frames (--scene) at 1, 4 and 8 test-time views, with "
+    "its own ranking (score, gate, refit), instead of synthetic maps: demo, cornell-sample, "
+    "cornell-sample-x4 or a checkpoint.",
+)
+@click.option(
+    "--scene",
+    type=click.Choice(["textured", "cornell"]),
+    default="textured",
+    show_default=True,
+    help="With --model: the generated frames (as bench pipeline --scene).",
 )
 @click.option("--batch-size", default=8, show_default=True, help="Frames ranked together.")
 @click.option("--repeats", default=20, show_default=True, help="Timed repeats (median reported).")
@@ -87,10 +105,22 @@ def bench() -> None:
 )
 @json_flag
 def ranking(
-    batch_size: int, repeats: int, warmup: int, device: str, noise: float, map_px: int, as_json: bool
+    model: Path | None,
+    scene: str,
+    batch_size: int,
+    repeats: int,
+    warmup: int,
+    device: str,
+    noise: float,
+    map_px: int,
+    as_json: bool,
 ) -> None:
     """Time batched GMM ranking per frame for 1, 5, 10, 20 and 40 hypotheses, and each ranking score
-    alone (20 and 40: M = 5 at 4 and 8 test-time transforms ranked together)."""
+    alone (20 and 40: M = 5 at 4 and 8 test-time transforms ranked together); with --model, on that
+    model's own maps at 1, 4 and 8 views a frame."""
+    if model is not None:
+        _model_ranking(model, scene, batch_size, repeats, warmup, as_json)
+        return
     from graspbag.bench.ranking import bench_ranking
 
     result = bench_ranking(
@@ -105,6 +135,28 @@ def ranking(
         each = ", ".join(f"{s} {v[m]:.3f}" for s, v in result.score_ms_per_frame.items())
         click.echo(
             f"  M = {m:2d}: {ms:7.3f} ms/frame  ({result.iterations[m]} EM iterations; the score alone: {each} ms)"
+        )
+    if as_json:
+        click.echo(json.dumps(r))
+
+
+def _model_ranking(
+    model: Path, scene: str, batch_size: int, repeats: int, warmup: int, as_json: bool
+) -> None:
+    from graspbag.bench.ranking import bench_model_ranking
+
+    result = bench_model_ranking(model, scene, batch_size=batch_size, repeats=repeats, warmup=warmup)
+    r = result.as_dict()
+    refit = ", a frame with no grasp refitted" if result.refit_no_grasp else ""
+    click.echo(
+        f"GMM ranking of {result.model}'s maps (M = {result.heads}, {result.map_px}x{result.map_px}) of "
+        f"{result.batch_size} generated {scene} frames ranked together, its own ranking{refit}; "
+        f"{result.threads} threads ({r['machine']['cpu']}, {_capability(r)})"  # type: ignore[index]
+    )
+    for n, ms in result.ms_per_frame.items():
+        click.echo(
+            f"  x{n} ({result.heads * n:2d} hypotheses): {ms:7.3f} ms/frame; with the views mapped back: "
+            f"{result.with_views_ms_per_frame[n]:7.3f}  ({result.iterations[n]} EM iterations at most)"
         )
     if as_json:
         click.echo(json.dumps(r))

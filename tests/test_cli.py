@@ -35,6 +35,21 @@ def test_bench_ranking_json_is_the_last_line() -> None:
     assert {"cpu_vendor", "cpu_family", "cpu_model_number", "cpu_generation"} <= set(last["machine"])
 
 
+def test_bench_ranking_of_a_models_own_maps_counts_its_heads_times_the_views() -> None:
+    """``--model``: the model's maps of generated frames at 1, 4 and 8 views, ranked with its own
+    ranking; the ranking alone and with the views mapped back, per frame."""
+    args = ["bench", "ranking", "--model", "demo", "--json", "--repeats", "1", "--warmup", "0"]
+    result = CliRunner().invoke(cli, [*args, "--batch-size", "2"])
+    assert result.exit_code == 0, result.output
+    last = json.loads(result.output.strip().splitlines()[-1])
+    assert last["bench"] == "ranking" and last["model"] == "demo.pt" and last["batch_size"] == 2
+    assert set(last["ms_per_frame"]) == set(last["with_views_ms_per_frame"]) == {"1", "4", "8"}
+    assert all(v > 0 for v in [*last["ms_per_frame"].values(), *last["with_views_ms_per_frame"].values()])
+    heads = last["heads"]
+    assert f"x8 ({8 * heads:2d} hypotheses)" in result.output and heads == 5
+    assert all(v >= 1 for v in last["em_iterations"].values())
+
+
 @pytest.mark.parametrize(
     ("vendor", "family", "model", "generation"),
     [("AuthenticAMD", 23, 49, "Zen 2"), ("AuthenticAMD", 25, 1, "Zen 3"), ("GenuineIntel", 6, 143,

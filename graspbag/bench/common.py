@@ -104,7 +104,7 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0, scene: str
     from graspbag.io.annotate import compressed_image
     from graspbag.io.mcapwriter import McapOutput
 
-    images = _cornell_frames(frames, seed) if scene == "cornell" else _textured_frames(frames, seed)
+    images = scene_frames(frames, seed, scene)
     with McapOutput(path, force=True) as out:
         ch = out.protobuf_channel("/camera/image/compressed", CompressedImage)
         for i, bgr in enumerate(images):
@@ -112,6 +112,11 @@ def synthetic_recording(path: str | Path, frames: int, seed: int = 0, scene: str
             t = 1_700_000_000 * 10**9 + i * 33_000_000
             out.write_proto(ch, t, compressed_image(jpg.tobytes(), "jpeg", t, "camera"))
     return Path(path)
+
+
+def scene_frames(frames: int, seed: int = 0, scene: str = "textured") -> Iterator[NDArray[np.uint8]]:
+    """``frames`` BGR 640x480 frames of :func:`synthetic_recording`'s scenes, as arrays."""
+    return _cornell_frames(frames, seed) if scene == "cornell" else _textured_frames(frames, seed)
 
 
 def _textured_frames(frames: int, seed: int) -> Iterator[NDArray[np.uint8]]:
