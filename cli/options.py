@@ -291,7 +291,8 @@ def batch_size_by_device_option(f: FC) -> FC:
         "--batch-size",
         type=int,
         default=None,
-        help="Frames per forward pass [default: 8 on the CPU, 32 on CUDA].",
+        help="Frames per forward pass [default: on the CPU 8, at most 16 inputs a pass with test-time "
+        "views (x4: 4 frames, x8: 2); 32 on CUDA].",
     )(f)
 
 

@@ -46,7 +46,21 @@ def test_run_ranks_every_views_hypotheses_together(tmp_path: Path, tiny_model: P
         "pooling": "the M x N mapped-back hypotheses ranked together",
         "from": "the command line",
     }
+    # at four views a frame a pass takes 4 frames (16 inputs), not 8: the CPU's default bounds inputs
+    assert run_metadata(out)["graspbag.run"]["batch_size"] == "4"
     viewer(out)  # every channel decodes as the viewer decodes it, the new fields included
+
+
+def test_the_cpus_default_batch_bounds_the_inputs_of_a_pass() -> None:
+    """8 frames a pass, fewer at many views (16 inputs at most); CUDA keeps 32 frames."""
+    import torch
+
+    from graspbag.model.inference import CPU_INPUTS_PER_PASS, default_batch_size
+
+    cpu = torch.device("cpu")
+    assert [default_batch_size(cpu, v) for v in (1, 2, 3, 4, 5, 8)] == [8, 8, 5, 4, 3, 2]
+    assert all(default_batch_size(cpu, v) * v <= CPU_INPUTS_PER_PASS for v in range(2, 9))
+    assert default_batch_size(cpu) == 8 and default_batch_size(torch.device("cuda"), 8) == 32
 
 
 def test_a_run_refits_frames_with_no_grasp_when_asked(tmp_path: Path, tiny_model: Path) -> None:

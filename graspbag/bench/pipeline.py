@@ -198,11 +198,11 @@ def bench_pipeline(
     if not measured:
         [(chosen, why)] = lacking.items()
         return skipped("pipeline", dev, chosen, why)
-    batch_size = default_batch_size(dev) if batch_size is None else batch_size
     with tempfile.TemporaryDirectory(prefix="graspbag-bench-") as tmp:
         ckpt_path, random_weights = _pipeline_model(model, paper_model, Path(tmp))
         ckpt = load_checkpoint(ckpt_path)
         views = ckpt.trained_with.tta if tta is None else tta
+        batch_size = default_batch_size(dev, views) if batch_size is None else batch_size
         rec, out = synthetic_recording(Path(tmp) / "in.mcap", frames, scene=scene), Path(tmp) / "out.mcap"
         variants, more_lacking = _variants(engine, measured, in_flight)
         lacking.update(more_lacking)

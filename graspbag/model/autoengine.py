@@ -205,7 +205,7 @@ def choose(
     choice = Choice(
         engine_name,
         precision_name,
-        f"the fastest here, ms per network input (a frame or one of its views) at batch {batch}{how}: "
+        f"the fastest here, ms per network input (a frame or one of its views) at {batch} a pass{how}: "
         f"{others} ({_where()})",
         {k: round(v, 3) for k, v in measured.items()},
         skipped,

@@ -61,11 +61,20 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from err
 
 
-def default_batch_size(device: torch.device) -> int:
-    """Frames per forward pass: 8 on the CPU (the configuration the README's run figures were measured
-    in; `graspbag bench model --batch-size` shows the trade-off), 32 on CUDA (a choice for keeping a GPU
-    busy at 256 px; not measured on a GPU yet)."""
-    return 32 if device.type == "cuda" else 8
+#: network inputs a forward pass takes by default on the CPU, frames times their test-time views
+CPU_INPUTS_PER_PASS = 16
+
+
+def default_batch_size(device: torch.device, views: int = 1) -> int:
+    """Frames per forward pass: on the CPU 8, and fewer at many test-time ``views`` a frame, so that a
+    pass takes at most :data:`CPU_INPUTS_PER_PASS` inputs (2 frames at x8: the same frames/s through
+    OpenVINO as 8, more through the fused engine, whose time per input grows past a few dozen, and a
+    third less memory: 2.0 GB against 3.0 for cornell-sample-x4 at x8; `graspbag bench pipeline
+    --batch-size` shows the trade-off); 32 on CUDA (a choice for keeping a GPU busy at 256 px; not
+    measured on a GPU yet)."""
+    if device.type == "cuda":
+        return 32
+    return max(1, min(8, CPU_INPUTS_PER_PASS // max(views, 1)))
 
 
 @dataclass(frozen=True, slots=True)

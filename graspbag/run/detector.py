@@ -109,15 +109,19 @@ class Detector:
                 "hypothesis per head (and --tta multiplies them)"
             )
         self.ranking = self.ckpt.ranking(spec.ranking, spec.max_opening_px)  # the model's maps and gate
+        #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
+        self.tta = check_tta(self.ckpt.trained_with.tta if spec.tta is None else spec.tta)
+        #: frames per forward pass (the network takes ``batch_size * tta`` inputs)
+        self.batch_size = spec.batch_size or default_batch_size(self.device, self.tta)
         engine = spec.engine
         self.engine_choice: Choice | None = None  #: how ``--engine auto`` chose, when it did
         if self.quality_maps:
             engine, precision = self._onnx_engine(engine, spec.precision)
         elif engine is Engine.AUTO:
-            batch = spec.batch_size or default_batch_size(self.device)
             streams, _ = self._in_flight(Engine.OPENVINO)  # OpenVINO timed as this run would use it
+            inputs = self.batch_size * self.tta  # timed on the passes this run makes
             self.engine_choice = choose(
-                self.ckpt, self.device, spec.precision, batch, self.ckpt.config.input_px, streams
+                self.ckpt, self.device, spec.precision, inputs, self.ckpt.config.input_px, streams
             )
             engine, precision = Engine(self.engine_choice.engine), Precision(self.engine_choice.precision)
         elif spec.precision is not None:
@@ -130,8 +134,6 @@ class Detector:
         network = self.ckpt.build_for(precision, engine, streams=self.in_flight)  # streams: OpenVINO's
         self.predictor = Predictor(network, self.device, precision, self.ranking, engine=engine)
         self.pre = self.ckpt.preprocess()  #: the crop and sizes of training
-        #: the inference: N test-time transforms per frame, their M x N hypotheses ranked together
-        self.tta = check_tta(self.ckpt.trained_with.tta if spec.tta is None else spec.tta)
         self.label = label_of(self.path, self.ckpt.provenance)
         if not self.quality_maps:
             self.predictor.rank(np.zeros((1, 1, 2, 2), np.float32))  # the kernels' library loads now
@@ -147,8 +149,7 @@ class Detector:
         from graspbag.model.autoengine import choose_engine
 
         own = self.ckpt.check_precision(precision)  # the graph's own: int8 when it is quantised
-        batch = self.spec.batch_size or default_batch_size(self.device)
-        choice = choose_engine(self.ckpt, engine.value, self.device, batch)
+        choice = choose_engine(self.ckpt, engine.value, self.device, self.batch_size * self.tta)
         if engine.value not in ("onnxruntime", "openvino"):
             self.engine_choice = choice
         return Engine(choice.engine), own

@@ -44,7 +44,7 @@ from graspbag.io.images import is_image_type
 from graspbag.io.labels import LabelIndex
 from graspbag.io.outputs import OutputNames, Sources, copy_schema, schema_notes
 from graspbag.io.recordings import RawMessage, Recording, files_read, open_recording
-from graspbag.model.inference import Predictor, default_batch_size
+from graspbag.model.inference import Predictor
 from graspbag.run.cancel import Cancel
 from graspbag.run.config import RunConfig, RunSummary
 from graspbag.run.depth import DepthPairs
@@ -174,7 +174,7 @@ def run(
     check_output_path(config.output, config.force, [*files_read(config.input), ckpt_path])
     detector = detector or Detector(DetectorSpec.of(config))
     check_depth(config, detector)
-    batch_size = default_batch_size(detector.device) if config.batch_size is None else config.batch_size
+    batch_size = detector.batch_size if config.batch_size is None else config.batch_size
     summary = RunSummary(
         device=str(detector.device),
         precision=str(detector.predictor.precision.value),
