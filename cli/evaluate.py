@@ -74,7 +74,13 @@ from .options import (
     "carry a learned ranking).",
 )
 @refit_option
-@click.option("--batch-size", default=8, show_default=True)
+@click.option(
+    "--batch-size",
+    type=int,
+    default=None,
+    help="Images per forward pass [default: 8 on the CPU, at most 16 inputs a pass with test-time views "
+    "(x4: 4 images, x8: 2); 32 on CUDA].",
+)
 @json_file_option("Write the results as JSON.")
 @markdown_option("Write the table as Markdown.")
 @click.option(
@@ -111,7 +117,7 @@ def evaluate(
     every_fold: bool,
     score: str,
     refit_no_grasp: bool | None,
-    batch_size: int,
+    batch_size: int | None,
     json_path: Path | None,
     markdown: Path | None,
     figures: Path | None,

@@ -42,7 +42,7 @@ from graspbag.datasets.splits import SplitKind
 from graspbag.io.files import write_atomic
 from graspbag.model.checkpoint import Checkpoint, is_quality_map_model
 from graspbag.model.config import ALL_TRAIN, ESTIMATE, Precision
-from graspbag.model.inference import Predictor, Prepared, prepare, with_depth
+from graspbag.model.inference import Predictor, Prepared, default_batch_size, prepare, with_depth
 from graspbag.review.evaloutputs import save_figures, write_eval_mcap
 from graspbag.review.results import ImageResult
 
@@ -316,7 +316,7 @@ class EvalRequest:
     every_fold: bool = False  #: the one model for every fold's test images (it was trained on none of them)
     score: str = "template"
     refit_no_grasp: bool | None = None  #: :attr:`RankingConfig.refit_no_grasp` (None: the model's)
-    batch_size: int = 8
+    batch_size: int | None = None  #: frames a pass (None: the device's default at the views a frame)
     device: str = "auto"
     precision: str = "fp32"
     engine: str = "fused"  #: :class:`~graspbag.model.inference.Engine`
@@ -510,17 +510,19 @@ def _evaluate_fold(
     split_seed = int(ckpt.provenance.get("train_config", {}).get("split_seed", 0))
     test = list(samples) if r.whole else split_samples(samples, kind, k, split_seed, holdout).test
     device, engine, precision = resolve_device(r.device), r.engine, r.precision
+    tta = ckpt.trained_with.tta if r.tta is None else r.tta
+    batch = r.batch_size or default_batch_size(device, tta)
     if is_quality_map_model(ckpt):  # an ONNX of the GG-CNN convention: onnxruntime or OpenVINO, fp32
         device = torch.device("cpu") if r.device == "auto" else device
         from graspbag.model.autoengine import choose_engine
 
         model = cast(Any, ckpt)
         own = model.check_precision(None if precision in ("fp32", "auto") else Precision(precision))
-        engine, precision = choose_engine(model, engine, device, r.batch_size).engine, own.value
+        engine, precision = choose_engine(model, engine, device, batch * tta).engine, own.value
     elif engine == "auto":  # the fastest engine here at this precision (graspbag.model.autoengine)
         from graspbag.model.autoengine import choose
 
-        choice = choose(ckpt, device, Precision(precision), r.batch_size, ckpt.config.input_px)
+        choice = choose(ckpt, device, Precision(precision), batch * tta, ckpt.config.input_px)
         engine, precision = choice.engine, choice.precision
     predictor = Predictor(
         ckpt.build_for(precision, engine),
@@ -533,10 +535,10 @@ def _evaluate_fold(
         predictor,
         test,
         ckpt.preprocess(),
-        r.batch_size,
+        batch,
         keep_maps=keep,
         progress=progress,
-        tta=ckpt.trained_with.tta if r.tta is None else r.tta,
+        tta=tta,
         tta_pool=r.tta_pool,
     )
 
