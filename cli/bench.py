@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -11,6 +12,7 @@ from graspbag.io.choices import Compression, Heatmaps, values
 from graspbag.model.config import BACKBONES
 
 from .options import (
+    FC,
     ModelRef,
     batch_size_by_device_option,
     engine_option,
@@ -31,6 +33,23 @@ _precision = click.option(
     "one of fp32, bf16 and int8 the device computes, in one run (int8: the model calibrated on the bench's "
     "own inputs unless it carries an int8 network); one the device lacks is reported as skipped, with the "
     "reason.",
+)
+
+
+def _scene(help_text: str) -> Callable[[FC], FC]:
+    """``--scene``: the generated frames' kind."""
+    return click.option(
+        "--scene",
+        type=click.Choice(["textured", "cornell"]),
+        default="textured",
+        show_default=True,
+        help=help_text,
+    )
+
+
+_SCENES = (
+    "The generated frames: synthetic objects on the demo model's textured backgrounds, or on the "
+    "Cornell-like table of graspbag synth --scene cornell (the images cornell-sample is for)."
 )
 
 
@@ -79,13 +98,7 @@ def bench() -> None:
     "its own ranking (score, gate, refit), instead of synthetic maps: demo, cornell-sample, "
     "cornell-sample-x4 or a checkpoint.",
 )
-@click.option(
-    "--scene",
-    type=click.Choice(["textured", "cornell"]),
-    default="textured",
-    show_default=True,
-    help="With --model: the generated frames (as bench pipeline --scene).",
-)
+@_scene("With --model, the frames whose maps are ranked. " + _SCENES)
 @click.option("--batch-size", default=8, show_default=True, help="Frames ranked together.")
 @click.option("--repeats", default=20, show_default=True, help="Timed repeats (median reported).")
 @click.option("--warmup", default=3, show_default=True, help="Untimed warm-up calls.")
@@ -147,17 +160,8 @@ def _model_ranking(
 
     result = bench_model_ranking(model, scene, batch_size=batch_size, repeats=repeats, warmup=warmup)
     r = result.as_dict()
-    refit = ", a frame with no grasp refitted" if result.refit_no_grasp else ""
-    click.echo(
-        f"GMM ranking of {result.model}'s maps (M = {result.heads}, {result.map_px}x{result.map_px}) of "
-        f"{result.batch_size} generated {scene} frames ranked together, its own ranking{refit}; "
-        f"{result.threads} threads ({r['machine']['cpu']}, {_capability(r)})"  # type: ignore[index]
-    )
-    for n, ms in result.ms_per_frame.items():
-        click.echo(
-            f"  x{n} ({result.heads * n:2d} hypotheses): {ms:7.3f} ms/frame; with the views mapped back: "
-            f"{result.with_views_ms_per_frame[n]:7.3f}  ({result.iterations[n]} EM iterations at most)"
-        )
+    click.echo(f"{result.headline()}; {result.threads} threads ({r['machine']['cpu']}, {_capability(r)})")  # type: ignore[index]
+    click.echo("\n".join(result.lines()))
     if as_json:
         click.echo(json.dumps(r))
 
@@ -301,14 +305,7 @@ def model(
 @click.option(
     "--full-decode", is_flag=True, help="Decode the JPEG frames at full size (graspbag run --full-decode)."
 )
-@click.option(
-    "--scene",
-    type=click.Choice(["textured", "cornell"]),
-    default="textured",
-    show_default=True,
-    help="The generated frames: synthetic objects on the demo model's textured backgrounds, or on the "
-    "Cornell-like table of graspbag synth --scene cornell (the images cornell-sample is for).",
-)
+@_scene(_SCENES)
 @tta_option
 @click.option(
     "--in-flight",

@@ -129,6 +129,20 @@ class ModelRankingBench:
     refit_no_grasp: bool
     threads: int
 
+    def headline(self) -> str:
+        refit = ", a frame with no grasp refitted" if self.refit_no_grasp else ""
+        return (
+            f"GMM ranking of {self.model}'s maps (M = {self.heads}, {self.map_px}x{self.map_px}) of "
+            f"{self.batch_size} generated {self.scene} frames ranked together, its own ranking{refit}"
+        )
+
+    def lines(self) -> list[str]:
+        return [
+            f"  x{n} ({self.heads * n:2d} hypotheses): {ms:7.3f} ms/frame; with the views mapped back: "
+            f"{self.with_views_ms_per_frame[n]:7.3f}  ({self.iterations[n]} EM iterations at most)"
+            for n, ms in self.ms_per_frame.items()
+        ]
+
     def as_dict(self) -> dict[str, object]:
         return {
             "bench": "ranking",
