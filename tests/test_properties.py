@@ -129,3 +129,44 @@ def test_a_baseline_written_and_read_back_keeps_every_frame(
             assert abs(f.top.x_px - g.x_px) <= 0.005 and abs(f.top.w_px - g.w_px) <= 0.005
             assert angle_difference(f.top.theta_rad, g.theta_rad) <= 5e-5  # pi-periodic
     assert compare([back], [side]).overall.report()["top1_agreement"] == 1.0  # type: ignore[list-item]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(2, 90),
+    st.integers(2, 90),
+    st.integers(1, 600),
+    st.sampled_from(["blob", "uniform", "sparse", "wide", "no mass", "constant", "huge"]),
+    st.integers(0, 2**32 - 1),
+)
+def test_the_selection_is_the_k_strongest_whatever_the_map(
+    height: int, width: int, k: int, kind: str, seed: int
+) -> None:
+    """The selection's level search and its blocks (short ones where 32 does not divide the map) give
+    the k strongest pixels of the map read as mass (ties: the first), on maps of every kind."""
+    from graspbag.core import gmmfit
+
+    rng = np.random.default_rng(seed)
+    hw, k = height * width, min(k, height * width)
+    yy, xx = np.mgrid[0:height, 0:width]
+    maps = {
+        "blob": lambda: (
+            np.exp(-((xx - rng.uniform(0, width)) ** 2 + (yy - rng.uniform(0, height)) ** 2) / 18.0)
+            + rng.uniform(0, 1e-3, (height, width))
+        ),
+        "uniform": lambda: rng.uniform(0, 1, hw),
+        "sparse": lambda: np.where(rng.random(hw) < 0.01, rng.uniform(0, 1, hw), 0.0),
+        "wide": lambda: np.exp(rng.uniform(-150, 0, hw)),  # more binades than the histogram's bins
+        "no mass": lambda: np.where(rng.random(hw) < 0.5, np.nan, -rng.uniform(0, 1, hw)),
+        "constant": lambda: np.full(hw, 0.25),
+        "huge": lambda: rng.uniform(0, 3e38, hw),
+    }
+    vals = np.asarray(maps[kind](), dtype=np.float32).reshape(1, hw)
+    x, y, w, w_top = (np.empty((1, k)) for _ in range(4))
+    near2, counts, stats = np.empty((1, k), dtype=np.bool_), np.empty(1, dtype=np.int64), np.empty((1, 3))
+    gmmfit.select_points(vals, width, k, 0.1, 4.0, x, y, w, w_top, near2, counts, stats)
+    clean = gmmfit.clean_maps(vals)[0]
+    order = np.lexsort((np.arange(hw), -clean.astype(np.float64)))
+    got = (y[0] * width + x[0]).astype(int)
+    assert set(got.tolist()) == set(order[:k].tolist()) and got[0] == order[0]
+    assert stats[0, gmmfit.PEAK] == clean.max()
