@@ -295,6 +295,8 @@ static int64_t select_rth(int64_t *keys, int64_t m, int64_t r) {
 #define BINS 512 /* histogram bins: the top 11 bits of the float patterns, the lowest BINS below the peak's */
 #define SPAN 32   /* pixels per block of the candidates' search */
 #define LANES 8   /* float32 lanes of an AVX2 register: the block pass's inner width */
+#define NEAR 6    /* the whole binades below the peak's bin counted in one pass for the level (a0..a5) */
+_Static_assert(NEAR == 6, "the near levels' pass counts six levels (a0..a5)");
 
 /* One map's k strongest pixels into chosen, in row-major order (ties: the first pixels); returns the
  * strongest (the first of equal maxima) and writes the map's energy. A value that is not positive and
@@ -312,10 +314,14 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
         const int32_t *p = raw + blk * SPAN;
         int32_t lane_max[LANES] = {0};
         for (int g = 0; g < SPAN / LANES; g++) {
+            int32_t bits[LANES];
             for (int l = 0; l < LANES; l++) {
-                int32_t b = VALID_BITS(p[g * LANES + l]);
-                double v = (double)bits_to_float(b);
-                lane_max[l] = b > lane_max[l] ? b : lane_max[l];
+                int32_t r = p[g * LANES + l];
+                bits[l] = r & -(int32_t)(r > 0 && r < 0x7f800000); /* VALID_BITS as a mask */
+                lane_max[l] = bits[l] > lane_max[l] ? bits[l] : lane_max[l];
+            }
+            for (int l = 0; l < LANES; l++) {
+                double v = (double)bits_to_float(bits[l]);
                 sums[g][l] += v * v; /* in float64: a float32 square overflows from 1.8e19 */
             }
         }
@@ -349,11 +355,32 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
 #define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
     /* the candidates: the pixels at or above the highest level with at least k of them, the levels
      * whole binades below the peak's bin down to 8, then 16, then every pixel; counted in the blocks
-     * that reach a level (and a level that too few blocks reach passed over uncounted). A level's bin
-     * is above the lowest, so the bin search below stops at or above it, and the chosen set is the same
+     * that reach a level (the first NEAR levels together in one pass over the blocks that reach the
+     * lowest of them; a later level that too few blocks reach passed over uncounted). A level's bin is
+     * above the lowest, so the bin search below stops at or above it, and the chosen set is the same
      * whichever level gave the candidates */
-    int32_t level = 0;
-    for (int32_t drop = 8; drop < BINS - 1 && (best >> 20) - drop > 0; drop += drop < 64 ? 8 : 64) {
+    int32_t level = 0, drop = 8;
+    if ((best >> 20) - 8 * NEAR > 0) { /* the near levels counted together, in one pass */
+        int32_t at[NEAR];
+        int64_t count[NEAR] = {0};
+        for (int d = 0; d < NEAR; d++) at[d] = ((best >> 20) - 8 * (d + 1)) << 20;
+        const int32_t a0 = at[0], a1 = at[1], a2 = at[2], a3 = at[3], a4 = at[4], a5 = at[5];
+        for (int64_t blk = 0; blk < blocks; blk++) {
+            if (block_max[blk] < a5) continue;
+            const int64_t j0 = blk * SPAN, j1 = j0 + SPAN < hw ? j0 + SPAN : hw;
+            int32_t n0 = 0, n1 = 0, n2 = 0, n3 = 0, n4 = 0, n5 = 0; /* int32 lanes: no widening */
+#pragma omp simd reduction(+ : n0, n1, n2, n3, n4, n5)
+            for (int64_t j = j0; j < j1; j++) {
+                const int32_t b = VALID_BITS(raw[j]);
+                n0 += b >= a0; n1 += b >= a1; n2 += b >= a2; n3 += b >= a3; n4 += b >= a4; n5 += b >= a5;
+            }
+            count[0] += n0; count[1] += n1; count[2] += n2; count[3] += n3; count[4] += n4; count[5] += n5;
+        }
+        for (int d = 0; d < NEAR && level == 0; d++)
+            if (count[d] >= k) level = at[d];
+        drop = 8 * (NEAR + 1);
+    }
+    for (; level == 0 && drop < BINS - 1 && (best >> 20) - drop > 0; drop += drop < 64 ? 8 : 64) {
         const int32_t at = ((best >> 20) - drop) << 20;
         int64_t reach = 0;
         for (int64_t blk = 0; blk < blocks; blk++) reach += block_max[blk] >= at;
@@ -367,7 +394,7 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
             for (int64_t j = j0; j < j1; j++) in += VALID_BITS(raw[j]) >= at;
             count += in;
         }
-        if (count >= k) { level = at; break; }
+        if (count >= k) level = at;
     }
     int64_t c = 0;
     for (int64_t blk = 0; blk < blocks; blk++) {
