@@ -67,11 +67,11 @@ CPU_INPUTS_PER_PASS = 16
 
 def default_batch_size(device: torch.device, views: int = 1) -> int:
     """Frames per forward pass: on the CPU 8, and fewer at many test-time ``views`` a frame, so that a
-    pass takes at most :data:`CPU_INPUTS_PER_PASS` inputs (2 frames at x8: the same frames/s through
-    OpenVINO as 8, more through the fused engine, whose time per input grows past a few dozen, and a
-    third less memory: 2.0 GB against 3.0 for cornell-sample-x4 at x8; `graspbag bench pipeline
-    --batch-size` shows the trade-off); 32 on CUDA (a choice for keeping a GPU busy at 256 px; not
-    measured on a GPU yet)."""
+    pass takes at most :data:`CPU_INPUTS_PER_PASS` inputs (cornell-sample-x4 at x4, 4 frames a pass:
+    the same frames/s through OpenVINO as 8, more through the fused engine, whose time per input grows
+    with the pass, and 1.3 GB against 1.7; at x8, 2 frames: 1.3 GB against 3.0, and the sample's 50
+    frames in 9.3 s against 14.9; `graspbag bench pipeline --batch-size` shows the trade-off); 32 on
+    CUDA (a choice for keeping a GPU busy at 256 px; not measured on a GPU yet)."""
     if device.type == "cuda":
         return 32
     return max(1, min(8, CPU_INPUTS_PER_PASS // max(views, 1)))
