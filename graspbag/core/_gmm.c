@@ -298,15 +298,11 @@ static int64_t select_rth(int64_t *keys, int64_t m, int64_t r) {
 #define NEAR 6    /* the whole binades below the peak's bin counted in one pass for the level (a0..a5) */
 _Static_assert(NEAR == 6, "the near levels' pass counts six levels (a0..a5)");
 
-/* One map's k strongest pixels into chosen, in row-major order (ties: the first pixels); returns the
- * strongest (the first of equal maxima) and writes the map's energy. A value that is not positive and
- * finite counts as +0 (none of the map's mass), read so wherever the map is read. */
-HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, int32_t *restrict hist,
-                                int64_t *restrict scratch, int64_t *restrict keys, int64_t *restrict chosen,
-                                int32_t *restrict block_max, double *energy_out) {
-    const int32_t *raw = (const int32_t *)row;
-    /* each block's maximum and the energy in vector passes (a block's sum its own chain, so blocks
-     * overlap); the maximum the blocks' */
+/* Each SPAN-pixel block's maximum (the bits of its mass) into block_max, and the map's energy, in one
+ * vector pass: the validity a mask on the bits, the squares in float64 in SPAN / LANES chains a lane;
+ * returns the energy and writes the map's maximum. */
+HOT double block_pass(const int32_t *restrict raw, int64_t hw, int32_t *restrict block_max,
+                      int32_t *best_out) {
     const int64_t blocks = (hw + SPAN - 1) / SPAN, whole = hw / SPAN;
     int32_t best = 0;
     double sums[SPAN / LANES][LANES] = {{0}}; /* the energy's partial sums: SPAN / LANES chains a lane */
@@ -344,21 +340,19 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
         block_max[whole] = m;
         best = m > best ? m : best;
     }
-    /* the first pixel at the maximum, in the first block that reaches it */
-    int64_t strongest = 0;
-    while (block_max[strongest / SPAN] != best) strongest += SPAN;
-    while (VALID_BITS(raw[strongest]) != best) strongest++;
-    /* bins of the top 11 bits (pixels more than BINS bins below the peak's bin share the lowest: 64
-     * binades down, the k-th strongest is almost never there, and where it is the keys still order it
-     * exactly) */
-    const int32_t base = (best >> 20) - (BINS - 1);
-#define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
-    /* the candidates: the pixels at or above the highest level with at least k of them, the levels
-     * whole binades below the peak's bin down to 8, then 16, then every pixel; counted in the blocks
-     * that reach a level (the first NEAR levels together in one pass over the blocks that reach the
-     * lowest of them; a later level that too few blocks reach passed over uncounted). A level's bin is
-     * above the lowest, so the bin search below stops at or above it, and the chosen set is the same
-     * whichever level gave the candidates */
+    *best_out = best;
+    return energy;
+}
+
+/* The candidates' level: the bits of the highest level with at least k pixels at or above it, the
+ * levels whole binades below the peak's bin down to 8, then 16, then 0 (every pixel); counted in the
+ * blocks that reach a level (the first NEAR levels together in one pass over the blocks that reach the
+ * lowest of them; a later level that too few blocks reach passed over uncounted). A level's bin is
+ * above the histogram's lowest, so the bin search stops at or above it, and the chosen set is the same
+ * whichever level gave the candidates. */
+HOT int32_t candidate_level(const int32_t *restrict raw, int64_t hw, const int32_t *restrict block_max,
+                            int32_t best, int64_t k) {
+    const int64_t blocks = (hw + SPAN - 1) / SPAN;
     int32_t level = 0, drop = 8;
     if ((best >> 20) - 8 * NEAR > 0) { /* the near levels counted together, in one pass */
         int32_t at[NEAR];
@@ -396,6 +390,30 @@ HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, i
         }
         if (count >= k) level = at;
     }
+    return level;
+}
+
+/* One map's k strongest pixels into chosen, in row-major order (ties: the first pixels); returns the
+ * strongest (the first of equal maxima) and writes the map's energy. A value that is not positive and
+ * finite counts as +0 (none of the map's mass), read so wherever the map is read. */
+HOT int64_t strongest_pixels(const float *restrict row, int64_t hw, int64_t k, int32_t *restrict hist,
+                                int64_t *restrict scratch, int64_t *restrict keys, int64_t *restrict chosen,
+                                int32_t *restrict block_max, double *energy_out) {
+    const int32_t *raw = (const int32_t *)row;
+    const int64_t blocks = (hw + SPAN - 1) / SPAN;
+    int32_t best;
+    const double energy = block_pass(raw, hw, block_max, &best);
+    /* the first pixel at the maximum, in the first block that reaches it */
+    int64_t strongest = 0;
+    while (block_max[strongest / SPAN] != best) strongest += SPAN;
+    while (VALID_BITS(raw[strongest]) != best) strongest++;
+    /* bins of the top 11 bits (pixels more than BINS bins below the peak's bin share the lowest: 64
+     * binades down, the k-th strongest is almost never there, and where it is the keys still order it
+     * exactly) */
+    const int32_t base = (best >> 20) - (BINS - 1);
+#define BIN(b) (((b >> 20) - base) & ~(((b >> 20) - base) >> 31)) /* max(., 0) without a branch */
+    /* the candidates: the pixels at or above the level, in row-major order */
+    const int32_t level = candidate_level(raw, hw, block_max, best, k);
     int64_t c = 0;
     for (int64_t blk = 0; blk < blocks; blk++) {
         if (block_max[blk] < level) continue;
