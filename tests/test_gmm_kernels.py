@@ -141,17 +141,18 @@ def test_the_kernels_come_from_the_installed_library() -> None:
 
     from graspbag.core.native import library
 
-    for module, source in (
-        ("graspbag.core._gmm", "core/_gmm.c"),
-        ("graspbag.run._heatmap", "run/_heatmap.c"),
+    for module, sources in (
+        ("graspbag.core._gmm", ("core/_gmm.c", "core/_gmmselect.c", "core/_gmm.h", "core/_native.h")),
+        ("graspbag.run._heatmap", ("run/_heatmap.c", "core/_native.h")),
     ):
         path = Path(library(module)._name)
         assert path.suffix == ".so" and "graspbag" in path.parts, path
-        c = Path(gmmfit.__file__).parents[1] / source
-        if c.exists():  # a checkout: the library must be built from the sources there
-            assert path.stat().st_mtime >= c.stat().st_mtime, (
-                f"{c} changed since {path.name}: pip install -e ."
-            )
+        for source in sources:
+            c = Path(gmmfit.__file__).parents[1] / source
+            if c.exists():  # a checkout: the library must be built from the sources there
+                assert path.stat().st_mtime >= c.stat().st_mtime, (
+                    f"{c} changed since {path.name}: pip install -e ."
+                )
 
 
 def test_cleaning_leaves_only_positive_finite_mass() -> None:
