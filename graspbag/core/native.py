@@ -1,7 +1,8 @@
 """graspbag's compiled kernels: C built by the package's build backend when graspbag is installed
 (``pip install -e .``; the sources are ``graspbag/core/_gmm.c`` with ``_gmmselect.c``, and
-``graspbag/run/_heatmap.c``), loaded once per process through ctypes. Nothing compiles at run time, so a fresh install's first run is as fast
-as its second; ctypes releases the GIL during a call, so threads run kernels at once.
+``graspbag/run/_heatmap.c``), loaded once per process through ctypes. Nothing compiles at run time, so a
+fresh install's first run is as fast as its second; ctypes releases the GIL during a call, so threads
+run kernels at once.
 
 Every argument is checked here (dtype, dimensions, C order, writability through ``ndpointer``; the
 shapes by the callers' wrappers), as the C code trusts the sizes it is given.
