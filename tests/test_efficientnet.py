@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +128,22 @@ def test_a_lite_model_gives_the_fused_engines_grasps_on_every_engine(
     compared = invoke("compare", tmp_path / "f.mcap", tmp_path / "o.mcap", "--json", tmp_path / "c.json")
     assert compared.exit_code == 0, compared.output
     assert json.loads((tmp_path / "c.json").read_text())["overall"]["top1_agreement"] == 1.0
+
+
+def test_a_lite_model_exports_to_onnx_without_notes_on_the_terminal() -> None:
+    """The exporter notes each strided Slice of the "same" padding it leaves unfolded: on a user's first
+    ``run --engine auto`` that was three warnings about torch internals; the graph is the same."""
+    pytest.importorskip("onnx")
+    from graspbag.model.deployform import onnx_bytes
+
+    model = Fcrn(ModelConfig(backbone="efficientnet_lite0", encoder_stages=3, input_px=64)).eval()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        graph = onnx_bytes(model, 64)
+    assert len(graph) > 10_000
+    # what a terminal shows: Python hides DeprecationWarnings outside __main__ (the exporter's own)
+    shown = [w for w in caught if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))]
+    assert [str(w.message) for w in shown] == []
 
 
 def test_a_lite_model_quantises_to_int8_and_runs(

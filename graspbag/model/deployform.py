@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,11 @@ def onnx_bytes(model: Any, input_px: int, batch: int = 2) -> bytes:
 
     net = MapsOnly(deploy_form(model)).eval()
     example = torch.randint(0, 256, (batch, 3, input_px, input_px), dtype=torch.uint8)
-    with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="graspbag-onnx-") as tmp, warnings.catch_warnings():
+        # the exporter's note that it leaves a Slice of a step other than 1 unfolded (the Lite
+        # encoders' TensorFlow "same" padding): the graph is correct, and three notes of it on a
+        # user's first run with --engine auto say nothing they can act on
+        warnings.filterwarnings("ignore", message="Constant folding - Only steps=1", category=UserWarning)
         raw = Path(tmp) / "model.onnx"
         torch.onnx.export(
             net,
