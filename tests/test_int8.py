@@ -248,3 +248,25 @@ def test_the_stem_and_the_heads_stay_fp32_and_every_image_calibrates(
     heads = ["heads" in op.get_friendly_name() for op in convs]
     assert heads[-1] and not from_fq[-1]
     assert from_fq[:stem] == [False] * stem and all(from_fq[stem:-1]), from_fq
+
+
+def test_converting_with_nncf_imported_logs_nothing_of_cuda() -> None:
+    """OpenVINO's converter imports ``nncf.torch`` where NNCF is imported (``export --int8``), which
+    imports ``torch.utils.cpp_extension``, which logged "No CUDA runtime is found" on every machine with
+    a CUDA_HOME and no GPU: a line on the terminal of every int8 export. A fresh process, so that the
+    import happens inside the conversion."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("nncf")
+    script = (
+        "import nncf\n"
+        "from graspbag.model.config import ModelConfig\n"
+        "from graspbag.model.network import Fcrn\n"
+        "from graspbag.model.openvino_engine import convert\n"
+        "convert(Fcrn(ModelConfig(backbone='resnet18', encoder_stages=3, input_px=64)).eval(), 64)\n"
+        "print('converted')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "converted" in done.stdout, done.stderr
+    assert "CUDA" not in done.stderr, done.stderr

@@ -16,6 +16,7 @@ instead of compiling. OpenVINO is an optional extra (``pip install 'graspbag[ope
 from __future__ import annotations
 
 import functools
+import logging
 import queue
 import tempfile
 import warnings
@@ -141,9 +142,17 @@ def convert(model: Fcrn, input_px: int) -> Any:
 
     net = MapsOnly(deploy_form(model)).eval()
     example = torch.zeros(1, 3, input_px, input_px, dtype=torch.uint8)
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # tracer warnings about the batch as a Python number
-        converted = ov.convert_model(net, example_input=example, input=[(-1, 3, input_px, input_px)])
+    # where NNCF is imported (export --int8), the converter imports nncf.torch, which imports
+    # torch.utils.cpp_extension, which logs "No CUDA runtime is found" on every machine without CUDA
+    cpp_extension_log = logging.getLogger("torch.utils.cpp_extension")
+    level = cpp_extension_log.level
+    cpp_extension_log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")  # tracer warnings about the batch as a Python number
+            converted = ov.convert_model(net, example_input=example, input=[(-1, 3, input_px, input_px)])
+    finally:
+        cpp_extension_log.setLevel(level)
     converted.inputs[0].get_tensor().set_names({"pixels"})
     converted.outputs[0].get_tensor().set_names({"maps"})
     return converted
@@ -208,7 +217,6 @@ def quantise(
     correction on every image), switchable only to measure them again (``docs/int8_flow.py``)."""
     require_nncf()
     import contextlib
-    import logging
     import sys
 
     images = [b.numpy() for b in batches]
