@@ -1,6 +1,6 @@
 """The int8 flow's two choices measured on a model and the real sample (docs/int8.md's table).
 
-python3 docs/int8_flow.py SAMPLE_DIR [--model cornell-sample] [--noise]
+python3 docs/int8_flow.py SAMPLE_DIR [--model cornell-sample] [--noise | --restore | --decoder]
 
 For each variant (the stem quantised or kept fp32; NNCF's full bias correction on one batch, what
 ``subset_size`` = the number of batches gave, or on every calibration image): the int8 network
@@ -196,12 +196,67 @@ def cascade(ckpt: Any, model: Any, inputs: list[torch.Tensor]) -> None:
         )
 
 
+def decoder_kept(ckpt: Any, model: Any, batches: list[torch.Tensor], views: list[torch.Tensor]) -> None:
+    import contextlib
+    import logging
+    import sys
+
+    import nncf
+
+    logging.getLogger("nncf").setLevel(logging.ERROR)
+
+    px = ckpt.config.input_px
+
+    def from_stage(converted: Any, stage: str | None) -> list[str]:
+        """The stem's convolutions, and with ``stage`` every convolution from its first on, by the
+        names of *this* conversion (NNCF's folded ones, ``Multiply_<n>``, are numbered anew each time)."""
+        convs = [
+            op.get_friendly_name()
+            for op in converted.get_ordered_ops()
+            if op.get_type_name() in ("Convolution", "GroupConvolution")
+        ]
+        start = len(convs) if stage is None else next(i for i, n in enumerate(convs) if f"{stage}.up1." in n)
+        return openvino_engine.stem_convolutions(converted, px) + convs[start:]
+
+    probe = openvino_engine.convert(model, px)
+    names = [op.get_friendly_name() for op in probe.get_ordered_ops()]
+    stages = sorted({int(n.split("decoder.")[1].split(".")[0]) for n in names if ".up1." in n})
+    variants = {
+        "the flow": None,
+        "the last decoder stage fp32 too": f"decoder.{stages[-1]}",
+        "the decoder fp32 too": "decoder.0",
+    }
+    networks = {}
+    for name, stage in variants.items():
+        converted = openvino_engine.convert(model, px)
+        kept = from_stage(converted, stage)
+        with contextlib.redirect_stdout(sys.stderr):  # NNCF's log and progress bars
+            quantised = nncf.quantize(
+                converted,
+                nncf.Dataset([b.numpy() for b in batches]),
+                subset_size=openvino_engine.BIAS_CORRECTION_SHARE * len(batches),
+                fast_bias_correction=False,
+                ignored_scope=nncf.IgnoredScope(
+                    names=kept, patterns=[openvino_engine.KEEP_FLOAT], validate=False
+                ),
+            )
+        ir = openvino_engine.to_bytes(quantised)
+        mine, other = (int8_agreement(ckpt, model, ir, b) for b in (batches, views))
+        print(
+            f"{name}: {len(kept)} convolutions fp32, agreement its images {mine:.3f}, other views {other:.3f}"
+        )
+        networks[name] = openvino_engine.Network(openvino_engine.from_bytes(ir), Precision.INT8, streams=2)
+    networks["OpenVINO fp32"] = openvino_engine.Network(probe, Precision.FP32, streams=2)
+    print("frames/s:", {k: round(v, 1) for k, v in throughput(networks, batches[0]).items()})
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sample", type=Path)
     parser.add_argument("--model", default="cornell-sample")
     parser.add_argument("--noise", action="store_true", help="the ranking's tolerance of noise instead")
     parser.add_argument("--restore", action="store_true", help="accuracy control and a cascade instead")
+    parser.add_argument("--decoder", action="store_true", help="the decoder's end kept fp32 too, instead")
     args = parser.parse_args()
     ckpt = load_model(resolve_model(args.model))
     model, pre = ckpt.build().eval(), ckpt.preprocess()
@@ -213,6 +268,9 @@ def main() -> None:
     if args.restore:
         cascade(ckpt, model, batches + views)
         accuracy_control(ckpt, model, batches, views)
+        return
+    if args.decoder:
+        decoder_kept(ckpt, model, batches, views)
         return
     networks = {}
     print(f"{args.model}: {sum(map(len, batches))} calibration images, {sum(map(len, views))} other views")
