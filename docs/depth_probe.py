@@ -4,7 +4,7 @@ python3 docs/depth_probe.py SAMPLE_DIR [--model demo] [--tta 1 4 8] [--min-rise-
 
 The network sees colour only; Cornell records depth beside it (``pcdNNNNd.tiff``, metres). A parallel
 grasp closes on something that stands up between the plates: along the closing axis the middle of the
-rectangle (the inner half) should be nearer the camera than where the plates go (the outer fifths),
+rectangle (the inner half) should be nearer the camera than where the plates go (0.4-0.6 openings out),
 the mean of the two ends taken so that the table's slope in an oblique view cancels. This measures that
 rise (median-filtered depth, medians over the rectangle's middle half across the plates) and picks:
 
