@@ -16,7 +16,8 @@ rise (median-filtered depth, medians over the rectangle's middle half across the
 
 First the rise on the labels themselves (Cornell's positive against its negative rectangles: the area
 under the ROC curve), then images right of each pick, with the shipped template pick and the upper
-limit from the same evaluation. The demo model never saw a real image, so the sample is held out for it.
+limit from the same evaluation, and how many of the template's wrong picks (where a right hypothesis
+was there) match one of Cornell's negative rectangles, a grasp labelled bad. The demo model never saw a real image, so the sample is held out for it.
 ``--sheet``: the images where the template's pick is wrong and a right hypothesis was there, at the last
 ``--tta``: Cornell's positive rectangles green, the pick red, the best-fitting right hypothesis blue.
 """
@@ -24,6 +25,7 @@ limit from the same evaluation. The demo model never saw a real image, so the sa
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,7 @@ import torch
 from numpy.typing import NDArray
 
 from graspbag.core.grasp import Grasp
+from graspbag.core.metric import polygon_iou
 from graspbag.core.ranking import RankingConfig
 from graspbag.datasets.cornell import read_cornell
 from graspbag.model.checkpoint import load_model
@@ -57,6 +60,15 @@ def rise_m(depth: NDArray[np.float32], g: Grasp) -> float:
     inner = np.median(profile[np.abs(ALONG) <= 0.25])
     ends = [np.median(profile[(ALONG >= 0.4)]), np.median(profile[(ALONG <= -0.4)])]
     return float(np.mean(ends) - inner)
+
+
+def matches_any(g: Grasp, rectangles: list[Any]) -> bool:
+    """Whether ``g`` passes the rectangle metric against any of ``rectangles`` (Cornell corners)."""
+    for r in rectangles:
+        d = abs(g.theta_rad - Grasp.from_corners(r).theta_rad) % math.pi
+        if min(d, math.pi - d) <= math.radians(30) and polygon_iou(g.corners(), np.asarray(r)) > 0.25:
+            return True
+    return False
 
 
 def auc(pos: list[float], neg: list[float]) -> float:
@@ -136,6 +148,11 @@ def main() -> None:
                 right[name] = right.get(name, 0) + bool(ok)
         print(
             f"{args.model}, x{tta}, {len(results)} images: " + ", ".join(f"{k} {v}" for k, v in right.items())
+        )
+        missed = [r for r in results if any(r.correct) and not r.correct[0]]
+        bad = sum(matches_any(r.hypotheses[0].grasp, r.sample.negatives) for r in missed)
+        print(
+            f"  template's pick wrong, a right one there: {len(missed)}; of those picks {bad} match a negative"
         )
     if args.sheet:
         sheet(results, args.sheet)
