@@ -144,22 +144,30 @@ def test_a_new_channel_waits_for_the_clients_that_surely_want_it() -> None:
     from graspbag.run.live import TOPIC_SETTLE_S, LiveView
 
     live = LiveView("127.0.0.1", 0)
+    advertised = live._new_channel
 
     def slowly(client: int, topic: str, *key: Any) -> tuple[Any, float]:
-        """A new channel, ``client`` asking for it 1.5 s after its advertisement (the SDK's ids count
-        up; it may have been advertised again by then); the channel, and how long it was held."""
-        at = max(c.id() for c in live._channels.values()) + 1
+        """A new channel, ``client`` asking for each advertisement of it 1.5 s after it was made (a
+        viewer that far behind; the channel may have been advertised anew by then); the channel, and
+        how long it was held."""
+        asks: list[threading.Timer] = []
 
-        def ask() -> None:
-            for advertised in (at, at + 1):
-                live._subscribe(client, advertised, True)
+        def new_channel(key: Any) -> Any:
+            ch = advertised(key)
+            asks.append(threading.Timer(1.5, live._subscribe, (client, ch.id(), True)))
+            asks[-1].start()
+            return ch
 
-        late = threading.Timer(1.5, ask)
-        late.start()
+        live._new_channel = new_channel  # type: ignore[method-assign]
         t0 = time.monotonic()
-        got = live.channel(topic, *key)
-        late.join()
-        return got, time.monotonic() - t0
+        try:
+            got = live.channel(topic, *key)
+        finally:
+            live._new_channel = advertised  # type: ignore[method-assign]
+        took = time.monotonic() - t0
+        for ask in asks:
+            ask.cancel()
+        return got, took
 
     try:
         schema = b'{"type": "object", "properties": {}}'
@@ -179,6 +187,45 @@ def test_a_new_channel_waits_for_the_clients_that_surely_want_it() -> None:
         t0 = time.monotonic()
         live.channel("/cam", "cdr", "sensor_msgs/msg/CompressedImage", "ros2msg", b"")
         assert time.monotonic() - t0 < TOPIC_SETTLE_S  # the short wait for a known client only
+    finally:
+        live.close()
+
+
+def test_a_channel_whose_subscriptions_are_refused_is_advertised_until_one_is_taken() -> None:
+    """foxglove-sdk sends the advertisement before it records the channel as advertised to the client,
+    so a viewer that subscribes at once can be refused ("Unknown channel ID", seen on a loaded machine
+    for one new channel in a few, twice in a row too) and does not ask again: a channel a client that
+    surely wants it has not taken is advertised anew until one advertisement is taken. Here the first
+    two are refused (the subscriptions never reach the server's listener); the third is taken at once."""
+    import threading
+
+    from graspbag.run.live import TOPIC_SETTLE_S, LiveView
+
+    live = LiveView("127.0.0.1", 0)
+    advertised = live._new_channel
+    made: list[Any] = []
+
+    def new_channel(key: Any) -> Any:
+        ch = advertised(key)
+        made.append(ch)
+        if len(made) == 3:
+            threading.Timer(0.05, live._subscribe, (7, ch.id(), True)).start()
+        return ch
+
+    try:
+        schema = b'{"type": "object", "properties": {}}'
+        first = live.channel("/cam", "json", "Image", "jsonschema", schema)
+        live._subscribe(7, first.id(), True)  # a viewer of every channel so far
+        live._new_channel = new_channel  # type: ignore[method-assign]
+        t0 = time.monotonic()
+        got = live.channel("/labels", "json", "Labels", "jsonschema", schema)
+        took = time.monotonic() - t0
+        assert got.id() == made[2].id() and 7 in live._subscribed[got.id()], (
+            got.id(),
+            [c.id() for c in made],
+        )
+        assert took < TOPIC_SETTLE_S, took
+        assert live.channel("/labels", "json", "Labels", "jsonschema", schema) is got  # kept
     finally:
         live.close()
 

@@ -11,8 +11,9 @@ at most :data:`BACKLOG` outgoing messages per client and drops the oldest data m
 
 A viewer subscribes to a channel only after it is advertised, so the first messages of a new channel
 would reach nobody: when a client is connected, a new channel is held up to :data:`SETTLE_S` for the
-clients to subscribe (once per channel; never when no one watches; advertised again once after it),
-then up to :data:`TOPIC_SETTLE_S` more for the clients that surely want it: those subscribed to another
+clients to subscribe (once per channel; never when no one watches; advertised again after it, since the
+SDK can refuse a subscription that comes at once: :meth:`LiveView._advertised`), then up to
+:data:`TOPIC_SETTLE_S` more for the clients that surely want it: those subscribed to another
 channel of its topic (a later recording of a fleet, in another encoding), those subscribed to every
 channel so far, and for the first channel every client known. A viewer under load can take longer than
 :data:`SETTLE_S` to ask; a client that leaves is unsubscribed by the SDK, so it holds nothing up, and
@@ -199,15 +200,34 @@ class LiveView:
                 return found
             ch = self._new_channel(key)
             watching = set(self._clients)
-            if (watching or self.connected()) and not self._settle(ch, watching, topic, SETTLE_S):
-                # foxglove-sdk 0.30 can refuse a subscription that arrives just after the advertisement
-                # ("subscribe to unknown channel"), and the viewer does not ask again: advertised anew
-                # once, then the clients that surely want it get the longer wait
-                ch.close()
-                ch = self._new_channel(key)
-                self._settle(ch, watching, topic, TOPIC_SETTLE_S)
+            if watching or self.connected():
+                ch = self._advertised(ch, key, watching)
             self._channels[key] = ch
             return ch
+
+    def _advertised(self, ch: Any, key: tuple[str, str, str, str, bytes], watching: set[int]) -> Any:
+        """``ch`` or the channel that replaced it, once the clients have subscribed (the lock held).
+
+        foxglove-sdk sends a client the advertisement before it records the channel as advertised to
+        that client, so a subscription that arrives in between is refused ("Unknown channel ID"), and the
+        viewer does not ask again; on a loaded machine that is one new channel in a few. So a channel
+        the clients did not take within :data:`SETTLE_S` is advertised anew: once whoever is watching,
+        and again, after waits that double (a viewer slow to ask gets there), for as long as a client
+        that surely wants it is missing, within :data:`TOPIC_SETTLE_S` in all."""
+        topic = key[0]
+        if self._settle(ch, watching, topic, SETTLE_S):
+            return ch
+        end, wait = time.monotonic() + TOPIC_SETTLE_S, SETTLE_S
+        while True:
+            ch.close()
+            ch = self._new_channel(key)
+            left = end - time.monotonic()
+            if self._settle(ch, watching, topic, max(min(wait, left), 0.0)):
+                return ch
+            missing = self._wanting(topic) - self._subscribed.get(ch.id(), set())
+            if not missing or time.monotonic() >= end:
+                return ch
+            wait *= 2
 
     def _wanting(self, topic: str) -> set[int]:
         """The clients that surely want a new channel of ``topic`` (the lock held): those subscribed now
