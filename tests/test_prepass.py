@@ -133,9 +133,13 @@ def test_every_container_reader_stops_on_a_cancel(fixture: str) -> None:
 
 
 HARNESS = """
-import sys, time
+import signal, sys, time
 from graspbag.cli.main import main
 from graspbag.io import mcapscan
+
+# Ctrl-C as a terminal delivers it: a shell's background job (pytest under nohup ... &) starts with
+# SIGINT ignored, which Python and graspbag rightly leave so
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 step, said = mcapscan.McapScan._step, []
 def slow(self, *args, **kwargs):  # a pre-pass that takes long: 20 ms a record
