@@ -285,27 +285,13 @@ def _raw_recording(path: Path, frames: int, width: int = 1280, height: int = 960
 
 
 def test_a_viewer_that_never_reads_holds_nothing_back(tmp_path: Path) -> None:
-    """The drop policy: a stalled viewer's queue (--live-backlog messages) drops its oldest; the run
-    finishes every frame and its memory does not grow with what the viewer did not take."""
+    """The drop policy end to end: with a stalled viewer (--live-backlog 4) the run finishes every frame,
+    and writes what it writes without one. (Its memory is measured where it can be: the next test; the
+    whole run's peak moves by hundreds of MB between two runs of the same command.)"""
     rec = tmp_path / "big.mcap"
-    image_bytes = _raw_recording(rec, 40)
-    base = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            PEAK,
-            "run",
-            str(rec),
-            "-o",
-            str(tmp_path / "plain.mcap"),
-            "--heatmaps",
-            "none",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert base.returncode == 0, base.stderr
+    _raw_recording(rec, 40)
+    plain = invoke("run", rec, "-o", tmp_path / "plain.mcap", "--heatmaps", "none")
+    assert plain.exit_code == 0, plain.output
     live = Live(
         rec, "-o", tmp_path / "live.mcap", "--heatmaps", "none", "--live-wait", "60", "--live-backlog", "4"
     )
@@ -316,10 +302,42 @@ def test_a_viewer_that_never_reads_holds_nothing_back(tmp_path: Path) -> None:
     assert code == 0, err
     assert "40 frames ok, 0 failed of 40" in out, out
     assert "live: served 1 client(s)" in err
-    grown_kb = peak_kb(err) - peak_kb(base.stderr)
-    # everything the viewer did not read, held, would be the 40 frames' images (147 MB)
-    assert grown_kb * 1024 < 0.4 * image_bytes, (grown_kb, image_bytes)
     assert counts(tmp_path / "live.mcap") == counts(tmp_path / "plain.mcap")
+
+
+def _rss_bytes() -> int:
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(
+    not Path("/proc/self/statm").exists(), reason="reads the resident size from /proc (Linux)"
+)
+def test_a_stalled_viewer_holds_the_backlog_only() -> None:
+    """A viewer that stops reading: the server keeps at most its backlog of messages for it (and what
+    the sockets hold), however many are published; publishing never waits for it. 100 messages of 3.7
+    MB, each distinct, would be 370 MB if they were kept."""
+    from graspbag.run.live import LiveView
+
+    live = LiveView("127.0.0.1", 0, backlog=4)
+    stalled = client(live.address, "--stall", "/cam/raw")
+    try:
+        assert live.wait_for_client(60)
+        ch = live.channel("/cam/raw", "json", "Blob", "jsonschema", b'{"type": "object"}')
+        assert live._subscribed.get(ch.id()), "the viewer did not subscribe"
+        size, count = 3_686_400, 100
+        before = _rss_bytes()
+        t0 = time.monotonic()
+        for i in range(count):
+            live.publish(ch, 1_700_000_000 * 10**9 + i, b'{"d": "' + bytes([65 + i % 26]) * size + b'"}')
+        took = time.monotonic() - t0
+        time.sleep(1.0)  # the server's sender has taken what it will take
+        grown = _rss_bytes() - before
+        assert grown < 0.15 * size * count, f"{grown / 2**20:.0f} MB held after {count} messages"
+        assert took < 20, f"publishing took {took:.1f} s"
+    finally:
+        live.close()
+        stalled.kill()
+        stalled.communicate()
 
 
 @pytest.mark.parametrize(
