@@ -3,7 +3,9 @@ whatever this machine is), the measurement, the cache, and a run that says what 
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -101,11 +103,11 @@ def test_the_fastest_is_chosen_once_and_remembered(
     assert "the fastest here" in first.why
     timed: list[str] = []
 
-    def counted(*args: object) -> float:
+    def counted(*args: object) -> Callable[[], float]:
         timed.append("x")
-        return 1.0
+        return lambda: 1.0
 
-    monkeypatch.setattr(autoengine, "_time", counted)
+    monkeypatch.setattr(autoengine, "_pass", counted)
     again = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px)
     assert again.from_cache and again.name == first.name and timed == []
     other = autoengine.choose(ckpt, CPU, Precision.FP32, 3, ckpt.config.input_px)  # another batch size
@@ -119,6 +121,45 @@ def test_the_fastest_is_chosen_once_and_remembered(
     assert not autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px).from_cache
 
 
+def test_the_candidates_are_timed_in_turns(
+    tiny_model: Path, _cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The machines' speed drifts (20-30 % within minutes): an untimed and a timed pass of every
+    candidate a turn, each turn starting one further on, so a slow spell falls on all of them. Here the
+    machine slows 10 % with every pass and the fused engine (1.0 ms a pass) is timed first, the others
+    (0.9) after it: timed one after another, fused would win (its median 1.1^2 against 0.9 x 1.1^5 at the
+    least); in turns the faster wins. A candidate that fails while it is timed is left out with why."""
+    ckpt = load_checkpoint(tiny_model)
+    found, _ = autoengine.candidates(ckpt, CPU, Precision.FP32)
+    if len(found) < 2:
+        pytest.skip(
+            "one engine installed: nothing to choose between (install the [onnx] or [openvino] extra)"
+        )
+    passes: list[str] = []
+
+    def drifting(
+        ckpt: object, device: object, engine: Engine, p: Precision, px: object, streams: int, stack: object
+    ) -> Callable[[], float]:
+        def timed() -> float:
+            passes.append(engine.value)
+            if engine is Engine.ONNXRUNTIME:
+                raise RuntimeError("its own error")
+            return (1.0 if engine is Engine.FUSED else 0.9) * 1.1 ** len(passes)
+
+        return timed
+
+    monkeypatch.setattr(autoengine, "_pass", drifting)
+    choice = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px)
+    assert choice.engine != "fused", choice.ms_per_frame
+    names = [e.value for e, _ in found]
+    assert passes[:2] == ["fused", "fused"]  # its untimed pass, then its timed one
+    fused = [i for i, e in enumerate(passes) if e == "fused"]
+    assert fused[2] > passes.index(names[1]) and len(fused) == 2 * autoengine.TIMED  # in turns
+    if "onnxruntime" in names:
+        assert "onnxruntime fp32" not in choice.ms_per_frame
+        assert "its own error" in choice.skipped["onnxruntime fp32"]
+
+
 def test_openvino_is_timed_with_the_runs_batches_in_flight(
     tiny_model: Path, _cache: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -130,15 +171,18 @@ def test_openvino_is_timed_with_the_runs_batches_in_flight(
         pytest.skip("needs OpenVINO (the [openvino] extra)")
     ckpt = load_checkpoint(tiny_model)
     pixels = torch.randint(0, 256, (2, 3, ckpt.config.input_px, ckpt.config.input_px), dtype=torch.uint8)
-    streamed = autoengine._time(ckpt, CPU, Engine.OPENVINO, Precision.FP32, pixels, streams=2)
+    with contextlib.ExitStack() as stack:
+        streamed = autoengine._pass(ckpt, CPU, Engine.OPENVINO, Precision.FP32, pixels, 2, stack)()
     assert 0 < streamed < float("inf")
     seen: list[tuple[str, int]] = []
 
-    def timed(ckpt: object, device: object, engine: Engine, p: object, px: object, streams: int = 1) -> float:
+    def timed(
+        ckpt: object, device: object, engine: Engine, p: object, px: object, streams: int, stack: object
+    ) -> Callable[[], float]:
         seen.append((engine.value, streams))
-        return 1.0 if engine is Engine.OPENVINO else 2.0
+        return lambda: 1.0 if engine is Engine.OPENVINO else 2.0
 
-    monkeypatch.setattr(autoengine, "_time", timed)
+    monkeypatch.setattr(autoengine, "_pass", timed)
     two = autoengine.choose(ckpt, CPU, Precision.FP32, 2, ckpt.config.input_px, in_flight=2)
     assert ("openvino", 2) in seen and all(s == 1 for e, s in seen if e != "openvino")
     assert two.name == "openvino fp32" and "OpenVINO with 2 batches in flight" in two.why

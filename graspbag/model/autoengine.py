@@ -3,7 +3,9 @@
 Which engine is fastest depends on the CPU's generation as much as on its instruction set (on one AVX2
 EPYC OpenVINO's int8 ran the paper's model 2.08x the fused fp32 engine, on another 1.01x), so it is
 measured, not assumed: every candidate this checkpoint and this CPU support runs the real network on
-a batch of the run's size (one warm-up, then the median of a few timed passes), and the fastest wins.
+a batch of the run's size (the median of a few timed passes, taken in turns, each after an untimed
+pass of the same candidate: a slow spell of the machine falls on all, and each pass finds its own
+caches, as in a run), and the fastest wins.
 OpenVINO is timed as the run will use it: with the run's batches in flight (two on two or more
 threads, each on a stream of its own: ``graspbag.run.detector.batches_in_flight``), its frames per
 second over the batches that went through together; timed one batch at a time it would lose to an
@@ -22,10 +24,12 @@ engine at the device's default precision (the rule).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import statistics
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, cast
@@ -187,14 +191,16 @@ def choose(
         return Choice(**{**cached, "from_cache": True})
     except (OSError, ValueError, TypeError):
         pass  # not measured yet on this machine (or a damaged entry): measure
-    measured: dict[str, float] = {}
     pixels = _example_input(ckpt, batch, input_px)
-    for engine, p in found:
-        try:
-            streams = in_flight if engine is Engine.OPENVINO else 1
-            measured[f"{engine.value} {p.value}"] = _time(ckpt, device, engine, p, pixels, streams)
-        except Exception as err:  # a runtime that cannot take this network (its own errors): no candidate
-            skipped[f"{engine.value} {p.value}"] = f"{type(err).__name__}: {err}"[:300]
+    with contextlib.ExitStack() as stack:
+        passes: dict[str, Callable[[], float]] = {}
+        for engine, p in found:
+            try:
+                streams = in_flight if engine is Engine.OPENVINO else 1
+                passes[f"{engine.value} {p.value}"] = _pass(ckpt, device, engine, p, pixels, streams, stack)
+            except Exception as err:  # a runtime that cannot take this network (its own errors)
+                skipped[f"{engine.value} {p.value}"] = f"{type(err).__name__}: {err}"[:300]
+        measured = _in_turns(passes, skipped)
     if not measured:
         raise GraspbagError("--engine auto: no candidate ran: " + "; ".join(skipped.values()))
     best = min(measured, key=measured.__getitem__)
@@ -232,34 +238,54 @@ def _where() -> str:
     return cpu_model() + (f", {ident.generation}" if ident else "")
 
 
-def _time(
+def _pass(
     ckpt: Checkpoint,
     device: torch.device,
     engine: Engine,
     precision: Precision,
     pixels: torch.Tensor,
-    streams: int = 1,
-) -> float:
-    """Median ms per input image of the network's forward pass with ``engine`` at ``precision``; with
-    ``streams`` > 1 (OpenVINO), that many batches at once from as many threads, ms per image of all."""
+    streams: int,
+    stack: contextlib.ExitStack,
+) -> Callable[[], float]:
+    """The network with ``engine`` at ``precision`` as one timed pass: ms per input image of its forward
+    pass (the first also pays first-call allocations, OpenVINO's first inference on every stream); with ``streams`` > 1 (OpenVINO), that many batches at once from as many threads
+    (their pool closed with ``stack``), ms per image of all."""
     network = ckpt.build_for(precision, engine.value, streams=streams)
     predictor = Predictor(network, device, precision, RankingConfig(), engine=engine)
-    with ThreadPoolExecutor(streams) as pool:
+    pool = stack.enter_context(ThreadPoolExecutor(streams))
 
-        def together() -> None:  # one batch on this thread, or every stream busy with one of its own
-            if streams == 1:
-                predictor.maps(pixels)
-                return
-            for f in [pool.submit(predictor.maps, pixels) for _ in range(streams)]:
-                f.result()
+    def together() -> None:  # one batch on this thread, or every stream busy with one of its own
+        if streams == 1:
+            predictor.maps(pixels)
+            return
+        for f in [pool.submit(predictor.maps, pixels) for _ in range(streams)]:
+            f.result()
 
-        together()  # warm-up: first-call allocations, OpenVINO's first inference on every stream
-        times = []
-        for _ in range(TIMED):
-            t0 = time.perf_counter()
-            together()
-            times.append((time.perf_counter() - t0) * 1e3 / (streams * len(pixels)))
-    return statistics.median(times)
+    def timed() -> float:
+        t0 = time.perf_counter()
+        together()
+        return (time.perf_counter() - t0) * 1e3 / (streams * len(pixels))
+
+    return timed
+
+
+def _in_turns(passes: dict[str, Callable[[], float]], failed: dict[str, str]) -> dict[str, float]:
+    """The median of :data:`TIMED` passes of each candidate, timed in turns (one untimed and one timed
+    pass of every candidate a turn, each turn starting one further on), so a spell in which the machine
+    runs slower or faster falls on all of them alike, while each timed pass finds the caches its own
+    pass left, as in a run; one that fails is left out with why (into ``failed``)."""
+    times: dict[str, list[float]] = {name: [] for name in passes}
+    names = list(passes)
+    for turn in range(TIMED if names else 0):
+        for name in names[turn % len(names) :] + names[: turn % len(names)]:
+            if name in failed:
+                continue
+            try:
+                passes[name]()  # untimed: the caches are the candidate before's
+                times[name].append(passes[name]())
+            except Exception as err:  # its runtime's own errors
+                failed[name] = f"{type(err).__name__}: {err}"[:300]
+    return {name: statistics.median(t) for name, t in times.items() if name not in failed and t}
 
 
 def choose_engine(model: Any, asked: str, device: torch.device, batch: int) -> Choice:
