@@ -386,6 +386,9 @@ def pipeline(
                 f"  {p}: graspbag run {f['pipeline_fps']:8.1f} frames/s, forward only {f['model_fps']:8.1f} "
                 f"({100 * f['ratio']:.0f}%), CPU outside the network {f['overhead_cpu_ms_per_frame']:.2f} ms/frame"
             )
+    if (a := r.get("auto")) and a["of_best"] is not None:
+        click.echo(f"  auto picks {a['choice']['engine']} {a['choice']['precision']} here: {a['of_best']:.2f}x "
+                   f"the run frames/s of the best of its candidates ({a['best']})")  # fmt: skip
     for p, ab in r["in_flight_paired"].items():
         click.echo(
             f"  {p} against the first, turn by turn: {ab['geomean']:.3f}x frames/s (geometric mean), "

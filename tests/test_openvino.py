@@ -187,6 +187,13 @@ def test_bench_pipeline_runs_each_engine_and_the_startup_bench_reads_the_cache(
     )
     assert set(r["by_precision"]) == want
     assert all(f["pipeline_fps"] > 0 for f in r["by_precision"].values())
+    # what run --engine auto picks, beside the runs timed: its pick's frames/s against the best candidate's
+    auto = r["auto"]
+    pick = f"{auto['choice']['engine']} {auto['choice']['precision']}"
+    assert pick in want and auto["pipeline_fps"] == r["by_precision"][pick]["pipeline_fps"]
+    assert auto["best_pipeline_fps"] == max(f["pipeline_fps"] for f in r["by_precision"].values())
+    assert auto["of_best"] == round(auto["pipeline_fps"] / auto["best_pipeline_fps"], 3)
+    assert f"auto picks {pick} here" in result.output
     start = invoke("bench", "startup", "--model", tiny_model, "--warm", "1", "--engine", "openvino", "--json")
     assert start.exit_code == 0, start.output
     s = json.loads(start.output.strip().splitlines()[-1])

@@ -227,8 +227,9 @@ def bench_pipeline(
                         full_decode=full_decode, in_flight=f,
                     )  # fmt: skip
                     runs[k].add(n, run(config), out, clocks[k].rate())
+        figures = {k: r.figures() for k, r in runs.items()}
+        auto = _auto(ckpt, dev, measured, batch_size * views, figures) if engine == "all" else None
     precision = measured[0]
-    figures = {k: r.figures() for k, r in runs.items()}
     first = next(iter(figures))
     return {
         "bench": "pipeline",
@@ -249,6 +250,7 @@ def bench_pipeline(
         "in_flight_paired": _paired(runs, variants, io_threads[0]),
         **figures[first],
         "by_precision": figures,  #: keyed by precision, or by "engine precision" with --engine all
+        "auto": auto,  #: with --engine all, what run --engine auto picks here, against the runs timed
         "maps_from": "random weights (noise maps: slow EM fits no trained model gives; "
         "graspbag bench paper-model makes a trained one)"
         if random_weights
@@ -283,6 +285,32 @@ def _paired(
             "turns_won": sum(r > 1 for r in ratios),
         }
     return out
+
+
+def _auto(
+    ckpt: Any, dev: Any, measured: list[str], inputs: int, figures: dict[str, dict[str, Any]]
+) -> dict[str, Any] | None:
+    """What ``run --engine auto`` picks for ``ckpt`` here (its own measurement, or the one remembered, as
+    a run asks for it: ``inputs`` a pass, OpenVINO with the run's batches in flight), and its pick's run
+    frames/s against the best of the runs timed that are among its candidates (an int8 network the bench
+    made is not one); None on CUDA, where auto follows a rule."""
+    from graspbag.model.autoengine import choose
+    from graspbag.model.config import Precision
+
+    if dev.type != "cpu":
+        return None
+    wanted = None if len(measured) > 1 else Precision(measured[0])
+    choice = choose(ckpt, dev, wanted, inputs, ckpt.config.input_px, _streams("openvino", dev, None))
+    fps = {k: f["pipeline_fps"] for k, f in figures.items() if k in choice.ms_per_frame or k == choice.name}
+    mine = fps.get(choice.name)
+    best = max(fps, key=fps.__getitem__) if fps else None
+    return {
+        "choice": choice.as_dict(),
+        "pipeline_fps": mine,
+        "best": best,
+        "best_pipeline_fps": fps.get(best) if best else None,
+        "of_best": round(mine / fps[best], 3) if mine and best else None,  #: 1.0: the best of its candidates
+    }
 
 
 def _streams(engine: str, dev: Any, in_flight: int | None) -> int:
