@@ -24,7 +24,7 @@ from tests.helpers import FIXTURES, ROOT, invoke, require_viewer
 pytest.importorskip("foxglove", reason="needs foxglove-sdk: pip install 'graspbag[live]'")
 
 CLIENT = ROOT / "tests" / "foxglove" / "live.mjs"
-#: runs graspbag's CLI and prints the process's peak memory (kB) last on stderr
+#: runs graspbag's CLI (and prints the process's peak memory, kB, last on stderr)
 PEAK = (
     "import resource, runpy, sys\n"
     "sys.argv = ['graspbag', *sys.argv[1:]]\n"
@@ -87,10 +87,6 @@ def counts(path: Path) -> Counter[str]:
     for cid, n in summary.statistics.channel_message_counts.items():
         c[summary.channels[cid].topic] += n
     return c
-
-
-def peak_kb(stderr: str) -> int:
-    return int(next(line.split()[1] for line in reversed(stderr.splitlines()) if line.startswith("peak_kb")))
 
 
 @pytest.mark.parametrize("fixture", ["foxglove_protobuf.mcap", "ros1.bag"])
@@ -314,8 +310,8 @@ def _rss_bytes() -> int:
 )
 def test_a_stalled_viewer_holds_the_backlog_only() -> None:
     """A viewer that stops reading: the server keeps at most its backlog of messages for it (and what
-    the sockets hold), however many are published; publishing never waits for it. 100 messages of 3.7
-    MB, each distinct, would be 370 MB if they were kept."""
+    the sockets hold), however many are published (that publishing never waits for it: the test above,
+    whose run finishes). 100 messages of 3.7 MB, each distinct, would be 370 MB if they were kept."""
     from graspbag.run.live import LiveView
 
     live = LiveView("127.0.0.1", 0, backlog=4)
@@ -326,14 +322,11 @@ def test_a_stalled_viewer_holds_the_backlog_only() -> None:
         assert live._subscribed.get(ch.id()), "the viewer did not subscribe"
         size, count = 3_686_400, 100
         before = _rss_bytes()
-        t0 = time.monotonic()
         for i in range(count):
             live.publish(ch, 1_700_000_000 * 10**9 + i, b'{"d": "' + bytes([65 + i % 26]) * size + b'"}')
-        took = time.monotonic() - t0
         time.sleep(1.0)  # the server's sender has taken what it will take
         grown = _rss_bytes() - before
         assert grown < 0.15 * size * count, f"{grown / 2**20:.0f} MB held after {count} messages"
-        assert took < 20, f"publishing took {took:.1f} s"
     finally:
         live.close()
         stalled.kill()
