@@ -250,15 +250,18 @@ def test_the_stem_and_the_heads_stay_fp32_and_every_image_calibrates(
     assert from_fq[:stem] == [False] * stem and all(from_fq[stem:-1]), from_fq
 
 
-def test_converting_with_nncf_imported_logs_nothing_of_cuda() -> None:
+def test_converting_with_nncf_imported_logs_nothing_of_cuda(tmp_path: Path) -> None:
     """OpenVINO's converter imports ``nncf.torch`` where NNCF is imported (``export --int8``), which
     imports ``torch.utils.cpp_extension``, which logged "No CUDA runtime is found" on every machine with
     a CUDA_HOME and no GPU: a line on the terminal of every int8 export. A fresh process, so that the
-    import happens inside the conversion."""
+    import happens inside the conversion, with a CUDA_HOME of its own, so that it would log here too."""
+    import os
     import subprocess
     import sys
 
     pytest.importorskip("nncf")
+    if torch.cuda.is_available():
+        pytest.skip("a machine with a GPU: torch logs nothing of a missing CUDA runtime")
     script = (
         "import nncf\n"
         "from graspbag.model.config import ModelConfig\n"
@@ -267,6 +270,9 @@ def test_converting_with_nncf_imported_logs_nothing_of_cuda() -> None:
         "convert(Fcrn(ModelConfig(backbone='resnet18', encoder_stages=3, input_px=64)).eval(), 64)\n"
         "print('converted')\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "CUDA_HOME": str(tmp_path)}
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env
+    )
     assert done.returncode == 0 and "converted" in done.stdout, done.stderr
     assert "CUDA" not in done.stderr, done.stderr

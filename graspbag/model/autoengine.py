@@ -248,14 +248,15 @@ def _pass(
     stack: contextlib.ExitStack,
 ) -> Callable[[], float]:
     """The network with ``engine`` at ``precision`` as one timed pass: ms per input image of its forward
-    pass (the first also pays first-call allocations, OpenVINO's first inference on every stream); with ``streams`` > 1 (OpenVINO), that many batches at once from as many threads
-    (their pool closed with ``stack``), ms per image of all."""
+    pass (the first also pays first-call allocations, OpenVINO's first inference on every stream); with
+    ``streams`` > 1 (OpenVINO), that many batches at once from as many threads (their pool closed with
+    ``stack``), ms per image of all."""
     network = ckpt.build_for(precision, engine.value, streams=streams)
     predictor = Predictor(network, device, precision, RankingConfig(), engine=engine)
-    pool = stack.enter_context(ThreadPoolExecutor(streams))
+    pool = stack.enter_context(ThreadPoolExecutor(streams)) if streams > 1 else None
 
     def together() -> None:  # one batch on this thread, or every stream busy with one of its own
-        if streams == 1:
+        if pool is None:
             predictor.maps(pixels)
             return
         for f in [pool.submit(predictor.maps, pixels) for _ in range(streams)]:
